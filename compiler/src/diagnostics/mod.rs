@@ -1,0 +1,143 @@
+//! Diagnostics: what the checker reports, the registry of stable codes, and
+//! rendering (miette graphical text, or JSON for editors and CI).
+
+mod codes;
+mod render;
+
+pub use codes::{Code, CodeInfo, Group, Status, CODES};
+pub use render::{render_human, render_json, RenderOptions};
+
+use crate::source::Span;
+use serde::Serialize;
+
+/// How serious a diagnostic is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Severity {
+    /// A lint: the spec is valid but probably not what was meant.
+    Warning,
+    /// The spec is invalid.
+    Error,
+}
+
+/// A secondary span with a note.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Label {
+    /// What it points at.
+    pub span: Span,
+    /// What to say there.
+    pub text: String,
+}
+
+/// One problem found in a spec.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Diagnostic {
+    /// The stable code.
+    pub code: Code,
+    /// Error or warning (lints are warnings).
+    pub severity: Severity,
+    /// One lowercase line, user input in backticks, no final period.
+    pub message: String,
+    /// The span that is wrong, and what is wrong there.
+    pub primary: Label,
+    /// Related spans.
+    pub secondary: Vec<Label>,
+    /// How to fix it.
+    pub help: Option<String>,
+}
+
+impl Diagnostic {
+    /// A diagnostic with the severity the code's group implies.
+    pub fn new(code: Code, span: Span, message: impl Into<String>) -> Self {
+        let severity = match code.info().group {
+            Group::Lint => Severity::Warning,
+            Group::Syntax | Group::Semantic => Severity::Error,
+        };
+        let message = message.into();
+        Diagnostic {
+            code,
+            severity,
+            primary: Label { span, text: String::new() },
+            message,
+            secondary: Vec::new(),
+            help: None,
+        }
+    }
+
+    /// Sets the text under the primary span.
+    pub fn label(mut self, text: impl Into<String>) -> Self {
+        self.primary.text = text.into();
+        self
+    }
+
+    /// Adds a related span.
+    pub fn with(mut self, span: Span, text: impl Into<String>) -> Self {
+        self.secondary.push(Label { span, text: text.into() });
+        self
+    }
+
+    /// Sets the help line.
+    pub fn help(mut self, text: impl Into<String>) -> Self {
+        self.help = Some(text.into());
+        self
+    }
+
+    /// Sets the help line if there is one.
+    pub fn maybe_help(mut self, text: Option<String>) -> Self {
+        if text.is_some() {
+            self.help = text;
+        }
+        self
+    }
+
+    /// Whether this is an error (not a warning).
+    pub fn is_error(&self) -> bool {
+        self.severity == Severity::Error
+    }
+}
+
+/// "did you mean `x`?" for the closest candidate within a small edit distance.
+pub fn did_you_mean<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<String> {
+    suggest(word, candidates).map(|c| format!("did you mean `{c}`?"))
+}
+
+/// The closest candidate to `word`, if it is close enough to be a typo.
+pub fn suggest<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
+    let limit = (word.chars().count() / 3).max(1);
+    let mut best: Option<(usize, &str)> = None;
+    for cand in candidates {
+        let d = edit_distance(&word.to_lowercase(), &cand.to_lowercase());
+        let close = d <= limit || (cand.len() > 2 && (cand.starts_with(word) || word.starts_with(cand)));
+        if close && best.is_none_or(|(bd, _)| d < bd) {
+            best = Some((d, cand));
+        }
+    }
+    best.map(|(_, c)| c)
+}
+
+fn edit_distance(a: &str, b: &str) -> usize {
+    let a: Vec<char> = a.chars().collect();
+    let b: Vec<char> = b.chars().collect();
+    let mut prev: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.iter().enumerate() {
+        let mut cur = vec![i + 1; b.len() + 1];
+        for (j, cb) in b.iter().enumerate() {
+            let sub = prev[j] + usize::from(ca != cb);
+            cur[j + 1] = sub.min(prev[j + 1] + 1).min(cur[j] + 1);
+        }
+        prev = cur;
+    }
+    prev[b.len()]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn suggestions() {
+        assert_eq!(suggest("chunck", ["chunk", "execute"]), Some("chunk"));
+        assert_eq!(suggest("pln", ["plan", "pos"]), Some("plan"));
+        assert_eq!(suggest("zzzzzz", ["plan", "pos"]), None);
+    }
+}

@@ -1,0 +1,98 @@
+//! Lints: valid specs that are probably not what was meant. Each is a
+//! warning that `allow NAME` silences.
+
+use super::layout::{segments, Layout};
+use crate::diagnostics::{did_you_mean, Code, Diagnostic, Group, CODES};
+use crate::spec::{Embed, FeatureMap, Head, Source, Spec};
+use std::collections::BTreeSet;
+
+/// Runs every lint.
+pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
+    let used_tokens: BTreeSet<&str> = segments(spec).iter().map(|s| s.token.value.as_str()).collect();
+    for t in &spec.tokens {
+        if !used_tokens.contains(t.name.value.as_str()) {
+            diags.push(
+                Diagnostic::new(Code::UnusedToken, t.name.span, format!("token `{}` is never used in the sequence", t.name.value))
+                    .label("declared here")
+                    .help(format!("add a `{}` segment to the sequence, or remove the token", t.name.value)),
+            );
+        }
+    }
+    // Observations are read by encoders and bindings.
+    let mut read: BTreeSet<&str> = BTreeSet::new();
+    for e in &spec.encoders {
+        read.extend(e.inputs.iter().map(|i| i.value.as_str()));
+    }
+    let mut bindings = Vec::new();
+    for s in segments(spec) {
+        bindings.extend(s.from.iter());
+    }
+    for t in &spec.tokens {
+        if used_tokens.contains(t.name.value.as_str()) {
+            bindings.extend(t.from.iter());
+        }
+    }
+    for b in bindings {
+        if let Source::Obs(o) = &b.source.value {
+            read.insert(o);
+        }
+    }
+    for o in &spec.observations {
+        if !read.contains(o.name.value.as_str()) {
+            diags.push(
+                Diagnostic::new(Code::UnusedObservation, o.name.span, format!("observation `{}` is never read", o.name.value))
+                    .label("declared here")
+                    .help("read it with an encoder (`on NAME`) or a binding (`from obs.NAME`), or remove it"),
+            );
+        }
+    }
+    // Encoders are read by layers, stages, heads and embeddings.
+    let mut enc: BTreeSet<&str> = BTreeSet::new();
+    for g in &spec.model.groups {
+        enc.extend(g.cross.iter().map(|c| c.value.as_str()));
+    }
+    for it in &spec.sequence.items {
+        if let crate::spec::SeqItem::Stage(st) = it {
+            enc.extend(st.cross.iter().map(|c| c.value.as_str()));
+        }
+    }
+    for t in &spec.tokens {
+        if let Some(h) = &t.head {
+            if let Head::Heatmap { map: FeatureMap::Context { name, .. }, .. } = &h.value {
+                enc.insert(name);
+            }
+        }
+        match &t.embed.value {
+            Embed::Grid { map, .. } => {
+                enc.insert(map);
+            }
+            Embed::TableFrom { context } => {
+                enc.insert(context);
+            }
+            _ => {}
+        }
+    }
+    for e in &spec.encoders {
+        if !enc.contains(e.name.value.as_str()) {
+            diags.push(
+                Diagnostic::new(Code::UnusedEncoder, e.name.span, format!("encoder `{}` is never read", e.name.value))
+                    .label("declared here")
+                    .help("attend to it with `cross NAME`, decode a heatmap from its map, or remove it"),
+            );
+        }
+    }
+    // Unknown lint names in `allow`.
+    let lints: Vec<&str> = CODES.iter().filter(|c| c.group == Group::Lint).map(|c| c.name).collect();
+    for a in &spec.allow {
+        let known = CODES.iter().any(|c| c.group == Group::Lint && (c.name == a.value || c.code == a.value));
+        if !known {
+            let help = did_you_mean(&a.value, lints.iter().copied())
+                .unwrap_or_else(|| format!("lints are {}", lints.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")));
+            diags.push(
+                Diagnostic::new(Code::UnknownLint, a.span, format!("`{}` is not a lint", a.value))
+                    .label("unknown lint")
+                    .help(help),
+            );
+        }
+    }
+}

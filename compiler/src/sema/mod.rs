@@ -1,0 +1,235 @@
+//! Semantic analysis: the syntax tree to a checked [`Spec`], with every
+//! diagnostic the checker and the lints find.
+//!
+//! `sema` sees only the syntax tree, never pest's pairs. It runs in passes
+//! that each report all they find: includes are expanded ([`check_file`]),
+//! statements are read against their schemas (`build`), the sequence is
+//! flattened into layouts (`layout`), cross-item rules are checked
+//! (`checks`), and lints run last (`lints`). A spec is returned only when
+//! there is no error.
+
+mod attrs;
+mod build;
+mod checks;
+pub mod layout;
+mod lints;
+
+use crate::diagnostics::{Code, Diagnostic, Group};
+use crate::source::{FileId, SourceMap, Span};
+use crate::spec::Spec;
+use crate::syntax::ast::{File, Stmt, TermKind};
+use crate::syntax::parse::parse;
+use std::path::{Path, PathBuf};
+
+/// The result of checking one spec file.
+#[derive(Debug)]
+pub struct Checked {
+    /// Every file read (for rendering diagnostics).
+    pub sources: SourceMap,
+    /// The root file.
+    pub root: FileId,
+    /// The syntax tree of the root file, when it parsed.
+    pub ast: Option<File>,
+    /// The checked spec, when there is no error.
+    pub spec: Option<Spec>,
+    /// Errors and warnings, sorted by position.
+    pub diagnostics: Vec<Diagnostic>,
+}
+
+impl Checked {
+    /// Whether any diagnostic is an error.
+    pub fn has_errors(&self) -> bool {
+        self.diagnostics.iter().any(Diagnostic::is_error)
+    }
+}
+
+/// Reads included files. Tests and fuzzers use an in-memory loader.
+pub trait FileLoader {
+    /// Reads `path` relative to the including file `from`; returns the name to show and the text.
+    fn load(&self, from: &str, path: &str) -> Result<(String, String), String>;
+}
+
+/// Loads includes from the file system, relative to the including file.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FsLoader;
+
+impl FileLoader for FsLoader {
+    fn load(&self, from: &str, path: &str) -> Result<(String, String), String> {
+        let base = Path::new(from).parent().map(Path::to_path_buf).unwrap_or_else(PathBuf::new);
+        let full = base.join(path);
+        let name = full.to_string_lossy().into_owned();
+        std::fs::read_to_string(&full).map(|t| (name, t)).map_err(|e| e.to_string())
+    }
+}
+
+struct NoIncludes;
+
+impl FileLoader for NoIncludes {
+    fn load(&self, _from: &str, _path: &str) -> Result<(String, String), String> {
+        Err("includes are not available for in-memory sources".to_string())
+    }
+}
+
+/// Checks a spec given as text; `include` is refused.
+pub fn check_source(name: &str, text: &str) -> Checked {
+    check_file(name, text, &NoIncludes)
+}
+
+/// The deepest include nesting accepted.
+const MAX_INCLUDE_DEPTH: usize = 16;
+
+/// Checks a spec file, reading its includes with `loader`.
+pub fn check_file(name: &str, text: &str, loader: &dyn FileLoader) -> Checked {
+    let mut sources = SourceMap::new();
+    let root = sources.add(name, text);
+    let (ast, mut diagnostics) = parse(root, text);
+    let mut spec = None;
+    if let Some(file) = &ast {
+        let mut exp = Expander { sources: &mut sources, loader, diags: &mut diagnostics, stack: vec![name.to_string()] };
+        let top = exp.expand(&file.stmts, name, 0);
+        if !diagnostics.iter().any(Diagnostic::is_error) {
+            let (s, mut d) = analyse(&top, root);
+            diagnostics.append(&mut d);
+            spec = s;
+        }
+    }
+    diagnostics.sort_by_key(|d| (d.primary.span.file, d.primary.span.start, d.primary.span.end, d.code));
+    diagnostics.dedup();
+    if diagnostics.iter().any(Diagnostic::is_error) {
+        spec = None;
+    }
+    Checked { sources, root, ast, spec, diagnostics }
+}
+
+struct Expander<'a> {
+    sources: &'a mut SourceMap,
+    loader: &'a dyn FileLoader,
+    diags: &'a mut Vec<Diagnostic>,
+    stack: Vec<String>,
+}
+
+impl Expander<'_> {
+    /// Replaces `include "path"` statements (at any depth) by the included statements.
+    fn expand(&mut self, stmts: &[Stmt], from: &str, depth: usize) -> Vec<Stmt> {
+        let mut out = Vec::new();
+        for s in stmts {
+            if s.keyword.text != "include" {
+                let mut s = s.clone();
+                if let Some(b) = &mut s.block {
+                    b.stmts = self.expand(&b.stmts, from, depth);
+                }
+                out.push(s);
+                continue;
+            }
+            let path = match (s.terms.as_slice(), &s.block, &s.name) {
+                ([t], None, None) => match &t.kind {
+                    TermKind::Str(p) => p.clone(),
+                    _ => {
+                        self.diags.push(
+                            Diagnostic::new(Code::InvalidValue, t.span, "`include` takes a file path in double quotes")
+                                .label("expected a string")
+                                .help("write `include \"common/observations.arpseq\"`"),
+                        );
+                        continue;
+                    }
+                },
+                _ => {
+                    self.diags.push(
+                        Diagnostic::new(Code::InvalidValue, s.span, "`include` takes exactly one file path")
+                            .label("malformed include")
+                            .help("write `include \"common/observations.arpseq\"`"),
+                    );
+                    continue;
+                }
+            };
+            let span = s.span;
+            match self.loader.load(from, &path) {
+                Err(e) => self.fail(span, format!("cannot read included file `{path}`"), e),
+                Ok((name, text)) => {
+                    if self.stack.contains(&name) {
+                        self.fail(span, format!("`{path}` includes itself"), "an include cycle never ends".to_string());
+                        continue;
+                    }
+                    if depth >= MAX_INCLUDE_DEPTH {
+                        self.fail(span, format!("includes nest deeper than {MAX_INCLUDE_DEPTH}"), "flatten the includes".to_string());
+                        continue;
+                    }
+                    let id = self.sources.add(name.clone(), text.clone());
+                    let (ast, mut d) = parse(id, &text);
+                    self.diags.append(&mut d);
+                    if let Some(f) = ast {
+                        self.stack.push(name.clone());
+                        let mut inner = self.expand(&f.stmts, &name, depth + 1);
+                        self.stack.pop();
+                        out.append(&mut inner);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn fail(&mut self, span: Span, msg: String, why: String) {
+        self.diags.push(Diagnostic::new(Code::IncludeFailed, span, msg).label(why).help(
+            "paths are relative to the including file; included files hold statements that could be written in its place",
+        ));
+    }
+}
+
+/// Builds, checks and lints one expanded file.
+fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
+    let mut diags = Vec::new();
+    let mut specs = Vec::new();
+    for s in stmts {
+        if s.keyword.text == "spec" {
+            specs.push(s);
+        } else {
+            let help = if crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some() {
+                "did you mean `spec`?".to_string()
+            } else {
+                "a file holds one `spec NAME { ... }` (and `include` lines); move this statement inside it".to_string()
+            };
+            diags.push(
+                Diagnostic::new(Code::MisplacedStatement, s.keyword.span, format!("`{}` is not allowed outside a spec", s.keyword.text))
+                    .label("outside `spec`")
+                    .help(help),
+            );
+        }
+    }
+    let spec_stmt = match specs.as_slice() {
+        [] => {
+            diags.push(
+                Diagnostic::new(Code::MissingSpec, Span::new(root, 0, 0), "the file declares no `spec`")
+                    .label("expected `spec NAME { ... }`")
+                    .help("wrap the statements in `spec my_policy { ... }`"),
+            );
+            return (None, diags);
+        }
+        [one] => *one,
+        [first, rest @ ..] => {
+            for r in rest {
+                diags.push(
+                    Diagnostic::new(Code::MissingSpec, r.keyword.span, "a file declares one spec, this is a second")
+                        .label("second spec")
+                        .with(first.keyword.span, "first spec here")
+                        .help("put each spec in its own file; share common statements with `include`"),
+                );
+            }
+            first
+        }
+    };
+    let spec = build::build(spec_stmt, &mut diags);
+    let mut lint_diags = Vec::new();
+    if let Some(spec) = &spec {
+        let layouts = layout::layouts(spec);
+        checks::check(spec, &layouts, &mut diags);
+        lints::lint(spec, &layouts, &mut lint_diags);
+    }
+    // Lints the spec allows are dropped.
+    if let Some(spec) = &spec {
+        lint_diags.retain(|d| !spec.allow.iter().any(|a| a.value == d.code.info().name || a.value == d.code.info().code));
+    }
+    debug_assert!(lint_diags.iter().all(|d| d.code.info().group == Group::Lint));
+    diags.append(&mut lint_diags);
+    (spec, diags)
+}

@@ -1,0 +1,188 @@
+//! `arpc`: the command-line front of the arpc compiler.
+//!
+//! This binary is the only place that prints. Exit codes: 0 success, 1 the
+//! input has errors (or `fmt --check` found unformatted files), 2 the command
+//! could not run (unreadable file, bad arguments).
+
+use arpc_compiler::diagnostics::{render_human, render_json, Code, Group, RenderOptions, CODES};
+use arpc_compiler::{check_file, FsLoader};
+use clap::{Parser, Subcommand, ValueEnum};
+use std::io::IsTerminal;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "arpc", version, about = "Compiler for autoregressive robot policies (.arpseq specs)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Format {
+    Human,
+    Json,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Color {
+    Auto,
+    Always,
+    Never,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Check specs and print every diagnostic (exit 1 on errors).
+    Check {
+        /// Spec files.
+        #[arg(required = true)]
+        files: Vec<String>,
+        /// Output format.
+        #[arg(long, value_enum, default_value = "human")]
+        format: Format,
+        /// Colour in human output.
+        #[arg(long, value_enum, default_value = "auto")]
+        color: Color,
+        /// Treat warnings as errors.
+        #[arg(long)]
+        deny_warnings: bool,
+    },
+    /// Rewrite specs in the canonical layout (comments kept).
+    Fmt {
+        /// Spec files.
+        #[arg(required = true)]
+        files: Vec<String>,
+        /// Do not write; exit 1 if a file is not formatted.
+        #[arg(long)]
+        check: bool,
+    },
+    /// Print the page of a diagnostic code (`ARP1101` or its name).
+    Explain {
+        /// The code or name; omit with `--list`.
+        code: Option<String>,
+        /// List every code.
+        #[arg(long)]
+        list: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Check { files, format, color, deny_warnings } => check(&files, format, color, deny_warnings),
+        Command::Fmt { files, check } => fmt(&files, check),
+        Command::Explain { code, list } => explain(code.as_deref(), list),
+    }
+}
+
+fn read(path: &str) -> Result<String, ExitCode> {
+    std::fs::read_to_string(path).map_err(|e| {
+        eprintln!("error: cannot read `{path}`: {e}");
+        ExitCode::from(2)
+    })
+}
+
+fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) -> ExitCode {
+    let color = match color {
+        Color::Always => true,
+        Color::Never => false,
+        Color::Auto => std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none(),
+    };
+    let opts = RenderOptions { width: terminal_width(), color };
+    let mut failed = false;
+    let mut json_items: Vec<serde_json::Value> = Vec::new();
+    for f in files {
+        let text = match read(f) {
+            Ok(t) => t,
+            Err(code) => return code,
+        };
+        let checked = check_file(f, &text, &FsLoader);
+        let errors = checked.diagnostics.iter().filter(|d| d.is_error()).count();
+        let warnings = checked.diagnostics.len() - errors;
+        failed |= errors > 0 || (deny_warnings && warnings > 0);
+        match format {
+            Format::Human => {
+                if !checked.diagnostics.is_empty() {
+                    eprint!("{}", render_human(&checked.diagnostics, &checked.sources, opts));
+                    eprintln!("{f}: {errors} error(s), {warnings} warning(s)");
+                }
+            }
+            Format::Json => {
+                let parsed: serde_json::Value =
+                    serde_json::from_str(&render_json(&checked.diagnostics, &checked.sources)).unwrap_or_default();
+                if let serde_json::Value::Array(items) = parsed {
+                    json_items.extend(items);
+                }
+            }
+        }
+    }
+    if let Format::Json = format {
+        println!("{}", serde_json::to_string_pretty(&json_items).unwrap_or_else(|_| "[]".into()));
+    }
+    if failed { ExitCode::from(1) } else { ExitCode::SUCCESS }
+}
+
+fn terminal_width() -> usize {
+    std::env::var("COLUMNS").ok().and_then(|c| c.parse().ok()).unwrap_or(100)
+}
+
+fn fmt(files: &[String], check_only: bool) -> ExitCode {
+    let mut status = ExitCode::SUCCESS;
+    for f in files {
+        let text = match read(f) {
+            Ok(t) => t,
+            Err(code) => return code,
+        };
+        match arpc_compiler::fmt::format_source(&text) {
+            Err(diags) => {
+                let mut map = arpc_compiler::source::SourceMap::new();
+                map.add(f.clone(), text);
+                eprint!("{}", render_human(&diags, &map, RenderOptions { width: terminal_width(), color: false }));
+                eprintln!("{f}: not formatted: it has syntax errors");
+                status = ExitCode::from(1);
+            }
+            Ok(out) if out == text => {}
+            Ok(out) => {
+                if check_only {
+                    eprintln!("{f}: not formatted (run `arpc fmt {f}`)");
+                    status = ExitCode::from(1);
+                } else {
+                    // Write beside, then rename: a kill never leaves half a file.
+                    let tmp = format!("{f}.arpc-fmt.tmp");
+                    if let Err(e) = std::fs::write(&tmp, &out).and_then(|()| std::fs::rename(&tmp, f)) {
+                        eprintln!("error: cannot write `{f}`: {e}");
+                        let _ = std::fs::remove_file(&tmp);
+                        return ExitCode::from(2);
+                    }
+                    eprintln!("formatted {f}");
+                }
+            }
+        }
+    }
+    status
+}
+
+fn explain(code: Option<&str>, list: bool) -> ExitCode {
+    if list || code.is_none() {
+        for c in CODES {
+            let group = match c.group {
+                Group::Syntax => "syntax",
+                Group::Semantic => "error",
+                Group::Lint => "lint",
+            };
+            println!("{}  {:<7} {:<30} {}", c.code, group, c.name, c.summary);
+        }
+        return ExitCode::SUCCESS;
+    }
+    let text = code.unwrap_or_default();
+    match Code::lookup(text) {
+        Some(c) => {
+            print!("{}", c.info().page);
+            ExitCode::SUCCESS
+        }
+        None => {
+            eprintln!("error: `{text}` is not a diagnostic code or name; `arpc explain --list` lists them");
+            ExitCode::from(2)
+        }
+    }
+}

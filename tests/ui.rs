@@ -1,0 +1,69 @@
+//! UI tests: every `tests/ui/*.arpseq` file marks the diagnostics it must
+//! produce with `//~ ARPxxxx` comments on the line where each one starts
+//! (several codes may share a line). The test asserts exactly those codes on
+//! exactly those lines, and snapshots the full rendered output (no colour,
+//! 80 columns) so that messages, spans and help lines are reviewed.
+
+mod common;
+
+use arpc_compiler::diagnostics::Code;
+use std::collections::BTreeSet;
+
+fn expected(text: &str) -> BTreeSet<(usize, String)> {
+    let mut out = BTreeSet::new();
+    for (i, line) in text.lines().enumerate() {
+        if let Some(pos) = line.find("//~") {
+            for word in line[pos + 3..].split_whitespace() {
+                if word.starts_with("ARP") {
+                    out.insert((i + 1, word.to_string()));
+                }
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn ui() {
+    let files = common::files("tests/ui", "arpseq");
+    assert!(files.len() >= 36, "expected a UI test per code, found {} files", files.len());
+    let mut failures = Vec::new();
+    for f in &files {
+        let rel = common::rel(f);
+        let text = std::fs::read_to_string(f).unwrap_or_default();
+        let checked = common::check_path(&rel);
+        let root = checked.root;
+        let actual: BTreeSet<(usize, String)> = checked
+            .diagnostics
+            .iter()
+            .filter(|d| d.primary.span.file == root)
+            .map(|d| (checked.sources.line_col(d.primary.span).0, d.code.info().code.to_string()))
+            .collect();
+        let want = expected(&text);
+        if actual != want {
+            failures.push(format!(
+                "{}:\n  expected {:?}\n  actual   {:?}\n{}",
+                rel.display(),
+                want,
+                actual,
+                common::rendered(&checked)
+            ));
+        }
+        let name = rel.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        insta::with_settings!({ snapshot_path => "snapshots/ui", prepend_module_to_snapshot => false, omit_expression => true }, {
+            insta::assert_snapshot!(name, common::rendered(&checked));
+        });
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn every_code_has_a_ui_test() {
+    let mut seen = BTreeSet::new();
+    for f in common::files("tests/ui", "arpseq") {
+        let text = std::fs::read_to_string(&f).unwrap_or_default();
+        seen.extend(expected(&text).into_iter().map(|(_, c)| c));
+    }
+    let missing: Vec<&str> = Code::ALL.iter().map(|c| c.info().code).filter(|c| !seen.contains(*c)).collect();
+    assert!(missing.is_empty(), "codes without a UI test: {missing:?}");
+}
