@@ -270,6 +270,12 @@ pub enum Embed {
     },
     /// All zeros [`zero`].
     Zero,
+    /// A continuous value quantised into `bins` bins over its range, then a
+    /// learned table [`discrete` on an `is_continuous` token, the flat ablation].
+    Binned {
+        /// Bins per dimension.
+        bins: u64,
+    },
 }
 
 /// Heads (the reference's "predictors").
@@ -367,6 +373,8 @@ pub enum Source {
     Data(String),
     /// `obs.<observation>`
     Obs(String),
+    /// `index`: the token's index in its segment, 0..N-1 (prompt-feature slots).
+    Index,
 }
 
 /// Derivations from dataset fields to token values.
@@ -424,15 +432,30 @@ pub enum DataOp {
         /// Upper end.
         hi: f64,
     },
-    /// Forward kinematics of a named robot, then projection into a named camera: joints → pixel.
+    /// Projection into cameras: a 3-d point (or, with `robot`, joint positions
+    /// through forward kinematics of that arm) to one pixel per camera.
     Project {
-        /// Robot model.
-        robot: String,
-        /// Camera.
-        camera: String,
-        /// Which end effector.
-        arm: String,
+        /// Robot model for forward kinematics (`None`: the input is a 3-d point).
+        robot: Option<String>,
+        /// Which end effector (with `robot`).
+        arm: Option<String>,
+        /// Cameras; one token per camera.
+        cameras: Vec<String>,
     },
+    /// Normalise with statistics computed from the data.
+    Normalize {
+        /// `minmax` (to [-1, 1]) or `meanstd`.
+        mode: Norm,
+    },
+    /// The values already are pixel coordinates on a `width x height` image: round and clamp.
+    PixelCoords {
+        /// Image width.
+        width: u64,
+        /// Image height.
+        height: u64,
+    },
+    /// Quaternion `(x, y, z, w)` to Euler angles in degrees, in `[0, 360)`.
+    Euler,
 }
 
 /// The sequence: items in order.
@@ -468,6 +491,20 @@ pub enum SeqItem {
     Branch(Branch),
     /// `stage name ... { ... }`
     Stage(Stage),
+    /// `repeat N { ... }`: the items, N times in a row.
+    Repeat(Repeat),
+}
+
+/// `repeat N { items }`
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Repeat {
+    /// How many times.
+    pub count: Sp<u64>,
+    /// What is repeated.
+    pub items: Vec<SeqItem>,
+    /// The `repeat` statement.
+    #[serde(skip)]
+    pub span: Span,
 }
 
 /// `tok xN chunk C execute E train_only from ...`

@@ -8,7 +8,7 @@ use crate::syntax::ast::{Ident, Stmt, Term, TermKind};
 
 const SPEC_KEYWORDS: &[&str] = &["dataset", "observe", "encoder", "token", "sequence", "model", "train", "allow"];
 /// Words with a meaning in `sequence`, which cannot name tokens.
-pub const SEQUENCE_KEYWORDS: &[&str] = &["chunk", "branch", "when", "stage", "block"];
+pub const SEQUENCE_KEYWORDS: &[&str] = &["chunk", "branch", "when", "stage", "block", "repeat"];
 
 struct B<'d> {
     diags: &'d mut Vec<Diagnostic>,
@@ -633,7 +633,7 @@ impl B<'_> {
     }
 
     fn embed(&mut self, t: &Term) -> Option<Embed> {
-        const NAMES: &[&str] = &["linear", "table", "sincos1d", "sincos2d", "grid", "zero"];
+        const NAMES: &[&str] = &["linear", "table", "sincos1d", "sincos2d", "grid", "zero", "binned"];
         match &t.kind {
             TermKind::Ident(w) => Some(match w.as_str() {
                 "linear" => Embed::Linear,
@@ -669,6 +669,17 @@ impl B<'_> {
                     None => 1,
                 };
                 Some(Embed::Grid { map, stride })
+            }
+            TermKind::Call { name, args } if name.text == "binned" => {
+                const S: Schema = Schema { what: "binned", keys: &[("bins", Arity::One)], exclusive: &[] };
+                let a = read_call(&S, &["bins"], args, self.diags);
+                match a.value("bins") {
+                    Some(b) => Some(Embed::Binned { bins: self.v().uint(b, "the bin count")? }),
+                    None => {
+                        self.missing(t.span, "the bin count", "write `binned(100)`");
+                        None
+                    }
+                }
             }
             TermKind::Call { name, args } if name.text == "table" => {
                 const S: Schema = Schema { what: "table", keys: &[("from", Arity::One)], exclusive: &[] };
@@ -802,6 +813,7 @@ impl B<'_> {
             _ => (t, &[]),
         };
         let source = match &first.kind {
+            TermKind::Ident(w) if w == "index" => Source::Index,
             TermKind::Path(parts) => match parts.as_slice() {
                 [ns, field] if ns.text == "data" => Source::Data(field.text.clone()),
                 [ns, field] if ns.text == "obs" => Source::Obs(field.text.clone()),
@@ -818,7 +830,7 @@ impl B<'_> {
             },
             _ => {
                 self.err(
-                    Diagnostic::new(Code::InvalidValue, first.span, format!("a binding starts at `data.FIELD` or `obs.NAME`, found {}", first.describe()))
+                    Diagnostic::new(Code::InvalidValue, first.span, format!("a binding starts at `data.FIELD`, `obs.NAME` or `index`, found {}", first.describe()))
                         .label("expected a source")
                         .help("for example `from data.action |> window(16)`"),
                 );
@@ -836,7 +848,7 @@ impl B<'_> {
 
     fn data_op(&mut self, t: &Term) -> Option<DataOp> {
         const OPS: &[&str] =
-            &["window", "history", "resample", "reverse", "pixels", "slice", "select", "flatten", "discretise", "project"];
+            &["window", "history", "resample", "reverse", "pixels", "pixel_coords", "slice", "select", "flatten", "discretise", "project", "minmax", "meanstd", "euler"];
         let (name, args): (&str, &[Vec<Term>]) = match &t.kind {
             TermKind::Ident(n) => (n.as_str(), &[]),
             TermKind::Call { name, args } => (name.text.as_str(), args.as_slice()),
@@ -880,6 +892,13 @@ impl B<'_> {
             ("history", Some([n])) => Some(DataOp::History { n: self.v().pos(n, "the history length")? }),
             ("resample", Some([n])) => Some(DataOp::Resample { n: self.v().pos(n, "the number of points")? }),
             ("reverse", Some([])) => Some(DataOp::Reverse),
+            ("minmax", Some([])) => Some(DataOp::Normalize { mode: Norm::MinMax }),
+            ("meanstd", Some([])) => Some(DataOp::Normalize { mode: Norm::MeanStd }),
+            ("euler", Some([])) => Some(DataOp::Euler),
+            ("pixel_coords", Some([w, h])) => Some(DataOp::PixelCoords {
+                width: self.v().pos(w, "the image width")?,
+                height: self.v().pos(h, "the image height")?,
+            }),
             ("flatten", Some([])) => Some(DataOp::Flatten),
             ("pixels", Some([w, h])) => {
                 Some(DataOp::Pixels { width: self.v().pos(w, "the image width")?, height: self.v().pos(h, "the image height")? })
@@ -908,19 +927,35 @@ impl B<'_> {
                     exclusive: &[],
                 };
                 let a = read_call(&S, &[], args, self.diags);
-                let get = |b: &mut Self, k: &str| -> Option<String> {
-                    match a.value(k) {
-                        Some(v) => b.v().ident(v, k).map(str::to_string),
-                        None => {
-                            b.missing(t.span, &format!("`{k}` for the projection"), "write `project(robot vx300s, camera top, arm left)`");
-                            None
+                let cameras: Vec<String> = match a.value("camera") {
+                    Some(c) => match &c.kind {
+                        TermKind::List(items) => {
+                            let mut v = Vec::new();
+                            for it in items {
+                                v.push(self.v().ident(it, "a camera")?.to_string());
+                            }
+                            v
                         }
+                        _ => vec![self.v().ident(c, "`camera`")?.to_string()],
+                    },
+                    None => {
+                        self.missing(t.span, "`camera` for the projection", "write `project(camera top)` or `project(camera [a, b])`");
+                        return None;
                     }
                 };
-                let robot = get(self, "robot");
-                let camera = get(self, "camera");
-                let arm = get(self, "arm");
-                Some(DataOp::Project { robot: robot?, camera: camera?, arm: arm? })
+                let robot = match a.value("robot") {
+                    Some(r) => Some(self.v().ident(r, "`robot`")?.to_string()),
+                    None => None,
+                };
+                let arm = match a.value("arm") {
+                    Some(r) => Some(self.v().ident(r, "`arm`")?.to_string()),
+                    None => None,
+                };
+                if robot.is_some() != arm.is_some() {
+                    self.missing(t.span, "both `robot` and `arm`", "forward kinematics needs `robot NAME, arm NAME`");
+                    return None;
+                }
+                Some(DataOp::Project { robot, arm, cameras })
             }
             ("window", _) => {
                 arity_err(self, "window(N)");
@@ -952,6 +987,14 @@ impl B<'_> {
             }
             ("discretise", _) => {
                 arity_err(self, "discretise(BINS, LO..HI)");
+                None
+            }
+            ("pixel_coords", _) => {
+                arity_err(self, "pixel_coords(WIDTH, HEIGHT)");
+                None
+            }
+            ("minmax" | "meanstd" | "euler", _) => {
+                arity_err(self, name);
                 None
             }
             _ => {
@@ -1134,6 +1177,24 @@ impl B<'_> {
                     };
                     let items = self.seq_items(s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]), blocked, false);
                     out.push(SeqItem::Stage(Stage { name, cross, layers, per_view, items, span: s.span }));
+                }
+                "repeat" => {
+                    let count = match s.terms.as_slice() {
+                        [t] => match self.v().pos(t, "the repeat count") {
+                            Some(n) => Sp::new(n, t.span),
+                            None => continue,
+                        },
+                        _ => {
+                            self.err(
+                                Diagnostic::new(Code::InvalidValue, s.keyword.span, "`repeat` takes a count and a block")
+                                    .label("expected `repeat N { ... }`")
+                                    .help("for example `repeat 16 { x x1; y x1 }`"),
+                            );
+                            continue;
+                        }
+                    };
+                    let items = self.seq_items(s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]), blocked, false);
+                    out.push(SeqItem::Repeat(Repeat { count, items, span: s.span }));
                 }
                 "when" => self.err(
                     Diagnostic::new(Code::MisplacedStatement, s.keyword.span, "`when` is only allowed inside `branch`")

@@ -253,10 +253,13 @@ impl C<'_> {
             (Embed::Table | Embed::TableFrom { .. }, TokenKind::Discrete { .. } | TokenKind::Bins { .. }) => true,
             (Embed::Table | Embed::TableFrom { .. }, _) => false,
             (Embed::Sincos1d, k) => k.dim() == 1,
+            (Embed::Binned { .. }, TokenKind::Continuous { range: Some(_), .. }) => true,
+            (Embed::Binned { .. }, _) => false,
             (Embed::Linear | Embed::Zero, _) => true,
         };
         if !ok {
             let why = match e {
+                Embed::Binned { .. } => "quantises a continuous value over its `range`",
                 Embed::Sincos2d | Embed::Grid { .. } => "embeds a pixel coordinate",
                 Embed::Table | Embed::TableFrom { .. } => "looks up a class or bin index",
                 _ => "embeds one value",
@@ -271,6 +274,15 @@ impl C<'_> {
                         _ => "use `embed table` for classes and bins",
                     }),
             );
+        }
+        if let (Embed::Binned { bins }, true) = (e, ok) {
+            if *bins < 2 {
+                self.err(
+                    Diagnostic::new(Code::EmptyBinRange, t.embed.span, format!("`binned({bins})` cannot quantise: fewer than 2 bins"))
+                        .label("no resolution")
+                        .help("use at least 2 bins, such as `binned(100)`"),
+                );
+            }
         }
         match e {
             Embed::Grid { map, .. } => {
@@ -296,6 +308,7 @@ impl C<'_> {
                     SeqItem::Segment(x) => x.span,
                     SeqItem::Chunk(x) => x.span,
                     SeqItem::Branch(x) => x.span,
+                    SeqItem::Repeat(x) => x.span,
                 };
                 self.err(
                     Diagnostic::new(Code::MisplacedStatement, span, "with stages, every segment belongs to a stage")
@@ -382,6 +395,7 @@ impl C<'_> {
                     let mut inner = BTreeSet::new();
                     self.items(&st.items, &mut inner);
                 }
+                SeqItem::Repeat(r) => self.items(&r.items, seen),
             }
         }
     }
@@ -604,7 +618,9 @@ impl C<'_> {
                 }
             }
         }
-        for seg in super::layout::segments(s) {
+        let totals = super::layout::segment_totals(s);
+        for (sid, seg) in super::layout::segments(s).into_iter().enumerate() {
+            let total = totals.get(sid).copied().unwrap_or(seg.count.value);
             let Some(tok) = s.token(&seg.token.value) else { continue };
             let binding = seg.from.as_ref().or(tok.from.as_ref());
             let Some(b) = binding else {
@@ -617,7 +633,11 @@ impl C<'_> {
                 }
                 continue;
             };
-            let Some(flow) = self.infer(b) else { continue };
+            let Some(mut flow) = self.infer(b) else { continue };
+            if matches!(b.source.value, Source::Index) {
+                flow.count = Some(total);
+                flow.classes = Some(total);
+            }
             let kind = &tok.kind.value;
             let dim = kind.dim();
             let per_token_ok = flow.shape == vec![dim] || (dim == 1 && flow.shape.is_empty());
@@ -646,12 +666,9 @@ impl C<'_> {
                 _ => {}
             }
             match flow.count {
-                Some(c) if c != seg.count.value => {
-                    problems.push(format!("gives {c} tokens, the segment holds {}", seg.count.value))
-                }
-                None if seg.count.value > 1 => problems.push(format!(
-                    "gives one token per step, the segment holds {}; take `window({})` or `history({})` first",
-                    seg.count.value, seg.count.value, seg.count.value
+                Some(c) if c != total => problems.push(format!("gives {c} tokens, the segment holds {total}")),
+                None if total > 1 => problems.push(format!(
+                    "gives one token per step, the segment holds {total}; take `window({total})` or `history({total})` first"
                 )),
                 _ => {}
             }
@@ -694,6 +711,7 @@ impl C<'_> {
                     classes: field.classes.as_ref().map(|c| c.len() as u64),
                 }
             }
+            Source::Index => Flow { count: None, shape: Vec::new(), pixel: None, discrete: true, classes: None },
             Source::Obs(o) => {
                 let Some(obs) = s.observations.iter().find(|x| &x.name.value == o) else {
                     let cands = s.observations.iter().map(|x| x.name.value.as_str()).collect();
@@ -761,10 +779,31 @@ impl C<'_> {
                     flow.discrete = true;
                     flow.classes = Some(*bins);
                 }
-                DataOp::Project { .. } => {
+                DataOp::Project { robot, cameras, .. } => {
+                    if robot.is_none() && flow.shape != [3] {
+                        fail(self, format!("`project` maps a 3-d point, the values here are {}", shape_str(&flow.shape)));
+                        return None;
+                    }
+                    let views = cameras.len() as u64;
+                    flow.count = Some(flow.count.unwrap_or(1).saturating_mul(views));
                     flow.shape = vec![2];
                     flow.pixel = self.project_size(op.span);
                     flow.pixel?;
+                }
+                DataOp::Normalize { .. } => {}
+                DataOp::PixelCoords { width, height } => {
+                    if flow.shape != [2] {
+                        fail(self, format!("`pixel_coords` takes 2 coordinates, the values here are {}", shape_str(&flow.shape)));
+                        return None;
+                    }
+                    flow.pixel = Some((*width, *height));
+                }
+                DataOp::Euler => {
+                    if flow.shape != [4] {
+                        fail(self, format!("`euler` takes a quaternion of 4 values, the values here are {}", shape_str(&flow.shape)));
+                        return None;
+                    }
+                    flow.shape = vec![3];
                 }
             }
         }

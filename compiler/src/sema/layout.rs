@@ -92,6 +92,7 @@ impl<'a> Walker<'a> {
                 SeqItem::Chunk(c) => self.order.extend(c.segments.iter().map(|s| s as *const Segment)),
                 SeqItem::Branch(b) => b.arms.iter().for_each(|a| self.number(&a.items)),
                 SeqItem::Stage(s) => self.number(&s.items),
+                SeqItem::Repeat(r) => self.number(&r.items),
             }
         }
     }
@@ -132,6 +133,29 @@ impl<'a> Walker<'a> {
                     }
                 }
                 SeqItem::Stage(_) => {}
+                SeqItem::Repeat(r) => {
+                    let inner = self.paths(&r.items);
+                    for _ in 0..r.count.value.min(MAX_POSITIONS as u64) {
+                        let mut next = Vec::new();
+                        for (choices, units) in &acc {
+                            for (ic, iu) in &inner {
+                                if next.len() >= MAX_LAYOUTS {
+                                    self.truncated = true;
+                                    break;
+                                }
+                                let mut c = choices.clone();
+                                c.extend(ic.iter().cloned());
+                                let mut u = units.clone();
+                                u.extend(iu.iter().copied());
+                                next.push((c, u));
+                            }
+                        }
+                        acc = next;
+                        if acc.iter().map(|p| p.1.len()).sum::<usize>() > MAX_POSITIONS {
+                            break;
+                        }
+                    }
+                }
             }
         }
         acc
@@ -141,6 +165,7 @@ impl<'a> Walker<'a> {
         let mut positions = Vec::new();
         let mut chunk: u32 = 0;
         let mut length: u64 = 0;
+        let mut seen: std::collections::BTreeMap<usize, u64> = std::collections::BTreeMap::new();
         for unit in path.1 {
             match unit {
                 Unit::Single(_, s) => length = length.saturating_add(s.count.value),
@@ -158,7 +183,9 @@ impl<'a> Walker<'a> {
                         if i > 0 && i % size == 0 {
                             chunk += 1;
                         }
-                        positions.push(self.position(id, s, i, chunk, (i % size) as u32));
+                        let k = seen.entry(id).or_insert(0);
+                        positions.push(self.position(id, s, *k, chunk, (i % size) as u32));
+                        *k += 1;
                     }
                     chunk += 1;
                 }
@@ -166,7 +193,11 @@ impl<'a> Walker<'a> {
                     let mut idx = 0u32;
                     for (k, s) in c.segments.iter().enumerate() {
                         for i in 0..s.count.value.min(MAX_POSITIONS as u64) {
-                            positions.push(self.position(first_id.saturating_add(k), s, i, chunk, idx));
+                            let sid = first_id.saturating_add(k);
+                            let n = seen.entry(sid).or_insert(0);
+                            let _ = i;
+                            positions.push(self.position(sid, s, *n, chunk, idx));
+                            *n += 1;
                             idx += 1;
                         }
                     }
@@ -204,11 +235,31 @@ pub fn segments(spec: &Spec) -> Vec<&Segment> {
                 SeqItem::Chunk(c) => out.extend(c.segments.iter()),
                 SeqItem::Branch(b) => b.arms.iter().for_each(|a| walk(&a.items, out)),
                 SeqItem::Stage(s) => walk(&s.items, out),
+                SeqItem::Repeat(r) => walk(&r.items, out),
             }
         }
     }
     let mut out = Vec::new();
     walk(&spec.sequence.items, &mut out);
+    out
+}
+
+/// Tokens of each segment (by id) across all repetitions: its count times
+/// the counts of the `repeat` blocks around it.
+pub fn segment_totals(spec: &Spec) -> Vec<u64> {
+    fn walk(items: &[SeqItem], mult: u64, out: &mut Vec<u64>) {
+        for it in items {
+            match it {
+                SeqItem::Segment(s) => out.push(s.count.value.saturating_mul(mult)),
+                SeqItem::Chunk(c) => out.extend(c.segments.iter().map(|s| s.count.value.saturating_mul(mult))),
+                SeqItem::Branch(b) => b.arms.iter().for_each(|a| walk(&a.items, mult, out)),
+                SeqItem::Stage(s) => walk(&s.items, mult, out),
+                SeqItem::Repeat(r) => walk(&r.items, mult.saturating_mul(r.count.value), out),
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(&spec.sequence.items, 1, &mut out);
     out
 }
 
