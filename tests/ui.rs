@@ -30,16 +30,18 @@ fn ui() {
     let mut failures = Vec::new();
     for f in &files {
         let rel = common::rel(f);
-        let text = std::fs::read_to_string(f).unwrap_or_default();
         let checked = common::check_path(&rel);
-        let root = checked.root;
-        let actual: BTreeSet<(usize, String)> = checked
-            .diagnostics
-            .iter()
-            .filter(|d| d.primary.span.file == root)
-            .map(|d| (checked.sources.line_col(d.primary.span).0, d.code.info().code.to_string()))
-            .collect();
-        let want = expected(&text);
+        // Markers count in every file the check read (includes too).
+        let mut want = BTreeSet::new();
+        let mut actual = BTreeSet::new();
+        for (i, src) in checked.sources.files().iter().enumerate() {
+            for (line, code) in expected(&src.text) {
+                want.insert((src.name.clone(), line, code));
+            }
+            for d in checked.diagnostics.iter().filter(|d| d.primary.span.file.0 as usize == i) {
+                actual.insert((src.name.clone(), checked.sources.line_col(d.primary.span).0, d.code.info().code.to_string()));
+            }
+        }
         if actual != want {
             failures.push(format!(
                 "{}:\n  expected {:?}\n  actual   {:?}\n{}",
@@ -60,7 +62,9 @@ fn ui() {
 #[test]
 fn every_code_has_a_ui_test() {
     let mut seen = BTreeSet::new();
-    for f in common::files("tests/ui", "arpseq") {
+    let mut all = common::files("tests/ui", "arpseq");
+    all.extend(common::files("tests/ui/parts", "arpseq"));
+    for f in all {
         let text = std::fs::read_to_string(&f).unwrap_or_default();
         seen.extend(expected(&text).into_iter().map(|(_, c)| c));
     }

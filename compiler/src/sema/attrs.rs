@@ -92,6 +92,16 @@ impl Schema {
             let found = word.and_then(|w| self.lookup(w));
             let Some((key, arity)) = found else {
                 diags.push(self.unknown(t));
+                // A misspelt key usually has its value after it: skip that too,
+                // so one typo gives one diagnostic.
+                if t.as_ident().is_some() {
+                    if let Some(next) = terms.get(i) {
+                        let next_is_key = next.head_word().and_then(|w| self.lookup(w)).is_some();
+                        if !next_is_key && !matches!(next.kind, TermKind::Call { .. } | TermKind::Indexed { .. }) {
+                            i += 1;
+                        }
+                    }
+                }
                 continue;
             };
             let is_whole_term = matches!(t.kind, TermKind::Call { .. } | TermKind::Indexed { .. });

@@ -1,0 +1,90 @@
+//! The `arpc` binary as a user runs it: exit codes, JSON output, fmt, explain.
+
+use std::process::Command;
+
+fn arpc(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_arpc")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output();
+    match out {
+        Ok(o) => (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned()),
+        Err(e) => (-1, String::new(), e.to_string()),
+    }
+}
+
+#[test]
+fn check_clean_spec_is_silent() {
+    let (code, out, err) = arpc(&["check", "specs/pusht.arpseq", "specs/aloha.arpseq"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.is_empty() && err.is_empty(), "{out}{err}");
+}
+
+#[test]
+fn check_reports_errors_with_exit_1() {
+    let (code, _, err) = arpc(&["check", "--color", "never", "tests/ui/ARP1101_chunk_does_not_divide.arpseq"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("ARP1101") && err.contains("chunk size 4 does not divide 6 tokens"), "{err}");
+}
+
+#[test]
+fn check_json_lists_every_diagnostic() {
+    let (code, out, _) = arpc(&["check", "--format", "json", "tests/ui/many_errors.arpseq"]);
+    assert_eq!(code, 1);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap_or_default();
+    let items = v.as_array().cloned().unwrap_or_default();
+    assert!(items.len() >= 5, "{out}");
+    for it in &items {
+        for key in ["code", "name", "severity", "message", "file", "line", "column", "labels"] {
+            assert!(it.get(key).is_some(), "missing {key} in {it}");
+        }
+    }
+}
+
+#[test]
+fn warnings_pass_unless_denied() {
+    let (code, _, err) = arpc(&["check", "tests/ui/ARP2001_unused_token.arpseq"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("ARP2001"));
+    let (code, _, _) = arpc(&["check", "--deny-warnings", "tests/ui/ARP2001_unused_token.arpseq"]);
+    assert_eq!(code, 1);
+}
+
+#[test]
+fn missing_file_is_exit_2() {
+    let (code, _, err) = arpc(&["check", "no/such/file.arpseq"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("cannot read"));
+}
+
+#[test]
+fn fmt_check_and_rewrite() {
+    let dir = std::env::temp_dir().join(format!("arpc-fmt-{}", std::process::id()));
+    let _ = std::fs::create_dir_all(&dir);
+    let f = dir.join("messy.arpseq");
+    let messy = "spec a {  token t:continuous[2]   head gmm(1) // keep me\n sequence { t x4 chunk 2 }\n model { layers 2; dim 32; heads 4 } }\n";
+    let _ = std::fs::write(&f, messy);
+    let path = f.to_string_lossy().into_owned();
+    let (code, _, _) = arpc(&["fmt", "--check", &path]);
+    assert_eq!(code, 1);
+    assert_eq!(std::fs::read_to_string(&f).unwrap_or_default(), messy, "--check must not write");
+    let (code, _, _) = arpc(&["fmt", &path]);
+    assert_eq!(code, 0);
+    let formatted = std::fs::read_to_string(&f).unwrap_or_default();
+    assert!(formatted.contains("// keep me"));
+    let (code, _, _) = arpc(&["fmt", "--check", &path]);
+    assert_eq!(code, 0, "formatting must be idempotent:\n{formatted}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn explain_prints_pages() {
+    let (code, out, _) = arpc(&["explain", "ARP1203"]);
+    assert_eq!(code, 2, "unknown codes are refused");
+    let (code, out2, _) = arpc(&["explain", "ARP1101"]);
+    assert_eq!(code, 0);
+    assert!(out2.starts_with("# ARP1101: chunk-does-not-divide") && out2.contains("Use instead:"));
+    let (code, out3, _) = arpc(&["explain", "unused-token"]);
+    assert_eq!(code, 0);
+    assert!(out3.contains("ARP2001"));
+    let (code, list, _) = arpc(&["explain", "--list"]);
+    assert_eq!(code, 0);
+    assert!(list.lines().count() >= 36 && out.is_empty());
+}
