@@ -4,14 +4,24 @@
 //! input has errors (or `fmt --check` found unformatted files), 2 the command
 //! could not run (unreadable file, bad arguments).
 
-use arpc_compiler::diagnostics::{render_human, render_json, Code, Group, RenderOptions, CODES};
-use arpc_compiler::{check_file, FsLoader};
+#![allow(
+    clippy::print_stdout,
+    clippy::print_stderr,
+    reason = "the binary is where printing belongs"
+)]
+
+use arpc_compiler::diagnostics::{CODES, Code, Group, RenderOptions, render_human, render_json};
+use arpc_compiler::{FsLoader, check_file};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "arpc", version, about = "Compiler for autoregressive robot policies (.arpseq specs)")]
+#[command(
+    name = "arpc",
+    version,
+    about = "Compiler for autoregressive robot policies (.arpseq specs)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -69,7 +79,12 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
-        Command::Check { files, format, color, deny_warnings } => check(&files, format, color, deny_warnings),
+        Command::Check {
+            files,
+            format,
+            color,
+            deny_warnings,
+        } => check(&files, format, color, deny_warnings),
         Command::Fmt { files, check } => fmt(&files, check),
         Command::Explain { code, list } => explain(code.as_deref(), list),
     }
@@ -88,7 +103,10 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
         Color::Never => false,
         Color::Auto => std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none(),
     };
-    let opts = RenderOptions { width: terminal_width(), color };
+    let opts = RenderOptions {
+        width: terminal_width(),
+        color,
+    };
     let mut failed = false;
     let mut json_items: Vec<serde_json::Value> = Vec::new();
     for f in files {
@@ -103,13 +121,17 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
         match format {
             Format::Human => {
                 if !checked.diagnostics.is_empty() {
-                    eprint!("{}", render_human(&checked.diagnostics, &checked.sources, opts));
+                    eprint!(
+                        "{}",
+                        render_human(&checked.diagnostics, &checked.sources, opts)
+                    );
                     eprintln!("{f}: {errors} error(s), {warnings} warning(s)");
                 }
             }
             Format::Json => {
                 let parsed: serde_json::Value =
-                    serde_json::from_str(&render_json(&checked.diagnostics, &checked.sources)).unwrap_or_default();
+                    serde_json::from_str(&render_json(&checked.diagnostics, &checked.sources))
+                        .unwrap_or_default();
                 if let serde_json::Value::Array(items) = parsed {
                     json_items.extend(items);
                 }
@@ -117,13 +139,23 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
         }
     }
     if let Format::Json = format {
-        println!("{}", serde_json::to_string_pretty(&json_items).unwrap_or_else(|_| "[]".into()));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json_items).unwrap_or_else(|_| "[]".into())
+        );
     }
-    if failed { ExitCode::from(1) } else { ExitCode::SUCCESS }
+    if failed {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    }
 }
 
 fn terminal_width() -> usize {
-    std::env::var("COLUMNS").ok().and_then(|c| c.parse().ok()).unwrap_or(100)
+    std::env::var("COLUMNS")
+        .ok()
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(100)
 }
 
 fn fmt(files: &[String], check_only: bool) -> ExitCode {
@@ -137,7 +169,17 @@ fn fmt(files: &[String], check_only: bool) -> ExitCode {
             Err(diags) => {
                 let mut map = arpc_compiler::source::SourceMap::new();
                 map.add(f.clone(), text);
-                eprint!("{}", render_human(&diags, &map, RenderOptions { width: terminal_width(), color: false }));
+                eprint!(
+                    "{}",
+                    render_human(
+                        &diags,
+                        &map,
+                        RenderOptions {
+                            width: terminal_width(),
+                            color: false
+                        }
+                    )
+                );
                 eprintln!("{f}: not formatted: it has syntax errors");
                 status = ExitCode::from(1);
             }
@@ -149,7 +191,9 @@ fn fmt(files: &[String], check_only: bool) -> ExitCode {
                 } else {
                     // Write beside, then rename: a kill never leaves half a file.
                     let tmp = format!("{f}.arpc-fmt.tmp");
-                    if let Err(e) = std::fs::write(&tmp, &out).and_then(|()| std::fs::rename(&tmp, f)) {
+                    if let Err(e) =
+                        std::fs::write(&tmp, &out).and_then(|()| std::fs::rename(&tmp, f))
+                    {
                         eprintln!("error: cannot write `{f}`: {e}");
                         let _ = std::fs::remove_file(&tmp);
                         return ExitCode::from(2);
@@ -181,7 +225,9 @@ fn explain(code: Option<&str>, list: bool) -> ExitCode {
             ExitCode::SUCCESS
         }
         None => {
-            eprintln!("error: `{text}` is not a diagnostic code or name; `arpc explain --list` lists them");
+            eprintln!(
+                "error: `{text}` is not a diagnostic code or name; `arpc explain --list` lists them"
+            );
             ExitCode::from(2)
         }
     }

@@ -3,9 +3,16 @@
 use std::process::Command;
 
 fn arpc(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_arpc")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output();
+    let out = Command::new(env!("CARGO_BIN_EXE_arpc"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output();
     match out {
-        Ok(o) => (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned()),
+        Ok(o) => (
+            o.status.code().unwrap_or(-1),
+            String::from_utf8_lossy(&o.stdout).into_owned(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        ),
         Err(e) => (-1, String::new(), e.to_string()),
     }
 }
@@ -19,9 +26,17 @@ fn check_clean_spec_is_silent() {
 
 #[test]
 fn check_reports_errors_with_exit_1() {
-    let (code, _, err) = arpc(&["check", "--color", "never", "tests/ui/ARP1101_chunk_does_not_divide.arpseq"]);
+    let (code, _, err) = arpc(&[
+        "check",
+        "--color",
+        "never",
+        "tests/ui/ARP1101_chunk_does_not_divide.arpseq",
+    ]);
     assert_eq!(code, 1);
-    assert!(err.contains("ARP1101") && err.contains("chunk size 4 does not divide 6 tokens"), "{err}");
+    assert!(
+        err.contains("ARP1101") && err.contains("chunk size 4 does not divide 6 tokens"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -32,7 +47,9 @@ fn check_json_lists_every_diagnostic() {
     let items = v.as_array().cloned().unwrap_or_default();
     assert!(items.len() >= 5, "{out}");
     for it in &items {
-        for key in ["code", "name", "severity", "message", "file", "line", "column", "labels"] {
+        for key in [
+            "code", "name", "severity", "message", "file", "line", "column", "labels",
+        ] {
             assert!(it.get(key).is_some(), "missing {key} in {it}");
         }
     }
@@ -43,7 +60,11 @@ fn warnings_pass_unless_denied() {
     let (code, _, err) = arpc(&["check", "tests/ui/ARP2001_unused_token.arpseq"]);
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("ARP2001"));
-    let (code, _, _) = arpc(&["check", "--deny-warnings", "tests/ui/ARP2001_unused_token.arpseq"]);
+    let (code, _, _) = arpc(&[
+        "check",
+        "--deny-warnings",
+        "tests/ui/ARP2001_unused_token.arpseq",
+    ]);
     assert_eq!(code, 1);
 }
 
@@ -64,7 +85,11 @@ fn fmt_check_and_rewrite() {
     let path = f.to_string_lossy().into_owned();
     let (code, _, _) = arpc(&["fmt", "--check", &path]);
     assert_eq!(code, 1);
-    assert_eq!(std::fs::read_to_string(&f).unwrap_or_default(), messy, "--check must not write");
+    assert_eq!(
+        std::fs::read_to_string(&f).unwrap_or_default(),
+        messy,
+        "--check must not write"
+    );
     let (code, _, _) = arpc(&["fmt", &path]);
     assert_eq!(code, 0);
     let formatted = std::fs::read_to_string(&f).unwrap_or_default();

@@ -3,7 +3,7 @@
 //! `compile_fail,E0382` idea).
 
 use arpc_compiler::diagnostics::{Code, Group};
-use arpc_compiler::{check_file, FileLoader};
+use arpc_compiler::{FileLoader, check_file};
 
 struct Missing;
 
@@ -36,30 +36,57 @@ fn pages_prove_their_codes() {
     for code in Code::ALL {
         let info = code.info();
         let page = info.page;
-        for heading in ["## What it does", "## Why is this bad?", "## Example", "Use instead:"] {
+        for heading in [
+            "## What it does",
+            "## Why is this bad?",
+            "## Example",
+            "Use instead:",
+        ] {
             if !page.contains(heading) {
                 problems.push(format!("{}: page lacks `{heading}`", info.code));
             }
         }
         if !page.starts_with(&format!("# {}: {}", info.code, info.name)) {
-            problems.push(format!("{}: page title must be `# {}: {}`", info.code, info.code, info.name));
+            problems.push(format!(
+                "{}: page title must be `# {}: {}`",
+                info.code, info.code, info.name
+            ));
         }
         let b = blocks(page);
         let [bad, fix] = b.as_slice() else {
-            problems.push(format!("{}: page needs exactly two arpseq blocks, has {}", info.code, b.len()));
+            problems.push(format!(
+                "{}: page needs exactly two arpseq blocks, has {}",
+                info.code,
+                b.len()
+            ));
             continue;
         };
         let c = check_file("example.arpseq", bad, &Missing);
         if !c.diagnostics.iter().any(|d| d.code == *code) {
-            problems.push(format!("{}: bad example does not emit it; got {:?}", info.code, c.diagnostics.iter().map(|d| d.code.info().code).collect::<Vec<_>>()));
+            problems.push(format!(
+                "{}: bad example does not emit it; got {:?}",
+                info.code,
+                c.diagnostics
+                    .iter()
+                    .map(|d| d.code.info().code)
+                    .collect::<Vec<_>>()
+            ));
         }
         let c = check_file("example.arpseq", fix, &Missing);
-        let bad_fix: Vec<_> = c.diagnostics.iter().filter(|d| d.code == *code || d.is_error()).map(|d| d.message.clone()).collect();
+        let bad_fix: Vec<_> = c
+            .diagnostics
+            .iter()
+            .filter(|d| d.code == *code || d.is_error())
+            .map(|d| d.message.clone())
+            .collect();
         if !bad_fix.is_empty() {
             problems.push(format!("{}: the fix still reports {bad_fix:?}", info.code));
         }
         if info.group == Group::Lint && !c.diagnostics.is_empty() {
-            problems.push(format!("{}: the fix of a lint must be clean, got {:?}", info.code, c.diagnostics));
+            problems.push(format!(
+                "{}: the fix of a lint must be clean, got {:?}",
+                info.code, c.diagnostics
+            ));
         }
     }
     assert!(problems.is_empty(), "{}", problems.join("\n"));

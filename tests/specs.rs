@@ -17,14 +17,27 @@ fn all_specs() -> Vec<std::path::PathBuf> {
 fn specs_check_clean_and_are_formatted() {
     let specs = all_specs();
     assert!(specs.len() >= 6);
-    for f in specs.iter().chain(common::files("specs/common", "arpseq").iter()) {
+    for f in specs
+        .iter()
+        .chain(common::files("specs/common", "arpseq").iter())
+    {
         let text = std::fs::read_to_string(f).unwrap_or_default();
         let formatted = arpc_compiler::fmt::format_source(&text).unwrap_or_default();
-        assert_eq!(formatted, text, "{} is not in `arpc fmt` layout", f.display());
+        assert_eq!(
+            formatted,
+            text,
+            "{} is not in `arpc fmt` layout",
+            f.display()
+        );
     }
     for f in &specs {
         let c = common::check_path(&common::rel(f));
-        assert!(c.diagnostics.is_empty(), "{}:\n{}", f.display(), common::rendered(&c));
+        assert!(
+            c.diagnostics.is_empty(),
+            "{}:\n{}",
+            f.display(),
+            common::rendered(&c)
+        );
         assert!(c.spec.is_some());
     }
 }
@@ -32,12 +45,16 @@ fn specs_check_clean_and_are_formatted() {
 fn spec(name: &str) -> arpc_compiler::spec::Spec {
     let c = common::check_path(Path::new(&format!("specs/{name}.arpseq")));
     let shown = common::rendered(&c);
-    c.spec.unwrap_or_else(|| unreachable!("{name} must check: {shown}"))
+    c.spec
+        .unwrap_or_else(|| unreachable!("{name} must check: {shown}"))
 }
 
 fn length(name: &str) -> Vec<u64> {
     let s = spec(name);
-    arpc_compiler::sema::layout::layouts(&s).iter().map(|l| l.length).collect()
+    arpc_compiler::sema::layout::layouts(&s)
+        .iter()
+        .map(|l| l.length)
+        .collect()
 }
 
 #[test]
@@ -49,7 +66,15 @@ fn reference_configuration_values() {
     assert_eq!(p.model.max_seq_len.value, 44);
     assert_eq!(p.train.batch, 128);
     assert_eq!(p.train.loss, LossReduction::Sum);
-    assert_eq!(p.token("action").and_then(|t| t.head.clone()).map(|h| h.value), Some(Head::Gmm { components: 1, low_var_eval: false }));
+    assert_eq!(
+        p.token("action")
+            .and_then(|t| t.head.clone())
+            .map(|h| h.value),
+        Some(Head::Gmm {
+            components: 1,
+            low_var_eval: false
+        })
+    );
     assert_eq!(length("pusht"), vec![22]);
 
     let f = spec("pusht_flat");
@@ -68,7 +93,10 @@ fn reference_configuration_values() {
 
     let r = spec("rlbench");
     assert_eq!(length("rlbench"), vec![1, 1, 11]);
-    assert!(matches!(r.token("rot_x").map(|t| &t.kind.value), Some(TokenKind::Discrete { classes: 72, .. })));
+    assert!(matches!(
+        r.token("rot_x").map(|t| &t.kind.value),
+        Some(TokenKind::Discrete { classes: 72, .. })
+    ));
     assert_eq!(r.sequence.blocked.len(), 1);
 
     let n = spec("nut_screw");

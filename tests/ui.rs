@@ -26,7 +26,11 @@ fn expected(text: &str) -> BTreeSet<(usize, String)> {
 #[test]
 fn ui() {
     let files = common::files("tests/ui", "arpseq");
-    assert!(files.len() >= 36, "expected a UI test per code, found {} files", files.len());
+    assert!(
+        files.len() >= 36,
+        "expected a UI test per code, found {} files",
+        files.len()
+    );
     let mut failures = Vec::new();
     for f in &files {
         let rel = common::rel(f);
@@ -38,8 +42,16 @@ fn ui() {
             for (line, code) in expected(&src.text) {
                 want.insert((src.name.clone(), line, code));
             }
-            for d in checked.diagnostics.iter().filter(|d| d.primary.span.file.0 as usize == i) {
-                actual.insert((src.name.clone(), checked.sources.line_col(d.primary.span).0, d.code.info().code.to_string()));
+            for d in checked
+                .diagnostics
+                .iter()
+                .filter(|d| d.primary.span.file.0 as usize == i)
+            {
+                actual.insert((
+                    src.name.clone(),
+                    checked.sources.line_col(d.primary.span).0,
+                    d.code.info().code.to_string(),
+                ));
             }
         }
         if actual != want {
@@ -51,7 +63,10 @@ fn ui() {
                 common::rendered(&checked)
             ));
         }
-        let name = rel.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = rel
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         insta::with_settings!({ snapshot_path => "snapshots/ui", prepend_module_to_snapshot => false, omit_expression => true }, {
             insta::assert_snapshot!(name, common::rendered(&checked));
         });
@@ -68,6 +83,10 @@ fn every_code_has_a_ui_test() {
         let text = std::fs::read_to_string(&f).unwrap_or_default();
         seen.extend(expected(&text).into_iter().map(|(_, c)| c));
     }
-    let missing: Vec<&str> = Code::ALL.iter().map(|c| c.info().code).filter(|c| !seen.contains(*c)).collect();
+    let missing: Vec<&str> = Code::ALL
+        .iter()
+        .map(|c| c.info().code)
+        .filter(|c| !seen.contains(*c))
+        .collect();
     assert!(missing.is_empty(), "codes without a UI test: {missing:?}");
 }

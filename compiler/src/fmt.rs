@@ -19,7 +19,12 @@ pub fn format_source(text: &str) -> Result<String, Vec<Diagnostic>> {
     let (ast, diags) = parse(FileId(0), text);
     let Some(file) = ast else { return Err(diags) };
     let comments = find_comments(text);
-    let mut f = Fmt { text, comments: &comments, used: vec![false; comments.len()], out: String::new() };
+    let mut f = Fmt {
+        text,
+        comments: &comments,
+        used: vec![false; comments.len()],
+        out: String::new(),
+    };
     f.stmts(&file.stmts, 0, text.len(), 0);
     let mut out = f.out;
     while out.ends_with("\n\n") {
@@ -54,8 +59,16 @@ fn find_comments(text: &str) -> Vec<Comment> {
         } else if b == b'"' {
             in_str = true;
         } else if b == b'/' && bytes.get(i + 1) == Some(&b'/') {
-            let end = text.get(i..).and_then(|r| r.find('\n')).map(|e| i + e).unwrap_or(text.len());
-            let end = if text.get(end.saturating_sub(1)..end) == Some("\r") { end - 1 } else { end };
+            let end = text
+                .get(i..)
+                .and_then(|r| r.find('\n'))
+                .map(|e| i + e)
+                .unwrap_or(text.len());
+            let end = if text.get(end.saturating_sub(1)..end) == Some("\r") {
+                end - 1
+            } else {
+                end
+            };
             out.push(Comment { start: i, end });
             i = end;
             continue;
@@ -104,7 +117,11 @@ impl Fmt<'_> {
         let idx = self.comments.iter().position(|c| c.start >= pos)?;
         let c = *self.comments.get(idx)?;
         let between = self.text.get(pos..c.start)?;
-        if between.chars().all(|ch| ch == ' ' || ch == '\t' || ch == ';') && !self.used.get(idx).copied().unwrap_or(true) {
+        if between
+            .chars()
+            .all(|ch| ch == ' ' || ch == '\t' || ch == ';')
+            && !self.used.get(idx).copied().unwrap_or(true)
+        {
             if let Some(u) = self.used.get_mut(idx) {
                 *u = true;
             }
@@ -124,16 +141,15 @@ impl Fmt<'_> {
     fn leading(&mut self, from: usize, to: usize, depth: usize, first: bool) {
         let mut cursor = from;
         for c in self.take_comments(from, to) {
-            if !first || cursor != from {
-                if self.gap_has_blank_line(cursor, c.start) {
-                    self.out.push('\n');
-                }
+            if (!first || cursor != from) && self.gap_has_blank_line(cursor, c.start) {
+                self.out.push('\n');
             }
             let t = self.comment_text(c).to_string();
             self.line(depth, &t);
             cursor = c.end;
         }
-        if (!first || cursor != from) && self.gap_has_blank_line(cursor, to) && to < self.text.len() {
+        if (!first || cursor != from) && self.gap_has_blank_line(cursor, to) && to < self.text.len()
+        {
             self.out.push('\n');
         }
     }
@@ -161,14 +177,22 @@ impl Fmt<'_> {
                     inner.extend(self.trailing(s.span.end as usize));
                     let line = with_comments(head, &inner, self);
                     self.line(depth, &line);
-                    cursor = inner.last().map(|c| c.end).unwrap_or(s.span.end as usize).max(s.span.end as usize);
+                    cursor = inner
+                        .last()
+                        .map(|c| c.end)
+                        .unwrap_or(s.span.end as usize)
+                        .max(s.span.end as usize);
                 }
                 Some(b) => {
                     let bstart = b.span.start as usize;
                     let bend = b.span.end as usize;
                     let inner = self.take_comments(start, bstart);
                     let close = bend.saturating_sub(1);
-                    let has_body = !b.stmts.is_empty() || self.comments.iter().any(|c| c.start > bstart && c.start < close);
+                    let has_body = !b.stmts.is_empty()
+                        || self
+                            .comments
+                            .iter()
+                            .any(|c| c.start > bstart && c.start < close);
                     if has_body {
                         let line = with_comments(format!("{head} {{"), &inner, self);
                         self.line(depth, &line);
@@ -215,15 +239,37 @@ pub fn term(t: &Term) -> String {
     match &t.kind {
         TermKind::Ident(s) => s.clone(),
         TermKind::Number { text, .. } => text.clone(),
-        TermKind::Str(s) => format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\n").replace('\t', "\\t")),
-        TermKind::Path(parts) => parts.iter().map(|p| p.text.as_str()).collect::<Vec<_>>().join("."),
+        TermKind::Str(s) => format!(
+            "\"{}\"",
+            s.replace('\\', "\\\\")
+                .replace('"', "\\\"")
+                .replace('\n', "\\n")
+                .replace('\t', "\\t")
+        ),
+        TermKind::Path(parts) => parts
+            .iter()
+            .map(|p| p.text.as_str())
+            .collect::<Vec<_>>()
+            .join("."),
         TermKind::Call { name, args } => {
-            let a: Vec<String> = args.iter().map(|arg| arg.iter().map(term).collect::<Vec<_>>().join(" ")).collect();
+            let a: Vec<String> = args
+                .iter()
+                .map(|arg| arg.iter().map(term).collect::<Vec<_>>().join(" "))
+                .collect();
             format!("{}({})", name.text, a.join(", "))
         }
-        TermKind::Indexed { name, items } => format!("{}[{}]", name.text, items.iter().map(term).collect::<Vec<_>>().join(", ")),
-        TermKind::List(items) => format!("[{}]", items.iter().map(term).collect::<Vec<_>>().join(", ")),
-        TermKind::Range { lo_text, hi_text, .. } => format!("{lo_text}..{hi_text}"),
+        TermKind::Indexed { name, items } => format!(
+            "{}[{}]",
+            name.text,
+            items.iter().map(term).collect::<Vec<_>>().join(", ")
+        ),
+        TermKind::List(items) => format!(
+            "[{}]",
+            items.iter().map(term).collect::<Vec<_>>().join(", ")
+        ),
+        TermKind::Range {
+            lo_text, hi_text, ..
+        } => format!("{lo_text}..{hi_text}"),
         TermKind::Repeat(n) => format!("x{n}"),
         TermKind::Arrow => "->".to_string(),
         TermKind::Pipe(items) => items.iter().map(term).collect::<Vec<_>>().join(" |> "),

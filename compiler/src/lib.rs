@@ -22,4 +22,4 @@ pub mod source;
 pub mod spec;
 pub mod syntax;
 
-pub use sema::{check_file, check_source, Checked, FileLoader, FsLoader};
+pub use sema::{Checked, FileLoader, FsLoader, check_file, check_source};

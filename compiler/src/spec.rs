@@ -336,7 +336,8 @@ impl FeatureMap {
     /// `(height, width)` of the map.
     pub fn hw(&self) -> (u64, u64) {
         match self {
-            FeatureMap::Learned { height, width, .. } | FeatureMap::Context { height, width, .. } => (*height, *width),
+            FeatureMap::Learned { height, width, .. }
+            | FeatureMap::Context { height, width, .. } => (*height, *width),
         }
     }
 }

@@ -1,8 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code, reason = "each test binary uses a subset")]
 
-use arpc_compiler::diagnostics::{render_human, RenderOptions};
-use arpc_compiler::{check_file, Checked, FsLoader};
+use arpc_compiler::diagnostics::{RenderOptions, render_human};
+use arpc_compiler::{Checked, FsLoader, check_file};
 use std::path::{Path, PathBuf};
 
 /// The repository root.
@@ -13,7 +13,11 @@ pub fn root() -> PathBuf {
 /// Files with this extension under `dir` (relative to the root), sorted.
 pub fn files(dir: &str, ext: &str) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(root().join(dir))
-        .map(|rd| rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == ext)).collect())
+        .map(|rd| {
+            rd.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == ext))
+                .collect()
+        })
         .unwrap_or_default();
     v.sort();
     v
@@ -33,10 +37,15 @@ struct RootLoader;
 
 impl arpc_compiler::FileLoader for RootLoader {
     fn load(&self, from: &str, path: &str) -> Result<(String, String), String> {
-        let base = Path::new(from).parent().map(Path::to_path_buf).unwrap_or_default();
+        let base = Path::new(from)
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
         let rel = base.join(path);
         let name = rel.to_string_lossy().replace('\\', "/");
-        std::fs::read_to_string(root().join(&rel)).map(|t| (name, t)).map_err(|e| e.kind().to_string())
+        std::fs::read_to_string(root().join(&rel))
+            .map(|t| (name, t))
+            .map_err(|e| e.kind().to_string())
     }
 }
 
@@ -47,5 +56,7 @@ pub fn rendered(c: &Checked) -> String {
 
 /// Relative path of an absolute path under the root.
 pub fn rel(p: &Path) -> PathBuf {
-    p.strip_prefix(root()).map(Path::to_path_buf).unwrap_or_else(|_| p.to_path_buf())
+    p.strip_prefix(root())
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|_| p.to_path_buf())
 }

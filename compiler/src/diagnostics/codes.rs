@@ -159,7 +159,11 @@ mod tests {
                 Group::Semantic => "ARP1",
                 Group::Lint => "ARP2",
             };
-            assert!(info.code.starts_with(prefix), "{} is in the wrong group", info.code);
+            assert!(
+                info.code.starts_with(prefix),
+                "{} is in the wrong group",
+                info.code
+            );
             assert!(!info.page.is_empty(), "{} has no page", info.code);
         }
         let mut codes: Vec<_> = CODES.iter().map(|c| c.code).collect();

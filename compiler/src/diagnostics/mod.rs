@@ -4,8 +4,8 @@
 mod codes;
 mod render;
 
-pub use codes::{Code, CodeInfo, Group, Status, CODES};
-pub use render::{render_human, render_json, RenderOptions};
+pub use codes::{CODES, Code, CodeInfo, Group, Status};
+pub use render::{RenderOptions, render_human, render_json};
 
 use crate::source::Span;
 use serde::Serialize;
@@ -57,7 +57,10 @@ impl Diagnostic {
         Diagnostic {
             code,
             severity,
-            primary: Label { span, text: String::new() },
+            primary: Label {
+                span,
+                text: String::new(),
+            },
             message,
             secondary: Vec::new(),
             help: None,
@@ -72,7 +75,10 @@ impl Diagnostic {
 
     /// Adds a related span.
     pub fn with(mut self, span: Span, text: impl Into<String>) -> Self {
-        self.secondary.push(Label { span, text: text.into() });
+        self.secondary.push(Label {
+            span,
+            text: text.into(),
+        });
         self
     }
 
@@ -97,7 +103,10 @@ impl Diagnostic {
 }
 
 /// "did you mean `x`?" for the closest candidate within a small edit distance.
-pub fn did_you_mean<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<String> {
+pub fn did_you_mean<'a>(
+    word: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<String> {
     suggest(word, candidates).map(|c| format!("did you mean `{c}`?"))
 }
 
@@ -107,7 +116,8 @@ pub fn suggest<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) ->
     let mut best: Option<(usize, &str)> = None;
     for cand in candidates {
         let d = edit_distance(&word.to_lowercase(), &cand.to_lowercase());
-        let close = d <= limit || (cand.len() > 2 && (cand.starts_with(word) || word.starts_with(cand)));
+        let close =
+            d <= limit || (cand.len() > 2 && (cand.starts_with(word) || word.starts_with(cand)));
         if close && best.is_none_or(|(bd, _)| d < bd) {
             best = Some((d, cand));
         }

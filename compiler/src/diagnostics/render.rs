@@ -19,7 +19,10 @@ pub struct RenderOptions {
 impl Default for RenderOptions {
     /// No colour, 80 columns: deterministic, as the snapshot tests use.
     fn default() -> Self {
-        RenderOptions { width: 80, color: false }
+        RenderOptions {
+            width: 80,
+            color: false,
+        }
     }
 }
 
@@ -58,7 +61,9 @@ impl miette::Diagnostic for Report<'_> {
     }
 
     fn help<'b>(&'b self) -> Option<Box<dyn fmt::Display + 'b>> {
-        self.help.as_ref().map(|h| Box::new(h.as_str()) as Box<dyn fmt::Display>)
+        self.help
+            .as_ref()
+            .map(|h| Box::new(h.as_str()) as Box<dyn fmt::Display>)
     }
 
     fn source_code(&self) -> Option<&dyn miette::SourceCode> {
@@ -75,7 +80,11 @@ fn source_span(span: Span) -> SourceSpan {
 }
 
 fn label_text(text: &str) -> Option<String> {
-    if text.is_empty() { None } else { Some(text.to_string()) }
+    if text.is_empty() {
+        None
+    } else {
+        Some(text.to_string())
+    }
 }
 
 fn build<'a>(diag: &'a Diagnostic, map: &SourceMap) -> Report<'a> {
@@ -84,15 +93,23 @@ fn build<'a>(diag: &'a Diagnostic, map: &SourceMap) -> Report<'a> {
         Some(f) => (f.name.clone(), f.text.to_string()),
         None => ("<unknown>".to_string(), String::new()),
     };
-    let mut labels =
-        vec![LabeledSpan::new_primary_with_span(label_text(&diag.primary.text), source_span(diag.primary.span))];
+    let mut labels = vec![LabeledSpan::new_primary_with_span(
+        label_text(&diag.primary.text),
+        source_span(diag.primary.span),
+    )];
     let mut notes = Vec::new();
     for l in &diag.secondary {
         if l.span.file == file {
-            labels.push(LabeledSpan::new_with_span(label_text(&l.text), source_span(l.span)));
+            labels.push(LabeledSpan::new_with_span(
+                label_text(&l.text),
+                source_span(l.span),
+            ));
         } else {
             let (line, col) = map.line_col(l.span);
-            let fname = map.get(l.span.file).map(|f| f.name.as_str()).unwrap_or("<unknown>");
+            let fname = map
+                .get(l.span.file)
+                .map(|f| f.name.as_str())
+                .unwrap_or("<unknown>");
             notes.push(format!("{fname}:{line}:{col}: {}", l.text));
         }
     }
@@ -107,13 +124,24 @@ fn build<'a>(diag: &'a Diagnostic, map: &SourceMap) -> Report<'a> {
             Some(s)
         }
     };
-    Report { diag, source: NamedSource::new(name, text), labels, help }
+    Report {
+        diag,
+        source: NamedSource::new(name, text),
+        labels,
+        help,
+    }
 }
 
 /// Renders diagnostics as miette's graphical report, one after another.
 pub fn render_human(diags: &[Diagnostic], map: &SourceMap, opts: RenderOptions) -> String {
-    let theme = if opts.color { GraphicalTheme::unicode() } else { GraphicalTheme::unicode_nocolor() };
-    let handler = GraphicalReportHandler::new_themed(theme).with_width(opts.width).with_links(false);
+    let theme = if opts.color {
+        GraphicalTheme::unicode()
+    } else {
+        GraphicalTheme::unicode_nocolor()
+    };
+    let handler = GraphicalReportHandler::new_themed(theme)
+        .with_width(opts.width)
+        .with_links(false);
     let mut out = String::new();
     for d in diags {
         let report = build(d, map);
@@ -157,7 +185,10 @@ struct JsonDiag<'a> {
 fn json_label(map: &SourceMap, span: Span, text: &str) -> JsonLabel {
     let (line, column) = map.line_col(span);
     JsonLabel {
-        file: map.get(span.file).map(|f| f.name.clone()).unwrap_or_default(),
+        file: map
+            .get(span.file)
+            .map(|f| f.name.clone())
+            .unwrap_or_default(),
         line,
         column,
         start: span.start,
@@ -180,7 +211,10 @@ pub fn render_json(diags: &[Diagnostic], map: &SourceMap) -> String {
                 name: info.name,
                 severity: d.severity,
                 message: &d.message,
-                file: map.get(d.primary.span.file).map(|f| f.name.clone()).unwrap_or_default(),
+                file: map
+                    .get(d.primary.span.file)
+                    .map(|f| f.name.clone())
+                    .unwrap_or_default(),
                 line,
                 column,
                 start: d.primary.span.start,

@@ -4,7 +4,7 @@
 //! value, flags with none, and self-contained terms such as `pixel[96, 96]`
 //! whose key is their head word. Unknown words get "did you mean".
 
-use crate::diagnostics::{did_you_mean, Code, Diagnostic};
+use crate::diagnostics::{Code, Diagnostic, did_you_mean};
 use crate::source::Span;
 use crate::syntax::ast::{Term, TermKind};
 
@@ -94,65 +94,88 @@ impl Schema {
                 diags.push(self.unknown(t));
                 // A misspelt key usually has its value after it: skip that too,
                 // so one typo gives one diagnostic.
-                if t.as_ident().is_some() {
-                    if let Some(next) = terms.get(i) {
-                        let next_is_key = next.head_word().and_then(|w| self.lookup(w)).is_some();
-                        if !next_is_key && !matches!(next.kind, TermKind::Call { .. } | TermKind::Indexed { .. }) {
-                            i += 1;
-                        }
+                if t.as_ident().is_some()
+                    && let Some(next) = terms.get(i)
+                {
+                    let next_is_key = next.head_word().and_then(|w| self.lookup(w)).is_some();
+                    if !next_is_key
+                        && !matches!(next.kind, TermKind::Call { .. } | TermKind::Indexed { .. })
+                    {
+                        i += 1;
                     }
                 }
                 continue;
             };
             let is_whole_term = matches!(t.kind, TermKind::Call { .. } | TermKind::Indexed { .. });
             let attr = match (arity, is_whole_term) {
-                (Arity::Whole, _) => Attr { key: t, value: Some(t) },
+                (Arity::Whole, _) => Attr {
+                    key: t,
+                    value: Some(t),
+                },
                 (_, true) => {
-                    let d = Diagnostic::new(Code::InvalidValue, t.span, format!("`{key}` is not written with arguments"))
-                        .label("unexpected brackets")
-                        .help(match arity {
-                            Arity::Flag => format!("write `{key}` alone"),
-                            _ => format!("write `{key} VALUE`"),
-                        });
+                    let d = Diagnostic::new(
+                        Code::InvalidValue,
+                        t.span,
+                        format!("`{key}` is not written with arguments"),
+                    )
+                    .label("unexpected brackets")
+                    .help(match arity {
+                        Arity::Flag => format!("write `{key}` alone"),
+                        _ => format!("write `{key} VALUE`"),
+                    });
                     diags.push(d);
                     continue;
                 }
-                (Arity::Flag, false) => Attr { key: t, value: None },
+                (Arity::Flag, false) => Attr {
+                    key: t,
+                    value: None,
+                },
                 (Arity::One, false) => match terms.get(i) {
                     Some(v) if !self.is_key(v) || v.as_number().is_some() => {
                         i += 1;
-                        Attr { key: t, value: Some(v) }
+                        Attr {
+                            key: t,
+                            value: Some(v),
+                        }
                     }
                     _ => {
-                        let d = Diagnostic::new(Code::MissingAttribute, t.span, format!("`{key}` needs a value"))
-                            .label("no value follows")
-                            .help(format!("write `{key} VALUE`"));
+                        let d = Diagnostic::new(
+                            Code::MissingAttribute,
+                            t.span,
+                            format!("`{key}` needs a value"),
+                        )
+                        .label("no value follows")
+                        .help(format!("write `{key} VALUE`"));
                         diags.push(d);
                         continue;
                     }
                 },
             };
             if let Some(prev) = out.get(key) {
-                let d = Diagnostic::new(Code::DuplicateAttribute, attr.span(), format!("`{key}` is given twice"))
-                    .label("given again here")
-                    .with(prev.span(), "first given here")
-                    .help(format!("keep one `{key}`"));
+                let d = Diagnostic::new(
+                    Code::DuplicateAttribute,
+                    attr.span(),
+                    format!("`{key}` is given twice"),
+                )
+                .label("given again here")
+                .with(prev.span(), "first given here")
+                .help(format!("keep one `{key}`"));
                 diags.push(d);
                 continue;
             }
             for group in self.exclusive {
-                if group.contains(&key) {
-                    if let Some((other, prev)) = out.first_of(group) {
-                        let d = Diagnostic::new(
-                            Code::DuplicateAttribute,
-                            attr.span(),
-                            format!("`{key}` and `{other}` cannot both be given"),
-                        )
-                        .label("conflicts")
-                        .with(prev.span(), "already given here")
-                        .help(format!("keep either `{key}` or `{other}`"));
-                        diags.push(d);
-                    }
+                if group.contains(&key)
+                    && let Some((other, prev)) = out.first_of(group)
+                {
+                    let d = Diagnostic::new(
+                        Code::DuplicateAttribute,
+                        attr.span(),
+                        format!("`{key}` and `{other}` cannot both be given"),
+                    )
+                    .label("conflicts")
+                    .with(prev.span(), "already given here")
+                    .help(format!("keep either `{key}` or `{other}`"));
+                    diags.push(d);
                 }
             }
             out.items.push((key, attr));
@@ -167,19 +190,41 @@ impl Schema {
     fn unknown(&self, t: &Term) -> Diagnostic {
         match t.head_word() {
             Some(w) => {
-                let help = did_you_mean(w, self.keys.iter().map(|(k, _)| *k)).unwrap_or_else(|| {
-                    let keys: Vec<String> = self.keys.iter().map(|(k, _)| format!("`{k}`")).collect();
-                    format!("a {} takes {}", self.what, keys.join(", "))
-                });
-                Diagnostic::new(Code::UnknownAttribute, t.span, format!("unknown attribute `{w}` for a {}", self.what))
-                    .label("not known here")
-                    .help(help)
+                let help =
+                    did_you_mean(w, self.keys.iter().map(|(k, _)| *k)).unwrap_or_else(|| {
+                        let keys: Vec<String> =
+                            self.keys.iter().map(|(k, _)| format!("`{k}`")).collect();
+                        format!("a {} takes {}", self.what, keys.join(", "))
+                    });
+                Diagnostic::new(
+                    Code::UnknownAttribute,
+                    t.span,
+                    format!("unknown attribute `{w}` for a {}", self.what),
+                )
+                .label("not known here")
+                .help(help)
             }
             None => {
-                let keys: Vec<String> = self.keys.iter().take(6).map(|(k, _)| format!("`{k}`")).collect();
-                Diagnostic::new(Code::InvalidValue, t.span, format!("expected an attribute of a {}, found {}", self.what, t.describe()))
-                    .label("unexpected here")
-                    .help(format!("attributes are written `key value`, such as {}", keys.join(", ")))
+                let keys: Vec<String> = self
+                    .keys
+                    .iter()
+                    .take(6)
+                    .map(|(k, _)| format!("`{k}`"))
+                    .collect();
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    t.span,
+                    format!(
+                        "expected an attribute of a {}, found {}",
+                        self.what,
+                        t.describe()
+                    ),
+                )
+                .label("unexpected here")
+                .help(format!(
+                    "attributes are written `key value`, such as {}",
+                    keys.join(", ")
+                ))
             }
         }
     }
@@ -207,13 +252,21 @@ pub fn read_call<'a>(
                     pos_index += 1;
                 }
                 (None, Some(t)) => {
-                    let d = Diagnostic::new(Code::InvalidValue, t.span, format!("unexpected argument to `{}`", schema.what))
-                        .label("extra argument")
-                        .help(if positional.is_empty() {
-                            "arguments are written `key value`".to_string()
-                        } else {
-                            format!("`{}` takes at most {} positional argument(s)", schema.what, positional.len())
-                        });
+                    let d = Diagnostic::new(
+                        Code::InvalidValue,
+                        t.span,
+                        format!("unexpected argument to `{}`", schema.what),
+                    )
+                    .label("extra argument")
+                    .help(if positional.is_empty() {
+                        "arguments are written `key value`".to_string()
+                    } else {
+                        format!(
+                            "`{}` takes at most {} positional argument(s)",
+                            schema.what,
+                            positional.len()
+                        )
+                    });
                     diags.push(d);
                 }
                 _ => {}
@@ -240,7 +293,12 @@ impl<'a> CallArgs<'a> {
             .iter()
             .find(|(k, _)| *k == key)
             .map(|(_, t)| *t)
-            .or_else(|| self.keyed.iter().find(|(k, _)| *k == key).and_then(|(_, a)| a.value))
+            .or_else(|| {
+                self.keyed
+                    .iter()
+                    .find(|(k, _)| *k == key)
+                    .and_then(|(_, a)| a.value)
+            })
     }
 
     /// Whether a flag is present.
@@ -257,8 +315,12 @@ pub struct Values<'d> {
 
 impl Values<'_> {
     fn wrong(&mut self, t: &Term, what: &str, expected: &str) {
-        let d = Diagnostic::new(Code::InvalidValue, t.span, format!("{what} must be {expected}, found {}", t.describe()))
-            .label(format!("expected {expected}"));
+        let d = Diagnostic::new(
+            Code::InvalidValue,
+            t.span,
+            format!("{what} must be {expected}, found {}", t.describe()),
+        )
+        .label(format!("expected {expected}"));
         self.diags.push(d);
     }
 
@@ -272,8 +334,12 @@ impl Values<'_> {
         match t.as_number() {
             Some(v) if v >= 0.0 && v.fract() == 0.0 && v <= 1e15 => Some(v as u64),
             Some(_) => {
-                let d = Diagnostic::new(Code::InvalidValue, t.span, format!("{what} must be a whole number of at least 0"))
-                    .label("not a non-negative integer");
+                let d = Diagnostic::new(
+                    Code::InvalidValue,
+                    t.span,
+                    format!("{what} must be a whole number of at least 0"),
+                )
+                .label("not a non-negative integer");
                 self.diags.push(d);
                 None
             }
@@ -288,8 +354,12 @@ impl Values<'_> {
     pub fn pos(&mut self, t: &Term, what: &str) -> Option<u64> {
         let v = self.uint(t, what)?;
         if v == 0 {
-            let d = Diagnostic::new(Code::InvalidValue, t.span, format!("{what} must be at least 1"))
-                .label("zero is not allowed here");
+            let d = Diagnostic::new(
+                Code::InvalidValue,
+                t.span,
+                format!("{what} must be at least 1"),
+            )
+            .label("zero is not allowed here");
             self.diags.push(d);
             return None;
         }
@@ -311,8 +381,12 @@ impl Values<'_> {
     pub fn prob(&mut self, t: &Term, what: &str) -> Option<f64> {
         let v = self.num(t, what)?;
         if !(0.0..1.0).contains(&v) {
-            let d = Diagnostic::new(Code::InvalidValue, t.span, format!("{what} must lie in [0, 1)"))
-                .label("out of range");
+            let d = Diagnostic::new(
+                Code::InvalidValue,
+                t.span,
+                format!("{what} must lie in [0, 1)"),
+            )
+            .label("out of range");
             self.diags.push(d);
             return None;
         }
@@ -337,10 +411,15 @@ impl Values<'_> {
             return Some(s);
         }
         let list: Vec<String> = options.iter().map(|o| format!("`{o}`")).collect();
-        let help = did_you_mean(s, options.iter().copied()).unwrap_or_else(|| format!("use one of {}", list.join(", ")));
-        let d = Diagnostic::new(Code::InvalidValue, t.span, format!("`{s}` is not a valid {what}"))
-            .label("unknown value")
-            .help(help);
+        let help = did_you_mean(s, options.iter().copied())
+            .unwrap_or_else(|| format!("use one of {}", list.join(", ")));
+        let d = Diagnostic::new(
+            Code::InvalidValue,
+            t.span,
+            format!("`{s}` is not a valid {what}"),
+        )
+        .label("unknown value")
+        .help(help);
         self.diags.push(d);
         None
     }

@@ -1,12 +1,14 @@
 //! Statements to the typed [`Spec`]: keywords, attributes, values.
 
-use super::attrs::{read_call, Arity, Attrs, Schema, Values};
-use crate::diagnostics::{did_you_mean, Code, Diagnostic};
+use super::attrs::{Arity, Attrs, Schema, Values, read_call};
+use crate::diagnostics::{Code, Diagnostic, did_you_mean};
 use crate::source::Span;
 use crate::spec::*;
 use crate::syntax::ast::{Ident, Stmt, Term, TermKind};
 
-const SPEC_KEYWORDS: &[&str] = &["dataset", "observe", "encoder", "token", "sequence", "model", "train", "allow"];
+const SPEC_KEYWORDS: &[&str] = &[
+    "dataset", "observe", "encoder", "token", "sequence", "model", "train", "allow",
+];
 /// Words with a meaning in `sequence`, which cannot name tokens.
 pub const SEQUENCE_KEYWORDS: &[&str] = &["chunk", "branch", "when", "stage", "block", "repeat"];
 
@@ -30,9 +32,13 @@ impl B<'_> {
     fn no_block(&mut self, s: &Stmt) {
         if let Some(b) = &s.block {
             self.err(
-                Diagnostic::new(Code::InvalidValue, b.span, format!("`{}` takes no block", s.keyword.text))
-                    .label("unexpected block")
-                    .help("remove the braces and write the attributes on the line"),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    b.span,
+                    format!("`{}` takes no block", s.keyword.text),
+                )
+                .label("unexpected block")
+                .help("remove the braces and write the attributes on the line"),
             );
         }
     }
@@ -40,9 +46,13 @@ impl B<'_> {
     fn need_name<'s>(&mut self, s: &'s Stmt, example: &str) -> Option<&'s Ident> {
         if s.name.is_none() {
             self.err(
-                Diagnostic::new(Code::MissingAttribute, s.keyword.span, format!("`{}` needs a name", s.keyword.text))
-                    .label("no `name:` follows")
-                    .help(format!("write `{example}`")),
+                Diagnostic::new(
+                    Code::MissingAttribute,
+                    s.keyword.span,
+                    format!("`{}` needs a name", s.keyword.text),
+                )
+                .label("no `name:` follows")
+                .help(format!("write `{example}`")),
             );
         }
         s.name.as_ref()
@@ -66,12 +76,20 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
             Sp::new(t.as_ident().unwrap_or_default().to_string(), t.span)
         }
         _ => {
-            b.missing(stmt.keyword.span, "a spec name", "write `spec my_policy { ... }`");
+            b.missing(
+                stmt.keyword.span,
+                "a spec name",
+                "write `spec my_policy { ... }`",
+            );
             Sp::new(String::new(), stmt.keyword.span)
         }
     };
     let Some(block) = &stmt.block else {
-        b.missing(stmt.span, "the spec's `{ ... }` block", "write `spec my_policy { ... }`");
+        b.missing(
+            stmt.span,
+            "the spec's `{ ... }` block",
+            "write `spec my_policy { ... }`",
+        );
         return None;
     };
     let mut dataset = None;
@@ -88,10 +106,14 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
         if matches!(kw, "dataset" | "sequence" | "model" | "train") {
             if let Some((_, prev)) = seen.iter().find(|(k, _)| *k == kw) {
                 b.err(
-                    Diagnostic::new(Code::DuplicateAttribute, s.keyword.span, format!("`{kw}` is given twice"))
-                        .label("second block")
-                        .with(*prev, "first given here")
-                        .help(format!("merge the two `{kw}` blocks")),
+                    Diagnostic::new(
+                        Code::DuplicateAttribute,
+                        s.keyword.span,
+                        format!("`{kw}` is given twice"),
+                    )
+                    .label("second block")
+                    .with(*prev, "first given here")
+                    .help(format!("merge the two `{kw}` blocks")),
                 );
                 continue;
             }
@@ -114,38 +136,78 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
                 }
             }
             "spec" => b.err(
-                Diagnostic::new(Code::MisplacedStatement, s.keyword.span, "a spec cannot be nested in another spec")
-                    .label("nested `spec`")
-                    .help("put each spec in its own file"),
+                Diagnostic::new(
+                    Code::MisplacedStatement,
+                    s.keyword.span,
+                    "a spec cannot be nested in another spec",
+                )
+                .label("nested `spec`")
+                .help("put each spec in its own file"),
             ),
             other => {
-                let help = did_you_mean(other, SPEC_KEYWORDS.iter().copied()).unwrap_or_else(|| {
-                    format!("a spec holds {}", SPEC_KEYWORDS.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", "))
-                });
+                let help =
+                    did_you_mean(other, SPEC_KEYWORDS.iter().copied()).unwrap_or_else(|| {
+                        format!(
+                            "a spec holds {}",
+                            SPEC_KEYWORDS
+                                .iter()
+                                .map(|k| format!("`{k}`"))
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        )
+                    });
                 b.err(
-                    Diagnostic::new(Code::UnknownKeyword, s.keyword.span, format!("unknown statement `{other}` in a spec"))
-                        .label("not a spec statement")
-                        .help(help),
+                    Diagnostic::new(
+                        Code::UnknownKeyword,
+                        s.keyword.span,
+                        format!("unknown statement `{other}` in a spec"),
+                    )
+                    .label("not a spec statement")
+                    .help(help),
                 );
             }
         }
     }
     let Some(sequence) = sequence else {
-        b.missing(name.span, "a `sequence` block", "add `sequence { TOKEN xCOUNT chunk SIZE ... }`");
+        b.missing(
+            name.span,
+            "a `sequence` block",
+            "add `sequence { TOKEN xCOUNT chunk SIZE ... }`",
+        );
         return None;
     };
     let Some(model) = model else {
-        b.missing(name.span, "a `model` block", "add `model { layers 2 dim 64 heads 4 }`");
+        b.missing(
+            name.span,
+            "a `model` block",
+            "add `model { layers 2 dim 64 heads 4 }`",
+        );
         return None;
     };
     let train = train.unwrap_or_else(default_train);
-    Some(Spec { name, dataset, observations, encoders, tokens, sequence, model, train, allow })
+    Some(Spec {
+        name,
+        dataset,
+        observations,
+        encoders,
+        tokens,
+        sequence,
+        model,
+        train,
+        allow,
+    })
 }
 
 fn default_train() -> Train {
     Train {
         batch: 64,
-        optimizer: Optimizer::Adamw { lr: 1e-4, betas: (0.9, 0.999), wd: 1e-2, eps: 1e-8, encoder_wd: None },
+        optimizer: Optimizer::Adamw {
+            lr: 1e-4,
+            betas: (0.9, 0.999),
+            wd: 1e-2,
+            eps: 1e-8,
+            encoder_wd: None,
+        },
         schedule: Schedule::Constant,
         warmup: 0,
         length: Length::Steps(1000),
@@ -166,12 +228,23 @@ const DATASET: Schema = Schema {
         ("primitives", Arity::Flag),
         ("path", Arity::One),
     ],
-    exclusive: &[&["zarr_replay", "aloha_hdf5", "lerobot", "rlbench", "primitives"]],
+    exclusive: &[&[
+        "zarr_replay",
+        "aloha_hdf5",
+        "lerobot",
+        "rlbench",
+        "primitives",
+    ]],
 };
 
 const OBSERVE: Schema = Schema {
     what: "observation",
-    keys: &[("rgb", Arity::Whole), ("vector", Arity::Whole), ("frames", Arity::One), ("from", Arity::One)],
+    keys: &[
+        ("rgb", Arity::Whole),
+        ("vector", Arity::Whole),
+        ("frames", Arity::One),
+        ("from", Arity::One),
+    ],
     exclusive: &[&["rgb", "vector"]],
 };
 
@@ -213,7 +286,12 @@ const TOKEN: Schema = Schema {
 
 const SEGMENT: Schema = Schema {
     what: "segment",
-    keys: &[("chunk", Arity::One), ("execute", Arity::One), ("train_only", Arity::Flag), ("from", Arity::One)],
+    keys: &[
+        ("chunk", Arity::One),
+        ("execute", Arity::One),
+        ("train_only", Arity::Flag),
+        ("from", Arity::One),
+    ],
     exclusive: &[],
 };
 
@@ -237,7 +315,11 @@ const MODEL: Schema = Schema {
 
 const GROUP: Schema = Schema {
     what: "layer group",
-    keys: &[("cross", Arity::One), ("adaln", Arity::Flag), ("norm_before_adaln", Arity::Flag)],
+    keys: &[
+        ("cross", Arity::One),
+        ("adaln", Arity::Flag),
+        ("norm_before_adaln", Arity::Flag),
+    ],
     exclusive: &[],
 };
 
@@ -262,7 +344,10 @@ const TRAIN: Schema = Schema {
 fn flatten(stmts: &[Stmt]) -> Vec<Term> {
     let mut out = Vec::new();
     for s in stmts {
-        out.push(Term { kind: TermKind::Ident(s.keyword.text.clone()), span: s.keyword.span });
+        out.push(Term {
+            kind: TermKind::Ident(s.keyword.text.clone()),
+            span: s.keyword.span,
+        });
         out.extend(s.terms.iter().cloned());
     }
     out
@@ -272,7 +357,13 @@ impl B<'_> {
     fn dataset(&mut self, s: &Stmt) -> Option<Dataset> {
         let name = self.need_name(s, "dataset pusht: zarr_replay { field action: [2] }")?;
         let attrs = DATASET.read(&s.terms, self.diags);
-        let format = match attrs.first_of(&["zarr_replay", "aloha_hdf5", "lerobot", "rlbench", "primitives"]) {
+        let format = match attrs.first_of(&[
+            "zarr_replay",
+            "aloha_hdf5",
+            "lerobot",
+            "rlbench",
+            "primitives",
+        ]) {
             Some((k, a)) => Sp::new(
                 match k {
                     "zarr_replay" => DatasetFormat::ZarrReplay,
@@ -284,22 +375,33 @@ impl B<'_> {
                 a.key.span,
             ),
             None => {
-                self.missing(name.span, "a dataset format", "write one of `zarr_replay`, `aloha_hdf5`, `lerobot`, `rlbench`, `primitives`");
+                self.missing(
+                    name.span,
+                    "a dataset format",
+                    "write one of `zarr_replay`, `aloha_hdf5`, `lerobot`, `rlbench`, `primitives`",
+                );
                 return None;
             }
         };
         let mut fields: Vec<Field> = Vec::new();
         for f in s.block.iter().flat_map(|b| b.stmts.iter()) {
             if f.keyword.text != "field" {
-                let help = did_you_mean(&f.keyword.text, ["field"]).unwrap_or_else(|| "write `field NAME: [SHAPE]`".into());
+                let help = did_you_mean(&f.keyword.text, ["field"])
+                    .unwrap_or_else(|| "write `field NAME: [SHAPE]`".into());
                 self.err(
-                    Diagnostic::new(Code::UnknownKeyword, f.keyword.span, format!("unknown statement `{}` in a dataset", f.keyword.text))
-                        .label("not a dataset statement")
-                        .help(help),
+                    Diagnostic::new(
+                        Code::UnknownKeyword,
+                        f.keyword.span,
+                        format!("unknown statement `{}` in a dataset", f.keyword.text),
+                    )
+                    .label("not a dataset statement")
+                    .help(help),
                 );
                 continue;
             }
-            let Some(fname) = self.need_name(f, "field action: [2]") else { continue };
+            let Some(fname) = self.need_name(f, "field action: [2]") else {
+                continue;
+            };
             let (shape, classes) = match f.terms.as_slice() {
                 [t] => match &t.kind {
                     TermKind::List(items) => (self.v().shape(items, "a field dimension"), None),
@@ -331,10 +433,18 @@ impl B<'_> {
                 continue;
             }
             if let Some(shape) = shape {
-                fields.push(Field { name: sp(fname), shape, classes });
+                fields.push(Field {
+                    name: sp(fname),
+                    shape,
+                    classes,
+                });
             }
         }
-        Some(Dataset { name: sp(name), format, fields })
+        Some(Dataset {
+            name: sp(name),
+            format,
+            fields,
+        })
     }
 
     fn observe(&mut self, s: &Stmt) -> Option<Observation> {
@@ -345,19 +455,32 @@ impl B<'_> {
             Some(("rgb", a)) => {
                 let items = indexed_items(a.key);
                 match self.v().shape(items, "an image size")?.as_slice() {
-                    [w, h] => ObsKind::Rgb { width: *w, height: *h },
+                    [w, h] => ObsKind::Rgb {
+                        width: *w,
+                        height: *h,
+                    },
                     _ => {
                         self.err(
-                            Diagnostic::new(Code::InvalidValue, a.key.span, "an image is `rgb[WIDTH, HEIGHT]`")
-                                .label("expected two sizes"),
+                            Diagnostic::new(
+                                Code::InvalidValue,
+                                a.key.span,
+                                "an image is `rgb[WIDTH, HEIGHT]`",
+                            )
+                            .label("expected two sizes"),
                         );
                         return None;
                     }
                 }
             }
-            Some((_, a)) => ObsKind::Vector { shape: self.v().shape(indexed_items(a.key), "a vector dimension")? },
+            Some((_, a)) => ObsKind::Vector {
+                shape: self.v().shape(indexed_items(a.key), "a vector dimension")?,
+            },
             None => {
-                self.missing(name.span, "the observation's kind", "write `rgb[WIDTH, HEIGHT]` or `vector[DIM]`");
+                self.missing(
+                    name.span,
+                    "the observation's kind",
+                    "write `rgb[WIDTH, HEIGHT]` or `vector[DIM]`",
+                );
                 return None;
             }
         };
@@ -366,30 +489,45 @@ impl B<'_> {
             None => 1,
         };
         let from = attrs.value("from").and_then(|t| self.binding(t));
-        Some(Observation { name: sp(name), kind, frames, from })
+        Some(Observation {
+            name: sp(name),
+            kind,
+            frames,
+            from,
+        })
     }
 
     fn encoder(&mut self, s: &Stmt) -> Option<Encoder> {
         self.no_block(s);
-        let name = self.need_name(s, "encoder vision: resnet18(crop 84) on image tokens 2 dim 64")?;
+        let name = self.need_name(
+            s,
+            "encoder vision: resnet18(crop 84) on image tokens 2 dim 64",
+        )?;
         let attrs = ENCODER.read(&s.terms, self.diags);
         let Some((arch, a)) = attrs.first_of(ENCODER_ARCHS) else {
-            self.missing(name.span, "the encoder's architecture", "write one of `resnet18`, `mlp`, `act`, `mvt`, `vit`, `embedding`");
+            self.missing(
+                name.span,
+                "the encoder's architecture",
+                "write one of `resnet18`, `mlp`, `act`, `mvt`, `vit`, `embedding`",
+            );
             return None;
         };
         let mut settings = Vec::new();
         if let TermKind::Call { args, .. } = &a.key.kind {
             for arg in args {
                 match arg.as_slice() {
-                    [k] if k.as_ident().is_some() => {
-                        settings.push((k.as_ident().unwrap_or_default().to_string(), Setting::Flag(true)))
-                    }
+                    [k] if k.as_ident().is_some() => settings.push((
+                        k.as_ident().unwrap_or_default().to_string(),
+                        Setting::Flag(true),
+                    )),
                     [k, v] if k.as_ident().is_some() => {
                         let key = k.as_ident().unwrap_or_default().to_string();
                         let val = match &v.kind {
                             TermKind::Number { value, .. } => Setting::Number(*value),
                             TermKind::Ident(n) => Setting::Name(n.clone()),
-                            TermKind::List(items) => Setting::Numbers(items.iter().filter_map(Term::as_number).collect()),
+                            TermKind::List(items) => {
+                                Setting::Numbers(items.iter().filter_map(Term::as_number).collect())
+                            }
                             _ => {
                                 self.err(
                                     Diagnostic::new(Code::InvalidValue, v.span, "an encoder setting is a number, a name or a list of numbers")
@@ -403,9 +541,13 @@ impl B<'_> {
                     _ => {
                         let span = arg.first().map(|t| t.span).unwrap_or(a.key.span);
                         self.err(
-                            Diagnostic::new(Code::InvalidValue, span, "encoder settings are written `key value`")
-                                .label("malformed setting")
-                                .help("for example `resnet18(crop 84, features 64)`"),
+                            Diagnostic::new(
+                                Code::InvalidValue,
+                                span,
+                                "encoder settings are written `key value`",
+                            )
+                            .label("malformed setting")
+                            .help("for example `resnet18(crop 84, features 64)`"),
                         );
                     }
                 }
@@ -426,16 +568,28 @@ impl B<'_> {
                     self.v().ident(t, "`on`");
                 }
             },
-            None => self.missing(name.span, "the encoder's input", "write `on OBSERVATION` or `on [A, B]`"),
+            None => self.missing(
+                name.span,
+                "the encoder's input",
+                "write `on OBSERVATION` or `on [A, B]`",
+            ),
         }
         let tokens = match (attrs.value("tokens"), attrs.value("dim")) {
             (Some(t), Some(d)) => Some((self.v().pos(t, "`tokens`")?, self.v().pos(d, "`dim`")?)),
             (Some(t), None) => {
-                self.missing(t.span, "`dim` for the encoder's tokens", "write `tokens N dim D`");
+                self.missing(
+                    t.span,
+                    "`dim` for the encoder's tokens",
+                    "write `tokens N dim D`",
+                );
                 None
             }
             (None, Some(d)) => {
-                self.missing(d.span, "`tokens` for the encoder's width", "write `tokens N dim D`");
+                self.missing(
+                    d.span,
+                    "`tokens` for the encoder's width",
+                    "write `tokens N dim D`",
+                );
                 None
             }
             (None, None) => None,
@@ -445,18 +599,37 @@ impl B<'_> {
                 [c, h, w] => Some((*c, *h, *w)),
                 _ => {
                     self.err(
-                        Diagnostic::new(Code::InvalidValue, t.span, "a feature map is `[CHANNELS, HEIGHT, WIDTH]`")
-                            .label("expected three sizes"),
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            t.span,
+                            "a feature map is `[CHANNELS, HEIGHT, WIDTH]`",
+                        )
+                        .label("expected three sizes"),
                     );
                     None
                 }
             },
             None => None,
         };
-        if tokens.is_none() && map.is_none() && attrs.value("tokens").is_none() && attrs.value("map").is_none() {
-            self.missing(name.span, "the encoder's output", "write `tokens N dim D` (cross-attention memory) and/or `map [C, H, W]`");
+        if tokens.is_none()
+            && map.is_none()
+            && attrs.value("tokens").is_none()
+            && attrs.value("map").is_none()
+        {
+            self.missing(
+                name.span,
+                "the encoder's output",
+                "write `tokens N dim D` (cross-attention memory) and/or `map [C, H, W]`",
+            );
         }
-        Some(Encoder { name: sp(name), arch: Sp::new(arch.to_string(), a.key.span), settings, inputs, tokens, map })
+        Some(Encoder {
+            name: sp(name),
+            arch: Sp::new(arch.to_string(), a.key.span),
+            settings,
+            inputs,
+            tokens,
+            map,
+        })
     }
 
     fn token(&mut self, s: &Stmt) -> Option<TokenType> {
@@ -464,35 +637,49 @@ impl B<'_> {
         let name = self.need_name(s, "token action: continuous[2] head gmm(1)")?;
         if SEQUENCE_KEYWORDS.contains(&name.text.as_str()) {
             self.err(
-                Diagnostic::new(Code::InvalidValue, name.span, format!("`{}` is a sequence keyword and cannot name a token", name.text))
-                    .label("reserved word")
-                    .help("choose another name"),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    name.span,
+                    format!(
+                        "`{}` is a sequence keyword and cannot name a token",
+                        name.text
+                    ),
+                )
+                .label("reserved word")
+                .help("choose another name"),
             );
             return None;
         }
         let attrs = TOKEN.read(&s.terms, self.diags);
         let control = attrs.has("control");
-        let Some((kind_word, ka)) = attrs.first_of(&["continuous", "discrete", "bins", "pixel"]) else {
+        let Some((kind_word, ka)) = attrs.first_of(&["continuous", "discrete", "bins", "pixel"])
+        else {
             self.missing(name.span, "the token's kind", "write `continuous[DIM]`, `discrete[N]`, `bins[DIM] count N range LO..HI` or `pixel[W, H]`");
             return None;
         };
         let items = indexed_items(ka.key);
         if !matches!(ka.key.kind, TermKind::Indexed { .. }) {
             self.err(
-                Diagnostic::new(Code::InvalidValue, ka.key.span, format!("`{kind_word}` needs its size in brackets"))
-                    .label("no size")
-                    .help(match kind_word {
-                        "pixel" => "write `pixel[WIDTH, HEIGHT]`",
-                        "discrete" => "write `discrete[N]` or `discrete[name, name, ...]`",
-                        _ => "write the dimension, such as `continuous[2]`",
-                    }),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    ka.key.span,
+                    format!("`{kind_word}` needs its size in brackets"),
+                )
+                .label("no size")
+                .help(match kind_word {
+                    "pixel" => "write `pixel[WIDTH, HEIGHT]`",
+                    "discrete" => "write `discrete[N]` or `discrete[name, name, ...]`",
+                    _ => "write the dimension, such as `continuous[2]`",
+                }),
             );
             return None;
         }
         let kind = match kind_word {
             "continuous" => {
                 let dim = self.one_size(ka.key, items, "a token dimension")?;
-                let range = attrs.value("range").and_then(|t| self.v().range(t, "`range`"));
+                let range = attrs
+                    .value("range")
+                    .and_then(|t| self.v().range(t, "`range`"));
                 TokenKind::Continuous { dim, range }
             }
             "discrete" => {
@@ -502,18 +689,28 @@ impl B<'_> {
                         let n = it.as_ident().unwrap_or_default().to_string();
                         if names.contains(&n) {
                             self.err(
-                                Diagnostic::new(Code::DuplicateName, it.span, format!("class `{n}` is listed twice"))
-                                    .label("repeated class")
-                                    .help("class names must be distinct"),
+                                Diagnostic::new(
+                                    Code::DuplicateName,
+                                    it.span,
+                                    format!("class `{n}` is listed twice"),
+                                )
+                                .label("repeated class")
+                                .help("class names must be distinct"),
                             );
                         } else {
                             names.push(n);
                         }
                     }
-                    TokenKind::Discrete { classes: names.len() as u64, names: Some(names) }
+                    TokenKind::Discrete {
+                        classes: names.len() as u64,
+                        names: Some(names),
+                    }
                 } else {
                     let n = self.one_size(ka.key, items, "a class count")?;
-                    TokenKind::Discrete { classes: n, names: None }
+                    TokenKind::Discrete {
+                        classes: n,
+                        names: None,
+                    }
                 }
             }
             "bins" => {
@@ -521,25 +718,40 @@ impl B<'_> {
                 let bins = match attrs.value("count") {
                     Some(t) => self.per_dim(t, dim, |v, t| v.uint(t, "a bin count"))?,
                     None => {
-                        self.missing(ka.key.span, "`count` for the bins", "write `bins[1] count 100 range -1..1`");
+                        self.missing(
+                            ka.key.span,
+                            "`count` for the bins",
+                            "write `bins[1] count 100 range -1..1`",
+                        );
                         return None;
                     }
                 };
                 let ranges = match attrs.value("range") {
                     Some(t) => self.per_dim(t, dim, |v, t| v.range(t, "a bin range"))?,
                     None => {
-                        self.missing(ka.key.span, "`range` for the bins", "write `bins[1] count 100 range -1..1`");
+                        self.missing(
+                            ka.key.span,
+                            "`range` for the bins",
+                            "write `bins[1] count 100 range -1..1`",
+                        );
                         return None;
                     }
                 };
                 TokenKind::Bins { dim, bins, ranges }
             }
             _ => match self.v().shape(items, "an image size")?.as_slice() {
-                [w, h] => TokenKind::Pixel { width: *w, height: *h },
+                [w, h] => TokenKind::Pixel {
+                    width: *w,
+                    height: *h,
+                },
                 _ => {
                     self.err(
-                        Diagnostic::new(Code::InvalidValue, ka.key.span, "a pixel token is `pixel[WIDTH, HEIGHT]`")
-                            .label("expected two sizes"),
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            ka.key.span,
+                            "a pixel token is `pixel[WIDTH, HEIGHT]`",
+                        )
+                        .label("expected two sizes"),
                     );
                     return None;
                 }
@@ -548,17 +760,28 @@ impl B<'_> {
         for key in ["count"] {
             if let (Some(a), false) = (attrs.get(key), kind_word == "bins") {
                 self.err(
-                    Diagnostic::new(Code::InvalidValue, a.span(), format!("`{key}` applies only to `bins` tokens"))
-                        .label("not used by this kind")
-                        .help("remove it"),
+                    Diagnostic::new(
+                        Code::InvalidValue,
+                        a.span(),
+                        format!("`{key}` applies only to `bins` tokens"),
+                    )
+                    .label("not used by this kind")
+                    .help("remove it"),
                 );
             }
         }
-        if let (Some(a), true) = (attrs.get("range"), matches!(kind_word, "discrete" | "pixel")) {
+        if let (Some(a), true) = (
+            attrs.get("range"),
+            matches!(kind_word, "discrete" | "pixel"),
+        ) {
             self.err(
-                Diagnostic::new(Code::InvalidValue, a.span(), format!("`range` does not apply to a {kind_word} token"))
-                    .label("not used by this kind")
-                    .help("remove it"),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    a.span(),
+                    format!("`range` does not apply to a {kind_word} token"),
+                )
+                .label("not used by this kind")
+                .help("remove it"),
             );
         }
         let embed = match attrs.value("embed") {
@@ -575,12 +798,17 @@ impl B<'_> {
         let head = match attrs.value("head") {
             Some(t) => Some(Sp::new(self.head(t)?, t.span)),
             None => match (&kind, control) {
-                (TokenKind::Discrete { .. } | TokenKind::Bins { .. }, false) => Some(Sp::new(Head::Classes, name.span)),
+                (TokenKind::Discrete { .. } | TokenKind::Bins { .. }, false) => {
+                    Some(Sp::new(Head::Classes, name.span))
+                }
                 _ => None,
             },
         };
         let norm = match attrs.value("norm") {
-            Some(t) => match self.v().choice(t, "normalisation", &["none", "minmax", "meanstd"])? {
+            Some(t) => match self
+                .v()
+                .choice(t, "normalisation", &["none", "minmax", "meanstd"])?
+            {
                 "minmax" => Norm::MinMax,
                 "meanstd" => Norm::MeanStd,
                 _ => Norm::None,
@@ -588,7 +816,15 @@ impl B<'_> {
             None => Norm::None,
         };
         let from = attrs.value("from").and_then(|t| self.binding(t));
-        Some(TokenType { name: sp(name), control, kind: Sp::new(kind, ka.key.span), embed, head, norm, from })
+        Some(TokenType {
+            name: sp(name),
+            control,
+            kind: Sp::new(kind, ka.key.span),
+            embed,
+            head,
+            norm,
+            from,
+        })
     }
 
     fn one_size(&mut self, key: &Term, items: &[Term], what: &str) -> Option<u64> {
@@ -596,8 +832,12 @@ impl B<'_> {
             [t] => self.v().pos(t, what),
             _ => {
                 self.err(
-                    Diagnostic::new(Code::InvalidValue, key.span, format!("expected one size in brackets ({what})"))
-                        .label("expected one size"),
+                    Diagnostic::new(
+                        Code::InvalidValue,
+                        key.span,
+                        format!("expected one size in brackets ({what})"),
+                    )
+                    .label("expected one size"),
                 );
                 None
             }
@@ -614,8 +854,15 @@ impl B<'_> {
             TermKind::List(items) => {
                 if items.len() as u64 != dim {
                     self.err(
-                        Diagnostic::new(Code::InvalidValue, t.span, format!("expected {dim} values, one per dimension, found {}", items.len()))
-                            .label("wrong number of values"),
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            t.span,
+                            format!(
+                                "expected {dim} values, one per dimension, found {}",
+                                items.len()
+                            ),
+                        )
+                        .label("wrong number of values"),
                     );
                     return None;
                 }
@@ -633,7 +880,9 @@ impl B<'_> {
     }
 
     fn embed(&mut self, t: &Term) -> Option<Embed> {
-        const NAMES: &[&str] = &["linear", "table", "sincos1d", "sincos2d", "grid", "zero", "binned"];
+        const NAMES: &[&str] = &[
+            "linear", "table", "sincos1d", "sincos2d", "grid", "zero", "binned",
+        ];
         match &t.kind {
             TermKind::Ident(w) => Some(match w.as_str() {
                 "linear" => Embed::Linear,
@@ -643,9 +892,13 @@ impl B<'_> {
                 "zero" => Embed::Zero,
                 "grid" => {
                     self.err(
-                        Diagnostic::new(Code::MissingAttribute, t.span, "`grid` needs its feature map and stride")
-                            .label("no arguments")
-                            .help("write `grid(map ENCODER, stride 14)`"),
+                        Diagnostic::new(
+                            Code::MissingAttribute,
+                            t.span,
+                            "`grid` needs its feature map and stride",
+                        )
+                        .label("no arguments")
+                        .help("write `grid(map ENCODER, stride 14)`"),
                     );
                     return None;
                 }
@@ -655,12 +908,20 @@ impl B<'_> {
                 }
             }),
             TermKind::Call { name, args } if name.text == "grid" => {
-                const S: Schema = Schema { what: "grid", keys: &[("map", Arity::One), ("stride", Arity::One)], exclusive: &[] };
+                const S: Schema = Schema {
+                    what: "grid",
+                    keys: &[("map", Arity::One), ("stride", Arity::One)],
+                    exclusive: &[],
+                };
                 let a = read_call(&S, &["map", "stride"], args, self.diags);
                 let map = match a.value("map") {
                     Some(m) => self.v().ident(m, "`map`")?.to_string(),
                     None => {
-                        self.missing(t.span, "`map` for the grid embedding", "write `grid(map ENCODER, stride 14)`");
+                        self.missing(
+                            t.span,
+                            "`map` for the grid embedding",
+                            "write `grid(map ENCODER, stride 14)`",
+                        );
                         return None;
                     }
                 };
@@ -671,10 +932,16 @@ impl B<'_> {
                 Some(Embed::Grid { map, stride })
             }
             TermKind::Call { name, args } if name.text == "binned" => {
-                const S: Schema = Schema { what: "binned", keys: &[("bins", Arity::One)], exclusive: &[] };
+                const S: Schema = Schema {
+                    what: "binned",
+                    keys: &[("bins", Arity::One)],
+                    exclusive: &[],
+                };
                 let a = read_call(&S, &["bins"], args, self.diags);
                 match a.value("bins") {
-                    Some(b) => Some(Embed::Binned { bins: self.v().uint(b, "the bin count")? }),
+                    Some(b) => Some(Embed::Binned {
+                        bins: self.v().uint(b, "the bin count")?,
+                    }),
                     None => {
                         self.missing(t.span, "the bin count", "write `binned(100)`");
                         None
@@ -682,10 +949,16 @@ impl B<'_> {
                 }
             }
             TermKind::Call { name, args } if name.text == "table" => {
-                const S: Schema = Schema { what: "table", keys: &[("from", Arity::One)], exclusive: &[] };
+                const S: Schema = Schema {
+                    what: "table",
+                    keys: &[("from", Arity::One)],
+                    exclusive: &[],
+                };
                 let a = read_call(&S, &["from"], args, self.diags);
                 match a.value("from") {
-                    Some(m) => Some(Embed::TableFrom { context: self.v().ident(m, "`from`")?.to_string() }),
+                    Some(m) => Some(Embed::TableFrom {
+                        context: self.v().ident(m, "`from`")?.to_string(),
+                    }),
                     None => Some(Embed::Table),
                 }
             }
@@ -700,12 +973,19 @@ impl B<'_> {
         const NAMES: &[&str] = &["gmm", "classes", "heatmap"];
         match &t.kind {
             TermKind::Ident(w) if w == "classes" => Some(Head::Classes),
-            TermKind::Ident(w) if w == "gmm" => Some(Head::Gmm { components: 1, low_var_eval: false }),
+            TermKind::Ident(w) if w == "gmm" => Some(Head::Gmm {
+                components: 1,
+                low_var_eval: false,
+            }),
             TermKind::Ident(w) if w == "heatmap" => {
                 self.err(
-                    Diagnostic::new(Code::MissingAttribute, t.span, "`heatmap` needs its feature map and upsampling")
-                        .label("no arguments")
-                        .help("write `heatmap(map learned[64, 12, 12], up 8, sigma 1)`"),
+                    Diagnostic::new(
+                        Code::MissingAttribute,
+                        t.span,
+                        "`heatmap` needs its feature map and upsampling",
+                    )
+                    .label("no arguments")
+                    .help("write `heatmap(map learned[64, 12, 12], up 8, sigma 1)`"),
                 );
                 None
             }
@@ -720,7 +1000,10 @@ impl B<'_> {
                     Some(c) => self.v().uint(c, "the number of components")?,
                     None => 1,
                 };
-                Some(Head::Gmm { components, low_var_eval: a.has("low_var_eval") })
+                Some(Head::Gmm {
+                    components,
+                    low_var_eval: a.has("low_var_eval"),
+                })
             }
             TermKind::Call { name, args } if name.text == "heatmap" => {
                 const S: Schema = Schema {
@@ -736,37 +1019,56 @@ impl B<'_> {
                 };
                 let a = read_call(&S, &[], args, self.diags);
                 let map = match a.value("map") {
-                    Some(m) => match &m.kind {
-                        TermKind::Indexed { name, items } if name.text == "learned" => {
-                            match self.v().shape(items, "a feature-map size")?.as_slice() {
-                                [c, h, w] => FeatureMap::Learned { channels: *c, height: *h, width: *w },
-                                _ => {
-                                    self.err(
+                    Some(m) => {
+                        match &m.kind {
+                            TermKind::Indexed { name, items } if name.text == "learned" => {
+                                match self.v().shape(items, "a feature-map size")?.as_slice() {
+                                    [c, h, w] => FeatureMap::Learned {
+                                        channels: *c,
+                                        height: *h,
+                                        width: *w,
+                                    },
+                                    _ => {
+                                        self.err(
                                         Diagnostic::new(Code::InvalidValue, m.span, "a learned map is `learned[CHANNELS, HEIGHT, WIDTH]`")
                                             .label("expected three sizes"),
                                     );
-                                    return None;
+                                        return None;
+                                    }
                                 }
                             }
-                        }
-                        TermKind::Ident(n) => FeatureMap::Context { name: n.clone(), channels: 0, height: 0, width: 0 },
-                        _ => {
-                            self.err(
+                            TermKind::Ident(n) => FeatureMap::Context {
+                                name: n.clone(),
+                                channels: 0,
+                                height: 0,
+                                width: 0,
+                            },
+                            _ => {
+                                self.err(
                                 Diagnostic::new(Code::InvalidValue, m.span, "a heatmap's map is `learned[C, H, W]` or an encoder's name")
                                     .label("unsupported map"),
                             );
-                            return None;
+                                return None;
+                            }
                         }
-                    },
+                    }
                     None => {
-                        self.missing(t.span, "`map` for the heatmap", "write `heatmap(map learned[64, 12, 12], up 8, sigma 1)`");
+                        self.missing(
+                            t.span,
+                            "`map` for the heatmap",
+                            "write `heatmap(map learned[64, 12, 12], up 8, sigma 1)`",
+                        );
                         return None;
                     }
                 };
                 let up = match a.value("up") {
                     Some(u) => self.v().pos(u, "`up`")?,
                     None => {
-                        self.missing(t.span, "`up` for the heatmap", "write the upsampling factor, such as `up 8`");
+                        self.missing(
+                            t.span,
+                            "`up` for the heatmap",
+                            "write the upsampling factor, such as `up 8`",
+                        );
                         return None;
                     }
                 };
@@ -776,7 +1078,10 @@ impl B<'_> {
                 };
                 if sigma <= 0.0 {
                     if let Some(s) = a.value("sigma") {
-                        self.err(Diagnostic::new(Code::InvalidValue, s.span, "`sigma` must be positive").label("not positive"));
+                        self.err(
+                            Diagnostic::new(Code::InvalidValue, s.span, "`sigma` must be positive")
+                                .label("not positive"),
+                        );
                     }
                     return None;
                 }
@@ -788,12 +1093,25 @@ impl B<'_> {
                     Some(h) => self.v().num(h, "`hidden`")?,
                     None => 2.0,
                 };
-                Some(Head::Heatmap { map, up, sigma, corr_dim, hidden_mult })
+                Some(Head::Heatmap {
+                    map,
+                    up,
+                    sigma,
+                    corr_dim,
+                    hidden_mult,
+                })
             }
             _ => {
                 match t.head_word() {
                     Some(_) => {
-                        self.v().choice(&Term { kind: TermKind::Ident(t.head_word().unwrap_or_default().into()), span: t.span }, "head", NAMES);
+                        self.v().choice(
+                            &Term {
+                                kind: TermKind::Ident(t.head_word().unwrap_or_default().into()),
+                                span: t.span,
+                            },
+                            "head",
+                            NAMES,
+                        );
                     }
                     None => {
                         self.v().ident(t, "a head");
@@ -818,11 +1136,16 @@ impl B<'_> {
                 [ns, field] if ns.text == "data" => Source::Data(field.text.clone()),
                 [ns, field] if ns.text == "obs" => Source::Obs(field.text.clone()),
                 [ns, ..] => {
-                    let help = did_you_mean(&ns.text, ["data", "obs"]).unwrap_or_else(|| "write `data.FIELD` or `obs.NAME`".into());
+                    let help = did_you_mean(&ns.text, ["data", "obs"])
+                        .unwrap_or_else(|| "write `data.FIELD` or `obs.NAME`".into());
                     self.err(
-                        Diagnostic::new(Code::InvalidValue, first.span, "a binding starts at `data.FIELD` or `obs.NAME`")
-                            .label("unknown source")
-                            .help(help),
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            first.span,
+                            "a binding starts at `data.FIELD` or `obs.NAME`",
+                        )
+                        .label("unknown source")
+                        .help(help),
                     );
                     return None;
                 }
@@ -830,9 +1153,16 @@ impl B<'_> {
             },
             _ => {
                 self.err(
-                    Diagnostic::new(Code::InvalidValue, first.span, format!("a binding starts at `data.FIELD`, `obs.NAME` or `index`, found {}", first.describe()))
-                        .label("expected a source")
-                        .help("for example `from data.action |> window(16)`"),
+                    Diagnostic::new(
+                        Code::InvalidValue,
+                        first.span,
+                        format!(
+                            "a binding starts at `data.FIELD`, `obs.NAME` or `index`, found {}",
+                            first.describe()
+                        ),
+                    )
+                    .label("expected a source")
+                    .help("for example `from data.action |> window(16)`"),
                 );
                 return None;
             }
@@ -843,40 +1173,89 @@ impl B<'_> {
                 ops.push(Sp::new(o, op.span));
             }
         }
-        Some(Binding { source: Sp::new(source, first.span), ops, span: t.span })
+        Some(Binding {
+            source: Sp::new(source, first.span),
+            ops,
+            span: t.span,
+        })
     }
 
     fn data_op(&mut self, t: &Term) -> Option<DataOp> {
-        const OPS: &[&str] =
-            &["window", "history", "resample", "reverse", "pixels", "pixel_coords", "slice", "select", "flatten", "discretise", "project", "minmax", "meanstd", "euler"];
+        const OPS: &[&str] = &[
+            "window",
+            "history",
+            "resample",
+            "reverse",
+            "pixels",
+            "pixel_coords",
+            "slice",
+            "select",
+            "flatten",
+            "discretise",
+            "project",
+            "minmax",
+            "meanstd",
+            "euler",
+        ];
         let (name, args): (&str, &[Vec<Term>]) = match &t.kind {
             TermKind::Ident(n) => (n.as_str(), &[]),
             TermKind::Call { name, args } => (name.text.as_str(), args.as_slice()),
             _ => {
                 self.err(
-                    Diagnostic::new(Code::InvalidValue, t.span, format!("expected a derivation, found {}", t.describe()))
-                        .label("not a derivation")
-                        .help(format!("derivations are {}", OPS.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", "))),
+                    Diagnostic::new(
+                        Code::InvalidValue,
+                        t.span,
+                        format!("expected a derivation, found {}", t.describe()),
+                    )
+                    .label("not a derivation")
+                    .help(format!(
+                        "derivations are {}",
+                        OPS.iter()
+                            .map(|o| format!("`{o}`"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    )),
                 );
                 return None;
             }
         };
         let arity_err = |b: &mut Self, usage: &str| {
             b.err(
-                Diagnostic::new(Code::InvalidValue, t.span, format!("`{name}` is written `{usage}`"))
-                    .label("wrong arguments"),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    t.span,
+                    format!("`{name}` is written `{usage}`"),
+                )
+                .label("wrong arguments"),
             );
         };
         let single = |a: &[Vec<Term>]| -> Option<Vec<Term>> {
-            a.iter().map(|x| if x.len() == 1 { x.first().cloned() } else { None }).collect()
+            a.iter()
+                .map(|x| {
+                    if x.len() == 1 {
+                        x.first().cloned()
+                    } else {
+                        None
+                    }
+                })
+                .collect()
         };
         let plain = single(args);
         match (name, plain.as_deref()) {
-            ("window", Some([n])) => Some(DataOp::Window { n: self.v().pos(n, "the window length")?, start: 0 }),
+            ("window", Some([n])) => Some(DataOp::Window {
+                n: self.v().pos(n, "the window length")?,
+                start: 0,
+            }),
             ("window", _) if args.len() == 2 && args.first().is_some_and(|a| a.len() == 1) => {
-                const S: Schema = Schema { what: "window", keys: &[("start", Arity::One)], exclusive: &[] };
+                const S: Schema = Schema {
+                    what: "window",
+                    keys: &[("start", Arity::One)],
+                    exclusive: &[],
+                };
                 let a = read_call(&S, &["n"], args, self.diags);
-                let n = a.value("n").and_then(|n| self.v().pos(n, "the window length"))?;
+                let n = a
+                    .value("n")
+                    .and_then(|n| self.v().pos(n, "the window length"))?;
                 let start = match a.value("start") {
                     Some(s) => match s.as_number() {
                         Some(v) if v.fract() == 0.0 && v.abs() < 1e9 => v as i64,
@@ -889,32 +1268,48 @@ impl B<'_> {
                 };
                 Some(DataOp::Window { n, start })
             }
-            ("history", Some([n])) => Some(DataOp::History { n: self.v().pos(n, "the history length")? }),
-            ("resample", Some([n])) => Some(DataOp::Resample { n: self.v().pos(n, "the number of points")? }),
+            ("history", Some([n])) => Some(DataOp::History {
+                n: self.v().pos(n, "the history length")?,
+            }),
+            ("resample", Some([n])) => Some(DataOp::Resample {
+                n: self.v().pos(n, "the number of points")?,
+            }),
             ("reverse", Some([])) => Some(DataOp::Reverse),
             ("minmax", Some([])) => Some(DataOp::Normalize { mode: Norm::MinMax }),
-            ("meanstd", Some([])) => Some(DataOp::Normalize { mode: Norm::MeanStd }),
+            ("meanstd", Some([])) => Some(DataOp::Normalize {
+                mode: Norm::MeanStd,
+            }),
             ("euler", Some([])) => Some(DataOp::Euler),
             ("pixel_coords", Some([w, h])) => Some(DataOp::PixelCoords {
                 width: self.v().pos(w, "the image width")?,
                 height: self.v().pos(h, "the image height")?,
             }),
             ("flatten", Some([])) => Some(DataOp::Flatten),
-            ("pixels", Some([w, h])) => {
-                Some(DataOp::Pixels { width: self.v().pos(w, "the image width")?, height: self.v().pos(h, "the image height")? })
-            }
+            ("pixels", Some([w, h])) => Some(DataOp::Pixels {
+                width: self.v().pos(w, "the image width")?,
+                height: self.v().pos(h, "the image height")?,
+            }),
             ("slice", Some([r])) => {
                 let (lo, hi) = self.v().range(r, "the slice")?;
                 if lo < 0.0 || hi <= lo || lo.fract() != 0.0 || hi.fract() != 0.0 {
                     self.err(
-                        Diagnostic::new(Code::InvalidValue, r.span, "a slice is `START..END` with whole numbers, START < END")
-                            .label("invalid slice"),
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            r.span,
+                            "a slice is `START..END` with whole numbers, START < END",
+                        )
+                        .label("invalid slice"),
                     );
                     return None;
                 }
-                Some(DataOp::Slice { start: lo as u64, end: hi as u64 })
+                Some(DataOp::Slice {
+                    start: lo as u64,
+                    end: hi as u64,
+                })
             }
-            ("select", Some([i])) => Some(DataOp::Select { index: self.v().uint(i, "the index")? }),
+            ("select", Some([i])) => Some(DataOp::Select {
+                index: self.v().uint(i, "the index")?,
+            }),
             ("discretise", Some([n, r])) => {
                 let bins = self.v().uint(n, "the bin count")?;
                 let (lo, hi) = self.v().range(r, "the bin range")?;
@@ -923,7 +1318,11 @@ impl B<'_> {
             ("project", _) => {
                 const S: Schema = Schema {
                     what: "project",
-                    keys: &[("robot", Arity::One), ("camera", Arity::One), ("arm", Arity::One)],
+                    keys: &[
+                        ("robot", Arity::One),
+                        ("camera", Arity::One),
+                        ("arm", Arity::One),
+                    ],
                     exclusive: &[],
                 };
                 let a = read_call(&S, &[], args, self.diags);
@@ -939,7 +1338,11 @@ impl B<'_> {
                         _ => vec![self.v().ident(c, "`camera`")?.to_string()],
                     },
                     None => {
-                        self.missing(t.span, "`camera` for the projection", "write `project(camera top)` or `project(camera [a, b])`");
+                        self.missing(
+                            t.span,
+                            "`camera` for the projection",
+                            "write `project(camera top)` or `project(camera [a, b])`",
+                        );
                         return None;
                     }
                 };
@@ -952,10 +1355,18 @@ impl B<'_> {
                     None => None,
                 };
                 if robot.is_some() != arm.is_some() {
-                    self.missing(t.span, "both `robot` and `arm`", "forward kinematics needs `robot NAME, arm NAME`");
+                    self.missing(
+                        t.span,
+                        "both `robot` and `arm`",
+                        "forward kinematics needs `robot NAME, arm NAME`",
+                    );
                     return None;
                 }
-                Some(DataOp::Project { robot, arm, cameras })
+                Some(DataOp::Project {
+                    robot,
+                    arm,
+                    cameras,
+                })
             }
             ("window", _) => {
                 arity_err(self, "window(N)");
@@ -998,12 +1409,23 @@ impl B<'_> {
                 None
             }
             _ => {
-                let help = did_you_mean(name, OPS.iter().copied())
-                    .unwrap_or_else(|| format!("derivations are {}", OPS.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", ")));
+                let help = did_you_mean(name, OPS.iter().copied()).unwrap_or_else(|| {
+                    format!(
+                        "derivations are {}",
+                        OPS.iter()
+                            .map(|o| format!("`{o}`"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    )
+                });
                 self.err(
-                    Diagnostic::new(Code::UnknownName, t.span, format!("unknown derivation `{name}`"))
-                        .label("not a derivation")
-                        .help(help),
+                    Diagnostic::new(
+                        Code::UnknownName,
+                        t.span,
+                        format!("unknown derivation `{name}`"),
+                    )
+                    .label("not a derivation")
+                    .help(help),
                 );
                 None
             }
@@ -1015,18 +1437,30 @@ impl B<'_> {
         let items = match &s.block {
             Some(b) => self.seq_items(&b.stmts, &mut blocked, true),
             None => {
-                self.missing(s.keyword.span, "the sequence's `{ ... }` block", "write `sequence { TOKEN xCOUNT chunk SIZE }`");
+                self.missing(
+                    s.keyword.span,
+                    "the sequence's `{ ... }` block",
+                    "write `sequence { TOKEN xCOUNT chunk SIZE }`",
+                );
                 Vec::new()
             }
         };
         if !s.terms.is_empty() || s.name.is_some() {
             self.err(
-                Diagnostic::new(Code::InvalidValue, s.keyword.span, "`sequence` takes only a block")
-                    .label("unexpected attributes")
-                    .help("write `sequence { ... }`"),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    s.keyword.span,
+                    "`sequence` takes only a block",
+                )
+                .label("unexpected attributes")
+                .help("write `sequence { ... }`"),
             );
         }
-        Sequence { items, blocked, span: s.span }
+        Sequence {
+            items,
+            blocked,
+            span: s.span,
+        }
     }
 
     fn seq_items(&mut self, stmts: &[Stmt], blocked: &mut Vec<Blocked>, top: bool) -> Vec<SeqItem> {
@@ -1042,22 +1476,33 @@ impl B<'_> {
                         match &t.kind {
                             TermKind::Arrow if !seen_arrow => seen_arrow = true,
                             TermKind::Ident(n) => {
-                                if seen_arrow { &mut to } else { &mut from }.push(Sp::new(n.clone(), t.span));
+                                if seen_arrow { &mut to } else { &mut from }
+                                    .push(Sp::new(n.clone(), t.span));
                             }
                             _ => {
                                 self.err(
-                                    Diagnostic::new(Code::InvalidValue, t.span, "a blocked direction is `block FROM... -> TO...`")
-                                        .label("unexpected here")
-                                        .help("for example `block grip collision -> rot_x rot_y rot_z`"),
+                                    Diagnostic::new(
+                                        Code::InvalidValue,
+                                        t.span,
+                                        "a blocked direction is `block FROM... -> TO...`",
+                                    )
+                                    .label("unexpected here")
+                                    .help(
+                                        "for example `block grip collision -> rot_x rot_y rot_z`",
+                                    ),
                                 );
                             }
                         }
                     }
                     if !seen_arrow || from.is_empty() || to.is_empty() {
                         self.err(
-                            Diagnostic::new(Code::InvalidValue, s.span, "a blocked direction names query tokens, `->`, then key tokens")
-                                .label("incomplete direction")
-                                .help("for example `block grip collision -> rot_x rot_y rot_z`"),
+                            Diagnostic::new(
+                                Code::InvalidValue,
+                                s.span,
+                                "a blocked direction names query tokens, `->`, then key tokens",
+                            )
+                            .label("incomplete direction")
+                            .help("for example `block grip collision -> rot_x rot_y rot_z`"),
                         );
                         continue;
                     }
@@ -1066,18 +1511,29 @@ impl B<'_> {
                 "chunk" => {
                     if !s.terms.is_empty() {
                         self.err(
-                            Diagnostic::new(Code::InvalidValue, s.keyword.span, "a mixed chunk takes only a block of segments")
-                                .label("unexpected attributes")
-                                .help("write `chunk { grip x1; collision x1 }`"),
+                            Diagnostic::new(
+                                Code::InvalidValue,
+                                s.keyword.span,
+                                "a mixed chunk takes only a block of segments",
+                            )
+                            .label("unexpected attributes")
+                            .help("write `chunk { grip x1; collision x1 }`"),
                         );
                     }
                     let mut segments = Vec::new();
                     for inner in s.block.iter().flat_map(|b| b.stmts.iter()) {
                         if SEQUENCE_KEYWORDS.contains(&inner.keyword.text.as_str()) {
                             self.err(
-                                Diagnostic::new(Code::MisplacedStatement, inner.keyword.span, format!("`{}` is not allowed in a mixed chunk", inner.keyword.text))
-                                    .label("only segments here")
-                                    .help("a mixed chunk lists segments, such as `grip x1`"),
+                                Diagnostic::new(
+                                    Code::MisplacedStatement,
+                                    inner.keyword.span,
+                                    format!(
+                                        "`{}` is not allowed in a mixed chunk",
+                                        inner.keyword.text
+                                    ),
+                                )
+                                .label("only segments here")
+                                .help("a mixed chunk lists segments, such as `grip x1`"),
                             );
                             continue;
                         }
@@ -1086,19 +1542,32 @@ impl B<'_> {
                         }
                     }
                     if segments.is_empty() {
-                        self.missing(s.keyword.span, "segments in the chunk", "write `chunk { grip x1; collision x1 }`");
+                        self.missing(
+                            s.keyword.span,
+                            "segments in the chunk",
+                            "write `chunk { grip x1; collision x1 }`",
+                        );
                         continue;
                     }
-                    out.push(SeqItem::Chunk(MixedChunk { segments, span: s.span }));
+                    out.push(SeqItem::Chunk(MixedChunk {
+                        segments,
+                        span: s.span,
+                    }));
                 }
                 "branch" => {
                     let selector = match s.terms.as_slice() {
-                        [t] if t.as_ident().is_some() => Sp::new(t.as_ident().unwrap_or_default().to_string(), t.span),
+                        [t] if t.as_ident().is_some() => {
+                            Sp::new(t.as_ident().unwrap_or_default().to_string(), t.span)
+                        }
                         _ => {
                             self.err(
-                                Diagnostic::new(Code::InvalidValue, s.span, "a branch names its selector token")
-                                    .label("expected `branch TOKEN { ... }`")
-                                    .help("for example `branch command { when reach { ... } }`"),
+                                Diagnostic::new(
+                                    Code::InvalidValue,
+                                    s.span,
+                                    "a branch names its selector token",
+                                )
+                                .label("expected `branch TOKEN { ... }`")
+                                .help("for example `branch command { when reach { ... } }`"),
                             );
                             continue;
                         }
@@ -1106,11 +1575,16 @@ impl B<'_> {
                     let mut arms: Vec<Arm> = Vec::new();
                     for arm in s.block.iter().flat_map(|b| b.stmts.iter()) {
                         if arm.keyword.text != "when" {
-                            let help = did_you_mean(&arm.keyword.text, ["when"]).unwrap_or_else(|| "write `when CLASS { ... }`".into());
+                            let help = did_you_mean(&arm.keyword.text, ["when"])
+                                .unwrap_or_else(|| "write `when CLASS { ... }`".into());
                             self.err(
-                                Diagnostic::new(Code::UnknownKeyword, arm.keyword.span, format!("unknown statement `{}` in a branch", arm.keyword.text))
-                                    .label("expected `when`")
-                                    .help(help),
+                                Diagnostic::new(
+                                    Code::UnknownKeyword,
+                                    arm.keyword.span,
+                                    format!("unknown statement `{}` in a branch", arm.keyword.text),
+                                )
+                                .label("expected `when`")
+                                .help(help),
                             );
                             continue;
                         }
@@ -1125,58 +1599,109 @@ impl B<'_> {
                             },
                             _ => {
                                 self.err(
-                                    Diagnostic::new(Code::InvalidValue, arm.span, "an arm names one class")
-                                        .label("expected `when CLASS { ... }`"),
+                                    Diagnostic::new(
+                                        Code::InvalidValue,
+                                        arm.span,
+                                        "an arm names one class",
+                                    )
+                                    .label("expected `when CLASS { ... }`"),
                                 );
                                 continue;
                             }
                         };
                         if let Some(prev) = arms.iter().find(|a| a.class.value == class.value) {
                             self.err(
-                                Diagnostic::new(Code::DuplicateName, class.span, format!("class `{}` has two arms", class.value))
-                                    .label("second arm")
-                                    .with(prev.class.span, "first arm here")
-                                    .help("merge the arms"),
+                                Diagnostic::new(
+                                    Code::DuplicateName,
+                                    class.span,
+                                    format!("class `{}` has two arms", class.value),
+                                )
+                                .label("second arm")
+                                .with(prev.class.span, "first arm here")
+                                .help("merge the arms"),
                             );
                             continue;
                         }
-                        let items = self.seq_items(arm.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]), blocked, false);
+                        let items = self.seq_items(
+                            arm.block
+                                .as_ref()
+                                .map(|b| b.stmts.as_slice())
+                                .unwrap_or(&[]),
+                            blocked,
+                            false,
+                        );
                         arms.push(Arm { class, items });
                     }
-                    out.push(SeqItem::Branch(Branch { selector, arms, span: s.span }));
+                    out.push(SeqItem::Branch(Branch {
+                        selector,
+                        arms,
+                        span: s.span,
+                    }));
                 }
                 "stage" => {
                     if !top {
                         self.err(
-                            Diagnostic::new(Code::MisplacedStatement, s.keyword.span, "stages are only allowed at the top of `sequence`")
-                                .label("nested stage"),
+                            Diagnostic::new(
+                                Code::MisplacedStatement,
+                                s.keyword.span,
+                                "stages are only allowed at the top of `sequence`",
+                            )
+                            .label("nested stage"),
                         );
                         continue;
                     }
                     const S: Schema = Schema {
                         what: "stage",
-                        keys: &[("cross", Arity::One), ("layers", Arity::One), ("per_view", Arity::One)],
+                        keys: &[
+                            ("cross", Arity::One),
+                            ("layers", Arity::One),
+                            ("per_view", Arity::One),
+                        ],
                         exclusive: &[],
                     };
                     let (name, terms) = match (&s.name, s.terms.split_first()) {
                         (Some(n), _) => (sp(n), s.terms.as_slice()),
-                        (None, Some((t, rest))) if t.as_ident().is_some() => {
-                            (Sp::new(t.as_ident().unwrap_or_default().to_string(), t.span), rest)
-                        }
+                        (None, Some((t, rest))) if t.as_ident().is_some() => (
+                            Sp::new(t.as_ident().unwrap_or_default().to_string(), t.span),
+                            rest,
+                        ),
                         _ => {
-                            self.missing(s.keyword.span, "the stage's name", "write `stage coarse: cross view { ... }`");
+                            self.missing(
+                                s.keyword.span,
+                                "the stage's name",
+                                "write `stage coarse: cross view { ... }`",
+                            );
                             continue;
                         }
                     };
                     let a = S.read(terms, self.diags);
-                    let cross = a.value("cross").and_then(|t| self.v().ident(t, "`cross`").map(|n| Sp::new(n.to_string(), t.span)));
-                    let layers = a.value("layers").and_then(|t| self.v().ident(t, "`layers`").map(|n| Sp::new(n.to_string(), t.span)));
+                    let cross = a.value("cross").and_then(|t| {
+                        self.v()
+                            .ident(t, "`cross`")
+                            .map(|n| Sp::new(n.to_string(), t.span))
+                    });
+                    let layers = a.value("layers").and_then(|t| {
+                        self.v()
+                            .ident(t, "`layers`")
+                            .map(|n| Sp::new(n.to_string(), t.span))
+                    });
                     let per_view = match a.value("per_view") {
                         Some(t) => self.v().pos(t, "`per_view`"),
                         None => None,
                     };
-                    let items = self.seq_items(s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]), blocked, false);
-                    out.push(SeqItem::Stage(Stage { name, cross, layers, per_view, items, span: s.span }));
+                    let items = self.seq_items(
+                        s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]),
+                        blocked,
+                        false,
+                    );
+                    out.push(SeqItem::Stage(Stage {
+                        name,
+                        cross,
+                        layers,
+                        per_view,
+                        items,
+                        span: s.span,
+                    }));
                 }
                 "repeat" => {
                     let count = match s.terms.as_slice() {
@@ -1186,20 +1711,36 @@ impl B<'_> {
                         },
                         _ => {
                             self.err(
-                                Diagnostic::new(Code::InvalidValue, s.keyword.span, "`repeat` takes a count and a block")
-                                    .label("expected `repeat N { ... }`")
-                                    .help("for example `repeat 16 { x x1; y x1 }`"),
+                                Diagnostic::new(
+                                    Code::InvalidValue,
+                                    s.keyword.span,
+                                    "`repeat` takes a count and a block",
+                                )
+                                .label("expected `repeat N { ... }`")
+                                .help("for example `repeat 16 { x x1; y x1 }`"),
                             );
                             continue;
                         }
                     };
-                    let items = self.seq_items(s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]), blocked, false);
-                    out.push(SeqItem::Repeat(Repeat { count, items, span: s.span }));
+                    let items = self.seq_items(
+                        s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]),
+                        blocked,
+                        false,
+                    );
+                    out.push(SeqItem::Repeat(Repeat {
+                        count,
+                        items,
+                        span: s.span,
+                    }));
                 }
                 "when" => self.err(
-                    Diagnostic::new(Code::MisplacedStatement, s.keyword.span, "`when` is only allowed inside `branch`")
-                        .label("outside a branch")
-                        .help("write `branch TOKEN { when CLASS { ... } }`"),
+                    Diagnostic::new(
+                        Code::MisplacedStatement,
+                        s.keyword.span,
+                        "`when` is only allowed inside `branch`",
+                    )
+                    .label("outside a branch")
+                    .help("write `branch TOKEN { when CLASS { ... } }`"),
                 ),
                 _ => {
                     if let Some(seg) = self.segment(s, false) {
@@ -1215,8 +1756,12 @@ impl B<'_> {
         self.no_block(s);
         if let Some(n) = &s.name {
             self.err(
-                Diagnostic::new(Code::InvalidValue, n.span, "a segment is written `TOKEN xCOUNT ...`, without `:`")
-                    .label("unexpected `:`"),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    n.span,
+                    "a segment is written `TOKEN xCOUNT ...`, without `:`",
+                )
+                .label("unexpected `:`"),
             );
         }
         let (count, rest) = match s.terms.split_first() {
@@ -1228,9 +1773,13 @@ impl B<'_> {
         };
         if count.value == 0 {
             self.err(
-                Diagnostic::new(Code::InvalidValue, count.span, "a segment holds at least one token")
-                    .label("zero tokens")
-                    .help("remove the segment or give a positive count"),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    count.span,
+                    "a segment holds at least one token",
+                )
+                .label("zero tokens")
+                .help("remove the segment or give a positive count"),
             );
             return None;
         }
@@ -1239,9 +1788,13 @@ impl B<'_> {
             Some(t) => {
                 if in_chunk {
                     self.err(
-                        Diagnostic::new(Code::InvalidValue, t.span, "segments of a mixed chunk take no `chunk` size")
-                            .label("the whole `chunk { }` is one chunk")
-                            .help("remove `chunk` here"),
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            t.span,
+                            "segments of a mixed chunk take no `chunk` size",
+                        )
+                        .label("the whole `chunk { }` is one chunk")
+                        .help("remove `chunk` here"),
                     );
                 }
                 Sp::new(self.v().pos(t, "the chunk size")?, t.span)
@@ -1249,34 +1802,49 @@ impl B<'_> {
             None => Sp::new(if in_chunk { count.value } else { 1 }, s.keyword.span),
         };
         let execute = match a.value("execute") {
-            Some(t) => match &t.kind {
-                TermKind::Range { lo, hi, .. } => {
-                    if *lo < 0.0 || hi <= lo || lo.fract() != 0.0 || hi.fract() != 0.0 {
-                        self.err(
+            Some(t) => {
+                match &t.kind {
+                    TermKind::Range { lo, hi, .. } => {
+                        if *lo < 0.0 || hi <= lo || lo.fract() != 0.0 || hi.fract() != 0.0 {
+                            self.err(
                             Diagnostic::new(Code::InvalidValue, t.span, "`execute` is a count `N` or a range `START..END` of whole numbers")
                                 .label("invalid range"),
                         );
-                        return None;
+                            return None;
+                        }
+                        Some(Sp::new((*lo as u64, *hi as u64), t.span))
                     }
-                    Some(Sp::new((*lo as u64, *hi as u64), t.span))
+                    _ => Some(Sp::new((0, self.v().pos(t, "`execute`")?), t.span)),
                 }
-                _ => Some(Sp::new((0, self.v().pos(t, "`execute`")?), t.span)),
-            },
+            }
             None => None,
         };
         let from = a.value("from").and_then(|t| self.binding(t));
-        Some(Segment { token: sp(&s.keyword), count, chunk, execute, train_only: a.has("train_only"), from, span: s.span })
+        Some(Segment {
+            token: sp(&s.keyword),
+            count,
+            chunk,
+            execute,
+            train_only: a.has("train_only"),
+            from,
+            span: s.span,
+        })
     }
 
     fn model(&mut self, s: &Stmt) -> Option<Model> {
         let stmts = s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]);
-        let (groups_s, plain): (Vec<&Stmt>, Vec<&Stmt>) = stmts.iter().partition(|x| x.keyword.text == "group");
+        let (groups_s, plain): (Vec<&Stmt>, Vec<&Stmt>) =
+            stmts.iter().partition(|x| x.keyword.text == "group");
         let plain: Vec<Stmt> = plain.into_iter().cloned().collect();
         for p in &plain {
             if let Some(n) = &p.name {
                 self.err(
-                    Diagnostic::new(Code::InvalidValue, n.span, "model settings are written `key value`, without `:`")
-                        .label("unexpected `:`"),
+                    Diagnostic::new(
+                        Code::InvalidValue,
+                        n.span,
+                        "model settings are written `key value`, without `:`",
+                    )
+                    .label("unexpected `:`"),
                 );
             }
         }
@@ -1305,7 +1873,10 @@ impl B<'_> {
             None => Some(0.1),
         };
         let norm_every_block = match a.value("norm") {
-            Some(t) => self.v().choice(t, "normalisation placement", &["final", "every_block"]).map(|w| w == "every_block"),
+            Some(t) => self
+                .v()
+                .choice(t, "normalisation placement", &["final", "every_block"])
+                .map(|w| w == "every_block"),
             None => Some(true),
         };
         let max_seq_len = match a.value("max_seq_len") {
@@ -1313,10 +1884,17 @@ impl B<'_> {
             None => Some(Sp::new(1024, s.keyword.span)),
         };
         let max_chunk = match a.value("max_chunk") {
-            Some(t) => self.v().pos(t, "`max_chunk`").map(|v| Some(Sp::new(v, t.span))),
+            Some(t) => self
+                .v()
+                .pos(t, "`max_chunk`")
+                .map(|v| Some(Sp::new(v, t.span))),
             None => Some(None),
         };
-        let cross = a.value("cross").and_then(|t| self.v().ident(t, "`cross`").map(|n| Sp::new(n.to_string(), t.span)));
+        let cross = a.value("cross").and_then(|t| {
+            self.v()
+                .ident(t, "`cross`")
+                .map(|n| Sp::new(n.to_string(), t.span))
+        });
         let mut groups = Vec::new();
         match (a.value("layers"), groups_s.is_empty()) {
             (Some(t), true) => {
@@ -1330,14 +1908,22 @@ impl B<'_> {
                 });
             }
             (None, true) => {
-                self.missing(s.keyword.span, "`layers` in the model", "write `layers 4`, or `group NAME: xCOUNT ...` lines");
+                self.missing(
+                    s.keyword.span,
+                    "`layers` in the model",
+                    "write `layers 4`, or `group NAME: xCOUNT ...` lines",
+                );
                 return None;
             }
             (Some(t), false) => {
                 self.err(
-                    Diagnostic::new(Code::InvalidValue, t.span, "`layers` and `group` cannot both be given")
-                        .label("conflicts with the groups")
-                        .help("give the layer count of each group as `group NAME: xCOUNT`"),
+                    Diagnostic::new(
+                        Code::InvalidValue,
+                        t.span,
+                        "`layers` and `group` cannot both be given",
+                    )
+                    .label("conflicts with the groups")
+                    .help("give the layer count of each group as `group NAME: xCOUNT`"),
                 );
                 return None;
             }
@@ -1345,32 +1931,56 @@ impl B<'_> {
                 for key in ["adaln", "norm_before_adaln", "cross"] {
                     if let Some(at) = a.get(key) {
                         self.err(
-                            Diagnostic::new(Code::InvalidValue, at.span(), format!("with groups, `{key}` is set per group"))
-                                .label("model-wide setting")
-                                .help(format!("move `{key}` to the `group` lines")),
+                            Diagnostic::new(
+                                Code::InvalidValue,
+                                at.span(),
+                                format!("with groups, `{key}` is set per group"),
+                            )
+                            .label("model-wide setting")
+                            .help(format!("move `{key}` to the `group` lines")),
                         );
                     }
                 }
                 for g in groups_s {
                     self.no_block(g);
-                    let Some(gname) = self.need_name(g, "group cross: x4 cross vision adaln") else { continue };
+                    let Some(gname) = self.need_name(g, "group cross: x4 cross vision adaln")
+                    else {
+                        continue;
+                    };
                     let (count, rest) = match g.terms.split_first() {
-                        Some((Term { kind: TermKind::Repeat(n), .. }, rest)) => (*n, rest),
+                        Some((
+                            Term {
+                                kind: TermKind::Repeat(n),
+                                ..
+                            },
+                            rest,
+                        )) => (*n, rest),
                         _ => {
-                            self.missing(gname.span, "the group's layer count", "write `group NAME: x4 ...`");
+                            self.missing(
+                                gname.span,
+                                "the group's layer count",
+                                "write `group NAME: x4 ...`",
+                            );
                             continue;
                         }
                     };
                     if groups.iter().any(|x: &LayerGroup| x.name == gname.text) {
                         self.err(
-                            Diagnostic::new(Code::DuplicateName, gname.span, format!("layer group `{}` is declared twice", gname.text))
-                                .label("second declaration"),
+                            Diagnostic::new(
+                                Code::DuplicateName,
+                                gname.span,
+                                format!("layer group `{}` is declared twice", gname.text),
+                            )
+                            .label("second declaration"),
                         );
                         continue;
                     }
                     let ga = GROUP.read(rest, self.diags);
-                    let gcross =
-                        ga.value("cross").and_then(|t| self.v().ident(t, "`cross`").map(|n| Sp::new(n.to_string(), t.span)));
+                    let gcross = ga.value("cross").and_then(|t| {
+                        self.v()
+                            .ident(t, "`cross`")
+                            .map(|n| Sp::new(n.to_string(), t.span))
+                    });
                     groups.push(LayerGroup {
                         name: gname.text.clone(),
                         count,
@@ -1426,10 +2036,20 @@ impl B<'_> {
         if let Some(v) = a.value("ema") {
             t.ema = Some(match &v.kind {
                 TermKind::Call { name, args } if name.text == "ema" || name.text == "power" => {
-                    const S: Schema = Schema { what: "ema", keys: &[("power", Arity::One), ("max", Arity::One)], exclusive: &[] };
+                    const S: Schema = Schema {
+                        what: "ema",
+                        keys: &[("power", Arity::One), ("max", Arity::One)],
+                        exclusive: &[],
+                    };
                     let ca = read_call(&S, &["power", "max"], args, self.diags);
-                    let power = ca.value("power").map(|x| self.v().num(x, "`power`")).unwrap_or(Some(0.75))?;
-                    let max = ca.value("max").map(|x| self.v().prob(x, "`max`")).unwrap_or(Some(0.9999))?;
+                    let power = ca
+                        .value("power")
+                        .map(|x| self.v().num(x, "`power`"))
+                        .unwrap_or(Some(0.75))?;
+                    let max = ca
+                        .value("max")
+                        .map(|x| self.v().prob(x, "`max`"))
+                        .unwrap_or(Some(0.9999))?;
                     (power, max)
                 }
                 _ => (self.v().num(v, "`ema` power")?, 0.9999),
@@ -1438,23 +2058,41 @@ impl B<'_> {
         if let Some(v) = a.value("schedule") {
             t.schedule = match &v.kind {
                 TermKind::Call { name, args } if name.text == "cosine_restarts" => {
-                    const S: Schema =
-                        Schema { what: "cosine_restarts", keys: &[("period", Arity::One), ("mult", Arity::One)], exclusive: &[] };
+                    const S: Schema = Schema {
+                        what: "cosine_restarts",
+                        keys: &[("period", Arity::One), ("mult", Arity::One)],
+                        exclusive: &[],
+                    };
                     let ca = read_call(&S, &["period", "mult"], args, self.diags);
                     let period = match ca.value("period") {
                         Some(p) => self.v().pos(p, "`period`")?,
                         None => {
-                            self.missing(v.span, "`period` for the restarts", "write `cosine_restarts(period 1000, mult 2)`");
+                            self.missing(
+                                v.span,
+                                "`period` for the restarts",
+                                "write `cosine_restarts(period 1000, mult 2)`",
+                            );
                             return None;
                         }
                     };
-                    let mult = ca.value("mult").map(|m| self.v().num(m, "`mult`")).unwrap_or(Some(1.0))?;
+                    let mult = ca
+                        .value("mult")
+                        .map(|m| self.v().num(m, "`mult`"))
+                        .unwrap_or(Some(1.0))?;
                     Schedule::CosineRestarts { period, mult }
                 }
-                _ => match self.v().choice(v, "schedule", &["constant", "cosine", "cosine_restarts"])? {
+                _ => match self.v().choice(
+                    v,
+                    "schedule",
+                    &["constant", "cosine", "cosine_restarts"],
+                )? {
                     "cosine" => Schedule::Cosine,
                     "cosine_restarts" => {
-                        self.missing(v.span, "`period` for the restarts", "write `cosine_restarts(period 1000, mult 2)`");
+                        self.missing(
+                            v.span,
+                            "`period` for the restarts",
+                            "write `cosine_restarts(period 1000, mult 2)`",
+                        );
                         return None;
                     }
                     _ => Schedule::Constant,
@@ -1470,7 +2108,13 @@ impl B<'_> {
     fn optimizer(&mut self, v: &Term) -> Option<Optimizer> {
         const S: Schema = Schema {
             what: "optimizer",
-            keys: &[("lr", Arity::One), ("betas", Arity::One), ("wd", Arity::One), ("eps", Arity::One), ("encoder_wd", Arity::One)],
+            keys: &[
+                ("lr", Arity::One),
+                ("betas", Arity::One),
+                ("wd", Arity::One),
+                ("eps", Arity::One),
+                ("encoder_wd", Arity::One),
+            ],
             exclusive: &[],
         };
         let (name, args): (&str, &[Vec<Term>]) = match &v.kind {
@@ -1482,11 +2126,21 @@ impl B<'_> {
             }
         };
         if !matches!(name, "adamw" | "lamb") {
-            self.v().choice(&Term { kind: TermKind::Ident(name.to_string()), span: v.span }, "optimizer", &["adamw", "lamb"]);
+            self.v().choice(
+                &Term {
+                    kind: TermKind::Ident(name.to_string()),
+                    span: v.span,
+                },
+                "optimizer",
+                &["adamw", "lamb"],
+            );
             return None;
         }
         let a = read_call(&S, &["lr"], args, self.diags);
-        let lr = a.value("lr").map(|x| self.v().num(x, "`lr`")).unwrap_or(Some(1e-4))?;
+        let lr = a
+            .value("lr")
+            .map(|x| self.v().num(x, "`lr`"))
+            .unwrap_or(Some(1e-4))?;
         let betas = match a.value("betas") {
             Some(b) => match &b.kind {
                 TermKind::List(items) if items.len() == 2 => {
@@ -1495,14 +2149,27 @@ impl B<'_> {
                     (b1, b2)
                 }
                 _ => {
-                    self.err(Diagnostic::new(Code::InvalidValue, b.span, "`betas` is a list of two numbers").label("expected `[B1, B2]`"));
+                    self.err(
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            b.span,
+                            "`betas` is a list of two numbers",
+                        )
+                        .label("expected `[B1, B2]`"),
+                    );
                     return None;
                 }
             },
             None => (0.9, 0.999),
         };
-        let wd = a.value("wd").map(|x| self.v().num(x, "`wd`")).unwrap_or(Some(1e-2))?;
-        let eps = a.value("eps").map(|x| self.v().num(x, "`eps`")).unwrap_or(Some(if name == "lamb" { 1e-6 } else { 1e-8 }))?;
+        let wd = a
+            .value("wd")
+            .map(|x| self.v().num(x, "`wd`"))
+            .unwrap_or(Some(1e-2))?;
+        let eps = a
+            .value("eps")
+            .map(|x| self.v().num(x, "`eps`"))
+            .unwrap_or(Some(if name == "lamb" { 1e-6 } else { 1e-8 }))?;
         if name == "lamb" {
             return Some(Optimizer::Lamb { lr, betas, wd, eps });
         }
@@ -1510,7 +2177,13 @@ impl B<'_> {
             Some(x) => Some(self.v().num(x, "`encoder_wd`")?),
             None => None,
         };
-        Some(Optimizer::Adamw { lr, betas, wd, eps, encoder_wd })
+        Some(Optimizer::Adamw {
+            lr,
+            betas,
+            wd,
+            eps,
+            encoder_wd,
+        })
     }
 }
 
@@ -1522,13 +2195,24 @@ fn indexed_items(t: &Term) -> &[Term] {
 }
 
 fn dup(what: &str, name: &Ident, prev: Span) -> Diagnostic {
-    Diagnostic::new(Code::DuplicateName, name.span, format!("{what} `{}` is declared twice", name.text))
-        .label("declared again here")
-        .with(prev, "first declared here")
-        .help("rename one of them")
+    Diagnostic::new(
+        Code::DuplicateName,
+        name.span,
+        format!("{what} `{}` is declared twice", name.text),
+    )
+    .label("declared again here")
+    .with(prev, "first declared here")
+    .help("rename one of them")
 }
 
 /// The duplicate-name diagnostic, for the checks.
 pub fn duplicate(what: &str, name: &Sp<String>, prev: Span) -> Diagnostic {
-    dup(what, &Ident { text: name.value.clone(), span: name.span }, prev)
+    dup(
+        what,
+        &Ident {
+            text: name.value.clone(),
+            span: name.span,
+        },
+        prev,
+    )
 }

@@ -4,7 +4,7 @@
 
 use super::build::duplicate;
 use super::layout::Layout;
-use crate::diagnostics::{did_you_mean, Code, Diagnostic};
+use crate::diagnostics::{Code, Diagnostic, did_you_mean};
 use crate::source::Span;
 use crate::spec::*;
 use std::collections::BTreeSet;
@@ -30,7 +30,11 @@ pub fn check(spec: &Spec, layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
 
 fn names_list<'a>(it: impl Iterator<Item = &'a str>) -> String {
     let v: Vec<String> = it.map(|n| format!("`{n}`")).collect();
-    if v.is_empty() { "none".to_string() } else { v.join(", ") }
+    if v.is_empty() {
+        "none".to_string()
+    } else {
+        v.join(", ")
+    }
 }
 
 impl C<'_> {
@@ -41,12 +45,22 @@ impl C<'_> {
     fn names(&mut self) {
         let s = self.spec;
         for (i, t) in s.tokens.iter().enumerate() {
-            if let Some(prev) = s.tokens.iter().take(i).find(|p| p.name.value == t.name.value) {
+            if let Some(prev) = s
+                .tokens
+                .iter()
+                .take(i)
+                .find(|p| p.name.value == t.name.value)
+            {
                 self.err(duplicate("token", &t.name, prev.name.span));
             }
         }
         let mut ctx: Vec<&Sp<String>> = Vec::new();
-        for n in s.observations.iter().map(|o| &o.name).chain(s.encoders.iter().map(|e| &e.name)) {
+        for n in s
+            .observations
+            .iter()
+            .map(|o| &o.name)
+            .chain(s.encoders.iter().map(|e| &e.name))
+        {
             if let Some(prev) = ctx.iter().find(|p| p.value == n.value) {
                 self.err(duplicate("input", n, prev.span));
             } else {
@@ -55,12 +69,22 @@ impl C<'_> {
         }
     }
 
-    fn unknown(&mut self, what: &str, name: &str, span: Span, candidates: Vec<&str>, fallback: &str) {
+    fn unknown(
+        &mut self,
+        what: &str,
+        name: &str,
+        span: Span,
+        candidates: Vec<&str>,
+        fallback: &str,
+    ) {
         let help = did_you_mean(name, candidates.iter().copied()).unwrap_or_else(|| {
             if candidates.is_empty() {
                 fallback.to_string()
             } else {
-                format!("declared {what}s: {}", names_list(candidates.iter().copied()))
+                format!(
+                    "declared {what}s: {}",
+                    names_list(candidates.iter().copied())
+                )
             }
         });
         self.err(
@@ -75,8 +99,18 @@ impl C<'_> {
         for e in &s.encoders {
             for inp in &e.inputs {
                 if !s.observations.iter().any(|o| o.name.value == inp.value) {
-                    let cands = s.observations.iter().map(|o| o.name.value.as_str()).collect();
-                    self.unknown("observation", &inp.value, inp.span, cands, "declare it with `observe NAME: ...`");
+                    let cands = s
+                        .observations
+                        .iter()
+                        .map(|o| o.name.value.as_str())
+                        .collect();
+                    self.unknown(
+                        "observation",
+                        &inp.value,
+                        inp.span,
+                        cands,
+                        "declare it with `observe NAME: ...`",
+                    );
                 }
             }
         }
@@ -87,14 +121,29 @@ impl C<'_> {
         match self.spec.encoder(&name.value) {
             Some(e) if e.tokens.is_some() => {}
             Some(e) => self.err(
-                Diagnostic::new(Code::InvalidValue, name.span, format!("encoder `{}` produces no tokens to attend to", name.value))
-                    .label("no `tokens` output")
-                    .with(e.name.span, "declared here")
-                    .help("give the encoder `tokens N dim D`"),
+                Diagnostic::new(
+                    Code::InvalidValue,
+                    name.span,
+                    format!("encoder `{}` produces no tokens to attend to", name.value),
+                )
+                .label("no `tokens` output")
+                .with(e.name.span, "declared here")
+                .help("give the encoder `tokens N dim D`"),
             ),
             None => {
-                let cands = self.spec.encoders.iter().map(|e| e.name.value.as_str()).collect();
-                self.unknown("encoder", &name.value, name.span, cands, "declare it with `encoder NAME: ...`");
+                let cands = self
+                    .spec
+                    .encoders
+                    .iter()
+                    .map(|e| e.name.value.as_str())
+                    .collect();
+                self.unknown(
+                    "encoder",
+                    &name.value,
+                    name.span,
+                    cands,
+                    "declare it with `encoder NAME: ...`",
+                );
             }
         }
     }
@@ -105,17 +154,32 @@ impl C<'_> {
                 Some(m) => Some(m),
                 None => {
                     self.err(
-                        Diagnostic::new(Code::InvalidValue, span, format!("encoder `{name}` produces no feature map"))
-                            .label("no `map` output")
-                            .with(e.name.span, "declared here")
-                            .help("give the encoder `map [C, H, W]`"),
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            span,
+                            format!("encoder `{name}` produces no feature map"),
+                        )
+                        .label("no `map` output")
+                        .with(e.name.span, "declared here")
+                        .help("give the encoder `map [C, H, W]`"),
                     );
                     None
                 }
             },
             None => {
-                let cands = self.spec.encoders.iter().map(|e| e.name.value.as_str()).collect();
-                self.unknown("encoder", name, span, cands, "declare it with `encoder NAME: ... map [C, H, W]`");
+                let cands = self
+                    .spec
+                    .encoders
+                    .iter()
+                    .map(|e| e.name.value.as_str())
+                    .collect();
+                self.unknown(
+                    "encoder",
+                    name,
+                    span,
+                    cands,
+                    "declare it with `encoder NAME: ... map [C, H, W]`",
+                );
                 None
             }
         }
@@ -123,11 +187,19 @@ impl C<'_> {
 
     fn model(&mut self) {
         let m = &self.spec.model;
-        if m.dim % m.heads != 0 {
+        if !m.dim.is_multiple_of(m.heads) {
             self.err(
-                Diagnostic::new(Code::HeadsDoNotDivide, m.span, format!("width {} is not a multiple of {} heads", m.dim, m.heads))
-                    .label("in this model")
-                    .help(format!("choose `heads` among the divisors of {}, such as {}", m.dim, divisor_near(m.dim, m.heads))),
+                Diagnostic::new(
+                    Code::HeadsDoNotDivide,
+                    m.span,
+                    format!("width {} is not a multiple of {} heads", m.dim, m.heads),
+                )
+                .label("in this model")
+                .help(format!(
+                    "choose `heads` among the divisors of {}, such as {}",
+                    m.dim,
+                    divisor_near(m.dim, m.heads)
+                )),
             );
         }
         for g in &m.groups {
@@ -136,9 +208,16 @@ impl C<'_> {
             }
             if g.adaln && g.cross.is_none() {
                 self.err(
-                    Diagnostic::new(Code::MissingAttribute, m.span, "AdaLN modulation needs cross-attention")
-                        .label(format!("layer group `{}` has `adaln` but no `cross`", g.name))
-                        .help("add `cross ENCODER`, or remove `adaln`"),
+                    Diagnostic::new(
+                        Code::MissingAttribute,
+                        m.span,
+                        "AdaLN modulation needs cross-attention",
+                    )
+                    .label(format!(
+                        "layer group `{}` has `adaln` but no `cross`",
+                        g.name
+                    ))
+                    .help("add `cross ENCODER`, or remove `adaln`"),
                 );
             }
         }
@@ -172,7 +251,10 @@ impl C<'_> {
             let fits = matches!(
                 (&h.value, kind),
                 (Head::Gmm { .. }, TokenKind::Continuous { .. })
-                    | (Head::Classes, TokenKind::Discrete { .. } | TokenKind::Bins { .. })
+                    | (
+                        Head::Classes,
+                        TokenKind::Discrete { .. } | TokenKind::Bins { .. }
+                    )
                     | (Head::Heatmap { .. }, TokenKind::Pixel { .. })
             );
             if !fits {
@@ -187,31 +269,51 @@ impl C<'_> {
                     TokenKind::Pixel { .. } => "`head heatmap(...)`",
                 };
                 self.err(
-                    Diagnostic::new(Code::HeadKindMismatch, h.span, format!("{hname} cannot predict a {} token", kind.word()))
-                        .label(format!("needs a {good} token"))
-                        .with(t.kind.span, format!("`{}` is {}", t.name.value, kind.word()))
-                        .help(format!("use {suggestion} for this kind")),
+                    Diagnostic::new(
+                        Code::HeadKindMismatch,
+                        h.span,
+                        format!("{hname} cannot predict a {} token", kind.word()),
+                    )
+                    .label(format!("needs a {good} token"))
+                    .with(
+                        t.kind.span,
+                        format!("`{}` is {}", t.name.value, kind.word()),
+                    )
+                    .help(format!("use {suggestion} for this kind")),
                 );
             }
             match &h.value {
                 Head::Gmm { components: 0, .. } => self.err(
-                    Diagnostic::new(Code::GmmZeroComponents, h.span, "a Gaussian mixture needs at least one component")
-                        .label("zero components")
-                        .help("use `gmm(1)` for a single Gaussian, or more components for a mixture"),
+                    Diagnostic::new(
+                        Code::GmmZeroComponents,
+                        h.span,
+                        "a Gaussian mixture needs at least one component",
+                    )
+                    .label("zero components")
+                    .help("use `gmm(1)` for a single Gaussian, or more components for a mixture"),
                 ),
                 Head::Heatmap { map, up, .. } => {
                     let hw = match map {
                         FeatureMap::Learned { height, width, .. } => Some((*height, *width)),
-                        FeatureMap::Context { name, .. } => self.map_context(name, h.span).map(|(_, hh, ww)| (hh, ww)),
+                        FeatureMap::Context { name, .. } => {
+                            self.map_context(name, h.span).map(|(_, hh, ww)| (hh, ww))
+                        }
                     };
-                    if let (Some((mh, mw)), TokenKind::Pixel { width, height }) = (hw, kind) {
-                        if mh.saturating_mul(*up) != *height || mw.saturating_mul(*up) != *width {
-                            let help = if width % up == 0 && height % up == 0 {
-                                format!("a {width} x {height} image with `up {up}` needs a {} x {} map (height x width)", height / up, width / up)
-                            } else {
-                                format!("choose `up` and a map so that map size x `up` = {width} x {height}")
-                            };
-                            self.err(
+                    if let (Some((mh, mw)), TokenKind::Pixel { width, height }) = (hw, kind)
+                        && (mh.saturating_mul(*up) != *height || mw.saturating_mul(*up) != *width)
+                    {
+                        let help = if width % up == 0 && height % up == 0 {
+                            format!(
+                                "a {width} x {height} image with `up {up}` needs a {} x {} map (height x width)",
+                                height / up,
+                                width / up
+                            )
+                        } else {
+                            format!(
+                                "choose `up` and a map so that map size x `up` = {width} x {height}"
+                            )
+                        };
+                        self.err(
                                 Diagnostic::new(
                                     Code::PixelMapMismatch,
                                     h.span,
@@ -225,7 +327,6 @@ impl C<'_> {
                                 .with(t.kind.span, "the image size")
                                 .help(help),
                             );
-                        }
                     }
                 }
                 _ => {}
@@ -235,11 +336,19 @@ impl C<'_> {
         if let TokenKind::Bins { bins, ranges, .. } = kind {
             for (d, (n, (lo, hi))) in bins.iter().zip(ranges).enumerate() {
                 if *n < 2 || lo >= hi {
-                    let why = if *n < 2 { format!("{n} bin(s) in dimension {d}") } else { format!("empty range {lo}..{hi} in dimension {d}") };
+                    let why = if *n < 2 {
+                        format!("{n} bin(s) in dimension {d}")
+                    } else {
+                        format!("empty range {lo}..{hi} in dimension {d}")
+                    };
                     self.err(
-                        Diagnostic::new(Code::EmptyBinRange, t.kind.span, format!("bins of `{}` cannot quantise: {why}", t.name.value))
-                            .label("no resolution")
-                            .help("bins need a count of at least 2 and a range `LO..HI` with LO < HI"),
+                        Diagnostic::new(
+                            Code::EmptyBinRange,
+                            t.kind.span,
+                            format!("bins of `{}` cannot quantise: {why}", t.name.value),
+                        )
+                        .label("no resolution")
+                        .help("bins need a count of at least 2 and a range `LO..HI` with LO < HI"),
                     );
                     break;
                 }
@@ -250,7 +359,10 @@ impl C<'_> {
         let ok = match (e, kind) {
             (Embed::Sincos2d | Embed::Grid { .. }, TokenKind::Pixel { .. }) => true,
             (Embed::Sincos2d | Embed::Grid { .. }, _) => false,
-            (Embed::Table | Embed::TableFrom { .. }, TokenKind::Discrete { .. } | TokenKind::Bins { .. }) => true,
+            (
+                Embed::Table | Embed::TableFrom { .. },
+                TokenKind::Discrete { .. } | TokenKind::Bins { .. },
+            ) => true,
             (Embed::Table | Embed::TableFrom { .. }, _) => false,
             (Embed::Sincos1d, k) => k.dim() == 1,
             (Embed::Binned { .. }, TokenKind::Continuous { range: Some(_), .. }) => true,
@@ -265,34 +377,57 @@ impl C<'_> {
                 _ => "embeds one value",
             };
             self.err(
-                Diagnostic::new(Code::EmbedKindMismatch, t.embed.span, format!("this embedding {why}, but `{}` is {}", t.name.value, describe_kind(kind)))
-                    .label("does not fit the kind")
-                    .with(t.kind.span, "the kind")
-                    .help(match kind {
-                        TokenKind::Continuous { .. } => "use `embed linear` for continuous values",
-                        TokenKind::Pixel { .. } => "use `embed sincos2d` or `embed grid(map ENCODER, stride S)` for pixels",
-                        _ => "use `embed table` for classes and bins",
-                    }),
+                Diagnostic::new(
+                    Code::EmbedKindMismatch,
+                    t.embed.span,
+                    format!(
+                        "this embedding {why}, but `{}` is {}",
+                        t.name.value,
+                        describe_kind(kind)
+                    ),
+                )
+                .label("does not fit the kind")
+                .with(t.kind.span, "the kind")
+                .help(match kind {
+                    TokenKind::Continuous { .. } => "use `embed linear` for continuous values",
+                    TokenKind::Pixel { .. } => {
+                        "use `embed sincos2d` or `embed grid(map ENCODER, stride S)` for pixels"
+                    }
+                    _ => "use `embed table` for classes and bins",
+                }),
             );
         }
-        if let (Embed::Binned { bins }, true) = (e, ok) {
-            if *bins < 2 {
-                self.err(
-                    Diagnostic::new(Code::EmptyBinRange, t.embed.span, format!("`binned({bins})` cannot quantise: fewer than 2 bins"))
-                        .label("no resolution")
-                        .help("use at least 2 bins, such as `binned(100)`"),
-                );
-            }
+        if let (Embed::Binned { bins }, true) = (e, ok)
+            && *bins < 2
+        {
+            self.err(
+                Diagnostic::new(
+                    Code::EmptyBinRange,
+                    t.embed.span,
+                    format!("`binned({bins})` cannot quantise: fewer than 2 bins"),
+                )
+                .label("no resolution")
+                .help("use at least 2 bins, such as `binned(100)`"),
+            );
         }
         match e {
             Embed::Grid { map, .. } => {
                 self.map_context(map, t.embed.span);
             }
-            Embed::TableFrom { context } => {
-                if self.spec.encoder(context).is_none() {
-                    let cands = self.spec.encoders.iter().map(|e| e.name.value.as_str()).collect();
-                    self.unknown("encoder", context, t.embed.span, cands, "declare it with `encoder NAME: ...`");
-                }
+            Embed::TableFrom { context } if self.spec.encoder(context).is_none() => {
+                let cands = self
+                    .spec
+                    .encoders
+                    .iter()
+                    .map(|e| e.name.value.as_str())
+                    .collect();
+                self.unknown(
+                    "encoder",
+                    context,
+                    t.embed.span,
+                    cands,
+                    "declare it with `encoder NAME: ...`",
+                );
             }
             _ => {}
         }
@@ -300,7 +435,11 @@ impl C<'_> {
 
     fn sequence(&mut self) {
         let s = self.spec;
-        let has_stages = s.sequence.items.iter().any(|i| matches!(i, SeqItem::Stage(_)));
+        let has_stages = s
+            .sequence
+            .items
+            .iter()
+            .any(|i| matches!(i, SeqItem::Stage(_)));
         if has_stages {
             for it in &s.sequence.items {
                 let span = match it {
@@ -311,9 +450,13 @@ impl C<'_> {
                     SeqItem::Repeat(x) => x.span,
                 };
                 self.err(
-                    Diagnostic::new(Code::MisplacedStatement, span, "with stages, every segment belongs to a stage")
-                        .label("outside any stage")
-                        .help("move it into a `stage NAME { ... }`"),
+                    Diagnostic::new(
+                        Code::MisplacedStatement,
+                        span,
+                        "with stages, every segment belongs to a stage",
+                    )
+                    .label("outside any stage")
+                    .help("move it into a `stage NAME { ... }`"),
                 );
             }
             for it in &s.sequence.items {
@@ -321,31 +464,44 @@ impl C<'_> {
                     if let Some(c) = &st.cross {
                         self.token_context(c);
                     }
-                    if let Some(l) = &st.layers {
-                        if !s.model.groups.iter().any(|g| g.name == l.value) {
-                            let cands = s.model.groups.iter().map(|g| g.name.as_str()).collect();
-                            self.unknown("layer group", &l.value, l.span, cands, "declare groups with `group NAME: xCOUNT` in `model`");
-                        }
+                    if let Some(l) = &st.layers
+                        && !s.model.groups.iter().any(|g| g.name == l.value)
+                    {
+                        let cands = s.model.groups.iter().map(|g| g.name.as_str()).collect();
+                        self.unknown(
+                            "layer group",
+                            &l.value,
+                            l.span,
+                            cands,
+                            "declare groups with `group NAME: xCOUNT` in `model`",
+                        );
                     }
                 }
             }
         }
         let mut seen = BTreeSet::new();
         self.items(&s.sequence.items, &mut seen);
-        let in_seq: BTreeSet<&str> = super::layout::segments(s).iter().map(|x| x.token.value.as_str()).collect();
+        let in_seq: BTreeSet<&str> = super::layout::segments(s)
+            .iter()
+            .map(|x| x.token.value.as_str())
+            .collect();
         for b in &s.sequence.blocked {
             for n in b.from.iter().chain(&b.to) {
                 if !in_seq.contains(n.value.as_str()) {
                     let declared = s.token(&n.value).is_some();
-                    let help = did_you_mean(&n.value, in_seq.iter().copied()).unwrap_or_else(|| {
-                        format!("the sequence holds {}", names_list(in_seq.iter().copied()))
-                    });
+                    let help =
+                        did_you_mean(&n.value, in_seq.iter().copied()).unwrap_or_else(|| {
+                            format!("the sequence holds {}", names_list(in_seq.iter().copied()))
+                        });
                     self.err(
                         Diagnostic::new(
                             Code::BlockedUnknownToken,
                             n.span,
                             if declared {
-                                format!("blocked direction names `{}`, which the sequence never uses", n.value)
+                                format!(
+                                    "blocked direction names `{}`, which the sequence never uses",
+                                    n.value
+                                )
                             } else {
                                 format!("blocked direction names unknown token `{}`", n.value)
                             },
@@ -376,9 +532,15 @@ impl C<'_> {
                     }
                     if kinds.len() > 1 {
                         self.err(
-                            Diagnostic::new(Code::MixedControlChunk, c.span, "this chunk mixes control tokens with predicted tokens")
-                                .label("mixed chunk")
-                                .help("give the control tokens their own chunk before the predicted ones"),
+                            Diagnostic::new(
+                                Code::MixedControlChunk,
+                                c.span,
+                                "this chunk mixes control tokens with predicted tokens",
+                            )
+                            .label("mixed chunk")
+                            .help(
+                                "give the control tokens their own chunk before the predicted ones",
+                            ),
                         );
                     }
                     let total: u64 = c.segments.iter().map(|x| x.count.value).sum();
@@ -401,34 +563,61 @@ impl C<'_> {
     }
 
     fn max_chunk(&mut self, size: u64, span: Span) {
-        if let Some(mc) = &self.spec.model.max_chunk {
-            if size > mc.value {
-                self.err(
-                    Diagnostic::new(Code::ChunkTooLarge, span, format!("a chunk of {size} tokens exceeds `max_chunk {}`", mc.value))
-                        .label(format!("{size} tokens in one chunk"))
-                        .with(mc.span, "the limit")
-                        .help(format!("raise `max_chunk` to at least {size}, or split the chunk")),
-                );
-            }
+        if let Some(mc) = &self.spec.model.max_chunk
+            && size > mc.value
+        {
+            self.err(
+                Diagnostic::new(
+                    Code::ChunkTooLarge,
+                    span,
+                    format!("a chunk of {size} tokens exceeds `max_chunk {}`", mc.value),
+                )
+                .label(format!("{size} tokens in one chunk"))
+                .with(mc.span, "the limit")
+                .help(format!(
+                    "raise `max_chunk` to at least {size}, or split the chunk"
+                )),
+            );
         }
     }
 
     fn segment(&mut self, seg: &Segment, in_mixed: bool) {
         let Some(tok) = self.spec.token(&seg.token.value) else {
-            let cands = self.spec.tokens.iter().map(|t| t.name.value.as_str()).collect();
-            self.unknown("token", &seg.token.value, seg.token.span, cands, "declare it with `token NAME: ...`");
+            let cands = self
+                .spec
+                .tokens
+                .iter()
+                .map(|t| t.name.value.as_str())
+                .collect();
+            self.unknown(
+                "token",
+                &seg.token.value,
+                seg.token.span,
+                cands,
+                "declare it with `token NAME: ...`",
+            );
             return;
         };
         let n = seg.count.value;
         let c = seg.chunk.value;
         if !in_mixed {
-            if n % c != 0 {
-                let divisors: Vec<String> = (1..=n.min(64)).filter(|d| n % d == 0).map(|d| d.to_string()).collect();
+            if !n.is_multiple_of(c) {
+                let divisors: Vec<String> = (1..=n.min(64))
+                    .filter(|d| n.is_multiple_of(*d))
+                    .map(|d| d.to_string())
+                    .collect();
                 self.err(
-                    Diagnostic::new(Code::ChunkDoesNotDivide, seg.chunk.span, format!("chunk size {c} does not divide {n} tokens"))
-                        .label(format!("{n} is not a multiple of {c}"))
-                        .with(seg.count.span, format!("{n} tokens"))
-                        .help(format!("use a chunk size that divides {n}: {}", divisors.join(", "))),
+                    Diagnostic::new(
+                        Code::ChunkDoesNotDivide,
+                        seg.chunk.span,
+                        format!("chunk size {c} does not divide {n} tokens"),
+                    )
+                    .label(format!("{n} is not a multiple of {c}"))
+                    .with(seg.count.span, format!("{n} tokens"))
+                    .help(format!(
+                        "use a chunk size that divides {n}: {}",
+                        divisors.join(", ")
+                    )),
                 );
             }
             self.max_chunk(c, seg.chunk.span);
@@ -440,39 +629,76 @@ impl C<'_> {
                     Diagnostic::new(
                         Code::ExecuteNotGenerated,
                         e.span,
-                        format!("`execute` on `{}`, which is never generated", seg.token.value),
+                        format!(
+                            "`execute` on `{}`, which is never generated",
+                            seg.token.value
+                        ),
                     )
-                    .label(if tok.control { "a control token" } else { "a train-only segment" })
+                    .label(if tok.control {
+                        "a control token"
+                    } else {
+                        "a train-only segment"
+                    })
                     .help("put `execute` on the segment of actions the policy generates"),
                 );
             } else if b > n {
                 self.err(
-                    Diagnostic::new(Code::ExecuteTooLarge, e.span, format!("`execute` asks for token {} but the segment generates {n}", b))
-                        .label(format!("beyond {n} tokens"))
-                        .with(seg.count.span, format!("{n} generated"))
-                        .help(format!("execute at most {n} tokens (`execute {n}`), or generate more")),
+                    Diagnostic::new(
+                        Code::ExecuteTooLarge,
+                        e.span,
+                        format!(
+                            "`execute` asks for token {} but the segment generates {n}",
+                            b
+                        ),
+                    )
+                    .label(format!("beyond {n} tokens"))
+                    .with(seg.count.span, format!("{n} generated"))
+                    .help(format!(
+                        "execute at most {n} tokens (`execute {n}`), or generate more"
+                    )),
                 );
             } else if a >= b {
-                self.err(Diagnostic::new(Code::InvalidValue, e.span, "`execute` selects no token").label("empty range"));
+                self.err(
+                    Diagnostic::new(Code::InvalidValue, e.span, "`execute` selects no token")
+                        .label("empty range"),
+                );
             }
         }
     }
 
     fn branch(&mut self, b: &Branch, seen: &BTreeSet<String>) {
         let Some(sel) = self.spec.token(&b.selector.value) else {
-            let cands = self.spec.tokens.iter().map(|t| t.name.value.as_str()).collect();
-            self.unknown("token", &b.selector.value, b.selector.span, cands, "declare it with `token NAME: discrete[...]`");
+            let cands = self
+                .spec
+                .tokens
+                .iter()
+                .map(|t| t.name.value.as_str())
+                .collect();
+            self.unknown(
+                "token",
+                &b.selector.value,
+                b.selector.span,
+                cands,
+                "declare it with `token NAME: discrete[...]`",
+            );
             return;
         };
         let classes: Vec<String> = match &sel.kind.value {
             TokenKind::Discrete { names: Some(n), .. } => n.clone(),
-            TokenKind::Discrete { classes, names: None } => (0..*classes).map(|i| i.to_string()).collect(),
+            TokenKind::Discrete {
+                classes,
+                names: None,
+            } => (0..*classes).map(|i| i.to_string()).collect(),
             other => {
                 self.err(
                     Diagnostic::new(
                         Code::BranchSelectorNotDiscrete,
                         b.selector.span,
-                        format!("branch selector `{}` is {}, not a discrete token", b.selector.value, describe_kind(other)),
+                        format!(
+                            "branch selector `{}` is {}, not a discrete token",
+                            b.selector.value,
+                            describe_kind(other)
+                        ),
                     )
                     .label("cannot select a branch")
                     .with(sel.kind.span, "declared here")
@@ -483,35 +709,66 @@ impl C<'_> {
         };
         if !seen.contains(&b.selector.value) {
             self.err(
-                Diagnostic::new(Code::UnknownName, b.selector.span, format!("`{}` does not come before this branch", b.selector.value))
-                    .label("selector not generated yet")
-                    .help(format!("put a `{}` segment before the branch", b.selector.value)),
+                Diagnostic::new(
+                    Code::UnknownName,
+                    b.selector.span,
+                    format!("`{}` does not come before this branch", b.selector.value),
+                )
+                .label("selector not generated yet")
+                .help(format!(
+                    "put a `{}` segment before the branch",
+                    b.selector.value
+                )),
             );
         }
         for arm in &b.arms {
             if !classes.contains(&arm.class.value) {
                 let help = did_you_mean(&arm.class.value, classes.iter().map(String::as_str))
-                    .unwrap_or_else(|| format!("`{}` has classes {}", b.selector.value, names_list(classes.iter().map(String::as_str))));
+                    .unwrap_or_else(|| {
+                        format!(
+                            "`{}` has classes {}",
+                            b.selector.value,
+                            names_list(classes.iter().map(String::as_str))
+                        )
+                    });
                 self.err(
-                    Diagnostic::new(Code::UnknownName, arm.class.span, format!("`{}` is not a class of `{}`", arm.class.value, b.selector.value))
-                        .label("unknown class")
-                        .help(help),
+                    Diagnostic::new(
+                        Code::UnknownName,
+                        arm.class.span,
+                        format!(
+                            "`{}` is not a class of `{}`",
+                            arm.class.value, b.selector.value
+                        ),
+                    )
+                    .label("unknown class")
+                    .help(help),
                 );
             }
         }
-        let missing: Vec<&str> =
-            classes.iter().filter(|c| !b.arms.iter().any(|a| &a.class.value == *c)).map(String::as_str).collect();
+        let missing: Vec<&str> = classes
+            .iter()
+            .filter(|c| !b.arms.iter().any(|a| &a.class.value == *c))
+            .map(String::as_str)
+            .collect();
         if !missing.is_empty() {
             self.err(
                 Diagnostic::new(
                     Code::BranchNotExhaustive,
                     b.selector.span,
-                    format!("branch on `{}` does not cover {}", b.selector.value, names_list(missing.iter().copied())),
+                    format!(
+                        "branch on `{}` does not cover {}",
+                        b.selector.value,
+                        names_list(missing.iter().copied())
+                    ),
                 )
                 .label("missing arms")
                 .help(format!(
                     "add {} (an empty `{{ }}` when nothing follows)",
-                    missing.iter().map(|m| format!("`when {m} {{ ... }}`")).collect::<Vec<_>>().join(", ")
+                    missing
+                        .iter()
+                        .map(|m| format!("`when {m} {{ ... }}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 )),
             );
         }
@@ -529,20 +786,33 @@ impl C<'_> {
                     (Some(st), _) => format!("stage `{st}`"),
                     (None, false) => format!(
                         "branch {}",
-                        l.branch.iter().map(|(a, b)| format!("`{a} = {b}`")).collect::<Vec<_>>().join(", ")
+                        l.branch
+                            .iter()
+                            .map(|(a, b)| format!("`{a} = {b}`"))
+                            .collect::<Vec<_>>()
+                            .join(", ")
                     ),
                     (None, true) => "the sequence".to_string(),
                 };
                 self.err(
-                    Diagnostic::new(Code::SequenceTooLong, s.sequence.span, format!("{which} is {} tokens long, over `max_seq_len {max}`", l.length))
-                        .label(format!("{} tokens", l.length))
-                        .with(s.model.max_seq_len.span, "the limit")
-                        .help(format!("raise `max_seq_len` to at least {}", l.length)),
+                    Diagnostic::new(
+                        Code::SequenceTooLong,
+                        s.sequence.span,
+                        format!(
+                            "{which} is {} tokens long, over `max_seq_len {max}`",
+                            l.length
+                        ),
+                    )
+                    .label(format!("{} tokens", l.length))
+                    .with(s.model.max_seq_len.span, "the limit")
+                    .help(format!("raise `max_seq_len` to at least {}", l.length)),
                 );
             }
             // Train-only tokens must be invisible to everything that exists at inference.
             let blocked = |q: &str, k: &str| {
-                s.sequence.blocked.iter().any(|b| b.from.iter().any(|f| f.value == q) && b.to.iter().any(|t| t.value == k))
+                s.sequence.blocked.iter().any(|b| {
+                    b.from.iter().any(|f| f.value == q) && b.to.iter().any(|t| t.value == k)
+                })
             };
             for (ti, t) in l.positions.iter().enumerate() {
                 if !t.train_only {
@@ -566,7 +836,10 @@ impl C<'_> {
                     }
                 }
                 // Same chunk, earlier positions (empty tokens see their whole chunk).
-                for q in l.positions[..ti].iter().filter(|q| q.chunk == t.chunk && !q.train_only) {
+                for q in l.positions[..ti]
+                    .iter()
+                    .filter(|q| q.chunk == t.chunk && !q.train_only)
+                {
                     if reported_pairs.insert((t.segment, q.segment)) {
                         self.err(
                             Diagnostic::new(
@@ -582,14 +855,26 @@ impl C<'_> {
                 }
             }
         }
-        let generated = layouts.iter().any(|l| l.positions.iter().any(|p| p.generated()));
+        let generated = layouts
+            .iter()
+            .any(|l| l.positions.iter().any(|p| p.generated()));
         let has_tokens = layouts.iter().any(|l| !l.positions.is_empty());
-        let all_known = super::layout::segments(s).iter().all(|x| s.token(&x.token.value).is_some());
+        let all_known = super::layout::segments(s)
+            .iter()
+            .all(|x| s.token(&x.token.value).is_some());
         if !generated && all_known {
             self.err(
-                Diagnostic::new(Code::NothingGenerated, s.sequence.span, "the sequence has no token for the model to predict")
-                    .label(if has_tokens { "only control or train-only tokens" } else { "empty sequence" })
-                    .help("add a segment of a predicted (non-control) token"),
+                Diagnostic::new(
+                    Code::NothingGenerated,
+                    s.sequence.span,
+                    "the sequence has no token for the model to predict",
+                )
+                .label(if has_tokens {
+                    "only control or train-only tokens"
+                } else {
+                    "empty sequence"
+                })
+                .help("add a segment of a predicted (non-control) token"),
             );
         }
     }
@@ -597,14 +882,15 @@ impl C<'_> {
     fn bindings(&mut self) {
         let s = self.spec;
         for o in &s.observations {
-            if let Some(b) = &o.from {
-                if let Some(flow) = self.infer(b) {
-                    let want: Vec<u64> = match &o.kind {
-                        ObsKind::Rgb { width, height } => vec![*height, *width, 3],
-                        ObsKind::Vector { shape } => shape.clone(),
-                    };
-                    if flow.shape != want {
-                        self.err(
+            if let Some(b) = &o.from
+                && let Some(flow) = self.infer(b)
+            {
+                let want: Vec<u64> = match &o.kind {
+                    ObsKind::Rgb { width, height } => vec![*height, *width, 3],
+                    ObsKind::Vector { shape } => shape.clone(),
+                };
+                if flow.shape != want {
+                    self.err(
                             Diagnostic::new(
                                 Code::BindingShapeMismatch,
                                 b.span,
@@ -614,26 +900,33 @@ impl C<'_> {
                             .with(o.name.span, shape_str(&want))
                             .help("select the part of the field the observation holds, such as `|> slice(0..2)`"),
                         );
-                    }
                 }
             }
         }
         let totals = super::layout::segment_totals(s);
         for (sid, seg) in super::layout::segments(s).into_iter().enumerate() {
             let total = totals.get(sid).copied().unwrap_or(seg.count.value);
-            let Some(tok) = s.token(&seg.token.value) else { continue };
+            let Some(tok) = s.token(&seg.token.value) else {
+                continue;
+            };
             let binding = seg.from.as_ref().or(tok.from.as_ref());
             let Some(b) = binding else {
                 if s.dataset.is_some() {
                     self.err(
-                        Diagnostic::new(Code::MissingAttribute, seg.span, format!("segment `{}` has no data binding", seg.token.value))
-                            .label("where do these tokens come from?")
-                            .help("add `from data.FIELD |> ...` to the segment or to the token"),
+                        Diagnostic::new(
+                            Code::MissingAttribute,
+                            seg.span,
+                            format!("segment `{}` has no data binding", seg.token.value),
+                        )
+                        .label("where do these tokens come from?")
+                        .help("add `from data.FIELD |> ...` to the segment or to the token"),
                     );
                 }
                 continue;
             };
-            let Some(mut flow) = self.infer(b) else { continue };
+            let Some(mut flow) = self.infer(b) else {
+                continue;
+            };
             if matches!(b.source.value, Source::Index) {
                 flow.count = Some(total);
                 flow.classes = Some(total);
@@ -643,26 +936,42 @@ impl C<'_> {
             let per_token_ok = flow.shape == vec![dim] || (dim == 1 && flow.shape.is_empty());
             let mut problems: Vec<String> = Vec::new();
             if !per_token_ok {
-                problems.push(format!("gives {} per token, `{}` holds {}", shape_str(&flow.shape), tok.name.value, shape_str(&[dim])));
+                problems.push(format!(
+                    "gives {} per token, `{}` holds {}",
+                    shape_str(&flow.shape),
+                    tok.name.value,
+                    shape_str(&[dim])
+                ));
             }
             match (kind, &flow.pixel) {
                 (TokenKind::Pixel { width, height }, Some((w, h))) if (w, h) != (width, height) => {
-                    problems.push(format!("maps to {w} x {h} pixels, `{}` is on a {width} x {height} image", tok.name.value))
+                    problems.push(format!(
+                        "maps to {w} x {h} pixels, `{}` is on a {width} x {height} image",
+                        tok.name.value
+                    ))
                 }
-                (TokenKind::Pixel { .. }, None) => {
-                    problems.push(format!("gives real values, but `{}` is a pixel", tok.name.value))
-                }
-                (TokenKind::Discrete { classes, .. }, _) if flow.classes.is_some_and(|c| c != *classes) => problems.push(format!(
-                    "gives {} classes, `{}` has {classes}",
-                    flow.classes.unwrap_or(0),
+                (TokenKind::Pixel { .. }, None) => problems.push(format!(
+                    "gives real values, but `{}` is a pixel",
                     tok.name.value
                 )),
+                (TokenKind::Discrete { classes, .. }, _)
+                    if flow.classes.is_some_and(|c| c != *classes) =>
+                {
+                    problems.push(format!(
+                        "gives {} classes, `{}` has {classes}",
+                        flow.classes.unwrap_or(0),
+                        tok.name.value
+                    ))
+                }
                 (TokenKind::Discrete { .. }, _) if flow.classes.is_none() && !flow.discrete => {
-                    problems.push(format!("gives real values, but `{}` is discrete", tok.name.value))
+                    problems.push(format!(
+                        "gives real values, but `{}` is discrete",
+                        tok.name.value
+                    ))
                 }
-                (TokenKind::Continuous { .. } | TokenKind::Bins { .. }, Some(_)) => {
-                    problems.push(format!("gives pixels, but `{}` is {}", tok.name.value, kind.word()))
-                }
+                (TokenKind::Continuous { .. } | TokenKind::Bins { .. }, Some(_)) => problems.push(
+                    format!("gives pixels, but `{}` is {}", tok.name.value, kind.word()),
+                ),
                 _ => {}
             }
             match flow.count {
@@ -673,13 +982,21 @@ impl C<'_> {
                 _ => {}
             }
             if let Some(first) = problems.first() {
-                let mut d = Diagnostic::new(Code::BindingShapeMismatch, b.span, format!("this binding {first}"))
-                    .label("shape mismatch")
-                    .with(tok.kind.span, format!("`{}` is {}", tok.name.value, describe_kind(kind)));
+                let mut d = Diagnostic::new(
+                    Code::BindingShapeMismatch,
+                    b.span,
+                    format!("this binding {first}"),
+                )
+                .label("shape mismatch")
+                .with(
+                    tok.kind.span,
+                    format!("`{}` is {}", tok.name.value, describe_kind(kind)),
+                );
                 d = d.help(if problems.len() > 1 {
                     format!("also: it {}", problems[1..].join("; it "))
                 } else {
-                    "derive the values so that each token gets the shape its type declares".to_string()
+                    "derive the values so that each token gets the shape its type declares"
+                        .to_string()
                 });
                 self.err(d);
             }
@@ -692,15 +1009,25 @@ impl C<'_> {
             Source::Data(f) => {
                 let Some(ds) = &s.dataset else {
                     self.err(
-                        Diagnostic::new(Code::UnknownName, b.source.span, format!("`data.{f}` refers to a dataset, but none is declared"))
-                            .label("no dataset")
-                            .help("declare `dataset NAME: FORMAT { field ... }` in the spec"),
+                        Diagnostic::new(
+                            Code::UnknownName,
+                            b.source.span,
+                            format!("`data.{f}` refers to a dataset, but none is declared"),
+                        )
+                        .label("no dataset")
+                        .help("declare `dataset NAME: FORMAT { field ... }` in the spec"),
                     );
                     return None;
                 };
                 let Some(field) = ds.fields.iter().find(|x| &x.name.value == f) else {
                     let cands = ds.fields.iter().map(|x| x.name.value.as_str()).collect();
-                    self.unknown("field", f, b.source.span, cands, "declare it in the dataset with `field NAME: [SHAPE]`");
+                    self.unknown(
+                        "field",
+                        f,
+                        b.source.span,
+                        cands,
+                        "declare it in the dataset with `field NAME: [SHAPE]`",
+                    );
                     return None;
                 };
                 Flow {
@@ -711,18 +1038,40 @@ impl C<'_> {
                     classes: field.classes.as_ref().map(|c| c.len() as u64),
                 }
             }
-            Source::Index => Flow { count: None, shape: Vec::new(), pixel: None, discrete: true, classes: None },
+            Source::Index => Flow {
+                count: None,
+                shape: Vec::new(),
+                pixel: None,
+                discrete: true,
+                classes: None,
+            },
             Source::Obs(o) => {
                 let Some(obs) = s.observations.iter().find(|x| &x.name.value == o) else {
-                    let cands = s.observations.iter().map(|x| x.name.value.as_str()).collect();
-                    self.unknown("observation", o, b.source.span, cands, "declare it with `observe NAME: ...`");
+                    let cands = s
+                        .observations
+                        .iter()
+                        .map(|x| x.name.value.as_str())
+                        .collect();
+                    self.unknown(
+                        "observation",
+                        o,
+                        b.source.span,
+                        cands,
+                        "declare it with `observe NAME: ...`",
+                    );
                     return None;
                 };
                 let shape = match &obs.kind {
                     ObsKind::Rgb { width, height } => vec![*height, *width, 3],
                     ObsKind::Vector { shape } => shape.clone(),
                 };
-                Flow { count: Some(obs.frames), shape, pixel: None, discrete: false, classes: None }
+                Flow {
+                    count: Some(obs.frames),
+                    shape,
+                    pixel: None,
+                    discrete: false,
+                    classes: None,
+                }
             }
         };
         for op in &b.ops {
@@ -737,7 +1086,10 @@ impl C<'_> {
                 DataOp::Window { n, .. } | DataOp::History { n } => flow.count = Some(*n),
                 DataOp::Resample { n } => {
                     if flow.count.is_none() {
-                        fail(self, "`resample` needs a window of steps; take `window(N)` first".into());
+                        fail(
+                            self,
+                            "`resample` needs a window of steps; take `window(N)` first".into(),
+                        );
                         return None;
                     }
                     flow.count = Some(*n);
@@ -745,7 +1097,13 @@ impl C<'_> {
                 DataOp::Reverse => {}
                 DataOp::Pixels { width, height } => {
                     if flow.shape != [2] {
-                        fail(self, format!("`pixels` maps 2 coordinates, the values here are {}", shape_str(&flow.shape)));
+                        fail(
+                            self,
+                            format!(
+                                "`pixels` maps 2 coordinates, the values here are {}",
+                                shape_str(&flow.shape)
+                            ),
+                        );
                         return None;
                     }
                     flow.pixel = Some((*width, *height));
@@ -753,7 +1111,13 @@ impl C<'_> {
                 DataOp::Slice { start, end } => match flow.shape.last_mut() {
                     Some(last) if *end <= *last => *last = end - start,
                     _ => {
-                        fail(self, format!("`slice({start}..{end})` is out of range for {}", shape_str(&flow.shape)));
+                        fail(
+                            self,
+                            format!(
+                                "`slice({start}..{end})` is out of range for {}",
+                                shape_str(&flow.shape)
+                            ),
+                        );
                         return None;
                     }
                 },
@@ -762,7 +1126,13 @@ impl C<'_> {
                         flow.shape.remove(0);
                     }
                     _ => {
-                        fail(self, format!("`select({index})` is out of range for {}", shape_str(&flow.shape)));
+                        fail(
+                            self,
+                            format!(
+                                "`select({index})` is out of range for {}",
+                                shape_str(&flow.shape)
+                            ),
+                        );
                         return None;
                     }
                 },
@@ -770,9 +1140,13 @@ impl C<'_> {
                 DataOp::Discretise { bins, lo, hi } => {
                     if *bins < 2 || lo >= hi {
                         self.err(
-                            Diagnostic::new(Code::EmptyBinRange, op.span, "`discretise` needs at least 2 bins over a non-empty range")
-                                .label("no resolution")
-                                .help("write `discretise(72, 0..360)`"),
+                            Diagnostic::new(
+                                Code::EmptyBinRange,
+                                op.span,
+                                "`discretise` needs at least 2 bins over a non-empty range",
+                            )
+                            .label("no resolution")
+                            .help("write `discretise(72, 0..360)`"),
                         );
                         return None;
                     }
@@ -781,7 +1155,13 @@ impl C<'_> {
                 }
                 DataOp::Project { robot, cameras, .. } => {
                     if robot.is_none() && flow.shape != [3] {
-                        fail(self, format!("`project` maps a 3-d point, the values here are {}", shape_str(&flow.shape)));
+                        fail(
+                            self,
+                            format!(
+                                "`project` maps a 3-d point, the values here are {}",
+                                shape_str(&flow.shape)
+                            ),
+                        );
                         return None;
                     }
                     let views = cameras.len() as u64;
@@ -793,14 +1173,26 @@ impl C<'_> {
                 DataOp::Normalize { .. } => {}
                 DataOp::PixelCoords { width, height } => {
                     if flow.shape != [2] {
-                        fail(self, format!("`pixel_coords` takes 2 coordinates, the values here are {}", shape_str(&flow.shape)));
+                        fail(
+                            self,
+                            format!(
+                                "`pixel_coords` takes 2 coordinates, the values here are {}",
+                                shape_str(&flow.shape)
+                            ),
+                        );
                         return None;
                     }
                     flow.pixel = Some((*width, *height));
                 }
                 DataOp::Euler => {
                     if flow.shape != [4] {
-                        fail(self, format!("`euler` takes a quaternion of 4 values, the values here are {}", shape_str(&flow.shape)));
+                        fail(
+                            self,
+                            format!(
+                                "`euler` takes a quaternion of 4 values, the values here are {}",
+                                shape_str(&flow.shape)
+                            ),
+                        );
                         return None;
                     }
                     flow.shape = vec![3];
@@ -825,9 +1217,13 @@ impl C<'_> {
             Some(first) if images.iter().all(|x| x == first) => Some(*first),
             _ => {
                 self.err(
-                    Diagnostic::new(Code::BindingShapeMismatch, span, "`project` needs one camera image size to project onto")
-                        .label("no unique image")
-                        .help("declare the camera as `observe NAME: rgb[W, H]`"),
+                    Diagnostic::new(
+                        Code::BindingShapeMismatch,
+                        span,
+                        "`project` needs one camera image size to project onto",
+                    )
+                    .label("no unique image")
+                    .help("declare the camera as `observe NAME: rgb[W, H]`"),
                 );
                 None
             }
@@ -859,5 +1255,8 @@ fn describe_kind(k: &TokenKind) -> String {
 }
 
 fn divisor_near(dim: u64, heads: u64) -> u64 {
-    (1..=dim).filter(|d| dim % d == 0).min_by_key(|d| d.abs_diff(heads)).unwrap_or(1)
+    (1..=dim)
+        .filter(|d| dim.is_multiple_of(*d))
+        .min_by_key(|d| d.abs_diff(heads))
+        .unwrap_or(1)
 }

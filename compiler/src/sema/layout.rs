@@ -8,7 +8,7 @@
 //! in every layout.
 
 use crate::source::Span;
-use crate::spec::{MixedChunk, SeqItem, Segment, Spec};
+use crate::spec::{MixedChunk, Segment, SeqItem, Spec};
 
 /// The most layouts a spec may expand to (branch combinations times stages).
 pub const MAX_LAYOUTS: usize = 256;
@@ -82,14 +82,19 @@ struct Walker<'a> {
 
 impl<'a> Walker<'a> {
     fn id(&self, s: &Segment) -> usize {
-        self.order.iter().position(|p| std::ptr::eq(*p, s)).unwrap_or(usize::MAX)
+        self.order
+            .iter()
+            .position(|p| std::ptr::eq(*p, s))
+            .unwrap_or(usize::MAX)
     }
 
     fn number(&mut self, items: &'a [SeqItem]) {
         for it in items {
             match it {
                 SeqItem::Segment(s) => self.order.push(s),
-                SeqItem::Chunk(c) => self.order.extend(c.segments.iter().map(|s| s as *const Segment)),
+                SeqItem::Chunk(c) => self
+                    .order
+                    .extend(c.segments.iter().map(|s| s as *const Segment)),
                 SeqItem::Branch(b) => b.arms.iter().for_each(|a| self.number(&a.items)),
                 SeqItem::Stage(s) => self.number(&s.items),
                 SeqItem::Repeat(r) => self.number(&r.items),
@@ -170,7 +175,10 @@ impl<'a> Walker<'a> {
             match unit {
                 Unit::Single(_, s) => length = length.saturating_add(s.count.value),
                 Unit::Mixed(c, _) => {
-                    length = c.segments.iter().fold(length, |l, s| l.saturating_add(s.count.value));
+                    length = c
+                        .segments
+                        .iter()
+                        .fold(length, |l, s| l.saturating_add(s.count.value));
                 }
             }
             if positions.len() >= MAX_POSITIONS {
@@ -206,12 +214,28 @@ impl<'a> Walker<'a> {
             }
         }
         positions.truncate(MAX_POSITIONS);
-        Layout { stage, branch: path.0, positions, length }
+        Layout {
+            stage,
+            branch: path.0,
+            positions,
+            length,
+        }
     }
 
-    fn position(&self, id: usize, s: &Segment, i: u64, chunk: u32, index_in_chunk: u32) -> Position {
+    fn position(
+        &self,
+        id: usize,
+        s: &Segment,
+        i: u64,
+        chunk: u32,
+        index_in_chunk: u32,
+    ) -> Position {
         let control = self.spec.token(&s.token.value).is_some_and(|t| t.control);
-        let executed = !control && !s.train_only && s.execute.as_ref().is_some_and(|e| (e.value.0..e.value.1).contains(&i));
+        let executed = !control
+            && !s.train_only
+            && s.execute
+                .as_ref()
+                .is_some_and(|e| (e.value.0..e.value.1).contains(&i));
         Position {
             token: s.token.value.clone(),
             segment: id,
@@ -251,7 +275,11 @@ pub fn segment_totals(spec: &Spec) -> Vec<u64> {
         for it in items {
             match it {
                 SeqItem::Segment(s) => out.push(s.count.value.saturating_mul(mult)),
-                SeqItem::Chunk(c) => out.extend(c.segments.iter().map(|s| s.count.value.saturating_mul(mult))),
+                SeqItem::Chunk(c) => out.extend(
+                    c.segments
+                        .iter()
+                        .map(|s| s.count.value.saturating_mul(mult)),
+                ),
                 SeqItem::Branch(b) => b.arms.iter().for_each(|a| walk(&a.items, mult, out)),
                 SeqItem::Stage(s) => walk(&s.items, mult, out),
                 SeqItem::Repeat(r) => walk(&r.items, mult.saturating_mul(r.count.value), out),
@@ -265,7 +293,11 @@ pub fn segment_totals(spec: &Spec) -> Vec<u64> {
 
 /// Every layout of the spec: per stage, per branch combination (at most [`MAX_LAYOUTS`]).
 pub fn layouts(spec: &Spec) -> Vec<Layout> {
-    let mut w = Walker { spec, order: Vec::new(), truncated: false };
+    let mut w = Walker {
+        spec,
+        order: Vec::new(),
+        truncated: false,
+    };
     w.number(&spec.sequence.items);
     let mut out = Vec::new();
     let stages: Vec<_> = spec

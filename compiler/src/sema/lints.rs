@@ -1,20 +1,30 @@
 //! Lints: valid specs that are probably not what was meant. Each is a
 //! warning that `allow NAME` silences.
 
-use super::layout::{segments, Layout};
-use crate::diagnostics::{did_you_mean, Code, Diagnostic, Group, CODES};
+use super::layout::{Layout, segments};
+use crate::diagnostics::{CODES, Code, Diagnostic, Group, did_you_mean};
 use crate::spec::{Embed, FeatureMap, Head, Source, Spec};
 use std::collections::BTreeSet;
 
 /// Runs every lint.
 pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
-    let used_tokens: BTreeSet<&str> = segments(spec).iter().map(|s| s.token.value.as_str()).collect();
+    let used_tokens: BTreeSet<&str> = segments(spec)
+        .iter()
+        .map(|s| s.token.value.as_str())
+        .collect();
     for t in &spec.tokens {
         if !used_tokens.contains(t.name.value.as_str()) {
             diags.push(
-                Diagnostic::new(Code::UnusedToken, t.name.span, format!("token `{}` is never used in the sequence", t.name.value))
-                    .label("declared here")
-                    .help(format!("add a `{}` segment to the sequence, or remove the token", t.name.value)),
+                Diagnostic::new(
+                    Code::UnusedToken,
+                    t.name.span,
+                    format!("token `{}` is never used in the sequence", t.name.value),
+                )
+                .label("declared here")
+                .help(format!(
+                    "add a `{}` segment to the sequence, or remove the token",
+                    t.name.value
+                )),
             );
         }
     }
@@ -57,10 +67,13 @@ pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
         }
     }
     for t in &spec.tokens {
-        if let Some(h) = &t.head {
-            if let Head::Heatmap { map: FeatureMap::Context { name, .. }, .. } = &h.value {
-                enc.insert(name);
-            }
+        if let Some(h) = &t.head
+            && let Head::Heatmap {
+                map: FeatureMap::Context { name, .. },
+                ..
+            } = &h.value
+        {
+            enc.insert(name);
         }
         match &t.embed.value {
             Embed::Grid { map, .. } => {
@@ -75,23 +88,47 @@ pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
     for e in &spec.encoders {
         if !enc.contains(e.name.value.as_str()) {
             diags.push(
-                Diagnostic::new(Code::UnusedEncoder, e.name.span, format!("encoder `{}` is never read", e.name.value))
-                    .label("declared here")
-                    .help("attend to it with `cross NAME`, decode a heatmap from its map, or remove it"),
+                Diagnostic::new(
+                    Code::UnusedEncoder,
+                    e.name.span,
+                    format!("encoder `{}` is never read", e.name.value),
+                )
+                .label("declared here")
+                .help(
+                    "attend to it with `cross NAME`, decode a heatmap from its map, or remove it",
+                ),
             );
         }
     }
     // Unknown lint names in `allow`.
-    let lints: Vec<&str> = CODES.iter().filter(|c| c.group == Group::Lint).map(|c| c.name).collect();
+    let lints: Vec<&str> = CODES
+        .iter()
+        .filter(|c| c.group == Group::Lint)
+        .map(|c| c.name)
+        .collect();
     for a in &spec.allow {
-        let known = CODES.iter().any(|c| c.group == Group::Lint && (c.name == a.value || c.code == a.value));
+        let known = CODES
+            .iter()
+            .any(|c| c.group == Group::Lint && (c.name == a.value || c.code == a.value));
         if !known {
-            let help = did_you_mean(&a.value, lints.iter().copied())
-                .unwrap_or_else(|| format!("lints are {}", lints.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")));
+            let help = did_you_mean(&a.value, lints.iter().copied()).unwrap_or_else(|| {
+                format!(
+                    "lints are {}",
+                    lints
+                        .iter()
+                        .map(|l| format!("`{l}`"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            });
             diags.push(
-                Diagnostic::new(Code::UnknownLint, a.span, format!("`{}` is not a lint", a.value))
-                    .label("unknown lint")
-                    .help(help),
+                Diagnostic::new(
+                    Code::UnknownLint,
+                    a.span,
+                    format!("`{}` is not a lint", a.value),
+                )
+                .label("unknown lint")
+                .help(help),
             );
         }
     }

@@ -19,7 +19,7 @@ use crate::source::{FileId, SourceMap, Span};
 use crate::spec::Spec;
 use crate::syntax::ast::{File, Stmt, TermKind};
 use crate::syntax::parse::parse;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The result of checking one spec file.
 #[derive(Debug)]
@@ -55,10 +55,15 @@ pub struct FsLoader;
 
 impl FileLoader for FsLoader {
     fn load(&self, from: &str, path: &str) -> Result<(String, String), String> {
-        let base = Path::new(from).parent().map(Path::to_path_buf).unwrap_or_else(PathBuf::new);
+        let base = Path::new(from)
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
         let full = base.join(path);
         let name = full.to_string_lossy().into_owned();
-        std::fs::read_to_string(&full).map(|t| (name, t)).map_err(|e| e.to_string())
+        std::fs::read_to_string(&full)
+            .map(|t| (name, t))
+            .map_err(|e| e.to_string())
     }
 }
 
@@ -85,7 +90,12 @@ pub fn check_file(name: &str, text: &str, loader: &dyn FileLoader) -> Checked {
     let (ast, mut diagnostics) = parse(root, text);
     let mut spec = None;
     if let Some(file) = &ast {
-        let mut exp = Expander { sources: &mut sources, loader, diags: &mut diagnostics, stack: vec![name.to_string()] };
+        let mut exp = Expander {
+            sources: &mut sources,
+            loader,
+            diags: &mut diagnostics,
+            stack: vec![name.to_string()],
+        };
         let top = exp.expand(&file.stmts, name, 0);
         if !diagnostics.iter().any(Diagnostic::is_error) {
             let (s, mut d) = analyse(&top, root);
@@ -93,12 +103,25 @@ pub fn check_file(name: &str, text: &str, loader: &dyn FileLoader) -> Checked {
             spec = s;
         }
     }
-    diagnostics.sort_by_key(|d| (d.primary.span.file, d.primary.span.start, d.primary.span.end, d.code));
+    diagnostics.sort_by_key(|d| {
+        (
+            d.primary.span.file,
+            d.primary.span.start,
+            d.primary.span.end,
+            d.code,
+        )
+    });
     diagnostics.dedup();
     if diagnostics.iter().any(Diagnostic::is_error) {
         spec = None;
     }
-    Checked { sources, root, ast, spec, diagnostics }
+    Checked {
+        sources,
+        root,
+        ast,
+        spec,
+        diagnostics,
+    }
 }
 
 struct Expander<'a> {
@@ -126,18 +149,26 @@ impl Expander<'_> {
                     TermKind::Str(p) => p.clone(),
                     _ => {
                         self.diags.push(
-                            Diagnostic::new(Code::InvalidValue, t.span, "`include` takes a file path in double quotes")
-                                .label("expected a string")
-                                .help("write `include \"common/observations.arpseq\"`"),
+                            Diagnostic::new(
+                                Code::InvalidValue,
+                                t.span,
+                                "`include` takes a file path in double quotes",
+                            )
+                            .label("expected a string")
+                            .help("write `include \"common/observations.arpseq\"`"),
                         );
                         continue;
                     }
                 },
                 _ => {
                     self.diags.push(
-                        Diagnostic::new(Code::InvalidValue, s.span, "`include` takes exactly one file path")
-                            .label("malformed include")
-                            .help("write `include \"common/observations.arpseq\"`"),
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            s.span,
+                            "`include` takes exactly one file path",
+                        )
+                        .label("malformed include")
+                        .help("write `include \"common/observations.arpseq\"`"),
                     );
                     continue;
                 }
@@ -147,11 +178,19 @@ impl Expander<'_> {
                 Err(e) => self.fail(span, format!("cannot read included file `{path}`"), e),
                 Ok((name, text)) => {
                     if self.stack.contains(&name) {
-                        self.fail(span, format!("`{path}` includes itself"), "an include cycle never ends".to_string());
+                        self.fail(
+                            span,
+                            format!("`{path}` includes itself"),
+                            "an include cycle never ends".to_string(),
+                        );
                         continue;
                     }
                     if depth >= MAX_INCLUDE_DEPTH {
-                        self.fail(span, format!("includes nest deeper than {MAX_INCLUDE_DEPTH}"), "flatten the includes".to_string());
+                        self.fail(
+                            span,
+                            format!("includes nest deeper than {MAX_INCLUDE_DEPTH}"),
+                            "flatten the includes".to_string(),
+                        );
                         continue;
                     }
                     let id = self.sources.add(name.clone(), text.clone());
@@ -190,18 +229,26 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
                 "a file holds one `spec NAME { ... }` (and `include` lines); move this statement inside it".to_string()
             };
             diags.push(
-                Diagnostic::new(Code::MisplacedStatement, s.keyword.span, format!("`{}` is not allowed outside a spec", s.keyword.text))
-                    .label("outside `spec`")
-                    .help(help),
+                Diagnostic::new(
+                    Code::MisplacedStatement,
+                    s.keyword.span,
+                    format!("`{}` is not allowed outside a spec", s.keyword.text),
+                )
+                .label("outside `spec`")
+                .help(help),
             );
         }
     }
     let spec_stmt = match specs.as_slice() {
         [] => {
             diags.push(
-                Diagnostic::new(Code::MissingSpec, Span::new(root, 0, 0), "the file declares no `spec`")
-                    .label("expected `spec NAME { ... }`")
-                    .help("wrap the statements in `spec my_policy { ... }`"),
+                Diagnostic::new(
+                    Code::MissingSpec,
+                    Span::new(root, 0, 0),
+                    "the file declares no `spec`",
+                )
+                .label("expected `spec NAME { ... }`")
+                .help("wrap the statements in `spec my_policy { ... }`"),
             );
             return (None, diags);
         }
@@ -209,10 +256,14 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
         [first, rest @ ..] => {
             for r in rest {
                 diags.push(
-                    Diagnostic::new(Code::MissingSpec, r.keyword.span, "a file declares one spec, this is a second")
-                        .label("second spec")
-                        .with(first.keyword.span, "first spec here")
-                        .help("put each spec in its own file; share common statements with `include`"),
+                    Diagnostic::new(
+                        Code::MissingSpec,
+                        r.keyword.span,
+                        "a file declares one spec, this is a second",
+                    )
+                    .label("second spec")
+                    .with(first.keyword.span, "first spec here")
+                    .help("put each spec in its own file; share common statements with `include`"),
                 );
             }
             first
@@ -227,9 +278,18 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
     }
     // Lints the spec allows are dropped.
     if let Some(spec) = &spec {
-        lint_diags.retain(|d| !spec.allow.iter().any(|a| a.value == d.code.info().name || a.value == d.code.info().code));
+        lint_diags.retain(|d| {
+            !spec
+                .allow
+                .iter()
+                .any(|a| a.value == d.code.info().name || a.value == d.code.info().code)
+        });
     }
-    debug_assert!(lint_diags.iter().all(|d| d.code.info().group == Group::Lint));
+    debug_assert!(
+        lint_diags
+            .iter()
+            .all(|d| d.code.info().group == Group::Lint)
+    );
     diags.append(&mut lint_diags);
     (spec, diags)
 }

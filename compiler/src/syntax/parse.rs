@@ -7,10 +7,10 @@
 use super::ast::{Block, File, Ident, Stmt, Term, TermKind};
 use crate::diagnostics::{Code, Diagnostic};
 use crate::source::{FileId, Span};
-use arpc_grammar::{rule_display_name, ArpseqParser, Rule};
+use arpc_grammar::{ArpseqParser, Rule, rule_display_name};
+use pest::Parser;
 use pest::error::{ErrorVariant, InputLocation};
 use pest::iterators::Pair;
-use pest::Parser;
 use std::num::NonZeroUsize;
 
 /// The most syntax errors reported for one file.
@@ -27,9 +27,16 @@ pub fn parse(file: FileId, text: &str) -> (Option<File>, Vec<Diagnostic>) {
                 if !diags.is_empty() {
                     return (None, diags);
                 }
-                let mut cx = Cx { file, diags: Vec::new() };
+                let mut cx = Cx {
+                    file,
+                    diags: Vec::new(),
+                };
                 let stmts = match pairs.next() {
-                    Some(f) => f.into_inner().filter(|p| p.as_rule() == Rule::stmt).map(|p| cx.stmt(p)).collect(),
+                    Some(f) => f
+                        .into_inner()
+                        .filter(|p| p.as_rule() == Rule::stmt)
+                        .map(|p| cx.stmt(p))
+                        .collect(),
                     None => Vec::new(),
                 };
                 if cx.diags.is_empty() {
@@ -39,7 +46,9 @@ pub fn parse(file: FileId, text: &str) -> (Option<File>, Vec<Diagnostic>) {
             }
             Err(err) => {
                 let (pos, diag) = syntax_diag(file, &work, &err);
-                let repeated = diags.iter().any(|d: &Diagnostic| d.primary.span == diag.primary.span);
+                let repeated = diags
+                    .iter()
+                    .any(|d: &Diagnostic| d.primary.span == diag.primary.span);
                 if !repeated {
                     diags.push(diag);
                 }
@@ -56,10 +65,23 @@ pub fn parse(file: FileId, text: &str) -> (Option<File>, Vec<Diagnostic>) {
 /// false when nothing changed, so recovery cannot loop.
 fn blank_line(work: &mut String, pos: usize) -> bool {
     let pos = pos.min(work.len());
-    let start = work.get(..pos).and_then(|s| s.rfind('\n')).map(|i| i + 1).unwrap_or(0);
-    let end = work.get(pos..).and_then(|s| s.find('\n')).map(|i| pos + i).unwrap_or(work.len());
-    let Some(line) = work.get(start..end) else { return false };
-    let blanked: String = line.chars().map(|c| if matches!(c, '{' | '}') { c } else { ' ' }).collect();
+    let start = work
+        .get(..pos)
+        .and_then(|s| s.rfind('\n'))
+        .map(|i| i + 1)
+        .unwrap_or(0);
+    let end = work
+        .get(pos..)
+        .and_then(|s| s.find('\n'))
+        .map(|i| pos + i)
+        .unwrap_or(work.len());
+    let Some(line) = work.get(start..end) else {
+        return false;
+    };
+    let blanked: String = line
+        .chars()
+        .map(|c| if matches!(c, '{' | '}') { c } else { ' ' })
+        .collect();
     if blanked == line {
         return false;
     }
@@ -80,7 +102,11 @@ fn syntax_diag(file: FileId, text: &str, err: &pest::error::Error<Rule>) -> (usi
         "end of input".to_string()
     } else {
         let tok = rest.get(..tok_len).unwrap_or("");
-        if tok.trim().is_empty() { "end of line".to_string() } else { format!("`{tok}`") }
+        if tok.trim().is_empty() {
+            "end of line".to_string()
+        } else {
+            format!("`{tok}`")
+        }
     };
     let expected = match &err.variant {
         ErrorVariant::ParsingError { positives, .. } => {
@@ -135,12 +161,18 @@ impl Cx {
     }
 
     fn ident(&self, p: Pair<'_, Rule>) -> Ident {
-        Ident { span: self.span(&p), text: p.as_str().to_string() }
+        Ident {
+            span: self.span(&p),
+            text: p.as_str().to_string(),
+        }
     }
 
     fn stmt(&mut self, p: Pair<'_, Rule>) -> Stmt {
         let span = self.span(&p);
-        let mut keyword = Ident { text: String::new(), span };
+        let mut keyword = Ident {
+            text: String::new(),
+            span,
+        };
         let mut name = None;
         let mut terms = Vec::new();
         let mut block = None;
@@ -161,25 +193,41 @@ impl Cx {
                 _ => {}
             }
         }
-        Stmt { span, keyword, name, terms, block }
+        Stmt {
+            span,
+            keyword,
+            name,
+            terms,
+            block,
+        }
     }
 
     fn block(&mut self, p: Pair<'_, Rule>) -> Block {
         let span = self.span(&p);
-        let stmts = p.into_inner().filter(|c| c.as_rule() == Rule::stmt).map(|c| self.stmt(c)).collect();
+        let stmts = p
+            .into_inner()
+            .filter(|c| c.as_rule() == Rule::stmt)
+            .map(|c| self.stmt(c))
+            .collect();
         Block { span, stmts }
     }
 
     fn term(&mut self, p: Pair<'_, Rule>) -> Term {
         let span = self.span(&p);
-        let mut atoms: Vec<Term> =
-            p.into_inner().filter(|c| c.as_rule() != Rule::pipe_op).map(|c| self.atom(c)).collect();
-        if atoms.len() == 1 {
-            if let Some(t) = atoms.pop() {
-                return t;
-            }
+        let mut atoms: Vec<Term> = p
+            .into_inner()
+            .filter(|c| c.as_rule() != Rule::pipe_op)
+            .map(|c| self.atom(c))
+            .collect();
+        if atoms.len() == 1
+            && let Some(t) = atoms.pop()
+        {
+            return t;
         }
-        Term { kind: TermKind::Pipe(atoms), span }
+        Term {
+            kind: TermKind::Pipe(atoms),
+            span,
+        }
     }
 
     fn number(&mut self, p: &Pair<'_, Rule>) -> (f64, String) {
@@ -187,9 +235,13 @@ impl Cx {
         match text.parse::<f64>() {
             Ok(v) if v.is_finite() => (v, text),
             _ => {
-                let d = Diagnostic::new(Code::InvalidNumber, self.span(p), format!("number `{text}` is not finite"))
-                    .label("too large for a 64-bit float")
-                    .help("numbers must lie within about ±1.8e308");
+                let d = Diagnostic::new(
+                    Code::InvalidNumber,
+                    self.span(p),
+                    format!("number `{text}` is not finite"),
+                )
+                .label("too large for a 64-bit float")
+                .help("numbers must lie within about ±1.8e308");
                 self.diags.push(d);
                 (0.0, text)
             }
@@ -214,8 +266,12 @@ impl Cx {
                 match digits.parse::<u64>() {
                     Ok(n) => TermKind::Repeat(n),
                     Err(_) => {
-                        let d = Diagnostic::new(Code::InvalidNumber, span, format!("repeat count `{}` is too large", p.as_str()))
-                            .label("does not fit in 64 bits");
+                        let d = Diagnostic::new(
+                            Code::InvalidNumber,
+                            span,
+                            format!("repeat count `{}` is too large", p.as_str()),
+                        )
+                        .label("does not fit in 64 bits");
                         self.diags.push(d);
                         TermKind::Repeat(0)
                     }
@@ -224,20 +280,37 @@ impl Cx {
             Rule::arrow => TermKind::Arrow,
             Rule::range => {
                 let mut it = p.into_inner();
-                let (lo, lo_text) = it.next().map(|n| self.number(&n)).unwrap_or((0.0, "0".into()));
-                let (hi, hi_text) = it.next().map(|n| self.number(&n)).unwrap_or((0.0, "0".into()));
-                TermKind::Range { lo, hi, lo_text, hi_text }
+                let (lo, lo_text) = it
+                    .next()
+                    .map(|n| self.number(&n))
+                    .unwrap_or((0.0, "0".into()));
+                let (hi, hi_text) = it
+                    .next()
+                    .map(|n| self.number(&n))
+                    .unwrap_or((0.0, "0".into()));
+                TermKind::Range {
+                    lo,
+                    hi,
+                    lo_text,
+                    hi_text,
+                }
             }
             Rule::list => TermKind::List(self.items(p)),
             Rule::indexed => {
                 let mut it = p.into_inner();
-                let name = it.next().map(|i| self.ident(i)).unwrap_or(Ident { text: String::new(), span });
+                let name = it.next().map(|i| self.ident(i)).unwrap_or(Ident {
+                    text: String::new(),
+                    span,
+                });
                 let items = it.next().map(|l| self.items(l)).unwrap_or_default();
                 TermKind::Indexed { name, items }
             }
             Rule::call => {
                 let mut it = p.into_inner();
-                let name = it.next().map(|i| self.ident(i)).unwrap_or(Ident { text: String::new(), span });
+                let name = it.next().map(|i| self.ident(i)).unwrap_or(Ident {
+                    text: String::new(),
+                    span,
+                });
                 let mut args = Vec::new();
                 if let Some(a) = it.next() {
                     for arg in a.into_inner().filter(|c| c.as_rule() == Rule::arg) {
@@ -253,7 +326,10 @@ impl Cx {
     }
 
     fn items(&mut self, p: Pair<'_, Rule>) -> Vec<Term> {
-        p.into_inner().filter(|c| c.as_rule() == Rule::term).map(|c| self.term(c)).collect()
+        p.into_inner()
+            .filter(|c| c.as_rule() == Rule::term)
+            .map(|c| self.term(c))
+            .collect()
     }
 }
 
@@ -281,7 +357,10 @@ mod tests {
 
     #[test]
     fn parses_terms() {
-        let (f, d) = parse(FileId(0), "spec a {\n token t: continuous[2] head gmm(1) range -1..1\n}\n");
+        let (f, d) = parse(
+            FileId(0),
+            "spec a {\n token t: continuous[2] head gmm(1) range -1..1\n}\n",
+        );
         assert!(d.is_empty(), "{d:?}");
         let f = f.expect("tree");
         let spec = &f.stmts[0];
@@ -293,7 +372,10 @@ mod tests {
 
     #[test]
     fn reports_every_broken_line() {
-        let (f, d) = parse(FileId(0), "spec a {\n  token t: continuous[2\n  model { dim 3.. }\n}\n");
+        let (f, d) = parse(
+            FileId(0),
+            "spec a {\n  token t: continuous[2\n  model { dim 3.. }\n}\n",
+        );
         assert!(f.is_none());
         assert_eq!(d.len(), 2, "{d:?}");
     }

@@ -1,0 +1,14 @@
+//! Parse, check, lint and format any UTF-8 input: none of it may panic, and
+//! formatting what parses must be idempotent.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| {
+    if let Ok(src) = std::str::from_utf8(data) {
+        let _ = arpc_compiler::check_source("fuzz.arpseq", src);
+        if let Ok(once) = arpc_compiler::fmt::format_source(src) {
+            assert_eq!(arpc_compiler::fmt::format_source(&once).ok(), Some(once));
+        }
+    }
+});
