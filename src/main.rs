@@ -40,6 +40,15 @@ enum Color {
     Never,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum Emit {
+    Layout,
+    Masks,
+    Heads,
+    Schedule,
+    Cost,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Check specs and print every diagnostic (exit 1 on errors).
@@ -66,6 +75,25 @@ enum Command {
         #[arg(long)]
         check: bool,
     },
+    /// Lower a spec to the CCT IR (JSON with a schema version).
+    Compile {
+        /// Spec file.
+        file: String,
+        /// Write the IR JSON here (default: print it).
+        #[arg(short, long)]
+        output: Option<String>,
+        /// Print one part readably instead of the JSON.
+        #[arg(long, value_enum)]
+        emit: Option<Emit>,
+    },
+    /// Draw the attention masks as text grids.
+    Masks {
+        /// Spec file.
+        file: String,
+        /// Only the program of this branch choice or stage (`command=reach`, `act`).
+        #[arg(long)]
+        branch: Option<String>,
+    },
     /// Print the page of a diagnostic code (`ARP1101` or its name).
     Explain {
         /// The code or name; omit with `--list`.
@@ -87,6 +115,10 @@ fn main() -> ExitCode {
         } => check(&files, format, color, deny_warnings),
         Command::Fmt { files, check } => fmt(&files, check),
         Command::Explain { code, list } => explain(code.as_deref(), list),
+        Command::Compile { file, output, emit } => compile(&file, output.as_deref(), emit, None),
+        Command::Masks { file, branch } => {
+            compile(&file, None, Some(Emit::Masks), branch.as_deref())
+        }
     }
 }
 
@@ -149,6 +181,90 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
     } else {
         ExitCode::SUCCESS
     }
+}
+
+fn lowered(file: &str) -> Result<arpc_compiler::ir::Ir, ExitCode> {
+    let text = read(file)?;
+    let checked = check_file(file, &text, &FsLoader);
+    let opts = RenderOptions {
+        width: terminal_width(),
+        color: std::io::stderr().is_terminal(),
+    };
+    if !checked.diagnostics.is_empty() {
+        eprint!(
+            "{}",
+            render_human(&checked.diagnostics, &checked.sources, opts)
+        );
+    }
+    let Some(spec) = checked.spec else {
+        eprintln!("{file}: not compiled: it has errors (see above)");
+        return Err(ExitCode::from(1));
+    };
+    arpc_compiler::ir::lower(&spec).map_err(|errs| {
+        for e in errs {
+            eprintln!("error: lowering failed: {e}");
+        }
+        ExitCode::from(1)
+    })
+}
+
+fn compile(file: &str, output: Option<&str>, emit: Option<Emit>, only: Option<&str>) -> ExitCode {
+    let ir = match lowered(file) {
+        Ok(ir) => ir,
+        Err(code) => return code,
+    };
+    use arpc_compiler::ir::render;
+    let part = |v: serde_json::Result<String>| v.unwrap_or_else(|e| format!("error: {e}"));
+    match emit {
+        Some(Emit::Layout) => print!("{}", render::layout_text(&ir)),
+        Some(Emit::Cost) => print!("{}", render::cost_text(&ir)),
+        Some(Emit::Heads) => println!("{}", part(serde_json::to_string_pretty(&ir.tokens))),
+        Some(Emit::Schedule) => {
+            let s: Vec<_> = ir.programs.iter().map(|p| (&p.name, &p.schedule)).collect();
+            println!("{}", part(serde_json::to_string_pretty(&s)));
+        }
+        Some(Emit::Masks) => {
+            let progs: Vec<_> = ir
+                .programs
+                .iter()
+                .filter(|p| only.is_none_or(|o| p.name == o || p.name.split(',').any(|x| x == o)))
+                .collect();
+            if progs.is_empty() {
+                let names: Vec<&str> = ir.programs.iter().map(|p| p.name.as_str()).collect();
+                eprintln!(
+                    "error: no program `{}`; the spec has {}",
+                    only.unwrap_or(""),
+                    names.join(", ")
+                );
+                return ExitCode::from(2);
+            }
+            for p in progs {
+                println!("{}", render::masks_text(p));
+            }
+        }
+        None => {
+            let json = part(serde_json::to_string_pretty(&ir));
+            match output {
+                Some(path) => {
+                    let tmp = format!("{path}.tmp");
+                    if let Err(e) =
+                        std::fs::write(&tmp, json + "\n").and_then(|()| std::fs::rename(&tmp, path))
+                    {
+                        eprintln!("error: cannot write `{path}`: {e}");
+                        let _ = std::fs::remove_file(&tmp);
+                        return ExitCode::from(2);
+                    }
+                    eprintln!(
+                        "wrote {path} (IR schema {}, {} programs)",
+                        ir.schema_version,
+                        ir.programs.len()
+                    );
+                }
+                None => println!("{json}"),
+            }
+        }
+    }
+    ExitCode::SUCCESS
 }
 
 fn terminal_width() -> usize {

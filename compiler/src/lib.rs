@@ -17,6 +17,7 @@
 
 pub mod diagnostics;
 pub mod fmt;
+pub mod ir;
 pub mod sema;
 pub mod source;
 pub mod spec;

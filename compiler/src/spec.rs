@@ -5,7 +5,7 @@
 //! range, and the sequence is well formed.
 
 use crate::source::Span;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// A value with the span it came from (the span is not serialized).
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -72,7 +72,7 @@ pub struct Dataset {
 }
 
 /// On-disk dataset formats.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DatasetFormat {
     /// Diffusion Policy replay buffer (zarr v2 directory store).
@@ -187,7 +187,7 @@ impl TokenType {
 }
 
 /// Token kinds.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind")]
 pub enum TokenKind {
     /// One categorical value: `discrete[3]` or `discrete[reach, adjust, screw]`.
@@ -245,7 +245,7 @@ impl TokenKind {
 }
 
 /// Token embeddings (the reference's registry names in brackets).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "embed")]
 pub enum Embed {
     /// `Linear(dim, n)` [`linear`].
@@ -279,7 +279,7 @@ pub enum Embed {
 }
 
 /// Heads (the reference's "predictors").
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "head")]
 pub enum Head {
     /// Gaussian mixture with `components` diagonal components.
@@ -307,7 +307,7 @@ pub enum Head {
 }
 
 /// Where a heatmap head's feature map comes from.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "source")]
 pub enum FeatureMap {
     /// A learned parameter `(channels, height, width)`.
@@ -343,7 +343,7 @@ impl FeatureMap {
 }
 
 /// Normalisation of continuous values.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Norm {
     /// Values are used as given.
@@ -367,7 +367,7 @@ pub struct Binding {
 }
 
 /// Binding sources.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "source", content = "name")]
 pub enum Source {
     /// `data.<field>`
@@ -379,7 +379,7 @@ pub enum Source {
 }
 
 /// Derivations from dataset fields to token values.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "op")]
 pub enum DataOp {
     /// `n` steps of the stream starting `start` steps from the current one
@@ -617,7 +617,7 @@ pub struct LayerGroup {
 }
 
 /// Optimisation settings.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Train {
     /// Batch size.
     pub batch: u64,
@@ -640,7 +640,7 @@ pub struct Train {
 }
 
 /// Optimisers.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "name")]
 pub enum Optimizer {
     /// AdamW.
@@ -670,7 +670,7 @@ pub enum Optimizer {
 }
 
 /// Learning-rate schedules.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "name")]
 pub enum Schedule {
     /// Constant.
@@ -687,7 +687,7 @@ pub enum Schedule {
 }
 
 /// How long to train.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Length {
     /// Optimiser steps.
@@ -697,7 +697,7 @@ pub enum Length {
 }
 
 /// Loss-term reduction.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum LossReduction {
     /// Sum of the per-type terms (Push-T, RLBench).

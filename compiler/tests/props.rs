@@ -166,3 +166,36 @@ fn reference_specs_are_fixed_points() {
         assert_eq!(format_source(s).ok().as_deref(), Some(*s));
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 128, .. ProptestConfig::default() })]
+
+    /// Lowering never fails or panics on a spec the checker accepts, and the
+    /// masks keep their invariants.
+    #[test]
+    fn lowering_accepts_every_checked_spec(src in spec_strategy()) {
+        let c = check_source("g.arpseq", &src);
+        if let Some(spec) = c.spec {
+            let ir = arpc_compiler::ir::lower(&spec);
+            prop_assert!(ir.is_ok(), "{:?}", ir.err());
+            let ir = ir.unwrap_or_else(|_| unreachable!());
+            for p in &ir.programs {
+                prop_assert!(!p.train_masks.hat_star.intersects(&p.train_masks.hat_hat));
+                for s in p.steps.iter().filter(|s| s.action == "generate") {
+                    let cols: Vec<usize> = s.prefix.iter().chain(&s.predicts).copied().collect();
+                    for r in 0..s.predicts.len() {
+                        for (k, &key) in cols.iter().enumerate() {
+                            if s.mask.get(r, k) {
+                                let kp = &p.positions[key];
+                                prop_assert!(kp.chunk <= s.chunk && !kp.train_only);
+                            }
+                        }
+                    }
+                }
+            }
+            let json = serde_json::to_string(&ir).unwrap_or_default();
+            let back: Result<arpc_compiler::ir::Ir, _> = serde_json::from_str(&json);
+            prop_assert_eq!(back.ok(), Some(ir));
+        }
+    }
+}
