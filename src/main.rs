@@ -10,7 +10,7 @@
     reason = "the binary is where printing belongs"
 )]
 
-use arpc_compiler::diagnostics::{CODES, Code, Group, RenderOptions, render_human, render_json};
+use arpc_compiler::diagnostics::{CODES, Code, Group, RenderOptions, render_human, to_json};
 use arpc_compiler::{FsLoader, check_file};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::io::IsTerminal;
@@ -161,12 +161,7 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
                 }
             }
             Format::Json => {
-                let parsed: serde_json::Value =
-                    serde_json::from_str(&render_json(&checked.diagnostics, &checked.sources))
-                        .unwrap_or_default();
-                if let serde_json::Value::Array(items) = parsed {
-                    json_items.extend(items);
-                }
+                json_items.extend(to_json(&checked.diagnostics, &checked.sources));
             }
         }
     }

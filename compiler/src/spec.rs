@@ -58,6 +58,14 @@ impl Spec {
     pub fn encoder(&self, name: &str) -> Option<&Encoder> {
         self.encoders.iter().find(|e| e.name.value == name)
     }
+
+    /// The binding that feeds a segment: its own `from`, else its token type's.
+    pub fn binding_of<'a>(&'a self, segment: &'a Segment) -> Option<&'a Binding> {
+        segment.from.as_ref().or_else(|| {
+            self.token(&segment.token.value)
+                .and_then(|t| t.from.as_ref())
+        })
+    }
 }
 
 /// Where the demonstrations come from and which fields they hold.

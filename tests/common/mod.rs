@@ -2,7 +2,7 @@
 #![allow(dead_code, reason = "each test binary uses a subset")]
 
 use arpc_compiler::diagnostics::{RenderOptions, render_human};
-use arpc_compiler::{Checked, FsLoader, check_file};
+use arpc_compiler::{Checked, check_file};
 use std::path::{Path, PathBuf};
 
 /// The repository root.
@@ -28,9 +28,7 @@ pub fn check_path(rel: &Path) -> Checked {
     let text = std::fs::read_to_string(root().join(rel)).unwrap_or_default();
     // Includes resolve against the real location; names stay relative.
     let shown = rel.to_string_lossy().replace('\\', "/");
-    let loader = RootLoader;
-    let _ = FsLoader;
-    check_file(&shown, &text, &loader)
+    check_file(&shown, &text, &RootLoader)
 }
 
 struct RootLoader;

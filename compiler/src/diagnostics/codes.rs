@@ -127,6 +127,7 @@ codes! {
     MixedControlChunk = "ARP1118", "mixed-control-chunk", Semantic, "a chunk mixes control tokens with predicted tokens";
     ExecuteNotGenerated = "ARP1119", "execute-not-generated", Semantic, "`execute` is set on a segment that is never generated";
     NothingGenerated = "ARP1120", "nothing-generated", Semantic, "the sequence has no token that the model predicts";
+    TooManyPaths = "ARP1121", "too-many-paths", Semantic, "branches and stages expand to more sequence layouts than the checker follows";
     UnusedToken = "ARP2001", "unused-token", Lint, "a token type is declared but no sequence uses it";
     UnusedObservation = "ARP2002", "unused-observation", Lint, "an observation is declared but nothing reads it";
     UnknownLint = "ARP2003", "unknown-lint", Lint, "`allow` names a lint that does not exist";

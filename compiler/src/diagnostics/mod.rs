@@ -5,7 +5,7 @@ mod codes;
 mod render;
 
 pub use codes::{CODES, Code, CodeInfo, Group, Status};
-pub use render::{RenderOptions, render_human, render_json};
+pub use render::{RenderOptions, render_human, render_json, to_json};
 
 use crate::source::Span;
 use serde::Serialize;
@@ -100,6 +100,23 @@ impl Diagnostic {
     pub fn is_error(&self) -> bool {
         self.severity == Severity::Error
     }
+}
+
+/// `` `a`, `b`, `c` `` (or `none` when empty), for lists in messages.
+pub fn backticked<'a>(items: impl IntoIterator<Item = &'a str>) -> String {
+    let v: Vec<String> = items.into_iter().map(|n| format!("`{n}`")).collect();
+    if v.is_empty() {
+        "none".to_string()
+    } else {
+        v.join(", ")
+    }
+}
+
+/// The help line for an unknown word: "did you mean `x`?" when a candidate
+/// is close, else `lead` followed by every candidate in backticks.
+pub fn did_you_mean_or(word: &str, candidates: &[&str], lead: &str) -> String {
+    did_you_mean(word, candidates.iter().copied())
+        .unwrap_or_else(|| format!("{lead} {}", backticked(candidates.iter().copied())))
 }
 
 /// "did you mean `x`?" for the closest candidate within a small edit distance.

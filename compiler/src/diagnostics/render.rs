@@ -199,6 +199,11 @@ fn json_label(map: &SourceMap, span: Span, text: &str) -> JsonLabel {
 
 /// Renders diagnostics as a JSON array (one object per diagnostic).
 pub fn render_json(diags: &[Diagnostic], map: &SourceMap) -> String {
+    serde_json::to_string_pretty(&to_json(diags, map)).unwrap_or_else(|_| "[]".to_string())
+}
+
+/// The JSON objects of [`render_json`], to merge the output of several files.
+pub fn to_json(diags: &[Diagnostic], map: &SourceMap) -> Vec<serde_json::Value> {
     let items: Vec<JsonDiag<'_>> = diags
         .iter()
         .map(|d| {
@@ -224,5 +229,8 @@ pub fn render_json(diags: &[Diagnostic], map: &SourceMap) -> String {
             }
         })
         .collect();
-    serde_json::to_string_pretty(&items).unwrap_or_else(|_| "[]".to_string())
+    items
+        .iter()
+        .filter_map(|i| serde_json::to_value(i).ok())
+        .collect()
 }

@@ -189,9 +189,9 @@ fn head_ir(spec: &Spec, head: &Head, kind: &TokenKind, dim: u64) -> HeadIr {
         Head::Heatmap {
             map,
             up,
+            sigma,
             corr_dim,
             hidden_mult,
-            ..
         } => {
             let (c, mh, mw) = match map {
                 FeatureMap::Learned {
@@ -223,10 +223,7 @@ fn head_ir(spec: &Spec, head: &Head, kind: &TokenKind, dim: u64) -> HeadIr {
                         width: mw,
                     },
                     up: *up,
-                    sigma: match head {
-                        Head::Heatmap { sigma, .. } => *sigma,
-                        _ => 1.0,
-                    },
+                    sigma: *sigma,
                     corr_dim: *corr_dim,
                     hidden_mult: *hidden_mult,
                 };
@@ -283,18 +280,26 @@ fn program(
             executed: p.executed,
         });
     }
-    // Chunk ids must be contiguous and non-decreasing from 0 (the reference relies on it).
-    let mut expect = 0u32;
+    // Chunk ids must start at 0 and grow by 0 or 1 per position (the reference relies on it).
+    let mut prev = 0u32;
     for p in &positions {
-        if p.chunk != expect && p.chunk != expect + 1 || (p.index == 0 && p.chunk != 0) {
+        let ok = if p.index == 0 {
+            p.chunk == 0
+        } else {
+            p.chunk == prev || p.chunk == prev + 1
+        };
+        if !ok {
             return Err(err(format!(
                 "chunk ids are not contiguous at position {}",
                 p.index
             )));
         }
-        expect = p.chunk;
+        prev = p.chunk;
     }
-    let blocked: Vec<(usize, usize)> = spec
+    // blocked[q * T + k]: queries of type q may not attend keys of type k.
+    let types = tokens.len();
+    let mut blocked = vec![false; types * types];
+    for (q, k) in spec
         .sequence
         .blocked
         .iter()
@@ -304,10 +309,18 @@ fn program(
                 .flat_map(move |f| b.to.iter().map(move |t| (f.value.clone(), t.value.clone())))
         })
         .filter_map(|(f, t)| Some((type_id(&f)?, type_id(&t)?)))
-        .collect();
+    {
+        if let Some(b) = blocked.get_mut(q * types + k) {
+            *b = true;
+        }
+    }
+    let any_blocked = blocked.contains(&true);
     let dep = |qi: usize, kj: usize| -> bool {
         match (positions.get(qi), positions.get(kj)) {
-            (Some(q), Some(k)) => !blocked.contains(&(q.token, k.token)),
+            (Some(q), Some(k)) => !blocked
+                .get(q.token * types + k.token)
+                .copied()
+                .unwrap_or(true),
             _ => false,
         }
     };
@@ -339,7 +352,7 @@ fn program(
         hat_star.fill(i, 0, s);
         hat_hat.fill(i, s, e);
     }
-    if !blocked.is_empty() {
+    if any_blocked {
         for i in 0..n {
             for j in 0..n {
                 if !dep(i, j) {
@@ -385,22 +398,8 @@ fn program(
             });
             continue;
         }
-        // Rows for the chunk's empty tokens over prefix ++ chunk: keep(i, j) =
-        // (j <= i) || (c[i] == c[last]) is all-true here, AND the dependency mask.
-        let cols: Vec<usize> = prefix.iter().chain(&predicts).copied().collect();
-        let mut mask = BitMask::new(predicts.len(), cols.len());
-        for (r, &q) in predicts.iter().enumerate() {
-            for (k, &key) in cols.iter().enumerate() {
-                let kp = positions.get(key);
-                let may = kp.is_some_and(|kp| kp.chunk <= c && !kp.train_only) && dep(q, key);
-                mask.set(r, k, may);
-                if may && kp.is_some_and(|kp| kp.chunk > c || kp.train_only) {
-                    return Err(err(format!(
-                        "position {q} would see position {key} at inference"
-                    )));
-                }
-            }
-        }
+        let mask = step_mask(&positions, &prefix, &predicts, c, &dep);
+        check_step(&positions, &prefix, &predicts, &mask, &hat_star, &hat_hat).map_err(err)?;
         steps.push(Step {
             chunk: c,
             action: "generate".into(),
@@ -409,51 +408,16 @@ fn program(
             mask,
         });
     }
-    // Teacher forcing and losses.
+    // Teacher forcing and losses: each segment's binding once, then the terms.
     let segs = segments(spec);
-    let mut losses: Vec<LossTerm> = Vec::new();
-    for t in tokens.iter().filter(|t| !t.control) {
-        let targets: Vec<usize> = positions
-            .iter()
-            .filter(|p| p.token == t.id)
-            .map(|p| p.index)
-            .collect();
-        if targets.is_empty() {
-            continue;
-        }
-        let padded = positions.iter().filter(|p| p.token == t.id).any(|p| {
-            segs.get(p.segment)
-                .and_then(|s| {
-                    s.from
-                        .as_ref()
-                        .or(spec.token(&s.token.value).and_then(|tt| tt.from.as_ref()))
-                })
-                .is_some_and(|b| {
-                    b.ops
-                        .iter()
-                        .any(|o| matches!(o.value, DataOp::Window { .. }))
-                })
-        });
-        let loss = t.head.as_ref().map(|h| h.loss.clone()).unwrap_or_default();
-        losses.push(LossTerm {
-            key: format!("{}.{loss}", t.name),
-            token: t.id,
-            targets,
-            average: "entries".into(),
-            padded,
-        });
-    }
     let mut seen_segments: Vec<usize> = positions.iter().map(|p| p.segment).collect();
     seen_segments.sort_unstable();
     seen_segments.dedup();
-    let bindings = seen_segments
+    let bindings: Vec<BindingIr> = seen_segments
         .iter()
         .filter_map(|&sid| {
             let s = segs.get(sid)?;
-            let b = s
-                .from
-                .as_ref()
-                .or(spec.token(&s.token.value).and_then(|t| t.from.as_ref()));
+            let b = spec.binding_of(s);
             Some(BindingIr {
                 segment: sid,
                 token: s.token.value.clone(),
@@ -464,6 +428,30 @@ fn program(
             })
         })
         .collect();
+    let mut losses: Vec<LossTerm> = Vec::new();
+    for t in tokens.iter().filter(|t| !t.control) {
+        let targets: Vec<usize> = positions
+            .iter()
+            .filter(|p| p.token == t.id)
+            .map(|p| p.index)
+            .collect();
+        if targets.is_empty() {
+            continue;
+        }
+        // A window can run past the episode end: its padded targets are masked.
+        let padded = bindings
+            .iter()
+            .filter(|b| b.token == t.name)
+            .any(|b| b.ops.iter().any(|o| matches!(o, DataOp::Window { .. })));
+        let loss = t.head.as_ref().map(|h| h.loss.clone()).unwrap_or_default();
+        losses.push(LossTerm {
+            key: format!("{}.{loss}", t.name),
+            token: t.id,
+            targets,
+            average: "entries".into(),
+            padded,
+        });
+    }
     let schedule = Schedule {
         inputs: (0..n).collect(),
         losses,
@@ -501,6 +489,68 @@ fn program(
         schedule,
         cost,
     })
+}
+
+/// The rows of the inference mask of chunk `c` for its empty tokens, over the
+/// stream `prefix ++ predicts`, by the reference rule
+/// `keep(i, j) = (j <= i) || (c[i] == c[last])`, AND the dependency mask.
+fn step_mask(
+    positions: &[PositionIr],
+    prefix: &[usize],
+    predicts: &[usize],
+    c: u32,
+    dep: &dyn Fn(usize, usize) -> bool,
+) -> BitMask {
+    let stream: Vec<usize> = prefix.iter().chain(predicts).copied().collect();
+    let mut mask = BitMask::new(predicts.len(), stream.len());
+    for (r, &q) in predicts.iter().enumerate() {
+        let i = prefix.len() + r;
+        let qi_current = positions.get(q).is_some_and(|p| p.chunk == c);
+        for (j, &key) in stream.iter().enumerate() {
+            mask.set(r, j, (j <= i || qi_current) && dep(q, key));
+        }
+    }
+    mask
+}
+
+/// Interleaved training must give each empty token of the chunk exactly the
+/// keys the per-chunk inference pass gives it: the real tokens of earlier
+/// chunks (`hat_star`) and the empty tokens of its own chunk (`hat_hat`).
+/// A difference means training and inference disagree (for instance a
+/// train-only token that training shows and inference lacks).
+fn check_step(
+    positions: &[PositionIr],
+    prefix: &[usize],
+    predicts: &[usize],
+    mask: &BitMask,
+    hat_star: &BitMask,
+    hat_hat: &BitMask,
+) -> Result<(), String> {
+    let n = positions.len();
+    let stream: Vec<usize> = prefix.iter().chain(predicts).copied().collect();
+    for (r, &q) in predicts.iter().enumerate() {
+        let mut inference = BitMask::new(1, n);
+        for (j, &key) in stream.iter().enumerate() {
+            if mask.get(r, j) {
+                inference.set(0, key, true);
+            }
+        }
+        for key in 0..n {
+            let train = hat_star.get(q, key) || hat_hat.get(q, key);
+            if train != inference.get(0, key) {
+                let what = match positions.get(key) {
+                    Some(k) if k.train_only => format!("train-only position {key}"),
+                    _ => format!("position {key}"),
+                };
+                return Err(format!(
+                    "position {q} {} {what} in training but {} at inference",
+                    if train { "sees" } else { "does not see" },
+                    if train { "not" } else { "does" },
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn cost(
@@ -543,5 +593,52 @@ fn cost(
         interleaved_macs,
         mac_ratio: ratio(naive_macs, interleaved_macs),
         decoding_steps,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pos(index: usize, chunk: u32, train_only: bool) -> PositionIr {
+        PositionIr {
+            index,
+            token: index,
+            name: format!("t{index}"),
+            segment: index,
+            index_in_segment: 0,
+            chunk,
+            index_in_chunk: 0,
+            control: false,
+            generated: !train_only,
+            train_only,
+            executed: false,
+        }
+    }
+
+    #[test]
+    fn step_check_catches_a_train_only_key() {
+        // t0 is train-only in chunk 0, t1 is generated in chunk 1: training
+        // shows t0 to t1's empty token, inference cannot.
+        let positions = vec![pos(0, 0, true), pos(1, 1, false)];
+        let mut hat_star = BitMask::new(2, 2);
+        hat_star.fill(1, 0, 1);
+        let mut hat_hat = BitMask::new(2, 2);
+        hat_hat.fill(0, 0, 1);
+        hat_hat.fill(1, 1, 2);
+        let dep = |_: usize, _: usize| true;
+        let mask = step_mask(&positions, &[], &[1], 1, &dep);
+        let e = check_step(&positions, &[], &[1], &mask, &hat_star, &hat_hat);
+        assert!(
+            e.as_ref()
+                .is_err_and(|m| m.contains("train-only position 0")),
+            "{e:?}"
+        );
+        // Without the train-only key both passes agree.
+        let hat_star = BitMask::new(2, 2);
+        assert_eq!(
+            check_step(&positions, &[], &[1], &mask, &hat_star, &hat_hat),
+            Ok(())
+        );
     }
 }

@@ -4,7 +4,7 @@
 //! value, flags with none, and self-contained terms such as `pixel[96, 96]`
 //! whose key is their head word. Unknown words get "did you mean".
 
-use crate::diagnostics::{Code, Diagnostic, did_you_mean};
+use crate::diagnostics::{Code, Diagnostic, backticked, did_you_mean_or};
 use crate::source::Span;
 use crate::syntax::ast::{Term, TermKind};
 
@@ -190,12 +190,8 @@ impl Schema {
     fn unknown(&self, t: &Term) -> Diagnostic {
         match t.head_word() {
             Some(w) => {
-                let help =
-                    did_you_mean(w, self.keys.iter().map(|(k, _)| *k)).unwrap_or_else(|| {
-                        let keys: Vec<String> =
-                            self.keys.iter().map(|(k, _)| format!("`{k}`")).collect();
-                        format!("a {} takes {}", self.what, keys.join(", "))
-                    });
+                let keys: Vec<&str> = self.keys.iter().map(|(k, _)| *k).collect();
+                let help = did_you_mean_or(w, &keys, &format!("a {} takes", self.what));
                 Diagnostic::new(
                     Code::UnknownAttribute,
                     t.span,
@@ -205,12 +201,7 @@ impl Schema {
                 .help(help)
             }
             None => {
-                let keys: Vec<String> = self
-                    .keys
-                    .iter()
-                    .take(6)
-                    .map(|(k, _)| format!("`{k}`"))
-                    .collect();
+                let keys = backticked(self.keys.iter().take(6).map(|(k, _)| *k));
                 Diagnostic::new(
                     Code::InvalidValue,
                     t.span,
@@ -222,8 +213,7 @@ impl Schema {
                 )
                 .label("unexpected here")
                 .help(format!(
-                    "attributes are written `key value`, such as {}",
-                    keys.join(", ")
+                    "attributes are written `key value`, such as {keys}"
                 ))
             }
         }
@@ -410,9 +400,7 @@ impl Values<'_> {
         if options.contains(&s) {
             return Some(s);
         }
-        let list: Vec<String> = options.iter().map(|o| format!("`{o}`")).collect();
-        let help = did_you_mean(s, options.iter().copied())
-            .unwrap_or_else(|| format!("use one of {}", list.join(", ")));
+        let help = did_you_mean_or(s, options, "use one of");
         let d = Diagnostic::new(
             Code::InvalidValue,
             t.span,

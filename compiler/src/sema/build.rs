@@ -1,7 +1,7 @@
 //! Statements to the typed [`Spec`]: keywords, attributes, values.
 
 use super::attrs::{Arity, Attrs, Schema, Values, read_call};
-use crate::diagnostics::{Code, Diagnostic, did_you_mean};
+use crate::diagnostics::{Code, Diagnostic, backticked, did_you_mean, did_you_mean_or};
 use crate::source::Span;
 use crate::spec::*;
 use crate::syntax::ast::{Ident, Stmt, Term, TermKind};
@@ -145,17 +145,7 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
                 .help("put each spec in its own file"),
             ),
             other => {
-                let help =
-                    did_you_mean(other, SPEC_KEYWORDS.iter().copied()).unwrap_or_else(|| {
-                        format!(
-                            "a spec holds {}",
-                            SPEC_KEYWORDS
-                                .iter()
-                                .map(|k| format!("`{k}`"))
-                                .collect::<Vec<_>>()
-                                .join(", ")
-                        )
-                    });
+                let help = did_you_mean_or(other, SPEC_KEYWORDS, "a spec holds");
                 b.err(
                     Diagnostic::new(
                         Code::UnknownKeyword,
@@ -1181,22 +1171,24 @@ impl B<'_> {
     }
 
     fn data_op(&mut self, t: &Term) -> Option<DataOp> {
-        const OPS: &[&str] = &[
-            "window",
-            "history",
-            "resample",
-            "reverse",
-            "pixels",
-            "pixel_coords",
-            "slice",
-            "select",
-            "flatten",
-            "discretise",
-            "project",
-            "minmax",
-            "meanstd",
-            "euler",
+        /// Every derivation with how it is written (for "is written" help).
+        const OPS: &[(&str, &str)] = &[
+            ("window", "window(N) or window(N, start S)"),
+            ("history", "history(N)"),
+            ("resample", "resample(N)"),
+            ("reverse", "reverse"),
+            ("pixels", "pixels(WIDTH, HEIGHT)"),
+            ("pixel_coords", "pixel_coords(WIDTH, HEIGHT)"),
+            ("slice", "slice(START..END)"),
+            ("select", "select(INDEX)"),
+            ("flatten", "flatten"),
+            ("discretise", "discretise(BINS, LO..HI)"),
+            ("project", "project(camera NAME)"),
+            ("minmax", "minmax"),
+            ("meanstd", "meanstd"),
+            ("euler", "euler"),
         ];
+        let names: Vec<&str> = OPS.iter().map(|(n, _)| *n).collect();
         let (name, args): (&str, &[Vec<Term>]) = match &t.kind {
             TermKind::Ident(n) => (n.as_str(), &[]),
             TermKind::Call { name, args } => (name.text.as_str(), args.as_slice()),
@@ -1210,24 +1202,11 @@ impl B<'_> {
                     .label("not a derivation")
                     .help(format!(
                         "derivations are {}",
-                        OPS.iter()
-                            .map(|o| format!("`{o}`"))
-                            .collect::<Vec<_>>()
-                            .join(", ")
+                        backticked(names.iter().copied())
                     )),
                 );
                 return None;
             }
-        };
-        let arity_err = |b: &mut Self, usage: &str| {
-            b.err(
-                Diagnostic::new(
-                    Code::InvalidValue,
-                    t.span,
-                    format!("`{name}` is written `{usage}`"),
-                )
-                .label("wrong arguments"),
-            );
         };
         let single = |a: &[Vec<Term>]| -> Option<Vec<Term>> {
             a.iter()
@@ -1368,65 +1347,31 @@ impl B<'_> {
                     cameras,
                 })
             }
-            ("window", _) => {
-                arity_err(self, "window(N)");
-                None
-            }
-            ("history", _) => {
-                arity_err(self, "history(N)");
-                None
-            }
-            ("resample", _) => {
-                arity_err(self, "resample(N)");
-                None
-            }
-            ("reverse" | "flatten", _) => {
-                arity_err(self, name);
-                None
-            }
-            ("pixels", _) => {
-                arity_err(self, "pixels(WIDTH, HEIGHT)");
-                None
-            }
-            ("slice", _) => {
-                arity_err(self, "slice(START..END)");
-                None
-            }
-            ("select", _) => {
-                arity_err(self, "select(INDEX)");
-                None
-            }
-            ("discretise", _) => {
-                arity_err(self, "discretise(BINS, LO..HI)");
-                None
-            }
-            ("pixel_coords", _) => {
-                arity_err(self, "pixel_coords(WIDTH, HEIGHT)");
-                None
-            }
-            ("minmax" | "meanstd" | "euler", _) => {
-                arity_err(self, name);
-                None
-            }
             _ => {
-                let help = did_you_mean(name, OPS.iter().copied()).unwrap_or_else(|| {
-                    format!(
-                        "derivations are {}",
-                        OPS.iter()
-                            .map(|o| format!("`{o}`"))
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    )
-                });
-                self.err(
-                    Diagnostic::new(
-                        Code::UnknownName,
-                        t.span,
-                        format!("unknown derivation `{name}`"),
-                    )
-                    .label("not a derivation")
-                    .help(help),
-                );
+                match OPS.iter().find(|(n, _)| *n == name) {
+                    // A known derivation with the wrong arguments.
+                    Some((_, usage)) => self.err(
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            t.span,
+                            format!("`{name}` is written `{usage}`"),
+                        )
+                        .label("wrong arguments"),
+                    ),
+                    None => self.err(
+                        Diagnostic::new(
+                            Code::UnknownName,
+                            t.span,
+                            format!("unknown derivation `{name}`"),
+                        )
+                        .label("not a derivation")
+                        .help(did_you_mean_or(
+                            name,
+                            &names,
+                            "derivations are",
+                        )),
+                    ),
+                }
                 None
             }
         }

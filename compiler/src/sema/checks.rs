@@ -4,7 +4,7 @@
 
 use super::build::duplicate;
 use super::layout::Layout;
-use crate::diagnostics::{Code, Diagnostic, did_you_mean};
+use crate::diagnostics::{Code, Diagnostic, backticked, did_you_mean_or};
 use crate::source::Span;
 use crate::spec::*;
 use std::collections::BTreeSet;
@@ -26,15 +26,6 @@ pub fn check(spec: &Spec, layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
     c.sequence();
     c.layouts(layouts);
     c.bindings();
-}
-
-fn names_list<'a>(it: impl Iterator<Item = &'a str>) -> String {
-    let v: Vec<String> = it.map(|n| format!("`{n}`")).collect();
-    if v.is_empty() {
-        "none".to_string()
-    } else {
-        v.join(", ")
-    }
 }
 
 impl C<'_> {
@@ -77,16 +68,11 @@ impl C<'_> {
         candidates: Vec<&str>,
         fallback: &str,
     ) {
-        let help = did_you_mean(name, candidates.iter().copied()).unwrap_or_else(|| {
-            if candidates.is_empty() {
-                fallback.to_string()
-            } else {
-                format!(
-                    "declared {what}s: {}",
-                    names_list(candidates.iter().copied())
-                )
-            }
-        });
+        let help = if candidates.is_empty() {
+            fallback.to_string()
+        } else {
+            did_you_mean_or(name, &candidates, &format!("declared {what}s:"))
+        };
         self.err(
             Diagnostic::new(Code::UnknownName, span, format!("unknown {what} `{name}`"))
                 .label(format!("no {what} of this name"))
@@ -489,10 +475,8 @@ impl C<'_> {
             for n in b.from.iter().chain(&b.to) {
                 if !in_seq.contains(n.value.as_str()) {
                     let declared = s.token(&n.value).is_some();
-                    let help =
-                        did_you_mean(&n.value, in_seq.iter().copied()).unwrap_or_else(|| {
-                            format!("the sequence holds {}", names_list(in_seq.iter().copied()))
-                        });
+                    let in_seq: Vec<&str> = in_seq.iter().copied().collect();
+                    let help = did_you_mean_or(&n.value, &in_seq, "the sequence holds");
                     self.err(
                         Diagnostic::new(
                             Code::BlockedUnknownToken,
@@ -723,14 +707,12 @@ impl C<'_> {
         }
         for arm in &b.arms {
             if !classes.contains(&arm.class.value) {
-                let help = did_you_mean(&arm.class.value, classes.iter().map(String::as_str))
-                    .unwrap_or_else(|| {
-                        format!(
-                            "`{}` has classes {}",
-                            b.selector.value,
-                            names_list(classes.iter().map(String::as_str))
-                        )
-                    });
+                let names: Vec<&str> = classes.iter().map(String::as_str).collect();
+                let help = did_you_mean_or(
+                    &arm.class.value,
+                    &names,
+                    &format!("`{}` has classes", b.selector.value),
+                );
                 self.err(
                     Diagnostic::new(
                         Code::UnknownName,
@@ -758,7 +740,7 @@ impl C<'_> {
                     format!(
                         "branch on `{}` does not cover {}",
                         b.selector.value,
-                        names_list(missing.iter().copied())
+                        backticked(missing.iter().copied())
                     ),
                 )
                 .label("missing arms")
@@ -909,7 +891,7 @@ impl C<'_> {
             let Some(tok) = s.token(&seg.token.value) else {
                 continue;
             };
-            let binding = seg.from.as_ref().or(tok.from.as_ref());
+            let binding = s.binding_of(seg);
             let Some(b) = binding else {
                 if s.dataset.is_some() {
                     self.err(
@@ -1096,14 +1078,8 @@ impl C<'_> {
                 }
                 DataOp::Reverse => {}
                 DataOp::Pixels { width, height } => {
-                    if flow.shape != [2] {
-                        fail(
-                            self,
-                            format!(
-                                "`pixels` maps 2 coordinates, the values here are {}",
-                                shape_str(&flow.shape)
-                            ),
-                        );
+                    if let Some(m) = needs_shape(&flow, &[2], "`pixels` maps 2 coordinates") {
+                        fail(self, m);
                         return None;
                     }
                     flow.pixel = Some((*width, *height));
@@ -1154,14 +1130,10 @@ impl C<'_> {
                     flow.classes = Some(*bins);
                 }
                 DataOp::Project { robot, cameras, .. } => {
-                    if robot.is_none() && flow.shape != [3] {
-                        fail(
-                            self,
-                            format!(
-                                "`project` maps a 3-d point, the values here are {}",
-                                shape_str(&flow.shape)
-                            ),
-                        );
+                    if robot.is_none()
+                        && let Some(m) = needs_shape(&flow, &[3], "`project` maps a 3-d point")
+                    {
+                        fail(self, m);
                         return None;
                     }
                     let views = cameras.len() as u64;
@@ -1172,27 +1144,18 @@ impl C<'_> {
                 }
                 DataOp::Normalize { .. } => {}
                 DataOp::PixelCoords { width, height } => {
-                    if flow.shape != [2] {
-                        fail(
-                            self,
-                            format!(
-                                "`pixel_coords` takes 2 coordinates, the values here are {}",
-                                shape_str(&flow.shape)
-                            ),
-                        );
+                    if let Some(m) = needs_shape(&flow, &[2], "`pixel_coords` takes 2 coordinates")
+                    {
+                        fail(self, m);
                         return None;
                     }
                     flow.pixel = Some((*width, *height));
                 }
                 DataOp::Euler => {
-                    if flow.shape != [4] {
-                        fail(
-                            self,
-                            format!(
-                                "`euler` takes a quaternion of 4 values, the values here are {}",
-                                shape_str(&flow.shape)
-                            ),
-                        );
+                    if let Some(m) =
+                        needs_shape(&flow, &[4], "`euler` takes a quaternion of 4 values")
+                    {
+                        fail(self, m);
                         return None;
                     }
                     flow.shape = vec![3];
@@ -1238,6 +1201,11 @@ struct Flow {
     pixel: Option<(u64, u64)>,
     discrete: bool,
     classes: Option<u64>,
+}
+
+/// The "cannot apply" message when a derivation needs values of shape `want`.
+fn needs_shape(flow: &Flow, want: &[u64], what: &str) -> Option<String> {
+    (flow.shape != want).then(|| format!("{what}, the values here are {}", shape_str(&flow.shape)))
 }
 
 fn shape_str(s: &[u64]) -> String {

@@ -69,7 +69,7 @@ impl Layout {
 #[derive(Clone, Copy)]
 enum Unit<'a> {
     Single(usize, &'a Segment),
-    Mixed(&'a MixedChunk, usize),
+    Mixed(&'a MixedChunk),
 }
 
 type Path<'a> = (Vec<(String, String)>, Vec<Unit<'a>>);
@@ -110,10 +110,7 @@ impl<'a> Walker<'a> {
                     let id = self.id(s);
                     acc.iter_mut().for_each(|p| p.1.push(Unit::Single(id, s)));
                 }
-                SeqItem::Chunk(c) => {
-                    let id = c.segments.first().map(|s| self.id(s)).unwrap_or(usize::MAX);
-                    acc.iter_mut().for_each(|p| p.1.push(Unit::Mixed(c, id)));
-                }
+                SeqItem::Chunk(c) => acc.iter_mut().for_each(|p| p.1.push(Unit::Mixed(c))),
                 SeqItem::Branch(b) => {
                     let mut next = Vec::new();
                     for arm in &b.arms {
@@ -174,7 +171,7 @@ impl<'a> Walker<'a> {
         for unit in path.1 {
             match unit {
                 Unit::Single(_, s) => length = length.saturating_add(s.count.value),
-                Unit::Mixed(c, _) => {
+                Unit::Mixed(c) => {
                     length = c
                         .segments
                         .iter()
@@ -197,13 +194,12 @@ impl<'a> Walker<'a> {
                     }
                     chunk += 1;
                 }
-                Unit::Mixed(c, first_id) => {
+                Unit::Mixed(c) => {
                     let mut idx = 0u32;
-                    for (k, s) in c.segments.iter().enumerate() {
-                        for i in 0..s.count.value.min(MAX_POSITIONS as u64) {
-                            let sid = first_id.saturating_add(k);
+                    for s in &c.segments {
+                        let sid = self.id(s);
+                        for _ in 0..s.count.value.min(MAX_POSITIONS as u64) {
                             let n = seen.entry(sid).or_insert(0);
-                            let _ = i;
                             positions.push(self.position(sid, s, *n, chunk, idx));
                             *n += 1;
                             idx += 1;
@@ -293,6 +289,12 @@ pub fn segment_totals(spec: &Spec) -> Vec<u64> {
 
 /// Every layout of the spec: per stage, per branch combination (at most [`MAX_LAYOUTS`]).
 pub fn layouts(spec: &Spec) -> Vec<Layout> {
+    expand(spec).0
+}
+
+/// The layouts, and whether more than [`MAX_LAYOUTS`] exist (then only the
+/// first are returned, and the checker reports the spec).
+pub fn expand(spec: &Spec) -> (Vec<Layout>, bool) {
     let mut w = Walker {
         spec,
         order: Vec::new(),
@@ -316,12 +318,11 @@ pub fn layouts(spec: &Spec) -> Vec<Layout> {
     } else {
         for st in stages {
             for p in w.paths(&st.items) {
-                if out.len() < MAX_LAYOUTS {
-                    out.push(w.layout(Some(st.name.value.clone()), p));
-                }
+                out.push(w.layout(Some(st.name.value.clone()), p));
             }
         }
     }
+    let truncated = w.truncated || out.len() > MAX_LAYOUTS;
     out.truncate(MAX_LAYOUTS);
-    out
+    (out, truncated)
 }

@@ -2,7 +2,7 @@
 //! warning that `allow NAME` silences.
 
 use super::layout::{Layout, segments};
-use crate::diagnostics::{CODES, Code, Diagnostic, Group, did_you_mean};
+use crate::diagnostics::{CODES, Code, Diagnostic, Group, did_you_mean_or};
 use crate::spec::{Embed, FeatureMap, Head, Source, Spec};
 use std::collections::BTreeSet;
 
@@ -33,16 +33,10 @@ pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
     for e in &spec.encoders {
         read.extend(e.inputs.iter().map(|i| i.value.as_str()));
     }
-    let mut bindings = Vec::new();
-    for s in segments(spec) {
-        bindings.extend(s.from.iter());
-    }
-    for t in &spec.tokens {
-        if used_tokens.contains(t.name.value.as_str()) {
-            bindings.extend(t.from.iter());
-        }
-    }
-    for b in bindings {
+    for b in segments(spec)
+        .into_iter()
+        .filter_map(|s| spec.binding_of(s))
+    {
         if let Source::Obs(o) = &b.source.value {
             read.insert(o);
         }
@@ -111,16 +105,7 @@ pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
             .iter()
             .any(|c| c.group == Group::Lint && (c.name == a.value || c.code == a.value));
         if !known {
-            let help = did_you_mean(&a.value, lints.iter().copied()).unwrap_or_else(|| {
-                format!(
-                    "lints are {}",
-                    lints
-                        .iter()
-                        .map(|l| format!("`{l}`"))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                )
-            });
+            let help = did_you_mean_or(&a.value, &lints, "lints are");
             diags.push(
                 Diagnostic::new(
                     Code::UnknownLint,

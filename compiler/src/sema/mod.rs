@@ -272,7 +272,24 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
     let spec = build::build(spec_stmt, &mut diags);
     let mut lint_diags = Vec::new();
     if let Some(spec) = &spec {
-        let layouts = layout::layouts(spec);
+        let (layouts, truncated) = layout::expand(spec);
+        if truncated {
+            diags.push(
+                Diagnostic::new(
+                    Code::TooManyPaths,
+                    Span {
+                        end: spec.sequence.span.start + "sequence".len() as u32,
+                        ..spec.sequence.span
+                    },
+                    format!(
+                        "the sequence expands to more than {} layouts",
+                        layout::MAX_LAYOUTS
+                    ),
+                )
+                .label("every branch choice multiplies the layouts")
+                .help("nest the branches that depend on each other, or split the spec"),
+            );
+        }
         checks::check(spec, &layouts, &mut diags);
         lints::lint(spec, &layouts, &mut lint_diags);
     }
