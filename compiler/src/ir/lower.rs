@@ -494,6 +494,8 @@ fn program(
 /// The rows of the inference mask of chunk `c` for its empty tokens, over the
 /// stream `prefix ++ predicts`, by the reference rule
 /// `keep(i, j) = (j <= i) || (c[i] == c[last])`, AND the dependency mask.
+/// A row depends only on the query's token type, so each distinct type's row
+/// is computed once and copied.
 fn step_mask(
     positions: &[PositionIr],
     prefix: &[usize],
@@ -503,12 +505,23 @@ fn step_mask(
 ) -> BitMask {
     let stream: Vec<usize> = prefix.iter().chain(predicts).copied().collect();
     let mut mask = BitMask::new(predicts.len(), stream.len());
+    let mut done: Vec<(usize, usize)> = Vec::new(); // (token type, row holding its mask)
     for (r, &q) in predicts.iter().enumerate() {
-        let i = prefix.len() + r;
-        let qi_current = positions.get(q).is_some_and(|p| p.chunk == c);
-        for (j, &key) in stream.iter().enumerate() {
-            mask.set(r, j, (j <= i || qi_current) && dep(q, key));
+        let Some(qp) = positions.get(q) else { continue };
+        if let Some(&(_, from)) = done.iter().find(|(t, _)| *t == qp.token) {
+            let words = mask.row(from).to_vec();
+            mask.set_row(r, &words);
+            continue;
         }
+        let i = prefix.len() + r;
+        let upto = if qp.chunk == c { stream.len() } else { i + 1 };
+        mask.fill(r, 0, upto);
+        for (j, &key) in stream.iter().enumerate().take(upto) {
+            if !dep(q, key) {
+                mask.set(r, j, false);
+            }
+        }
+        done.push((qp.token, r));
     }
     mask
 }
@@ -517,7 +530,8 @@ fn step_mask(
 /// keys the per-chunk inference pass gives it: the real tokens of earlier
 /// chunks (`hat_star`) and the empty tokens of its own chunk (`hat_hat`).
 /// A difference means training and inference disagree (for instance a
-/// train-only token that training shows and inference lacks).
+/// train-only token that training shows and inference lacks). Compared
+/// word by word over whole rows.
 fn check_step(
     positions: &[PositionIr],
     prefix: &[usize],
@@ -528,27 +542,49 @@ fn check_step(
 ) -> Result<(), String> {
     let n = positions.len();
     let stream: Vec<usize> = prefix.iter().chain(predicts).copied().collect();
+    // Inference rows scattered back to sequence positions, one per distinct mask row.
+    let mut scattered: Vec<(Vec<u64>, BitMask)> = Vec::new();
     for (r, &q) in predicts.iter().enumerate() {
-        let mut inference = BitMask::new(1, n);
-        for (j, &key) in stream.iter().enumerate() {
-            if mask.get(r, j) {
-                inference.set(0, key, true);
+        let mrow = mask.row(r);
+        let idx = match scattered.iter().position(|(w, _)| w.as_slice() == mrow) {
+            Some(k) => k,
+            None => {
+                let mut full = BitMask::new(1, n);
+                for (j, &key) in stream.iter().enumerate() {
+                    if mask.get(r, j) {
+                        full.set(0, key, true);
+                    }
+                }
+                scattered.push((mrow.to_vec(), full));
+                scattered.len() - 1
             }
+        };
+        let Some((_, inference)) = scattered.get(idx) else {
+            continue;
+        };
+        let inf = inference.row(0);
+        let same = hat_star
+            .row(q)
+            .iter()
+            .zip(hat_hat.row(q))
+            .zip(inf)
+            .all(|((a, b), i)| a | b == *i);
+        if same {
+            continue;
         }
-        for key in 0..n {
-            let train = hat_star.get(q, key) || hat_hat.get(q, key);
-            if train != inference.get(0, key) {
-                let what = match positions.get(key) {
-                    Some(k) if k.train_only => format!("train-only position {key}"),
-                    _ => format!("position {key}"),
-                };
-                return Err(format!(
-                    "position {q} {} {what} in training but {} at inference",
-                    if train { "sees" } else { "does not see" },
-                    if train { "not" } else { "does" },
-                ));
-            }
-        }
+        let key = (0..n)
+            .find(|&k| (hat_star.get(q, k) || hat_hat.get(q, k)) != inference.get(0, k))
+            .unwrap_or(0);
+        let train = hat_star.get(q, key) || hat_hat.get(q, key);
+        let what = match positions.get(key) {
+            Some(k) if k.train_only => format!("train-only position {key}"),
+            _ => format!("position {key}"),
+        };
+        return Err(format!(
+            "position {q} {} {what} in training but {} at inference",
+            if train { "sees" } else { "does not see" },
+            if train { "not" } else { "does" },
+        ));
     }
     Ok(())
 }

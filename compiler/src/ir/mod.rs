@@ -331,6 +331,22 @@ impl BitMask {
         }
     }
 
+    /// The packed words of row `i` (bit `j % 64` of word `j / 64` is column `j`).
+    pub fn row(&self, i: usize) -> &[u64] {
+        let stride = self.stride();
+        self.words.get(i * stride..(i + 1) * stride).unwrap_or(&[])
+    }
+
+    /// Overwrites row `i` with packed words of the same width.
+    pub fn set_row(&mut self, i: usize, words: &[u64]) {
+        let stride = self.stride();
+        if let Some(dst) = self.words.get_mut(i * stride..(i + 1) * stride)
+            && dst.len() == words.len()
+        {
+            dst.copy_from_slice(words);
+        }
+    }
+
     /// Whether two masks of one shape share any true entry.
     pub fn intersects(&self, other: &BitMask) -> bool {
         self.words.iter().zip(&other.words).any(|(a, b)| a & b != 0)
