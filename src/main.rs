@@ -13,6 +13,8 @@
 use arpc_compiler::diagnostics::{CODES, Code, Group, RenderOptions, render_human, to_json};
 use arpc_compiler::{FsLoader, check_file};
 use clap::{Parser, Subcommand, ValueEnum};
+
+mod masks_png;
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
@@ -93,6 +95,9 @@ enum Command {
         /// Only the program of this branch choice or stage (`command=reach`, `act`).
         #[arg(long)]
         branch: Option<String>,
+        /// Also draw the masks as a PNG image at this path.
+        #[arg(long)]
+        png: Option<String>,
     },
     /// Print the page of a diagnostic code (`ARP1101` or its name).
     Explain {
@@ -115,10 +120,16 @@ fn main() -> ExitCode {
         } => check(&files, format, color, deny_warnings),
         Command::Fmt { files, check } => fmt(&files, check),
         Command::Explain { code, list } => explain(code.as_deref(), list),
-        Command::Compile { file, output, emit } => compile(&file, output.as_deref(), emit, None),
-        Command::Masks { file, branch } => {
-            compile(&file, None, Some(Emit::Masks), branch.as_deref())
+        Command::Compile { file, output, emit } => {
+            compile(&file, output.as_deref(), emit, None, None)
         }
+        Command::Masks { file, branch, png } => compile(
+            &file,
+            None,
+            Some(Emit::Masks),
+            branch.as_deref(),
+            png.as_deref(),
+        ),
     }
 }
 
@@ -203,7 +214,13 @@ fn lowered(file: &str) -> Result<arpc_compiler::ir::Ir, ExitCode> {
     })
 }
 
-fn compile(file: &str, output: Option<&str>, emit: Option<Emit>, only: Option<&str>) -> ExitCode {
+fn compile(
+    file: &str,
+    output: Option<&str>,
+    emit: Option<Emit>,
+    only: Option<&str>,
+    png: Option<&str>,
+) -> ExitCode {
     let ir = match lowered(file) {
         Ok(ir) => ir,
         Err(code) => return code,
@@ -233,21 +250,29 @@ fn compile(file: &str, output: Option<&str>, emit: Option<Emit>, only: Option<&s
                 );
                 return ExitCode::from(2);
             }
-            for p in progs {
+            for p in &progs {
                 println!("{}", render::masks_text(p));
+            }
+            if let Some(path) = png {
+                let bytes = match masks_png::render(&progs) {
+                    Ok(b) => b,
+                    Err(e) => {
+                        eprintln!("error: cannot draw the masks: {e}");
+                        return ExitCode::from(2);
+                    }
+                };
+                if let Err(code) = write_atomic(path, &bytes) {
+                    return code;
+                }
+                eprintln!("wrote {path}");
             }
         }
         None => {
             let json = part(serde_json::to_string_pretty(&ir));
             match output {
                 Some(path) => {
-                    let tmp = format!("{path}.tmp");
-                    if let Err(e) =
-                        std::fs::write(&tmp, json + "\n").and_then(|()| std::fs::rename(&tmp, path))
-                    {
-                        eprintln!("error: cannot write `{path}`: {e}");
-                        let _ = std::fs::remove_file(&tmp);
-                        return ExitCode::from(2);
+                    if let Err(code) = write_atomic(path, (json + "\n").as_bytes()) {
+                        return code;
                     }
                     eprintln!(
                         "wrote {path} (IR schema {}, {} programs)",
@@ -260,6 +285,18 @@ fn compile(file: &str, output: Option<&str>, emit: Option<Emit>, only: Option<&s
         }
     }
     ExitCode::SUCCESS
+}
+
+/// Writes beside the target, then renames: a kill never leaves half a file.
+fn write_atomic(path: &str, bytes: &[u8]) -> Result<(), ExitCode> {
+    let tmp = format!("{path}.arpc-tmp");
+    std::fs::write(&tmp, bytes)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| {
+            eprintln!("error: cannot write `{path}`: {e}");
+            let _ = std::fs::remove_file(&tmp);
+            ExitCode::from(2)
+        })
 }
 
 fn terminal_width() -> usize {
@@ -300,14 +337,8 @@ fn fmt(files: &[String], check_only: bool) -> ExitCode {
                     eprintln!("{f}: not formatted (run `arpc fmt {f}`)");
                     status = ExitCode::from(1);
                 } else {
-                    // Write beside, then rename: a kill never leaves half a file.
-                    let tmp = format!("{f}.arpc-fmt.tmp");
-                    if let Err(e) =
-                        std::fs::write(&tmp, &out).and_then(|()| std::fs::rename(&tmp, f))
-                    {
-                        eprintln!("error: cannot write `{f}`: {e}");
-                        let _ = std::fs::remove_file(&tmp);
-                        return ExitCode::from(2);
+                    if let Err(code) = write_atomic(f, out.as_bytes()) {
+                        return code;
                     }
                     eprintln!("formatted {f}");
                 }

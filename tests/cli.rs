@@ -113,3 +113,42 @@ fn explain_prints_pages() {
     assert_eq!(code, 0);
     assert!(list.lines().count() >= 36 && out.is_empty());
 }
+
+#[test]
+fn masks_png_is_written() {
+    let dir = std::env::temp_dir().join(format!("arpc-png-{}", std::process::id()));
+    let _ = std::fs::create_dir_all(&dir);
+    let png = dir.join("masks.png");
+    let path = png.to_string_lossy().into_owned();
+    let (code, out, err) = arpc(&[
+        "masks",
+        "specs/rlbench.arpseq",
+        "--branch",
+        "act",
+        "--png",
+        &path,
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains("inference step 9: generate chunk 9 (2 tokens)"),
+        "{out}"
+    );
+    let bytes = std::fs::read(&png).unwrap_or_default();
+    assert_eq!(bytes.get(..8), Some(&b"\x89PNG\r\n\x1a\n"[..]), "not a PNG");
+    let dims = |at: usize| {
+        bytes
+            .get(at..at + 4)
+            .map(|b| u32::from_be_bytes([b[0], b[1], b[2], b[3]]))
+            .unwrap_or(0)
+    };
+    assert!(
+        dims(16) >= 760 && dims(20) > 500,
+        "unexpected size {}x{}",
+        dims(16),
+        dims(20)
+    );
+    let (code, _, err) = arpc(&["masks", "specs/rlbench.arpseq", "--branch", "nope"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("no program `nope`"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -4,7 +4,7 @@
 //! `#` may attend, `.` may not. In the training grid of empty-token queries,
 //! `*` is a real (star) key and `#` an empty (hat) key: one softmax spans both.
 
-use super::{BitMask, Ir, Program};
+use super::{Ir, Program};
 use std::fmt::Write;
 
 fn label(p: &Program, i: usize) -> String {
@@ -34,31 +34,165 @@ fn header(p: &Program, cols: &[usize], out: &mut String) {
     let _ = writeln!(out, "{pad}{line}   (key chunk ids, last digit)");
 }
 
-fn grid(
-    p: &Program,
-    rows: &[usize],
-    cols: &[usize],
-    cell: impl Fn(usize, usize) -> char,
-    out: &mut String,
-) {
-    header(p, cols, out);
-    for (r, &q) in rows.iter().enumerate() {
+fn grid(p: &Program, panel: &Panel, out: &mut String) {
+    header(p, &panel.cols, out);
+    for (r, &q) in panel.rows.iter().enumerate() {
         let mut line = String::new();
         let mut prev = None;
-        for (k, &key) in cols.iter().enumerate() {
+        for (k, &key) in panel.cols.iter().enumerate() {
             let ch = p.positions.get(key).map(|x| x.chunk);
             if prev.is_some() && prev != ch {
                 line.push('|');
             }
             prev = ch;
-            line.push(cell(r, k));
+            line.push(panel.cell(r, k).glyph());
         }
         let _ = writeln!(out, "{} {line}", label(p, q));
     }
 }
 
-fn on(m: &BitMask, i: usize, j: usize) -> bool {
-    m.get(i, j)
+/// What one cell of a mask grid shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cell {
+    /// The query may not attend the key.
+    Blocked,
+    /// The query may attend the key.
+    Attend,
+    /// Training, empty query: attends the real (star) key of an earlier chunk.
+    RealKey,
+    /// Training, empty query: attends the empty (hat) key of its own chunk.
+    EmptyKey,
+}
+
+impl Cell {
+    /// The character the text grids use.
+    pub fn glyph(self) -> char {
+        match self {
+            Cell::Blocked => '.',
+            Cell::Attend | Cell::EmptyKey => '#',
+            Cell::RealKey => '*',
+        }
+    }
+}
+
+/// One mask as a grid: rows are query positions, columns key positions.
+/// Inserted steps (control tokens, no forward pass) have no rows.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Panel {
+    /// What the mask is.
+    pub title: String,
+    /// Query positions.
+    pub rows: Vec<usize>,
+    /// Key positions.
+    pub cols: Vec<usize>,
+    cells: Vec<Cell>,
+}
+
+impl Panel {
+    /// The cell at grid row `r`, column `k`.
+    pub fn cell(&self, r: usize, k: usize) -> Cell {
+        self.cells
+            .get(r * self.cols.len() + k)
+            .copied()
+            .unwrap_or(Cell::Blocked)
+    }
+
+    fn build(
+        title: String,
+        rows: Vec<usize>,
+        cols: Vec<usize>,
+        f: impl Fn(usize, usize) -> Cell,
+    ) -> Self {
+        let mut cells = Vec::with_capacity(rows.len() * cols.len());
+        for r in 0..rows.len() {
+            for k in 0..cols.len() {
+                cells.push(f(r, k));
+            }
+        }
+        Panel {
+            title,
+            rows,
+            cols,
+            cells,
+        }
+    }
+}
+
+/// Every mask of one program as grids: the inference step masks (prefix
+/// rows included), then the two training grids. The text and the PNG
+/// renderings both draw these.
+pub fn mask_panels(p: &Program) -> Vec<Panel> {
+    let tm = &p.train_masks;
+    let mut out = Vec::new();
+    for (k, s) in p.steps.iter().enumerate() {
+        if s.action == "insert" {
+            out.push(Panel::build(
+                format!(
+                    "inference step {k}: chunk {} is inserted (control tokens, no forward pass)",
+                    s.chunk
+                ),
+                Vec::new(),
+                Vec::new(),
+                |_, _| Cell::Blocked,
+            ));
+            continue;
+        }
+        let cols: Vec<usize> = s.prefix.iter().chain(&s.predicts).copied().collect();
+        let np = s.prefix.len();
+        let title = format!(
+            "inference step {k}: generate chunk {} ({} tokens) from a prefix of {} real tokens",
+            s.chunk,
+            s.predicts.len(),
+            s.prefix.len()
+        );
+        let attend = |r: usize, k: usize| {
+            if r < np {
+                // prefix rows: causal over real tokens (the star-star rows)
+                cols.get(r)
+                    .zip(cols.get(k))
+                    .is_some_and(|(&q, &key)| tm.star_star.get(q, key))
+            } else {
+                s.mask.get(r - np, k)
+            }
+        };
+        let cell = |r, k| {
+            if attend(r, k) {
+                Cell::Attend
+            } else {
+                Cell::Blocked
+            }
+        };
+        out.push(Panel::build(title, cols.clone(), cols.clone(), cell));
+    }
+    let all: Vec<usize> = (0..p.positions.len()).collect();
+    out.push(Panel::build(
+        "training, real queries -> real keys (causal)".to_string(),
+        all.clone(),
+        all.clone(),
+        |r, k| {
+            if tm.star_star.get(r, k) {
+                Cell::Attend
+            } else {
+                Cell::Blocked
+            }
+        },
+    ));
+    out.push(Panel::build(
+        "training, empty queries -> real keys of earlier chunks (*) and empty keys of their chunk (#), one softmax"
+            .to_string(),
+        all.clone(),
+        all,
+        |r, k| {
+            if tm.hat_star.get(r, k) {
+                Cell::RealKey
+            } else if tm.hat_hat.get(r, k) {
+                Cell::EmptyKey
+            } else {
+                Cell::Blocked
+            }
+        },
+    ));
+    out
 }
 
 /// The layout of every program, one line per position.
@@ -99,76 +233,12 @@ pub fn layout_text(ir: &Ir) -> String {
 pub fn masks_text(p: &Program) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "program {}", p.name);
-    for (k, s) in p.steps.iter().enumerate() {
-        if s.action == "insert" {
-            let _ = writeln!(
-                out,
-                "\ninference step {k}: chunk {} is inserted (control tokens, no forward pass)",
-                s.chunk
-            );
-            continue;
+    for panel in mask_panels(p) {
+        let _ = writeln!(out, "\n{}", panel.title);
+        if !panel.rows.is_empty() {
+            grid(p, &panel, &mut out);
         }
-        let _ = writeln!(
-            out,
-            "\ninference step {k}: generate chunk {} ({} tokens) from a prefix of {} real tokens",
-            s.chunk,
-            s.predicts.len(),
-            s.prefix.len()
-        );
-        let cols: Vec<usize> = s.prefix.iter().chain(&s.predicts).copied().collect();
-        let np = s.prefix.len();
-        grid(
-            p,
-            &cols,
-            &cols,
-            |r, k| {
-                let may = if r < np {
-                    // prefix rows: causal over real tokens (the star-star rows)
-                    cols.get(r)
-                        .zip(cols.get(k))
-                        .is_some_and(|(&q, &key)| on(&p.train_masks.star_star, q, key))
-                } else {
-                    on(&s.mask, r - np, k)
-                };
-                if may { '#' } else { '.' }
-            },
-            &mut out,
-        );
     }
-    let all: Vec<usize> = (0..p.positions.len()).collect();
-    let _ = writeln!(out, "\ntraining, real queries -> real keys (causal)");
-    grid(
-        p,
-        &all,
-        &all,
-        |r, k| {
-            if on(&p.train_masks.star_star, r, k) {
-                '#'
-            } else {
-                '.'
-            }
-        },
-        &mut out,
-    );
-    let _ = writeln!(
-        out,
-        "\ntraining, empty queries -> real keys of earlier chunks (*) and empty keys of their chunk (#), one softmax"
-    );
-    grid(
-        p,
-        &all,
-        &all,
-        |r, k| {
-            if on(&p.train_masks.hat_star, r, k) {
-                '*'
-            } else if on(&p.train_masks.hat_hat, r, k) {
-                '#'
-            } else {
-                '.'
-            }
-        },
-        &mut out,
-    );
     out
 }
 
