@@ -303,6 +303,93 @@ pub fn invariants(p: &Program) {
     }
 }
 
+/// The reference rules (reference-semantics.md 1.7), written out directly
+/// from chunk ids and blocked type pairs, for every program of every spec.
+#[test]
+fn every_spec_follows_the_reference_mask_rules() {
+    for f in common::files("specs", "arpseq") {
+        let c = common::check_path(&common::rel(&f));
+        let Some(spec) = c.spec else {
+            unreachable!("{} must check", f.display())
+        };
+        let Ok(ir) = lower(&spec) else { unreachable!() };
+        let blocked: Vec<(String, String)> = spec
+            .sequence
+            .blocked
+            .iter()
+            .flat_map(|b| {
+                b.from
+                    .iter()
+                    .flat_map(|q| b.to.iter().map(|k| (q.value.clone(), k.value.clone())))
+            })
+            .collect();
+        for p in &ir.programs {
+            let ch: Vec<u32> = p.positions.iter().map(|x| x.chunk).collect();
+            let dep = |i: usize, j: usize| {
+                !blocked.contains(&(p.positions[i].name.clone(), p.positions[j].name.clone()))
+            };
+            let n = ch.len();
+            let grid = |f: &dyn Fn(usize, usize) -> bool| -> Vec<String> {
+                (0..n)
+                    .map(|i| {
+                        (0..n)
+                            .map(|j| if f(i, j) && dep(i, j) { '1' } else { '0' })
+                            .collect()
+                    })
+                    .collect()
+            };
+            let what = format!("{} / {}", f.display(), p.name);
+            assert_eq!(
+                p.train_masks.star_star.to_rows(),
+                grid(&|i, j| j <= i),
+                "{what}: star -> star"
+            );
+            assert_eq!(
+                p.train_masks.hat_star.to_rows(),
+                grid(&|i, j| ch[j] < ch[i]),
+                "{what}: hat -> star"
+            );
+            assert_eq!(
+                p.train_masks.hat_hat.to_rows(),
+                grid(&|i, j| ch[j] == ch[i]),
+                "{what}: hat -> hat"
+            );
+            for s in p.steps.iter().filter(|s| s.action == "generate") {
+                // The step's stream: real tokens of earlier chunks that exist at inference, then the chunk.
+                let stream: Vec<usize> = (0..n)
+                    .filter(|&j| {
+                        (ch[j] < s.chunk && !p.positions[j].train_only) || ch[j] == s.chunk
+                    })
+                    .collect();
+                let last = s.chunk;
+                let want: Vec<String> = stream
+                    .iter()
+                    .enumerate()
+                    .map(|(a, &i)| {
+                        stream
+                            .iter()
+                            .enumerate()
+                            .map(|(b, &j)| {
+                                if (b <= a || ch[i] == last) && dep(i, j) {
+                                    '1'
+                                } else {
+                                    '0'
+                                }
+                            })
+                            .collect()
+                    })
+                    .collect();
+                assert_eq!(
+                    step_rows(p, s.chunk),
+                    want,
+                    "{what}: inference step for chunk {}",
+                    s.chunk
+                );
+            }
+        }
+    }
+}
+
 #[test]
 fn snapshots_of_layouts_masks_and_costs() {
     for f in common::files("specs", "arpseq") {
