@@ -1,0 +1,669 @@
+//! Heads (the reference's "predictors"): Gaussian mixtures, class logits and
+//! pixel heatmaps, with their losses, log-densities and samplers.
+//!
+//! Sign convention: every `log_prob` here is `+log p` (the reference mixes
+//! signs between heads; arpc does not).
+
+use crate::error::{Result, RuntimeError};
+use crate::model::{Mlp, linear};
+use crate::sample::Rng;
+use crate::spec::TokenSpec;
+use arpc_compiler::spec::{FeatureMap, Head, TokenKind};
+use burn::module::{Module, Param};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, DropoutConfig, Linear, PaddingConfig2d};
+use burn::prelude::*;
+use burn::tensor::activation::{elu, gelu, log_softmax, relu, softmax};
+use burn::tensor::ops::PadMode;
+
+const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
+/// GaussianNLL's variance floor (PyTorch's `eps`).
+pub const GAUSSIAN_VAR_FLOOR: f64 = 1e-6;
+
+/// The correlation projection of a pixel head: 1x1 conv, BN, ELU, 5x5
+/// depthwise conv, BN, ELU, 1x1 conv, BN, ELU.
+#[derive(Module, Debug)]
+pub struct CorrProj {
+    /// 1x1, C -> c.
+    pub c0: Conv2d,
+    /// BN.
+    pub b1: BatchNorm,
+    /// 5x5 depthwise.
+    pub c3: Conv2d,
+    /// BN.
+    pub b4: BatchNorm,
+    /// 1x1.
+    pub c6: Conv2d,
+    /// BN.
+    pub b7: BatchNorm,
+}
+
+/// The low-resolution logit branch.
+#[derive(Module, Debug)]
+pub struct NetOut {
+    /// 3x3, c -> h.
+    pub c0: Conv2d,
+    /// 3x3, h -> h.
+    pub c2: Conv2d,
+    /// 3x3, h -> 1.
+    pub c4: Conv2d,
+}
+
+/// The convex-upsampling weight branch.
+#[derive(Module, Debug)]
+pub struct NetMask {
+    /// 3x3, c -> h.
+    pub c0: Conv2d,
+    /// 1x1, h -> 9 r².
+    pub c2: Conv2d,
+}
+
+/// RAFT-style convex upsampler of low-resolution logits.
+#[derive(Module, Debug)]
+pub struct ConvUpsample {
+    /// Logit branch.
+    pub net_out: NetOut,
+    /// Weight branch.
+    pub net_mask: NetMask,
+    /// Factor r.
+    pub up: usize,
+}
+
+/// The head of one token type; unused parts are `None` (control tokens have none at all).
+#[derive(Module, Debug)]
+pub struct Predictor {
+    /// GMM head MLP (`n -> n -> out`, exact GELU).
+    pub mlp: Option<Mlp>,
+    /// Class logits.
+    pub linear: Option<Linear>,
+    /// Learned pixel feature map `[1, C, h, w]`.
+    pub attn_with: Option<Param<Tensor<4>>>,
+    /// Optional correlation projection.
+    pub corr_proj: Option<CorrProj>,
+    /// Upsampler.
+    pub upsample: Option<ConvUpsample>,
+}
+
+fn conv(cin: usize, cout: usize, k: usize, groups: usize, device: &Device) -> Conv2d {
+    Conv2dConfig::new([cin, cout], [k, k])
+        .with_padding(PaddingConfig2d::Explicit(k / 2, k / 2, k / 2, k / 2))
+        .with_groups(groups)
+        .init(device)
+}
+
+fn bn(c: usize, device: &Device) -> BatchNorm {
+    BatchNormConfig::new(c)
+        .with_epsilon(1e-5)
+        .with_momentum(0.1)
+        .init(device)
+}
+
+/// BatchNorm with batch statistics (`batch = true`, as inside the reference's
+/// loss) or running statistics.
+fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
+    let [_, c, _, _] = x.dims();
+    let (mean, var) = if batch {
+        let mean = x.clone().mean_dim(0).mean_dim(2).mean_dim(3); // [1, C, 1, 1]
+        let var = (x.clone() - mean.clone())
+            .powi_scalar(2)
+            .mean_dim(0)
+            .mean_dim(2)
+            .mean_dim(3);
+        (mean, var)
+    } else {
+        (
+            b.running_mean.value().reshape([1, c, 1, 1]),
+            b.running_var.value().reshape([1, c, 1, 1]),
+        )
+    };
+    let g = b.gamma.val().reshape([1, c, 1, 1]);
+    let be = b.beta.val().reshape([1, c, 1, 1]);
+    (x - mean) / (var.add_scalar(b.epsilon)).sqrt() * g + be
+}
+
+impl CorrProj {
+    fn forward(&self, x: Tensor<4>, batch: bool) -> Tensor<4> {
+        let x = elu(batch_norm(&self.b1, self.c0.forward(x), batch), 1.0);
+        let x = elu(batch_norm(&self.b4, self.c3.forward(x), batch), 1.0);
+        elu(batch_norm(&self.b7, self.c6.forward(x), batch), 1.0)
+    }
+}
+
+impl ConvUpsample {
+    /// `[N, c, h, w]` -> logits `[N, h r, w r]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
+        let [n, _, h, w] = x.dims();
+        let r = self.up;
+        let o = &self.net_out;
+        let low =
+            o.c4.forward(relu(o.c2.forward(relu(o.c0.forward(x.clone()))))); // [N,1,h,w]
+        let m = &self.net_mask;
+        let mask = m.c2.forward(relu(m.c0.forward(x))).mul_scalar(0.1); // [N, 9 r², h, w]
+        let mask = softmax(mask.reshape([n, 9, r * r * h * w]), 1).reshape([n, 9, r * r, h * w]);
+        let padded = low.pad((1, 1, 1, 1), PadMode::Constant(0.0)); // [N,1,h+2,w+2]
+        let mut taps = Vec::with_capacity(9);
+        for dy in 0..3 {
+            for dx in 0..3 {
+                taps.push(
+                    padded
+                        .clone()
+                        .slice([0..n, 0..1, dy..dy + h, dx..dx + w])
+                        .reshape([n, 1, 1, h * w]),
+                );
+            }
+        }
+        let unf = Tensor::cat(taps, 1); // [N, 9, 1, hw]
+        let out = (mask * unf).sum_dim(1).reshape([n, r, r, h, w]); // (i, j, y, x)
+        out.permute([0, 3, 1, 4, 2]).reshape([n, h * r, w * r])
+    }
+}
+
+impl Predictor {
+    /// The head of `t` (empty for control tokens).
+    pub fn new(t: &TokenSpec, n: usize, device: &Device) -> Result<Self> {
+        let mut p = Predictor {
+            mlp: None,
+            linear: None,
+            attn_with: None,
+            corr_proj: None,
+            upsample: None,
+        };
+        let Some(head) = &t.head else { return Ok(p) };
+        let out = usize::try_from(head.out_dim)
+            .map_err(|_| RuntimeError::InvalidIr("head size does not fit".into()))?;
+        match &head.kind {
+            Head::Gmm { .. } => {
+                p.mlp = Some(Mlp {
+                    fc1: linear(n, n, device),
+                    fc2: linear(n, out, device),
+                    drop: DropoutConfig::new(0.0).init(),
+                })
+            }
+            Head::Classes => p.linear = Some(linear(n, out, device)),
+            Head::Heatmap {
+                map,
+                up,
+                corr_dim,
+                hidden_mult,
+                ..
+            } => {
+                let channels = match map {
+                    FeatureMap::Learned {
+                        channels,
+                        height,
+                        width,
+                    } => {
+                        let shape = [1, *channels as usize, *height as usize, *width as usize];
+                        p.attn_with = Some(Param::from_tensor(
+                            Tensor::random(
+                                shape,
+                                burn::tensor::Distribution::Normal(0.0, 1.0),
+                                device,
+                            )
+                            .mul_scalar(0.02),
+                        ));
+                        *channels as usize
+                    }
+                    FeatureMap::Context { .. } => head.map.map(|m| m[0] as usize).unwrap_or(n),
+                };
+                if channels != n {
+                    return Err(RuntimeError::Unsupported(format!(
+                        "the heatmap head of `{}` multiplies a {n}-wide token into a {channels}-channel map; they must be equal",
+                        t.name
+                    )));
+                }
+                let c = if *corr_dim > 0 {
+                    let cd = *corr_dim as usize;
+                    p.corr_proj = Some(CorrProj {
+                        c0: conv(channels, cd, 1, 1, device),
+                        b1: bn(cd, device),
+                        c3: conv(cd, cd, 5, cd, device),
+                        b4: bn(cd, device),
+                        c6: conv(cd, cd, 1, 1, device),
+                        b7: bn(cd, device),
+                    });
+                    cd
+                } else {
+                    channels
+                };
+                let hidden = if head.hidden > 0 {
+                    head.hidden as usize
+                } else {
+                    ((c as f64) * hidden_mult).round() as usize
+                };
+                let r = *up as usize;
+                p.upsample = Some(ConvUpsample {
+                    net_out: NetOut {
+                        c0: conv(c, hidden, 3, 1, device),
+                        c2: conv(hidden, hidden, 3, 1, device),
+                        c4: conv(hidden, 1, 3, 1, device),
+                    },
+                    net_mask: NetMask {
+                        c0: conv(c, hidden, 3, 1, device),
+                        c2: conv(hidden, 9 * r * r, 1, 1, device),
+                    },
+                    up: r,
+                });
+            }
+        }
+        Ok(p)
+    }
+
+    /// The head's raw output for empty-token outputs `h` `[N, n]`: GMM
+    /// parameters, class logits, or flattened heatmap logits `[N, H W]`.
+    ///
+    /// `map` is the per-row context feature map `[N, C, h, w]` of heads that
+    /// read one; `batch_stats` selects BatchNorm batch statistics (training).
+    pub fn raw(
+        &self,
+        t: &TokenSpec,
+        h: Tensor<2>,
+        map: Option<Tensor<4>>,
+        batch_stats: bool,
+    ) -> Result<Tensor<2>> {
+        if let Some(mlp) = &self.mlp {
+            return Ok(mlp.fc2.forward(gelu(mlp.fc1.forward(h))));
+        }
+        if let Some(l) = &self.linear {
+            return Ok(l.forward(h));
+        }
+        let Some(up) = &self.upsample else {
+            return Err(RuntimeError::InvalidIr(format!("`{}` has no head", t.name)));
+        };
+        let [n, c] = h.dims();
+        let fmap = match (&self.attn_with, map) {
+            (Some(p), _) => p.val(),
+            (None, Some(m)) => m,
+            (None, None) => {
+                return Err(RuntimeError::Input(format!(
+                    "the heatmap head of `{}` needs its feature map",
+                    t.name
+                )));
+            }
+        };
+        let corr = h.reshape([n, c, 1, 1]) * fmap; // [N, C, h, w]
+        let corr = match &self.corr_proj {
+            Some(cp) => cp.forward(corr, batch_stats),
+            None => corr,
+        };
+        let logits = up.forward(corr);
+        let [n, hh, ww] = logits.dims();
+        Ok(logits.reshape([n, hh * ww]))
+    }
+}
+
+/// The shape facts a head's maths needs.
+#[derive(Clone, Debug)]
+pub enum HeadKind {
+    /// Mixture of `k` diagonal Gaussians over `d` values.
+    Gmm {
+        /// Components.
+        k: usize,
+        /// Values.
+        d: usize,
+        /// Near-zero variance when sampling.
+        low_var_eval: bool,
+    },
+    /// Class logits per dimension.
+    Classes {
+        /// Classes per dimension.
+        sizes: Vec<usize>,
+    },
+    /// Heatmap over `h x w` pixels.
+    Heatmap {
+        /// Height.
+        h: usize,
+        /// Width.
+        w: usize,
+        /// Soft-label sigma.
+        sigma: f64,
+    },
+}
+
+impl HeadKind {
+    /// The head maths of a token type.
+    pub fn of(t: &TokenSpec) -> Result<Self> {
+        let head = t
+            .head
+            .as_ref()
+            .ok_or_else(|| RuntimeError::InvalidIr(format!("`{}` has no head", t.name)))?;
+        Ok(match &head.kind {
+            Head::Gmm {
+                components,
+                low_var_eval,
+            } => HeadKind::Gmm {
+                k: *components as usize,
+                d: t.dim,
+                low_var_eval: *low_var_eval,
+            },
+            Head::Classes => HeadKind::Classes {
+                sizes: head.class_sizes.iter().map(|&s| s as usize).collect(),
+            },
+            Head::Heatmap { sigma, .. } => {
+                let [h, w] = head.image.ok_or_else(|| {
+                    RuntimeError::InvalidIr(format!("`{}` heatmap has no image size", t.name))
+                })?;
+                HeadKind::Heatmap {
+                    h: h as usize,
+                    w: w as usize,
+                    sigma: *sigma,
+                }
+            }
+        })
+    }
+}
+
+/// GMM parameters split from the raw output: logits `[N, K]` (None for
+/// K = 1), means and raw log-variances `[N, K, D]`.
+pub fn gmm_split(raw: Tensor<2>, k: usize, d: usize) -> (Option<Tensor<2>>, Tensor<3>, Tensor<3>) {
+    let n = raw.dims()[0];
+    if k == 1 {
+        let mu = raw.clone().narrow(1, 0, d).reshape([n, 1, d]);
+        let rv = raw.narrow(1, d, d).reshape([n, 1, d]);
+        (None, mu, rv)
+    } else {
+        let logits = raw.clone().narrow(1, 0, k);
+        let mu = raw.clone().narrow(1, k, k * d).reshape([n, k, d]);
+        let rv = raw.narrow(1, k + k * d, k * d).reshape([n, k, d]);
+        (Some(logits), mu, rv)
+    }
+}
+
+/// `+log p(target)` per row `[N]` under the head's distribution.
+///
+/// GMM: the exact (mixture) density, constant included. Classes: Σ over
+/// dimensions of `log softmax` at the class. Heatmap: `log softmax` at the
+/// pixel `y W + x`.
+pub fn log_prob(kind: &HeadKind, raw: Tensor<2>, target: Tensor<2>) -> Tensor<1> {
+    let n = raw.dims()[0];
+    match kind {
+        HeadKind::Gmm { k, d, .. } => {
+            let (logits, mu, rv) = gmm_split(raw, *k, *d);
+            let x = target.narrow(1, 0, *d).reshape([n, 1, *d]);
+            // per component: Σ_d -0.5 ln 2π - 0.5 raw - (x - μ)² / (2 exp(raw))
+            let comp = (rv.clone().mul_scalar(-0.5).sub_scalar(HALF_LOG_2PI)
+                - (x - mu).powi_scalar(2).div(rv.exp().mul_scalar(2.0)))
+            .sum_dim(2)
+            .reshape([n, *k]);
+            match logits {
+                None => comp.reshape([n]),
+                Some(l) => logsumexp(log_softmax(l, 1) + comp).reshape([n]),
+            }
+        }
+        HeadKind::Classes { sizes } => {
+            let mut off = 0;
+            let mut total: Option<Tensor<1>> = None;
+            for (j, &v) in sizes.iter().enumerate() {
+                let lp = log_softmax(raw.clone().narrow(1, off, v), 1);
+                let idx = target
+                    .clone()
+                    .narrow(1, j, 1)
+                    .round()
+                    .clamp(0.0, (v - 1) as f64)
+                    .int();
+                let g = lp.gather(1, idx).reshape([n]);
+                total = Some(match total {
+                    Some(t) => t + g,
+                    None => g,
+                });
+                off += v;
+            }
+            total.unwrap_or_else(|| Tensor::zeros([n], &target.device()))
+        }
+        HeadKind::Heatmap { h, w, .. } => {
+            let idx = pixel_index(target, *h, *w);
+            log_softmax(raw, 1).gather(1, idx).reshape([n])
+        }
+    }
+}
+
+fn logsumexp(x: Tensor<2>) -> Tensor<2> {
+    let m = x.clone().max_dim(1).detach();
+    (x - m.clone()).exp().sum_dim(1).log() + m
+}
+
+/// `y W + x` of pixel targets `[N, 2]` as `[N, 1]` indices.
+fn pixel_index(target: Tensor<2>, h: usize, w: usize) -> Tensor<2, Int> {
+    let x = target
+        .clone()
+        .narrow(1, 0, 1)
+        .round()
+        .clamp(0.0, (w - 1) as f64);
+    let y = target.narrow(1, 1, 1).round().clamp(0.0, (h - 1) as f64);
+    (y * (w as f64) + x).int()
+}
+
+/// The training loss of one head over rows with weight `weights` `[N]` (1 =
+/// counts, 0 = padding), averaged over the counted entries as the reference
+/// does.
+///
+/// GMM K = 1: Gaussian NLL without its constant, variance floored at 1e-6.
+/// GMM K > 1: `-log p`. Classes: cross-entropy per dimension. Heatmap:
+/// soft-target cross-entropy against Gaussian labels (`sigma`, cut at 3σ).
+pub fn loss(
+    kind: &HeadKind,
+    raw: Tensor<2>,
+    target: Tensor<2>,
+    weights: Option<Tensor<1>>,
+) -> Result<Tensor<1>> {
+    let n = raw.dims()[0];
+    let device = raw.device();
+    let per_row: Tensor<1> = match kind {
+        HeadKind::Gmm { k: 1, d, .. } => {
+            let (_, mu, rv) = gmm_split(raw, 1, *d);
+            let var = rv.exp().clamp_min(GAUSSIAN_VAR_FLOOR);
+            let x = target.narrow(1, 0, *d).reshape([n, 1, *d]);
+            (var.clone().log() + (x - mu).powi_scalar(2).div(var))
+                .mul_scalar(0.5)
+                .mean_dim(2)
+                .reshape([n])
+        }
+        HeadKind::Gmm { .. } => log_prob(kind, raw, target).neg(),
+        HeadKind::Classes { sizes } => {
+            let d = sizes.len().max(1);
+            log_prob(kind, raw, target).neg().div_scalar(d as f64)
+        }
+        HeadKind::Heatmap { h, w, sigma } => {
+            let labels = soft_labels(&target, *h, *w, *sigma, &device)?;
+            (labels * log_softmax(raw, 1)).sum_dim(1).neg().reshape([n])
+        }
+    };
+    Ok(match weights {
+        None => per_row.mean(),
+        Some(wt) => {
+            let count = wt.clone().sum().clamp_min(1.0);
+            (per_row * wt).sum() / count
+        }
+    })
+}
+
+/// Soft heatmap labels `[N, H W]` for pixel targets `[N, 2]`:
+/// `exp(-((c - x)² + (r - y)²) / (2σ²))`, zero below `exp(-4.5)` (3σ),
+/// divided by (sum + 1e-6).
+pub fn soft_labels(
+    target: &Tensor<2>,
+    h: usize,
+    w: usize,
+    sigma: f64,
+    device: &Device,
+) -> Result<Tensor<2>> {
+    let n = target.dims()[0];
+    let data = target
+        .clone()
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| RuntimeError::Input(format!("pixel targets: {e:?}")))?;
+    let mut out = vec![0f32; n * h * w];
+    let cut = (-4.5f64).exp();
+    for i in 0..n {
+        let x = f64::from(data.get(i * 2).copied().unwrap_or(0.0));
+        let y = f64::from(data.get(i * 2 + 1).copied().unwrap_or(0.0));
+        let row = &mut out[i * h * w..(i + 1) * h * w];
+        let mut sum = 0f64;
+        let mut vals = vec![0f64; h * w];
+        for r in 0..h {
+            for c in 0..w {
+                let d2 = (c as f64 - x).powi(2) + (r as f64 - y).powi(2);
+                let v = (-d2 / (2.0 * sigma * sigma)).exp();
+                let v = if v < cut { 0.0 } else { v };
+                vals[r * w + c] = v;
+                sum += v;
+            }
+        }
+        for (o, v) in row.iter_mut().zip(vals) {
+            *o = (v / (sum + 1e-6)) as f32;
+        }
+    }
+    Ok(Tensor::<2>::from_data(
+        TensorData::new(out, [n, h * w]),
+        device,
+    ))
+}
+
+/// Picks values from a head's raw output: the mean / mode (greedy) or a
+/// seeded draw. Returns `[N, dim]` values in the token's units (class
+/// indices, decoded bin values, pixels `(x, y)`).
+pub fn decode(
+    kind: &HeadKind,
+    t: &TokenSpec,
+    raw: Tensor<2>,
+    rng: Option<&mut Rng>,
+) -> Result<Vec<Vec<f32>>> {
+    let [n, out] = raw.dims();
+    let probs_of = |logits: Tensor<2>| -> Result<Vec<f32>> {
+        softmax(logits, 1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| RuntimeError::Input(format!("{e:?}")))
+    };
+    let raw_v = raw
+        .clone()
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+    let mut rng = rng;
+    let mut rows = Vec::with_capacity(n);
+    match kind {
+        HeadKind::Gmm { k, d, low_var_eval } => {
+            let (k, d) = (*k, *d);
+            for i in 0..n {
+                let r = &raw_v[i * out..(i + 1) * out];
+                let (logits, mu, rv): (&[f32], &[f32], &[f32]) = if k == 1 {
+                    (&[], &r[0..d], &r[d..2 * d])
+                } else {
+                    (&r[0..k], &r[k..k + k * d], &r[k + k * d..k + 2 * k * d])
+                };
+                let pi = softmax_row(logits);
+                let v: Vec<f32> = match rng.as_deref_mut() {
+                    None => {
+                        if k == 1 {
+                            mu.to_vec()
+                        } else {
+                            (0..d)
+                                .map(|j| (0..k).map(|c| pi[c] * mu[c * d + j]).sum())
+                                .collect()
+                        }
+                    }
+                    Some(g) => {
+                        let c = if k == 1 { 0 } else { g.categorical(&pi) };
+                        (0..d)
+                            .map(|j| {
+                                let m = mu[c * d + j];
+                                if k == 1 && *low_var_eval {
+                                    return m;
+                                }
+                                let s = if *low_var_eval {
+                                    (1e-5 * m).abs()
+                                } else {
+                                    (0.5 * rv[c * d + j]).exp()
+                                };
+                                m + s * g.normal()
+                            })
+                            .collect()
+                    }
+                };
+                rows.push(v);
+            }
+        }
+        HeadKind::Classes { sizes } => {
+            let probs = probs_of_dims(&raw_v, n, out, sizes);
+            for i in 0..n {
+                let mut v = Vec::with_capacity(sizes.len());
+                for (j, p) in probs[i].iter().enumerate() {
+                    let code = match rng.as_deref_mut() {
+                        None => argmax(p),
+                        Some(g) => g.categorical(p),
+                    };
+                    v.push(decode_code(t, j, code));
+                }
+                rows.push(v);
+            }
+        }
+        HeadKind::Heatmap { w, .. } => {
+            let probs = probs_of(raw)?;
+            for i in 0..n {
+                let p = &probs[i * out..(i + 1) * out];
+                let idx = match rng.as_deref_mut() {
+                    None => argmax(&raw_v[i * out..(i + 1) * out]),
+                    Some(g) => g.categorical(p),
+                };
+                rows.push(vec![(idx % w) as f32, (idx / w) as f32]);
+            }
+        }
+    }
+    Ok(rows)
+}
+
+fn probs_of_dims(raw: &[f32], n: usize, out: usize, sizes: &[usize]) -> Vec<Vec<Vec<f32>>> {
+    (0..n)
+        .map(|i| {
+            let mut off = 0;
+            sizes
+                .iter()
+                .map(|&v| {
+                    let p = softmax_row(&raw[i * out + off..i * out + off + v]);
+                    off += v;
+                    p
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn softmax_row(x: &[f32]) -> Vec<f32> {
+    if x.is_empty() {
+        return vec![1.0];
+    }
+    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f32> = x.iter().map(|v| (v - m).exp()).collect();
+    let s: f32 = e.iter().sum();
+    e.into_iter().map(|v| v / s).collect()
+}
+
+fn argmax(x: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, v) in x.iter().enumerate() {
+        if *v > x[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+/// A class code back to the token's value (bins decode to `code res + lo`).
+fn decode_code(t: &TokenSpec, j: usize, code: usize) -> f32 {
+    match &t.kind {
+        TokenKind::Bins { bins, ranges, .. } => {
+            let (lo, hi) = ranges.get(j).copied().unwrap_or((-1.0, 1.0));
+            let nb = bins.get(j).copied().unwrap_or(2).max(2);
+            (lo + code as f64 * (hi - lo) / (nb - 1) as f64) as f32
+        }
+        TokenKind::Continuous { range, .. } => {
+            // the flat ablation: a continuous value predicted as bins
+            let (lo, hi) = range.unwrap_or((-1.0, 1.0));
+            let nb = t.table_sizes.get(j).copied().unwrap_or(2).max(2);
+            (lo + code as f64 * (hi - lo) / (nb - 1) as f64) as f32
+        }
+        _ => code as f32,
+    }
+}

@@ -1,0 +1,568 @@
+//! A policy: the model plus what the IR says about it, and the passes users
+//! run: the interleaved training pass and its loss, per-chunk passes,
+//! likelihood, and chunked generation with a KV cache.
+//!
+//! # Values
+//!
+//! A sequence is a `[B, L, d]` float tensor, `d` the widest token of the spec
+//! ([`ModelSpec::value_width`]), values right-padded with zeros, in the
+//! token's own units: continuous values as given, class indices, pixels
+//! `(x, y)` = (column, row). Type ids come from the program, not the tensor.
+
+use crate::error::{Result, RuntimeError};
+use crate::heads::{self, HeadKind};
+use crate::model::{Cct, Contexts, InitOptions, LayerKv, int_tensor};
+use crate::sample::Rng;
+use crate::spec::{ModelSpec, ProgramPlan};
+use arpc_compiler::ir::Ir;
+use arpc_compiler::spec::{FeatureMap, Head};
+use burn::prelude::*;
+use burn::tensor::IndexingUpdateOp;
+
+/// A model and the IR it was built from.
+#[derive(Clone, Debug)]
+pub struct Policy {
+    /// The lowered spec.
+    pub ir: Ir,
+    /// Shapes.
+    pub spec: ModelSpec,
+    /// Parameters.
+    pub model: Cct,
+}
+
+/// Outputs of the interleaved pass, after the last LayerNorm.
+#[derive(Clone, Debug)]
+pub struct TrainPass {
+    /// Real-token stream `[B, L, n]`.
+    pub star: Tensor<3>,
+    /// Empty-token stream `[B, L, n]`: row i predicts token i.
+    pub hat: Tensor<3>,
+}
+
+/// A training loss and its terms.
+#[derive(Clone, Debug)]
+pub struct LossOutput {
+    /// The terms combined as the spec says (`sum` or `mean`).
+    pub total: Tensor<1>,
+    /// `(key, value)` per term, each averaged over its entries.
+    pub terms: Vec<(String, Tensor<1>)>,
+}
+
+/// How to generate.
+#[derive(Clone, Debug, Default)]
+pub struct GenerateOptions {
+    /// Sample with this seed (`None`: greedy).
+    pub seed: Option<u64>,
+    /// Recompute the whole prefix at every step instead of using the KV cache.
+    pub no_cache: bool,
+    /// Positions whose values are given (prefix conditioning: human guidance,
+    /// or the committed actions of the previous chunk). A step whose
+    /// positions are all given runs no forward pass; a partly given chunk is
+    /// generated and the given values replace the drawn ones.
+    pub given: Vec<usize>,
+}
+
+/// A generated sequence.
+#[derive(Clone, Debug)]
+pub struct Generated {
+    /// `[B, L, d]`: the prompt's control values and every generated value.
+    pub values: Tensor<3>,
+    /// `+log p` of each position's value given what came before, `[B, L]`
+    /// (0 at control and given positions).
+    pub log_probs: Tensor<2>,
+    /// Forward passes run.
+    pub passes: usize,
+}
+
+impl Policy {
+    /// A freshly initialised policy for `ir`.
+    pub fn new(ir: &Ir, opts: &InitOptions, device: &Device) -> Result<Self> {
+        let spec = ModelSpec::from_ir(ir)?;
+        let model = Cct::new(&spec, opts, device)?;
+        Ok(Policy {
+            ir: ir.clone(),
+            spec,
+            model,
+        })
+    }
+
+    /// The plan of program `index`.
+    pub fn plan(&self, index: usize) -> Result<ProgramPlan> {
+        ProgramPlan::from_ir(&self.ir, index)
+    }
+
+    fn check_values(&self, plan: &ProgramPlan, values: &Tensor<3>) -> Result<()> {
+        let [_, l, d] = values.dims();
+        if l != plan.length || d != self.spec.value_width {
+            return Err(RuntimeError::Input(format!(
+                "program `{}` takes values [batch, {}, {}], got [{}, {l}, {d}]",
+                plan.name,
+                plan.length,
+                self.spec.value_width,
+                values.dims()[0]
+            )));
+        }
+        Ok(())
+    }
+
+    /// Real-token embeddings of `positions` (in that order): `[B, S, n]`,
+    /// before the position embedding. `values` holds those positions' values
+    /// `[B, S, d]`.
+    pub fn embed_real(
+        &self,
+        plan: &ProgramPlan,
+        positions: &[usize],
+        values: Tensor<3>,
+        contexts: &Contexts,
+    ) -> Result<Tensor<3>> {
+        let device = values.device();
+        let [b, s, _] = values.dims();
+        if s == 0 {
+            return Ok(Tensor::zeros([b, 0, self.spec.dim], &device));
+        }
+        let mut parts = Vec::new();
+        let mut order = Vec::new();
+        let mut types: Vec<usize> = positions.iter().map(|&p| plan.types[p]).collect();
+        types.sort_unstable();
+        types.dedup();
+        for t in types {
+            let idx: Vec<usize> = (0..s).filter(|&i| plan.types[positions[i]] == t).collect();
+            let dim = self.spec.token(t)?.dim;
+            let v = values
+                .clone()
+                .select(1, int_tensor(&idx, &device))
+                .narrow(2, 0, dim);
+            parts.push(self.model.embed_values(&self.spec, t, v, contexts)?);
+            order.extend(idx);
+        }
+        let cat = Tensor::cat(parts, 1);
+        // inverse permutation: output row i is cat row inv[i]
+        let mut inv = vec![0; s];
+        for (k, &i) in order.iter().enumerate() {
+            inv[i] = k;
+        }
+        Ok(cat.select(1, int_tensor(&inv, &device)))
+    }
+
+    /// The interleaved training pass over all `L` positions.
+    ///
+    /// # Shapes
+    /// - `values`: `[B, L, d]`; outputs `[B, L, n]` each.
+    pub fn train_pass(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        contexts: &Contexts,
+        training: bool,
+    ) -> Result<TrainPass> {
+        self.check_values(plan, &values)?;
+        let device = values.device();
+        let l = plan.length;
+        let all: Vec<usize> = (0..l).collect();
+        let pos = self.model.positions(&all, &device);
+        let star = self.embed_real(plan, &all, values, contexts)? + pos.clone();
+        let hat = self
+            .model
+            .embed_empty(&plan.types, &plan.index_in_chunk, &device)
+            + pos;
+        let b = star.dims()[0];
+        let hat = hat.expand([b, l, self.spec.dim]);
+        let x = Tensor::cat(vec![star, hat], 1);
+        let mask = plan.train_mask(&device);
+        let y = self.model.forward_stream(
+            &self.spec,
+            x,
+            &mask,
+            &plan.layers,
+            contexts,
+            None,
+            training,
+        )?;
+        Ok(TrainPass {
+            star: y.clone().narrow(1, 0, l),
+            hat: y.narrow(1, l, l),
+        })
+    }
+
+    /// One inference-style pass for chunk `chunk`: `[real tokens of all
+    /// earlier chunks] ++ [empty tokens of the chunk]`, masked as the training
+    /// pass masks them (the naive, one-pass-per-chunk alternative to
+    /// interleaving). Returns `[B, P + C, n]` and the positions of its rows.
+    pub fn chunk_pass(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        contexts: &Contexts,
+        chunk: u32,
+        training: bool,
+    ) -> Result<(Tensor<3>, Vec<usize>, Vec<usize>)> {
+        self.check_values(plan, &values)?;
+        let device = values.device();
+        let prefix: Vec<usize> = (0..plan.length)
+            .filter(|&i| plan.chunks[i] < chunk)
+            .collect();
+        let cur: Vec<usize> = (0..plan.length)
+            .filter(|&i| plan.chunks[i] == chunk)
+            .collect();
+        let p = prefix.len();
+        let s = p + cur.len();
+        let mut blocked = vec![true; s * s];
+        for (qi, &i) in prefix.iter().enumerate() {
+            for (kj, &j) in prefix.iter().enumerate() {
+                blocked[qi * s + kj] = !plan.star_star.get(i, j);
+            }
+        }
+        for (ci, &i) in cur.iter().enumerate() {
+            for (kj, &j) in prefix.iter().enumerate() {
+                blocked[(p + ci) * s + kj] = !plan.hat_star.get(i, j);
+            }
+            for (cj, &j) in cur.iter().enumerate() {
+                blocked[(p + ci) * s + p + cj] = !plan.hat_hat.get(i, j);
+            }
+        }
+        let mask = Tensor::<4, Bool>::from_data(TensorData::new(blocked, [1, 1, s, s]), &device);
+        let b = values.dims()[0];
+        let types: Vec<usize> = cur.iter().map(|&i| plan.types[i]).collect();
+        let ix: Vec<usize> = cur.iter().map(|&i| plan.index_in_chunk[i]).collect();
+        let empty = (self.model.embed_empty(&types, &ix, &device)
+            + self.model.positions(&cur, &device))
+        .expand([b, cur.len(), self.spec.dim]);
+        let x = if prefix.is_empty() {
+            empty
+        } else {
+            let pv = values.select(1, int_tensor(&prefix, &device));
+            let real = self.embed_real(plan, &prefix, pv, contexts)?
+                + self.model.positions(&prefix, &device);
+            Tensor::cat(vec![real, empty], 1)
+        };
+        let y = self.model.forward_stream(
+            &self.spec,
+            x,
+            &mask,
+            &plan.layers,
+            contexts,
+            None,
+            training,
+        )?;
+        Ok((y, prefix, cur))
+    }
+
+    /// The feature map a heatmap head of `token` reads, per row: `[B T, C, h, w]`.
+    fn head_map(
+        &self,
+        token: usize,
+        count: usize,
+        contexts: &Contexts,
+    ) -> Result<Option<Tensor<4>>> {
+        let t = self.spec.token(token)?;
+        let Some(h) = &t.head else { return Ok(None) };
+        match &h.kind {
+            Head::Heatmap {
+                map: FeatureMap::Context { name, .. },
+                ..
+            } => {
+                let m = contexts.map(name)?;
+                let [b, c, hh, ww] = m.dims();
+                Ok(Some(
+                    m.clone()
+                        .reshape([b, 1, c, hh, ww])
+                        .expand([b, count, c, hh, ww])
+                        .reshape([b * count, c, hh, ww]),
+                ))
+            }
+            _ => Ok(None),
+        }
+    }
+
+    /// Head outputs for `positions` (all of one type) from stream rows `h`
+    /// `[B, T, n]`: `[B T, out]`, batch-major.
+    pub fn head_raw(
+        &self,
+        token: usize,
+        h: Tensor<3>,
+        contexts: &Contexts,
+        batch_stats: bool,
+    ) -> Result<Tensor<2>> {
+        let [b, t, n] = h.dims();
+        let map = self.head_map(token, t, contexts)?;
+        let pred = self
+            .model
+            .token_predictors
+            .get(token)
+            .ok_or_else(|| RuntimeError::InvalidIr(format!("no head for type {token}")))?;
+        pred.raw(
+            self.spec.token(token)?,
+            h.reshape([b * t, n]),
+            map,
+            batch_stats,
+        )
+    }
+
+    /// The training loss: every term of the program's schedule on the
+    /// interleaved pass. `targets` defaults to `values` (labels may differ
+    /// from inputs under augmentation); `weights` `[B, L]` masks padded
+    /// targets (1 = counts).
+    pub fn loss(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        targets: Option<Tensor<3>>,
+        contexts: &Contexts,
+        weights: Option<Tensor<2>>,
+        training: bool,
+    ) -> Result<LossOutput> {
+        let pass = self.train_pass(plan, values.clone(), contexts, training)?;
+        self.loss_from_pass(plan, &pass, targets.unwrap_or(values), contexts, weights)
+    }
+
+    /// The loss terms from an interleaved pass's outputs.
+    pub fn loss_from_pass(
+        &self,
+        plan: &ProgramPlan,
+        pass: &TrainPass,
+        targets: Tensor<3>,
+        contexts: &Contexts,
+        weights: Option<Tensor<2>>,
+    ) -> Result<LossOutput> {
+        let device = targets.device();
+        let b = targets.dims()[0];
+        let mut terms = Vec::new();
+        for (key, token, positions) in &plan.losses {
+            if positions.is_empty() {
+                continue;
+            }
+            let t = self.spec.token(*token)?;
+            let kind = HeadKind::of(t)?;
+            let idx = int_tensor(positions, &device);
+            let h = pass.hat.clone().select(1, idx.clone());
+            let raw = self.head_raw(*token, h, contexts, true)?;
+            let tg = targets
+                .clone()
+                .select(1, idx.clone())
+                .narrow(2, 0, t.dim)
+                .reshape([b * positions.len(), t.dim]);
+            let w = weights
+                .as_ref()
+                .map(|w| w.clone().select(1, idx).reshape([b * positions.len()]));
+            terms.push((key.clone(), heads::loss(&kind, raw, tg, w)?));
+        }
+        let mut total: Option<Tensor<1>> = None;
+        for (_, v) in &terms {
+            total = Some(match total {
+                Some(t) => t + v.clone(),
+                None => v.clone(),
+            });
+        }
+        let mut total = total.unwrap_or_else(|| Tensor::zeros([1], &device));
+        if plan.reduction == "mean" && !terms.is_empty() {
+            total = total.div_scalar(terms.len() as f64);
+        }
+        Ok(LossOutput { total, terms })
+    }
+
+    /// `+log p` of each generated position's value given everything before
+    /// it (teacher forcing through the interleaved pass, which equals the
+    /// per-chunk passes generation runs), `[B, L]`; 0 at positions that are
+    /// not generated. The sequence's log-likelihood is the sum over `L`.
+    pub fn log_likelihood(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        contexts: &Contexts,
+    ) -> Result<Tensor<2>> {
+        let device = values.device();
+        let [b, l, _] = values.dims();
+        let pass = self.train_pass(plan, values.clone(), contexts, false)?;
+        let mut out = Tensor::<2>::zeros([b, l], &device);
+        let mut types: Vec<usize> = (0..l)
+            .filter(|&i| plan.generated[i])
+            .map(|i| plan.types[i])
+            .collect();
+        types.sort_unstable();
+        types.dedup();
+        for t in types {
+            let pos: Vec<usize> = (0..l)
+                .filter(|&i| plan.generated[i] && plan.types[i] == t)
+                .collect();
+            let ts = self.spec.token(t)?;
+            let kind = HeadKind::of(ts)?;
+            let idx = int_tensor(&pos, &device);
+            let raw = self.head_raw(t, pass.hat.clone().select(1, idx.clone()), contexts, false)?;
+            let tg = values
+                .clone()
+                .select(1, idx.clone())
+                .narrow(2, 0, ts.dim)
+                .reshape([b * pos.len(), ts.dim]);
+            let lp = heads::log_prob(&kind, raw, tg).reshape([b, pos.len()]);
+            out = out.select_assign(1, idx, lp, IndexingUpdateOp::Add);
+        }
+        Ok(out)
+    }
+
+    /// Chunked generation per the program's plan.
+    ///
+    /// `prompt` `[B, L, d]` holds the control tokens' values and those of
+    /// `opts.given`; everything else is generated. With the KV cache (the
+    /// default) each step runs the new real tokens and the chunk's empty
+    /// tokens only; without it, the whole prefix is recomputed each step.
+    pub fn generate(
+        &self,
+        plan: &ProgramPlan,
+        prompt: Tensor<3>,
+        contexts: &Contexts,
+        opts: &GenerateOptions,
+    ) -> Result<Generated> {
+        self.check_values(plan, &prompt)?;
+        let device = prompt.device();
+        let [b, l, d] = prompt.dims();
+        let mut values = prompt;
+        let mut log_probs = Tensor::<2>::zeros([b, l], &device);
+        let mut rng = opts.seed.map(Rng::new);
+        let given = |p: &usize| opts.given.contains(p);
+        let mut cache: Vec<LayerKv> = Vec::new();
+        let mut cached: Vec<usize> = Vec::new();
+        let mut passes = 0;
+        for step in &plan.steps {
+            if step.insert || step.predicts.iter().all(given) {
+                continue;
+            }
+            // real tokens this step conditions on that are not cached yet
+            let pending: Vec<usize> = if opts.no_cache {
+                step.prefix.clone()
+            } else {
+                step.prefix
+                    .iter()
+                    .copied()
+                    .filter(|p| !cached.contains(p))
+                    .collect()
+            };
+            let keys_before: Vec<usize> = if opts.no_cache {
+                Vec::new()
+            } else {
+                cached.clone()
+            };
+            let c = step.predicts.len();
+            let q = pending.len() + c;
+            let kcount = keys_before.len() + q;
+            // key order: keys_before ++ pending ++ empties; column of a real position:
+            let real_keys: Vec<usize> = keys_before.iter().chain(pending.iter()).copied().collect();
+            let step_col = |pos: usize| step.prefix.iter().position(|&x| x == pos);
+            let mut blocked = vec![true; q * kcount];
+            for (qi, &i) in pending.iter().enumerate() {
+                for (kj, &j) in real_keys.iter().enumerate() {
+                    blocked[qi * kcount + kj] = !plan.star_star.get(i, j);
+                }
+            }
+            for ci in 0..c {
+                let row = pending.len() + ci;
+                for (kj, &j) in real_keys.iter().enumerate() {
+                    if let Some(col) = step_col(j) {
+                        blocked[row * kcount + kj] = !step.mask.get(ci, col);
+                    }
+                }
+                for cj in 0..c {
+                    blocked[row * kcount + real_keys.len() + cj] =
+                        !step.mask.get(ci, step.prefix.len() + cj);
+                }
+            }
+            let mask =
+                Tensor::<4, Bool>::from_data(TensorData::new(blocked, [1, 1, q, kcount]), &device);
+            let real = if pending.is_empty() {
+                None
+            } else {
+                let pv = values.clone().select(1, int_tensor(&pending, &device));
+                Some(
+                    self.embed_real(plan, &pending, pv, contexts)?
+                        + self.model.positions(&pending, &device),
+                )
+            };
+            let types: Vec<usize> = step.predicts.iter().map(|&i| plan.types[i]).collect();
+            let ix: Vec<usize> = step
+                .predicts
+                .iter()
+                .map(|&i| plan.index_in_chunk[i])
+                .collect();
+            let empty = (self.model.embed_empty(&types, &ix, &device)
+                + self.model.positions(&step.predicts, &device))
+            .expand([b, c, self.spec.dim]);
+            let x = match real {
+                Some(r) => Tensor::cat(vec![r, empty], 1),
+                None => empty,
+            };
+            let caches = if opts.no_cache {
+                None
+            } else {
+                Some((&mut cache, pending.len()))
+            };
+            let y = self.model.forward_stream(
+                &self.spec,
+                x,
+                &mask,
+                &plan.layers,
+                contexts,
+                caches,
+                false,
+            )?;
+            passes += 1;
+            if !opts.no_cache {
+                cached.extend(pending.iter().copied());
+            }
+            let out = y.narrow(1, pending.len(), c);
+            // heads, per run of one type inside the chunk
+            let mut k = 0;
+            while k < c {
+                let t = types[k];
+                let mut e = k;
+                while e < c && types[e] == t {
+                    e += 1;
+                }
+                let run: Vec<usize> = step.predicts[k..e].to_vec();
+                let ts = self.spec.token(t)?;
+                let kind = HeadKind::of(ts)?;
+                let raw = self.head_raw(t, out.clone().narrow(1, k, e - k), contexts, false)?;
+                let drawn = heads::decode(&kind, ts, raw.clone(), rng.as_mut())?;
+                // write the drawn values (given ones are kept) and their log-probs
+                let mut flat = vec![0f32; b * run.len() * d];
+                let existing = values
+                    .clone()
+                    .select(1, int_tensor(&run, &device))
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+                for bi in 0..b {
+                    for (ri, &pos) in run.iter().enumerate() {
+                        let o = (bi * run.len() + ri) * d;
+                        if given(&pos) {
+                            flat[o..o + d].copy_from_slice(&existing[o..o + d]);
+                        } else if let Some(v) = drawn.get(bi * run.len() + ri) {
+                            for (j, x) in v.iter().enumerate().take(d) {
+                                flat[o + j] = *x;
+                            }
+                        }
+                    }
+                }
+                let new = Tensor::<3>::from_data(TensorData::new(flat, [b, run.len(), d]), &device);
+                let idx = int_tensor(&run, &device);
+                values = values.clone().select_assign(
+                    1,
+                    idx.clone(),
+                    new.clone() - values.select(1, idx.clone()),
+                    IndexingUpdateOp::Add,
+                );
+                let tg = new.narrow(2, 0, ts.dim).reshape([b * run.len(), ts.dim]);
+                let lp = heads::log_prob(&kind, raw, tg).reshape([b, run.len()]);
+                let keep: Vec<f32> = (0..b)
+                    .flat_map(|_| run.iter().map(|p| if given(p) { 0.0 } else { 1.0 }))
+                    .collect();
+                let keep = Tensor::<2>::from_data(TensorData::new(keep, [b, run.len()]), &device);
+                log_probs = log_probs.select_assign(1, idx, lp * keep, IndexingUpdateOp::Add);
+                k = e;
+            }
+        }
+        Ok(Generated {
+            values,
+            log_probs,
+            passes,
+        })
+    }
+}

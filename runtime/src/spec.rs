@@ -1,0 +1,261 @@
+//! What the runtime takes from the IR: the model's shapes and, per program,
+//! the layout, masks and plan as ready-made index lists.
+
+use crate::error::{Result, RuntimeError};
+use arpc_compiler::ir::{BitMask, HeadIr, Ir, LayerIr, Program};
+use arpc_compiler::spec::{Embed, TokenKind};
+use burn::prelude::*;
+
+/// One token type, shapes resolved.
+#[derive(Clone, Debug)]
+pub struct TokenSpec {
+    /// Type id.
+    pub id: usize,
+    /// Name.
+    pub name: String,
+    /// Kind (values, classes, bins, pixels).
+    pub kind: TokenKind,
+    /// Values per token.
+    pub dim: usize,
+    /// Conditioning only.
+    pub control: bool,
+    /// Embedding.
+    pub embed: Embed,
+    /// Table rows per dimension.
+    pub table_sizes: Vec<usize>,
+    /// Head.
+    pub head: Option<HeadIr>,
+}
+
+/// The model's shapes.
+#[derive(Clone, Debug)]
+pub struct ModelSpec {
+    /// Width n.
+    pub dim: usize,
+    /// Heads.
+    pub heads: usize,
+    /// MLP hidden width.
+    pub mlp: usize,
+    /// Dropout.
+    pub dropout: f64,
+    /// LayerNorm after every block.
+    pub norm_every_block: bool,
+    /// Position table rows.
+    pub max_seq_len: usize,
+    /// Chunk table rows.
+    pub max_chunk: usize,
+    /// Blocks.
+    pub layers: Vec<LayerIr>,
+    /// Token types.
+    pub tokens: Vec<TokenSpec>,
+    /// Widest token (`d` of the `[B, L, d]` value tensors).
+    pub value_width: usize,
+}
+
+fn to_usize(v: u64, what: &str) -> Result<usize> {
+    usize::try_from(v).map_err(|_| RuntimeError::InvalidIr(format!("{what} {v} does not fit")))
+}
+
+impl ModelSpec {
+    /// The model's shapes from the IR.
+    pub fn from_ir(ir: &Ir) -> Result<Self> {
+        let m = &ir.model;
+        let dim = to_usize(m.dim, "width")?;
+        let heads = to_usize(m.heads, "heads")?;
+        if heads == 0 || dim % heads != 0 {
+            return Err(RuntimeError::InvalidIr(format!(
+                "width {dim} is not divisible by {heads} heads"
+            )));
+        }
+        let mut tokens = Vec::new();
+        for t in &ir.tokens {
+            tokens.push(TokenSpec {
+                id: t.id,
+                name: t.name.clone(),
+                kind: t.kind.clone(),
+                dim: to_usize(t.dim, "token dim")?,
+                control: t.control,
+                embed: t.embed.kind.clone(),
+                table_sizes: t
+                    .embed
+                    .table_sizes
+                    .iter()
+                    .map(|&s| to_usize(s, "table size"))
+                    .collect::<Result<_>>()?,
+                head: t.head.clone(),
+            });
+        }
+        let value_width = tokens.iter().map(|t| t.dim).max().unwrap_or(1).max(1);
+        Ok(ModelSpec {
+            dim,
+            heads,
+            mlp: to_usize(m.mlp, "mlp width")?,
+            dropout: m.dropout,
+            norm_every_block: m.norm_every_block,
+            max_seq_len: to_usize(m.max_seq_len, "max_seq_len")?,
+            max_chunk: to_usize(m.max_chunk, "max_chunk")?,
+            layers: m.layers.clone(),
+            tokens,
+            value_width,
+        })
+    }
+
+    /// A token type by id.
+    pub fn token(&self, id: usize) -> Result<&TokenSpec> {
+        self.tokens
+            .get(id)
+            .ok_or_else(|| RuntimeError::InvalidIr(format!("token type {id} does not exist")))
+    }
+}
+
+/// One inference step, as index lists.
+#[derive(Clone, Debug)]
+pub struct StepPlan {
+    /// Chunk id.
+    pub chunk: u32,
+    /// No forward pass: the values are given (control tokens).
+    pub insert: bool,
+    /// Positions produced.
+    pub predicts: Vec<usize>,
+    /// Real-token positions conditioned on.
+    pub prefix: Vec<usize>,
+    /// Rows of the chunk's empty tokens over `prefix ++ predicts`.
+    pub mask: BitMask,
+}
+
+/// One program ready to run.
+#[derive(Clone, Debug)]
+pub struct ProgramPlan {
+    /// Name.
+    pub name: String,
+    /// Length L.
+    pub length: usize,
+    /// Type id per position.
+    pub types: Vec<usize>,
+    /// Chunk id per position.
+    pub chunks: Vec<u32>,
+    /// Index inside the chunk per position.
+    pub index_in_chunk: Vec<usize>,
+    /// Generated at inference, per position.
+    pub generated: Vec<bool>,
+    /// Control, per position.
+    pub control: Vec<bool>,
+    /// Executed on the robot, per position.
+    pub executed: Vec<bool>,
+    /// Layers it runs.
+    pub layers: Vec<usize>,
+    /// Training masks.
+    pub star_star: BitMask,
+    /// Empty → real.
+    pub hat_star: BitMask,
+    /// Empty → empty.
+    pub hat_hat: BitMask,
+    /// Inference steps.
+    pub steps: Vec<StepPlan>,
+    /// Loss terms: (key, type id, target positions).
+    pub losses: Vec<(String, usize, Vec<usize>)>,
+    /// `sum` or `mean`.
+    pub reduction: String,
+}
+
+impl ProgramPlan {
+    /// The plan of `ir.programs[index]`.
+    pub fn from_ir(ir: &Ir, index: usize) -> Result<Self> {
+        let p: &Program = ir.programs.get(index).ok_or_else(|| {
+            RuntimeError::Input(format!(
+                "the spec has {} programs, there is no program {index}",
+                ir.programs.len()
+            ))
+        })?;
+        let length = p.positions.len();
+        let layers = match &p.layers {
+            None => (0..ir.model.layers.len()).collect(),
+            Some(g) => ir
+                .model
+                .layers
+                .iter()
+                .enumerate()
+                .filter(|(_, l)| &l.group == g)
+                .map(|(i, _)| i)
+                .collect(),
+        };
+        for m in [
+            &p.train_masks.star_star,
+            &p.train_masks.hat_star,
+            &p.train_masks.hat_hat,
+        ] {
+            if m.rows() != length || m.cols() != length {
+                return Err(RuntimeError::InvalidIr(format!(
+                    "program `{}` has a {}x{} training mask for {length} positions",
+                    p.name,
+                    m.rows(),
+                    m.cols()
+                )));
+            }
+        }
+        Ok(ProgramPlan {
+            name: p.name.clone(),
+            length,
+            types: p.positions.iter().map(|x| x.token).collect(),
+            chunks: p.positions.iter().map(|x| x.chunk).collect(),
+            index_in_chunk: p
+                .positions
+                .iter()
+                .map(|x| x.index_in_chunk as usize)
+                .collect(),
+            generated: p.positions.iter().map(|x| x.generated).collect(),
+            control: p.positions.iter().map(|x| x.control).collect(),
+            executed: p.positions.iter().map(|x| x.executed).collect(),
+            layers,
+            star_star: p.train_masks.star_star.clone(),
+            hat_star: p.train_masks.hat_star.clone(),
+            hat_hat: p.train_masks.hat_hat.clone(),
+            steps: p
+                .steps
+                .iter()
+                .map(|s| StepPlan {
+                    chunk: s.chunk,
+                    insert: s.action == "insert",
+                    predicts: s.predicts.clone(),
+                    prefix: s.prefix.clone(),
+                    mask: s.mask.clone(),
+                })
+                .collect(),
+            losses: p
+                .schedule
+                .losses
+                .iter()
+                .map(|l| (l.key.clone(), l.token, l.targets.clone()))
+                .collect(),
+            reduction: p.schedule.reduction.clone(),
+        })
+    }
+
+    /// The interleaved training mask `[1, 1, 2L, 2L]` (`true` = blocked) over
+    /// `[x* ++ x̂]`.
+    pub fn train_mask(&self, device: &Device) -> Tensor<4, Bool> {
+        let l = self.length;
+        let mut blocked = vec![true; 4 * l * l];
+        for i in 0..l {
+            for j in 0..l {
+                if self.star_star.get(i, j) {
+                    blocked[i * 2 * l + j] = false;
+                }
+                if self.hat_star.get(i, j) {
+                    blocked[(l + i) * 2 * l + j] = false;
+                }
+                if self.hat_hat.get(i, j) {
+                    blocked[(l + i) * 2 * l + l + j] = false;
+                }
+            }
+        }
+        Tensor::<4, Bool>::from_data(TensorData::new(blocked, [1, 1, 2 * l, 2 * l]), device)
+    }
+
+    /// Positions of each type, in sequence order.
+    pub fn positions_of(&self, token: usize) -> Vec<usize> {
+        (0..self.length)
+            .filter(|&i| self.types.get(i) == Some(&token))
+            .collect()
+    }
+}
