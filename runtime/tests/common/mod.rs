@@ -359,3 +359,83 @@ pub fn assert_close(fx: &Fixture, name: &str, got: Vec<f32>, tol: f32) {
         fx.name
     );
 }
+
+/// The workspace's `specs/` folder.
+pub fn specs_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../specs")
+}
+
+/// Every shipped spec, lowered (name, IR).
+pub fn shipped_specs() -> Vec<(String, Ir)> {
+    let mut out = Vec::new();
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(specs_dir())
+        .expect("specs/")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "arpseq"))
+        .collect();
+    paths.sort();
+    for p in paths {
+        let text = std::fs::read_to_string(&p).expect("spec");
+        let name = p.to_string_lossy().into_owned();
+        let checked = arpc_compiler::check_file(&name, &text, &arpc_compiler::FsLoader);
+        let spec = checked
+            .spec
+            .unwrap_or_else(|| panic!("{name} does not check"));
+        let ir = arpc_compiler::ir::lower(&spec).expect("lowering");
+        out.push((p.file_stem().unwrap().to_string_lossy().into_owned(), ir));
+    }
+    out
+}
+
+/// The same IR with a small model: width `dim`, 2 heads, at most 2 layers
+/// per group, heatmap maps and projections shrunk to match.
+pub fn shrink(ir: &Ir, dim: u64) -> Ir {
+    use arpc_compiler::spec::{FeatureMap, Head};
+    let mut ir = ir.clone();
+    ir.model.dim = dim;
+    ir.model.heads = 2;
+    ir.model.mlp = 2 * dim;
+    ir.model.dropout = 0.0;
+    let mut kept = Vec::new();
+    for l in &ir.model.layers {
+        if kept
+            .iter()
+            .filter(|k: &&arpc_compiler::ir::LayerIr| k.group == l.group)
+            .count()
+            < 2
+        {
+            kept.push(l.clone());
+        }
+    }
+    ir.model.layers = kept;
+    for c in &mut ir.contexts {
+        if let Some(t) = &mut c.tokens {
+            t[1] = dim;
+            t[0] = t[0].min(8);
+        }
+        if let Some(m) = &mut c.map {
+            m[0] = dim;
+        }
+    }
+    for t in &mut ir.tokens {
+        t.embed.out_dim = dim;
+        if let Some(h) = &mut t.head {
+            h.in_dim = dim;
+            if let Head::Heatmap { map, corr_dim, .. } = &mut h.kind {
+                match map {
+                    FeatureMap::Learned { channels, .. } | FeatureMap::Context { channels, .. } => {
+                        *channels = dim
+                    }
+                }
+                if *corr_dim > 0 {
+                    *corr_dim = 4;
+                }
+            }
+            if let Some(m) = &mut h.map {
+                m[0] = dim;
+            }
+            h.hidden = 8;
+        }
+    }
+    ir
+}

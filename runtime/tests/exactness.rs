@@ -1,0 +1,352 @@
+//! Exactness: the interleaved training pass equals separate per-chunk passes;
+//! cached generation equals recomputation; the likelihood of a generated
+//! sequence equals the log-probs seen while generating; head gradients match
+//! finite differences. Every shipped spec's layout, on small random models
+//! with dropout off and the AdaLN gates randomised.
+//!
+//! The backend is `ARPC_TEST_BACKEND` (`flex` by default; `ndarray` with the
+//! `ndarray` feature).
+
+mod common;
+
+use arpc_compiler::spec::{Embed, TokenKind};
+use arpc_runtime::heads::{self, HeadKind};
+use arpc_runtime::sample::Rng;
+use arpc_runtime::{Contexts, GenerateOptions, InitOptions, Policy, ProgramPlan};
+use burn::prelude::*;
+use common::*;
+
+fn device() -> Device {
+    let name = std::env::var("ARPC_TEST_BACKEND").unwrap_or_else(|_| "flex".into());
+    arpc_runtime::device::by_name(&name).expect("backend")
+}
+
+const OPTS: InitOptions = InitOptions {
+    zero_adaln: false,
+    dropout: Some(0.0),
+};
+
+/// Random values for every position, in each token's range.
+fn random_values(
+    p: &Policy,
+    plan: &ProgramPlan,
+    b: usize,
+    rng: &mut Rng,
+    device: &Device,
+) -> Tensor<3> {
+    let d = p.spec.value_width;
+    let mut v = vec![0f32; b * plan.length * d];
+    for bi in 0..b {
+        for i in 0..plan.length {
+            let t = &p.spec.tokens[plan.types[i]];
+            for j in 0..t.dim {
+                let x = match &t.kind {
+                    TokenKind::Pixel { width, height } => {
+                        let n = if j == 0 { *width } else { *height } as usize;
+                        rng.below(n) as f32
+                    }
+                    TokenKind::Discrete { classes, .. } => rng.below(*classes as usize) as f32,
+                    TokenKind::Bins { ranges, .. } => {
+                        let (lo, hi) = ranges.get(j).copied().unwrap_or((-1.0, 1.0));
+                        (lo + rng.uniform() * (hi - lo)) as f32
+                    }
+                    TokenKind::Continuous { .. } if matches!(t.embed, Embed::Binned { .. }) => {
+                        (rng.uniform() * 2.0 - 1.0) as f32
+                    }
+                    TokenKind::Continuous { .. } => rng.normal(),
+                };
+                v[(bi * plan.length + i) * d + j] = x;
+            }
+        }
+    }
+    Tensor::<3>::from_data(TensorData::new(v, [b, plan.length, d]), device)
+}
+
+fn random_contexts(p: &Policy, b: usize, device: &Device) -> Contexts {
+    let mut c = Contexts::default();
+    let dist = burn::tensor::Distribution::Normal(0.0, 1.0);
+    for ctx in &p.ir.contexts {
+        if let Some([t, w]) = ctx.tokens {
+            c.tokens.insert(
+                ctx.name.clone(),
+                Tensor::random([b, t as usize, w as usize], dist, device),
+            );
+        }
+        if let Some([ch, h, w]) = ctx.map {
+            c.maps.insert(
+                ctx.name.clone(),
+                Tensor::random([b, ch as usize, h as usize, w as usize], dist, device),
+            );
+        }
+    }
+    // tables read by `table(from X)` embeddings
+    for t in &p.spec.tokens {
+        if let Embed::TableFrom { context } = &t.embed {
+            let rows = t.table_sizes.first().copied().unwrap_or(8).max(8);
+            c.tokens
+                .entry(context.clone())
+                .or_insert_with(|| Tensor::random([b, rows, p.spec.dim], dist, device));
+        }
+    }
+    c
+}
+
+fn small_policies() -> Vec<(String, Policy)> {
+    let device = device();
+    shipped_specs()
+        .into_iter()
+        .map(|(name, ir)| {
+            device.seed(7);
+            let p = Policy::new(&shrink(&ir, 16), &OPTS, &device)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            (name, p)
+        })
+        .collect()
+}
+
+fn rows(t: Tensor<3>, idx: &[usize]) -> Vec<f32> {
+    let device = t.device();
+    let i = Tensor::<1, Int>::from_data(
+        TensorData::new(
+            idx.iter().map(|&x| x as i64).collect::<Vec<_>>(),
+            [idx.len()],
+        ),
+        &device,
+    );
+    data(t.select(1, i))
+}
+
+#[test]
+fn interleaved_training_equals_per_chunk_passes() {
+    let device = device();
+    let mut checked = 0;
+    for (name, p) in small_policies() {
+        for prog in 0..p.ir.programs.len() {
+            let plan = p.plan(prog).unwrap();
+            let mut rng = Rng::new(1);
+            let values = random_values(&p, &plan, 2, &mut rng, &device);
+            let ctx = random_contexts(&p, 2, &device);
+            let pass = p.train_pass(&plan, values.clone(), &ctx, false).unwrap();
+            let chunks = plan.chunks.iter().copied().max().unwrap_or(0);
+            for c in 0..=chunks {
+                let (out, prefix, cur) =
+                    p.chunk_pass(&plan, values.clone(), &ctx, c, false).unwrap();
+                let s = prefix.len();
+                let got_prefix = rows(out.clone(), &(0..s).collect::<Vec<_>>());
+                let got_chunk = rows(out, &(s..s + cur.len()).collect::<Vec<_>>());
+                let d1 = max_rel_diff(&got_prefix, &rows(pass.star.clone(), &prefix));
+                let d2 = max_rel_diff(&got_chunk, &rows(pass.hat.clone(), &cur));
+                assert!(
+                    d1 <= 1e-5 && d2 <= 1e-5,
+                    "{name}/{}: chunk {c}: prefix rows differ by {d1:e}, chunk rows by {d2:e}",
+                    plan.name
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked > 20, "only {checked} chunks checked");
+}
+
+fn prompt_of(p: &Policy, plan: &ProgramPlan, values: &Tensor<3>) -> Tensor<3> {
+    // keep only the control tokens' values
+    let device = values.device();
+    let [b, l, d] = values.dims();
+    let keep: Vec<f32> = (0..b)
+        .flat_map(|_| {
+            (0..l).flat_map(|i| std::iter::repeat_n(if plan.control[i] { 1.0 } else { 0.0 }, d))
+        })
+        .collect();
+    let _ = p;
+    values.clone() * Tensor::<3>::from_data(TensorData::new(keep, [b, l, d]), &device)
+}
+
+#[test]
+fn cached_generation_equals_recomputation_and_likelihood_matches() {
+    let device = device();
+    for (name, p) in small_policies() {
+        for prog in 0..p.ir.programs.len() {
+            let plan = p.plan(prog).unwrap();
+            let mut rng = Rng::new(2);
+            let values = random_values(&p, &plan, 2, &mut rng, &device);
+            let ctx = random_contexts(&p, 2, &device);
+            let prompt = prompt_of(&p, &plan, &values);
+            for seed in [None, Some(11)] {
+                let run = |no_cache| {
+                    p.generate(
+                        &plan,
+                        prompt.clone(),
+                        &ctx,
+                        &GenerateOptions {
+                            seed,
+                            no_cache,
+                            given: vec![],
+                        },
+                    )
+                    .unwrap()
+                };
+                let cached = run(false);
+                let full = run(true);
+                assert_eq!(cached.passes, full.passes);
+                let (a, b) = (data(cached.values.clone()), data(full.values.clone()));
+                let d = max_rel_diff(&a, &b);
+                assert!(
+                    d <= 1e-4,
+                    "{name}/{}: cached and recomputed generation differ by {d:e} ({seed:?})",
+                    plan.name
+                );
+                // likelihood of the generated sequence = Σ of the log-probs seen while generating
+                let ll = data_n(
+                    p.log_likelihood(&plan, cached.values.clone(), &ctx)
+                        .unwrap(),
+                );
+                let lp = data_n(cached.log_probs.clone());
+                // positions with a non-zero generation log-prob were generated
+                for (i, (x, y)) in ll.iter().zip(&lp).enumerate() {
+                    let pos = i % plan.length;
+                    if plan.generated[pos] {
+                        assert!(
+                            (x - y).abs() <= 2e-3 * y.abs().max(1.0),
+                            "{name}/{}: position {pos}: likelihood {x} vs generation {y} ({seed:?})",
+                            plan.name
+                        );
+                    }
+                }
+                let total_ll: f32 = ll.iter().sum();
+                let total_lp: f32 = lp.iter().sum();
+                assert!(
+                    total_ll.is_finite()
+                        && (total_ll - total_lp).abs() <= 1e-2 * total_lp.abs().max(1.0)
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn prefix_conditioned_generation_keeps_the_given_tokens() {
+    let device = device();
+    let (_, p) = small_policies()
+        .into_iter()
+        .find(|(n, _)| n == "pusht")
+        .unwrap();
+    let plan = p.plan(0).unwrap();
+    let mut rng = Rng::new(3);
+    let values = random_values(&p, &plan, 2, &mut rng, &device);
+    let ctx = random_contexts(&p, 2, &device);
+    // give the plan tokens (human guidance): no pass for their chunk, actions follow them
+    let given: Vec<usize> = (0..plan.length)
+        .filter(|&i| !plan.control[i] && p.spec.tokens[plan.types[i]].name == "plan")
+        .collect();
+    let mut prompt = prompt_of(&p, &plan, &values);
+    let gi = Tensor::<1, Int>::from_data(
+        TensorData::new(
+            given.iter().map(|&x| x as i64).collect::<Vec<_>>(),
+            [given.len()],
+        ),
+        &device,
+    );
+    prompt = prompt.select_assign(
+        1,
+        gi.clone(),
+        values.clone().select(1, gi.clone()),
+        burn::tensor::IndexingUpdateOp::Add,
+    );
+    let g = p
+        .generate(
+            &plan,
+            prompt,
+            &ctx,
+            &GenerateOptions {
+                seed: None,
+                no_cache: false,
+                given: given.clone(),
+            },
+        )
+        .unwrap();
+    assert_eq!(
+        g.passes,
+        plan.steps.iter().filter(|s| !s.insert).count() - 1
+    );
+    assert_eq!(rows(g.values.clone(), &given), rows(values.clone(), &given));
+    // a different guidance changes the actions
+    let free = p
+        .generate(
+            &plan,
+            prompt_of(&p, &plan, &values),
+            &ctx,
+            &GenerateOptions::default(),
+        )
+        .unwrap();
+    let acts: Vec<usize> = (0..plan.length)
+        .filter(|&i| p.spec.tokens[plan.types[i]].name == "action")
+        .collect();
+    assert_ne!(rows(g.values, &acts), rows(free.values, &acts));
+}
+
+/// Central finite differences of a head loss against autodiff.
+#[test]
+fn head_loss_gradients_match_finite_differences() {
+    let device = device().autodiff();
+    let cases: Vec<(HeadKind, usize, Vec<f32>)> = vec![
+        (
+            HeadKind::Gmm {
+                k: 1,
+                d: 2,
+                low_var_eval: false,
+            },
+            4,
+            vec![0.3, -0.2, 0.1, 0.4],
+        ),
+        (
+            HeadKind::Gmm {
+                k: 3,
+                d: 2,
+                low_var_eval: false,
+            },
+            15,
+            vec![0.3, -0.2],
+        ),
+        (HeadKind::Classes { sizes: vec![4, 3] }, 7, vec![2.0, 1.0]),
+        (
+            HeadKind::Heatmap {
+                h: 3,
+                w: 4,
+                sigma: 1.0,
+            },
+            12,
+            vec![1.0, 2.0],
+        ),
+    ];
+    for (kind, out, target) in cases {
+        let n = 2;
+        let mut rng = Rng::new(5);
+        let raw_v: Vec<f32> = (0..n * out).map(|_| 0.5 * rng.normal()).collect();
+        let d = target.len();
+        let tg: Vec<f32> = (0..n).flat_map(|_| target.clone()).collect();
+        let tgt = Tensor::<2>::from_data(TensorData::new(tg.clone(), [n, d]), &device);
+        let raw = Tensor::<2>::from_data(TensorData::new(raw_v.clone(), [n, out]), &device)
+            .require_grad();
+        let loss = heads::loss(&kind, raw.clone(), tgt.clone(), None).unwrap();
+        let grads = loss.backward();
+        let g = data_n(raw.grad(&grads).unwrap());
+        let f = |v: Vec<f32>| -> f64 {
+            let r = Tensor::<2>::from_data(TensorData::new(v, [n, out]), &device);
+            f64::from(data_n(heads::loss(&kind, r, tgt.clone(), None).unwrap())[0])
+        };
+        for i in 0..n * out {
+            let h = 1e-2f32;
+            let mut a = raw_v.clone();
+            a[i] += h;
+            let mut b = raw_v.clone();
+            b[i] -= h;
+            let fd = (f(a) - f(b)) / (2.0 * f64::from(h));
+            let err = (fd - f64::from(g[i])).abs();
+            assert!(
+                err <= 2e-3 + 2e-2 * fd.abs(),
+                "{kind:?}: d/draw[{i}] autodiff {} vs {fd}",
+                g[i]
+            );
+        }
+    }
+}
