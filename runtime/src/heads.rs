@@ -109,6 +109,23 @@ fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
             .mean_dim(0)
             .mean_dim(2)
             .mean_dim(3);
+        // running statistics, as PyTorch updates them: momentum 0.1, unbiased variance
+        let [n, _, h, w] = x.dims();
+        let count = (n * h * w) as f64;
+        let unbiased = var
+            .clone()
+            .detach()
+            .mul_scalar(count / (count - 1.0).max(1.0))
+            .reshape([c]);
+        let m = b.momentum;
+        let device = x.device();
+        let rm = b.running_mean.value_sync().to_device(&device);
+        let rv = b.running_var.value_sync().to_device(&device);
+        b.running_mean.update(
+            (rm.mul_scalar(1.0 - m) + mean.clone().detach().reshape([c]).mul_scalar(m)).detach(),
+        );
+        b.running_var
+            .update((rv.mul_scalar(1.0 - m) + unbiased.mul_scalar(m)).detach());
         (mean, var)
     } else {
         (
@@ -587,9 +604,9 @@ pub fn decode(
         }
         HeadKind::Classes { sizes } => {
             let probs = probs_of_dims(&raw_v, n, out, sizes);
-            for i in 0..n {
+            for row in &probs {
                 let mut v = Vec::with_capacity(sizes.len());
-                for (j, p) in probs[i].iter().enumerate() {
+                for (j, p) in row.iter().enumerate() {
                     let code = match rng.as_deref_mut() {
                         None => argmax(p),
                         Some(g) => g.categorical(p),

@@ -308,6 +308,10 @@ fn sdpa(
 }
 
 impl Block {
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "one block's settings, called from one place"
+    )]
     fn new(
         n: usize,
         heads: usize,
@@ -544,6 +548,10 @@ impl Cct {
     ///
     /// # Shapes
     /// - `x`: `[B, S, n]`; `mask`: `[1 | B, 1, S, P + S]`; output `[B, S, n]`.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the stream, its mask, layers, contexts, cache and mode"
+    )]
     pub fn forward_stream(
         &self,
         spec: &ModelSpec,

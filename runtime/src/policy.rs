@@ -360,6 +360,38 @@ impl Policy {
         Ok(LossOutput { total, terms })
     }
 
+    /// The same loss as [`Policy::loss`] computed the naive way: one
+    /// [`Policy::chunk_pass`] per chunk that holds loss targets (what
+    /// interleaving replaces; benchmarks compare the two).
+    pub fn loss_naive(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        contexts: &Contexts,
+        training: bool,
+    ) -> Result<LossOutput> {
+        let device = values.device();
+        let [b, l, _] = values.dims();
+        // scatter each chunk's empty-token rows into a [B, L, n] hat stream
+        let mut hat = Tensor::<3>::zeros([b, l, self.spec.dim], &device);
+        let targets: std::collections::BTreeSet<u32> = plan
+            .losses
+            .iter()
+            .flat_map(|(_, _, pos)| pos.iter().map(|&p| plan.chunks[p]))
+            .collect();
+        for c in targets {
+            let (out, prefix, cur) =
+                self.chunk_pass(plan, values.clone(), contexts, c, training)?;
+            let rows = out.narrow(1, prefix.len(), cur.len());
+            hat = hat.select_assign(1, int_tensor(&cur, &device), rows, IndexingUpdateOp::Add);
+        }
+        let pass = TrainPass {
+            star: hat.clone(),
+            hat,
+        };
+        self.loss_from_pass(plan, &pass, values, contexts, None)
+    }
+
     /// `+log p` of each generated position's value given everything before
     /// it (teacher forcing through the interleaved pass, which equals the
     /// per-chunk passes generation runs), `[B, L]`; 0 at positions that are

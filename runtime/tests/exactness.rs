@@ -6,6 +6,12 @@
 //!
 //! The backend is `ARPC_TEST_BACKEND` (`flex` by default; `ndarray` with the
 //! `ndarray` feature).
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "tests fail by panicking"
+)]
 
 mod common;
 

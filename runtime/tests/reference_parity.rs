@@ -1,6 +1,12 @@
 //! Parity with the reference implementation's fixtures (`../shared/reference`):
 //! every size, config and file name is read from the fixture JSON, so other
 //! fixtures of the same format (another seed, other widths) pass too.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "tests fail by panicking"
+)]
 
 mod common;
 
@@ -406,6 +412,60 @@ fn reference_parity_greedy_generation() {
                 "{}: generated sequence differs by {d:e} (cache: {})",
                 fx.name,
                 !no_cache
+            );
+        }
+    }
+}
+
+#[test]
+fn reference_parity_batchnorm_running_statistics() {
+    // one loss computation updates the running statistics as PyTorch does
+    let device = Device::flex();
+    for fx in &Fixture::all() {
+        let names: Vec<String> = fx
+            .tensors
+            .tensors
+            .keys()
+            .filter_map(|k| {
+                k.strip_prefix("bn_after_one_compute_loss.")
+                    .map(str::to_string)
+            })
+            .collect();
+        if names.is_empty() {
+            continue;
+        }
+        let p = policy(fx, &device);
+        let plan = p.plan(0).unwrap();
+        let ctx = fx.contexts("contexts_compute_loss", &device);
+        p.loss(
+            &plan,
+            fx.values("input.tokens", &device),
+            Some(targets(fx, &device)),
+            &ctx,
+            weights(fx, &device),
+            false,
+        )
+        .unwrap();
+        for n in names {
+            // token_predictors.<t>.corr_proj.<i>.running_<x>
+            let parts: Vec<&str> = n.split('.').collect();
+            let t: usize = parts[1].parse().unwrap();
+            let cp = p.model.token_predictors[t].corr_proj.as_ref().unwrap();
+            let bn = match parts[3] {
+                "1" => &cp.b1,
+                "4" => &cp.b4,
+                _ => &cp.b7,
+            };
+            let v = if parts[4] == "running_mean" {
+                bn.running_mean.value()
+            } else {
+                bn.running_var.value()
+            };
+            assert_close(
+                fx,
+                &format!("bn_after_one_compute_loss.{n}"),
+                data_n(v),
+                TOL,
             );
         }
     }

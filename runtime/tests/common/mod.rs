@@ -1,5 +1,11 @@
 //! Test support: reference fixtures as arpc specs, and small comparisons.
 #![allow(dead_code, reason = "each test binary uses a part")]
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "test support fails the test"
+)]
 
 use arpc_compiler::ir::Ir;
 use arpc_runtime::checkpoint::{SafetensorsFile, read_safetensors};

@@ -1,0 +1,231 @@
+//! Runtime figures at the paper's shapes, CPU backend (flex):
+//! - one training step (forward, backward, AdamW) with attention
+//!   interleaving versus naive per-chunk passes, on the pusht, pusht_flat and
+//!   aloha_paper layouts (and the released aloha layout);
+//! - generation at batch 1 with versus without the KV cache, every spec.
+//!
+//! Ratios are measured in one run. `cargo bench -p arpc-runtime --bench runtime`;
+//! `ARPC_BENCH_QUICK=1` runs one iteration of each.
+#![allow(
+    clippy::print_stdout,
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "a benchmark binary"
+)]
+
+use arpc_compiler::spec::{Embed, TokenKind};
+use arpc_runtime::sample::Rng;
+use arpc_runtime::{Contexts, GenerateOptions, InitOptions, Policy, ProgramPlan};
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use std::path::Path;
+use std::time::Instant;
+
+fn load(name: &str) -> arpc_compiler::ir::Ir {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../specs/{name}.arpseq"));
+    let text = std::fs::read_to_string(&path).expect("spec");
+    let checked =
+        arpc_compiler::check_file(&path.to_string_lossy(), &text, &arpc_compiler::FsLoader);
+    arpc_compiler::ir::lower(&checked.spec.expect("spec checks")).expect("lowers")
+}
+
+fn values(p: &Policy, plan: &ProgramPlan, b: usize, device: &Device) -> Tensor<3> {
+    let mut rng = Rng::new(1);
+    let d = p.spec.value_width;
+    let mut v = vec![0f32; b * plan.length * d];
+    for bi in 0..b {
+        for i in 0..plan.length {
+            let t = &p.spec.tokens[plan.types[i]];
+            for j in 0..t.dim {
+                v[(bi * plan.length + i) * d + j] = match &t.kind {
+                    TokenKind::Pixel { width, height } => {
+                        rng.below(if j == 0 { *width } else { *height } as usize) as f32
+                    }
+                    TokenKind::Discrete { classes, .. } => rng.below(*classes as usize) as f32,
+                    _ if matches!(t.embed, Embed::Binned { .. }) => {
+                        (rng.uniform() * 2.0 - 1.0) as f32
+                    }
+                    _ => rng.normal() * 0.5,
+                };
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(v, [b, plan.length, d]), device)
+}
+
+fn contexts(p: &Policy, b: usize, device: &Device) -> Contexts {
+    let mut c = Contexts::default();
+    let dist = burn::tensor::Distribution::Normal(0.0, 1.0);
+    for ctx in &p.ir.contexts {
+        if let Some([t, w]) = ctx.tokens {
+            c.tokens.insert(
+                ctx.name.clone(),
+                Tensor::random([b, t as usize, w as usize], dist, device),
+            );
+        }
+        if let Some([ch, h, w]) = ctx.map {
+            c.maps.insert(
+                ctx.name.clone(),
+                Tensor::random([b, ch as usize, h as usize, w as usize], dist, device),
+            );
+        }
+    }
+    for t in &p.spec.tokens {
+        if let Embed::TableFrom { context } = &t.embed {
+            c.tokens
+                .entry(context.clone())
+                .or_insert_with(|| Tensor::random([b, 8, p.spec.dim], dist, device));
+        }
+    }
+    c
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn time<F: FnMut()>(iters: usize, mut f: F) -> f64 {
+    f(); // warm-up
+    median(
+        (0..iters)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> (f64, f64) {
+    let device = Device::flex().autodiff();
+    let ir = load(name);
+    let policy = Policy::new(
+        &ir,
+        &InitOptions {
+            zero_adaln: false,
+            dropout: Some(0.0),
+        },
+        &device,
+    )
+    .unwrap();
+    let plan = policy.plan(program).unwrap();
+    let v = values(&policy, &plan, batch, &device);
+    let ctx = contexts(&policy, batch, &device);
+    let mut out = [0.0; 2];
+    for (k, naive) in [false, true].into_iter().enumerate() {
+        let mut p = policy.clone();
+        let mut optim = AdamWConfig::new().init();
+        out[k] = time(iters, || {
+            let loss = if naive {
+                p.loss_naive(&plan, v.clone(), &ctx, true).unwrap()
+            } else {
+                p.loss(&plan, v.clone(), None, &ctx, None, true).unwrap()
+            };
+            let grads = GradientsParams::from_grads(loss.total.backward(), &p.model);
+            p.model = optim.step(1e-4, p.model.clone(), grads);
+        });
+    }
+    (out[0], out[1])
+}
+
+fn generation_time(name: &str, program: usize, iters: usize) -> (f64, f64, usize) {
+    let device = Device::flex();
+    let ir = load(name);
+    let p = Policy::new(
+        &ir,
+        &InitOptions {
+            zero_adaln: false,
+            dropout: Some(0.0),
+        },
+        &device,
+    )
+    .unwrap();
+    let plan = p.plan(program).unwrap();
+    let v = values(&p, &plan, 1, &device);
+    let ctx = contexts(&p, 1, &device);
+    let mut passes = 0;
+    let mut out = [0.0; 2];
+    for (k, no_cache) in [false, true].into_iter().enumerate() {
+        out[k] = time(iters, || {
+            let g = p
+                .generate(
+                    &plan,
+                    v.clone(),
+                    &ctx,
+                    &GenerateOptions {
+                        seed: None,
+                        no_cache,
+                        given: vec![],
+                    },
+                )
+                .unwrap();
+            passes = g.passes;
+        });
+    }
+    (out[0], out[1], passes)
+}
+
+fn main() {
+    if !std::env::args().any(|a| a == "--bench") {
+        // `cargo test --all-targets` runs this binary without `--bench`: only
+        // check that the benchmarked specs build, at full size
+        for name in ["pusht", "pusht_flat", "aloha", "aloha_paper"] {
+            let ir = load(name);
+            Policy::new(&ir, &InitOptions::default(), &Device::flex()).unwrap();
+        }
+        println!(
+            "benchmark specs build; run `cargo bench -p arpc-runtime --bench runtime` for figures"
+        );
+        return;
+    }
+    let quick = std::env::var("ARPC_BENCH_QUICK").is_ok();
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
+    println!(
+        "arpc runtime benchmark: burn 0.22.1 flex (CPU), {} logical cores, RAYON_NUM_THREADS={threads}",
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    );
+    let train_iters = if quick { 1 } else { 3 };
+    println!("\n## training step (forward + backward + AdamW), median of {train_iters}");
+    println!("| layout | batch | interleaved | naive per-chunk | speed-up |");
+    println!("|---|---|---|---|---|");
+    for (name, batch) in [
+        ("pusht", 128),
+        ("pusht_flat", 128),
+        ("aloha_paper", 8),
+        ("aloha", 8),
+    ] {
+        let (inter, naive) = train_step_time(name, 0, batch, train_iters);
+        println!(
+            "| {name} | {batch} | {inter:.3} s | {naive:.3} s | {:.2}x |",
+            naive / inter
+        );
+    }
+    let gen_iters = if quick { 1 } else { 5 };
+    println!("\n## generation at batch 1, median of {gen_iters}");
+    println!("| spec | passes | KV cache | recompute | speed-up |");
+    println!("|---|---|---|---|---|");
+    for name in [
+        "pusht",
+        "pusht_flat",
+        "aloha",
+        "aloha_paper",
+        "rlbench",
+        "nut_screw",
+    ] {
+        let ir = load(name);
+        for prog in 0..ir.programs.len().min(3) {
+            let (cached, full, passes) = generation_time(name, prog, gen_iters);
+            println!(
+                "| {name}/{} | {passes} | {:.1} ms | {:.1} ms | {:.2}x |",
+                ir.programs[prog].name,
+                cached * 1e3,
+                full * 1e3,
+                full / cached
+            );
+        }
+    }
+}

@@ -1,0 +1,141 @@
+//! Checkpoints: round trip, refusal of another spec or other shapes, corrupt
+//! files, and loading the reference's state_dicts.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "tests fail by panicking"
+)]
+
+mod common;
+
+use arpc_runtime::checkpoint::{self, load, load_reference, save};
+use arpc_runtime::{InitOptions, Policy};
+use burn::prelude::*;
+use common::*;
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("arpc-ckpt-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join("model.safetensors")
+}
+
+fn tiny(width: u64, layers: u64) -> arpc_compiler::ir::Ir {
+    compile(
+        "tiny.arpseq",
+        &format!(
+            "spec tiny {{
+  token pos: control continuous[2] embed linear
+  token action: continuous[2] embed linear head gmm(2)
+  sequence {{
+    pos x2 chunk 1
+    action x8 chunk 4
+  }}
+  model {{ layers {layers} dim {width} heads 2 mlp 32 dropout 0 }}
+}}"
+        ),
+    )
+}
+
+#[test]
+fn save_and_load_round_trip_with_metadata() {
+    let device = Device::flex();
+    let ir = tiny(16, 2);
+    let p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
+    let path = tmp("roundtrip");
+    let stats = serde_json::json!({"action": {"min": [-1.0, -2.0], "max": [1.0, 2.0]}});
+    save(&p, &stats, &path).unwrap();
+    assert!(
+        !path.with_extension("safetensors.tmp").exists(),
+        "temporary file left behind"
+    );
+    let (q, info) = load(&ir, &path, &device).unwrap();
+    assert_eq!(info.norm_stats, stats);
+    assert_eq!(info.spec_hash, ir.spec_hash);
+    let plan = p.plan(0).unwrap();
+    let v = Tensor::<3>::random(
+        [2, plan.length, 2],
+        burn::tensor::Distribution::Normal(0.0, 1.0),
+        &device,
+    );
+    let ctx = arpc_runtime::Contexts::default();
+    let a = data(p.train_pass(&plan, v.clone(), &ctx, false).unwrap().hat);
+    let b = data(q.train_pass(&plan, v, &ctx, false).unwrap().hat);
+    assert_eq!(a, b, "loaded weights differ");
+    // self-described loading uses the IR in the file
+    let (r, _) = checkpoint::load_self_described(&path, &device).unwrap();
+    assert_eq!(r.ir, ir);
+}
+
+#[test]
+fn another_spec_is_refused_with_the_difference() {
+    let device = Device::flex();
+    let path = tmp("otherspec");
+    save(
+        &Policy::new(&tiny(16, 2), &InitOptions::default(), &device).unwrap(),
+        &serde_json::Value::Null,
+        &path,
+    )
+    .unwrap();
+    let err = load(&tiny(16, 3), &path, &device).unwrap_err().to_string();
+    assert!(
+        err.contains("another spec") && err.contains("3 layers in the spec"),
+        "{err}"
+    );
+    let err = load(&tiny(32, 2), &path, &device).unwrap_err().to_string();
+    assert!(
+        err.contains("width 16 in the checkpoint, 32 in the spec"),
+        "{err}"
+    );
+}
+
+#[test]
+fn mismatched_shapes_are_refused_by_name() {
+    // the same spec hash but weights of another width: forge by writing a
+    // wider model's weights under the narrow spec's metadata
+    let device = Device::flex();
+    let narrow = tiny(16, 2);
+    let mut wide_policy = Policy::new(&tiny(32, 2), &InitOptions::default(), &device).unwrap();
+    wide_policy.ir = narrow.clone();
+    let path = tmp("shapes");
+    save(&wide_policy, &serde_json::Value::Null, &path).unwrap();
+    let err = load(&narrow, &path, &device).unwrap_err().to_string();
+    assert!(
+        err.contains("does not fit") && err.contains("pos_emb"),
+        "{err}"
+    );
+}
+
+#[test]
+fn corrupt_and_foreign_files_are_refused() {
+    let device = Device::flex();
+    let ir = tiny(16, 2);
+    let path = tmp("corrupt");
+    std::fs::write(&path, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json").unwrap();
+    let err = load(&ir, &path, &device).unwrap_err().to_string();
+    assert!(err.contains("not a safetensors file"), "{err}");
+    std::fs::write(&path, b"\x02").unwrap();
+    assert!(
+        load(&ir, &path, &device)
+            .unwrap_err()
+            .to_string()
+            .contains("not a safetensors file")
+    );
+    let missing = path.with_file_name("absent.safetensors");
+    assert!(
+        load(&ir, &missing, &device)
+            .unwrap_err()
+            .to_string()
+            .contains("cannot read")
+    );
+    // a reference state_dict has no arpc metadata
+    let fx = Fixture::all().into_iter().next().unwrap();
+    let err = load(&ir, &fx.weights, &device).unwrap_err().to_string();
+    assert!(err.contains("no arpc metadata"), "{err}");
+    // and a reference state_dict for another model does not fit
+    let p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
+    let err = load_reference(p.model, &fx.weights)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("does not fit"), "{err}");
+}
