@@ -193,6 +193,40 @@ fn describe(result: &ApplyResult, ignore_unused: impl Fn(&str) -> bool) -> Optio
     }
 }
 
+/// Shape mismatches from burn-store's error text, in words.
+fn tidy_store_error(path: &Path, raw: &str) -> RuntimeError {
+    let raw = raw.replace("\\\"", "\"");
+    let mut found = Vec::new();
+    let mut rest = raw.as_str();
+    const PAT: &str = "ShapeMismatch { path: \"";
+    while let Some(i) = rest.find(PAT) {
+        rest = &rest[i + PAT.len()..];
+        let name = rest.split('"').next().unwrap_or("?").to_string();
+        let dims = |key: &str, from: &str| -> String {
+            from.find(key)
+                .and_then(|k| from[k..].find('[').map(|a| k + a))
+                .and_then(|a| from[a..].find(']').map(|b| from[a..=a + b].to_string()))
+                .unwrap_or_default()
+        };
+        let expected = dims("expected", rest);
+        let got = dims("found", rest);
+        found.push(format!(
+            "`{name}` is {got} in the file, {expected} in this model"
+        ));
+    }
+    if found.is_empty() {
+        return RuntimeError::Checkpoint(format!("{}: {raw}", path.display()));
+    }
+    let n = found.len();
+    found.truncate(6);
+    RuntimeError::Checkpoint(format!(
+        "{} does not fit this spec's model: {n} parameter(s) of another shape: {}{}",
+        path.display(),
+        found.join("; "),
+        if n > 6 { "; ..." } else { "" }
+    ))
+}
+
 /// Loads a `state_dict` saved by the reference implementation (its own
 /// parameter names, PyTorch layouts) into `model`. Every parameter must be
 /// present with its shape; the sinusoid `div_term` buffers are recomputed,
@@ -213,7 +247,7 @@ pub fn load_reference(model: Cct, path: &Path) -> Result<Cct> {
     let mut model = model;
     let result = model
         .load_from(&mut store)
-        .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e:?}", path.display())))?;
+        .map_err(|e| tidy_store_error(path, &format!("{e:?}")))?;
     if let Some(why) = describe(&result, |u| {
         u.ends_with("div_term") || u.ends_with("num_batches_tracked")
     }) {
@@ -367,7 +401,7 @@ pub fn load(ir: &Ir, path: &Path, device: &Device) -> Result<(Policy, Checkpoint
     let mut store = SafetensorsStore::from_file(path.to_path_buf()).allow_partial(true);
     let result = model
         .load_from(&mut store)
-        .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e:?}", path.display())))?;
+        .map_err(|e| tidy_store_error(path, &format!("{e:?}")))?;
     if let Some(why) = describe(&result, |_| false) {
         return Err(RuntimeError::Checkpoint(format!(
             "{} does not fit this spec's model: {why}",

@@ -129,8 +129,8 @@ fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
         (mean, var)
     } else {
         (
-            b.running_mean.value().reshape([1, c, 1, 1]),
-            b.running_var.value().reshape([1, c, 1, 1]),
+            b.running_mean.value_sync().reshape([1, c, 1, 1]),
+            b.running_var.value_sync().reshape([1, c, 1, 1]),
         )
     };
     let g = b.gamma.val().reshape([1, c, 1, 1]);

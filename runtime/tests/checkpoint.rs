@@ -79,7 +79,7 @@ fn another_spec_is_refused_with_the_difference() {
     .unwrap();
     let err = load(&tiny(16, 3), &path, &device).unwrap_err().to_string();
     assert!(
-        err.contains("another spec") && err.contains("3 layers in the spec"),
+        err.contains("another spec") && err.contains("2 layers in the checkpoint, 3 in the spec"),
         "{err}"
     );
     let err = load(&tiny(32, 2), &path, &device).unwrap_err().to_string();

@@ -446,6 +446,8 @@ fn reference_parity_batchnorm_running_statistics() {
             false,
         )
         .unwrap();
+        let mut names = names;
+        names.sort();
         for n in names {
             // token_predictors.<t>.corr_proj.<i>.running_<x>
             let parts: Vec<&str> = n.split('.').collect();
@@ -457,9 +459,9 @@ fn reference_parity_batchnorm_running_statistics() {
                 _ => &cp.b7,
             };
             let v = if parts[4] == "running_mean" {
-                bn.running_mean.value()
+                bn.running_mean.value_sync()
             } else {
-                bn.running_var.value()
+                bn.running_var.value_sync()
             };
             assert_close(
                 fx,
