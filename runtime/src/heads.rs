@@ -98,19 +98,19 @@ fn bn(c: usize, device: &Device) -> BatchNorm {
         .init(device)
 }
 
-/// BatchNorm with batch statistics (`batch = true`, as inside the reference's
-/// loss) or running statistics.
+/// BatchNorm over channels-last maps `[N, h, w, C]`, with batch statistics
+/// (`batch = true`, as inside the reference's loss, updating the running
+/// statistics as PyTorch does: momentum 0.1, unbiased variance) or the
+/// running statistics.
 fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
-    let [_, c, _, _] = x.dims();
+    let [n, h, w, c] = x.dims();
     let (mean, var) = if batch {
-        let mean = x.clone().mean_dim(0).mean_dim(2).mean_dim(3); // [1, C, 1, 1]
+        let mean = x.clone().mean_dim(0).mean_dim(1).mean_dim(2); // [1, 1, 1, C]
         let var = (x.clone() - mean.clone())
             .powi_scalar(2)
             .mean_dim(0)
-            .mean_dim(2)
-            .mean_dim(3);
-        // running statistics, as PyTorch updates them: momentum 0.1, unbiased variance
-        let [n, _, h, w] = x.dims();
+            .mean_dim(1)
+            .mean_dim(2);
         let count = (n * h * w) as f64;
         let unbiased = var
             .clone()
@@ -129,49 +129,87 @@ fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
         (mean, var)
     } else {
         (
-            b.running_mean.value_sync().reshape([1, c, 1, 1]),
-            b.running_var.value_sync().reshape([1, c, 1, 1]),
+            b.running_mean.value_sync().reshape([1, 1, 1, c]),
+            b.running_var.value_sync().reshape([1, 1, 1, c]),
         )
     };
-    let g = b.gamma.val().reshape([1, c, 1, 1]);
-    let be = b.beta.val().reshape([1, c, 1, 1]);
+    let g = b.gamma.val().reshape([1, 1, 1, c]);
+    let be = b.beta.val().reshape([1, 1, 1, c]);
     (x - mean) / (var.add_scalar(b.epsilon)).sqrt() * g + be
 }
 
+/// A `k x k` convolution (stride 1, padding `k / 2`, one group) on
+/// channels-last maps `[N, h, w, C] -> [N, h, w, Cout]`, as one matrix
+/// product over the `k² C` taps (im2col). The weights keep PyTorch's
+/// `[Cout, Cin, k, k]` layout, so checkpoints do not change.
+fn conv_cl(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [n, h, w, c] = x.dims();
+    let wt = conv.weight.val();
+    let [cout, cin, kh, kw] = wt.dims();
+    let cols = if kh == 1 && kw == 1 {
+        x
+    } else {
+        let (ph, pw) = (kh / 2, kw / 2);
+        let xp = x.pad([(ph, ph), (pw, pw), (0, 0)], PadMode::Constant(0.0));
+        let mut taps = Vec::with_capacity(kh * kw);
+        for dy in 0..kh {
+            for dx in 0..kw {
+                taps.push(xp.clone().slice([0..n, dy..dy + h, dx..dx + w, 0..c]));
+            }
+        }
+        Tensor::cat(taps, 3) // [N, h, w, (dy, dx, c)]
+    };
+    let wm = wt.permute([2, 3, 1, 0]).reshape([kh * kw * cin, cout]);
+    let y = cols
+        .reshape([n * h * w, kh * kw * cin])
+        .matmul(wm)
+        .reshape([n, h, w, cout]);
+    match &conv.bias {
+        Some(b) => y + b.val().reshape([1, 1, 1, cout]),
+        None => y,
+    }
+}
+
+/// `[N, h, w, C]` through an NCHW convolution (the depthwise one).
+fn conv_nchw_of_cl(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    conv.forward(x.permute([0, 3, 1, 2])).permute([0, 2, 3, 1])
+}
+
 impl CorrProj {
+    /// Channels-last `[N, h, w, C] -> [N, h, w, c]`.
     fn forward(&self, x: Tensor<4>, batch: bool) -> Tensor<4> {
-        let x = elu(batch_norm(&self.b1, self.c0.forward(x), batch), 1.0);
-        let x = elu(batch_norm(&self.b4, self.c3.forward(x), batch), 1.0);
-        elu(batch_norm(&self.b7, self.c6.forward(x), batch), 1.0)
+        let x = elu(batch_norm(&self.b1, conv_cl(&self.c0, x), batch), 1.0);
+        let x = elu(
+            batch_norm(&self.b4, conv_nchw_of_cl(&self.c3, x), batch),
+            1.0,
+        );
+        elu(batch_norm(&self.b7, conv_cl(&self.c6, x), batch), 1.0)
     }
 }
 
 impl ConvUpsample {
-    /// `[N, c, h, w]` -> logits `[N, h r, w r]`.
+    /// Channels-last `[N, h, w, c]` -> logits `[N, h r, w r]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
-        let [n, _, h, w] = x.dims();
+        let [n, h, w, _] = x.dims();
         let r = self.up;
         let o = &self.net_out;
-        let low =
-            o.c4.forward(relu(o.c2.forward(relu(o.c0.forward(x.clone()))))); // [N,1,h,w]
+        let low = conv_cl(&o.c4, relu(conv_cl(&o.c2, relu(conv_cl(&o.c0, x.clone()))))); // [N,h,w,1]
         let m = &self.net_mask;
-        let mask = m.c2.forward(relu(m.c0.forward(x))).mul_scalar(0.1); // [N, 9 r², h, w]
-        let mask = softmax(mask.reshape([n, 9, r * r * h * w]), 1).reshape([n, 9, r * r, h * w]);
-        let padded = low.pad((1, 1, 1, 1), PadMode::Constant(0.0)); // [N,1,h+2,w+2]
+        // convex weights: channel k r² + i r + j, softmax over the 9 taps k
+        let mask = conv_cl(&m.c2, relu(conv_cl(&m.c0, x))).mul_scalar(0.1);
+        let mask = softmax(mask.reshape([n, h, w, 9, r * r]), 3);
+        // the 3x3 neighbourhood of each low-resolution logit, zero-padded,
+        // taps row-major over (dy, dx)
+        let padded = low.pad([(1, 1), (1, 1), (0, 0)], PadMode::Constant(0.0));
         let mut taps = Vec::with_capacity(9);
         for dy in 0..3 {
             for dx in 0..3 {
-                taps.push(
-                    padded
-                        .clone()
-                        .slice([0..n, 0..1, dy..dy + h, dx..dx + w])
-                        .reshape([n, 1, 1, h * w]),
-                );
+                taps.push(padded.clone().slice([0..n, dy..dy + h, dx..dx + w, 0..1]));
             }
         }
-        let unf = Tensor::cat(taps, 1); // [N, 9, 1, hw]
-        let out = (mask * unf).sum_dim(1).reshape([n, r, r, h, w]); // (i, j, y, x)
-        out.permute([0, 3, 1, 4, 2]).reshape([n, h * r, w * r])
+        let taps = Tensor::cat(taps, 3).reshape([n, h, w, 9, 1]);
+        let out = (mask * taps).sum_dim(3).reshape([n, h, w, r, r]); // (y, x, i, j)
+        out.permute([0, 1, 3, 2, 4]).reshape([n, h * r, w * r])
     }
 }
 
@@ -298,7 +336,8 @@ impl Predictor {
                 )));
             }
         };
-        let corr = h.reshape([n, c, 1, 1]) * fmap; // [N, C, h, w]
+        // channels-last from here on: [N, h, w, C]
+        let corr = h.reshape([n, 1, 1, c]) * fmap.permute([0, 2, 3, 1]);
         let corr = match &self.corr_proj {
             Some(cp) => cp.forward(corr, batch_stats),
             None => corr,

@@ -427,14 +427,39 @@ pub fn shrink(ir: &Ir, dim: u64) -> Ir {
         t.embed.out_dim = dim;
         if let Some(h) = &mut t.head {
             h.in_dim = dim;
-            if let Head::Heatmap { map, corr_dim, .. } = &mut h.kind {
-                match map {
-                    FeatureMap::Learned { channels, .. } | FeatureMap::Context { channels, .. } => {
-                        *channels = dim
+            if let Head::Heatmap {
+                map, corr_dim, up, ..
+            } = &mut h.kind
+            {
+                let (mh, mw) = match map {
+                    FeatureMap::Learned {
+                        channels,
+                        height,
+                        width,
                     }
-                }
+                    | FeatureMap::Context {
+                        channels,
+                        height,
+                        width,
+                        ..
+                    } => {
+                        *channels = dim;
+                        (*height, *width)
+                    }
+                };
                 if *corr_dim > 0 {
                     *corr_dim = 4;
+                }
+                // at most x4 upsampling keeps the heatmaps small in debug builds
+                if *up > 4 {
+                    *up = 4;
+                    h.image = Some([mh * 4, mw * 4]);
+                    h.out_dim = mh * mw * 16;
+                    h.mask_channels = 9 * 16;
+                    if let arpc_compiler::spec::TokenKind::Pixel { width, height } = &mut t.kind {
+                        *width = mw * 4;
+                        *height = mh * 4;
+                    }
                 }
             }
             if let Some(m) = &mut h.map {
