@@ -19,6 +19,9 @@ use arpc_runtime::{Contexts, GenerateOptions, InitOptions, Policy, ProgramPlan};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use std::path::Path;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use std::time::Instant;
 
 fn load(name: &str) -> arpc_compiler::ir::Ir {
@@ -188,8 +191,10 @@ fn main() {
             .map(|n| n.get())
             .unwrap_or(1)
     );
-    let train_iters = if quick { 1 } else { 3 };
-    println!("\n## training step (forward + backward + AdamW), median of {train_iters}");
+    let train_iters = 1;
+    println!(
+        "\n## training step (forward + backward + AdamW), after one warm-up step: {train_iters} timed"
+    );
     println!("| layout | batch | interleaved | naive per-chunk | speed-up |");
     println!("|---|---|---|---|---|");
     for (name, batch) in [

@@ -8,6 +8,9 @@
 )]
 
 use arpc_runtime::{Contexts, InitOptions, Policy};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use burn::prelude::*;
 use std::time::Instant;
 
@@ -19,7 +22,11 @@ fn main() {
     let text = std::fs::read_to_string(&path).unwrap();
     let checked = arpc_compiler::check_file(&path, &text, &arpc_compiler::FsLoader);
     let ir = arpc_compiler::ir::lower(&checked.spec.unwrap()).unwrap();
-    let device = Device::flex().autodiff();
+    let device = if std::env::var("NO_AD").is_ok() {
+        Device::flex()
+    } else {
+        Device::flex().autodiff()
+    };
     let p = Policy::new(
         &ir,
         &InitOptions {
@@ -63,9 +70,11 @@ fn main() {
             .map(|(_, v)| v.clone().into_scalar::<f32>())
             .collect();
         let t2 = Instant::now();
-        let grads = loss.total.backward();
+        if std::env::var("NO_AD").is_err() {
+            let grads = loss.total.backward();
+            drop(grads);
+        }
         let t3 = Instant::now();
-        drop(grads);
         println!(
             "round {round}: transformer forward {:.3} s, heads+loss forward {:.3} s, backward {:.3} s; terms {terms:?}",
             (t1 - t0).as_secs_f64(),

@@ -141,8 +141,9 @@ fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
 /// A `k x k` convolution (stride 1, padding `k / 2`, one group) on
 /// channels-last maps `[N, h, w, C] -> [N, h, w, Cout]`, as one matrix
 /// product over the `k² C` taps (im2col). The weights keep PyTorch's
-/// `[Cout, Cin, k, k]` layout, so checkpoints do not change.
-fn conv_cl(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+/// `[Cout, Cin, k, k]` layout, so checkpoints do not change; `out_perm`
+/// reorders the output channels.
+fn conv_cl(conv: &Conv2d, x: Tensor<4>, out_perm: Option<&[usize]>) -> Tensor<4> {
     let [n, h, w, c] = x.dims();
     let wt = conv.weight.val();
     let [cout, cin, kh, kw] = wt.dims();
@@ -159,13 +160,19 @@ fn conv_cl(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         }
         Tensor::cat(taps, 3) // [N, h, w, (dy, dx, c)]
     };
-    let wm = wt.permute([2, 3, 1, 0]).reshape([kh * kw * cin, cout]);
+    let mut wm = wt.permute([2, 3, 1, 0]).reshape([kh * kw * cin, cout]);
+    let mut bias = conv.bias.as_ref().map(|b| b.val());
+    if let Some(perm) = out_perm {
+        let idx = crate::model::int_tensor(perm, &wm.device());
+        wm = wm.select(1, idx.clone());
+        bias = bias.map(|b| b.select(0, idx));
+    }
     let y = cols
         .reshape([n * h * w, kh * kw * cin])
         .matmul(wm)
         .reshape([n, h, w, cout]);
-    match &conv.bias {
-        Some(b) => y + b.val().reshape([1, 1, 1, cout]),
+    match bias {
+        Some(b) => y + b.reshape([1, 1, 1, cout]),
         None => y,
     }
 }
@@ -178,12 +185,12 @@ fn conv_nchw_of_cl(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 impl CorrProj {
     /// Channels-last `[N, h, w, C] -> [N, h, w, c]`.
     fn forward(&self, x: Tensor<4>, batch: bool) -> Tensor<4> {
-        let x = elu(batch_norm(&self.b1, conv_cl(&self.c0, x), batch), 1.0);
+        let x = elu(batch_norm(&self.b1, conv_cl(&self.c0, x, None), batch), 1.0);
         let x = elu(
             batch_norm(&self.b4, conv_nchw_of_cl(&self.c3, x), batch),
             1.0,
         );
-        elu(batch_norm(&self.b7, conv_cl(&self.c6, x), batch), 1.0)
+        elu(batch_norm(&self.b7, conv_cl(&self.c6, x, None), batch), 1.0)
     }
 }
 
@@ -193,11 +200,20 @@ impl ConvUpsample {
         let [n, h, w, _] = x.dims();
         let r = self.up;
         let o = &self.net_out;
-        let low = conv_cl(&o.c4, relu(conv_cl(&o.c2, relu(conv_cl(&o.c0, x.clone()))))); // [N,h,w,1]
+        let low = conv_cl(
+            &o.c4,
+            relu(conv_cl(&o.c2, relu(conv_cl(&o.c0, x.clone(), None)), None)),
+            None,
+        ); // [N, h, w, 1]
         let m = &self.net_mask;
-        // convex weights: channel k r² + i r + j, softmax over the 9 taps k
-        let mask = conv_cl(&m.c2, relu(conv_cl(&m.c0, x))).mul_scalar(0.1);
-        let mask = softmax(mask.reshape([n, h, w, 9, r * r]), 3);
+        // convex weights: PyTorch's channel k r² + (i r + j) is produced as
+        // channel (i r + j) 9 + k, so the softmax over the 9 taps k runs
+        // over the last axis
+        let perm: Vec<usize> = (0..r * r)
+            .flat_map(|ij| (0..9).map(move |k| k * r * r + ij))
+            .collect();
+        let mask = conv_cl(&m.c2, relu(conv_cl(&m.c0, x, None)), Some(&perm)).mul_scalar(0.1);
+        let mask = softmax(mask.reshape([n, h, w, r * r, 9]), 4);
         // the 3x3 neighbourhood of each low-resolution logit, zero-padded,
         // taps row-major over (dy, dx)
         let padded = low.pad([(1, 1), (1, 1), (0, 0)], PadMode::Constant(0.0));
@@ -207,8 +223,8 @@ impl ConvUpsample {
                 taps.push(padded.clone().slice([0..n, dy..dy + h, dx..dx + w, 0..1]));
             }
         }
-        let taps = Tensor::cat(taps, 3).reshape([n, h, w, 9, 1]);
-        let out = (mask * taps).sum_dim(3).reshape([n, h, w, r, r]); // (y, x, i, j)
+        let taps = Tensor::cat(taps, 3).reshape([n, h, w, 1, 9]);
+        let out = (mask * taps).sum_dim(4).reshape([n, h, w, r, r]); // (y, x, i, j)
         out.permute([0, 1, 3, 2, 4]).reshape([n, h * r, w * r])
     }
 }

@@ -25,7 +25,7 @@ use burn::nn::{
     Linear, LinearConfig,
 };
 use burn::prelude::*;
-use burn::tensor::activation::{gelu_approximate, silu, softmax};
+use burn::tensor::activation::{silu, softmax};
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use std::collections::HashMap;
@@ -111,9 +111,18 @@ impl Mlp {
 
     /// Block MLP with the tanh-approximated GELU.
     pub fn forward_tanh<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let h = self.drop.forward(gelu_approximate(self.fc1.forward(x)));
+        let h = self.drop.forward(gelu_tanh(self.fc1.forward(x)));
         self.drop.forward(self.fc2.forward(h))
     }
+}
+
+/// GELU with the tanh approximation, `0.5 x (1 + tanh(√(2/π) (x + 0.044715 x³)))`
+/// (x³ as products: burn's `gelu_approximate` uses `powf`, which is slow here).
+pub(crate) fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
+    let x2 = x.clone() * x.clone();
+    let inner = (x.clone() + x2 * x.clone() * 0.044715) * SQRT_2_OVER_PI;
+    (x * (inner.tanh() + 1.0)) * 0.5
 }
 
 /// Self-attention projections (`c_attn`: q | k | v).
