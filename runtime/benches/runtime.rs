@@ -20,8 +20,6 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use std::path::Path;
 
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use std::time::Instant;
 
 fn load(name: &str) -> arpc_compiler::ir::Ir {

@@ -9,8 +9,6 @@
 
 use arpc_runtime::{Contexts, InitOptions, Policy};
 
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use burn::prelude::*;
 use std::time::Instant;
 
