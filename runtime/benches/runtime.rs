@@ -189,18 +189,25 @@ fn main() {
             .map(|n| n.get())
             .unwrap_or(1)
     );
+    // ARPC_BENCH_ONLY=train|gen runs one half
+    let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
     let train_iters = 1;
     println!(
         "\n## training step (forward + backward + AdamW), after one warm-up step: {train_iters} timed"
     );
     println!("| layout | batch | interleaved | naive per-chunk | speed-up |");
     println!("|---|---|---|---|---|");
-    for (name, batch) in [
-        ("pusht", 128),
-        ("pusht_flat", 128),
-        ("aloha_paper", 8),
-        ("aloha", 8),
-    ] {
+    let train_specs: &[(&str, usize)] = if only == "gen" {
+        &[]
+    } else {
+        &[
+            ("pusht", 128),
+            ("pusht_flat", 128),
+            ("aloha_paper", 8),
+            ("aloha", 8),
+        ]
+    };
+    for &(name, batch) in train_specs {
         let (inter, naive) = train_step_time(name, 0, batch, train_iters);
         println!(
             "| {name} | {batch} | {inter:.3} s | {naive:.3} s | {:.2}x |",
@@ -211,14 +218,19 @@ fn main() {
     println!("\n## generation at batch 1, median of {gen_iters}");
     println!("| spec | passes | KV cache | recompute | speed-up |");
     println!("|---|---|---|---|---|");
-    for name in [
-        "pusht",
-        "pusht_flat",
-        "aloha",
-        "aloha_paper",
-        "rlbench",
-        "nut_screw",
-    ] {
+    let gen_specs: &[&str] = if only == "train" {
+        &[]
+    } else {
+        &[
+            "pusht",
+            "pusht_flat",
+            "aloha",
+            "aloha_paper",
+            "rlbench",
+            "nut_screw",
+        ]
+    };
+    for &name in gen_specs {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
             let (cached, full, passes) = generation_time(name, prog, gen_iters);
