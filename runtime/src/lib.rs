@@ -19,6 +19,7 @@ pub mod model;
 pub mod policy;
 pub mod sample;
 pub mod spec;
+pub mod train;
 
 pub use error::{Result, RuntimeError};
 pub use model::{Cct, Contexts, InitOptions};

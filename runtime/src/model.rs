@@ -828,3 +828,55 @@ fn feat_grid(map: &Tensor<4>, xy: Tensor<3>, stride: f64) -> Result<Tensor<3>> {
     }
     Ok(acc / wsum.clamp_min(1e-12))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t3(v: Vec<f32>, s: [usize; 3]) -> Tensor<3> {
+        Tensor::from_data(TensorData::new(v, s), &Device::flex())
+    }
+
+    #[test]
+    fn feature_grid_weights_neighbours_by_inverse_distance() {
+        // a 2-channel 2 x 2 map; channel 0 = column index, channel 1 = row index * 10
+        let map = Tensor::<4>::from_data(
+            TensorData::new(
+                vec![0.0f32, 1.0, 0.0, 1.0, 0.0, 0.0, 10.0, 10.0],
+                [1, 2, 2, 2],
+            ),
+            &Device::flex(),
+        );
+        // (0.25, 0): neighbours (0, 0) at distance 0.25 and (1, 0) at 0.75 -> weights 3/4, 1/4
+        // (0.5, 0.5) with stride 1: four neighbours at equal distance -> the mean
+        // (1.5, 0): (1, 0) inside, (2, 0) outside the map -> only (1, 0)
+        let xy = t3(vec![0.25, 0.0, 0.5, 0.5, 1.5, 0.0], [1, 3, 2]);
+        let out = feat_grid(&map, xy, 1.0).unwrap();
+        let v = out.into_data().try_to_vec::<f32>().unwrap();
+        let want = [0.25f32, 0.0, 0.5, 5.0, 1.0, 0.0];
+        for (a, b) in v.iter().zip(want) {
+            assert!((a - b).abs() < 1e-5, "{v:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn sincos_2d_keeps_the_reference_y_half() {
+        let e = sincos_2d(t3(vec![3.0, 5.0], [1, 1, 2]), 8);
+        let v = e.into_data().try_to_vec::<f32>().unwrap();
+        // n = 8: x half [sin 3, cos 3, sin 3f, cos 3f], y half [cos 5, 0, cos 5f, 0], f = 10000^(-1/2)
+        let f = (-(10000f32).ln() / 2.0).exp();
+        let want = [
+            3f32.sin(),
+            3f32.cos(),
+            (3.0 * f).sin(),
+            (3.0 * f).cos(),
+            5f32.cos(),
+            0.0,
+            (5.0 * f).cos(),
+            0.0,
+        ];
+        for (a, b) in v.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6, "{v:?} vs {want:?}");
+        }
+    }
+}
