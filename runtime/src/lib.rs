@@ -12,6 +12,7 @@
 //! The runtime reads only `arpc_compiler::ir`; it never parses specs.
 
 pub mod checkpoint;
+pub mod data;
 pub mod device;
 pub mod error;
 pub mod heads;

@@ -1,0 +1,221 @@
+//! Diffusion Policy replay buffers: zarr v2 directory stores with
+//! `data/<field>` arrays (one row per time step, all episodes concatenated)
+//! and `meta/episode_ends` (the exclusive end row of each episode).
+//!
+//! Opening checks the layout (episode ends strictly increasing, every field
+//! as long as the episodes); reading checks the values (no NaN or infinity)
+//! and reports a truncated or corrupt chunk by array. Every error names the
+//! array and, where there is one, the row.
+
+use crate::error::{Result, RuntimeError};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use zarrs::array::Array;
+use zarrs::array::ArraySubset;
+use zarrs::filesystem::FilesystemStore;
+
+/// A field's name and shape (`shape[0]` = rows).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FieldInfo {
+    /// `data/<name>`.
+    pub name: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+}
+
+/// Values read from one field.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Field {
+    /// Shape of what was read (`[rows, ...]`).
+    pub shape: Vec<usize>,
+    /// Row-major values.
+    pub data: Vec<f32>,
+}
+
+impl Field {
+    /// Values per row.
+    pub fn row_len(&self) -> usize {
+        self.shape.iter().skip(1).product()
+    }
+
+    /// One row.
+    pub fn row(&self, r: usize) -> &[f32] {
+        let n = self.row_len();
+        self.data.get(r * n..(r + 1) * n).unwrap_or(&[])
+    }
+}
+
+/// An opened replay buffer.
+#[derive(Debug)]
+pub struct ReplayBuffer {
+    path: PathBuf,
+    store: Arc<FilesystemStore>,
+    /// Exclusive end row of each episode.
+    pub episode_ends: Vec<usize>,
+    /// The `data/` arrays.
+    pub fields: Vec<FieldInfo>,
+}
+
+fn err(path: &Path, array: &str, what: impl std::fmt::Display) -> RuntimeError {
+    RuntimeError::Input(format!("{}: `{array}`: {what}", path.display()))
+}
+
+fn to_usize(v: u64) -> usize {
+    usize::try_from(v).unwrap_or(usize::MAX)
+}
+
+impl ReplayBuffer {
+    /// Opens a replay buffer and checks its layout.
+    pub fn open(path: &Path) -> Result<Self> {
+        if !path.is_dir() {
+            return Err(RuntimeError::Io(format!(
+                "{} is not a zarr directory store; the Push-T demonstrations (pusht_cchi_v7_replay.zarr) \
+                 come from the Diffusion Policy data site (pusht.zip)",
+                path.display()
+            )));
+        }
+        let store = Arc::new(
+            FilesystemStore::new(path)
+                .map_err(|e| RuntimeError::Io(format!("{}: {e}", path.display())))?,
+        );
+        let ends_arr = Array::open(store.clone(), "/meta/episode_ends")
+            .map_err(|e| err(path, "meta/episode_ends", format!("cannot open: {e}")))?;
+        let ends: Vec<i64> = ends_arr
+            .retrieve_array_subset::<Vec<i64>>(&ends_arr.subset_all())
+            .map_err(|e| err(path, "meta/episode_ends", format!("cannot read: {e}")))?;
+        if ends.is_empty() {
+            return Err(err(path, "meta/episode_ends", "no episodes"));
+        }
+        let mut episode_ends = Vec::with_capacity(ends.len());
+        let mut prev = 0i64;
+        for (i, &e) in ends.iter().enumerate() {
+            if e <= prev {
+                return Err(err(
+                    path,
+                    "meta/episode_ends",
+                    format!(
+                        "episode {i} ends at row {e}, not after the previous end {prev} (out of order or empty)"
+                    ),
+                ));
+            }
+            prev = e;
+            episode_ends.push(usize::try_from(e).unwrap_or(usize::MAX));
+        }
+        let rows = *episode_ends.last().unwrap_or(&0);
+        let mut fields = Vec::new();
+        let data_dir = path.join("data");
+        let mut names: Vec<String> = std::fs::read_dir(&data_dir)
+            .map_err(|e| err(path, "data", format!("cannot list: {e}")))?
+            .filter_map(|e| {
+                let e = e.ok()?;
+                e.path()
+                    .join(".zarray")
+                    .exists()
+                    .then(|| e.file_name().to_string_lossy().into_owned())
+            })
+            .collect();
+        names.sort();
+        for name in names {
+            let a = Array::open(store.clone(), &format!("/data/{name}"))
+                .map_err(|e| err(path, &format!("data/{name}"), format!("cannot open: {e}")))?;
+            let shape: Vec<usize> = a.shape().iter().map(|&s| to_usize(s)).collect();
+            if shape.first() != Some(&rows) {
+                return Err(err(
+                    path,
+                    &format!("data/{name}"),
+                    format!(
+                        "has {} rows, the episodes end at row {rows}",
+                        shape.first().copied().unwrap_or(0)
+                    ),
+                ));
+            }
+            fields.push(FieldInfo { name, shape });
+        }
+        Ok(ReplayBuffer {
+            path: path.to_path_buf(),
+            store,
+            episode_ends,
+            fields,
+        })
+    }
+
+    /// Total rows.
+    pub fn rows(&self) -> usize {
+        self.episode_ends.last().copied().unwrap_or(0)
+    }
+
+    /// The row range of every episode.
+    pub fn episodes(&self) -> Vec<Range<usize>> {
+        let mut start = 0;
+        self.episode_ends
+            .iter()
+            .map(|&e| {
+                let r = start..e;
+                start = e;
+                r
+            })
+            .collect()
+    }
+
+    /// A field's info.
+    pub fn field(&self, name: &str) -> Result<&FieldInfo> {
+        self.fields.iter().find(|f| f.name == name).ok_or_else(|| {
+            let have: Vec<&str> = self.fields.iter().map(|f| f.name.as_str()).collect();
+            err(
+                &self.path,
+                &format!("data/{name}"),
+                format!("missing (the store has {})", have.join(", ")),
+            )
+        })
+    }
+
+    /// Every row of a field, as float32.
+    pub fn read(&self, name: &str) -> Result<Field> {
+        let rows = self.rows();
+        self.read_rows(name, 0..rows)
+    }
+
+    /// Rows `range` of a field, as float32, checked for NaN and infinity.
+    pub fn read_rows(&self, name: &str, range: Range<usize>) -> Result<Field> {
+        let info = self.field(name)?.clone();
+        let array_name = format!("data/{name}");
+        if range.end > self.rows() || range.start > range.end {
+            return Err(err(
+                &self.path,
+                &array_name,
+                format!("rows {range:?} are outside 0..{}", self.rows()),
+            ));
+        }
+        let a = Array::open(self.store.clone(), &format!("/{array_name}"))
+            .map_err(|e| err(&self.path, &array_name, format!("cannot open: {e}")))?;
+        let mut ranges = vec![range.start as u64..range.end as u64];
+        ranges.extend(info.shape.iter().skip(1).map(|&s| 0..s as u64));
+        let subset = ArraySubset::new_with_ranges(&ranges);
+        let data: Vec<f32> = a.retrieve_array_subset::<Vec<f32>>(&subset).map_err(|e| {
+            err(
+                &self.path,
+                &array_name,
+                format!("cannot read rows {range:?} (truncated or corrupt chunk?): {e}"),
+            )
+        })?;
+        let mut shape = info.shape.clone();
+        if let Some(s) = shape.first_mut() {
+            *s = range.len();
+        }
+        let row_len: usize = shape.iter().skip(1).product::<usize>().max(1);
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            return Err(err(
+                &self.path,
+                &array_name,
+                format!(
+                    "row {} holds {} (value {} of the row)",
+                    range.start + i / row_len,
+                    data[i],
+                    i % row_len
+                ),
+            ));
+        }
+        Ok(Field { shape, data })
+    }
+}

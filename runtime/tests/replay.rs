@@ -1,0 +1,156 @@
+//! Reading Diffusion Policy replay buffers: the real Push-T demonstrations in
+//! `../shared/data`, and corrupt copies of their small arrays (made in a
+//! temporary folder, never in the repository), each refused by name.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "tests fail by panicking"
+)]
+
+use arpc_runtime::data::ReplayBuffer;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+fn pusht() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr")
+}
+
+#[test]
+fn reads_the_real_pusht_demonstrations() {
+    let rb = ReplayBuffer::open(&pusht()).unwrap();
+    assert_eq!(rb.episode_ends.len(), 206);
+    assert_eq!(rb.rows(), 25650);
+    let names: Vec<&str> = rb.fields.iter().map(|f| f.name.as_str()).collect();
+    for f in ["action", "img", "keypoint", "state"] {
+        assert!(names.contains(&f), "{names:?}");
+    }
+    assert_eq!(rb.field("img").unwrap().shape, vec![25650, 96, 96, 3]);
+    let action = rb.read("action").unwrap();
+    assert_eq!(action.shape, vec![25650, 2]);
+    // agent targets are pixel positions on the 512 x 512 workspace
+    assert!(action.data.iter().all(|&v| (0.0..=512.0).contains(&v)));
+    let state = rb.read("state").unwrap();
+    assert_eq!(state.row_len(), 5);
+    let img = rb.read_rows("img", 100..102).unwrap();
+    assert_eq!(img.shape, vec![2, 96, 96, 3]);
+    assert!(img.data.iter().all(|&v| (0.0..=255.0).contains(&v)));
+    let eps = rb.episodes();
+    assert_eq!(eps[0].start, 0);
+    assert_eq!(eps.last().unwrap().end, 25650);
+    assert!(
+        rb.read_rows("action", 25000..26000)
+            .unwrap_err()
+            .to_string()
+            .contains("outside")
+    );
+}
+
+/// A copy of the store with only the small arrays.
+fn small_copy(tag: &str) -> PathBuf {
+    let dst = std::env::temp_dir().join(format!("arpc-replay-{}-{tag}.zarr", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dst);
+    let src = pusht();
+    for rel in ["", "data", "meta"] {
+        std::fs::create_dir_all(dst.join(rel)).unwrap();
+        for f in [".zgroup", ".zattrs"] {
+            if src.join(rel).join(f).exists() {
+                std::fs::copy(src.join(rel).join(f), dst.join(rel).join(f)).unwrap();
+            }
+        }
+    }
+    for arr in ["data/action", "data/state", "meta/episode_ends"] {
+        std::fs::create_dir_all(dst.join(arr)).unwrap();
+        for e in std::fs::read_dir(src.join(arr)).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), dst.join(arr).join(e.file_name())).unwrap();
+        }
+    }
+    dst
+}
+
+fn open_err(p: &Path) -> String {
+    ReplayBuffer::open(p).unwrap_err().to_string()
+}
+
+#[test]
+fn a_missing_store_says_where_to_get_the_data() {
+    let e = open_err(Path::new("/nonexistent/pusht.zarr"));
+    assert!(e.contains("Diffusion Policy"), "{e}");
+}
+
+#[test]
+fn a_missing_array_is_named() {
+    let p = small_copy("missing");
+    let rb = ReplayBuffer::open(&p).unwrap();
+    let e = rb.read("keypoint").unwrap_err().to_string();
+    assert!(e.contains("data/keypoint") && e.contains("missing"), "{e}");
+    std::fs::remove_dir_all(p.join("meta/episode_ends")).unwrap();
+    let e = open_err(&p);
+    assert!(e.contains("meta/episode_ends"), "{e}");
+}
+
+#[test]
+fn a_wrong_shape_is_named() {
+    let p = small_copy("shape");
+    let z = p.join("data/state/.zarray");
+    let text = std::fs::read_to_string(&z)
+        .unwrap()
+        .replacen("25650", "25649", 1);
+    std::fs::write(&z, text).unwrap();
+    let e = open_err(&p);
+    assert!(
+        e.contains("data/state") && e.contains("25649 rows") && e.contains("25650"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_truncated_chunk_is_named() {
+    let p = small_copy("truncated");
+    let chunk = p.join("data/action/3.0");
+    let bytes = std::fs::read(&chunk).unwrap();
+    std::fs::write(&chunk, &bytes[..bytes.len() / 2]).unwrap();
+    let rb = ReplayBuffer::open(&p).unwrap();
+    let e = rb.read("action").unwrap_err().to_string();
+    assert!(
+        e.contains("data/action") && e.contains("truncated or corrupt"),
+        "{e}"
+    );
+}
+
+fn rewrite<T: zarrs::array::ElementOwned + Clone>(
+    p: &Path,
+    array: &str,
+    edit: impl FnOnce(&mut Vec<T>),
+) {
+    use zarrs::array::Array;
+    let store = Arc::new(zarrs::filesystem::FilesystemStore::new(p).unwrap());
+    let a = Array::open(store, array).unwrap();
+    let mut v: Vec<T> = a.retrieve_array_subset::<Vec<T>>(&a.subset_all()).unwrap();
+    edit(&mut v);
+    a.store_array_subset(&a.subset_all(), v.as_slice()).unwrap();
+}
+
+#[test]
+fn episode_ends_out_of_order_are_refused() {
+    let p = small_copy("order");
+    rewrite::<i64>(&p, "/meta/episode_ends", |v| v.swap(10, 11));
+    let e = open_err(&p);
+    assert!(
+        e.contains("meta/episode_ends") && e.contains("episode 11"),
+        "{e}"
+    );
+}
+
+#[test]
+fn nan_values_are_refused_with_their_row() {
+    let p = small_copy("nan");
+    rewrite::<f32>(&p, "/data/action", |v| v[2 * 1234 + 1] = f32::NAN);
+    let rb = ReplayBuffer::open(&p).unwrap();
+    let e = rb.read("action").unwrap_err().to_string();
+    assert!(
+        e.contains("data/action") && e.contains("row 1234") && e.contains("NaN"),
+        "{e}"
+    );
+}
