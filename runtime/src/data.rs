@@ -189,8 +189,9 @@ impl ReplayBuffer {
         }
         let a = Array::open(self.store.clone(), &format!("/{array_name}"))
             .map_err(|e| err(&self.path, &array_name, format!("cannot open: {e}")))?;
-        let mut ranges = vec![range.start as u64..range.end as u64];
-        ranges.extend(info.shape.iter().skip(1).map(|&s| 0..s as u64));
+        let ranges: Vec<Range<u64>> = std::iter::once(range.start as u64..range.end as u64)
+            .chain(info.shape.iter().skip(1).map(|&s| 0..s as u64))
+            .collect();
         let subset = ArraySubset::new_with_ranges(&ranges);
         let data: Vec<f32> = a.retrieve_array_subset::<Vec<f32>>(&subset).map_err(|e| {
             err(
