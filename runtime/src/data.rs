@@ -220,3 +220,137 @@ impl ReplayBuffer {
         Ok(Field { shape, data })
     }
 }
+
+/// One training window: `horizon` consecutive steps of one episode, starting
+/// `start` steps after the episode's first step (negative = padded before
+/// the start), as Diffusion Policy's `SequenceSampler` lays them out.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Window {
+    /// Episode index.
+    pub episode: usize,
+    /// First step relative to the episode start (may be negative).
+    pub start: isize,
+}
+
+/// Every window of `horizon` steps, with up to `pad_before` steps before each
+/// episode's start and `pad_after` after its end (Diffusion Policy:
+/// `pad_before = n_obs_steps - 1`, `pad_after = n_action_steps - 1`).
+pub fn windows(
+    episodes: &[Range<usize>],
+    horizon: usize,
+    pad_before: usize,
+    pad_after: usize,
+) -> Vec<Window> {
+    let mut out = Vec::new();
+    for (e, r) in episodes.iter().enumerate() {
+        let len = r.len() as isize;
+        let first = -(pad_before as isize);
+        let last = len - horizon as isize + pad_after as isize;
+        for s in first..=last {
+            out.push(Window {
+                episode: e,
+                start: s,
+            });
+        }
+    }
+    out
+}
+
+/// The `horizon` rows of `field` in `w`, steps outside the episode filled
+/// with its first or last row (edge padding); returns the values
+/// `[horizon, row_len]` and which steps are real.
+pub fn gather(
+    field: &Field,
+    episodes: &[Range<usize>],
+    w: Window,
+    horizon: usize,
+) -> (Vec<f32>, Vec<bool>) {
+    let n = field.row_len();
+    let mut values = Vec::with_capacity(horizon * n);
+    let mut valid = Vec::with_capacity(horizon);
+    let Some(ep) = episodes.get(w.episode) else {
+        return (vec![0.0; horizon * n], vec![false; horizon]);
+    };
+    let len = ep.len() as isize;
+    for k in 0..horizon as isize {
+        let t = w.start + k;
+        valid.push((0..len).contains(&t));
+        let t = t.clamp(0, (len - 1).max(0)) as usize;
+        values.extend_from_slice(field.row(ep.start + t));
+    }
+    (values, valid)
+}
+
+/// Per-dimension statistics of a field, for normalisation, stored with the
+/// checkpoint.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Stats {
+    /// Minimum per dimension.
+    pub min: Vec<f32>,
+    /// Maximum per dimension.
+    pub max: Vec<f32>,
+    /// Mean per dimension.
+    pub mean: Vec<f32>,
+    /// Standard deviation per dimension (population).
+    pub std: Vec<f32>,
+}
+
+/// Dimensions whose range (or deviation) is below this are only shifted, as
+/// Diffusion Policy's `LinearNormalizer` does.
+pub const RANGE_EPS: f32 = 1e-4;
+
+impl Stats {
+    /// Statistics over every row of `field`.
+    pub fn of(field: &Field) -> Stats {
+        let n = field.row_len().max(1);
+        let rows = field.data.len() / n;
+        let mut min = vec![f32::INFINITY; n];
+        let mut max = vec![f32::NEG_INFINITY; n];
+        let mut sum = vec![0f64; n];
+        let mut sq = vec![0f64; n];
+        for r in 0..rows {
+            for (j, &v) in field.row(r).iter().enumerate() {
+                min[j] = min[j].min(v);
+                max[j] = max[j].max(v);
+                sum[j] += f64::from(v);
+                sq[j] += f64::from(v) * f64::from(v);
+            }
+        }
+        let cnt = rows.max(1) as f64;
+        let mean: Vec<f64> = sum.iter().map(|s| s / cnt).collect();
+        let std = sq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| ((q / cnt - m * m).max(0.0)).sqrt() as f32)
+            .collect();
+        Stats {
+            min,
+            max,
+            mean: mean.into_iter().map(|m| m as f32).collect(),
+            std,
+        }
+    }
+
+    /// `[-1, 1]` scaling from the range: `(v - min) · 2 / (max - min) - 1`.
+    pub fn minmax(&self, j: usize, v: f32) -> f32 {
+        let (lo, hi) = (self.min[j % self.min.len()], self.max[j % self.max.len()]);
+        let range = hi - lo;
+        let scale = if range < RANGE_EPS { 1.0 } else { 2.0 / range };
+        (v - lo) * scale - 1.0
+    }
+
+    /// Inverse of [`Stats::minmax`].
+    pub fn unminmax(&self, j: usize, v: f32) -> f32 {
+        let (lo, hi) = (self.min[j % self.min.len()], self.max[j % self.max.len()]);
+        let range = hi - lo;
+        let scale = if range < RANGE_EPS { 1.0 } else { 2.0 / range };
+        (v + 1.0) / scale + lo
+    }
+
+    /// Standardisation: `(v - mean) / std`.
+    pub fn meanstd(&self, j: usize, v: f32) -> f32 {
+        let s = self.std[j % self.std.len()];
+        let s = if s < RANGE_EPS { 1.0 } else { s };
+        (v - self.mean[j % self.mean.len()]) / s
+    }
+}

@@ -154,3 +154,44 @@ fn nan_values_are_refused_with_their_row() {
         "{e}"
     );
 }
+
+#[test]
+fn windows_pad_episode_edges_as_diffusion_policy_samples_them() {
+    use arpc_runtime::data::{Stats, Window, gather, windows};
+    let rb = ReplayBuffer::open(&pusht()).unwrap();
+    let eps = rb.episodes();
+    // horizon 16, n_obs_steps 2, n_action_steps 8
+    let ws = windows(&eps, 16, 1, 7);
+    let expected: usize = eps.iter().map(|e| e.len() - 16 + 7 + 1 + 1).sum();
+    assert_eq!(ws.len(), expected);
+    assert_eq!(
+        ws[0],
+        Window {
+            episode: 0,
+            start: -1
+        }
+    );
+    let action = rb.read("action").unwrap();
+    // the first window repeats the first step once, then runs on
+    let (v, valid) = gather(&action, &eps, ws[0], 16);
+    assert_eq!(&v[0..2], action.row(0));
+    assert_eq!(&v[2..4], action.row(0));
+    assert_eq!(&v[4..6], action.row(1));
+    assert!(!valid[0] && valid[1..].iter().all(|&x| x));
+    // the last window of episode 0 runs 7 steps past its end, padded with its last step
+    let last = ws.iter().rev().find(|w| w.episode == 0).copied().unwrap();
+    let (v, valid) = gather(&action, &eps, last, 16);
+    let end = eps[0].end - 1;
+    assert_eq!(&v[30..32], action.row(end));
+    assert_eq!(valid.iter().filter(|&&x| !x).count(), 7);
+    // normalisation to [-1, 1] from the data's range, and back
+    let s = Stats::of(&action);
+    assert!(s.min.iter().zip(&s.max).all(|(a, b)| a < b));
+    for j in 0..2 {
+        assert!((s.minmax(j, s.min[j]) + 1.0).abs() < 1e-6);
+        assert!((s.minmax(j, s.max[j]) - 1.0).abs() < 1e-6);
+        let x = action.row(100)[j];
+        assert!((s.unminmax(j, s.minmax(j, x)) - x).abs() < 1e-3);
+        assert!(s.meanstd(j, s.mean[j]).abs() < 1e-6);
+    }
+}
