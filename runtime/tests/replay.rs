@@ -195,3 +195,62 @@ fn windows_pad_episode_edges_as_diffusion_policy_samples_them() {
         assert!(s.meanstd(j, s.mean[j]).abs() < 1e-6);
     }
 }
+
+#[test]
+fn pusht_samples_follow_the_spec_bindings() {
+    use arpc_runtime::batch::Sampler;
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../specs/pusht.arpseq");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let checked =
+        arpc_compiler::check_file(&path.to_string_lossy(), &text, &arpc_compiler::FsLoader);
+    let ir = arpc_compiler::ir::lower(&checked.spec.unwrap()).unwrap();
+    assert_eq!(ir.observations.len(), 2);
+    let plan = arpc_runtime::ProgramPlan::from_ir(&ir, 0).unwrap();
+    let rb = ReplayBuffer::open(&pusht()).unwrap();
+    let s = Sampler::new(&ir, 0, &rb).unwrap();
+    let anchors = s.anchors(16, 1, 7);
+    assert_eq!(
+        anchors.len(),
+        rb.episodes().iter().map(|e| e.len() - 7).sum::<usize>()
+    );
+    let d = 2;
+    let action = rb.read("action").unwrap();
+    let state = rb.read("state").unwrap();
+    let st = arpc_runtime::data::Stats::of(&action);
+    for &(ep, cur) in [anchors[0], anchors[500], *anchors.last().unwrap()].iter() {
+        let (v, w) = s.sample(&ir, &plan, 0, d, ep, cur).unwrap();
+        let e = rb.episodes()[ep].clone();
+        let row = |t: isize| (e.start as isize + t.clamp(0, e.len() as isize - 1)) as usize;
+        // pos: the agent position at steps c-1 and c, min-max normalised over state[0..2]
+        assert!(v[0..4].iter().all(|x| (-1.0..=1.0).contains(x)));
+        // action x16 = steps c-1 .. c+14, normalised; padded steps weigh 0
+        for k in 0..16 {
+            let t = cur as isize - 1 + k as isize;
+            let a = action.row(row(t));
+            for j in 0..2 {
+                let want = st.minmax(j, a[j]);
+                assert!((v[(6 + k) * d + j] - want).abs() < 1e-5, "action {k}");
+            }
+            let valid = (0..e.len() as isize).contains(&t);
+            assert_eq!(w[6 + k], if valid { 1.0 } else { 0.0 });
+        }
+        // plan: integer pixels on 96 x 96, the last waypoint first
+        for k in 0..4 {
+            for j in 0..2 {
+                let p = v[(2 + k) * d + j];
+                assert!(
+                    p.fract() == 0.0 && (0.0..96.0).contains(&p),
+                    "plan pixel {p}"
+                );
+            }
+        }
+        let last_valid = (0..16)
+            .map(|k| cur as isize - 1 + k)
+            .rfind(|t| (0..e.len() as isize).contains(t))
+            .unwrap();
+        let a = action.row(row(last_valid));
+        let px = (st.minmax(0, a[0]) * 48.0 + 48.0).clamp(0.0, 95.0).round();
+        assert_eq!(v[2 * d], px, "the first plan token is the last waypoint");
+        let _ = &state;
+    }
+}

@@ -155,6 +155,42 @@ pub fn lower(spec: &Spec) -> Result<Ir, Vec<LowerError>> {
         contexts,
         programs,
         train: spec.train.clone(),
+        dataset: spec.dataset.as_ref().map(|d| DatasetIr {
+            name: d.name.value.clone(),
+            format: d.format.value,
+            fields: d
+                .fields
+                .iter()
+                .map(|f| FieldIr {
+                    name: f.name.value.clone(),
+                    shape: f.shape.clone(),
+                })
+                .collect(),
+        }),
+        observations: spec
+            .observations
+            .iter()
+            .map(|o| {
+                let (kind, shape) = match &o.kind {
+                    crate::spec::ObsKind::Rgb { width, height } => {
+                        ("rgb", vec![*height, *width, 3])
+                    }
+                    crate::spec::ObsKind::Vector { shape } => ("vector", shape.clone()),
+                };
+                ObservationIr {
+                    name: o.name.value.clone(),
+                    kind: kind.into(),
+                    shape,
+                    frames: o.frames,
+                    source: o.from.as_ref().map(|b| b.source.value.clone()),
+                    ops: o
+                        .from
+                        .as_ref()
+                        .map(|b| b.ops.iter().map(|op| op.value.clone()).collect())
+                        .unwrap_or_default(),
+                }
+            })
+            .collect(),
     })
 }
 

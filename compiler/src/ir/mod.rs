@@ -38,7 +38,7 @@ pub mod render;
 
 pub use lower::{LowerError, lower};
 
-use crate::spec::{DataOp, Embed, Head, Norm, Source, TokenKind, Train};
+use crate::spec::{DataOp, DatasetFormat, Embed, Head, Norm, Source, TokenKind, Train};
 use serde::{Deserialize, Serialize};
 
 /// The IR format version; bumped on any incompatible change.
@@ -63,6 +63,49 @@ pub struct Ir {
     pub programs: Vec<Program>,
     /// Optimisation settings.
     pub train: Train,
+    /// The dataset the bindings read (absent in IR written before it existed).
+    #[serde(default)]
+    pub dataset: Option<DatasetIr>,
+    /// The observations `obs.` bindings and encoders read.
+    #[serde(default)]
+    pub observations: Vec<ObservationIr>,
+}
+
+/// The dataset: its format and per-step fields.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetIr {
+    /// Name.
+    pub name: String,
+    /// On-disk format.
+    pub format: DatasetFormat,
+    /// Fields with their per-step shapes.
+    pub fields: Vec<FieldIr>,
+}
+
+/// One dataset field.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FieldIr {
+    /// Name (`data.<name>`).
+    pub name: String,
+    /// Per-step shape.
+    pub shape: Vec<u64>,
+}
+
+/// One observation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObservationIr {
+    /// Name (`obs.<name>`).
+    pub name: String,
+    /// `rgb` or `vector`.
+    pub kind: String,
+    /// Per-frame shape (`[height, width, 3]` for images).
+    pub shape: Vec<u64>,
+    /// Stacked past frames.
+    pub frames: u64,
+    /// Source field.
+    pub source: Option<Source>,
+    /// Derivations.
+    pub ops: Vec<DataOp>,
 }
 
 /// One token type with its embedding and head, every shape resolved.

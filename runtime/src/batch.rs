@@ -1,0 +1,470 @@
+//! Training samples from a replay buffer, as the spec's bindings derive them.
+//!
+//! A sample is anchored at one "current" step `c` of an episode. Each
+//! segment's binding reads a stream of steps from a dataset field (or an
+//! observation's stream) and applies its derivations: `window(n, start s)`
+//! takes steps `c + s .. c + s + n`, `history(n)` the steps `c - n + 1 ..= c`
+//! (an observation with `frames F` is a history of `F`), steps outside the
+//! episode repeat its first or last step and are marked padded; per-step
+//! operations (`slice`, `select`, `flatten`, `minmax`, `meanstd`, `pixels`,
+//! ...) then act on each step, and `resample` / `reverse` on the steps. The
+//! result must give the segment's token count of the token's width. Tokens
+//! declared `norm minmax|meanstd` are normalised at the end with statistics of
+//! their source field; statistics are computed once over the whole dataset
+//! and stored with checkpoints.
+
+use crate::data::{Field, ReplayBuffer, Stats};
+use crate::error::{Result, RuntimeError};
+use crate::spec::ProgramPlan;
+use arpc_compiler::ir::{Ir, Program};
+use arpc_compiler::spec::{DataOp, Norm, Source};
+use std::collections::BTreeMap;
+use std::ops::Range;
+
+/// A stream of steps with per-step values.
+#[derive(Clone, Debug)]
+struct Stream {
+    /// Values per step.
+    steps: Vec<Vec<f32>>,
+    /// Whether each step is real (not padding).
+    valid: Vec<bool>,
+    /// Per-step shape.
+    shape: Vec<usize>,
+}
+
+/// The loaded fields and statistics a program's bindings need.
+#[derive(Debug)]
+pub struct Sampler {
+    fields: BTreeMap<String, Field>,
+    episodes: Vec<Range<usize>>,
+    /// Statistics by key (`<field>` or `<field>|<per-step ops>`).
+    pub stats: BTreeMap<String, Stats>,
+}
+
+fn unsupported(what: &str) -> RuntimeError {
+    RuntimeError::Unsupported(format!(
+        "the data derivation `{what}` is not implemented by the runtime yet"
+    ))
+}
+
+fn per_step(op: &DataOp, v: &[f32], shape: &[usize]) -> Result<(Vec<f32>, Vec<usize>)> {
+    Ok(match op {
+        DataOp::Slice { start, end } => {
+            let last = *shape.last().unwrap_or(&1);
+            let (a, b) = (*start as usize, (*end as usize).min(last));
+            let outer = v.len() / last.max(1);
+            let mut out = Vec::with_capacity(outer * (b - a));
+            for o in 0..outer {
+                out.extend_from_slice(&v[o * last + a..o * last + b]);
+            }
+            let mut sh = shape.to_vec();
+            if let Some(l) = sh.last_mut() {
+                *l = b - a;
+            }
+            (out, sh)
+        }
+        DataOp::Select { index } => {
+            let inner: usize = shape.iter().skip(1).product::<usize>().max(1);
+            let i = *index as usize;
+            (
+                v[i * inner..(i + 1) * inner].to_vec(),
+                shape.iter().skip(1).copied().collect(),
+            )
+        }
+        DataOp::Flatten => (v.to_vec(), vec![v.len()]),
+        DataOp::Pixels { width, height } => {
+            let (w, h) = (*width as f32, *height as f32);
+            let out = v
+                .iter()
+                .enumerate()
+                .map(|(j, &x)| {
+                    let size = if j % 2 == 0 { w } else { h };
+                    (x * size / 2.0 + size / 2.0).clamp(0.0, size - 1.0).round()
+                })
+                .collect();
+            (out, shape.to_vec())
+        }
+        DataOp::PixelCoords { width, height } => {
+            let out = v
+                .iter()
+                .enumerate()
+                .map(|(j, &x)| {
+                    let size = if j % 2 == 0 { *width } else { *height } as f32;
+                    x.round().clamp(0.0, size - 1.0)
+                })
+                .collect();
+            (out, shape.to_vec())
+        }
+        DataOp::Discretise { bins, lo, hi } => {
+            let (lo, hi) = (*lo as f32, *hi as f32);
+            let nb = (*bins).max(2) as f32;
+            let out = v
+                .iter()
+                .map(|&x| ((x.clamp(lo, hi) - lo) / ((hi - lo) / (nb - 1.0))).round())
+                .collect();
+            (out, shape.to_vec())
+        }
+        other => return Err(unsupported(&format!("{other:?}"))),
+    })
+}
+
+fn is_per_step(op: &DataOp) -> bool {
+    matches!(
+        op,
+        DataOp::Slice { .. }
+            | DataOp::Select { .. }
+            | DataOp::Flatten
+            | DataOp::Pixels { .. }
+            | DataOp::PixelCoords { .. }
+            | DataOp::Discretise { .. }
+    )
+}
+
+impl Sampler {
+    /// Loads every field the program's bindings (and the observations they
+    /// read) need, and computes their normalisation statistics.
+    pub fn new(ir: &Ir, program: usize, buffer: &ReplayBuffer) -> Result<Self> {
+        let p: &Program = ir
+            .programs
+            .get(program)
+            .ok_or_else(|| RuntimeError::Input(format!("no program {program}")))?;
+        let mut fields = BTreeMap::new();
+        let mut need = |name: &str| -> Result<()> {
+            if !fields.contains_key(name) {
+                fields.insert(name.to_string(), buffer.read(name)?);
+            }
+            Ok(())
+        };
+        for b in &p.schedule.bindings {
+            match &b.source {
+                Some(Source::Data(f)) => need(f)?,
+                Some(Source::Obs(o)) => {
+                    let obs = ir
+                        .observations
+                        .iter()
+                        .find(|x| &x.name == o)
+                        .ok_or_else(|| {
+                            RuntimeError::InvalidIr(format!(
+                                "binding reads the unknown observation `{o}`"
+                            ))
+                        })?;
+                    if let Some(Source::Data(f)) = &obs.source {
+                        need(f)?;
+                    }
+                }
+                _ => {}
+            }
+        }
+        let mut s = Sampler {
+            fields,
+            episodes: buffer.episodes(),
+            stats: BTreeMap::new(),
+        };
+        // statistics of each field after the per-step ops that precede a
+        // normalisation, and of each normalised token's source
+        for b in &p.schedule.bindings {
+            let (field, mut ops) = s.resolve(ir, b.source.as_ref(), &b.ops)?;
+            let Some(field) = field else { continue };
+            // token-level normalisation uses the per-step ops of the whole chain
+            ops.retain(|o| is_per_step(o) || matches!(o, DataOp::Normalize { .. }));
+            let mut prefix = Vec::new();
+            for op in &ops {
+                if let DataOp::Normalize { .. } = op {
+                    s.stats_for(&field, &prefix)?;
+                } else {
+                    prefix.push(op.clone());
+                }
+            }
+            s.stats_for(&field, &prefix)?;
+        }
+        Ok(s)
+    }
+
+    /// A binding's field and its full op chain (an observation's own chain
+    /// first, as a history of its frames).
+    fn resolve(
+        &self,
+        ir: &Ir,
+        source: Option<&Source>,
+        ops: &[DataOp],
+    ) -> Result<(Option<String>, Vec<DataOp>)> {
+        match source {
+            Some(Source::Data(f)) => Ok((Some(f.clone()), ops.to_vec())),
+            Some(Source::Obs(o)) => {
+                let obs = ir
+                    .observations
+                    .iter()
+                    .find(|x| &x.name == o)
+                    .ok_or_else(|| RuntimeError::InvalidIr(format!("unknown observation `{o}`")))?;
+                let mut chain = vec![DataOp::History {
+                    n: obs.frames.max(1),
+                }];
+                chain.extend(obs.ops.iter().cloned());
+                chain.extend(ops.iter().cloned());
+                match &obs.source {
+                    Some(Source::Data(f)) => Ok((Some(f.clone()), chain)),
+                    _ => Ok((None, chain)),
+                }
+            }
+            _ => Ok((None, ops.to_vec())),
+        }
+    }
+
+    fn key(field: &str, prefix: &[DataOp]) -> String {
+        if prefix.is_empty() {
+            field.to_string()
+        } else {
+            format!(
+                "{field}|{}",
+                serde_json::to_string(prefix).unwrap_or_default()
+            )
+        }
+    }
+
+    fn stats_for(&mut self, field: &str, prefix: &[DataOp]) -> Result<Stats> {
+        let key = Self::key(field, prefix);
+        if let Some(s) = self.stats.get(&key) {
+            return Ok(s.clone());
+        }
+        let f = self
+            .fields
+            .get(field)
+            .ok_or_else(|| RuntimeError::Input(format!("field `{field}` was not loaded")))?;
+        let rows = f.shape.first().copied().unwrap_or(0);
+        let mut shape: Vec<usize> = f.shape.iter().skip(1).copied().collect();
+        let mut data = Vec::new();
+        for r in 0..rows {
+            let (mut v, mut sh) = (
+                f.row(r).to_vec(),
+                f.shape.iter().skip(1).copied().collect::<Vec<_>>(),
+            );
+            for op in prefix {
+                (v, sh) = per_step(op, &v, &sh)?;
+            }
+            shape = sh;
+            data.extend(v);
+        }
+        let mut fshape = vec![rows];
+        fshape.extend(shape);
+        let st = Stats::of(&Field {
+            shape: fshape,
+            data,
+        });
+        self.stats.insert(key, st.clone());
+        Ok(st)
+    }
+
+    /// Every anchor `(episode, current step)` for windows of `horizon` with
+    /// Diffusion Policy's padding (`pad_before`, `pad_after`).
+    pub fn anchors(
+        &self,
+        horizon: usize,
+        pad_before: usize,
+        pad_after: usize,
+    ) -> Vec<(usize, usize)> {
+        crate::data::windows(&self.episodes, horizon, pad_before, pad_after)
+            .into_iter()
+            .map(|w| (w.episode, (w.start + pad_before as isize).max(0) as usize))
+            .collect()
+    }
+
+    fn steps(&self, field: &str, episode: usize, from: isize, n: usize) -> Result<Stream> {
+        let f = self
+            .fields
+            .get(field)
+            .ok_or_else(|| RuntimeError::Input(format!("field `{field}` was not loaded")))?;
+        let ep = self
+            .episodes
+            .get(episode)
+            .ok_or_else(|| RuntimeError::Input(format!("no episode {episode}")))?;
+        let len = ep.len() as isize;
+        let mut steps = Vec::with_capacity(n);
+        let mut valid = Vec::with_capacity(n);
+        for k in 0..n as isize {
+            let t = from + k;
+            valid.push((0..len).contains(&t));
+            steps.push(f.row(ep.start + t.clamp(0, len - 1) as usize).to_vec());
+        }
+        Ok(Stream {
+            steps,
+            valid,
+            shape: f.shape.iter().skip(1).copied().collect(),
+        })
+    }
+
+    /// The values `[L, d]` (row-major, `d` = `value_width`) and loss weights
+    /// `[L]` of one sample of the program, anchored at step `current` of
+    /// `episode`.
+    pub fn sample(
+        &self,
+        ir: &Ir,
+        plan: &ProgramPlan,
+        program: usize,
+        value_width: usize,
+        episode: usize,
+        current: usize,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let p = ir
+            .programs
+            .get(program)
+            .ok_or_else(|| RuntimeError::Input(format!("no program {program}")))?;
+        let l = plan.length;
+        let mut values = vec![0f32; l * value_width];
+        let mut weights = vec![1f32; l];
+        for b in &p.schedule.bindings {
+            let positions: Vec<usize> = p
+                .positions
+                .iter()
+                .filter(|x| x.segment == b.segment)
+                .map(|x| x.index)
+                .collect();
+            let token = ir
+                .tokens
+                .iter()
+                .find(|t| t.name == b.token)
+                .ok_or_else(|| {
+                    RuntimeError::InvalidIr(format!("binding of unknown token `{}`", b.token))
+                })?;
+            let (field, ops) = self.resolve(ir, b.source.as_ref(), &b.ops)?;
+            let mut stream = match (&b.source, &field) {
+                (Some(Source::Index), _) => Stream {
+                    steps: (0..positions.len()).map(|i| vec![i as f32]).collect(),
+                    valid: vec![true; positions.len()],
+                    shape: vec![1],
+                },
+                (_, Some(f)) => {
+                    // the first temporal op decides which steps are read
+                    match ops
+                        .iter()
+                        .find(|o| matches!(o, DataOp::Window { .. } | DataOp::History { .. }))
+                    {
+                        Some(DataOp::Window { n, start }) => {
+                            self.steps(f, episode, current as isize + *start as isize, *n as usize)?
+                        }
+                        Some(DataOp::History { n }) => {
+                            self.steps(f, episode, current as isize - *n as isize + 1, *n as usize)?
+                        }
+                        _ => self.steps(f, episode, current as isize, 1)?,
+                    }
+                }
+                _ => {
+                    return Err(RuntimeError::Unsupported(format!(
+                        "segment of `{}` has no data binding",
+                        b.token
+                    )));
+                }
+            };
+            let mut prefix: Vec<DataOp> = Vec::new();
+            let mut normalised = false;
+            for op in &ops {
+                match op {
+                    DataOp::Window { .. } | DataOp::History { .. } => {}
+                    DataOp::Normalize { mode } => {
+                        let st = self
+                            .stats
+                            .get(&Self::key(field.as_deref().unwrap_or(""), &prefix))
+                            .ok_or_else(|| RuntimeError::Input("missing statistics".into()))?;
+                        normalise(&mut stream, st, *mode);
+                        normalised = true;
+                    }
+                    DataOp::Reverse => {
+                        stream.steps.reverse();
+                        stream.valid.reverse();
+                    }
+                    DataOp::Resample { n } => resample(&mut stream, *n as usize),
+                    op if is_per_step(op) => {
+                        let mut shape = stream.shape.clone();
+                        for s in &mut stream.steps {
+                            let (v, sh) = per_step(op, s, &stream.shape)?;
+                            *s = v;
+                            shape = sh;
+                        }
+                        stream.shape = shape;
+                        prefix.push(op.clone());
+                    }
+                    other => return Err(unsupported(&format!("{other:?}"))),
+                }
+            }
+            if !normalised && token.norm != Norm::None {
+                let st = self
+                    .stats
+                    .get(&Self::key(field.as_deref().unwrap_or(""), &prefix))
+                    .ok_or_else(|| {
+                        RuntimeError::Input(format!("no statistics for `{}`", b.token))
+                    })?;
+                normalise(&mut stream, st, token.norm);
+            }
+            if stream.steps.len() != positions.len() {
+                return Err(RuntimeError::Input(format!(
+                    "the binding of `{}` gives {} steps for {} tokens",
+                    b.token,
+                    stream.steps.len(),
+                    positions.len()
+                )));
+            }
+            for (k, &pos) in positions.iter().enumerate() {
+                let v = &stream.steps[k];
+                let dim = (token.dim as usize).min(value_width);
+                if v.len() < dim {
+                    return Err(RuntimeError::Input(format!(
+                        "the binding of `{}` gives {} values per token, the token has {dim}",
+                        b.token,
+                        v.len()
+                    )));
+                }
+                values[pos * value_width..pos * value_width + dim].copy_from_slice(&v[..dim]);
+                weights[pos] = if stream.valid[k] { 1.0 } else { 0.0 };
+            }
+        }
+        Ok((values, weights))
+    }
+}
+
+fn normalise(s: &mut Stream, st: &Stats, mode: Norm) {
+    for step in &mut s.steps {
+        for (j, v) in step.iter_mut().enumerate() {
+            *v = match mode {
+                Norm::MinMax => st.minmax(j, *v),
+                Norm::MeanStd => st.meanstd(j, *v),
+                Norm::None => *v,
+            };
+        }
+    }
+}
+
+/// Linear interpolation of the valid steps to `n` points (`align_corners`).
+fn resample(s: &mut Stream, n: usize) {
+    let valid: Vec<&Vec<f32>> = s
+        .steps
+        .iter()
+        .zip(&s.valid)
+        .filter(|(_, v)| **v)
+        .map(|(x, _)| x)
+        .collect();
+    let src: Vec<&Vec<f32>> = if valid.is_empty() {
+        s.steps.iter().collect()
+    } else {
+        valid
+    };
+    let m = src.len();
+    let mut out = Vec::with_capacity(n);
+    for i in 0..n {
+        let pos = if n > 1 {
+            i as f32 * (m - 1) as f32 / (n - 1) as f32
+        } else {
+            0.0
+        };
+        let a = (pos.floor() as usize).min(m.saturating_sub(1));
+        let b = (a + 1).min(m.saturating_sub(1));
+        let t = pos - a as f32;
+        out.push(
+            src[a]
+                .iter()
+                .zip(src[b])
+                .map(|(x, y)| x + (y - x) * t)
+                .collect(),
+        );
+    }
+    s.steps = out;
+    s.valid = vec![true; n];
+}
