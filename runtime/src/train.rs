@@ -184,3 +184,86 @@ pub fn train_step(
         lr,
     })
 }
+
+/// An exponential moving average of the weights, as Diffusion Policy's
+/// `EMAModel` keeps it: after optimiser step `k` (1-based) the decay is
+/// `1 - (1 + (k - 1))^-power`, clamped to `[0, max]` (0 at the first step, so
+/// the average starts at the weights), and every parameter moves to
+/// `decay · ema + (1 - decay) · weight`. BatchNorm running statistics are
+/// averaged like the weights (Diffusion Policy leaves buffers as they were;
+/// the Push-T models have none).
+#[derive(Clone, Debug)]
+pub struct Ema {
+    /// The averaged model (no autodiff).
+    pub model: crate::model::Cct,
+    /// Power of the warm-up.
+    pub power: f64,
+    /// Largest decay.
+    pub max: f64,
+    /// Updates so far.
+    pub updates: u64,
+}
+
+struct Collect(std::collections::HashMap<ParamId, Tensor<1>>);
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val().inner();
+        let n = t.shape().num_elements();
+        self.0.insert(param.id, t.reshape([n]));
+    }
+}
+
+struct Blend<'a> {
+    current: &'a std::collections::HashMap<ParamId, Tensor<1>>,
+    decay: f64,
+}
+
+impl burn::module::ModuleMapper for Blend<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let id = param.id;
+        let Some(cur) = self.current.get(&id) else {
+            return param;
+        };
+        let decay = self.decay;
+        param.map(|ema| {
+            let shape = ema.shape();
+            let cur = cur.clone().to_device(&ema.device()).reshape(shape);
+            ema.mul_scalar(decay) + cur.mul_scalar(1.0 - decay)
+        })
+    }
+}
+
+impl Ema {
+    /// An average starting at `model`'s weights.
+    pub fn new(model: &crate::model::Cct, power: f64, max: f64) -> Self {
+        Ema {
+            model: model.valid(),
+            power,
+            max,
+            updates: 0,
+        }
+    }
+
+    /// The decay the next update uses.
+    pub fn decay(&self) -> f64 {
+        let step = self.updates as f64;
+        if step <= 0.0 {
+            return 0.0;
+        }
+        (1.0 - (1.0 + step).powf(-self.power)).clamp(0.0, self.max)
+    }
+
+    /// Moves the average towards `model`'s current weights.
+    pub fn update(&mut self, model: &crate::model::Cct) {
+        let mut c = Collect(std::collections::HashMap::new());
+        model.visit(&mut c);
+        let decay = self.decay();
+        let mut blend = Blend {
+            current: &c.0,
+            decay,
+        };
+        self.model = self.model.clone().map(&mut blend);
+        self.updates += 1;
+    }
+}

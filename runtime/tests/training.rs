@@ -154,3 +154,30 @@ fn training_steps_lower_the_loss() {
     let err = train_step(&mut q, &mut optim, &plan, vq, &ctx, None, 0, 1).unwrap_err();
     assert!(err.to_string().contains("autodiff"));
 }
+
+#[test]
+fn ema_follows_the_weights_with_the_diffusion_policy_decay() {
+    use arpc_runtime::train::Ema;
+    let device = Device::flex();
+    let ir = spec("constant", "");
+    let p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
+    let mut ema = Ema::new(&p.model, 0.75, 0.9999);
+    assert_eq!(ema.decay(), 0.0);
+    // a model with other weights but the same parameter ids
+    let mut q = p.clone();
+    q.model.pos_emb.weight = q.model.pos_emb.weight.clone().map(|w| w.add_scalar(1.0));
+    ema.update(&q.model); // decay 0: the average jumps to q
+    let e0 = data_n(ema.model.pos_emb.weight.val());
+    let qv = data_n(q.model.pos_emb.weight.val());
+    assert!(max_rel_diff(&e0, &qv) < 1e-6);
+    let d1 = ema.decay();
+    assert!((d1 - (1.0 - 2f64.powf(-0.75))).abs() < 1e-12);
+    ema.update(&p.model); // now (d1 · q + (1 - d1) · p)
+    let pv = data_n(p.model.pos_emb.weight.val());
+    let got = data_n(ema.model.pos_emb.weight.val());
+    for i in 0..got.len() {
+        let want = d1 as f32 * qv[i] + (1.0 - d1 as f32) * pv[i];
+        assert!((got[i] - want).abs() < 1e-5);
+    }
+    assert_eq!(ema.updates, 2);
+}
