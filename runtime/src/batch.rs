@@ -155,6 +155,19 @@ impl Sampler {
                 _ => {}
             }
         }
+        // observations read by the encoders the runtime builds
+        for c in ir.contexts.iter().filter(|c| c.arch == "mlp") {
+            for o in &c.inputs {
+                if let Some(Source::Data(f)) = ir
+                    .observations
+                    .iter()
+                    .find(|x| &x.name == o)
+                    .and_then(|x| x.source.as_ref())
+                {
+                    need(f)?;
+                }
+            }
+        }
         let mut s = Sampler {
             fields,
             episodes: buffer.episodes(),
@@ -177,7 +190,61 @@ impl Sampler {
             }
             s.stats_for(&field, &prefix)?;
         }
+        for c in ir.contexts.iter().filter(|c| c.arch == "mlp") {
+            for o in &c.inputs {
+                let (field, ops) = s.resolve(ir, Some(&Source::Obs(o.clone())), &[])?;
+                if let Some(field) = field {
+                    let prefix: Vec<DataOp> = ops.into_iter().filter(is_per_step).collect();
+                    s.stats_for(&field, &prefix)?;
+                }
+            }
+        }
         Ok(s)
+    }
+
+    /// An observation's frames `[frames, values]` (row-major) at step
+    /// `current` of `episode`: the last `frames` steps (the episode's first
+    /// step repeated before its start), min-max normalised with the dataset's
+    /// statistics, as Diffusion Policy normalises low-dimensional observations.
+    pub fn observation(
+        &self,
+        ir: &Ir,
+        name: &str,
+        episode: usize,
+        current: usize,
+    ) -> Result<Vec<f32>> {
+        let (field, ops) = self.resolve(ir, Some(&Source::Obs(name.to_string())), &[])?;
+        let field = field.ok_or_else(|| {
+            RuntimeError::Unsupported(format!(
+                "the observation `{name}` does not read a dataset field"
+            ))
+        })?;
+        let frames = match ops.first() {
+            Some(DataOp::History { n }) => *n as usize,
+            _ => 1,
+        };
+        let mut stream = self.steps(
+            &field,
+            episode,
+            current as isize - frames as isize + 1,
+            frames,
+        )?;
+        let mut prefix = Vec::new();
+        for op in ops.iter().filter(|o| is_per_step(o)) {
+            let mut shape = stream.shape.clone();
+            for st in &mut stream.steps {
+                let (v, sh) = per_step(op, st, &stream.shape)?;
+                *st = v;
+                shape = sh;
+            }
+            stream.shape = shape;
+            prefix.push(op.clone());
+        }
+        let st = self.stats.get(&Self::key(&field, &prefix)).ok_or_else(|| {
+            RuntimeError::Input(format!("no statistics for the observation `{name}`"))
+        })?;
+        normalise(&mut stream, st, Norm::MinMax);
+        Ok(stream.steps.concat())
     }
 
     /// A binding's field and its full op chain (an observation's own chain

@@ -209,6 +209,8 @@ pub struct Cct {
     pub layer_norms: Vec<LayerNorm>,
     /// Embedding dropout.
     pub embd_drop: Dropout,
+    /// Observation encoders the runtime builds (`mlp`), by `ModelSpec::encoders` order.
+    pub encoders: Vec<Mlp>,
 }
 
 /// How a fresh model is initialised.
@@ -508,6 +510,18 @@ impl Cct {
             final_ln,
             layer_norms,
             embd_drop: DropoutConfig::new(dropout).init(),
+            encoders: spec
+                .encoders
+                .iter()
+                .map(|e| {
+                    let input = if e.tokens == 1 {
+                        e.in_dim * e.frames
+                    } else {
+                        e.in_dim
+                    };
+                    Mlp::new(input, e.dim, e.dim, 0.0, device)
+                })
+                .collect(),
         })
     }
 

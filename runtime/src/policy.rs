@@ -86,6 +86,37 @@ impl Policy {
         })
     }
 
+    /// Context tokens of the encoders the runtime builds, from observations
+    /// `[B, frames, values]` by observation name, added to `contexts`.
+    pub fn encode(
+        &self,
+        observations: &std::collections::HashMap<String, Tensor<3>>,
+        mut contexts: Contexts,
+    ) -> Result<Contexts> {
+        for (e, mlp) in self.spec.encoders.iter().zip(&self.model.encoders) {
+            let o = observations.get(&e.observation).ok_or_else(|| {
+                RuntimeError::Input(format!(
+                    "the encoder `{}` needs the observation `{}`",
+                    e.name, e.observation
+                ))
+            })?;
+            let [b, f, v] = o.dims();
+            if f != e.frames || v != e.in_dim {
+                return Err(RuntimeError::Input(format!(
+                    "the observation `{}` is [{b}, {f}, {v}], the encoder `{}` reads [batch, {}, {}]",
+                    e.observation, e.name, e.frames, e.in_dim
+                )));
+            }
+            let x = if e.tokens == 1 {
+                o.clone().reshape([b, 1, f * v])
+            } else {
+                o.clone()
+            };
+            contexts.tokens.insert(e.name.clone(), mlp.forward_tanh(x));
+        }
+        Ok(contexts)
+    }
+
     /// The plan of program `index`.
     pub fn plan(&self, index: usize) -> Result<ProgramPlan> {
         ProgramPlan::from_ir(&self.ir, index)

@@ -50,6 +50,26 @@ pub struct ModelSpec {
     pub tokens: Vec<TokenSpec>,
     /// Widest token (`d` of the `[B, L, d]` value tensors).
     pub value_width: usize,
+    /// Encoders the runtime builds (`mlp`); the others' contexts are given by the caller.
+    pub encoders: Vec<EncoderSpec>,
+}
+
+/// An `mlp` encoder: each observation frame (or, for one token, all frames
+/// flattened) through `Linear -> GELU -> Linear` to one context token.
+#[derive(Clone, Debug)]
+pub struct EncoderSpec {
+    /// Context name.
+    pub name: String,
+    /// The observation it reads.
+    pub observation: String,
+    /// Values per frame.
+    pub in_dim: usize,
+    /// Frames.
+    pub frames: usize,
+    /// Tokens out.
+    pub tokens: usize,
+    /// Token width.
+    pub dim: usize,
 }
 
 fn to_usize(v: u64, what: &str) -> Result<usize> {
@@ -86,6 +106,39 @@ impl ModelSpec {
             });
         }
         let value_width = tokens.iter().map(|t| t.dim).max().unwrap_or(1).max(1);
+        let mut encoders = Vec::new();
+        for c in ir.contexts.iter().filter(|c| c.arch == "mlp") {
+            let (Some([t, w]), Some(obs)) = (c.tokens, c.inputs.first()) else {
+                continue;
+            };
+            let o = ir
+                .observations
+                .iter()
+                .find(|o| &o.name == obs)
+                .ok_or_else(|| {
+                    RuntimeError::InvalidIr(format!(
+                        "encoder `{}` reads the unknown observation `{obs}`",
+                        c.name
+                    ))
+                })?;
+            let frames = to_usize(o.frames.max(1), "frames")?;
+            let in_dim = to_usize(o.shape.iter().product::<u64>().max(1), "observation size")?;
+            let tokens_out = to_usize(t, "tokens")?;
+            if tokens_out != frames && tokens_out != 1 {
+                return Err(RuntimeError::Unsupported(format!(
+                    "the mlp encoder `{}` makes {tokens_out} tokens from {frames} frames; it makes one per frame, or one from all",
+                    c.name
+                )));
+            }
+            encoders.push(EncoderSpec {
+                name: c.name.clone(),
+                observation: obs.clone(),
+                in_dim,
+                frames,
+                tokens: tokens_out,
+                dim: to_usize(w, "width")?,
+            });
+        }
         Ok(ModelSpec {
             dim,
             heads,
@@ -97,6 +150,7 @@ impl ModelSpec {
             layers: m.layers.clone(),
             tokens,
             value_width,
+            encoders,
         })
     }
 

@@ -161,13 +161,13 @@ pub fn spec_text(name: &str, json: &Value, tensors: &SafetensorsFile) -> String 
     let mut add_ctx = |c: &str| {
         let line = match shape_of(&format!("ctx.{c}")) {
             Some(s) if s.len() == 3 => format!(
-                "  encoder {}: mlp on o tokens {} dim {}\n",
+                "  encoder {}: embedding on o tokens {} dim {}\n",
                 ident(c),
                 s[1],
                 s[2]
             ),
             Some(s) if s.len() == 4 => format!(
-                "  encoder {}: mlp on o map [{}, {}, {}]\n",
+                "  encoder {}: embedding on o map [{}, {}, {}]\n",
                 ident(c),
                 s[1],
                 s[2],
@@ -450,8 +450,8 @@ pub fn shrink(ir: &Ir, dim: u64) -> Ir {
                 if *corr_dim > 0 {
                     *corr_dim = 4;
                 }
-                // at most x4 upsampling keeps the heatmaps small in debug builds
-                if *up > 4 {
+                // upsampling above x8 is cut to x4 so the heatmaps stay small in debug builds
+                if *up > 8 {
                     *up = 4;
                     h.image = Some([mh * 4, mw * 4]);
                     h.out_dim = mh * mw * 16;
