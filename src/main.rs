@@ -99,6 +99,33 @@ enum Command {
         #[arg(long)]
         png: Option<String>,
     },
+    /// Train a policy on a Diffusion Policy replay buffer (program 0 of the spec).
+    #[cfg(feature = "runtime")]
+    Train {
+        /// Spec file.
+        spec: String,
+        /// The replay buffer (a zarr directory store).
+        #[arg(long)]
+        data: String,
+        /// Output folder: checkpoint.safetensors, metrics.jsonl.
+        #[arg(long)]
+        out: String,
+        /// Optimiser steps.
+        #[arg(long, default_value_t = 1000)]
+        steps: u64,
+        /// Samples per step (default: the spec's batch).
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Sampling seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also write a checkpoint every N steps.
+        #[arg(long, default_value_t = 0)]
+        checkpoint_every: u64,
+        /// Backend: flex (default), or ndarray / wgpu when built with them.
+        #[arg(long, default_value = "flex")]
+        backend: String,
+    },
     /// Print the page of a diagnostic code (`ARP1101` or its name).
     Explain {
         /// The code or name; omit with `--list`.
@@ -123,6 +150,26 @@ fn main() -> ExitCode {
         Command::Compile { file, output, emit } => {
             compile(&file, output.as_deref(), emit, None, None)
         }
+        #[cfg(feature = "runtime")]
+        Command::Train {
+            spec,
+            data,
+            out,
+            steps,
+            batch,
+            seed,
+            checkpoint_every,
+            backend,
+        } => train(
+            &spec,
+            &data,
+            &out,
+            steps,
+            batch,
+            seed,
+            checkpoint_every,
+            &backend,
+        ),
         Command::Masks { file, branch, png } => compile(
             &file,
             None,
@@ -130,6 +177,75 @@ fn main() -> ExitCode {
             branch.as_deref(),
             png.as_deref(),
         ),
+    }
+}
+
+#[cfg(feature = "runtime")]
+#[allow(clippy::too_many_arguments, reason = "the command's flags")]
+fn train(
+    spec: &str,
+    data: &str,
+    out: &str,
+    steps: u64,
+    batch: Option<usize>,
+    seed: u64,
+    checkpoint_every: u64,
+    backend: &str,
+) -> ExitCode {
+    let ir = match lowered(spec) {
+        Ok(ir) => ir,
+        Err(code) => return code,
+    };
+    let device = match arpc_runtime::device::by_name(backend) {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let opts = arpc_runtime::train::RunOptions {
+        steps,
+        batch: batch.unwrap_or(ir.train.batch as usize).max(1),
+        seed,
+        checkpoint_every,
+        out: std::path::PathBuf::from(out),
+    };
+    eprintln!(
+        "training `{}` on {data}: {steps} steps of {} samples ({backend})",
+        ir.spec, opts.batch
+    );
+    let result = arpc_runtime::train::run_on_replay(
+        &ir,
+        std::path::Path::new(data),
+        &opts,
+        &device,
+        |step, r, rate| {
+            eprint!(
+                "\r  step {:>6}/{steps}  loss {:>9.4}  lr {:.2e}  {:>7.1} samples/s ",
+                step + 1,
+                r.loss,
+                r.lr,
+                rate
+            );
+        },
+    );
+    eprintln!();
+    match result {
+        Ok(s) => {
+            println!(
+                "trained {steps} steps at {:.1} samples/s; final loss {}; checkpoint {}",
+                s.samples_per_s,
+                s.last
+                    .map(|r| format!("{:.4}", r.loss))
+                    .unwrap_or_else(|| "-".into()),
+                s.checkpoint.display()
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
     }
 }
 

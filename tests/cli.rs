@@ -152,3 +152,57 @@ fn masks_png_is_written() {
     assert!(err.contains("no program `nope`"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[cfg(feature = "runtime")]
+#[test]
+fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
+    let out = std::env::temp_dir().join(format!("arpc-cli-train-{}", std::process::id()));
+    let out_s = out.to_string_lossy().into_owned();
+    let data = "../shared/data/pusht/pusht_cchi_v7_replay.zarr";
+    let (code, stdout, err) = arpc(&[
+        "train",
+        "tests/data/tiny_state.arpseq",
+        "--data",
+        data,
+        "--out",
+        &out_s,
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("trained 2 steps"), "{stdout}");
+    assert!(err.contains("step      2/2"), "progress on stderr: {err}");
+    assert!(out.join("checkpoint.safetensors").exists());
+    let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 2);
+    assert!(metrics.contains("\"loss\""));
+    // the image variant needs the ResNet encoder, which the runtime does not build yet
+    let (code, _, err) = arpc(&[
+        "train",
+        "specs/pusht.arpseq",
+        "--data",
+        data,
+        "--out",
+        &out_s,
+        "--steps",
+        "1",
+    ]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("encoder `vision` (resnet18) is not built"),
+        "{err}"
+    );
+    // a missing dataset says where to get it
+    let (code, _, err) = arpc(&[
+        "train",
+        "tests/data/tiny_state.arpseq",
+        "--data",
+        "/nonexistent",
+        "--out",
+        &out_s,
+    ]);
+    assert_eq!(code, 1);
+    assert!(err.contains("Diffusion Policy data site"), "{err}");
+}

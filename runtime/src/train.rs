@@ -267,3 +267,165 @@ impl Ema {
         self.updates += 1;
     }
 }
+
+/// Settings of a training run on a replay buffer.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Samples per step.
+    pub batch: usize,
+    /// Sampling seed (the model's initial weights use the spec's seed).
+    pub seed: u64,
+    /// Write a checkpoint every this many steps (0: only at the end).
+    pub checkpoint_every: u64,
+    /// Output folder (`checkpoint.safetensors`, `metrics.jsonl`).
+    pub out: std::path::PathBuf,
+}
+
+/// What a run produced.
+#[derive(Clone, Debug)]
+pub struct RunSummary {
+    /// The last step's report.
+    pub last: Option<StepReport>,
+    /// Samples per second over the run.
+    pub samples_per_s: f64,
+    /// The checkpoint written.
+    pub checkpoint: std::path::PathBuf,
+}
+
+/// Trains program 0 of `ir` on the replay buffer at `data` (Diffusion
+/// Policy windows: horizon 16, one padded step before an episode, seven
+/// after), with the spec's optimiser, schedule, clipping and EMA.
+/// Checkpoints (the EMA weights when the spec keeps an EMA) carry the IR
+/// and the normalisation statistics; metrics go to `metrics.jsonl`, one line
+/// per step. `progress` is called after every step.
+pub fn run_on_replay(
+    ir: &arpc_compiler::ir::Ir,
+    data: &std::path::Path,
+    opts: &RunOptions,
+    device: &Device,
+    mut progress: impl FnMut(u64, &StepReport, f64),
+) -> Result<RunSummary> {
+    use std::io::Write;
+    let rb = crate::data::ReplayBuffer::open(data)?;
+    let sampler = crate::batch::Sampler::new(ir, 0, &rb)?;
+    let device = if device.is_autodiff() {
+        device.clone()
+    } else {
+        device.clone().autodiff()
+    };
+    device.seed(ir.train.seed);
+    let mut policy = Policy::new(ir, &crate::model::InitOptions::default(), &device)?;
+    for c in &ir.contexts {
+        if !policy.spec.encoders.iter().any(|e| e.name == c.name) {
+            return Err(RuntimeError::Unsupported(format!(
+                "the encoder `{}` ({}) is not built by the runtime yet; train a spec whose encoders are `mlp` (e.g. specs/pusht_state.arpseq)",
+                c.name, c.arch
+            )));
+        }
+    }
+    let plan = policy.plan(0)?;
+    let anchors = sampler.anchors(16, 1, 7);
+    if anchors.is_empty() {
+        return Err(RuntimeError::Input(format!(
+            "{} has no training windows",
+            data.display()
+        )));
+    }
+    std::fs::create_dir_all(&opts.out)
+        .map_err(|e| RuntimeError::Io(format!("cannot create {}: {e}", opts.out.display())))?;
+    let metrics_path = opts.out.join("metrics.jsonl");
+    let mut metrics = std::fs::File::create(&metrics_path)
+        .map_err(|e| RuntimeError::Io(format!("cannot write {}: {e}", metrics_path.display())))?;
+    let stats = serde_json::to_value(&sampler.stats).unwrap_or(serde_json::Value::Null);
+    let mut optim = optimizer(&ir.train)?;
+    let mut ema = ir
+        .train
+        .ema
+        .map(|(power, max)| Ema::new(&policy.model, power, max));
+    let mut rng = crate::sample::Rng::new(opts.seed);
+    let (l, d) = (plan.length, policy.spec.value_width);
+    let checkpoint = opts.out.join("checkpoint.safetensors");
+    let save_now = |policy: &Policy, ema: &Option<Ema>| -> Result<()> {
+        let to_save = match ema {
+            Some(e) => Policy {
+                ir: policy.ir.clone(),
+                spec: policy.spec.clone(),
+                model: e.model.clone(),
+            },
+            None => policy.clone(),
+        };
+        crate::checkpoint::save(&to_save, &stats, &checkpoint)
+    };
+    let start = std::time::Instant::now();
+    let mut last = None;
+    for step in 0..opts.steps {
+        let (mut vals, mut wts) = (
+            Vec::with_capacity(opts.batch * l * d),
+            Vec::with_capacity(opts.batch * l),
+        );
+        let mut obs: std::collections::HashMap<String, Vec<f32>> = Default::default();
+        for _ in 0..opts.batch {
+            let (ep, cur) = anchors[rng.below(anchors.len())];
+            let (v, w) = sampler.sample(ir, &plan, 0, d, ep, cur)?;
+            vals.extend(v);
+            wts.extend(w);
+            for e in &policy.spec.encoders {
+                obs.entry(e.observation.clone())
+                    .or_default()
+                    .extend(sampler.observation(ir, &e.observation, ep, cur)?);
+            }
+        }
+        let values = Tensor::<3>::from_data(TensorData::new(vals, [opts.batch, l, d]), &device);
+        let weights = Tensor::<2>::from_data(TensorData::new(wts, [opts.batch, l]), &device);
+        let mut obs_t = std::collections::HashMap::new();
+        for e in &policy.spec.encoders {
+            let v = obs.remove(&e.observation).unwrap_or_default();
+            obs_t.insert(
+                e.observation.clone(),
+                Tensor::<3>::from_data(
+                    TensorData::new(v, [opts.batch, e.frames, e.in_dim]),
+                    &device,
+                ),
+            );
+        }
+        let ctx = policy.encode(&obs_t, Contexts::default())?;
+        let report = train_step(
+            &mut policy,
+            &mut optim,
+            &plan,
+            values,
+            &ctx,
+            Some(weights),
+            step,
+            opts.steps,
+        )?;
+        if let Some(e) = &mut ema {
+            e.update(&policy.model);
+        }
+        let rate =
+            ((step + 1) as f64 * opts.batch as f64) / start.elapsed().as_secs_f64().max(1e-9);
+        let line = serde_json::json!({
+            "step": step, "loss": report.loss, "terms": report.terms, "grad_norm": report.grad_norm,
+            "lr": report.lr, "samples_per_s": rate,
+        });
+        writeln!(metrics, "{line}")
+            .and_then(|()| metrics.flush())
+            .map_err(|e| {
+                RuntimeError::Io(format!("cannot write {}: {e}", metrics_path.display()))
+            })?;
+        progress(step, &report, rate);
+        if opts.checkpoint_every > 0 && (step + 1) % opts.checkpoint_every == 0 {
+            save_now(&policy, &ema)?;
+        }
+        last = Some(report);
+    }
+    save_now(&policy, &ema)?;
+    Ok(RunSummary {
+        last,
+        samples_per_s: (opts.steps as f64 * opts.batch as f64)
+            / start.elapsed().as_secs_f64().max(1e-9),
+        checkpoint,
+    })
+}
