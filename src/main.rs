@@ -125,6 +125,9 @@ enum Command {
         /// Backend: flex (default), or ndarray / wgpu when built with them.
         #[arg(long, default_value = "flex")]
         backend: String,
+        /// Continue from the latest training state in `--out` (bit-for-bit).
+        #[arg(long)]
+        resume: bool,
     },
     /// Print the page of a diagnostic code (`ARP1101` or its name).
     Explain {
@@ -181,15 +184,11 @@ fn main() -> ExitCode {
 }
 
 #[cfg(feature = "runtime")]
-#[allow(clippy::too_many_arguments, reason = "the command's flags")]
 fn train(
     spec: &str,
     data: &str,
     out: &str,
-    steps: u64,
-    batch: Option<usize>,
-    seed: u64,
-    checkpoint_every: u64,
+    (steps, batch, seed, checkpoint_every, resume): (u64, Option<usize>, u64, u64, bool),
     backend: &str,
 ) -> ExitCode {
     let ir = match lowered(spec) {
@@ -209,6 +208,7 @@ fn train(
         seed,
         checkpoint_every,
         out: std::path::PathBuf::from(out),
+        resume,
     };
     eprintln!(
         "training `{}` on {data}: {steps} steps of {} samples ({backend})",

@@ -279,8 +279,69 @@ pub struct RunOptions {
     pub seed: u64,
     /// Write a checkpoint every this many steps (0: only at the end).
     pub checkpoint_every: u64,
-    /// Output folder (`checkpoint.safetensors`, `metrics.jsonl`).
+    /// Output folder (`checkpoint.safetensors`, `metrics.jsonl`, `train_state/`).
     pub out: std::path::PathBuf,
+    /// Continue from the latest training state in `out`.
+    pub resume: bool,
+}
+
+/// A per-step seed, so a resumed run draws what the uninterrupted one drew.
+fn step_seed(seed: u64, step: u64) -> u64 {
+    seed ^ step.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+}
+
+fn io(what: &str, e: impl std::fmt::Display) -> RuntimeError {
+    RuntimeError::Io(format!("{what}: {e}"))
+}
+
+/// Writes the full training state (weights with their parameter ids, the
+/// optimiser and EMA) for the steps done so far into
+/// `out/train_state/step-N/`, then points `out/train_state/latest` at it
+/// (written and renamed last), then removes older states: a kill at any
+/// moment leaves the previous complete state in place.
+fn save_state(
+    out: &std::path::Path,
+    step_done: u64,
+    policy: &Policy,
+    optim: &ModuleOptimizer,
+    ema: &Option<Ema>,
+) -> Result<()> {
+    let root = out.join("train_state");
+    let name = format!("step-{step_done:08}");
+    let dir = root.join(&name);
+    std::fs::create_dir_all(&dir).map_err(|e| io(&dir.display().to_string(), e))?;
+    policy
+        .model
+        .clone()
+        .save_file(dir.join("model.bpk"))
+        .map_err(|e| io("model state", format!("{e:?}")))?;
+    optim
+        .save(dir.join("optim.bpk"))
+        .map_err(|e| io("optimiser state", format!("{e:?}")))?;
+    if let Some(e) = ema {
+        e.model
+            .clone()
+            .save_file(dir.join("ema.bpk"))
+            .map_err(|e| io("EMA state", format!("{e:?}")))?;
+    }
+    let state = serde_json::json!({
+        "step_done": step_done,
+        "ema_updates": ema.as_ref().map(|e| e.updates),
+        "spec_hash": policy.ir.spec_hash,
+    });
+    std::fs::write(dir.join("state.json"), state.to_string()).map_err(|e| io("state.json", e))?;
+    let tmp = root.join("latest.tmp");
+    std::fs::write(&tmp, &name).map_err(|e| io("latest", e))?;
+    std::fs::rename(&tmp, root.join("latest")).map_err(|e| io("latest", e))?;
+    if let Ok(entries) = std::fs::read_dir(&root) {
+        for e in entries.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if n.starts_with("step-") && n != name {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    Ok(())
 }
 
 /// What a run produced.
@@ -336,7 +397,12 @@ pub fn run_on_replay(
     std::fs::create_dir_all(&opts.out)
         .map_err(|e| RuntimeError::Io(format!("cannot create {}: {e}", opts.out.display())))?;
     let metrics_path = opts.out.join("metrics.jsonl");
-    let mut metrics = std::fs::File::create(&metrics_path)
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(opts.resume)
+        .write(true)
+        .truncate(!opts.resume)
+        .open(&metrics_path)
         .map_err(|e| RuntimeError::Io(format!("cannot write {}: {e}", metrics_path.display())))?;
     let stats = serde_json::to_value(&sampler.stats).unwrap_or(serde_json::Value::Null);
     let mut optim = optimizer(&ir.train)?;
@@ -344,7 +410,43 @@ pub fn run_on_replay(
         .train
         .ema
         .map(|(power, max)| Ema::new(&policy.model, power, max));
-    let mut rng = crate::sample::Rng::new(opts.seed);
+    let mut first_step = 0;
+    if opts.resume {
+        let root = opts.out.join("train_state");
+        let name = std::fs::read_to_string(root.join("latest")).map_err(|e| {
+            RuntimeError::Io(format!("nothing to resume in {}: {e}", opts.out.display()))
+        })?;
+        let dir = root.join(name.trim());
+        let state: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("state.json")).map_err(|e| io("state.json", e))?,
+        )
+        .map_err(|e| io("state.json", e))?;
+        if state["spec_hash"].as_str() != Some(ir.spec_hash.as_str()) {
+            return Err(RuntimeError::Checkpoint(format!(
+                "{} was written by another spec (hash {}, this spec is {})",
+                dir.display(),
+                state["spec_hash"],
+                ir.spec_hash
+            )));
+        }
+        first_step = state["step_done"].as_u64().unwrap_or(0);
+        policy.model = policy
+            .model
+            .clone()
+            .try_load_file(dir.join("model.bpk"))
+            .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e:?}", dir.display())))?;
+        optim = optim
+            .load(dir.join("optim.bpk"))
+            .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e:?}", dir.display())))?;
+        if let Some(e) = &mut ema {
+            e.model = e
+                .model
+                .clone()
+                .try_load_file(dir.join("ema.bpk"))
+                .map_err(|err| RuntimeError::Checkpoint(format!("{}: {err:?}", dir.display())))?;
+            e.updates = state["ema_updates"].as_u64().unwrap_or(first_step);
+        }
+    }
     let (l, d) = (plan.length, policy.spec.value_width);
     let checkpoint = opts.out.join("checkpoint.safetensors");
     let save_now = |policy: &Policy, ema: &Option<Ema>| -> Result<()> {
@@ -360,7 +462,9 @@ pub fn run_on_replay(
     };
     let start = std::time::Instant::now();
     let mut last = None;
-    for step in 0..opts.steps {
+    for step in first_step..opts.steps {
+        device.seed(step_seed(ir.train.seed, step));
+        let mut rng = crate::sample::Rng::new(step_seed(opts.seed, step));
         let (mut vals, mut wts) = (
             Vec::with_capacity(opts.batch * l * d),
             Vec::with_capacity(opts.batch * l),
@@ -418,10 +522,12 @@ pub fn run_on_replay(
         progress(step, &report, rate);
         if opts.checkpoint_every > 0 && (step + 1) % opts.checkpoint_every == 0 {
             save_now(&policy, &ema)?;
+            save_state(&opts.out, step + 1, &policy, &optim, &ema)?;
         }
         last = Some(report);
     }
     save_now(&policy, &ema)?;
+    save_state(&opts.out, opts.steps, &policy, &optim, &ema)?;
     Ok(RunSummary {
         last,
         samples_per_s: (opts.steps as f64 * opts.batch as f64)
