@@ -163,14 +163,12 @@ fn main() -> ExitCode {
             seed,
             checkpoint_every,
             backend,
+            resume,
         } => train(
             &spec,
             &data,
             &out,
-            steps,
-            batch,
-            seed,
-            checkpoint_every,
+            (steps, batch, seed, checkpoint_every, resume),
             &backend,
         ),
         Command::Masks { file, branch, png } => compile(
