@@ -361,6 +361,12 @@ pub struct RunSummary {
 /// Checkpoints (the EMA weights when the spec keeps an EMA) carry the IR
 /// and the normalisation statistics; metrics go to `metrics.jsonl`, one line
 /// per step. `progress` is called after every step.
+///
+/// With `resume`, the run continues from the latest state in `out` and
+/// matches the uninterrupted run bit for bit: every step reseeds the
+/// device (dropout) and the batch sampler from `(seed, step)`. burn's device
+/// RNG is process-wide, so that holds while no other training runs in the
+/// same process.
 pub fn run_on_replay(
     ir: &arpc_compiler::ir::Ir,
     data: &std::path::Path,

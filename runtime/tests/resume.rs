@@ -1,0 +1,92 @@
+//! `--resume` equals an uninterrupted run, bit for bit. Its own test binary:
+//! burn's device RNG (dropout) is process-wide, so a training test running in
+//! a parallel thread would draw from it too.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "tests fail by panicking"
+)]
+
+mod common;
+
+use burn::prelude::*;
+use common::*;
+use std::path::Path;
+
+const TINY: &str = "spec tiny {
+  dataset pusht: zarr_replay path \"pusht.zarr\" {
+    field img: [96, 96, 3]
+    field state: [5]
+    field keypoint: [9, 2]
+    field action: [2]
+  }
+  observe agent_pos: vector[2] frames 2 from data.state |> slice(0..2)
+  observe state: vector[5] frames 2 from data.state
+  encoder vision: mlp on state tokens 2 dim 16
+  token pos: control continuous[2] norm minmax embed linear
+  token action: continuous[2] norm minmax embed linear head gmm(2)
+  sequence {
+    pos x2 chunk 1 from obs.agent_pos
+    action x8 chunk 8 from data.action |> window(8, start -1)
+  }
+  model {
+    layers 2 dim 16 heads 2 mlp 32 dropout 0.1
+    cross vision adaln
+  }
+  train {
+    batch 4
+    optimizer adamw(lr 1e-3)
+    steps 6
+    ema ema(power 0.75, max 0.9999)
+    loss sum
+    seed 3
+  }
+}";
+
+#[test]
+fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
+    use arpc_runtime::checkpoint::read_safetensors;
+    use arpc_runtime::train::{RunOptions, run_on_replay};
+    let ir = compile("tiny.arpseq", TINY);
+    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
+    let dir = std::env::temp_dir().join(format!("arpc-resume-{}", std::process::id()));
+    let opts = |out: &str, steps: u64, resume: bool| RunOptions {
+        steps,
+        batch: 4,
+        seed: 9,
+        checkpoint_every: 2,
+        out: dir.join(out),
+        resume,
+    };
+    let device = Device::flex();
+    run_on_replay(&ir, &data, &opts("whole", 6, false), &device, |_, _, _| {}).unwrap();
+    // "killed" after 4 steps (the state of step 4 is on disk), then resumed to 6
+    run_on_replay(&ir, &data, &opts("split", 4, false), &device, |_, _, _| {}).unwrap();
+    run_on_replay(&ir, &data, &opts("split", 6, true), &device, |_, _, _| {}).unwrap();
+    let a = read_safetensors(&dir.join("whole/checkpoint.safetensors")).unwrap();
+    let b = read_safetensors(&dir.join("split/checkpoint.safetensors")).unwrap();
+    assert!(!a.tensors.is_empty());
+    for (k, t) in &a.tensors {
+        assert_eq!(Some(t), b.tensors.get(k), "`{k}` differs after resuming");
+    }
+    let lines = |d: &str| std::fs::read_to_string(dir.join(d).join("metrics.jsonl")).unwrap();
+    let (wa, wb) = (lines("whole"), lines("split"));
+    assert_eq!(wb.lines().count(), 6);
+    let loss = |l: &str| serde_json::from_str::<serde_json::Value>(l).unwrap()["loss"].clone();
+    for (x, y) in wa.lines().zip(wb.lines()) {
+        assert_eq!(loss(x), loss(y));
+    }
+    // resuming with another spec is refused
+    let other = compile("tiny.arpseq", &TINY.replace("seed 3", "seed 4"));
+    let err = run_on_replay(
+        &other,
+        &data,
+        &opts("split", 8, true),
+        &device,
+        |_, _, _| {},
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("another spec"), "{err}");
+}
