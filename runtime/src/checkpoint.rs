@@ -11,7 +11,9 @@ use crate::model::Cct;
 use crate::policy::Policy;
 use arpc_compiler::ir::Ir;
 use burn::prelude::*;
-use burn::store::{ApplyResult, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
+use burn::store::{
+    ApplyError, ApplyResult, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore,
+};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
@@ -169,7 +171,18 @@ const REFERENCE_REMAPS: &[(&str, &str)] = &[
 fn describe(result: &ApplyResult, ignore_unused: impl Fn(&str) -> bool) -> Option<String> {
     let mut problems = Vec::new();
     for e in &result.errors {
-        problems.push(format!("{e:?}"));
+        problems.push(match e {
+            ApplyError::ShapeMismatch {
+                path,
+                expected,
+                found,
+            } => format!(
+                "`{path}` is {:?} in the file, {:?} in this model",
+                found.as_slice(),
+                expected.as_slice()
+            ),
+            other => format!("{other:?}"),
+        });
     }
     for (m, _) in &result.missing {
         problems.push(format!("`{m}` is missing"));
@@ -182,7 +195,6 @@ fn describe(result: &ApplyResult, ignore_unused: impl Fn(&str) -> bool) -> Optio
     if problems.is_empty() {
         None
     } else {
-        problems.sort();
         let n = problems.len();
         problems.truncate(12);
         Some(format!(
@@ -191,40 +203,6 @@ fn describe(result: &ApplyResult, ignore_unused: impl Fn(&str) -> bool) -> Optio
             if n > 12 { "; ..." } else { "" }
         ))
     }
-}
-
-/// Shape mismatches from burn-store's error text, in words.
-fn tidy_store_error(path: &Path, raw: &str) -> RuntimeError {
-    let raw = raw.replace("\\\"", "\"");
-    let mut found = Vec::new();
-    let mut rest = raw.as_str();
-    const PAT: &str = "ShapeMismatch { path: \"";
-    while let Some(i) = rest.find(PAT) {
-        rest = &rest[i + PAT.len()..];
-        let name = rest.split('"').next().unwrap_or("?").to_string();
-        let dims = |key: &str, from: &str| -> String {
-            from.find(key)
-                .and_then(|k| from[k..].find('[').map(|a| k + a))
-                .and_then(|a| from[a..].find(']').map(|b| from[a..=a + b].to_string()))
-                .unwrap_or_default()
-        };
-        let expected = dims("expected", rest);
-        let got = dims("found", rest);
-        found.push(format!(
-            "`{name}` is {got} in the file, {expected} in this model"
-        ));
-    }
-    if found.is_empty() {
-        return RuntimeError::Checkpoint(format!("{}: {raw}", path.display()));
-    }
-    let n = found.len();
-    found.truncate(6);
-    RuntimeError::Checkpoint(format!(
-        "{} does not fit this spec's model: {n} parameter(s) of another shape: {}{}",
-        path.display(),
-        found.join("; "),
-        if n > 6 { "; ..." } else { "" }
-    ))
 }
 
 /// Loads a `state_dict` saved by the reference implementation (its own
@@ -240,14 +218,15 @@ pub fn load_reference(model: Cct, path: &Path) -> Result<Cct> {
     }
     let mut store = SafetensorsStore::from_file(path.to_path_buf())
         .with_from_adapter(PyTorchToBurnAdapter)
-        .allow_partial(true);
+        .allow_partial(true)
+        .validate(false);
     for (from, to) in REFERENCE_REMAPS {
         store = store.with_key_remapping(*from, *to);
     }
     let mut model = model;
     let result = model
         .load_from(&mut store)
-        .map_err(|e| tidy_store_error(path, &format!("{e:?}")))?;
+        .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e}", path.display())))?;
     if let Some(why) = describe(&result, |u| {
         u.ends_with("div_term") || u.ends_with("num_batches_tracked")
     }) {
@@ -398,10 +377,12 @@ pub fn load(ir: &Ir, path: &Path, device: &Device) -> Result<(Policy, Checkpoint
     }
     let policy = Policy::new(ir, &crate::model::InitOptions::default(), device)?;
     let mut model = policy.model;
-    let mut store = SafetensorsStore::from_file(path.to_path_buf()).allow_partial(true);
+    let mut store = SafetensorsStore::from_file(path.to_path_buf())
+        .allow_partial(true)
+        .validate(false);
     let result = model
         .load_from(&mut store)
-        .map_err(|e| tidy_store_error(path, &format!("{e:?}")))?;
+        .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e}", path.display())))?;
     if let Some(why) = describe(&result, |_| false) {
         return Err(RuntimeError::Checkpoint(format!(
             "{} does not fit this spec's model: {why}",
