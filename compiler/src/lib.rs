@@ -24,3 +24,31 @@ pub mod spec;
 pub mod syntax;
 
 pub use sema::{Checked, FileLoader, FsLoader, check_file, check_source};
+
+/// Reads, checks and lowers a spec file (includes resolved on disk). The
+/// error is every error diagnostic's message, or the lowering errors, one per
+/// line; `arpc check` renders them properly.
+pub fn compile_file(path: &std::path::Path) -> Result<ir::Ir, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let checked = check_file(&path.to_string_lossy(), &text, &FsLoader);
+    let Some(spec) = checked.spec else {
+        let errors: Vec<String> = checked
+            .diagnostics
+            .iter()
+            .filter(|d| d.is_error())
+            .map(|d| d.message.clone())
+            .collect();
+        return Err(format!(
+            "{} does not check: {}",
+            path.display(),
+            errors.join("; ")
+        ));
+    };
+    ir::lower(&spec).map_err(|errs| {
+        errs.iter()
+            .map(ToString::to_string)
+            .collect::<Vec<_>>()
+            .join("\n")
+    })
+}

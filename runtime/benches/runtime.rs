@@ -13,73 +13,19 @@
     reason = "a benchmark binary"
 )]
 
-use arpc_compiler::spec::{Embed, TokenKind};
 use arpc_runtime::sample::Rng;
-use arpc_runtime::{Contexts, GenerateOptions, InitOptions, Policy, ProgramPlan};
+use arpc_runtime::synthetic::{random_contexts, random_values};
+use arpc_runtime::{GenerateOptions, InitOptions, Policy};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use std::path::Path;
 
-use std::time::Instant;
-
 fn load(name: &str) -> arpc_compiler::ir::Ir {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../specs/{name}.arpseq"));
-    let text = std::fs::read_to_string(&path).expect("spec");
-    let checked =
-        arpc_compiler::check_file(&path.to_string_lossy(), &text, &arpc_compiler::FsLoader);
-    arpc_compiler::ir::lower(&checked.spec.expect("spec checks")).expect("lowers")
+    arpc_compiler::compile_file(&path).expect("the benchmarked specs compile")
 }
 
-fn values(p: &Policy, plan: &ProgramPlan, b: usize, device: &Device) -> Tensor<3> {
-    let mut rng = Rng::new(1);
-    let d = p.spec.value_width;
-    let mut v = vec![0f32; b * plan.length * d];
-    for bi in 0..b {
-        for i in 0..plan.length {
-            let t = &p.spec.tokens[plan.types[i]];
-            for j in 0..t.dim {
-                v[(bi * plan.length + i) * d + j] = match &t.kind {
-                    TokenKind::Pixel { width, height } => {
-                        rng.below(if j == 0 { *width } else { *height } as usize) as f32
-                    }
-                    TokenKind::Discrete { classes, .. } => rng.below(*classes as usize) as f32,
-                    _ if matches!(t.embed, Embed::Binned { .. }) => {
-                        (rng.uniform() * 2.0 - 1.0) as f32
-                    }
-                    _ => rng.normal() * 0.5,
-                };
-            }
-        }
-    }
-    Tensor::from_data(TensorData::new(v, [b, plan.length, d]), device)
-}
-
-fn contexts(p: &Policy, b: usize, device: &Device) -> Contexts {
-    let mut c = Contexts::default();
-    let dist = burn::tensor::Distribution::Normal(0.0, 1.0);
-    for ctx in &p.ir.contexts {
-        if let Some([t, w]) = ctx.tokens {
-            c.tokens.insert(
-                ctx.name.clone(),
-                Tensor::random([b, t as usize, w as usize], dist, device),
-            );
-        }
-        if let Some([ch, h, w]) = ctx.map {
-            c.maps.insert(
-                ctx.name.clone(),
-                Tensor::random([b, ch as usize, h as usize, w as usize], dist, device),
-            );
-        }
-    }
-    for t in &p.spec.tokens {
-        if let Embed::TableFrom { context } = &t.embed {
-            c.tokens
-                .entry(context.clone())
-                .or_insert_with(|| Tensor::random([b, 8, p.spec.dim], dist, device));
-        }
-    }
-    c
-}
+use std::time::Instant;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -112,8 +58,8 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> (f
     )
     .unwrap();
     let plan = policy.plan(program).unwrap();
-    let v = values(&policy, &plan, batch, &device);
-    let ctx = contexts(&policy, batch, &device);
+    let v = random_values(&policy, &plan, batch, &mut Rng::new(1), &device);
+    let ctx = random_contexts(&policy, batch, &device);
     let mut out = [0.0; 2];
     for (k, naive) in [false, true].into_iter().enumerate() {
         let mut p = policy.clone();
@@ -144,8 +90,8 @@ fn generation_time(name: &str, program: usize, iters: usize) -> (f64, f64, usize
     )
     .unwrap();
     let plan = p.plan(program).unwrap();
-    let v = values(&p, &plan, 1, &device);
-    let ctx = contexts(&p, 1, &device);
+    let v = random_values(&p, &plan, 1, &mut Rng::new(1), &device);
+    let ctx = random_contexts(&p, 1, &device);
     let mut passes = 0;
     let mut out = [0.0; 2];
     for (k, no_cache) in [false, true].into_iter().enumerate() {

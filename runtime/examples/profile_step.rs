@@ -7,7 +7,7 @@
     reason = "a profiling example"
 )]
 
-use arpc_runtime::{Contexts, InitOptions, Policy};
+use arpc_runtime::{InitOptions, Policy};
 
 use burn::prelude::*;
 use std::time::Instant;
@@ -17,9 +17,7 @@ fn main() {
     let name = args.get(1).cloned().unwrap_or_else(|| "pusht".into());
     let batch: usize = args.get(2).and_then(|b| b.parse().ok()).unwrap_or(128);
     let path = format!("{}/../specs/{name}.arpseq", env!("CARGO_MANIFEST_DIR"));
-    let text = std::fs::read_to_string(&path).unwrap();
-    let checked = arpc_compiler::check_file(&path, &text, &arpc_compiler::FsLoader);
-    let ir = arpc_compiler::ir::lower(&checked.spec.unwrap()).unwrap();
+    let ir = arpc_compiler::compile_file(std::path::Path::new(&path)).unwrap();
     let device = if std::env::var("NO_AD").is_ok() {
         Device::flex()
     } else {
@@ -41,19 +39,7 @@ fn main() {
         burn::tensor::Distribution::Uniform(0.0, 10.0),
         &device,
     );
-    let mut ctx = Contexts::default();
-    for c in &p.ir.contexts {
-        if let Some([t, w]) = c.tokens {
-            ctx.tokens.insert(
-                c.name.clone(),
-                Tensor::random(
-                    [batch, t as usize, w as usize],
-                    burn::tensor::Distribution::Normal(0.0, 1.0),
-                    &device,
-                ),
-            );
-        }
-    }
+    let ctx = arpc_runtime::synthetic::random_contexts(&p, batch, &device);
     for round in 0..3 {
         let t0 = Instant::now();
         let pass = p.train_pass(&plan, values.clone(), &ctx, true).unwrap();

@@ -21,6 +21,7 @@ pub mod model;
 pub mod policy;
 pub mod sample;
 pub mod spec;
+pub mod synthetic;
 pub mod train;
 
 pub use error::{Result, RuntimeError};

@@ -15,10 +15,10 @@
 
 mod common;
 
-use arpc_compiler::spec::{Embed, TokenKind};
 use arpc_runtime::heads::{self, HeadKind};
 use arpc_runtime::sample::Rng;
-use arpc_runtime::{Contexts, GenerateOptions, InitOptions, Policy, ProgramPlan};
+use arpc_runtime::synthetic::{random_contexts, random_values};
+use arpc_runtime::{GenerateOptions, InitOptions, Policy, ProgramPlan};
 use burn::prelude::*;
 use common::*;
 
@@ -31,71 +31,6 @@ const OPTS: InitOptions = InitOptions {
     zero_adaln: false,
     dropout: Some(0.0),
 };
-
-/// Random values for every position, in each token's range.
-fn random_values(
-    p: &Policy,
-    plan: &ProgramPlan,
-    b: usize,
-    rng: &mut Rng,
-    device: &Device,
-) -> Tensor<3> {
-    let d = p.spec.value_width;
-    let mut v = vec![0f32; b * plan.length * d];
-    for bi in 0..b {
-        for i in 0..plan.length {
-            let t = &p.spec.tokens[plan.types[i]];
-            for j in 0..t.dim {
-                let x = match &t.kind {
-                    TokenKind::Pixel { width, height } => {
-                        let n = if j == 0 { *width } else { *height } as usize;
-                        rng.below(n) as f32
-                    }
-                    TokenKind::Discrete { classes, .. } => rng.below(*classes as usize) as f32,
-                    TokenKind::Bins { ranges, .. } => {
-                        let (lo, hi) = ranges.get(j).copied().unwrap_or((-1.0, 1.0));
-                        (lo + rng.uniform() * (hi - lo)) as f32
-                    }
-                    TokenKind::Continuous { .. } if matches!(t.embed, Embed::Binned { .. }) => {
-                        (rng.uniform() * 2.0 - 1.0) as f32
-                    }
-                    TokenKind::Continuous { .. } => rng.normal(),
-                };
-                v[(bi * plan.length + i) * d + j] = x;
-            }
-        }
-    }
-    Tensor::<3>::from_data(TensorData::new(v, [b, plan.length, d]), device)
-}
-
-fn random_contexts(p: &Policy, b: usize, device: &Device) -> Contexts {
-    let mut c = Contexts::default();
-    let dist = burn::tensor::Distribution::Normal(0.0, 1.0);
-    for ctx in &p.ir.contexts {
-        if let Some([t, w]) = ctx.tokens {
-            c.tokens.insert(
-                ctx.name.clone(),
-                Tensor::random([b, t as usize, w as usize], dist, device),
-            );
-        }
-        if let Some([ch, h, w]) = ctx.map {
-            c.maps.insert(
-                ctx.name.clone(),
-                Tensor::random([b, ch as usize, h as usize, w as usize], dist, device),
-            );
-        }
-    }
-    // tables read by `table(from X)` embeddings
-    for t in &p.spec.tokens {
-        if let Embed::TableFrom { context } = &t.embed {
-            let rows = t.table_sizes.first().copied().unwrap_or(8).max(8);
-            c.tokens
-                .entry(context.clone())
-                .or_insert_with(|| Tensor::random([b, rows, p.spec.dim], dist, device));
-        }
-    }
-    c
-}
 
 fn small_policies() -> Vec<(String, Policy)> {
     let device = device();
@@ -154,7 +89,7 @@ fn interleaved_training_equals_per_chunk_passes() {
     assert!(checked > 20, "only {checked} chunks checked");
 }
 
-fn prompt_of(p: &Policy, plan: &ProgramPlan, values: &Tensor<3>) -> Tensor<3> {
+fn prompt_of(plan: &ProgramPlan, values: &Tensor<3>) -> Tensor<3> {
     // keep only the control tokens' values
     let device = values.device();
     let [b, l, d] = values.dims();
@@ -163,7 +98,6 @@ fn prompt_of(p: &Policy, plan: &ProgramPlan, values: &Tensor<3>) -> Tensor<3> {
             (0..l).flat_map(|i| std::iter::repeat_n(if plan.control[i] { 1.0 } else { 0.0 }, d))
         })
         .collect();
-    let _ = p;
     values.clone() * Tensor::<3>::from_data(TensorData::new(keep, [b, l, d]), &device)
 }
 
@@ -176,7 +110,7 @@ fn cached_generation_equals_recomputation_and_likelihood_matches() {
             let mut rng = Rng::new(2);
             let values = random_values(&p, &plan, 2, &mut rng, &device);
             let ctx = random_contexts(&p, 2, &device);
-            let prompt = prompt_of(&p, &plan, &values);
+            let prompt = prompt_of(&plan, &values);
             for seed in [None, Some(11)] {
                 let run = |no_cache| {
                     p.generate(
@@ -244,7 +178,7 @@ fn prefix_conditioned_generation_keeps_the_given_tokens() {
     let given: Vec<usize> = (0..plan.length)
         .filter(|&i| !plan.control[i] && p.spec.tokens[plan.types[i]].name == "plan")
         .collect();
-    let mut prompt = prompt_of(&p, &plan, &values);
+    let mut prompt = prompt_of(&plan, &values);
     let gi = Tensor::<1, Int>::from_data(
         TensorData::new(
             given.iter().map(|&x| x as i64).collect::<Vec<_>>(),
@@ -279,7 +213,7 @@ fn prefix_conditioned_generation_keeps_the_given_tokens() {
     let free = p
         .generate(
             &plan,
-            prompt_of(&p, &plan, &values),
+            prompt_of(&plan, &values),
             &ctx,
             &GenerateOptions::default(),
         )

@@ -11,7 +11,7 @@
 mod common;
 
 use arpc_runtime::checkpoint::load_reference;
-use arpc_runtime::heads::{HeadKind, gmm_split, log_prob, soft_labels};
+use arpc_runtime::heads::{HeadKind, gmm_split, soft_labels};
 use arpc_runtime::{GenerateOptions, InitOptions, Policy};
 use burn::prelude::*;
 use common::*;
@@ -353,7 +353,6 @@ fn reference_parity_soft_labels_and_log_probs() {
                 }
             }
         }
-        let _ = log_prob;
     }
 }
 

@@ -215,7 +215,6 @@ fn pusht_samples_follow_the_spec_bindings() {
     );
     let d = 2;
     let action = rb.read("action").unwrap();
-    let state = rb.read("state").unwrap();
     let st = arpc_runtime::data::Stats::of(&action);
     for &(ep, cur) in [anchors[0], anchors[500], *anchors.last().unwrap()].iter() {
         let (v, w) = s.sample(&ir, &plan, 0, d, ep, cur).unwrap();
@@ -251,6 +250,5 @@ fn pusht_samples_follow_the_spec_bindings() {
         let a = action.row(row(last_valid));
         let px = (st.minmax(0, a[0]) * 48.0 + 48.0).clamp(0.0, 95.0).round();
         assert_eq!(v[2 * d], px, "the first plan token is the last waypoint");
-        let _ = &state;
     }
 }

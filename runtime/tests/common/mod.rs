@@ -381,13 +381,7 @@ pub fn shipped_specs() -> Vec<(String, Ir)> {
         .collect();
     paths.sort();
     for p in paths {
-        let text = std::fs::read_to_string(&p).expect("spec");
-        let name = p.to_string_lossy().into_owned();
-        let checked = arpc_compiler::check_file(&name, &text, &arpc_compiler::FsLoader);
-        let spec = checked
-            .spec
-            .unwrap_or_else(|| panic!("{name} does not check"));
-        let ir = arpc_compiler::ir::lower(&spec).expect("lowering");
+        let ir = arpc_compiler::compile_file(&p).unwrap_or_else(|e| panic!("{e}"));
         out.push((p.file_stem().unwrap().to_string_lossy().into_owned(), ir));
     }
     out
