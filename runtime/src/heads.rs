@@ -602,12 +602,6 @@ pub fn decode(
     rng: Option<&mut Rng>,
 ) -> Result<Vec<Vec<f32>>> {
     let [n, out] = raw.dims();
-    let probs_of = |logits: Tensor<2>| -> Result<Vec<f32>> {
-        softmax(logits, 1)
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| RuntimeError::Input(format!("{e:?}")))
-    };
     let raw_v = raw
         .clone()
         .into_data()
@@ -672,12 +666,12 @@ pub fn decode(
             }
         }
         HeadKind::Heatmap { w, .. } => {
-            let probs = probs_of(raw)?;
+            // one transfer of the logits; probabilities only when sampling
             for i in 0..n {
-                let p = &probs[i * out..(i + 1) * out];
+                let logits = &raw_v[i * out..(i + 1) * out];
                 let idx = match rng.as_deref_mut() {
-                    None => argmax(&raw_v[i * out..(i + 1) * out]),
-                    Some(g) => g.categorical(p),
+                    None => argmax(logits),
+                    Some(g) => g.categorical(&softmax_row(logits)),
                 };
                 rows.push(vec![(idx % w) as f32, (idx / w) as f32]);
             }

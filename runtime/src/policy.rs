@@ -586,12 +586,17 @@ impl Policy {
                 let drawn = heads::decode(&kind, ts, raw.clone(), rng.as_mut())?;
                 // write the drawn values (given ones are kept) and their log-probs
                 let mut flat = vec![0f32; b * run.len() * d];
-                let existing = values
-                    .clone()
-                    .select(1, int_tensor(&run, &device))
-                    .into_data()
-                    .try_to_vec::<f32>()
-                    .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+                // read back only when part of the run is given
+                let existing = if run.iter().any(given) {
+                    values
+                        .clone()
+                        .select(1, int_tensor(&run, &device))
+                        .into_data()
+                        .try_to_vec::<f32>()
+                        .map_err(|e| RuntimeError::Input(format!("{e:?}")))?
+                } else {
+                    Vec::new()
+                };
                 for bi in 0..b {
                     for (ri, &pos) in run.iter().enumerate() {
                         let o = (bi * run.len() + ri) * d;
