@@ -60,6 +60,39 @@ impl C<'_> {
         }
     }
 
+    /// An unknown token name, with the declared tokens as candidates.
+    fn unknown_token(&mut self, name: &str, span: Span, fallback: &str) {
+        let cands = self
+            .spec
+            .tokens
+            .iter()
+            .map(|t| t.name.value.as_str())
+            .collect();
+        self.unknown("token", name, span, cands, fallback);
+    }
+
+    /// An unknown encoder name, with the declared encoders as candidates.
+    fn unknown_encoder(&mut self, name: &str, span: Span, fallback: &str) {
+        let cands = self
+            .spec
+            .encoders
+            .iter()
+            .map(|e| e.name.value.as_str())
+            .collect();
+        self.unknown("encoder", name, span, cands, fallback);
+    }
+
+    /// An unknown observation name, with the declared observations as candidates.
+    fn unknown_observation(&mut self, name: &str, span: Span, fallback: &str) {
+        let cands = self
+            .spec
+            .observations
+            .iter()
+            .map(|o| o.name.value.as_str())
+            .collect();
+        self.unknown("observation", name, span, cands, fallback);
+    }
+
     fn unknown(
         &mut self,
         what: &str,
@@ -85,16 +118,9 @@ impl C<'_> {
         for e in &s.encoders {
             for inp in &e.inputs {
                 if !s.observations.iter().any(|o| o.name.value == inp.value) {
-                    let cands = s
-                        .observations
-                        .iter()
-                        .map(|o| o.name.value.as_str())
-                        .collect();
-                    self.unknown(
-                        "observation",
+                    self.unknown_observation(
                         &inp.value,
                         inp.span,
-                        cands,
                         "declare it with `observe NAME: ...`",
                     );
                 }
@@ -117,17 +143,9 @@ impl C<'_> {
                 .help("give the encoder `tokens N dim D`"),
             ),
             None => {
-                let cands = self
-                    .spec
-                    .encoders
-                    .iter()
-                    .map(|e| e.name.value.as_str())
-                    .collect();
-                self.unknown(
-                    "encoder",
+                self.unknown_encoder(
                     &name.value,
                     name.span,
-                    cands,
                     "declare it with `encoder NAME: ...`",
                 );
             }
@@ -153,17 +171,9 @@ impl C<'_> {
                 }
             },
             None => {
-                let cands = self
-                    .spec
-                    .encoders
-                    .iter()
-                    .map(|e| e.name.value.as_str())
-                    .collect();
-                self.unknown(
-                    "encoder",
+                self.unknown_encoder(
                     name,
                     span,
-                    cands,
                     "declare it with `encoder NAME: ... map [C, H, W]`",
                 );
                 None
@@ -401,19 +411,7 @@ impl C<'_> {
                 self.map_context(map, t.embed.span);
             }
             Embed::TableFrom { context } if self.spec.encoder(context).is_none() => {
-                let cands = self
-                    .spec
-                    .encoders
-                    .iter()
-                    .map(|e| e.name.value.as_str())
-                    .collect();
-                self.unknown(
-                    "encoder",
-                    context,
-                    t.embed.span,
-                    cands,
-                    "declare it with `encoder NAME: ...`",
-                );
+                self.unknown_encoder(context, t.embed.span, "declare it with `encoder NAME: ...`");
             }
             _ => {}
         }
@@ -567,17 +565,9 @@ impl C<'_> {
 
     fn segment(&mut self, seg: &Segment, in_mixed: bool) {
         let Some(tok) = self.spec.token(&seg.token.value) else {
-            let cands = self
-                .spec
-                .tokens
-                .iter()
-                .map(|t| t.name.value.as_str())
-                .collect();
-            self.unknown(
-                "token",
+            self.unknown_token(
                 &seg.token.value,
                 seg.token.span,
-                cands,
                 "declare it with `token NAME: ...`",
             );
             return;
@@ -652,17 +642,9 @@ impl C<'_> {
 
     fn branch(&mut self, b: &Branch, seen: &BTreeSet<String>) {
         let Some(sel) = self.spec.token(&b.selector.value) else {
-            let cands = self
-                .spec
-                .tokens
-                .iter()
-                .map(|t| t.name.value.as_str())
-                .collect();
-            self.unknown(
-                "token",
+            self.unknown_token(
                 &b.selector.value,
                 b.selector.span,
-                cands,
                 "declare it with `token NAME: discrete[...]`",
             );
             return;
@@ -1029,16 +1011,9 @@ impl C<'_> {
             },
             Source::Obs(o) => {
                 let Some(obs) = s.observations.iter().find(|x| &x.name.value == o) else {
-                    let cands = s
-                        .observations
-                        .iter()
-                        .map(|x| x.name.value.as_str())
-                        .collect();
-                    self.unknown(
-                        "observation",
+                    self.unknown_observation(
                         o,
                         b.source.span,
-                        cands,
                         "declare it with `observe NAME: ...`",
                     );
                     return None;
