@@ -624,7 +624,7 @@ impl Cct {
 }
 
 /// A `[S]` Int tensor from indices.
-pub(crate) fn int_tensor(values: &[usize], device: &Device) -> Tensor<1, Int> {
+pub fn int_tensor(values: &[usize], device: &Device) -> Tensor<1, Int> {
     let v: Vec<i64> = values.iter().map(|&x| x as i64).collect();
     Tensor::<1, Int>::from_data(TensorData::new(v, [values.len()]), device)
 }

@@ -16,6 +16,7 @@
 mod common;
 
 use arpc_runtime::heads::{self, HeadKind};
+use arpc_runtime::model::int_tensor;
 use arpc_runtime::sample::Rng;
 use arpc_runtime::synthetic::{random_contexts, random_values};
 use arpc_runtime::{GenerateOptions, InitOptions, Policy, ProgramPlan};
@@ -47,13 +48,7 @@ fn small_policies() -> Vec<(String, Policy)> {
 
 fn rows(t: Tensor<3>, idx: &[usize]) -> Vec<f32> {
     let device = t.device();
-    let i = Tensor::<1, Int>::from_data(
-        TensorData::new(
-            idx.iter().map(|&x| x as i64).collect::<Vec<_>>(),
-            [idx.len()],
-        ),
-        &device,
-    );
+    let i = int_tensor(idx, &device);
     data(t.select(1, i))
 }
 
@@ -179,13 +174,7 @@ fn prefix_conditioned_generation_keeps_the_given_tokens() {
         .filter(|&i| !plan.control[i] && p.spec.tokens[plan.types[i]].name == "plan")
         .collect();
     let mut prompt = prompt_of(&plan, &values);
-    let gi = Tensor::<1, Int>::from_data(
-        TensorData::new(
-            given.iter().map(|&x| x as i64).collect::<Vec<_>>(),
-            [given.len()],
-        ),
-        &device,
-    );
+    let gi = int_tensor(&given, &device);
     prompt = prompt.select_assign(
         1,
         gi.clone(),

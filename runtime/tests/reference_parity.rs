@@ -12,6 +12,7 @@ mod common;
 
 use arpc_runtime::checkpoint::load_reference;
 use arpc_runtime::heads::{HeadKind, gmm_split, soft_labels};
+use arpc_runtime::model::int_tensor;
 use arpc_runtime::{GenerateOptions, InitOptions, Policy};
 use burn::prelude::*;
 use common::*;
@@ -45,13 +46,7 @@ fn targets(fx: &Fixture, device: &Device) -> Tensor<3> {
         let pos: Vec<usize> = (0..types.len()).filter(|&i| types[i] == id).collect();
         let lab = fx.t(&key).to_tensor::<2>(device).unwrap(); // [B, count]
         let [b, c] = lab.dims();
-        let idx = Tensor::<1, Int>::from_data(
-            TensorData::new(
-                pos.iter().map(|&p| p as i64).collect::<Vec<_>>(),
-                [pos.len()],
-            ),
-            device,
-        );
+        let idx = int_tensor(&pos, device);
         let old = v.clone().select(1, idx.clone()).narrow(2, 0, 1);
         v = v.slice_assign_column(idx, lab.reshape([b, c, 1]) - old);
     }
@@ -285,13 +280,7 @@ fn reference_parity_soft_labels_and_log_probs() {
         for t in &p.spec.tokens {
             let Ok(kind) = HeadKind::of(t) else { continue };
             let pos = plan.positions_of(t.id);
-            let idx = Tensor::<1, Int>::from_data(
-                TensorData::new(
-                    pos.iter().map(|&x| x as i64).collect::<Vec<_>>(),
-                    [pos.len()],
-                ),
-                &device,
-            );
+            let idx = int_tensor(&pos, &device);
             let tg = values
                 .clone()
                 .select(1, idx)
