@@ -121,23 +121,22 @@ fn is_per_step(op: &DataOp) -> bool {
 }
 
 impl Sampler {
-    /// Loads every field the program's bindings (and the observations they
-    /// read) need, and computes their normalisation statistics.
-    pub fn new(ir: &Ir, program: usize, buffer: &ReplayBuffer) -> Result<Self> {
+    /// The dataset fields a program's bindings (and the observations they
+    /// and the runtime-built encoders read) need.
+    pub fn needed_fields(ir: &Ir, program: usize) -> Result<Vec<String>> {
         let p: &Program = ir
             .programs
             .get(program)
             .ok_or_else(|| RuntimeError::Input(format!("no program {program}")))?;
-        let mut fields = BTreeMap::new();
-        let mut need = |name: &str| -> Result<()> {
-            if !fields.contains_key(name) {
-                fields.insert(name.to_string(), buffer.read(name)?);
+        let mut names: Vec<String> = Vec::new();
+        let mut need = |name: &str| {
+            if !names.iter().any(|n| n == name) {
+                names.push(name.to_string());
             }
-            Ok(())
         };
         for b in &p.schedule.bindings {
             match &b.source {
-                Some(Source::Data(f)) => need(f)?,
+                Some(Source::Data(f)) => need(f),
                 Some(Source::Obs(o)) => {
                     let obs = ir
                         .observations
@@ -149,13 +148,12 @@ impl Sampler {
                             ))
                         })?;
                     if let Some(Source::Data(f)) = &obs.source {
-                        need(f)?;
+                        need(f);
                     }
                 }
                 _ => {}
             }
         }
-        // observations read by the encoders the runtime builds
         for c in ir.contexts.iter().filter(|c| c.arch == "mlp") {
             for o in &c.inputs {
                 if let Some(Source::Data(f)) = ir
@@ -164,9 +162,136 @@ impl Sampler {
                     .find(|x| &x.name == o)
                     .and_then(|x| x.source.as_ref())
                 {
-                    need(f)?;
+                    need(f);
                 }
             }
+        }
+        Ok(names)
+    }
+
+    /// A sampler over one live episode (a closed-loop rollout): `fields`
+    /// hold the steps seen so far under the dataset's field names, and the
+    /// statistics are the checkpoint's, so inputs are derived exactly as in
+    /// training.
+    pub fn live(
+        ir: &Ir,
+        program: usize,
+        fields: BTreeMap<String, Field>,
+        stats: BTreeMap<String, Stats>,
+    ) -> Result<Self> {
+        let mut rows = None;
+        for name in Self::needed_fields(ir, program)? {
+            let f = fields.get(&name).ok_or_else(|| {
+                RuntimeError::Input(format!("the live episode has no field `{name}`"))
+            })?;
+            let r = f.shape.first().copied().unwrap_or(0);
+            if r == 0 || rows.is_some_and(|x| x != r) {
+                return Err(RuntimeError::Input(format!(
+                    "the live field `{name}` has {r} steps, expected {}",
+                    rows.unwrap_or(1)
+                )));
+            }
+            rows = Some(r);
+        }
+        Ok(Sampler {
+            fields,
+            episodes: vec![0..rows.unwrap_or(0)],
+            stats,
+        })
+    }
+
+    /// Undoes a segment's normalisation and invertible derivations on
+    /// generated values (`[steps][values]`, as [`Sampler::sample`] lays them
+    /// out): the token's `norm`, `minmax` / `meanstd`, `pixels` and
+    /// `reverse`. Window, history and resample only choose steps and are left
+    /// as they are; other per-step operations cannot be inverted.
+    pub fn decode_segment(
+        &self,
+        ir: &Ir,
+        program: usize,
+        segment: usize,
+        mut steps: Vec<Vec<f32>>,
+    ) -> Result<Vec<Vec<f32>>> {
+        let p = ir
+            .programs
+            .get(program)
+            .ok_or_else(|| RuntimeError::Input(format!("no program {program}")))?;
+        let b = p
+            .schedule
+            .bindings
+            .iter()
+            .find(|b| b.segment == segment)
+            .ok_or_else(|| RuntimeError::Input(format!("segment {segment} has no binding")))?;
+        let token = ir
+            .tokens
+            .iter()
+            .find(|t| t.name == b.token)
+            .ok_or_else(|| RuntimeError::InvalidIr(format!("unknown token `{}`", b.token)))?;
+        let (field, ops) = self.resolve(ir, b.source.as_ref(), &b.ops)?;
+        let field = field.unwrap_or_default();
+        // the statistics key in force at each op, as `sample` computes them
+        let mut prefix: Vec<DataOp> = Vec::new();
+        let mut undo: Vec<(DataOp, String)> = Vec::new();
+        let mut normalised = false;
+        for op in &ops {
+            undo.push((op.clone(), Self::key(&field, &prefix)));
+            if matches!(op, DataOp::Normalize { .. }) {
+                normalised = true;
+            } else if is_per_step(op) {
+                prefix.push(op.clone());
+            }
+        }
+        if !normalised && token.norm != Norm::None {
+            undo.push((DataOp::Normalize { mode: token.norm }, Self::key(&field, &prefix)));
+        }
+        for (op, key) in undo.into_iter().rev() {
+            match op {
+                DataOp::Normalize { mode } => {
+                    let st = self.stats.get(&key).ok_or_else(|| {
+                        RuntimeError::Input(format!("no statistics `{key}` to decode `{}`", b.token))
+                    })?;
+                    for step in &mut steps {
+                        for (j, v) in step.iter_mut().enumerate() {
+                            *v = match mode {
+                                Norm::MinMax => st.unminmax(j, *v),
+                                Norm::MeanStd => st.unmeanstd(j, *v),
+                                Norm::None => *v,
+                            };
+                        }
+                    }
+                }
+                DataOp::Pixels { width, height } => {
+                    for step in &mut steps {
+                        for (j, v) in step.iter_mut().enumerate() {
+                            let size = if j % 2 == 0 { width } else { height } as f32;
+                            *v = (*v - size / 2.0) / (size / 2.0);
+                        }
+                    }
+                }
+                DataOp::Reverse => steps.reverse(),
+                DataOp::Window { .. } | DataOp::History { .. } | DataOp::Resample { .. } => {}
+                other => {
+                    return Err(RuntimeError::Unsupported(format!(
+                        "cannot decode `{}`: `{other:?}` has no inverse",
+                        b.token
+                    )));
+                }
+            }
+        }
+        Ok(steps)
+    }
+
+    /// Loads every field the program's bindings (and the observations they
+    /// read) need, and computes their normalisation statistics.
+    pub fn new(ir: &Ir, program: usize, buffer: &ReplayBuffer) -> Result<Self> {
+        let p: &Program = ir
+            .programs
+            .get(program)
+            .ok_or_else(|| RuntimeError::Input(format!("no program {program}")))?;
+        let mut fields = BTreeMap::new();
+        for name in Self::needed_fields(ir, program)? {
+            let f = buffer.read(&name)?;
+            fields.insert(name, f);
         }
         let mut s = Sampler {
             fields,
@@ -534,4 +659,55 @@ fn resample(s: &mut Stream, n: usize) {
     }
     s.steps = out;
     s.valid = vec![true; n];
+}
+
+/// One batch of model inputs: values `[B, L, d]`, loss weights `[B, L]`
+/// (0 at padded steps) and the encoders' contexts.
+pub struct Inputs {
+    pub values: burn::prelude::Tensor<3>,
+    pub weights: burn::prelude::Tensor<2>,
+    pub contexts: crate::model::Contexts,
+}
+
+/// Builds the inputs of `anchors` (`(episode, current step)` each) of
+/// program `program`, deriving tokens and observations from `sampler`.
+pub fn inputs(
+    policy: &crate::policy::Policy,
+    sampler: &Sampler,
+    plan: &ProgramPlan,
+    program: usize,
+    anchors: &[(usize, usize)],
+    device: &burn::prelude::Device,
+) -> Result<Inputs> {
+    use burn::prelude::{Tensor, TensorData};
+    let ir = &policy.ir;
+    let (l, d, b) = (plan.length, policy.spec.value_width, anchors.len());
+    let (mut vals, mut wts) = (Vec::with_capacity(b * l * d), Vec::with_capacity(b * l));
+    let mut obs: BTreeMap<String, Vec<f32>> = BTreeMap::new();
+    for &(ep, cur) in anchors {
+        let (v, w) = sampler.sample(ir, plan, program, d, ep, cur)?;
+        vals.extend(v);
+        wts.extend(w);
+        for e in &policy.spec.encoders {
+            obs.entry(e.observation.clone())
+                .or_default()
+                .extend(sampler.observation(ir, &e.observation, ep, cur)?);
+        }
+    }
+    let values = Tensor::<3>::from_data(TensorData::new(vals, [b, l, d]), device);
+    let weights = Tensor::<2>::from_data(TensorData::new(wts, [b, l]), device);
+    let mut obs_t = std::collections::HashMap::new();
+    for e in &policy.spec.encoders {
+        let v = obs.remove(&e.observation).unwrap_or_default();
+        obs_t.insert(
+            e.observation.clone(),
+            Tensor::<3>::from_data(TensorData::new(v, [b, e.frames, e.in_dim]), device),
+        );
+    }
+    let contexts = policy.encode(&obs_t, crate::model::Contexts::default())?;
+    Ok(Inputs {
+        values,
+        weights,
+        contexts,
+    })
 }

@@ -347,6 +347,13 @@ impl Stats {
         (v + 1.0) / scale + lo
     }
 
+    /// Inverse of [`Stats::meanstd`].
+    pub fn unmeanstd(&self, j: usize, v: f32) -> f32 {
+        let s = self.std[j % self.std.len()];
+        let s = if s < RANGE_EPS { 1.0 } else { s };
+        v * s + self.mean[j % self.mean.len()]
+    }
+
     /// Standardisation: `(v - mean) / std`.
     pub fn meanstd(&self, j: usize, v: f32) -> f32 {
         let s = self.std[j % self.std.len()];

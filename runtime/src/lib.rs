@@ -19,6 +19,7 @@ pub mod error;
 pub mod heads;
 pub mod model;
 pub mod policy;
+pub mod rollout;
 pub mod sample;
 pub mod spec;
 pub mod synthetic;

@@ -453,7 +453,6 @@ pub fn run_on_replay(
             e.updates = state["ema_updates"].as_u64().unwrap_or(first_step);
         }
     }
-    let (l, d) = (plan.length, policy.spec.value_width);
     let checkpoint = opts.out.join("checkpoint.safetensors");
     let save_now = |policy: &Policy, ema: &Option<Ema>| -> Result<()> {
         let to_save = match ema {
@@ -471,36 +470,14 @@ pub fn run_on_replay(
     for step in first_step..opts.steps {
         device.seed(step_seed(ir.train.seed, step));
         let mut rng = crate::sample::Rng::new(step_seed(opts.seed, step));
-        let (mut vals, mut wts) = (
-            Vec::with_capacity(opts.batch * l * d),
-            Vec::with_capacity(opts.batch * l),
-        );
-        let mut obs: std::collections::HashMap<String, Vec<f32>> = Default::default();
-        for _ in 0..opts.batch {
-            let (ep, cur) = anchors[rng.below(anchors.len())];
-            let (v, w) = sampler.sample(ir, &plan, 0, d, ep, cur)?;
-            vals.extend(v);
-            wts.extend(w);
-            for e in &policy.spec.encoders {
-                obs.entry(e.observation.clone())
-                    .or_default()
-                    .extend(sampler.observation(ir, &e.observation, ep, cur)?);
-            }
-        }
-        let values = Tensor::<3>::from_data(TensorData::new(vals, [opts.batch, l, d]), &device);
-        let weights = Tensor::<2>::from_data(TensorData::new(wts, [opts.batch, l]), &device);
-        let mut obs_t = std::collections::HashMap::new();
-        for e in &policy.spec.encoders {
-            let v = obs.remove(&e.observation).unwrap_or_default();
-            obs_t.insert(
-                e.observation.clone(),
-                Tensor::<3>::from_data(
-                    TensorData::new(v, [opts.batch, e.frames, e.in_dim]),
-                    &device,
-                ),
-            );
-        }
-        let ctx = policy.encode(&obs_t, Contexts::default())?;
+        let batch: Vec<(usize, usize)> = (0..opts.batch)
+            .map(|_| anchors[rng.below(anchors.len())])
+            .collect();
+        let crate::batch::Inputs {
+            values,
+            weights,
+            contexts: ctx,
+        } = crate::batch::inputs(&policy, &sampler, &plan, 0, &batch, &device)?;
         let report = train_step(
             &mut policy,
             &mut optim,

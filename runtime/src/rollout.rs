@@ -1,0 +1,592 @@
+//! Closed-loop Push-T evaluation: the policy in the loop of the simulator.
+//!
+//! Each episode starts from gym-pusht's seeded reset. At every re-plan the
+//! observations seen so far become a one-episode live replay buffer (under
+//! the dataset's field names) and pass through the same [`Sampler`]
+//! derivations and the checkpoint's normalisation statistics as in training;
+//! the policy generates a sequence, the positions the spec marks `execute`
+//! are decoded back to pixels of the 512 x 512 arena and stepped through the
+//! environment one by one (receding horizon), then it re-plans. An episode
+//! ends at success (coverage > 0.95) or after `max_steps` control steps.
+//!
+//! The environment is the Rust simulator ([`arpc_sim::PushT`], bit-exact
+//! against gym-pusht) or gym-pusht itself through a Python subprocess
+//! ([`EnvKind::Gym`]), so one checkpoint can be evaluated in both.
+
+use crate::batch::{Sampler, inputs};
+use crate::data::{Field, Stats};
+use crate::error::{Result, RuntimeError};
+use crate::policy::{GenerateOptions, Policy};
+use arpc_sim::PushT;
+use arpc_sim::render::{self, Image};
+use burn::prelude::*;
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Write};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Which simulator runs the episodes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum EnvKind {
+    /// The Rust simulator.
+    Rust,
+    /// gym-pusht in a Python subprocess (`python` is the interpreter).
+    Gym { python: String },
+}
+
+/// Settings of an evaluation.
+#[derive(Clone, Debug)]
+pub struct EvalOptions {
+    /// Episodes to run.
+    pub episodes: usize,
+    /// Seed of the first episode; episode `k` uses `seed + k`.
+    pub seed: u64,
+    /// Control steps per episode (gym-pusht's limit is 300).
+    pub max_steps: usize,
+    /// Worker threads (each with its own environment).
+    pub threads: usize,
+    /// Keep frames of the first this many episodes (Rust simulator only).
+    pub record: usize,
+    /// Sample with this seed instead of greedy decoding.
+    pub sample_seed: Option<u64>,
+    /// The simulator.
+    pub env: EnvKind,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            episodes: 50,
+            seed: 100_000,
+            max_steps: arpc_sim::pusht::MAX_EPISODE_STEPS,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            record: 0,
+            sample_seed: None,
+            env: EnvKind::Rust,
+        }
+    }
+}
+
+/// One recorded control step.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    /// The scene (192 x 192) with the latest plan drawn on it.
+    pub image: Image,
+}
+
+/// What one episode did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EpisodeResult {
+    pub seed: u64,
+    pub success: bool,
+    /// Highest coverage reached.
+    pub max_coverage: f64,
+    /// Highest `clip(coverage / 0.95, 0, 1)` (Diffusion Policy's score).
+    pub max_reward: f64,
+    /// Control steps taken.
+    pub steps: usize,
+    /// Re-plans (policy calls).
+    pub replans: usize,
+    /// Observations after every step (agent x, y, block x, y, angle).
+    #[serde(skip)]
+    pub trajectory: Vec<[f64; 5]>,
+    #[serde(skip)]
+    pub frames: Vec<Frame>,
+}
+
+/// Aggregates over the episodes.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EvalSummary {
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub mean_max_coverage: f64,
+    /// Diffusion Policy's `test/mean_score`.
+    pub mean_max_reward: f64,
+    pub mean_steps: f64,
+    pub seed: u64,
+    pub env: String,
+    pub wall_s: f64,
+    /// Policy calls per second, over all threads.
+    pub replans_per_s: f64,
+}
+
+impl EvalSummary {
+    pub fn of(results: &[EpisodeResult], opts: &EvalOptions, wall_s: f64) -> Self {
+        let n = results.len().max(1) as f64;
+        let replans: usize = results.iter().map(|r| r.replans).sum();
+        Self {
+            episodes: results.len(),
+            success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
+            mean_max_coverage: results.iter().map(|r| r.max_coverage).sum::<f64>() / n,
+            mean_max_reward: results.iter().map(|r| r.max_reward).sum::<f64>() / n,
+            mean_steps: results.iter().map(|r| r.steps as f64).sum::<f64>() / n,
+            seed: opts.seed,
+            env: match &opts.env {
+                EnvKind::Rust => "rust".into(),
+                EnvKind::Gym { .. } => "gym-pusht".into(),
+            },
+            wall_s,
+            replans_per_s: replans as f64 / wall_s.max(1e-9),
+        }
+    }
+}
+
+/// What a step of either simulator reports.
+struct Outcome {
+    obs: [f64; 5],
+    reward: f64,
+    coverage: f64,
+    success: bool,
+}
+
+trait Env {
+    fn observation(&self) -> [f64; 5];
+    fn step(&mut self, action: [f64; 2]) -> Result<Outcome>;
+    fn sim(&self) -> Option<&PushT>;
+}
+
+fn sim_err(e: arpc_sim::PushTError) -> RuntimeError {
+    RuntimeError::Input(format!("Push-T: {e}"))
+}
+
+impl Env for PushT {
+    fn observation(&self) -> [f64; 5] {
+        PushT::observation(self)
+    }
+    fn step(&mut self, action: [f64; 2]) -> Result<Outcome> {
+        let r = PushT::step(self, action).map_err(sim_err)?;
+        Ok(Outcome {
+            obs: r.observation,
+            reward: r.reward,
+            coverage: r.coverage,
+            success: r.success,
+        })
+    }
+    fn sim(&self) -> Option<&PushT> {
+        Some(self)
+    }
+}
+
+/// gym-pusht in a Python subprocess, over the line protocol of
+/// `runtime/python/gym_pusht_env.py`.
+struct GymEnv {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    stdout: BufReader<std::process::ChildStdout>,
+    obs: [f64; 5],
+}
+
+const GYM_SCRIPT: &str = include_str!("../python/gym_pusht_env.py");
+
+fn gym_err(e: impl std::fmt::Display) -> RuntimeError {
+    RuntimeError::Io(format!("gym-pusht subprocess: {e}"))
+}
+
+impl GymEnv {
+    fn start(python: &str) -> Result<Self> {
+        let mut child = std::process::Command::new(python)
+            .args(["-c", GYM_SCRIPT])
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::inherit())
+            .spawn()
+            .map_err(|e| gym_err(format!("cannot start `{python}`: {e}")))?;
+        let stdin = child.stdin.take().ok_or_else(|| gym_err("no stdin"))?;
+        let stdout = BufReader::new(child.stdout.take().ok_or_else(|| gym_err("no stdout"))?);
+        let mut env = Self {
+            child,
+            stdin,
+            stdout,
+            obs: [0.0; 5],
+        };
+        let hello = env.read()?;
+        if hello.get("ready").is_none() {
+            return Err(gym_err(hello["error"].as_str().unwrap_or("did not start")));
+        }
+        Ok(env)
+    }
+
+    fn read(&mut self) -> Result<serde_json::Value> {
+        let mut line = String::new();
+        self.stdout.read_line(&mut line).map_err(gym_err)?;
+        if line.is_empty() {
+            return Err(gym_err("the process ended"));
+        }
+        let v: serde_json::Value = serde_json::from_str(&line).map_err(gym_err)?;
+        if let Some(e) = v.get("error") {
+            return Err(gym_err(e));
+        }
+        Ok(v)
+    }
+
+    fn request(&mut self, req: serde_json::Value) -> Result<serde_json::Value> {
+        writeln!(self.stdin, "{req}").map_err(gym_err)?;
+        self.stdin.flush().map_err(gym_err)?;
+        self.read()
+    }
+
+    fn obs_of(v: &serde_json::Value) -> Result<[f64; 5]> {
+        let a = v["obs"].as_array().ok_or_else(|| gym_err("no observation"))?;
+        let mut o = [0.0; 5];
+        for (slot, x) in o.iter_mut().zip(a) {
+            *slot = f64::from_bits(x.as_u64().ok_or_else(|| gym_err("bad observation"))?);
+        }
+        Ok(o)
+    }
+
+    fn reset(&mut self, seed: u64) -> Result<()> {
+        let v = self.request(serde_json::json!({ "reset": seed }))?;
+        self.obs = Self::obs_of(&v)?;
+        Ok(())
+    }
+}
+
+impl Drop for GymEnv {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Env for GymEnv {
+    fn observation(&self) -> [f64; 5] {
+        self.obs
+    }
+    fn step(&mut self, action: [f64; 2]) -> Result<Outcome> {
+        if action.iter().any(|v| !v.is_finite()) {
+            return Err(RuntimeError::Input(format!(
+                "Push-T: an action is not a finite number ({action:?})"
+            )));
+        }
+        let v = self.request(serde_json::json!({ "step": [action[0].to_bits(), action[1].to_bits()] }))?;
+        self.obs = Self::obs_of(&v)?;
+        let f = |k: &str| -> Result<f64> {
+            v[k].as_u64()
+                .map(f64::from_bits)
+                .ok_or_else(|| gym_err(format!("no {k}")))
+        };
+        Ok(Outcome {
+            obs: self.obs,
+            reward: f("reward")?,
+            coverage: f("coverage")?,
+            success: v["success"].as_bool().unwrap_or(false),
+        })
+    }
+    fn sim(&self) -> Option<&PushT> {
+        None
+    }
+}
+
+/// The live episode's fields under the Push-T replay buffer's names:
+/// `state` (agent x, y, block x, y, angle), `action` (the action executed
+/// after each step; the last one repeated for the current step) and `img`
+/// (the 96 x 96 render, 0..255). The spec reads what it binds.
+struct History {
+    states: Vec<[f64; 5]>,
+    actions: Vec<[f64; 2]>,
+    images: Vec<Vec<f32>>,
+    wants_images: bool,
+}
+
+impl History {
+    fn fields(&self) -> BTreeMap<String, Field> {
+        let t = self.states.len();
+        let mut f = BTreeMap::new();
+        f.insert(
+            "state".to_string(),
+            Field {
+                shape: vec![t, 5],
+                data: self.states.iter().flatten().map(|&v| v as f32).collect(),
+            },
+        );
+        let mut acts: Vec<f32> = Vec::with_capacity(t * 2);
+        for k in 0..t {
+            let a = self
+                .actions
+                .get(k)
+                .or(self.actions.last())
+                .copied()
+                .unwrap_or([self.states[k][0], self.states[k][1]]);
+            acts.extend([a[0] as f32, a[1] as f32]);
+        }
+        f.insert(
+            "action".to_string(),
+            Field {
+                shape: vec![t, 2],
+                data: acts,
+            },
+        );
+        if self.wants_images {
+            f.insert(
+                "img".to_string(),
+                Field {
+                    shape: vec![t, 96, 96, 3],
+                    data: self.images.concat(),
+                },
+            );
+        }
+        f
+    }
+}
+
+/// One policy call's decoded output.
+struct Decision {
+    /// The executed positions' values in arena pixels, in order.
+    actions: Vec<[f64; 2]>,
+    /// Every other generated 2-d value (the plan), in arena pixels.
+    plan: Vec<[f64; 2]>,
+}
+
+/// The policy half of the loop, shared by every episode of a thread.
+struct Controller<'a> {
+    policy: &'a Policy,
+    stats: &'a BTreeMap<String, Stats>,
+    plan: crate::spec::ProgramPlan,
+    device: Device,
+}
+
+impl Controller<'_> {
+    fn decide(&self, history: &History, gen_seed: Option<u64>) -> Result<Decision> {
+        let ir = &self.policy.ir;
+        let sampler = Sampler::live(ir, 0, history.fields(), self.stats.clone())?;
+        let current = history.states.len() - 1;
+        let inp = inputs(self.policy, &sampler, &self.plan, 0, &[(0, current)], &self.device)?;
+        let out = self.policy.generate(
+            &self.plan,
+            inp.values,
+            &inp.contexts,
+            &GenerateOptions {
+                seed: gen_seed,
+                ..Default::default()
+            },
+        )?;
+        let d = self.policy.spec.value_width;
+        let vals = out
+            .values
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+        let program = &ir.programs[0];
+        let mut actions = Vec::new();
+        let mut plan = Vec::new();
+        let mut segments: Vec<usize> = program
+            .positions
+            .iter()
+            .filter(|p| p.generated)
+            .map(|p| p.segment)
+            .collect();
+        segments.dedup();
+        for seg in segments {
+            let pos: Vec<&arpc_compiler::ir::PositionIr> =
+                program.positions.iter().filter(|p| p.segment == seg).collect();
+            let steps: Vec<Vec<f32>> = pos
+                .iter()
+                .map(|p| vals[p.index * d..(p.index + 1) * d].to_vec())
+                .collect();
+            let decoded = sampler.decode_segment(ir, 0, seg, steps)?;
+            for (p, v) in pos.iter().zip(&decoded) {
+                if v.len() < 2 {
+                    continue;
+                }
+                let xy = [f64::from(v[0]), f64::from(v[1])];
+                if p.executed {
+                    actions.push(xy);
+                } else {
+                    plan.push(xy);
+                }
+            }
+        }
+        if actions.is_empty() {
+            return Err(RuntimeError::Unsupported(
+                "the spec executes no 2-d positions (mark the Push-T actions `execute`)".into(),
+            ));
+        }
+        Ok(Decision { actions, plan })
+    }
+}
+
+fn frame(sim: &PushT, decision: &Decision) -> Frame {
+    let mut img = render::canvas(sim);
+    for p in &decision.plan {
+        img.fill_circle([p[0], p[1]], 7.0, [230, 120, 30]);
+    }
+    for p in &decision.actions {
+        img.fill_circle([p[0], p[1]], 4.0, [200, 30, 30]);
+    }
+    Frame {
+        image: img.resize_linear(192, 192),
+    }
+}
+
+fn run_episode(
+    ctl: &Controller<'_>,
+    env: &mut dyn Env,
+    seed: u64,
+    opts: &EvalOptions,
+    record: bool,
+) -> Result<EpisodeResult> {
+    let wants_images = arpc_sim_needs_images(&ctl.policy.ir);
+    let mut history = History {
+        states: vec![env.observation()],
+        actions: Vec::new(),
+        images: Vec::new(),
+        wants_images,
+    };
+    if wants_images {
+        let sim = env.sim().ok_or_else(|| {
+            RuntimeError::Unsupported("image policies run in the Rust simulator only".into())
+        })?;
+        history.images.push(image_f32(sim));
+    }
+    let mut result = EpisodeResult {
+        seed,
+        success: false,
+        max_coverage: 0.0,
+        max_reward: 0.0,
+        steps: 0,
+        replans: 0,
+        trajectory: vec![env.observation()],
+        frames: Vec::new(),
+    };
+    while result.steps < opts.max_steps && !result.success {
+        let gen_seed = opts
+            .sample_seed
+            .map(|s| s ^ seed.wrapping_mul(0x9E37_79B9) ^ result.replans as u64);
+        let decision = ctl.decide(&history, gen_seed)?;
+        result.replans += 1;
+        if record && let Some(sim) = env.sim() {
+            result.frames.push(frame(sim, &decision));
+        }
+        for &a in &decision.actions {
+            let o = env.step(a)?;
+            history.actions.push(a);
+            history.states.push(o.obs);
+            if wants_images && let Some(sim) = env.sim() {
+                history.images.push(image_f32(sim));
+            }
+            result.trajectory.push(o.obs);
+            result.steps += 1;
+            result.max_coverage = result.max_coverage.max(o.coverage);
+            result.max_reward = result.max_reward.max(o.reward);
+            if o.success {
+                result.success = true;
+            }
+            if result.success || result.steps >= opts.max_steps {
+                break;
+            }
+        }
+    }
+    Ok(result)
+}
+
+fn image_f32(sim: &PushT) -> Vec<f32> {
+    render::observation(sim).data.iter().map(|&v| f32::from(v)).collect()
+}
+
+fn arpc_sim_needs_images(ir: &arpc_compiler::ir::Ir) -> bool {
+    Sampler::needed_fields(ir, 0).is_ok_and(|f| f.iter().any(|n| n == "img"))
+}
+
+/// Runs `opts.episodes` seeded episodes with `policy` in the loop, on
+/// `opts.threads` threads, calling `progress(done, total)` as episodes end.
+/// Results come back in seed order.
+pub fn evaluate(
+    policy: &Policy,
+    stats: &BTreeMap<String, Stats>,
+    opts: &EvalOptions,
+    device: &Device,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Vec<EpisodeResult>> {
+    let needed = Sampler::needed_fields(&policy.ir, 0)?;
+    if let Some(f) = needed
+        .iter()
+        .find(|f| !["state", "action", "img"].contains(&f.as_str()))
+    {
+        return Err(RuntimeError::Unsupported(format!(
+            "the Push-T simulator provides `state`, `action` and `img`; the spec also reads `{f}`"
+        )));
+    }
+    let plan = policy.plan(0)?;
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<EpisodeResult>>>> =
+        Mutex::new((0..opts.episodes).map(|_| None).collect());
+    let threads = opts.threads.clamp(1, opts.episodes.max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            let (plan, next, done, results) = (plan.clone(), &next, &done, &results);
+            scope.spawn(move || {
+                let ctl = Controller {
+                    policy,
+                    stats,
+                    plan,
+                    device: device.clone(),
+                };
+                let mut gym: Option<GymEnv> = None;
+                loop {
+                    let k = next.fetch_add(1, Ordering::SeqCst);
+                    if k >= opts.episodes {
+                        break;
+                    }
+                    let seed = opts.seed + k as u64;
+                    let r = (|| -> Result<EpisodeResult> {
+                        match &opts.env {
+                            EnvKind::Rust => {
+                                let mut env = PushT::reset(seed).map_err(sim_err)?;
+                                run_episode(&ctl, &mut env, seed, opts, k < opts.record)
+                            }
+                            EnvKind::Gym { python } => {
+                                if gym.is_none() {
+                                    gym = Some(GymEnv::start(python)?);
+                                }
+                                let env = gym.as_mut().ok_or_else(|| gym_err("not started"))?;
+                                env.reset(seed)?;
+                                run_episode(&ctl, env, seed, opts, false)
+                            }
+                        }
+                    })();
+                    if let Ok(mut all) = results.lock() {
+                        all[k] = Some(r);
+                    }
+                    progress(done.fetch_add(1, Ordering::SeqCst) + 1, opts.episodes);
+                }
+            });
+        }
+    });
+    let all = results
+        .into_inner()
+        .map_err(|_| RuntimeError::Io("an evaluation thread panicked".into()))?;
+    all.into_iter()
+        .enumerate()
+        .map(|(k, r)| r.unwrap_or_else(|| Err(RuntimeError::Io(format!("episode {k} did not run")))))
+        .collect()
+}
+
+/// A PNG-ready strip: one row per recorded episode, `columns` frames each
+/// (evenly spaced over the episode), as one RGB image.
+pub fn strip(results: &[EpisodeResult], columns: usize) -> Option<Image> {
+    let rows: Vec<&EpisodeResult> = results.iter().filter(|r| !r.frames.is_empty()).collect();
+    let first = rows.first()?.frames.first()?;
+    let (fw, fh) = (first.image.width, first.image.height);
+    let columns = columns.max(1);
+    let gap = 4;
+    let mut out = Image::new(
+        columns * (fw + gap) + gap,
+        rows.len() * (fh + gap) + gap,
+        [40, 40, 40],
+    );
+    for (ri, r) in rows.iter().enumerate() {
+        let n = r.frames.len();
+        for c in 0..columns {
+            let idx = if columns == 1 { n - 1 } else { c * (n - 1) / (columns - 1) };
+            let img = &r.frames[idx.min(n - 1)].image;
+            let (ox, oy) = (gap + c * (fw + gap), gap + ri * (fh + gap));
+            for y in 0..fh {
+                for x in 0..fw {
+                    out.put((ox + x) as i64, (oy + y) as i64, img.get(x, y));
+                }
+            }
+        }
+    }
+    Some(out)
+}
