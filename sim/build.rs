@@ -4,7 +4,10 @@
 
 use std::path::{Path, PathBuf};
 
-#[allow(clippy::print_stderr, reason = "a build script reports its errors on stderr")]
+#[allow(
+    clippy::print_stderr,
+    reason = "a build script reports its errors on stderr"
+)]
 fn main() {
     println!("cargo:rerun-if-env-changed=CHIPMUNK_LIB_DIR");
     let mut dirs: Vec<PathBuf> = Vec::new();

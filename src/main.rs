@@ -14,7 +14,11 @@ use arpc_compiler::diagnostics::{CODES, Code, Group, RenderOptions, render_human
 use arpc_compiler::{FsLoader, check_file};
 use clap::{Parser, Subcommand, ValueEnum};
 
+mod canvas;
 mod masks_png;
+mod plot;
+#[cfg(feature = "runtime")]
+mod run;
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
@@ -100,35 +104,18 @@ enum Command {
         png: Option<String>,
     },
     /// Train a policy on a Diffusion Policy replay buffer (program 0 of the spec).
+    /// Train a spec on a replay buffer (progress bar, checkpoints, metrics, loss curve).
     #[cfg(feature = "runtime")]
-    Train {
-        /// Spec file.
-        spec: String,
-        /// The replay buffer (a zarr directory store).
-        #[arg(long)]
-        data: String,
-        /// Output folder: checkpoint.safetensors, metrics.jsonl.
-        #[arg(long)]
-        out: String,
-        /// Optimiser steps.
-        #[arg(long, default_value_t = 1000)]
-        steps: u64,
-        /// Samples per step (default: the spec's batch).
-        #[arg(long)]
-        batch: Option<usize>,
-        /// Sampling seed.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Also write a checkpoint every N steps.
-        #[arg(long, default_value_t = 0)]
-        checkpoint_every: u64,
-        /// Backend: flex (default), or ndarray / wgpu when built with them.
-        #[arg(long, default_value = "flex")]
-        backend: String,
-        /// Continue from the latest training state in `--out` (bit-for-bit).
-        #[arg(long)]
-        resume: bool,
-    },
+    Train(run::TrainArgs),
+    /// Evaluate a checkpoint closed loop in Push-T: success rate and mean max coverage.
+    #[cfg(feature = "runtime")]
+    Eval(run::EvalArgs),
+    /// Score demonstrations: the likelihood of their windows under a checkpoint.
+    #[cfg(feature = "runtime")]
+    Score(run::ScoreArgs),
+    /// The main job: train the state-variant Push-T policy for a few minutes, then evaluate it.
+    #[cfg(feature = "runtime")]
+    Demo(run::DemoArgs),
     /// Print the page of a diagnostic code (`ARP1101` or its name).
     Explain {
         /// The code or name; omit with `--list`.
@@ -154,23 +141,16 @@ fn main() -> ExitCode {
             compile(&file, output.as_deref(), emit, None, None)
         }
         #[cfg(feature = "runtime")]
-        Command::Train {
-            spec,
-            data,
-            out,
-            steps,
-            batch,
-            seed,
-            checkpoint_every,
-            backend,
-            resume,
-        } => train(
-            &spec,
-            &data,
-            &out,
-            (steps, batch, seed, checkpoint_every, resume),
-            &backend,
-        ),
+        Command::Train(args) => match lowered(&args.spec) {
+            Ok(ir) => run::train(&args, &ir),
+            Err(code) => code,
+        },
+        #[cfg(feature = "runtime")]
+        Command::Eval(args) => run::eval(&args),
+        #[cfg(feature = "runtime")]
+        Command::Score(args) => run::score(&args),
+        #[cfg(feature = "runtime")]
+        Command::Demo(args) => run::demo(&args),
         Command::Masks { file, branch, png } => compile(
             &file,
             None,
@@ -182,71 +162,6 @@ fn main() -> ExitCode {
 }
 
 #[cfg(feature = "runtime")]
-fn train(
-    spec: &str,
-    data: &str,
-    out: &str,
-    (steps, batch, seed, checkpoint_every, resume): (u64, Option<usize>, u64, u64, bool),
-    backend: &str,
-) -> ExitCode {
-    let ir = match lowered(spec) {
-        Ok(ir) => ir,
-        Err(code) => return code,
-    };
-    let device = match arpc_runtime::device::by_name(backend) {
-        Ok(d) => d,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(2);
-        }
-    };
-    let opts = arpc_runtime::train::RunOptions {
-        steps,
-        batch: batch.unwrap_or(ir.train.batch as usize).max(1),
-        seed,
-        checkpoint_every,
-        out: std::path::PathBuf::from(out),
-        resume,
-    };
-    eprintln!(
-        "training `{}` on {data}: {steps} steps of {} samples ({backend})",
-        ir.spec, opts.batch
-    );
-    let result = arpc_runtime::train::run_on_replay(
-        &ir,
-        std::path::Path::new(data),
-        &opts,
-        &device,
-        |step, r, rate| {
-            eprint!(
-                "\r  step {:>6}/{steps}  loss {:>9.4}  lr {:.2e}  {:>7.1} samples/s ",
-                step + 1,
-                r.loss,
-                r.lr,
-                rate
-            );
-        },
-    );
-    eprintln!();
-    match result {
-        Ok(s) => {
-            println!(
-                "trained {steps} steps at {:.1} samples/s; final loss {}; checkpoint {}",
-                s.samples_per_s,
-                s.last
-                    .map(|r| format!("{:.4}", r.loss))
-                    .unwrap_or_else(|| "-".into()),
-                s.checkpoint.display()
-            );
-            ExitCode::SUCCESS
-        }
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::from(1)
-        }
-    }
-}
-
 fn read(path: &str) -> Result<String, ExitCode> {
     std::fs::read_to_string(path).map_err(|e| {
         eprintln!("error: cannot read `{path}`: {e}");

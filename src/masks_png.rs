@@ -3,64 +3,17 @@
 //! token names on the rows, chunk ids on the columns and chunk boundaries
 //! drawn as lines.
 
+use crate::canvas::Canvas;
 use arpc_compiler::ir::Program;
 use arpc_compiler::ir::render::{Cell, Panel, mask_panels};
-use font8x8::legacy::BASIC_LEGACY;
 
 type Rgb = [u8; 3];
-const TEXT: Rgb = [20, 20, 20];
 const ATTEND: Rgb = [40, 80, 160];
 const EMPTY_KEY: Rgb = [230, 140, 30];
 const BLOCKED: Rgb = [232, 232, 232];
 const BOUNDARY: Rgb = [200, 40, 40];
 const LABEL_CHARS: usize = 22;
 const MARGIN: usize = 8;
-
-struct Canvas {
-    w: usize,
-    h: usize,
-    px: Vec<u8>,
-}
-
-impl Canvas {
-    fn new(w: usize, h: usize) -> Self {
-        Canvas {
-            w,
-            h,
-            px: vec![255; w * h * 3],
-        }
-    }
-
-    fn put(&mut self, x: usize, y: usize, c: Rgb) {
-        if x < self.w && y < self.h {
-            let i = (y * self.w + x) * 3;
-            if let Some(p) = self.px.get_mut(i..i + 3) {
-                p.copy_from_slice(&c);
-            }
-        }
-    }
-
-    fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, c: Rgb) {
-        for yy in y..y + h {
-            for xx in x..x + w {
-                self.put(xx, yy, c);
-            }
-        }
-    }
-
-    fn text(&mut self, x: usize, y: usize, s: &str) {
-        for (k, ch) in s.chars().enumerate() {
-            let glyph = BASIC_LEGACY.get(ch as usize).copied().unwrap_or([0; 8]);
-            for (row, bits) in glyph.iter().enumerate() {
-                for col in 0..8 {
-                    if bits >> col & 1 == 1 {
-                        self.put(x + k * 8 + col, y + row, TEXT);
-                    }
-                }
-            }
-        }
-    }
-}
 
 fn color(c: Cell) -> Rgb {
     match c {
@@ -178,18 +131,5 @@ pub fn render(programs: &[&Program]) -> Result<Vec<u8>, String> {
             y += rows_h + MARGIN;
         }
     }
-    encode(&cv)
-}
-
-fn encode(cv: &Canvas) -> Result<Vec<u8>, String> {
-    let mut out = Vec::new();
-    let w = u32::try_from(cv.w).map_err(|e| e.to_string())?;
-    let h = u32::try_from(cv.h).map_err(|e| e.to_string())?;
-    let mut enc = png::Encoder::new(&mut out, w, h);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let mut writer = enc.write_header().map_err(|e| e.to_string())?;
-    writer.write_image_data(&cv.px).map_err(|e| e.to_string())?;
-    writer.finish().map_err(|e| e.to_string())?;
-    Ok(out)
+    cv.encode()
 }

@@ -242,13 +242,19 @@ impl Sampler {
             }
         }
         if !normalised && token.norm != Norm::None {
-            undo.push((DataOp::Normalize { mode: token.norm }, Self::key(&field, &prefix)));
+            undo.push((
+                DataOp::Normalize { mode: token.norm },
+                Self::key(&field, &prefix),
+            ));
         }
         for (op, key) in undo.into_iter().rev() {
             match op {
                 DataOp::Normalize { mode } => {
                     let st = self.stats.get(&key).ok_or_else(|| {
-                        RuntimeError::Input(format!("no statistics `{key}` to decode `{}`", b.token))
+                        RuntimeError::Input(format!(
+                            "no statistics `{key}` to decode `{}`",
+                            b.token
+                        ))
                     })?;
                     for step in &mut steps {
                         for (j, v) in step.iter_mut().enumerate() {

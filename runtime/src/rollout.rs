@@ -226,7 +226,9 @@ impl GymEnv {
     }
 
     fn obs_of(v: &serde_json::Value) -> Result<[f64; 5]> {
-        let a = v["obs"].as_array().ok_or_else(|| gym_err("no observation"))?;
+        let a = v["obs"]
+            .as_array()
+            .ok_or_else(|| gym_err("no observation"))?;
         let mut o = [0.0; 5];
         for (slot, x) in o.iter_mut().zip(a) {
             *slot = f64::from_bits(x.as_u64().ok_or_else(|| gym_err("bad observation"))?);
@@ -258,7 +260,8 @@ impl Env for GymEnv {
                 "Push-T: an action is not a finite number ({action:?})"
             )));
         }
-        let v = self.request(serde_json::json!({ "step": [action[0].to_bits(), action[1].to_bits()] }))?;
+        let v = self
+            .request(serde_json::json!({ "step": [action[0].to_bits(), action[1].to_bits()] }))?;
         self.obs = Self::obs_of(&v)?;
         let f = |k: &str| -> Result<f64> {
             v[k].as_u64()
@@ -350,7 +353,14 @@ impl Controller<'_> {
         let ir = &self.policy.ir;
         let sampler = Sampler::live(ir, 0, history.fields(), self.stats.clone())?;
         let current = history.states.len() - 1;
-        let inp = inputs(self.policy, &sampler, &self.plan, 0, &[(0, current)], &self.device)?;
+        let inp = inputs(
+            self.policy,
+            &sampler,
+            &self.plan,
+            0,
+            &[(0, current)],
+            &self.device,
+        )?;
         let out = self.policy.generate(
             &self.plan,
             inp.values,
@@ -377,8 +387,11 @@ impl Controller<'_> {
             .collect();
         segments.dedup();
         for seg in segments {
-            let pos: Vec<&arpc_compiler::ir::PositionIr> =
-                program.positions.iter().filter(|p| p.segment == seg).collect();
+            let pos: Vec<&arpc_compiler::ir::PositionIr> = program
+                .positions
+                .iter()
+                .filter(|p| p.segment == seg)
+                .collect();
             let steps: Vec<Vec<f32>> = pos
                 .iter()
                 .map(|p| vals[p.index * d..(p.index + 1) * d].to_vec())
@@ -480,7 +493,11 @@ fn run_episode(
 }
 
 fn image_f32(sim: &PushT) -> Vec<f32> {
-    render::observation(sim).data.iter().map(|&v| f32::from(v)).collect()
+    render::observation(sim)
+        .data
+        .iter()
+        .map(|&v| f32::from(v))
+        .collect()
 }
 
 fn arpc_sim_needs_images(ir: &arpc_compiler::ir::Ir) -> bool {
@@ -558,7 +575,9 @@ pub fn evaluate(
         .map_err(|_| RuntimeError::Io("an evaluation thread panicked".into()))?;
     all.into_iter()
         .enumerate()
-        .map(|(k, r)| r.unwrap_or_else(|| Err(RuntimeError::Io(format!("episode {k} did not run")))))
+        .map(|(k, r)| {
+            r.unwrap_or_else(|| Err(RuntimeError::Io(format!("episode {k} did not run"))))
+        })
         .collect()
 }
 
@@ -578,7 +597,11 @@ pub fn strip(results: &[EpisodeResult], columns: usize) -> Option<Image> {
     for (ri, r) in rows.iter().enumerate() {
         let n = r.frames.len();
         for c in 0..columns {
-            let idx = if columns == 1 { n - 1 } else { c * (n - 1) / (columns - 1) };
+            let idx = if columns == 1 {
+                n - 1
+            } else {
+                c * (n - 1) / (columns - 1)
+            };
             let img = &r.frames[idx.min(n - 1)].image;
             let (ox, oy) = (gap + c * (fw + gap), gap + ri * (fh + gap));
             for y in 0..fh {

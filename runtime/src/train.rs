@@ -283,6 +283,9 @@ pub struct RunOptions {
     pub out: std::path::PathBuf,
     /// Continue from the latest training state in `out`.
     pub resume: bool,
+    /// Stop after the step that passes this wall-clock budget (the
+    /// checkpoint and training state are written as at the end).
+    pub time_limit: Option<std::time::Duration>,
 }
 
 /// A per-step seed, so a resumed run draws what the uninterrupted one drew.
@@ -353,6 +356,8 @@ pub struct RunSummary {
     pub samples_per_s: f64,
     /// The checkpoint written.
     pub checkpoint: std::path::PathBuf,
+    /// Steps done (fewer than asked when the time limit stopped the run).
+    pub steps_done: u64,
 }
 
 /// Trains program 0 of `ir` on the replay buffer at `data` (Diffusion
@@ -467,7 +472,11 @@ pub fn run_on_replay(
     };
     let start = std::time::Instant::now();
     let mut last = None;
+    let mut steps_done = first_step;
     for step in first_step..opts.steps {
+        if opts.time_limit.is_some_and(|t| start.elapsed() >= t) {
+            break;
+        }
         device.seed(step_seed(ir.train.seed, step));
         let mut rng = crate::sample::Rng::new(step_seed(opts.seed, step));
         let batch: Vec<(usize, usize)> = (0..opts.batch)
@@ -491,8 +500,8 @@ pub fn run_on_replay(
         if let Some(e) = &mut ema {
             e.update(&policy.model);
         }
-        let rate =
-            ((step + 1) as f64 * opts.batch as f64) / start.elapsed().as_secs_f64().max(1e-9);
+        let rate = ((step + 1 - first_step) as f64 * opts.batch as f64)
+            / start.elapsed().as_secs_f64().max(1e-9);
         let line = serde_json::json!({
             "step": step, "loss": report.loss, "terms": report.terms, "grad_norm": report.grad_norm,
             "lr": report.lr, "samples_per_s": rate,
@@ -508,13 +517,15 @@ pub fn run_on_replay(
             save_state(&opts.out, step + 1, &policy, &optim, &ema)?;
         }
         last = Some(report);
+        steps_done = step + 1;
     }
     save_now(&policy, &ema)?;
-    save_state(&opts.out, opts.steps, &policy, &optim, &ema)?;
+    save_state(&opts.out, steps_done, &policy, &optim, &ema)?;
     Ok(RunSummary {
         last,
-        samples_per_s: (opts.steps as f64 * opts.batch as f64)
+        samples_per_s: ((steps_done - first_step) as f64 * opts.batch as f64)
             / start.elapsed().as_secs_f64().max(1e-9),
         checkpoint,
+        steps_done,
     })
 }

@@ -43,7 +43,13 @@ fn decoding_inverts_the_bindings() {
     let (ep, cur) = sampler.anchors(16, 1, 7)[500];
     let (vals, _) = sampler.sample(ir, &plan, 0, d, ep, cur).unwrap();
     let prog = &ir.programs[0];
-    let seg_of = |name: &str| prog.positions.iter().find(|x| x.name == name).unwrap().segment;
+    let seg_of = |name: &str| {
+        prog.positions
+            .iter()
+            .find(|x| x.name == name)
+            .unwrap()
+            .segment
+    };
     let steps = |seg: usize| -> Vec<Vec<f32>> {
         prog.positions
             .iter()
@@ -56,7 +62,8 @@ fn decoding_inverts_the_bindings() {
         .unwrap();
     // the raw demonstration actions of the window c-1 .. c+15
     let rb = ReplayBuffer::open(
-        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr"),
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr"),
     )
     .unwrap();
     let range = rb.episodes()[ep].clone();
@@ -64,7 +71,10 @@ fn decoding_inverts_the_bindings() {
     for (k, a) in actions.iter().enumerate() {
         let t = (cur as isize - 1 + k as isize).clamp(0, range.len() as isize - 1) as usize;
         let want = raw.row(range.start + t);
-        assert!((a[0] - want[0]).abs() < 1e-3 && (a[1] - want[1]).abs() < 1e-3, "action {k}: {a:?} vs {want:?}");
+        assert!(
+            (a[0] - want[0]).abs() < 1e-3 && (a[1] - want[1]).abs() < 1e-3,
+            "action {k}: {a:?} vs {want:?}"
+        );
     }
     // the plan: 4 waypoints of those actions, quantised to 96 x 96 pixels
     let plan_xy = sampler
@@ -95,7 +105,10 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
     let a = evaluate(&p, &sampler.stats, &opts, &device, &|_, _| {}).unwrap();
     assert_eq!(a.len(), 3);
     for r in &a {
-        assert_eq!(r.steps, 24, "an untrained policy does not succeed in 24 steps");
+        assert_eq!(
+            r.steps, 24,
+            "an untrained policy does not succeed in 24 steps"
+        );
         assert_eq!(r.replans, 3, "8 executed actions per re-plan");
         assert!(r.max_coverage >= 0.0 && r.max_reward <= 1.0);
         assert_eq!(r.trajectory.len(), 25);
@@ -105,7 +118,17 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
     let img = strip(&a, 3).unwrap();
     assert_eq!((img.width, img.height), (3 * 196 + 4, 2 * 196 + 4));
 
-    let two = evaluate(&p, &sampler.stats, &EvalOptions { threads: 2, ..opts.clone() }, &device, &|_, _| {}).unwrap();
+    let two = evaluate(
+        &p,
+        &sampler.stats,
+        &EvalOptions {
+            threads: 2,
+            ..opts.clone()
+        },
+        &device,
+        &|_, _| {},
+    )
+    .unwrap();
     for (x, y) in a.iter().zip(&two) {
         assert_eq!(x.trajectory, y.trajectory, "threads change nothing");
     }
@@ -116,19 +139,37 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
     let gym = evaluate(
         &p,
         &sampler.stats,
-        &EvalOptions { env: EnvKind::Gym { python }, record: 0, ..opts.clone() },
+        &EvalOptions {
+            env: EnvKind::Gym { python },
+            record: 0,
+            ..opts.clone()
+        },
         &device,
         &|_, _| {},
     )
     .unwrap();
     for (x, y) in a.iter().zip(&gym) {
-        let bits = |t: &Vec<[f64; 5]>| -> Vec<u64> { t.iter().flatten().map(|v| v.to_bits()).collect() };
-        assert_eq!(bits(&x.trajectory), bits(&y.trajectory), "episode {}: Rust and gym-pusht trajectories", x.seed);
+        let bits =
+            |t: &Vec<[f64; 5]>| -> Vec<u64> { t.iter().flatten().map(|v| v.to_bits()).collect() };
+        assert_eq!(
+            bits(&x.trajectory),
+            bits(&y.trajectory),
+            "episode {}: Rust and gym-pusht trajectories",
+            x.seed
+        );
         // coverage: convex clipping here, shapely there
-        assert!((x.max_coverage - y.max_coverage).abs() <= 1e-9, "{} vs {}", x.max_coverage, y.max_coverage);
+        assert!(
+            (x.max_coverage - y.max_coverage).abs() <= 1e-9,
+            "{} vs {}",
+            x.max_coverage,
+            y.max_coverage
+        );
         assert_eq!(x.success, y.success);
     }
     let s = EvalSummary::of(&a, &opts, 1.0);
-    assert_eq!((s.env.as_str(), s.episodes, s.success_rate), ("rust", 3, 0.0));
+    assert_eq!(
+        (s.env.as_str(), s.episodes, s.success_rate),
+        ("rust", 3, 0.0)
+    );
     assert!((s.mean_steps - 24.0).abs() < 1e-12);
 }

@@ -117,7 +117,14 @@ mod tests {
         // A diamond of area 2 inside a 2x2 square: coverage of the diamond is 1.
         let diamond = vec![[1.0, 0.0], [2.0, 1.0], [1.0, 2.0], [0.0, 1.0]];
         let square = rect(0.0, 0.0, 2.0, 2.0);
-        assert!((coverage(std::slice::from_ref(&square), std::slice::from_ref(&diamond)) - 1.0).abs() < 1e-12);
+        assert!(
+            (coverage(
+                std::slice::from_ref(&square),
+                std::slice::from_ref(&diamond)
+            ) - 1.0)
+                .abs()
+                < 1e-12
+        );
         assert!((coverage(&[diamond], &[square]) - 0.5).abs() < 1e-12);
     }
 }

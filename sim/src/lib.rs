@@ -13,6 +13,7 @@
 
 pub mod chipmunk;
 pub mod coverage;
+pub mod expert;
 pub mod pusht;
 pub mod render;
 pub mod rng;

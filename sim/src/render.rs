@@ -40,7 +40,11 @@ impl Image {
         for _ in 0..width * height {
             data.extend_from_slice(&colour);
         }
-        Self { width, height, data }
+        Self {
+            width,
+            height,
+            data,
+        }
     }
 
     pub fn get(&self, x: usize, y: usize) -> [u8; 3] {
@@ -60,8 +64,18 @@ impl Image {
         if poly.len() < 3 {
             return;
         }
-        let ymin = poly.iter().map(|p| p[1]).fold(f64::INFINITY, f64::min).floor().max(0.0) as i64;
-        let ymax = poly.iter().map(|p| p[1]).fold(f64::NEG_INFINITY, f64::max).ceil().min(self.height as f64) as i64;
+        let ymin = poly
+            .iter()
+            .map(|p| p[1])
+            .fold(f64::INFINITY, f64::min)
+            .floor()
+            .max(0.0) as i64;
+        let ymax = poly
+            .iter()
+            .map(|p| p[1])
+            .fold(f64::NEG_INFINITY, f64::max)
+            .ceil()
+            .min(self.height as f64) as i64;
         let n = poly.len();
         let mut xs = Vec::new();
         for y in ymin..ymax.max(ymin) {
@@ -89,8 +103,14 @@ impl Image {
 
     /// Fills a disc of radius `r` (pixel centres within `r` of the centre).
     pub fn fill_circle(&mut self, c: Point, r: f64, colour: [u8; 3]) {
-        let (x0, x1) = ((c[0] - r - 1.0).floor() as i64, (c[0] + r + 1.0).ceil() as i64);
-        let (y0, y1) = ((c[1] - r - 1.0).floor() as i64, (c[1] + r + 1.0).ceil() as i64);
+        let (x0, x1) = (
+            (c[0] - r - 1.0).floor() as i64,
+            (c[0] + r + 1.0).ceil() as i64,
+        );
+        let (y0, y1) = (
+            (c[1] - r - 1.0).floor() as i64,
+            (c[1] + r + 1.0).ceil() as i64,
+        );
         for y in y0..=y1 {
             for x in x0..=x1 {
                 let dx = x as f64 - c[0];
@@ -105,14 +125,24 @@ impl Image {
     /// A segment `width` px wide with round caps.
     pub fn draw_segment(&mut self, a: Point, b: Point, width: f64, colour: [u8; 3]) {
         let r = width / 2.0;
-        let (x0, x1) = ((a[0].min(b[0]) - r - 1.0).floor() as i64, (a[0].max(b[0]) + r + 1.0).ceil() as i64);
-        let (y0, y1) = ((a[1].min(b[1]) - r - 1.0).floor() as i64, (a[1].max(b[1]) + r + 1.0).ceil() as i64);
+        let (x0, x1) = (
+            (a[0].min(b[0]) - r - 1.0).floor() as i64,
+            (a[0].max(b[0]) + r + 1.0).ceil() as i64,
+        );
+        let (y0, y1) = (
+            (a[1].min(b[1]) - r - 1.0).floor() as i64,
+            (a[1].max(b[1]) + r + 1.0).ceil() as i64,
+        );
         let d = [b[0] - a[0], b[1] - a[1]];
         let len2 = d[0] * d[0] + d[1] * d[1];
         for y in y0..=y1 {
             for x in x0..=x1 {
                 let p = [x as f64, y as f64];
-                let t = if len2 > 0.0 { (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+                let t = if len2 > 0.0 {
+                    (((p[0] - a[0]) * d[0] + (p[1] - a[1]) * d[1]) / len2).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
                 let q = [a[0] + t * d[0] - p[0], a[1] + t * d[1] - p[1]];
                 if q[0] * q[0] + q[1] * q[1] <= r * r {
                     self.put(x, y, colour);
@@ -168,14 +198,22 @@ impl Image {
                 data.push(v.clamp(0, 255) as u8);
             }
         }
-        Image { width, height, data }
+        Image {
+            width,
+            height,
+            data,
+        }
     }
 }
 
 /// Python's `round` (half to even), as pymunk's `to_pygame` uses.
 fn py_round(x: f64) -> f64 {
     let r = x.round();
-    if (x - x.trunc()).abs() == 0.5 { 2.0 * (x / 2.0).round() } else { r }
+    if (x - x.trunc()).abs() == 0.5 {
+        2.0 * (x / 2.0).round()
+    } else {
+        r
+    }
 }
 
 fn to_pygame(p: Point) -> Point {
@@ -184,7 +222,12 @@ fn to_pygame(p: Point) -> Point {
 
 /// gym-pusht's fat segment: a `2r`-wide line with round caps.
 fn fat_segment(img: &mut Image, a: Point, b: Point, radius: f64, colour: [u8; 3]) {
-    img.draw_segment(to_pygame(a), to_pygame(b), (radius * 2.0).round().max(1.0), colour);
+    img.draw_segment(
+        to_pygame(a),
+        to_pygame(b),
+        (radius * 2.0).round().max(1.0),
+        colour,
+    );
 }
 
 /// The 512 x 512 canvas gym-pusht draws before resizing.
@@ -204,7 +247,13 @@ pub fn canvas(env: &PushT) -> Image {
         let pts: Vec<Point> = poly.iter().map(|&p| to_pygame(p)).collect();
         img.fill_polygon(&pts, SLATE_GRAY_LIGHT);
         for i in 0..poly.len() {
-            fat_segment(&mut img, poly[i], poly[(i + 1) % poly.len()], 2.0, SLATE_GRAY);
+            fat_segment(
+                &mut img,
+                poly[i],
+                poly[(i + 1) % poly.len()],
+                2.0,
+                SLATE_GRAY,
+            );
         }
     }
     img
@@ -231,7 +280,10 @@ mod tests {
     fn observation_shows_agent_block_and_goal() {
         let env = PushT::reset_to_state([100.0, 100.0, 300.0, 300.0, 0.5]).unwrap();
         let img = observation(&env);
-        assert_eq!((img.width, img.height, img.data.len()), (96, 96, 96 * 96 * 3));
+        assert_eq!(
+            (img.width, img.height, img.data.len()),
+            (96, 96, 96 * 96 * 3)
+        );
         // The agent's centre (100, 100) maps to pixel (18, 18) at 96 / 512.
         assert_eq!(img.get(18, 18), ROYAL_BLUE_LIGHT);
         assert!(img.data.chunks(3).any(|p| p == LIGHT_GREEN));

@@ -1,7 +1,12 @@
 //! The 96 x 96 renderer against gym-pusht's own observation images: the same
 //! states rendered by both, per-pixel difference measured and bounded.
 
-#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic, reason = "tests fail by panicking")]
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "tests fail by panicking"
+)]
 
 mod common;
 
@@ -20,7 +25,10 @@ fn observation_images_are_close_to_gym_pusht() {
         let acts: Vec<[f64; 2]> = (0..40)
             .map(|t| {
                 let f = f64::from(t) / 40.0;
-                [start[0] + (start[2] - start[0]) * f * 1.3, start[1] + (start[3] - start[1]) * f * 1.3]
+                [
+                    start[0] + (start[2] - start[0]) * f * 1.3,
+                    start[1] + (start[3] - start[1]) * f * 1.3,
+                ]
             })
             .collect();
         episodes.push(json!({ "seed": 200 + k, "actions": acts, "render": true }));
@@ -36,23 +44,47 @@ fn observation_images_are_close_to_gym_pusht() {
             frames.push((observation(&env), &theirs[k]["steps"][t]["pixels"]));
         }
         for (ours, gym) in frames {
-            let gym: Vec<u8> = gym.as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u8).collect();
+            let gym: Vec<u8> = gym
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_u64().unwrap() as u8)
+                .collect();
             assert_eq!(gym.len(), ours.data.len());
             for (p, q) in ours.data.chunks(3).zip(gym.chunks(3)) {
-                let d = p.iter().zip(q).map(|(a, b)| a.abs_diff(*b)).max().unwrap_or(0);
+                let d = p
+                    .iter()
+                    .zip(q)
+                    .map(|(a, b)| a.abs_diff(*b))
+                    .max()
+                    .unwrap_or(0);
                 total += 1;
                 exact += usize::from(d == 0);
-                diff_sum += p.iter().zip(q).map(|(a, b)| u64::from(a.abs_diff(*b))).sum::<u64>();
+                diff_sum += p
+                    .iter()
+                    .zip(q)
+                    .map(|(a, b)| u64::from(a.abs_diff(*b)))
+                    .sum::<u64>();
                 worst = worst.max(d);
             }
         }
     }
     let mean = diff_sum as f64 / (total * 3) as f64;
     let exact_frac = exact as f64 / total as f64;
-    #[allow(clippy::print_stderr, reason = "the measured figures are the point of this test")]
+    #[allow(
+        clippy::print_stderr,
+        reason = "the measured figures are the point of this test"
+    )]
     {
-        eprintln!("renderer vs gym-pusht: {total} pixels, {:.2}% identical, mean |diff| {mean:.3}/255 per channel, max {worst}", exact_frac * 100.0);
+        eprintln!(
+            "renderer vs gym-pusht: {total} pixels, {:.2}% identical, mean |diff| {mean:.3}/255 per channel, max {worst}",
+            exact_frac * 100.0
+        );
     }
-    assert!(exact_frac > 0.99, "only {:.2}% of pixels identical", exact_frac * 100.0);
+    assert!(
+        exact_frac > 0.99,
+        "only {:.2}% of pixels identical",
+        exact_frac * 100.0
+    );
     assert!(mean < 0.3, "mean per-channel difference {mean:.3}");
 }

@@ -43,4 +43,3 @@ pub fn gym_replay(request: &Value) -> Vec<Value> {
     );
     serde_json::from_slice::<Vec<Value>>(&out.stdout).unwrap()
 }
-

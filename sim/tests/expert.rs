@@ -1,0 +1,26 @@
+//! The scripted pusher solves some seeded episodes and covers most of the
+//! goal on average (`examples/scripted_pusher.rs` measures it over 50).
+
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "tests fail by panicking"
+)]
+
+#[test]
+fn the_scripted_pusher_makes_useful_demonstrations() {
+    let demos: Vec<_> = (100_000..100_012)
+        .map(|s| arpc_sim::expert::demo(s, 300).unwrap())
+        .collect();
+    let successes = demos.iter().filter(|d| d.success).count();
+    let coverage = demos.iter().map(|d| d.max_coverage).sum::<f64>() / demos.len() as f64;
+    assert!(successes >= 1, "no success in 12 episodes");
+    assert!(coverage > 0.6, "mean max coverage {coverage}");
+    for d in &demos {
+        assert_eq!(d.observations.len(), d.actions.len());
+        assert!(d.actions.iter().flatten().all(|v| v.is_finite()));
+        // a successful demo stops at its success
+        assert!(!d.success || d.actions.len() <= 300);
+    }
+}

@@ -1,0 +1,530 @@
+//! The runtime commands: `arpc train`, `arpc eval`, `arpc score`, `arpc demo`.
+
+use crate::canvas::Canvas;
+use arpc_runtime::batch::{Sampler, inputs};
+use arpc_runtime::data::{ReplayBuffer, Stats};
+use arpc_runtime::rollout::{self, EnvKind, EvalOptions, EvalSummary};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+/// Where the Push-T demonstrations sit in this project's checkout.
+pub const SHARED_PUSHT: &str = "../shared/data/pusht/pusht_cchi_v7_replay.zarr";
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// Spec file.
+    pub spec: String,
+    /// The replay buffer (a zarr directory store).
+    #[arg(long)]
+    pub data: String,
+    /// Output folder: checkpoint.safetensors, metrics.jsonl, loss.png, train_state/.
+    #[arg(long)]
+    pub out: String,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 1000)]
+    pub steps: u64,
+    /// Stop after this many minutes even if `--steps` are not done (the
+    /// checkpoint is written as at the end).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Samples per step (default: the spec's batch).
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Sampling seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also write a checkpoint every N steps.
+    #[arg(long, default_value_t = 0)]
+    pub checkpoint_every: u64,
+    /// Backend: flex (default), or ndarray / wgpu when built with them.
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+    /// Continue from the latest training state in `--out` (bit-for-bit).
+    #[arg(long)]
+    pub resume: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum EnvChoice {
+    /// The Rust simulator (bit-exact against gym-pusht).
+    Rust,
+    /// gym-pusht itself, in a Python subprocess.
+    GymPusht,
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// A checkpoint written by `arpc train`.
+    pub checkpoint: String,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Seed of the first episode (episode k uses seed + k), as Diffusion
+    /// Policy's test seeds start at 100000.
+    #[arg(long, default_value_t = 100_000)]
+    pub seed: u64,
+    /// Control steps per episode.
+    #[arg(long, default_value_t = 300)]
+    pub max_steps: usize,
+    /// Worker threads (default: one per core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// The simulator.
+    #[arg(long, value_enum, default_value = "rust")]
+    pub env: EnvChoice,
+    /// Python interpreter for `--env gym-pusht`.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// Output folder for eval.json and strip.png (default: the checkpoint's folder).
+    #[arg(long)]
+    pub out: Option<String>,
+    /// Episodes drawn in strip.png (0: none).
+    #[arg(long, default_value_t = 4)]
+    pub strip: usize,
+    /// Sample with this seed instead of greedy decoding.
+    #[arg(long)]
+    pub sample: Option<u64>,
+    /// Print the JSON summary on stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+#[derive(clap::Args)]
+pub struct ScoreArgs {
+    /// A checkpoint written by `arpc train`.
+    pub checkpoint: String,
+    /// The replay buffer whose demonstrations to score.
+    #[arg(long)]
+    pub data: String,
+    /// Score a window every this many steps of each episode.
+    #[arg(long, default_value_t = 8)]
+    pub stride: usize,
+    /// Only the first N episodes.
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// How many of the least likely episodes to list.
+    #[arg(long, default_value_t = 5)]
+    pub worst: usize,
+    /// Windows per forward pass.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Output folder for score.json (default: the checkpoint's folder).
+    #[arg(long)]
+    pub out: Option<String>,
+    /// Print JSON on stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+#[derive(clap::Args)]
+pub struct DemoArgs {
+    /// The Push-T replay buffer; without it, demonstrations of a scripted
+    /// pusher are generated in the simulator.
+    #[arg(long, default_value = SHARED_PUSHT)]
+    pub data: String,
+    /// Output folder.
+    #[arg(long, default_value = "runs/demo")]
+    pub out: String,
+    /// Training budget in minutes.
+    #[arg(long, default_value_t = 3.0)]
+    pub minutes: f64,
+    /// Evaluation episodes.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+}
+
+fn fail(e: impl std::fmt::Display, code: u8) -> ExitCode {
+    eprintln!("error: {e}");
+    ExitCode::from(code)
+}
+
+fn bar(len: u64, template: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    if let Ok(style) = ProgressStyle::with_template(template) {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| format!("cannot write {}: {e}", path.display()))
+}
+
+/// `arpc train`.
+pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
+    let device = match arpc_runtime::device::by_name(&args.backend) {
+        Ok(d) => d,
+        Err(e) => return fail(e, 2),
+    };
+    let opts = arpc_runtime::train::RunOptions {
+        steps: args.steps,
+        batch: args.batch.unwrap_or(ir.train.batch as usize).max(1),
+        seed: args.seed,
+        checkpoint_every: args.checkpoint_every,
+        out: PathBuf::from(&args.out),
+        resume: args.resume,
+        time_limit: args
+            .minutes
+            .map(|m| Duration::from_secs_f64(m.max(0.0) * 60.0)),
+    };
+    match train_run(ir, Path::new(&args.data), &opts, &device) {
+        Ok(s) => {
+            println!(
+                "trained {} steps at {:.1} samples/s; final loss {}; checkpoint {}",
+                s.steps_done,
+                s.samples_per_s,
+                s.last
+                    .map(|r| format!("{:.4}", r.loss))
+                    .unwrap_or_else(|| "-".into()),
+                s.checkpoint.display()
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(e, 1),
+    }
+}
+
+/// A training run with a progress bar (a status line every 10 % when
+/// stderr is not a terminal), then the loss curve.
+fn train_run(
+    ir: &arpc_compiler::ir::Ir,
+    data: &Path,
+    opts: &arpc_runtime::train::RunOptions,
+    device: &burn::prelude::Device,
+) -> Result<arpc_runtime::train::RunSummary, String> {
+    eprintln!(
+        "training `{}` on {}: {} steps of {} samples{}",
+        ir.spec,
+        data.display(),
+        opts.steps,
+        opts.batch,
+        opts.time_limit
+            .map(|t| format!(" (at most {:.1} min)", t.as_secs_f64() / 60.0))
+            .unwrap_or_default()
+    );
+    let tty = std::io::stderr().is_terminal();
+    let pb = bar(
+        opts.steps,
+        "{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}  eta {eta}",
+    );
+    if !tty {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let every = (opts.steps / 10).max(1);
+    let started = Instant::now();
+    let result = arpc_runtime::train::run_on_replay(ir, data, opts, device, |step, r, rate| {
+        let msg = format!(
+            "loss {:>8.4}  lr {:.2e}  {rate:>6.1} samples/s",
+            r.loss, r.lr
+        );
+        pb.set_position(step + 1);
+        pb.set_message(msg.clone());
+        if !tty && ((step + 1) % every == 0 || step == 0) {
+            eprintln!(
+                "  step {:>6}/{}  {msg}  {:.0} s",
+                step + 1,
+                opts.steps,
+                started.elapsed().as_secs_f64()
+            );
+        }
+    });
+    pb.finish_and_clear();
+    let summary = result.map_err(|e| e.to_string())?;
+    let metrics = std::fs::read_to_string(opts.out.join("metrics.jsonl")).unwrap_or_default();
+    let points = crate::plot::read_metrics(&metrics);
+    let title = format!("{}: training loss", ir.spec);
+    if let Some(png) = crate::plot::loss_curve(&points, &title) {
+        let path = opts.out.join("loss.png");
+        write_file(&path, &png?)?;
+        eprintln!("loss curve: {}", path.display());
+    }
+    Ok(summary)
+}
+
+fn load(
+    checkpoint: &str,
+    backend: &str,
+) -> Result<
+    (
+        arpc_runtime::Policy,
+        BTreeMap<String, Stats>,
+        burn::prelude::Device,
+    ),
+    String,
+> {
+    let device = arpc_runtime::device::by_name(backend).map_err(|e| e.to_string())?;
+    let (policy, info) =
+        arpc_runtime::checkpoint::load_self_described(Path::new(checkpoint), &device)
+            .map_err(|e| format!("{checkpoint}: {e}"))?;
+    let stats: BTreeMap<String, Stats> = serde_json::from_value(info.norm_stats).map_err(|e| {
+        format!("{checkpoint}: the normalisation statistics in its metadata do not parse: {e}")
+    })?;
+    Ok((policy, stats, device))
+}
+
+fn out_dir(out: Option<&str>, checkpoint: &str) -> PathBuf {
+    match out {
+        Some(o) => PathBuf::from(o),
+        None => Path::new(checkpoint)
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| PathBuf::from(".")),
+    }
+}
+
+/// `arpc eval`.
+pub fn eval(args: &EvalArgs) -> ExitCode {
+    match eval_run(args) {
+        Ok(s) => {
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&s).unwrap_or_default());
+            } else {
+                print!("{}", table(&s));
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(e, 1),
+    }
+}
+
+fn table(s: &EvalSummary) -> String {
+    format!(
+        "{:<10} {:>8} {:>9} {:>18} {:>11} {:>10} {:>8}\n{:<10} {:>8} {:>8.1}% {:>18.3} {:>11.3} {:>10.1} {:>7.1}s\n",
+        "env",
+        "episodes",
+        "success",
+        "mean max coverage",
+        "mean score",
+        "mean steps",
+        "wall",
+        s.env,
+        s.episodes,
+        s.success_rate * 100.0,
+        s.mean_max_coverage,
+        s.mean_max_reward,
+        s.mean_steps,
+        s.wall_s
+    )
+}
+
+fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
+    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    let opts = EvalOptions {
+        episodes: args.episodes,
+        seed: args.seed,
+        max_steps: args.max_steps,
+        threads: args
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        record: args.strip,
+        sample_seed: args.sample,
+        env: match args.env {
+            EnvChoice::Rust => EnvKind::Rust,
+            EnvChoice::GymPusht => EnvKind::Gym {
+                python: args.python.clone(),
+            },
+        },
+    };
+    evaluate_and_write(
+        &policy,
+        &stats,
+        &opts,
+        &device,
+        &out_dir(args.out.as_deref(), &args.checkpoint),
+    )
+}
+
+fn evaluate_and_write(
+    policy: &arpc_runtime::Policy,
+    stats: &BTreeMap<String, Stats>,
+    opts: &EvalOptions,
+    device: &burn::prelude::Device,
+    out: &Path,
+) -> Result<EvalSummary, String> {
+    eprintln!(
+        "evaluating `{}`: {} episodes from seed {} on {} thread(s)",
+        policy.ir.spec, opts.episodes, opts.seed, opts.threads
+    );
+    let pb = bar(
+        opts.episodes as u64,
+        "{elapsed_precise} [{bar:30}] {pos}/{len} episodes  eta {eta}",
+    );
+    if !std::io::stderr().is_terminal() {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let started = Instant::now();
+    let results = rollout::evaluate(policy, stats, opts, device, &|done, _| {
+        pb.set_position(done as u64)
+    })
+    .map_err(|e| e.to_string())?;
+    pb.finish_and_clear();
+    let summary = EvalSummary::of(&results, opts, started.elapsed().as_secs_f64());
+    std::fs::create_dir_all(out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
+    let json = serde_json::json!({ "summary": summary, "episodes": results });
+    let path = out.join("eval.json");
+    write_file(
+        &path,
+        serde_json::to_string_pretty(&json)
+            .unwrap_or_default()
+            .as_bytes(),
+    )?;
+    eprintln!("per-episode results: {}", path.display());
+    if let Some(img) = rollout::strip(&results, 6) {
+        let png = Canvas::from_rgb(img.width, img.height, img.data).encode()?;
+        let path = out.join("strip.png");
+        write_file(&path, &png)?;
+        eprintln!(
+            "episode strip (rows: the first {} episodes; dots: the plan and the executed actions): {}",
+            opts.record.min(opts.episodes),
+            path.display()
+        );
+    }
+    Ok(summary)
+}
+
+/// `arpc score`.
+pub fn score(args: &ScoreArgs) -> ExitCode {
+    match score_run(args) {
+        Ok(text) => {
+            print!("{text}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(e, 1),
+    }
+}
+
+#[derive(serde::Serialize)]
+struct EpisodeScore {
+    episode: usize,
+    windows: usize,
+    /// Mean over windows of the summed `log p` of the window's generated tokens.
+    mean_log_p: f64,
+    /// `mean_log_p` divided by the generated tokens per window.
+    log_p_per_token: f64,
+}
+
+fn score_run(args: &ScoreArgs) -> Result<String, String> {
+    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    let rb = ReplayBuffer::open(Path::new(&args.data)).map_err(|e| e.to_string())?;
+    let mut sampler = Sampler::new(&policy.ir, 0, &rb).map_err(|e| e.to_string())?;
+    // the checkpoint's statistics, not the data's: the policy was trained on those
+    sampler.stats = stats;
+    let plan = policy.plan(0).map_err(|e| e.to_string())?;
+    let episodes = rb.episodes();
+    let n_eps = args.episodes.unwrap_or(episodes.len()).min(episodes.len());
+    let anchors: Vec<(usize, usize)> = (0..n_eps)
+        .flat_map(|e| {
+            (0..episodes[e].len())
+                .step_by(args.stride.max(1))
+                .map(move |t| (e, t))
+        })
+        .collect();
+    eprintln!(
+        "scoring {} windows of {} episodes under `{}`",
+        anchors.len(),
+        n_eps,
+        policy.ir.spec
+    );
+    let pb = bar(
+        anchors.len() as u64,
+        "{elapsed_precise} [{bar:30}] {pos}/{len} windows  eta {eta}",
+    );
+    if !std::io::stderr().is_terminal() {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut per_ep: Vec<(f64, usize, f64)> = vec![(0.0, 0, 0.0); n_eps];
+    for chunk in anchors.chunks(args.batch.max(1)) {
+        let inp = inputs(&policy, &sampler, &plan, 0, chunk, &device).map_err(|e| e.to_string())?;
+        let lp = policy
+            .log_likelihood(&plan, inp.values, &inp.contexts)
+            .map_err(|e| e.to_string())?;
+        // padded targets (past an episode's end) are not the demonstrator's
+        let masked = (lp * inp.weights.clone()).sum_dim(1);
+        let counts = inp
+            .weights
+            .mul(burn::prelude::Tensor::<2>::from_data(
+                burn::prelude::TensorData::new(
+                    chunk
+                        .iter()
+                        .flat_map(|_| plan.generated.iter().map(|&g| if g { 1f32 } else { 0.0 }))
+                        .collect::<Vec<f32>>(),
+                    [chunk.len(), plan.length],
+                ),
+                &device,
+            ))
+            .sum_dim(1);
+        let lp: Vec<f32> = masked.into_data().to_vec().map_err(|e| format!("{e:?}"))?;
+        let counts: Vec<f32> = counts.into_data().to_vec().map_err(|e| format!("{e:?}"))?;
+        for ((&(e, _), l), c) in chunk.iter().zip(lp).zip(counts) {
+            let slot = &mut per_ep[e];
+            slot.0 += f64::from(l);
+            slot.1 += 1;
+            slot.2 += f64::from(c);
+        }
+        pb.inc(chunk.len() as u64);
+    }
+    pb.finish_and_clear();
+    let scores: Vec<EpisodeScore> = per_ep
+        .iter()
+        .enumerate()
+        .map(|(episode, &(sum, windows, tokens))| EpisodeScore {
+            episode,
+            windows,
+            mean_log_p: sum / windows.max(1) as f64,
+            log_p_per_token: sum / tokens.max(1.0),
+        })
+        .collect();
+    let mut order: Vec<&EpisodeScore> = scores.iter().collect();
+    order.sort_by(|a, b| a.log_p_per_token.total_cmp(&b.log_p_per_token));
+    let total_tokens: f64 = per_ep.iter().map(|x| x.2).sum();
+    let overall = per_ep.iter().map(|x| x.0).sum::<f64>() / total_tokens.max(1.0);
+    let out = out_dir(args.out.as_deref(), &args.checkpoint);
+    std::fs::create_dir_all(&out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
+    let json = serde_json::json!({
+        "spec": policy.ir.spec, "data": args.data, "stride": args.stride,
+        "windows": anchors.len(), "log_p_per_token": overall,
+        "least_likely": order.iter().take(args.worst).map(|s| s.episode).collect::<Vec<_>>(),
+        "episodes": scores,
+    });
+    let path = out.join("score.json");
+    write_file(
+        &path,
+        serde_json::to_string_pretty(&json)
+            .unwrap_or_default()
+            .as_bytes(),
+    )?;
+    eprintln!("per-episode scores: {}", path.display());
+    if args.json {
+        return Ok(format!(
+            "{}\n",
+            serde_json::to_string_pretty(&json).unwrap_or_default()
+        ));
+    }
+    let mut text = format!(
+        "{} windows of {} episodes: mean log p per generated token {overall:.4}\n\nleast likely episodes:\n{:>8} {:>8} {:>16} {:>14}\n",
+        anchors.len(),
+        n_eps,
+        "episode",
+        "windows",
+        "log p / window",
+        "log p / token"
+    );
+    for s in order.iter().take(args.worst) {
+        text.push_str(&format!(
+            "{:>8} {:>8} {:>16.3} {:>14.4}\n",
+            s.episode, s.windows, s.mean_log_p, s.log_p_per_token
+        ));
+    }
+    Ok(text)
+}
