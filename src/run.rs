@@ -201,7 +201,7 @@ fn train_run(
     ir: &arpc_compiler::ir::Ir,
     data: &Path,
     opts: &arpc_runtime::train::RunOptions,
-    device: &burn::prelude::Device,
+    device: &arpc_runtime::burn::prelude::Device,
 ) -> Result<arpc_runtime::train::RunSummary, String> {
     eprintln!(
         "training `{}` on {}: {} steps of {} samples{}",
@@ -259,7 +259,7 @@ fn load(
     (
         arpc_runtime::Policy,
         BTreeMap<String, Stats>,
-        burn::prelude::Device,
+        arpc_runtime::burn::prelude::Device,
     ),
     String,
 > {
@@ -349,7 +349,7 @@ fn evaluate_and_write(
     policy: &arpc_runtime::Policy,
     stats: &BTreeMap<String, Stats>,
     opts: &EvalOptions,
-    device: &burn::prelude::Device,
+    device: &arpc_runtime::burn::prelude::Device,
     out: &Path,
 ) -> Result<EvalSummary, String> {
     eprintln!(
@@ -404,7 +404,6 @@ pub fn score(args: &ScoreArgs) -> ExitCode {
     }
 }
 
-#[derive(serde::Serialize)]
 struct EpisodeScore {
     episode: usize,
     windows: usize,
@@ -453,8 +452,8 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
         let masked = (lp * inp.weights.clone()).sum_dim(1);
         let counts = inp
             .weights
-            .mul(burn::prelude::Tensor::<2>::from_data(
-                burn::prelude::TensorData::new(
+            .mul(arpc_runtime::burn::prelude::Tensor::<2>::from_data(
+                arpc_runtime::burn::prelude::TensorData::new(
                     chunk
                         .iter()
                         .flat_map(|_| plan.generated.iter().map(|&g| if g { 1f32 } else { 0.0 }))
@@ -464,8 +463,8 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
                 &device,
             ))
             .sum_dim(1);
-        let lp: Vec<f32> = masked.into_data().to_vec().map_err(|e| format!("{e:?}"))?;
-        let counts: Vec<f32> = counts.into_data().to_vec().map_err(|e| format!("{e:?}"))?;
+        let lp: Vec<f32> = masked.into_data().try_to_vec().map_err(|e| format!("{e:?}"))?;
+        let counts: Vec<f32> = counts.into_data().try_to_vec().map_err(|e| format!("{e:?}"))?;
         for ((&(e, _), l), c) in chunk.iter().zip(lp).zip(counts) {
             let slot = &mut per_ep[e];
             slot.0 += f64::from(l);
@@ -495,7 +494,10 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
         "spec": policy.ir.spec, "data": args.data, "stride": args.stride,
         "windows": anchors.len(), "log_p_per_token": overall,
         "least_likely": order.iter().take(args.worst).map(|s| s.episode).collect::<Vec<_>>(),
-        "episodes": scores,
+        "episodes": scores.iter().map(|s| serde_json::json!({
+            "episode": s.episode, "windows": s.windows,
+            "mean_log_p": s.mean_log_p, "log_p_per_token": s.log_p_per_token,
+        })).collect::<Vec<_>>(),
     });
     let path = out.join("score.json");
     write_file(
@@ -527,4 +529,144 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
         ));
     }
     Ok(text)
+}
+
+/// The embedded default spec of `arpc demo`, and the file it includes.
+const DEMO_SPEC: &str = include_str!("../specs/pusht_state_demo.arpseq");
+const PUSHT_DATA: &str = include_str!("../specs/common/pusht_data.arpseq");
+
+/// Serves the embedded spec's one include.
+struct Embedded;
+
+impl arpc_compiler::FileLoader for Embedded {
+    fn load(&self, _from: &str, path: &str) -> Result<(String, String), String> {
+        match path {
+            "common/pusht_data.arpseq" => Ok((
+                "specs/common/pusht_data.arpseq".into(),
+                PUSHT_DATA.to_string(),
+            )),
+            other => Err(format!("the embedded spec has no file `{other}`")),
+        }
+    }
+}
+
+fn demo_ir() -> Result<arpc_compiler::ir::Ir, String> {
+    let checked =
+        arpc_compiler::check_file("specs/pusht_state_demo.arpseq", DEMO_SPEC, &Embedded);
+    let spec = checked
+        .spec
+        .ok_or("the embedded spec does not check (a bug: `arpc check specs/pusht_state_demo.arpseq`)")?;
+    arpc_compiler::ir::lower(&spec).map_err(|e| format!("the embedded spec does not lower: {e:?}"))
+}
+
+/// Scripted demonstrations: episodes of the scripted pusher from seeds
+/// 0.. (the evaluation seeds start at 100000), written as a replay buffer.
+fn scripted_demos(path: &Path, episodes: u64) -> Result<(usize, f64), String> {
+    let pb = bar(
+        episodes,
+        "{elapsed_precise} [{bar:30}] {pos}/{len} scripted episodes",
+    );
+    if !std::io::stderr().is_terminal() {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let (mut state, mut action, mut ends) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut successes, mut coverage) = (0, 0.0);
+    for seed in 0..episodes {
+        let d = arpc_sim::expert::demo(seed, arpc_sim::pusht::MAX_EPISODE_STEPS)
+            .map_err(|e| format!("scripted pusher, seed {seed}: {e}"))?;
+        successes += usize::from(d.success);
+        coverage += d.max_coverage;
+        for (o, a) in d.observations.iter().zip(&d.actions) {
+            state.extend(o.iter().map(|&v| v as f32));
+            action.extend(a.iter().map(|&v| v as f32));
+        }
+        ends.push(state.len() / 5);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let rows = state.len() / 5;
+    let state = arpc_runtime::data::Field {
+        shape: vec![rows, 5],
+        data: state,
+    };
+    let action = arpc_runtime::data::Field {
+        shape: vec![rows, 2],
+        data: action,
+    };
+    arpc_runtime::data::write_replay_buffer(path, &[("state", &state), ("action", &action)], &ends)
+        .map_err(|e| e.to_string())?;
+    Ok((successes, coverage / episodes.max(1) as f64))
+}
+
+/// `arpc demo`: the main job on the embedded default.
+pub fn demo(args: &DemoArgs) -> ExitCode {
+    match demo_run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => fail(e, 1),
+    }
+}
+
+fn demo_run(args: &DemoArgs) -> Result<(), String> {
+    let ir = demo_ir()?;
+    let out = PathBuf::from(&args.out);
+    std::fs::create_dir_all(&out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
+    let mut data = PathBuf::from(&args.data);
+    if !data.is_dir() {
+        eprintln!(
+            "The Push-T demonstrations are not at {}.\n\
+             They are Diffusion Policy's pusht_cchi_v7_replay.zarr: download\n\
+             https://diffusion-policy.cs.columbia.edu/data/training/pusht.zip, unzip it and pass\n\
+             --data <folder>/pusht/pusht_cchi_v7_replay.zarr.\n\
+             Until then this run trains on demonstrations of a scripted pusher made in the\n\
+             simulator (about 20% of its episodes succeed; mean max coverage about 0.8), so\n\
+             expect a weaker policy than from the 206 human demonstrations.",
+            data.display()
+        );
+        data = out.join("scripted_pusht.zarr");
+        if data.is_dir() {
+            eprintln!("using the scripted demonstrations already in {}", data.display());
+        } else {
+            let n = 200;
+            let (ok, cov) = scripted_demos(&data, n)?;
+            eprintln!(
+                "wrote {n} scripted episodes to {} ({ok} succeed, mean max coverage {cov:.3})",
+                data.display()
+            );
+        }
+    }
+    let device = arpc_runtime::device::by_name("flex").map_err(|e| e.to_string())?;
+    let train_dir = out.join("train");
+    let opts = arpc_runtime::train::RunOptions {
+        steps: 1_000_000,
+        batch: ir.train.batch as usize,
+        seed: 0,
+        checkpoint_every: 0,
+        out: train_dir.clone(),
+        resume: false,
+        time_limit: Some(Duration::from_secs_f64(args.minutes.max(0.0) * 60.0)),
+    };
+    let summary = train_run(&ir, &data, &opts, &device)?;
+    eprintln!(
+        "trained {} steps ({:.1} samples/s); checkpoint {}",
+        summary.steps_done,
+        summary.samples_per_s,
+        summary.checkpoint.display()
+    );
+    let (policy, stats, device) = load(&summary.checkpoint.to_string_lossy(), "flex")?;
+    let eval_opts = EvalOptions {
+        episodes: args.episodes,
+        record: 4,
+        ..EvalOptions::default()
+    };
+    let s = evaluate_and_write(&policy, &stats, &eval_opts, &device, &out)?;
+    print!("{}", table(&s));
+    println!(
+        "`{}` after {:.1} min of training on {}: success {:.1}%, mean max coverage {:.3}",
+        ir.spec,
+        args.minutes,
+        data.display(),
+        s.success_rate * 100.0,
+        s.mean_max_coverage
+    );
+    Ok(())
 }

@@ -361,3 +361,61 @@ impl Stats {
         (v - self.mean[j % self.mean.len()]) / s
     }
 }
+
+/// Writes a replay buffer in the layout [`ReplayBuffer::open`] reads (zarr
+/// v2 directory store: `data/<field>` float32 arrays, `meta/episode_ends`
+/// int64), each array one uncompressed chunk. It is written beside `path`
+/// and renamed into place, so a kill never leaves half a store; an existing
+/// store at `path` is refused, not overwritten.
+pub fn write_replay_buffer(
+    path: &Path,
+    fields: &[(&str, &Field)],
+    episode_ends: &[usize],
+) -> Result<()> {
+    let io = |what: &Path, e: std::io::Error| RuntimeError::Io(format!("{}: {e}", what.display()));
+    if path.exists() {
+        return Err(RuntimeError::Io(format!(
+            "{} already exists; remove it or write elsewhere",
+            path.display()
+        )));
+    }
+    let rows = episode_ends.last().copied().unwrap_or(0);
+    let tmp = path.with_extension("zarr.partial");
+    let _ = std::fs::remove_dir_all(&tmp);
+    let write = |dir: &Path, shape: &[usize], dtype: &str, bytes: Vec<u8>| -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+        let meta = serde_json::json!({
+            "zarr_format": 2, "shape": shape, "chunks": shape, "dtype": dtype,
+            "compressor": null, "fill_value": 0, "filters": null, "order": "C",
+        });
+        std::fs::write(dir.join(".zarray"), meta.to_string()).map_err(|e| io(dir, e))?;
+        let key = vec!["0"; shape.len()].join(".");
+        std::fs::write(dir.join(key), bytes).map_err(|e| io(dir, e))
+    };
+    for group in ["", "data", "meta"] {
+        let dir = tmp.join(group);
+        std::fs::create_dir_all(&dir).map_err(|e| io(&dir, e))?;
+        std::fs::write(dir.join(".zgroup"), r#"{"zarr_format":2}"#).map_err(|e| io(&dir, e))?;
+    }
+    for (name, f) in fields {
+        if f.shape.first() != Some(&rows) {
+            return Err(RuntimeError::Input(format!(
+                "field `{name}` has {} rows, the episodes end at row {rows}",
+                f.shape.first().copied().unwrap_or(0)
+            )));
+        }
+        let bytes = f.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        write(&tmp.join("data").join(name), &f.shape, "<f4", bytes)?;
+    }
+    let ends: Vec<u8> = episode_ends
+        .iter()
+        .flat_map(|&e| (e as i64).to_le_bytes())
+        .collect();
+    write(
+        &tmp.join("meta").join("episode_ends"),
+        &[episode_ends.len()],
+        "<i8",
+        ends,
+    )?;
+    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
+}

@@ -25,6 +25,8 @@ pub mod spec;
 pub mod synthetic;
 pub mod train;
 
+/// The burn version the runtime is built on, for callers that hold its tensors.
+pub use burn;
 pub use error::{Result, RuntimeError};
 pub use model::{Cct, Contexts, InitOptions};
 pub use policy::{GenerateOptions, Generated, LossOutput, Policy, TrainPass};
