@@ -85,9 +85,13 @@ pub struct EvalArgs {
     /// Episodes drawn in strip.png (0: none).
     #[arg(long, default_value_t = 4)]
     pub strip: usize,
-    /// Sample with this seed instead of greedy decoding.
+    /// Decode greedily (argmax / Gaussian means) instead of sampling. The
+    /// reference samples at inference (`sample: True`), so sampling is the default.
     #[arg(long)]
-    pub sample: Option<u64>,
+    pub greedy: bool,
+    /// Seed of the sampling (mixed with each episode's seed and re-plan index).
+    #[arg(long, default_value_t = 0)]
+    pub sample_seed: u64,
     /// Print the JSON summary on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -139,6 +143,9 @@ pub struct DemoArgs {
     /// Evaluation episodes.
     #[arg(long, default_value_t = 50)]
     pub episodes: usize,
+    /// Scripted episodes to generate when the demonstrations are missing.
+    #[arg(long, default_value_t = 200)]
+    pub scripted_episodes: u64,
 }
 
 fn fail(e: impl std::fmt::Display, code: u8) -> ExitCode {
@@ -223,6 +230,7 @@ fn train_run(
     }
     let every = (opts.steps / 10).max(1);
     let started = Instant::now();
+    let last_line = std::cell::Cell::new(started);
     let result = arpc_runtime::train::run_on_replay(ir, data, opts, device, |step, r, rate| {
         let msg = format!(
             "loss {:>8.4}  lr {:.2e}  {rate:>6.1} samples/s",
@@ -230,7 +238,11 @@ fn train_run(
         );
         pb.set_position(step + 1);
         pb.set_message(msg.clone());
-        if !tty && ((step + 1) % every == 0 || step == 0) {
+        let due = (step + 1) % every == 0
+            || step == 0
+            || last_line.get().elapsed() >= Duration::from_secs(20);
+        if !tty && due {
+            last_line.set(Instant::now());
             eprintln!(
                 "  step {:>6}/{}  {msg}  {:.0} s",
                 step + 1,
@@ -328,7 +340,7 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
         record: args.strip,
-        sample_seed: args.sample,
+        sample_seed: (!args.greedy).then_some(args.sample_seed),
         env: match args.env {
             EnvChoice::Rust => EnvKind::Rust,
             EnvChoice::GymPusht => EnvKind::Gym {
@@ -463,8 +475,14 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
                 &device,
             ))
             .sum_dim(1);
-        let lp: Vec<f32> = masked.into_data().try_to_vec().map_err(|e| format!("{e:?}"))?;
-        let counts: Vec<f32> = counts.into_data().try_to_vec().map_err(|e| format!("{e:?}"))?;
+        let lp: Vec<f32> = masked
+            .into_data()
+            .try_to_vec()
+            .map_err(|e| format!("{e:?}"))?;
+        let counts: Vec<f32> = counts
+            .into_data()
+            .try_to_vec()
+            .map_err(|e| format!("{e:?}"))?;
         for ((&(e, _), l), c) in chunk.iter().zip(lp).zip(counts) {
             let slot = &mut per_ep[e];
             slot.0 += f64::from(l);
@@ -551,11 +569,10 @@ impl arpc_compiler::FileLoader for Embedded {
 }
 
 fn demo_ir() -> Result<arpc_compiler::ir::Ir, String> {
-    let checked =
-        arpc_compiler::check_file("specs/pusht_state_demo.arpseq", DEMO_SPEC, &Embedded);
-    let spec = checked
-        .spec
-        .ok_or("the embedded spec does not check (a bug: `arpc check specs/pusht_state_demo.arpseq`)")?;
+    let checked = arpc_compiler::check_file("specs/pusht_state_demo.arpseq", DEMO_SPEC, &Embedded);
+    let spec = checked.spec.ok_or(
+        "the embedded spec does not check (a bug: `arpc check specs/pusht_state_demo.arpseq`)",
+    )?;
     arpc_compiler::ir::lower(&spec).map_err(|e| format!("the embedded spec does not lower: {e:?}"))
 }
 
@@ -624,9 +641,12 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
         );
         data = out.join("scripted_pusht.zarr");
         if data.is_dir() {
-            eprintln!("using the scripted demonstrations already in {}", data.display());
+            eprintln!(
+                "using the scripted demonstrations already in {}",
+                data.display()
+            );
         } else {
-            let n = 200;
+            let n = args.scripted_episodes.max(1);
             let (ok, cov) = scripted_demos(&data, n)?;
             eprintln!(
                 "wrote {n} scripted episodes to {} ({ok} succeed, mean max coverage {cov:.3})",
@@ -656,6 +676,7 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
     let eval_opts = EvalOptions {
         episodes: args.episodes,
         record: 4,
+        sample_seed: Some(0),
         ..EvalOptions::default()
     };
     let s = evaluate_and_write(&policy, &stats, &eval_opts, &device, &out)?;

@@ -178,6 +178,65 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     assert_eq!(metrics.lines().count(), 2);
     assert!(metrics.contains("\"loss\""));
+    assert!(out.join("loss.png").exists(), "the loss curve");
+    // closed-loop evaluation of that checkpoint, table and JSON
+    let ckpt = out
+        .join("checkpoint.safetensors")
+        .to_string_lossy()
+        .into_owned();
+    let (code, stdout, err) = arpc(&[
+        "eval",
+        &ckpt,
+        "--episodes",
+        "2",
+        "--max-steps",
+        "16",
+        "--strip",
+        "1",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("mean max coverage") && stdout.contains("rust"),
+        "{stdout}"
+    );
+    assert!(out.join("eval.json").exists() && out.join("strip.png").exists());
+    let (code, stdout, err) = arpc(&[
+        "eval",
+        &ckpt,
+        "--episodes",
+        "1",
+        "--max-steps",
+        "8",
+        "--json",
+        "--greedy",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(v["episodes"], 1);
+    assert!(v["success_rate"].as_f64().is_some() && v["mean_max_coverage"].as_f64().is_some());
+    // likelihood of demonstration windows, least likely episodes listed
+    let (code, stdout, err) = arpc(&[
+        "score",
+        &ckpt,
+        "--data",
+        data,
+        "--episodes",
+        "3",
+        "--stride",
+        "40",
+        "--worst",
+        "2",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("least likely episodes"), "{stdout}");
+    assert!(stdout.contains("log p per generated token"), "{stdout}");
+    let score: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("score.json")).unwrap()).unwrap();
+    assert_eq!(score["least_likely"].as_array().unwrap().len(), 2);
+    // a file that is not a checkpoint is refused by name
+    let (code, _, err) = arpc(&["eval", "tests/data/tiny_state.arpseq"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("tiny_state.arpseq"), "{err}");
     // the image variant needs the ResNet encoder, which the runtime does not build yet
     let (code, _, err) = arpc(&[
         "train",
@@ -205,4 +264,38 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     ]);
     assert_eq!(code, 1);
     assert!(err.contains("Diffusion Policy data site"), "{err}");
+}
+
+#[cfg(feature = "runtime")]
+#[test]
+fn demo_runs_end_to_end_on_scripted_data_without_the_demonstrations() {
+    let out = std::env::temp_dir().join(format!("arpc-cli-demo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let out_s = out.to_string_lossy().into_owned();
+    let (code, stdout, err) = arpc(&[
+        "demo",
+        "--data",
+        "/nonexistent/pusht.zarr",
+        "--out",
+        &out_s,
+        "--minutes",
+        "0.02",
+        "--episodes",
+        "2",
+        "--scripted-episodes",
+        "3",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        err.contains("diffusion-policy.cs.columbia.edu"),
+        "says where to get the data: {err}"
+    );
+    assert!(err.contains("scripted"), "{err}");
+    assert!(out.join("scripted_pusht.zarr").is_dir());
+    assert!(out.join("train/checkpoint.safetensors").exists());
+    assert!(
+        stdout.contains("success") && stdout.contains("mean max coverage"),
+        "{stdout}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
 }

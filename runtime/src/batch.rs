@@ -195,7 +195,7 @@ impl Sampler {
         }
         Ok(Sampler {
             fields,
-            episodes: vec![0..rows.unwrap_or(0)],
+            episodes: std::iter::once(0..rows.unwrap_or(0)).collect(),
             stats,
         })
     }

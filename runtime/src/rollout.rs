@@ -47,7 +47,8 @@ pub struct EvalOptions {
     pub threads: usize,
     /// Keep frames of the first this many episodes (Rust simulator only).
     pub record: usize,
-    /// Sample with this seed instead of greedy decoding.
+    /// Sample with this seed (mixed with the episode's seed and re-plan
+    /// index), as the reference does at inference; `None` decodes greedily.
     pub sample_seed: Option<u64>,
     /// The simulator.
     pub env: EnvKind,
@@ -61,7 +62,7 @@ impl Default for EvalOptions {
             max_steps: arpc_sim::pusht::MAX_EPISODE_STEPS,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             record: 0,
-            sample_seed: None,
+            sample_seed: Some(0),
             env: EnvKind::Rust,
         }
     }

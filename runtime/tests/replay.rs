@@ -259,17 +259,31 @@ fn written_replay_buffers_read_back() {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("demo.zarr");
-    let state = arpc_runtime::data::Field { shape: vec![5, 2], data: (0..10).map(|v| v as f32).collect() };
-    let action = arpc_runtime::data::Field { shape: vec![5, 1], data: vec![0.5; 5] };
-    arpc_runtime::data::write_replay_buffer(&path, &[("state", &state), ("action", &action)], &[2, 5]).unwrap();
+    let state = arpc_runtime::data::Field {
+        shape: vec![5, 2],
+        data: (0..10).map(|v| v as f32).collect(),
+    };
+    let action = arpc_runtime::data::Field {
+        shape: vec![5, 1],
+        data: vec![0.5; 5],
+    };
+    arpc_runtime::data::write_replay_buffer(
+        &path,
+        &[("state", &state), ("action", &action)],
+        &[2, 5],
+    )
+    .unwrap();
     let rb = ReplayBuffer::open(&path).unwrap();
     assert_eq!(rb.episode_ends, vec![2, 5]);
     assert_eq!(rb.read("state").unwrap(), state);
     assert_eq!(rb.read("action").unwrap(), action);
     // refuses to overwrite, and a row mismatch is named
-    let err = arpc_runtime::data::write_replay_buffer(&path, &[("state", &state)], &[2, 5]).unwrap_err();
+    let err =
+        arpc_runtime::data::write_replay_buffer(&path, &[("state", &state)], &[2, 5]).unwrap_err();
     assert!(err.to_string().contains("already exists"), "{err}");
-    let err = arpc_runtime::data::write_replay_buffer(&dir.join("b.zarr"), &[("state", &state)], &[2, 6]).unwrap_err();
+    let err =
+        arpc_runtime::data::write_replay_buffer(&dir.join("b.zarr"), &[("state", &state)], &[2, 6])
+            .unwrap_err();
     assert!(err.to_string().contains("`state` has 5 rows"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -59,8 +59,17 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         checkpoint_every: 2,
         out: dir.join(out),
         resume,
+        time_limit: None,
     };
     let device = Device::flex();
+    // a spent time budget stops the run before its first step, still writing a checkpoint
+    let stopped = RunOptions {
+        time_limit: Some(std::time::Duration::ZERO),
+        ..opts("budget", 6, false)
+    };
+    let s = run_on_replay(&ir, &data, &stopped, &device, |_, _, _| {}).unwrap();
+    assert_eq!(s.steps_done, 0);
+    assert!(s.checkpoint.exists());
     run_on_replay(&ir, &data, &opts("whole", 6, false), &device, |_, _, _| {}).unwrap();
     // "killed" after 4 steps (the state of step 4 is on disk), then resumed to 6
     run_on_replay(&ir, &data, &opts("split", 4, false), &device, |_, _, _| {}).unwrap();

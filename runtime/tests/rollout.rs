@@ -99,7 +99,7 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         max_steps: 24,
         threads: 1,
         record: 2,
-        sample_seed: None,
+        sample_seed: Some(5),
         env: EnvKind::Rust,
     };
     let a = evaluate(&p, &sampler.stats, &opts, &device, &|_, _| {}).unwrap();
@@ -132,8 +132,21 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
     for (x, y) in a.iter().zip(&two) {
         assert_eq!(x.trajectory, y.trajectory, "threads change nothing");
     }
-    // The agent moves where the policy says: the trajectories differ by seed.
+    // The agent moves where the policy says: the trajectories differ by seed,
+    // and sampling differs from greedy decoding.
     assert_ne!(a[0].trajectory[24], a[1].trajectory[24]);
+    let greedy = evaluate(
+        &p,
+        &sampler.stats,
+        &EvalOptions {
+            sample_seed: None,
+            ..opts.clone()
+        },
+        &device,
+        &|_, _| {},
+    )
+    .unwrap();
+    assert_ne!(a[0].trajectory, greedy[0].trajectory);
 
     let python = std::env::var("ARPC_PYTHON").unwrap_or_else(|_| "python3".into());
     let gym = evaluate(
