@@ -237,10 +237,10 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let (code, _, err) = arpc(&["eval", "tests/data/tiny_state.arpseq"]);
     assert_eq!(code, 1);
     assert!(err.contains("tiny_state.arpseq"), "{err}");
-    // the image variant needs the ResNet encoder, which the runtime does not build yet
+    // ALOHA's transformer encoder (`act`) is not built by the runtime yet
     let (code, _, err) = arpc(&[
         "train",
-        "specs/pusht.arpseq",
+        "specs/aloha.arpseq",
         "--data",
         data,
         "--out",
@@ -250,7 +250,7 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     ]);
     assert_eq!(code, 1);
     assert!(
-        err.contains("encoder `vision` (resnet18) is not built"),
+        err.contains("(act) is not built by the runtime yet"),
         "{err}"
     );
     // a missing dataset says where to get it

@@ -21,6 +21,10 @@ use arpc_compiler::spec::{DataOp, Norm, Source};
 use std::collections::BTreeMap;
 use std::ops::Range;
 
+/// The encoder architectures the runtime builds (whose observations the
+/// sampler therefore reads).
+pub const BUILT_ENCODERS: [&str; 2] = ["mlp", "resnet18"];
+
 /// A stream of steps with per-step values.
 #[derive(Clone, Debug)]
 struct Stream {
@@ -154,7 +158,11 @@ impl Sampler {
                 _ => {}
             }
         }
-        for c in ir.contexts.iter().filter(|c| c.arch == "mlp") {
+        for c in ir
+            .contexts
+            .iter()
+            .filter(|c| BUILT_ENCODERS.contains(&c.arch.as_str()))
+        {
             for o in &c.inputs {
                 if let Some(Source::Data(f)) = ir
                     .observations
@@ -336,7 +344,9 @@ impl Sampler {
     /// An observation's frames `[frames, values]` (row-major) at step
     /// `current` of `episode`: the last `frames` steps (the episode's first
     /// step repeated before its start), min-max normalised with the dataset's
-    /// statistics, as Diffusion Policy normalises low-dimensional observations.
+    /// statistics, as Diffusion Policy normalises low-dimensional
+    /// observations. `rgb` frames are returned as stored (0..255): the image
+    /// encoder scales them, as Diffusion Policy's fixed image range does.
     pub fn observation(
         &self,
         ir: &Ir,
@@ -370,6 +380,13 @@ impl Sampler {
             }
             stream.shape = shape;
             prefix.push(op.clone());
+        }
+        if ir
+            .observations
+            .iter()
+            .any(|o| o.name == name && o.kind == "rgb")
+        {
+            return Ok(stream.steps.concat());
         }
         let st = self.stats.get(&Self::key(&field, &prefix)).ok_or_else(|| {
             RuntimeError::Input(format!("no statistics for the observation `{name}`"))

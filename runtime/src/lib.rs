@@ -24,6 +24,7 @@ pub mod sample;
 pub mod spec;
 pub mod synthetic;
 pub mod train;
+pub mod vision;
 
 /// The burn version the runtime is built on, for callers that hold its tensors.
 pub use burn;

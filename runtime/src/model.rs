@@ -209,8 +209,10 @@ pub struct Cct {
     pub layer_norms: Vec<LayerNorm>,
     /// Embedding dropout.
     pub embd_drop: Dropout,
-    /// Observation encoders the runtime builds (`mlp`), by `ModelSpec::encoders` order.
+    /// The `mlp` observation encoders, in `ModelSpec::encoders` order.
     pub encoders: Vec<Mlp>,
+    /// The `resnet18` image encoders, in `ModelSpec::encoders` order.
+    pub image_encoders: Vec<crate::vision::ResNetEncoder>,
 }
 
 /// How a fresh model is initialised.
@@ -510,9 +512,24 @@ impl Cct {
             final_ln,
             layer_norms,
             embd_drop: DropoutConfig::new(dropout).init(),
+            image_encoders: spec
+                .encoders
+                .iter()
+                .filter_map(|e| match e.kind {
+                    crate::spec::EncoderKind::ResNet18 {
+                        keypoints,
+                        features,
+                        ..
+                    } => Some(crate::vision::ResNetEncoder::new(
+                        keypoints, features, e.dim, device,
+                    )),
+                    crate::spec::EncoderKind::Mlp => None,
+                })
+                .collect(),
             encoders: spec
                 .encoders
                 .iter()
+                .filter(|e| e.kind == crate::spec::EncoderKind::Mlp)
                 .map(|e| {
                     let input = if e.tokens == 1 {
                         e.in_dim * e.frames

@@ -93,7 +93,8 @@ impl Policy {
         observations: &std::collections::HashMap<String, Tensor<3>>,
         mut contexts: Contexts,
     ) -> Result<Contexts> {
-        for (e, mlp) in self.spec.encoders.iter().zip(&self.model.encoders) {
+        let (mut mlps, mut images) = (self.model.encoders.iter(), self.model.image_encoders.iter());
+        for e in &self.spec.encoders {
             let o = observations.get(&e.observation).ok_or_else(|| {
                 RuntimeError::Input(format!(
                     "the encoder `{}` needs the observation `{}`",
@@ -107,12 +108,32 @@ impl Policy {
                     e.observation, e.name, e.frames, e.in_dim
                 )));
             }
-            let x = if e.tokens == 1 {
-                o.clone().reshape([b, 1, f * v])
-            } else {
-                o.clone()
+            let missing = || RuntimeError::InvalidIr(format!("encoder `{}` was not built", e.name));
+            let tokens = match e.kind {
+                crate::spec::EncoderKind::Mlp => {
+                    let mlp = mlps.next().ok_or_else(missing)?;
+                    let x = if e.tokens == 1 {
+                        o.clone().reshape([b, 1, f * v])
+                    } else {
+                        o.clone()
+                    };
+                    mlp.forward_tanh(x)
+                }
+                crate::spec::EncoderKind::ResNet18 {
+                    height,
+                    width,
+                    crop,
+                    ..
+                } => images.next().ok_or_else(missing)?.forward(
+                    o.clone(),
+                    crate::vision::Frame {
+                        height,
+                        width,
+                        crop,
+                    },
+                ),
             };
-            contexts.tokens.insert(e.name.clone(), mlp.forward_tanh(x));
+            contexts.tokens.insert(e.name.clone(), tokens);
         }
         Ok(contexts)
     }

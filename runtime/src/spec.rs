@@ -60,6 +60,8 @@ pub struct ModelSpec {
 pub struct EncoderSpec {
     /// Context name.
     pub name: String,
+    /// The network.
+    pub kind: EncoderKind,
     /// The observation it reads.
     pub observation: String,
     /// Values per frame.
@@ -70,6 +72,30 @@ pub struct EncoderSpec {
     pub tokens: usize,
     /// Token width.
     pub dim: usize,
+}
+
+/// The encoder networks the runtime builds.
+#[derive(Clone, Debug, PartialEq)]
+pub enum EncoderKind {
+    /// `mlp`: a two-layer perceptron per frame (or over all frames).
+    Mlp,
+    /// `resnet18(crop C, spatial_softmax K, features F)`: robomimic's visual
+    /// core as Diffusion Policy and ARP use it for Push-T: a ResNet-18 trunk
+    /// with GroupNorm (`replace_bn_with_gn`), on the centre `C x C` crop of
+    /// each `[H, W, 3]` frame scaled to `[-1, 1]`, then a spatial softmax of
+    /// `K` keypoints, `Linear(2K, F)`, and ARP's `Linear(F, dim)` to one token
+    /// per frame.
+    ResNet18 {
+        /// Frame height and width.
+        height: usize,
+        width: usize,
+        /// Centre crop side.
+        crop: usize,
+        /// Spatial-softmax keypoints.
+        keypoints: usize,
+        /// Feature width before the token projection.
+        features: usize,
+    },
 }
 
 fn to_usize(v: u64, what: &str) -> Result<usize> {
@@ -107,7 +133,11 @@ impl ModelSpec {
         }
         let value_width = tokens.iter().map(|t| t.dim).max().unwrap_or(1).max(1);
         let mut encoders = Vec::new();
-        for c in ir.contexts.iter().filter(|c| c.arch == "mlp") {
+        for c in ir
+            .contexts
+            .iter()
+            .filter(|c| c.arch == "mlp" || c.arch == "resnet18")
+        {
             let (Some([t, w]), Some(obs)) = (c.tokens, c.inputs.first()) else {
                 continue;
             };
@@ -130,8 +160,57 @@ impl ModelSpec {
                     c.name
                 )));
             }
+            let kind = if c.arch == "resnet18" {
+                let setting = |k: &str, default: u64| -> Result<usize> {
+                    match c.settings.get(k) {
+                        None => to_usize(default, k),
+                        Some(v) => v
+                            .as_f64()
+                            .filter(|x| *x >= 1.0 && x.fract() == 0.0)
+                            .map(|x| x as usize)
+                            .ok_or_else(|| {
+                                RuntimeError::Unsupported(format!(
+                                    "encoder `{}`: `{k}` must be a positive whole number, not {v}",
+                                    c.name
+                                ))
+                            }),
+                    }
+                };
+                let (height, width) = match o.shape.as_slice() {
+                    [h, w, 3] => (to_usize(*h, "height")?, to_usize(*w, "width")?),
+                    other => {
+                        return Err(RuntimeError::Unsupported(format!(
+                            "encoder `{}` reads `{obs}` of shape {other:?}; resnet18 reads rgb[H, W] frames",
+                            c.name
+                        )));
+                    }
+                };
+                let crop = setting("crop", height.min(width) as u64)?;
+                if crop > height.min(width) {
+                    return Err(RuntimeError::Unsupported(format!(
+                        "encoder `{}` crops {crop} x {crop} from {height} x {width} frames",
+                        c.name
+                    )));
+                }
+                if tokens_out != frames {
+                    return Err(RuntimeError::Unsupported(format!(
+                        "the resnet18 encoder `{}` makes one token per frame ({frames}), not {tokens_out}",
+                        c.name
+                    )));
+                }
+                EncoderKind::ResNet18 {
+                    height,
+                    width,
+                    crop,
+                    keypoints: setting("spatial_softmax", 32)?,
+                    features: setting("features", 64)?,
+                }
+            } else {
+                EncoderKind::Mlp
+            };
             encoders.push(EncoderSpec {
                 name: c.name.clone(),
+                kind,
                 observation: obs.clone(),
                 in_dim,
                 frames,

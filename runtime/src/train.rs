@@ -380,6 +380,16 @@ pub fn run_on_replay(
     mut progress: impl FnMut(u64, &StepReport, f64),
 ) -> Result<RunSummary> {
     use std::io::Write;
+    for c in &ir.contexts {
+        if !crate::batch::BUILT_ENCODERS.contains(&c.arch.as_str()) {
+            return Err(RuntimeError::Unsupported(format!(
+                "the encoder `{}` ({}) is not built by the runtime yet; it builds {}",
+                c.name,
+                c.arch,
+                crate::batch::BUILT_ENCODERS.join(" and ")
+            )));
+        }
+    }
     let rb = crate::data::ReplayBuffer::open(data)?;
     let sampler = crate::batch::Sampler::new(ir, 0, &rb)?;
     let device = if device.is_autodiff() {
@@ -389,14 +399,6 @@ pub fn run_on_replay(
     };
     device.seed(ir.train.seed);
     let mut policy = Policy::new(ir, &crate::model::InitOptions::default(), &device)?;
-    for c in &ir.contexts {
-        if !policy.spec.encoders.iter().any(|e| e.name == c.name) {
-            return Err(RuntimeError::Unsupported(format!(
-                "the encoder `{}` ({}) is not built by the runtime yet; train a spec whose encoders are `mlp` (e.g. specs/pusht_state.arpseq)",
-                c.name, c.arch
-            )));
-        }
-    }
     let plan = policy.plan(0)?;
     let anchors = sampler.anchors(16, 1, 7);
     if anchors.is_empty() {

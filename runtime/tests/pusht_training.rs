@@ -84,3 +84,112 @@ fn pusht_state_policy_learns_from_the_real_demonstrations() {
         .to_string();
     assert!(err.contains("state"), "{err}");
 }
+
+/// The image variant: frames rendered by the simulator along scripted
+/// episodes, written as a replay buffer, through the ResNet encoder; a few
+/// steps on one batch lower the loss and move the encoder's weights.
+#[test]
+fn pusht_image_policy_trains_through_the_resnet_encoder() {
+    use arpc_runtime::batch::inputs;
+    use arpc_runtime::data::{Field, write_replay_buffer};
+    let (_, ir) = shipped_specs()
+        .into_iter()
+        .find(|(n, _)| n == "pusht")
+        .unwrap();
+    let mut ir = shrink(&ir, 16);
+    ir.train.warmup = 0;
+    if let arpc_compiler::spec::Optimizer::Adamw { lr, .. } = &mut ir.train.optimizer {
+        *lr = 1e-3;
+    }
+    // a small crop keeps the debug-build test fast; the spec's 84 is the default
+    ir.contexts[0]
+        .settings
+        .insert("crop".into(), serde_json::json!(32));
+    let (mut img, mut state, mut action, mut ends) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for seed in 0..2u64 {
+        let mut env = arpc_sim::PushT::reset(seed).unwrap();
+        for _ in 0..20 {
+            let obs = env.observation();
+            let a = arpc_sim::expert::act(&obs).unwrap_or([obs[0], obs[1]]);
+            img.extend(
+                arpc_sim::render::observation(&env)
+                    .data
+                    .iter()
+                    .map(|&v| f32::from(v)),
+            );
+            state.extend(obs.iter().map(|&v| v as f32));
+            action.extend(a.iter().map(|&v| v as f32));
+            env.step(a).unwrap();
+        }
+        ends.push(state.len() / 5);
+    }
+    let rows = state.len() / 5;
+    let dir = std::env::temp_dir().join(format!("arpc-img-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("rendered.zarr");
+    write_replay_buffer(
+        &path,
+        &[
+            (
+                "img",
+                &Field {
+                    shape: vec![rows, 96, 96, 3],
+                    data: img,
+                },
+            ),
+            (
+                "state",
+                &Field {
+                    shape: vec![rows, 5],
+                    data: state,
+                },
+            ),
+            (
+                "action",
+                &Field {
+                    shape: vec![rows, 2],
+                    data: action,
+                },
+            ),
+        ],
+        &ends,
+    )
+    .unwrap();
+    let rb = ReplayBuffer::open(&path).unwrap();
+    let sampler = Sampler::new(&ir, 0, &rb).unwrap();
+    let device = Device::flex().autodiff();
+    device.seed(0);
+    let mut p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
+    assert_eq!(p.model.image_encoders.len(), 1);
+    let plan = p.plan(0).unwrap();
+    let anchors: Vec<(usize, usize)> = sampler
+        .anchors(16, 1, 7)
+        .into_iter()
+        .step_by(7)
+        .take(3)
+        .collect();
+    let before = p.model.image_encoders[0].conv1.weight.val().into_data();
+    let mut optim = optimizer(&ir.train).unwrap();
+    let mut losses = Vec::new();
+    for step in 0..4 {
+        let inp = inputs(&p, &sampler, &plan, 0, &anchors, &device).unwrap();
+        let r = train_step(
+            &mut p,
+            &mut optim,
+            &plan,
+            inp.values,
+            &inp.contexts,
+            Some(inp.weights),
+            step,
+            4,
+        )
+        .unwrap();
+        losses.push(r.loss);
+    }
+    assert!(losses[3] < losses[0], "loss {losses:?}");
+    let after = p.model.image_encoders[0].conv1.weight.val().into_data();
+    assert_ne!(before, after, "the encoder is trained");
+    let _ = std::fs::remove_dir_all(&dir);
+}

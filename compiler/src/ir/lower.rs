@@ -140,6 +140,11 @@ pub fn lower(spec: &Spec) -> Result<Ir, Vec<LowerError>> {
             inputs: e.inputs.iter().map(|i| i.value.clone()).collect(),
             tokens: e.tokens.map(|(n, d)| [n, d]),
             map: e.map.map(|(c, h, w)| [c, h, w]),
+            settings: e
+                .settings
+                .iter()
+                .map(|(k, v)| (k.clone(), serde_json::to_value(v).unwrap_or_default()))
+                .collect(),
         })
         .collect();
     if !errors.is_empty() {

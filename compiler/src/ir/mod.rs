@@ -213,6 +213,9 @@ pub struct ContextIr {
     pub tokens: Option<[u64; 2]>,
     /// Feature map `(C, H, W)`.
     pub map: Option<[u64; 3]>,
+    /// The architecture's settings as written (`crop 84` → `{"crop": 84}`).
+    #[serde(default)]
+    pub settings: std::collections::BTreeMap<String, serde_json::Value>,
 }
 
 /// One stage / branch path.
