@@ -21,11 +21,6 @@ impl Canvas {
         }
     }
 
-    /// A canvas holding an existing RGB image.
-    pub fn from_rgb(w: usize, h: usize, px: Vec<u8>) -> Self {
-        Canvas { w, h, px }
-    }
-
     pub fn put(&mut self, x: usize, y: usize, c: Rgb) {
         if x < self.w && y < self.h {
             let i = (y * self.w + x) * 3;
@@ -47,7 +42,7 @@ impl Canvas {
         self.text_in(x, y, s, TEXT);
     }
 
-    pub fn text_in(&mut self, x: usize, y: usize, s: &str, c: Rgb) {
+    fn text_in(&mut self, x: usize, y: usize, s: &str, c: Rgb) {
         for (k, ch) in s.chars().enumerate() {
             let glyph = BASIC_LEGACY.get(ch as usize).copied().unwrap_or([0; 8]);
             for (row, bits) in glyph.iter().enumerate() {

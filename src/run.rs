@@ -82,9 +82,13 @@ pub struct EvalArgs {
     /// Output folder for eval.json and strip.png (default: the checkpoint's folder).
     #[arg(long)]
     pub out: Option<String>,
-    /// Episodes drawn in strip.png (0: none).
+    /// Draw the first N episodes in strip.png (0: none).
     #[arg(long, default_value_t = 4)]
     pub strip: usize,
+    /// Draw these episodes instead (indices from 0, comma-separated, e.g.
+    /// the failures listed in eval.json).
+    #[arg(long, value_delimiter = ',')]
+    pub strip_episodes: Vec<usize>,
     /// Decode greedily (argmax / Gaussian means) instead of sampling. The
     /// reference samples at inference (`sample: True`), so sampling is the default.
     #[arg(long)]
@@ -339,7 +343,11 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
         threads: args
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-        record: args.strip,
+        record: if args.strip_episodes.is_empty() {
+            (0..args.strip).collect()
+        } else {
+            args.strip_episodes.clone()
+        },
         sample_seed: (!args.greedy).then_some(args.sample_seed),
         env: match args.env {
             EnvChoice::Rust => EnvKind::Rust,
@@ -392,17 +400,62 @@ fn evaluate_and_write(
             .as_bytes(),
     )?;
     eprintln!("per-episode results: {}", path.display());
-    if let Some(img) = rollout::strip(&results, 6) {
-        let png = Canvas::from_rgb(img.width, img.height, img.data).encode()?;
+    if let Some(png) = strip(&results, 6) {
         let path = out.join("strip.png");
-        write_file(&path, &png)?;
+        write_file(&path, &png?)?;
         eprintln!(
-            "episode strip (rows: the first {} episodes; dots: the plan and the executed actions): {}",
-            opts.record.min(opts.episodes),
+            "episode strip (a row per recorded episode; red: the executed actions, orange: the other generated values, waypoints included): {}",
             path.display()
         );
     }
     Ok(summary)
+}
+
+/// The recorded episodes as one PNG: a row per episode (its seed, outcome
+/// and max coverage on the left), `columns` re-plans spread over it, each
+/// with its step number.
+fn strip(results: &[rollout::EpisodeResult], columns: usize) -> Option<Result<Vec<u8>, String>> {
+    let rows: Vec<&rollout::EpisodeResult> =
+        results.iter().filter(|r| !r.frames.is_empty()).collect();
+    let first = rows.first()?.frames.first()?;
+    let (fw, fh) = (first.image.width, first.image.height);
+    let (label, gap, title) = (120, 4, 14);
+    let columns = columns.max(1);
+    let mut cv = Canvas::new(
+        label + columns * (fw + gap) + gap,
+        rows.len() * (fh + gap + title) + gap,
+    );
+    for (ri, r) in rows.iter().enumerate() {
+        let oy = gap + ri * (fh + gap + title);
+        cv.text(4, oy + title + 4, &format!("seed {}", r.seed));
+        cv.text(
+            4,
+            oy + title + 18,
+            if r.success { "success" } else { "no success" },
+        );
+        cv.text(
+            4,
+            oy + title + 32,
+            &format!("max cov {:.3}", r.max_coverage),
+        );
+        let n = r.frames.len();
+        for c in 0..columns.min(n) {
+            let idx = if columns.min(n) == 1 {
+                n - 1
+            } else {
+                c * (n - 1) / (columns.min(n) - 1)
+            };
+            let f = &r.frames[idx];
+            let ox = label + gap + c * (fw + gap);
+            cv.text(ox, oy + 2, &format!("step {}", f.step));
+            for y in 0..fh {
+                for x in 0..fw {
+                    cv.put(ox + x, oy + title + y, f.image.get(x, y));
+                }
+            }
+        }
+    }
+    Some(cv.encode())
 }
 
 /// `arpc score`.
@@ -675,7 +728,7 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
     let (policy, stats, device) = load(&summary.checkpoint.to_string_lossy(), "flex")?;
     let eval_opts = EvalOptions {
         episodes: args.episodes,
-        record: 4,
+        record: (0..4).collect(),
         sample_seed: Some(0),
         ..EvalOptions::default()
     };

@@ -45,8 +45,8 @@ pub struct EvalOptions {
     pub max_steps: usize,
     /// Worker threads (each with its own environment).
     pub threads: usize,
-    /// Keep frames of the first this many episodes (Rust simulator only).
-    pub record: usize,
+    /// Keep frames of these episodes (indices from 0; Rust simulator only).
+    pub record: Vec<usize>,
     /// Sample with this seed (mixed with the episode's seed and re-plan
     /// index), as the reference does at inference; `None` decodes greedily.
     pub sample_seed: Option<u64>,
@@ -61,16 +61,18 @@ impl Default for EvalOptions {
             seed: 100_000,
             max_steps: arpc_sim::pusht::MAX_EPISODE_STEPS,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
-            record: 0,
+            record: Vec::new(),
             sample_seed: Some(0),
             env: EnvKind::Rust,
         }
     }
 }
 
-/// One recorded control step.
+/// One recorded re-plan.
 #[derive(Clone, Debug)]
 pub struct Frame {
+    /// Control steps taken before it.
+    pub step: usize,
     /// The scene (192 x 192) with the latest plan drawn on it.
     pub image: Image,
 }
@@ -419,7 +421,7 @@ impl Controller<'_> {
     }
 }
 
-fn frame(sim: &PushT, decision: &Decision) -> Frame {
+fn frame(sim: &PushT, decision: &Decision, step: usize) -> Frame {
     let mut img = render::canvas(sim);
     for p in &decision.plan {
         img.fill_circle([p[0], p[1]], 7.0, [230, 120, 30]);
@@ -428,6 +430,7 @@ fn frame(sim: &PushT, decision: &Decision) -> Frame {
         img.fill_circle([p[0], p[1]], 4.0, [200, 30, 30]);
     }
     Frame {
+        step,
         image: img.resize_linear(192, 192),
     }
 }
@@ -469,7 +472,7 @@ fn run_episode(
         let decision = ctl.decide(&history, gen_seed)?;
         result.replans += 1;
         if record && let Some(sim) = env.sim() {
-            result.frames.push(frame(sim, &decision));
+            result.frames.push(frame(sim, &decision, result.steps));
         }
         for &a in &decision.actions {
             let o = env.step(a)?;
@@ -551,7 +554,7 @@ pub fn evaluate(
                         match &opts.env {
                             EnvKind::Rust => {
                                 let mut env = PushT::reset(seed).map_err(sim_err)?;
-                                run_episode(&ctl, &mut env, seed, opts, k < opts.record)
+                                run_episode(&ctl, &mut env, seed, opts, opts.record.contains(&k))
                             }
                             EnvKind::Gym { python } => {
                                 if gym.is_none() {
@@ -580,37 +583,4 @@ pub fn evaluate(
             r.unwrap_or_else(|| Err(RuntimeError::Io(format!("episode {k} did not run"))))
         })
         .collect()
-}
-
-/// A PNG-ready strip: one row per recorded episode, `columns` frames each
-/// (evenly spaced over the episode), as one RGB image.
-pub fn strip(results: &[EpisodeResult], columns: usize) -> Option<Image> {
-    let rows: Vec<&EpisodeResult> = results.iter().filter(|r| !r.frames.is_empty()).collect();
-    let first = rows.first()?.frames.first()?;
-    let (fw, fh) = (first.image.width, first.image.height);
-    let columns = columns.max(1);
-    let gap = 4;
-    let mut out = Image::new(
-        columns * (fw + gap) + gap,
-        rows.len() * (fh + gap) + gap,
-        [40, 40, 40],
-    );
-    for (ri, r) in rows.iter().enumerate() {
-        let n = r.frames.len();
-        for c in 0..columns {
-            let idx = if columns == 1 {
-                n - 1
-            } else {
-                c * (n - 1) / (columns - 1)
-            };
-            let img = &r.frames[idx.min(n - 1)].image;
-            let (ox, oy) = (gap + c * (fw + gap), gap + ri * (fh + gap));
-            for y in 0..fh {
-                for x in 0..fw {
-                    out.put((ox + x) as i64, (oy + y) as i64, img.get(x, y));
-                }
-            }
-        }
-    }
-    Some(out)
 }

@@ -91,7 +91,6 @@ fn pusht_state_policy_learns_from_the_real_demonstrations() {
 #[test]
 fn pusht_image_policy_trains_through_the_resnet_encoder() {
     use arpc_runtime::batch::inputs;
-    use arpc_runtime::data::{Field, write_replay_buffer};
     let (_, ir) = shipped_specs()
         .into_iter()
         .find(|(n, _)| n == "pusht")
@@ -105,58 +104,8 @@ fn pusht_image_policy_trains_through_the_resnet_encoder() {
     ir.contexts[0]
         .settings
         .insert("crop".into(), serde_json::json!(32));
-    let (mut img, mut state, mut action, mut ends) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for seed in 0..2u64 {
-        let mut env = arpc_sim::PushT::reset(seed).unwrap();
-        for _ in 0..20 {
-            let obs = env.observation();
-            let a = arpc_sim::expert::act(&obs).unwrap_or([obs[0], obs[1]]);
-            img.extend(
-                arpc_sim::render::observation(&env)
-                    .data
-                    .iter()
-                    .map(|&v| f32::from(v)),
-            );
-            state.extend(obs.iter().map(|&v| v as f32));
-            action.extend(a.iter().map(|&v| v as f32));
-            env.step(a).unwrap();
-        }
-        ends.push(state.len() / 5);
-    }
-    let rows = state.len() / 5;
     let dir = std::env::temp_dir().join(format!("arpc-img-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("rendered.zarr");
-    write_replay_buffer(
-        &path,
-        &[
-            (
-                "img",
-                &Field {
-                    shape: vec![rows, 96, 96, 3],
-                    data: img,
-                },
-            ),
-            (
-                "state",
-                &Field {
-                    shape: vec![rows, 5],
-                    data: state,
-                },
-            ),
-            (
-                "action",
-                &Field {
-                    shape: vec![rows, 2],
-                    data: action,
-                },
-            ),
-        ],
-        &ends,
-    )
-    .unwrap();
+    let path = rendered_replay_buffer(&dir, 2, 20);
     let rb = ReplayBuffer::open(&path).unwrap();
     let sampler = Sampler::new(&ir, 0, &rb).unwrap();
     let device = Device::flex().autodiff();

@@ -12,7 +12,7 @@ mod common;
 
 use arpc_runtime::batch::Sampler;
 use arpc_runtime::data::ReplayBuffer;
-use arpc_runtime::rollout::{EnvKind, EvalOptions, EvalSummary, evaluate, strip};
+use arpc_runtime::rollout::{EnvKind, EvalOptions, EvalSummary, evaluate};
 use arpc_runtime::{InitOptions, Policy};
 use burn::prelude::*;
 use common::*;
@@ -98,7 +98,7 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         seed: 100_000,
         max_steps: 24,
         threads: 1,
-        record: 2,
+        record: vec![0, 1],
         sample_seed: Some(5),
         env: EnvKind::Rust,
     };
@@ -115,8 +115,11 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
     }
     assert_eq!(a[0].frames.len(), 3);
     assert!(a[2].frames.is_empty());
-    let img = strip(&a, 3).unwrap();
-    assert_eq!((img.width, img.height), (3 * 196 + 4, 2 * 196 + 4));
+    assert_eq!(a[0].frames[1].step, 8);
+    assert_eq!(
+        (a[0].frames[0].image.width, a[0].frames[0].image.height),
+        (192, 192)
+    );
 
     let two = evaluate(
         &p,
@@ -154,7 +157,7 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         &sampler.stats,
         &EvalOptions {
             env: EnvKind::Gym { python },
-            record: 0,
+            record: Vec::new(),
             ..opts.clone()
         },
         &device,
@@ -185,4 +188,39 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         ("rust", 3, 0.0)
     );
     assert!((s.mean_steps - 24.0).abs() < 1e-12);
+}
+
+#[test]
+fn image_policies_run_closed_loop_on_rendered_frames() {
+    let (_, ir) = shipped_specs()
+        .into_iter()
+        .find(|(n, _)| n == "pusht")
+        .unwrap();
+    let mut ir = shrink(&ir, 16);
+    ir.contexts[0]
+        .settings
+        .insert("crop".into(), serde_json::json!(32));
+    let dir = std::env::temp_dir().join(format!("arpc-img-eval-{}", std::process::id()));
+    let rb = ReplayBuffer::open(&rendered_replay_buffer(&dir, 1, 12)).unwrap();
+    let sampler = Sampler::new(&ir, 0, &rb).unwrap();
+    let device = Device::flex();
+    let p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
+    let opts = EvalOptions {
+        episodes: 1,
+        max_steps: 16,
+        threads: 1,
+        ..EvalOptions::default()
+    };
+    let r = evaluate(&p, &sampler.stats, &opts, &device, &|_, _| {}).unwrap();
+    assert_eq!((r[0].steps, r[0].replans), (16, 2));
+    // the frames reach the encoder: gym-pusht cannot serve them over the state protocol
+    let gym = EvalOptions {
+        env: EnvKind::Gym {
+            python: "python3".into(),
+        },
+        ..opts
+    };
+    let err = evaluate(&p, &sampler.stats, &gym, &device, &|_, _| {}).unwrap_err();
+    assert!(err.to_string().contains("Rust simulator only"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

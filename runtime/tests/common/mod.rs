@@ -464,3 +464,62 @@ pub fn shrink(ir: &Ir, dim: u64) -> Ir {
     }
     ir
 }
+
+/// A small replay buffer of scripted-pusher episodes with the simulator's
+/// 96 x 96 renders (`img`, `state`, `action`), written under `dir` (replaced).
+#[allow(dead_code, reason = "shared by some of the test binaries")]
+pub fn rendered_replay_buffer(dir: &std::path::Path, episodes: u64, steps: usize) -> PathBuf {
+    use arpc_runtime::data::{Field, write_replay_buffer};
+    let (mut img, mut state, mut action, mut ends) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for seed in 0..episodes {
+        let mut env = arpc_sim::PushT::reset(seed).unwrap();
+        for _ in 0..steps {
+            let obs = env.observation();
+            let a = arpc_sim::expert::act(&obs).unwrap_or([obs[0], obs[1]]);
+            img.extend(
+                arpc_sim::render::observation(&env)
+                    .data
+                    .iter()
+                    .map(|&v| f32::from(v)),
+            );
+            state.extend(obs.iter().map(|&v| v as f32));
+            action.extend(a.iter().map(|&v| v as f32));
+            env.step(a).unwrap();
+        }
+        ends.push(state.len() / 5);
+    }
+    let rows = state.len() / 5;
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::create_dir_all(dir).unwrap();
+    let path = dir.join("rendered.zarr");
+    write_replay_buffer(
+        &path,
+        &[
+            (
+                "img",
+                &Field {
+                    shape: vec![rows, 96, 96, 3],
+                    data: img,
+                },
+            ),
+            (
+                "state",
+                &Field {
+                    shape: vec![rows, 5],
+                    data: state,
+                },
+            ),
+            (
+                "action",
+                &Field {
+                    shape: vec![rows, 2],
+                    data: action,
+                },
+            ),
+        ],
+        &ends,
+    )
+    .unwrap();
+    path
+}
