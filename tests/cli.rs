@@ -299,3 +299,74 @@ fn demo_runs_end_to_end_on_scripted_data_without_the_demonstrations() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `arpc train` killed (SIGKILL) in the middle of a run and resumed ends with
+/// the checkpoint of an uninterrupted run: every tensor bit for bit, the same
+/// metadata (burn-store writes the header's keys in a per-process order, so
+/// the files are compared by content, not byte by byte).
+#[cfg(feature = "runtime")]
+#[test]
+fn a_killed_training_run_resumes_bit_for_bit() {
+    let root = std::env::temp_dir().join(format!("arpc-cli-kill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let data = "../shared/data/pusht/pusht_cchi_v7_replay.zarr";
+    let args = |out: &std::path::Path| -> Vec<String> {
+        [
+            "train",
+            "tests/data/tiny_state.arpseq",
+            "--data",
+            data,
+            "--out",
+            &out.to_string_lossy(),
+            "--steps",
+            "8",
+            "--batch",
+            "4",
+            "--checkpoint-every",
+            "2",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let whole = root.join("whole");
+    let (code, _, err) = arpc(&args(&whole).iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(code, 0, "{err}");
+    let killed = root.join("killed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_arpc"))
+        .args(args(&killed))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // wait for a saved state, then kill without warning
+    let latest = killed.join("train_state/latest");
+    let t0 = std::time::Instant::now();
+    while !latest.exists() && t0.elapsed() < std::time::Duration::from_secs(120) {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    let _ = child.wait();
+    let at = std::fs::read_to_string(&latest).unwrap();
+    let done: u64 = at.trim().trim_start_matches("step-").parse().unwrap();
+    assert!(done < 8, "the kill came before the end (state {at})");
+    let mut resume = args(&killed);
+    resume.push("--resume".into());
+    let (code, _, err) = arpc(&resume.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(code, 0, "{err}");
+    let read = |dir: &std::path::Path| {
+        arpc_runtime::checkpoint::read_safetensors(&dir.join("checkpoint.safetensors")).unwrap()
+    };
+    let (a, b) = (read(&whole), read(&killed));
+    assert_eq!(a.metadata, b.metadata, "resumed from {at}: metadata");
+    assert_eq!(a.tensors.len(), b.tensors.len());
+    for (name, t) in &a.tensors {
+        let u = &b.tensors[name];
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert!(
+            t.shape == u.shape && bits(&t.data) == bits(&u.data),
+            "resumed from {at}: `{name}` differs"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
