@@ -157,12 +157,26 @@ fn fail(e: impl std::fmt::Display, code: u8) -> ExitCode {
     ExitCode::from(code)
 }
 
+/// A progress bar on stderr, hidden when stderr is not a terminal (logs get
+/// status lines instead, where a command prints them).
 fn bar(len: u64, template: &str) -> ProgressBar {
     let pb = ProgressBar::new(len);
     if let Ok(style) = ProgressStyle::with_template(template) {
         pb.set_style(style.progress_chars("=> "));
     }
+    if !std::io::stderr().is_terminal() {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
     pb
+}
+
+fn write_json(path: &Path, json: &serde_json::Value) -> Result<(), String> {
+    write_file(
+        path,
+        serde_json::to_string_pretty(json)
+            .unwrap_or_default()
+            .as_bytes(),
+    )
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), String> {
@@ -229,9 +243,6 @@ fn train_run(
         opts.steps,
         "{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}  eta {eta}",
     );
-    if !tty {
-        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
     let every = (opts.steps / 10).max(1);
     let started = Instant::now();
     let last_line = std::cell::Cell::new(started);
@@ -380,9 +391,6 @@ fn evaluate_and_write(
         opts.episodes as u64,
         "{elapsed_precise} [{bar:30}] {pos}/{len} episodes  eta {eta}",
     );
-    if !std::io::stderr().is_terminal() {
-        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
     let started = Instant::now();
     let results = rollout::evaluate(policy, stats, opts, device, &|done, _| {
         pb.set_position(done as u64)
@@ -393,12 +401,7 @@ fn evaluate_and_write(
     std::fs::create_dir_all(out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
     let json = serde_json::json!({ "summary": summary, "episodes": results });
     let path = out.join("eval.json");
-    write_file(
-        &path,
-        serde_json::to_string_pretty(&json)
-            .unwrap_or_default()
-            .as_bytes(),
-    )?;
+    write_json(&path, &json)?;
     eprintln!("per-episode results: {}", path.display());
     if let Some(png) = strip(&results, 6) {
         let path = out.join("strip.png");
@@ -504,9 +507,6 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
         anchors.len() as u64,
         "{elapsed_precise} [{bar:30}] {pos}/{len} windows  eta {eta}",
     );
-    if !std::io::stderr().is_terminal() {
-        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
     let mut per_ep: Vec<(f64, usize, f64)> = vec![(0.0, 0, 0.0); n_eps];
     for chunk in anchors.chunks(args.batch.max(1)) {
         let inp = inputs(&policy, &sampler, &plan, 0, chunk, &device).map_err(|e| e.to_string())?;
@@ -571,12 +571,7 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
         })).collect::<Vec<_>>(),
     });
     let path = out.join("score.json");
-    write_file(
-        &path,
-        serde_json::to_string_pretty(&json)
-            .unwrap_or_default()
-            .as_bytes(),
-    )?;
+    write_json(&path, &json)?;
     eprintln!("per-episode scores: {}", path.display());
     if args.json {
         return Ok(format!(
@@ -636,9 +631,6 @@ fn scripted_demos(path: &Path, episodes: u64) -> Result<(usize, f64), String> {
         episodes,
         "{elapsed_precise} [{bar:30}] {pos}/{len} scripted episodes",
     );
-    if !std::io::stderr().is_terminal() {
-        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
     let (mut state, mut action, mut ends) = (Vec::new(), Vec::new(), Vec::new());
     let (mut successes, mut coverage) = (0, 0.0);
     for seed in 0..episodes {
