@@ -55,7 +55,8 @@ impl Canvas {
         }
     }
 
-    /// A line from (x0, y0) to (x1, y1), `w` px thick.
+    /// A line from (x0, y0) to (x1, y1), `w` px thick (the loss curve).
+    #[cfg(feature = "runtime")]
     pub fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), w: usize, c: Rgb) {
         let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
         for k in 0..=n {

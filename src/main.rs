@@ -16,6 +16,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 mod canvas;
 mod masks_png;
+#[cfg(feature = "runtime")]
 mod plot;
 #[cfg(feature = "runtime")]
 mod run;
@@ -161,7 +162,6 @@ fn main() -> ExitCode {
     }
 }
 
-#[cfg(feature = "runtime")]
 fn read(path: &str) -> Result<String, ExitCode> {
     std::fs::read_to_string(path).map_err(|e| {
         eprintln!("error: cannot read `{path}`: {e}");

@@ -22,7 +22,9 @@ fn actions(n: usize) -> Vec<[f64; 2]> {
 }
 
 fn main() {
-    let episodes = 20u64;
+    // `cargo test --all-targets` runs this binary without `--bench`: a short smoke run
+    let full = std::env::args().any(|a| a == "--bench");
+    let episodes = if full { 20u64 } else { 1 };
     let acts = actions(300);
     let t = Instant::now();
     let mut n = 0usize;
@@ -36,9 +38,9 @@ fn main() {
     let state_s = t.elapsed().as_secs_f64() / n as f64;
     let t = Instant::now();
     let mut m = 0usize;
-    for seed in 0..2 {
+    for seed in 0..episodes.min(2) {
         let mut env = PushT::reset(seed).unwrap();
-        for a in &acts {
+        for a in acts.iter().take(if full { 300 } else { 10 }) {
             env.step(*a).unwrap();
             std::hint::black_box(arpc_sim::render::observation(&env));
             m += 1;
