@@ -702,6 +702,58 @@ pub fn inputs(
     anchors: &[(usize, usize)],
     device: &burn::prelude::Device,
 ) -> Result<Inputs> {
+    inputs_with(policy, sampler, plan, program, anchors, device, None)
+}
+
+/// [`inputs`] for training: each image frame a `resnet18` encoder reads is
+/// cropped at a random position (drawn from `rng`), as robomimic's
+/// `CropRandomizer` does, instead of the centre that evaluation uses. The
+/// encoder crops the centre, so the frame is shifted by the drawn offset
+/// first; the centre window of the shifted frame is exactly the random
+/// window of the original.
+pub fn training_inputs(
+    policy: &crate::policy::Policy,
+    sampler: &Sampler,
+    plan: &ProgramPlan,
+    program: usize,
+    anchors: &[(usize, usize)],
+    device: &burn::prelude::Device,
+    rng: &mut crate::sample::Rng,
+) -> Result<Inputs> {
+    inputs_with(policy, sampler, plan, program, anchors, device, Some(rng))
+}
+
+/// Shifts each `[h, w, 3]` frame of `frames` so that its centre `crop`
+/// window shows a uniformly drawn `crop` window of the original.
+fn random_crops(frames: &mut [f32], h: usize, w: usize, crop: usize, rng: &mut crate::sample::Rng) {
+    let (my, mx) = ((h - crop) / 2, (w - crop) / 2);
+    let n = h * w * 3;
+    if n == 0 {
+        return;
+    }
+    for frame in frames.chunks_mut(n) {
+        // window origin in the original, uniform over 0..=h-crop
+        let (oy, ox) = (rng.below(h - crop + 1), rng.below(w - crop + 1));
+        let original = frame.to_vec();
+        for y in my..my + crop {
+            for x in mx..mx + crop {
+                let (sy, sx) = (oy + y - my, ox + x - mx);
+                let (d, o) = ((y * w + x) * 3, (sy * w + sx) * 3);
+                frame[d..d + 3].copy_from_slice(&original[o..o + 3]);
+            }
+        }
+    }
+}
+
+fn inputs_with(
+    policy: &crate::policy::Policy,
+    sampler: &Sampler,
+    plan: &ProgramPlan,
+    program: usize,
+    anchors: &[(usize, usize)],
+    device: &burn::prelude::Device,
+    mut augment: Option<&mut crate::sample::Rng>,
+) -> Result<Inputs> {
     use burn::prelude::{Tensor, TensorData};
     let ir = &policy.ir;
     let (l, d, b) = (plan.length, policy.spec.value_width, anchors.len());
@@ -721,7 +773,19 @@ pub fn inputs(
     let weights = Tensor::<2>::from_data(TensorData::new(wts, [b, l]), device);
     let mut obs_t = std::collections::HashMap::new();
     for e in &policy.spec.encoders {
-        let v = obs.remove(&e.observation).unwrap_or_default();
+        let mut v = obs.remove(&e.observation).unwrap_or_default();
+        if let (
+            Some(rng),
+            crate::spec::EncoderKind::ResNet18 {
+                height,
+                width,
+                crop,
+                ..
+            },
+        ) = (augment.as_deref_mut(), &e.kind)
+        {
+            random_crops(&mut v, *height, *width, *crop, rng);
+        }
         obs_t.insert(
             e.observation.clone(),
             Tensor::<3>::from_data(TensorData::new(v, [b, e.frames, e.in_dim]), device),
@@ -733,4 +797,39 @@ pub fn inputs(
         weights,
         contexts,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn random_crops_show_a_window_of_the_original_in_the_centre() {
+        let (h, w, crop) = (8, 10, 4);
+        // value = pixel index, same in the 3 channels; two frames
+        let frame: Vec<f32> = (0..h * w).flat_map(|i| [i as f32; 3]).collect();
+        let mut frames = [frame.clone(), frame.clone()].concat();
+        let mut rng = crate::sample::Rng::new(7);
+        random_crops(&mut frames, h, w, crop, &mut rng);
+        let (my, mx) = ((h - crop) / 2, (w - crop) / 2);
+        for f in frames.chunks(h * w * 3) {
+            let first = f[(my * w + mx) * 3] as usize;
+            let (oy, ox) = (first / w, first % w);
+            assert!(oy <= h - crop && ox <= w - crop);
+            for y in 0..crop {
+                for x in 0..crop {
+                    let got = f[((my + y) * w + mx + x) * 3];
+                    assert_eq!(got as usize, (oy + y) * w + ox + x);
+                }
+            }
+        }
+        // drawn per frame, and over many draws every origin appears
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..400 {
+            let mut f = frame.clone();
+            random_crops(&mut f, h, w, crop, &mut rng);
+            seen.insert(f[(my * w + mx) * 3] as usize);
+        }
+        assert_eq!(seen.len(), (h - crop + 1) * (w - crop + 1));
+    }
 }

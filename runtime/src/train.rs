@@ -488,7 +488,7 @@ pub fn run_on_replay(
             values,
             weights,
             contexts: ctx,
-        } = crate::batch::inputs(&policy, &sampler, &plan, 0, &batch, &device)?;
+        } = crate::batch::training_inputs(&policy, &sampler, &plan, 0, &batch, &device, &mut rng)?;
         let report = train_step(
             &mut policy,
             &mut optim,

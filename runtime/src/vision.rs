@@ -11,10 +11,11 @@
 //! a `[-1, 1]` grid), `Linear(2K, features)`, and ARP's `Linear(features,
 //! dim)`: one token per frame.
 //!
-//! Decision: training crops the centre as evaluation does, where robomimic
-//! crops at random positions while training (an augmentation). A seeded
-//! random crop would need the sampler's generator inside the model; it is
-//! left for later and noted in the README.
+//! The encoder itself always takes the centre crop (evaluation, as robomimic
+//! evaluates). Training crops at random positions as robomimic's
+//! `CropRandomizer` does, per frame: `batch::training_inputs` shifts each
+//! frame so that its centre window is a uniformly drawn window, with the
+//! training step's seeded generator (so a resumed run draws the same crops).
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};

@@ -90,7 +90,7 @@ fn pusht_state_policy_learns_from_the_real_demonstrations() {
 /// steps on one batch lower the loss and move the encoder's weights.
 #[test]
 fn pusht_image_policy_trains_through_the_resnet_encoder() {
-    use arpc_runtime::batch::inputs;
+    use arpc_runtime::batch::training_inputs;
     let (_, ir) = shipped_specs()
         .into_iter()
         .find(|(n, _)| n == "pusht")
@@ -123,7 +123,8 @@ fn pusht_image_policy_trains_through_the_resnet_encoder() {
     let mut optim = optimizer(&ir.train).unwrap();
     let mut losses = Vec::new();
     for step in 0..4 {
-        let inp = inputs(&p, &sampler, &plan, 0, &anchors, &device).unwrap();
+        let mut rng = arpc_runtime::sample::Rng::new(step);
+        let inp = training_inputs(&p, &sampler, &plan, 0, &anchors, &device, &mut rng).unwrap();
         let r = train_step(
             &mut p,
             &mut optim,
