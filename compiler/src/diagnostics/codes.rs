@@ -128,6 +128,7 @@ codes! {
     ExecuteNotGenerated = "ARP1119", "execute-not-generated", Semantic, "`execute` is set on a segment that is never generated";
     NothingGenerated = "ARP1120", "nothing-generated", Semantic, "the sequence has no token that the model predicts";
     TooManyPaths = "ARP1121", "too-many-paths", Semantic, "branches and stages expand to more sequence layouts than the checker follows";
+    HeatmapMapWidth = "ARP1122", "heatmap-map-width", Semantic, "a heatmap head's feature map is not as wide as the model";
     UnusedToken = "ARP2001", "unused-token", Lint, "a token type is declared but no sequence uses it";
     UnusedObservation = "ARP2002", "unused-observation", Lint, "an observation is declared but nothing reads it";
     UnknownLint = "ARP2003", "unknown-lint", Lint, "`allow` names a lint that does not exist";

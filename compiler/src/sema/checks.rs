@@ -289,12 +289,39 @@ impl C<'_> {
                     .help("use `gmm(1)` for a single Gaussian, or more components for a mixture"),
                 ),
                 Head::Heatmap { map, up, .. } => {
-                    let hw = match map {
-                        FeatureMap::Learned { height, width, .. } => Some((*height, *width)),
-                        FeatureMap::Context { name, .. } => {
-                            self.map_context(name, h.span).map(|(_, hh, ww)| (hh, ww))
-                        }
+                    let chw = match map {
+                        FeatureMap::Learned {
+                            channels,
+                            height,
+                            width,
+                        } => Some((*channels, *height, *width)),
+                        FeatureMap::Context { name, .. } => self.map_context(name, h.span),
                     };
+                    let dim = self.spec.model.dim;
+                    if let Some((c, _, _)) = chw
+                        && c != dim
+                    {
+                        self.err(
+                            Diagnostic::new(
+                                Code::HeatmapMapWidth,
+                                h.span,
+                                format!(
+                                    "the heatmap's feature map has {c} channels, but the model is {dim} wide"
+                                ),
+                            )
+                            .label("each map cell is multiplied by the token's output vector")
+                            .with(self.spec.model.span, "the model width")
+                            .help(match map {
+                                FeatureMap::Learned { height, width, .. } => format!(
+                                    "use `map learned[{dim}, {height}, {width}]`, or change the model's `dim`"
+                                ),
+                                FeatureMap::Context { name, .. } => format!(
+                                    "make the encoder `{name}` produce a map of {dim} channels, or change the model's `dim`"
+                                ),
+                            }),
+                        );
+                    }
+                    let hw = chw.map(|(_, hh, ww)| (hh, ww));
                     if let (Some((mh, mw)), TokenKind::Pixel { width, height }) = (hw, kind)
                         && (mh.saturating_mul(*up) != *height || mw.saturating_mul(*up) != *width)
                     {
