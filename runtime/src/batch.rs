@@ -124,6 +124,20 @@ fn is_per_step(op: &DataOp) -> bool {
     )
 }
 
+impl Stream {
+    /// Applies a per-step operation to every step.
+    fn map_steps(&mut self, op: &DataOp) -> Result<()> {
+        let mut shape = self.shape.clone();
+        for st in &mut self.steps {
+            let (v, sh) = per_step(op, st, &self.shape)?;
+            *st = v;
+            shape = sh;
+        }
+        self.shape = shape;
+        Ok(())
+    }
+}
+
 impl Sampler {
     /// The dataset fields a program's bindings (and the observations they
     /// and the runtime-built encoders read) need.
@@ -175,6 +189,42 @@ impl Sampler {
             }
         }
         Ok(names)
+    }
+
+    /// How many of the latest steps a sample anchored at the current step
+    /// reads (the current one included): the deepest `history`, observation
+    /// frames or window start before it. A live episode needs only these.
+    pub fn lookback(ir: &Ir, program: usize) -> Result<usize> {
+        let p = ir
+            .programs
+            .get(program)
+            .ok_or_else(|| RuntimeError::Input(format!("no program {program}")))?;
+        let mut chains = Vec::new();
+        for b in &p.schedule.bindings {
+            chains.push(Self::resolve(ir, b.source.as_ref(), &b.ops)?.1);
+        }
+        for c in ir
+            .contexts
+            .iter()
+            .filter(|c| BUILT_ENCODERS.contains(&c.arch.as_str()))
+        {
+            for o in &c.inputs {
+                chains.push(Self::resolve(ir, Some(&Source::Obs(o.clone())), &[])?.1);
+            }
+        }
+        let back = chains
+            .iter()
+            .flatten()
+            .map(|op| match op {
+                DataOp::History { n } => n.saturating_sub(1),
+                DataOp::Window { start, .. } => u64::try_from(-*start).unwrap_or(0),
+                _ => 0,
+            })
+            .max()
+            .unwrap_or(0);
+        Ok(usize::try_from(back)
+            .unwrap_or(usize::MAX)
+            .saturating_add(1))
     }
 
     /// A sampler over one live episode (a closed-loop rollout): `fields`
@@ -235,7 +285,7 @@ impl Sampler {
             .iter()
             .find(|t| t.name == b.token)
             .ok_or_else(|| RuntimeError::InvalidIr(format!("unknown token `{}`", b.token)))?;
-        let (field, ops) = self.resolve(ir, b.source.as_ref(), &b.ops)?;
+        let (field, ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
         let field = field.unwrap_or_default();
         // the statistics key in force at each op, as `sample` computes them
         let mut prefix: Vec<DataOp> = Vec::new();
@@ -315,7 +365,7 @@ impl Sampler {
         // statistics of each field after the per-step ops that precede a
         // normalisation, and of each normalised token's source
         for b in &p.schedule.bindings {
-            let (field, mut ops) = s.resolve(ir, b.source.as_ref(), &b.ops)?;
+            let (field, mut ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
             let Some(field) = field else { continue };
             // token-level normalisation uses the per-step ops of the whole chain
             ops.retain(|o| is_per_step(o) || matches!(o, DataOp::Normalize { .. }));
@@ -331,7 +381,7 @@ impl Sampler {
         }
         for c in ir.contexts.iter().filter(|c| c.arch == "mlp") {
             for o in &c.inputs {
-                let (field, ops) = s.resolve(ir, Some(&Source::Obs(o.clone())), &[])?;
+                let (field, ops) = Self::resolve(ir, Some(&Source::Obs(o.clone())), &[])?;
                 if let Some(field) = field {
                     let prefix: Vec<DataOp> = ops.into_iter().filter(is_per_step).collect();
                     s.stats_for(&field, &prefix)?;
@@ -354,7 +404,7 @@ impl Sampler {
         episode: usize,
         current: usize,
     ) -> Result<Vec<f32>> {
-        let (field, ops) = self.resolve(ir, Some(&Source::Obs(name.to_string())), &[])?;
+        let (field, ops) = Self::resolve(ir, Some(&Source::Obs(name.to_string())), &[])?;
         let field = field.ok_or_else(|| {
             RuntimeError::Unsupported(format!(
                 "the observation `{name}` does not read a dataset field"
@@ -372,13 +422,7 @@ impl Sampler {
         )?;
         let mut prefix = Vec::new();
         for op in ops.iter().filter(|o| is_per_step(o)) {
-            let mut shape = stream.shape.clone();
-            for st in &mut stream.steps {
-                let (v, sh) = per_step(op, st, &stream.shape)?;
-                *st = v;
-                shape = sh;
-            }
-            stream.shape = shape;
+            stream.map_steps(op)?;
             prefix.push(op.clone());
         }
         if ir
@@ -398,7 +442,6 @@ impl Sampler {
     /// A binding's field and its full op chain (an observation's own chain
     /// first, as a history of its frames).
     fn resolve(
-        &self,
         ir: &Ir,
         source: Option<&Source>,
         ops: &[DataOp],
@@ -540,7 +583,7 @@ impl Sampler {
                 .ok_or_else(|| {
                     RuntimeError::InvalidIr(format!("binding of unknown token `{}`", b.token))
                 })?;
-            let (field, ops) = self.resolve(ir, b.source.as_ref(), &b.ops)?;
+            let (field, ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
             let mut stream = match (&b.source, &field) {
                 (Some(Source::Index), _) => Stream {
                     steps: (0..positions.len()).map(|i| vec![i as f32]).collect(),
@@ -588,13 +631,7 @@ impl Sampler {
                     }
                     DataOp::Resample { n } => resample(&mut stream, *n as usize),
                     op if is_per_step(op) => {
-                        let mut shape = stream.shape.clone();
-                        for s in &mut stream.steps {
-                            let (v, sh) = per_step(op, s, &stream.shape)?;
-                            *s = v;
-                            shape = sh;
-                        }
-                        stream.shape = shape;
+                        stream.map_steps(op)?;
                         prefix.push(op.clone());
                     }
                     other => return Err(unsupported(&format!("{other:?}"))),

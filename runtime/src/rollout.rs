@@ -286,27 +286,51 @@ impl Env for GymEnv {
 /// The live episode's fields under the Push-T replay buffer's names:
 /// `state` (agent x, y, block x, y, angle), `action` (the action executed
 /// after each step; the last one repeated for the current step) and `img`
-/// (the 96 x 96 render, 0..255). The spec reads what it binds.
+/// (the 96 x 96 render, 0..255). The spec reads what it binds, and only the
+/// last `lookback` steps ([`Sampler::lookback`]), so only those become fields
+/// and only those images are kept.
 struct History {
+    /// Every observation so far (the episode's trajectory).
     states: Vec<[f64; 5]>,
     actions: Vec<[f64; 2]>,
-    images: Vec<Vec<f32>>,
+    /// The renders of the last `lookback` steps.
+    images: std::collections::VecDeque<Vec<f32>>,
+    lookback: usize,
     wants_images: bool,
 }
 
 impl History {
+    fn push_image(&mut self, sim: &PushT) {
+        self.images.push_back(
+            render::observation(sim)
+                .data
+                .iter()
+                .map(|&v| f32::from(v))
+                .collect(),
+        );
+        while self.images.len() > self.lookback {
+            self.images.pop_front();
+        }
+    }
+
+    /// The last `lookback` steps as fields; the current step is the last row.
     fn fields(&self) -> BTreeMap<String, Field> {
         let t = self.states.len();
+        let n = t.min(self.lookback);
         let mut f = BTreeMap::new();
         f.insert(
             "state".to_string(),
             Field {
-                shape: vec![t, 5],
-                data: self.states.iter().flatten().map(|&v| v as f32).collect(),
+                shape: vec![n, 5],
+                data: self.states[t - n..]
+                    .iter()
+                    .flatten()
+                    .map(|&v| v as f32)
+                    .collect(),
             },
         );
-        let mut acts: Vec<f32> = Vec::with_capacity(t * 2);
-        for k in 0..t {
+        let mut acts: Vec<f32> = Vec::with_capacity(n * 2);
+        for k in t - n..t {
             let a = self
                 .actions
                 .get(k)
@@ -318,16 +342,17 @@ impl History {
         f.insert(
             "action".to_string(),
             Field {
-                shape: vec![t, 2],
+                shape: vec![n, 2],
                 data: acts,
             },
         );
         if self.wants_images {
+            // one render per step, the last `lookback` kept: `n` of them
             f.insert(
                 "img".to_string(),
                 Field {
-                    shape: vec![t, 96, 96, 3],
-                    data: self.images.concat(),
+                    shape: vec![self.images.len(), 96, 96, 3],
+                    data: self.images.iter().flatten().copied().collect(),
                 },
             );
         }
@@ -349,13 +374,54 @@ struct Controller<'a> {
     stats: &'a BTreeMap<String, Stats>,
     plan: crate::spec::ProgramPlan,
     device: Device,
+    /// Steps a sample reads back from the current one.
+    lookback: usize,
+    /// The spec reads `img`: render every step.
+    wants_images: bool,
+    /// The generated segments, each with its positions `(index, executed)`.
+    segments: Vec<(usize, Vec<(usize, bool)>)>,
 }
 
-impl Controller<'_> {
+impl<'a> Controller<'a> {
+    fn new(
+        policy: &'a Policy,
+        stats: &'a BTreeMap<String, Stats>,
+        plan: crate::spec::ProgramPlan,
+        device: Device,
+    ) -> Result<Self> {
+        let ir = &policy.ir;
+        let program = ir
+            .programs
+            .first()
+            .ok_or_else(|| RuntimeError::InvalidIr("the IR has no program".into()))?;
+        let mut segments: Vec<(usize, Vec<(usize, bool)>)> = Vec::new();
+        for p in program.positions.iter().filter(|p| p.generated) {
+            if segments.last().is_none_or(|(s, _)| *s != p.segment) {
+                let pos = program
+                    .positions
+                    .iter()
+                    .filter(|x| x.segment == p.segment)
+                    .map(|x| (x.index, x.executed))
+                    .collect();
+                segments.push((p.segment, pos));
+            }
+        }
+        Ok(Self {
+            policy,
+            stats,
+            plan,
+            device,
+            lookback: Sampler::lookback(ir, 0)?,
+            wants_images: Sampler::needed_fields(ir, 0)?.iter().any(|n| n == "img"),
+            segments,
+        })
+    }
+
     fn decide(&self, history: &History, gen_seed: Option<u64>) -> Result<Decision> {
         let ir = &self.policy.ir;
-        let sampler = Sampler::live(ir, 0, history.fields(), self.stats.clone())?;
-        let current = history.states.len() - 1;
+        let fields = history.fields();
+        let current = fields.get("state").map_or(0, |f| f.shape[0]) - 1;
+        let sampler = Sampler::live(ir, 0, fields, self.stats.clone())?;
         let inp = inputs(
             self.policy,
             &sampler,
@@ -379,33 +445,20 @@ impl Controller<'_> {
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
-        let program = &ir.programs[0];
         let mut actions = Vec::new();
         let mut plan = Vec::new();
-        let mut segments: Vec<usize> = program
-            .positions
-            .iter()
-            .filter(|p| p.generated)
-            .map(|p| p.segment)
-            .collect();
-        segments.dedup();
-        for seg in segments {
-            let pos: Vec<&arpc_compiler::ir::PositionIr> = program
-                .positions
-                .iter()
-                .filter(|p| p.segment == seg)
-                .collect();
+        for (seg, pos) in &self.segments {
             let steps: Vec<Vec<f32>> = pos
                 .iter()
-                .map(|p| vals[p.index * d..(p.index + 1) * d].to_vec())
+                .map(|&(i, _)| vals[i * d..(i + 1) * d].to_vec())
                 .collect();
-            let decoded = sampler.decode_segment(ir, 0, seg, steps)?;
-            for (p, v) in pos.iter().zip(&decoded) {
+            let decoded = sampler.decode_segment(ir, 0, *seg, steps)?;
+            for (&(_, executed), v) in pos.iter().zip(&decoded) {
                 if v.len() < 2 {
                     continue;
                 }
                 let xy = [f64::from(v[0]), f64::from(v[1])];
-                if p.executed {
+                if executed {
                     actions.push(xy);
                 } else {
                     plan.push(xy);
@@ -442,18 +495,18 @@ fn run_episode(
     opts: &EvalOptions,
     record: bool,
 ) -> Result<EpisodeResult> {
-    let wants_images = arpc_sim_needs_images(&ctl.policy.ir);
     let mut history = History {
         states: vec![env.observation()],
         actions: Vec::new(),
-        images: Vec::new(),
-        wants_images,
+        images: Default::default(),
+        lookback: ctl.lookback,
+        wants_images: ctl.wants_images,
     };
-    if wants_images {
+    if ctl.wants_images {
         let sim = env.sim().ok_or_else(|| {
             RuntimeError::Unsupported("image policies run in the Rust simulator only".into())
         })?;
-        history.images.push(image_f32(sim));
+        history.push_image(sim);
     }
     let mut result = EpisodeResult {
         seed,
@@ -462,7 +515,7 @@ fn run_episode(
         max_reward: 0.0,
         steps: 0,
         replans: 0,
-        trajectory: vec![env.observation()],
+        trajectory: Vec::new(),
         frames: Vec::new(),
     };
     while result.steps < opts.max_steps && !result.success {
@@ -478,10 +531,11 @@ fn run_episode(
             let o = env.step(a)?;
             history.actions.push(a);
             history.states.push(o.obs);
-            if wants_images && let Some(sim) = env.sim() {
-                history.images.push(image_f32(sim));
+            if ctl.wants_images
+                && let Some(sim) = env.sim()
+            {
+                history.push_image(sim);
             }
-            result.trajectory.push(o.obs);
             result.steps += 1;
             result.max_coverage = result.max_coverage.max(o.coverage);
             result.max_reward = result.max_reward.max(o.reward);
@@ -493,19 +547,8 @@ fn run_episode(
             }
         }
     }
+    result.trajectory = history.states;
     Ok(result)
-}
-
-fn image_f32(sim: &PushT) -> Vec<f32> {
-    render::observation(sim)
-        .data
-        .iter()
-        .map(|&v| f32::from(v))
-        .collect()
-}
-
-fn arpc_sim_needs_images(ir: &arpc_compiler::ir::Ir) -> bool {
-    Sampler::needed_fields(ir, 0).is_ok_and(|f| f.iter().any(|n| n == "img"))
 }
 
 /// Runs `opts.episodes` seeded episodes with `policy` in the loop, on
@@ -527,7 +570,7 @@ pub fn evaluate(
             "the Push-T simulator provides `state`, `action` and `img`; the spec also reads `{f}`"
         )));
     }
-    let plan = policy.plan(0)?;
+    let ctl = Controller::new(policy, stats, policy.plan(0)?, device.clone())?;
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Result<EpisodeResult>>>> =
@@ -535,14 +578,8 @@ pub fn evaluate(
     let threads = opts.threads.clamp(1, opts.episodes.max(1));
     std::thread::scope(|scope| {
         for _ in 0..threads {
-            let (plan, next, done, results) = (plan.clone(), &next, &done, &results);
+            let (ctl, next, done, results) = (&ctl, &next, &done, &results);
             scope.spawn(move || {
-                let ctl = Controller {
-                    policy,
-                    stats,
-                    plan,
-                    device: device.clone(),
-                };
                 let mut gym: Option<GymEnv> = None;
                 loop {
                     let k = next.fetch_add(1, Ordering::SeqCst);
@@ -554,7 +591,7 @@ pub fn evaluate(
                         match &opts.env {
                             EnvKind::Rust => {
                                 let mut env = PushT::reset(seed).map_err(sim_err)?;
-                                run_episode(&ctl, &mut env, seed, opts, opts.record.contains(&k))
+                                run_episode(ctl, &mut env, seed, opts, opts.record.contains(&k))
                             }
                             EnvKind::Gym { python } => {
                                 if gym.is_none() {
@@ -562,7 +599,7 @@ pub fn evaluate(
                                 }
                                 let env = gym.as_mut().ok_or_else(|| gym_err("not started"))?;
                                 env.reset(seed)?;
-                                run_episode(&ctl, env, seed, opts, false)
+                                run_episode(ctl, env, seed, opts, false)
                             }
                         }
                     })();

@@ -40,6 +40,8 @@ fn decoding_inverts_the_bindings() {
     let ir = &p.ir;
     let plan = p.plan(0).unwrap();
     let d = p.spec.value_width;
+    // two observation frames and a window from the previous step: 2 steps back
+    assert_eq!(Sampler::lookback(ir, 0).unwrap(), 2);
     let (ep, cur) = sampler.anchors(16, 1, 7)[500];
     let (vals, _) = sampler.sample(ir, &plan, 0, d, ep, cur).unwrap();
     let prog = &ir.programs[0];
