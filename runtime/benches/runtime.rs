@@ -48,15 +48,7 @@ fn time<F: FnMut()>(iters: usize, mut f: F) -> f64 {
 fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> (f64, f64) {
     let device = Device::flex().autodiff();
     let ir = load(name);
-    let policy = Policy::new(
-        &ir,
-        &InitOptions {
-            zero_adaln: false,
-            dropout: Some(0.0),
-        },
-        &device,
-    )
-    .unwrap();
+    let policy = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = policy.plan(program).unwrap();
     let v = random_values(&policy, &plan, batch, &mut Rng::new(1), &device);
     let ctx = random_contexts(&policy, batch, &device);
@@ -80,15 +72,7 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> (f
 fn generation_time(name: &str, program: usize, iters: usize) -> (f64, f64, usize) {
     let device = Device::flex();
     let ir = load(name);
-    let p = Policy::new(
-        &ir,
-        &InitOptions {
-            zero_adaln: false,
-            dropout: Some(0.0),
-        },
-        &device,
-    )
-    .unwrap();
+    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = p.plan(program).unwrap();
     let v = random_values(&p, &plan, 1, &mut Rng::new(1), &device);
     let ctx = random_contexts(&p, 1, &device);

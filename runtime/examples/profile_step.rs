@@ -23,15 +23,7 @@ fn main() {
     } else {
         Device::flex().autodiff()
     };
-    let p = Policy::new(
-        &ir,
-        &InitOptions {
-            zero_adaln: false,
-            dropout: Some(0.0),
-        },
-        &device,
-    )
-    .unwrap();
+    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = p.plan(0).unwrap();
     let d = p.spec.value_width;
     let values = Tensor::<3>::random(

@@ -225,6 +225,16 @@ pub struct InitOptions {
     pub dropout: Option<f64>,
 }
 
+impl InitOptions {
+    /// Every part live, nothing random at run time: AdaLN gates randomised
+    /// (not zeroed) and dropout off. For exactness tests, benchmarks and
+    /// profiling, where an identity block or a dropped unit would hide work.
+    pub const PROBE: InitOptions = InitOptions {
+        zero_adaln: false,
+        dropout: Some(0.0),
+    };
+}
+
 impl Default for InitOptions {
     fn default() -> Self {
         InitOptions {

@@ -28,10 +28,7 @@ fn device() -> Device {
     arpc_runtime::device::by_name(&name).expect("backend")
 }
 
-const OPTS: InitOptions = InitOptions {
-    zero_adaln: false,
-    dropout: Some(0.0),
-};
+const OPTS: InitOptions = InitOptions::PROBE;
 
 fn small_policies() -> Vec<(String, Policy)> {
     let device = device();

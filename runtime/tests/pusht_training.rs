@@ -21,11 +21,7 @@ use std::path::Path;
 
 #[test]
 fn pusht_state_policy_learns_from_the_real_demonstrations() {
-    let (_, ir) = shipped_specs()
-        .into_iter()
-        .find(|(n, _)| n == "pusht_state")
-        .unwrap();
-    let mut ir = shrink(&ir, 32);
+    let mut ir = shrink(&shipped_spec("pusht_state"), 32);
     ir.train.warmup = 0;
     if let arpc_compiler::spec::Optimizer::Adamw { lr, .. } = &mut ir.train.optimizer {
         *lr = 1e-3;
@@ -91,19 +87,11 @@ fn pusht_state_policy_learns_from_the_real_demonstrations() {
 #[test]
 fn pusht_image_policy_trains_through_the_resnet_encoder() {
     use arpc_runtime::batch::training_inputs;
-    let (_, ir) = shipped_specs()
-        .into_iter()
-        .find(|(n, _)| n == "pusht")
-        .unwrap();
-    let mut ir = shrink(&ir, 16);
+    let mut ir = small_image_spec();
     ir.train.warmup = 0;
     if let arpc_compiler::spec::Optimizer::Adamw { lr, .. } = &mut ir.train.optimizer {
         *lr = 1e-3;
     }
-    // a small crop keeps the debug-build test fast; the spec's 84 is the default
-    ir.contexts[0]
-        .settings
-        .insert("crop".into(), serde_json::json!(32));
     let dir = std::env::temp_dir().join(format!("arpc-img-{}", std::process::id()));
     let path = rendered_replay_buffer(&dir, 2, 20);
     let rb = ReplayBuffer::open(&path).unwrap();

@@ -19,11 +19,7 @@ use common::*;
 use std::path::Path;
 
 fn setup() -> (Policy, Sampler) {
-    let (_, ir) = shipped_specs()
-        .into_iter()
-        .find(|(n, _)| n == "pusht_state")
-        .unwrap();
-    let ir = shrink(&ir, 16);
+    let ir = shrink(&shipped_spec("pusht_state"), 16);
     let data = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
     let rb = ReplayBuffer::open(&data).unwrap();
@@ -194,14 +190,7 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
 
 #[test]
 fn image_policies_run_closed_loop_on_rendered_frames() {
-    let (_, ir) = shipped_specs()
-        .into_iter()
-        .find(|(n, _)| n == "pusht")
-        .unwrap();
-    let mut ir = shrink(&ir, 16);
-    ir.contexts[0]
-        .settings
-        .insert("crop".into(), serde_json::json!(32));
+    let ir = small_image_spec();
     let dir = std::env::temp_dir().join(format!("arpc-img-eval-{}", std::process::id()));
     let rb = ReplayBuffer::open(&rendered_replay_buffer(&dir, 1, 12)).unwrap();
     let sampler = Sampler::new(&ir, 0, &rb).unwrap();

@@ -86,15 +86,7 @@ fn batch(p: &Policy, device: &Device) -> Tensor<3> {
 fn global_clipping_scales_every_gradient_by_one_factor() {
     let device = Device::flex().autodiff();
     let ir = spec("constant", "");
-    let p = Policy::new(
-        &ir,
-        &InitOptions {
-            zero_adaln: false,
-            dropout: Some(0.0),
-        },
-        &device,
-    )
-    .unwrap();
+    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = p.plan(0).unwrap();
     let loss = p
         .loss(

@@ -387,6 +387,24 @@ pub fn shipped_specs() -> Vec<(String, Ir)> {
     out
 }
 
+/// One shipped spec by name, lowered.
+#[allow(dead_code, reason = "shared by some of the test binaries")]
+pub fn shipped_spec(name: &str) -> Ir {
+    arpc_compiler::compile_file(&specs_dir().join(format!("{name}.arpseq")))
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// The image variant (`pusht`) shrunk to width 16, its encoder cropping 32
+/// instead of 84 so that debug-build tests stay fast.
+#[allow(dead_code, reason = "shared by some of the test binaries")]
+pub fn small_image_spec() -> Ir {
+    let mut ir = shrink(&shipped_spec("pusht"), 16);
+    ir.contexts[0]
+        .settings
+        .insert("crop".into(), serde_json::json!(32));
+    ir
+}
+
 /// The same IR with a small model: width `dim`, 2 heads, at most 2 layers
 /// per group, heatmap maps and projections shrunk to match.
 pub fn shrink(ir: &Ir, dim: u64) -> Ir {
