@@ -351,9 +351,7 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
         episodes: args.episodes,
         seed: args.seed,
         max_steps: args.max_steps,
-        threads: args
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        threads: args.threads.unwrap_or(EvalOptions::default().threads),
         record: if args.strip_episodes.is_empty() {
             (0..args.strip).collect()
         } else {
@@ -515,32 +513,27 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
             .map_err(|e| e.to_string())?;
         // padded targets (past an episode's end) are not the demonstrator's
         let masked = (lp * inp.weights.clone()).sum_dim(1);
-        let counts = inp
-            .weights
-            .mul(arpc_runtime::burn::prelude::Tensor::<2>::from_data(
-                arpc_runtime::burn::prelude::TensorData::new(
-                    chunk
-                        .iter()
-                        .flat_map(|_| plan.generated.iter().map(|&g| if g { 1f32 } else { 0.0 }))
-                        .collect::<Vec<f32>>(),
-                    [chunk.len(), plan.length],
-                ),
-                &device,
-            ))
-            .sum_dim(1);
         let lp: Vec<f32> = masked
             .into_data()
             .try_to_vec()
             .map_err(|e| format!("{e:?}"))?;
-        let counts: Vec<f32> = counts
+        let weights: Vec<f32> = inp
+            .weights
             .into_data()
             .try_to_vec()
             .map_err(|e| format!("{e:?}"))?;
-        for ((&(e, _), l), c) in chunk.iter().zip(lp).zip(counts) {
+        for ((&(e, _), l), w) in chunk.iter().zip(lp).zip(weights.chunks(plan.length)) {
+            // the generated, unpadded targets the window's log p sums over
+            let tokens: f32 = w
+                .iter()
+                .zip(&plan.generated)
+                .filter(|(_, g)| **g)
+                .map(|(w, _)| w)
+                .sum();
             let slot = &mut per_ep[e];
             slot.0 += f64::from(l);
             slot.1 += 1;
-            slot.2 += f64::from(c);
+            slot.2 += f64::from(tokens);
         }
         pb.inc(chunk.len() as u64);
     }

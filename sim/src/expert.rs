@@ -1,20 +1,25 @@
 //! A scripted pusher: a hand-written Push-T controller that makes
 //! demonstrations when the human ones are not at hand.
 //!
-//! Each control step it compares the block's pose with the goal's. While
-//! the angle is off by more than [`ANGLE_TOLERANCE`] it pushes one end of the
-//! bar sideways (a torque of the right sign); otherwise it pushes the block
-//! through its centre of gravity toward the goal. It reaches the side it
-//! must push from by circling the block at a safe distance, so it does not
-//! knock the block on the way. It is far from a human demonstrator (it
-//! corrects angle and position in turns, and it stops trying below a few
-//! pixels of error), and its success rate is measured by `tests/expert.rs`.
+//! Each control step it compares the block's pose with the goal's. Contacts
+//! in Push-T are frictionless, so a push acts along the inward normal of the
+//! face it touches; of every point on the T's outer faces it picks the one
+//! whose push moves the pose (position, and angle weighted as pixels) most
+//! directly toward the goal, and pushes there, in steps that shrink with the
+//! remaining error. It reaches the side it must push from along a shortest
+//! path on a grid of cells clear of the block, so it does not knock the block
+//! on the way. It stops within [`POSITION_TOLERANCE`] and [`ANGLE_TOLERANCE`].
+//! It is far from a human demonstrator: over seeds 100000..100050 about 20 %
+//! of its episodes succeed, with a mean max coverage near 0.8
+//! (`examples/scripted_pusher.rs`; `tests/expert.rs` checks a floor).
 
 use crate::pusht::{AGENT_RADIUS, GOAL_POSE, PushT};
 
-/// Angle error (rad) above which the pusher rotates the block first.
-pub const ANGLE_TOLERANCE: f64 = 0.06;
-/// Position error (px) below which it stops translating.
+/// Angle error (rad) below which, with the position within
+/// [`POSITION_TOLERANCE`], the pusher stops.
+pub const ANGLE_TOLERANCE: f64 = 0.015;
+/// Position error (px) below which, with the angle within
+/// [`ANGLE_TOLERANCE`], the pusher stops.
 pub const POSITION_TOLERANCE: f64 = 1.5;
 /// The block's centre of gravity in body coordinates.
 const COG: [f64; 2] = [0.0, 45.0];
@@ -105,7 +110,7 @@ const ANGLE_WEIGHT: f64 = 40.0;
 /// inward normal) moves the pose most directly toward the goal's.
 fn push_plan(obs: &[f64; 5]) -> Option<([f64; 2], [f64; 2], f64)> {
     let (e_pos, e_ang) = pose_error(obs);
-    if norm(e_pos) < POSITION_TOLERANCE && e_ang.abs() < ANGLE_TOLERANCE / 4.0 {
+    if norm(e_pos) < POSITION_TOLERANCE && e_ang.abs() < ANGLE_TOLERANCE {
         return None;
     }
     // the error in the body frame (the faces are there)

@@ -9,7 +9,7 @@
 //! - friction 0 everywhere (`body.friction = 1` in gym-pusht sets nothing).
 
 use crate::chipmunk::{
-    BodyId, BodyKind, ChipmunkError, ShapeId, Space, Vect, moment_for_box, moment_for_poly,
+    BodyId, BodyKind, ChipmunkError, Space, Vect, moment_for_box, moment_for_poly,
 };
 use crate::coverage::{self, Point};
 use crate::rng::NumpyRng;
@@ -106,12 +106,10 @@ pub struct PushT {
     space: Space,
     agent: BodyId,
     block: BodyId,
-    block_shapes: [ShapeId; 2],
     /// The T's stored vertices (hull order) in body coordinates.
     local_shapes: [Vec<Vect>; 2],
     goal: [Vec<Point>; 2],
     steps: usize,
-    last_action: Option<[f64; 2]>,
 }
 
 fn check_finite(what: &'static str, values: &[f64]) -> Result<(), PushTError> {
@@ -208,11 +206,9 @@ impl PushT {
             space,
             agent,
             block,
-            block_shapes: [bar, stem],
             local_shapes,
             goal,
             steps: 0,
-            last_action: None,
         })
     }
 
@@ -240,7 +236,6 @@ impl PushT {
     pub fn step(&mut self, action: [f64; 2]) -> Result<StepResult, PushTError> {
         check_finite("an action", &action)?;
         let n_steps = (1.0 / (DT * CONTROL_HZ)) as usize;
-        self.last_action = Some(action);
         for _ in 0..n_steps {
             let p = self.space.position(self.agent);
             let v = self.space.velocity(self.agent);
@@ -287,10 +282,6 @@ impl PushT {
         self.steps
     }
 
-    pub fn last_action(&self) -> Option<[f64; 2]> {
-        self.last_action
-    }
-
     /// The block's two rectangles in world coordinates (bar, then stem), as
     /// gym-pusht hands them to shapely.
     pub fn block_polygons(&self) -> [Vec<Point>; 2] {
@@ -332,11 +323,6 @@ impl PushT {
     pub fn agent_position(&self) -> [f64; 2] {
         let a = self.space.position(self.agent);
         [a.x, a.y]
-    }
-
-    #[doc(hidden)]
-    pub fn shape_ids(&self) -> [ShapeId; 2] {
-        self.block_shapes
     }
 }
 

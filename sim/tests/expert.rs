@@ -17,10 +17,23 @@ fn the_scripted_pusher_makes_useful_demonstrations() {
     let coverage = demos.iter().map(|d| d.max_coverage).sum::<f64>() / demos.len() as f64;
     assert!(successes >= 1, "no success in 12 episodes");
     assert!(coverage > 0.6, "mean max coverage {coverage}");
-    for d in &demos {
+    for (d, seed) in demos.iter().zip(100_000u64..) {
         assert_eq!(d.observations.len(), d.actions.len());
         assert!(d.actions.iter().flatten().all(|v| v.is_finite()));
-        // a successful demo stops at its success
-        assert!(!d.success || d.actions.len() <= 300);
+        // replayed from the same reset, the demo is what the simulator does:
+        // each observation precedes its action, and a successful demo stops
+        // at its first success (a failed one runs the 300 steps)
+        let mut env = arpc_sim::PushT::reset(seed).unwrap();
+        let mut first_success = None;
+        for (t, (obs, a)) in d.observations.iter().zip(&d.actions).enumerate() {
+            assert_eq!(*obs, env.observation(), "seed {seed} step {t}");
+            if env.step(*a).unwrap().success && first_success.is_none() {
+                first_success = Some(t);
+            }
+        }
+        match first_success {
+            Some(t) => assert!(d.success && t + 1 == d.actions.len(), "seed {seed}"),
+            None => assert!(!d.success && d.actions.len() == 300, "seed {seed}"),
+        }
     }
 }
