@@ -2,7 +2,8 @@
 //! - one training step (forward, backward, AdamW) with attention
 //!   interleaving versus naive per-chunk passes, on the pusht, pusht_flat and
 //!   aloha_paper layouts (and the released aloha layout);
-//! - generation at batch 1 with versus without the KV cache, every spec.
+//! - generation at batch 1 with versus without the KV cache, every spec, and
+//!   the CPU engine (`arpc_runtime::engine`) against burn.
 //!
 //! Ratios are measured in one run. `cargo bench -p arpc-runtime --bench runtime`;
 //! `ARPC_BENCH_QUICK=1` runs one iteration of each.
@@ -15,7 +16,7 @@
 
 use arpc_runtime::sample::Rng;
 use arpc_runtime::synthetic::{random_contexts, random_values};
-use arpc_runtime::{GenerateOptions, InitOptions, Policy};
+use arpc_runtime::{CpuEngine, GenerateOptions, InitOptions, Policy};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use std::path::Path;
@@ -69,33 +70,34 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> (f
     (out[0], out[1])
 }
 
-fn generation_time(name: &str, program: usize, iters: usize) -> (f64, f64, usize) {
+/// Batch-1 generation: the CPU engine, burn with the KV cache, burn recomputing.
+fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], usize) {
     let device = Device::flex();
     let ir = load(name);
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
+    let engine = CpuEngine::new(&p).unwrap();
     let plan = p.plan(program).unwrap();
     let v = random_values(&p, &plan, 1, &mut Rng::new(1), &device);
     let ctx = random_contexts(&p, 1, &device);
     let mut passes = 0;
-    let mut out = [0.0; 2];
-    for (k, no_cache) in [false, true].into_iter().enumerate() {
-        out[k] = time(iters, || {
-            let g = p
-                .generate(
-                    &plan,
-                    v.clone(),
-                    &ctx,
-                    &GenerateOptions {
-                        seed: None,
-                        no_cache,
-                        given: vec![],
-                    },
-                )
-                .unwrap();
+    let mut out = [0.0; 3];
+    for (k, out) in out.iter_mut().enumerate() {
+        let opts = GenerateOptions {
+            seed: None,
+            no_cache: k == 2,
+            given: vec![],
+        };
+        *out = time(iters, || {
+            let g = if k == 0 {
+                engine.generate(&p, &plan, v.clone(), &ctx, &opts)
+            } else {
+                p.generate(&plan, v.clone(), &ctx, &opts)
+            }
+            .unwrap();
             passes = g.passes;
         });
     }
-    (out[0], out[1], passes)
+    (out, passes)
 }
 
 fn main() {
@@ -146,8 +148,10 @@ fn main() {
     }
     let gen_iters = if quick { 1 } else { 5 };
     println!("\n## generation at batch 1, median of {gen_iters}");
-    println!("| spec | passes | KV cache | recompute | speed-up |");
-    println!("|---|---|---|---|---|");
+    println!(
+        "| spec | passes | CPU engine | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) |"
+    );
+    println!("|---|---|---|---|---|---|---|");
     let gen_specs: &[&str] = if only == "train" {
         &[]
     } else {
@@ -163,12 +167,14 @@ fn main() {
     for &name in gen_specs {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
-            let (cached, full, passes) = generation_time(name, prog, gen_iters);
+            let ([engine, cached, full], passes) = generation_time(name, prog, gen_iters);
             println!(
-                "| {name}/{} | {passes} | {:.1} ms | {:.1} ms | {:.2}x |",
+                "| {name}/{} | {passes} | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x |",
                 ir.programs[prog].name,
+                engine * 1e3,
                 cached * 1e3,
                 full * 1e3,
+                cached / engine,
                 full / cached
             );
         }

@@ -18,10 +18,17 @@ fn main() {
     let plan = p.plan(0).unwrap();
     let v = Tensor::<3>::zeros([1, plan.length, p.spec.value_width], &device);
     let ctx = arpc_runtime::synthetic::random_contexts(&p, 1, &device);
+    // BURN=1 profiles burn's path instead of the CPU engine's
+    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+    let burn = std::env::var("BURN").is_ok();
     let t = Instant::now();
     for _ in 0..n {
-        p.generate(&plan, v.clone(), &ctx, &GenerateOptions::default())
-            .unwrap();
+        let opts = GenerateOptions::default();
+        if burn {
+            p.generate(&plan, v.clone(), &ctx, &opts).unwrap();
+        } else {
+            engine.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
+        }
     }
     println!(
         "{name}: {:.2} ms per generation",

@@ -15,6 +15,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod data;
 pub mod device;
+pub mod engine;
 pub mod error;
 pub mod heads;
 pub mod model;
@@ -28,6 +29,7 @@ pub mod vision;
 
 /// The burn version the runtime is built on, for callers that hold its tensors.
 pub use burn;
+pub use engine::CpuEngine;
 pub use error::{Result, RuntimeError};
 pub use model::{Cct, Contexts, InitOptions};
 pub use policy::{GenerateOptions, Generated, LossOutput, Policy, TrainPass};

@@ -496,6 +496,24 @@ impl Policy {
         contexts: &Contexts,
         opts: &GenerateOptions,
     ) -> Result<Generated> {
+        self.generate_with(
+            &mut BurnRunner { cache: Vec::new() },
+            plan,
+            prompt,
+            contexts,
+            opts,
+        )
+    }
+
+    /// [`Policy::generate`] with the passes and heads run by `runner`.
+    pub(crate) fn generate_with(
+        &self,
+        runner: &mut dyn PassRunner,
+        plan: &ProgramPlan,
+        prompt: Tensor<3>,
+        contexts: &Contexts,
+        opts: &GenerateOptions,
+    ) -> Result<Generated> {
         self.check_values(plan, &prompt)?;
         let device = prompt.device();
         let [b, l, d] = prompt.dims();
@@ -503,7 +521,6 @@ impl Policy {
         let mut log_probs = Tensor::<2>::zeros([b, l], &device);
         let mut rng = opts.seed.map(Rng::new);
         let given = |p: &usize| opts.given.contains(p);
-        let mut cache: Vec<LayerKv> = Vec::new();
         let mut cached: Vec<usize> = Vec::new();
         let mut passes = 0;
         for step in &plan.steps {
@@ -549,8 +566,6 @@ impl Policy {
                         !step.mask.get(ci, step.prefix.len() + cj);
                 }
             }
-            let mask =
-                Tensor::<4, Bool>::from_data(TensorData::new(blocked, [1, 1, q, kcount]), &device);
             let real = if pending.is_empty() {
                 None
             } else {
@@ -573,19 +588,17 @@ impl Policy {
                 Some(r) => Tensor::cat(vec![r, empty], 1),
                 None => empty,
             };
-            let caches = if opts.no_cache {
-                None
-            } else {
-                Some((&mut cache, pending.len()))
-            };
-            let y = self.model.forward_stream(
-                &self.spec,
-                x,
-                &mask,
-                &plan.layers,
+            let keep = (!opts.no_cache).then_some(pending.len());
+            let y = runner.stream(
+                self,
+                plan,
+                Pass {
+                    x,
+                    blocked,
+                    keys: kcount,
+                    keep,
+                },
                 contexts,
-                caches,
-                false,
             )?;
             passes += 1;
             if !opts.no_cache {
@@ -603,7 +616,7 @@ impl Policy {
                 let run: Vec<usize> = step.predicts[k..e].to_vec();
                 let ts = self.spec.token(t)?;
                 let kind = HeadKind::of(ts)?;
-                let raw = self.head_raw(t, out.clone().narrow(1, k, e - k), contexts, false)?;
+                let raw = runner.head(self, t, out.clone().narrow(1, k, e - k), contexts)?;
                 let drawn = heads::decode(&kind, ts, raw.clone(), rng.as_mut())?;
                 // write the drawn values (given ones are kept) and their log-probs
                 let mut flat = vec![0f32; b * run.len() * d];
@@ -653,5 +666,85 @@ impl Policy {
             log_probs,
             passes,
         })
+    }
+}
+
+/// One generation pass: query tokens `x` `[B, q, n]` (embedded, positions
+/// added) against keys `[cache ++ x]`.
+pub(crate) struct Pass {
+    /// The queries.
+    pub x: Tensor<3>,
+    /// `[q, keys]` row-major, `true` = blocked.
+    pub blocked: Vec<bool>,
+    /// Keys: cached ones, then the queries.
+    pub keys: usize,
+    /// With the KV cache, how many leading queries (the real tokens) join it
+    /// after the pass; `None` runs without a cache.
+    pub keep: Option<usize>,
+}
+
+/// What runs generation's passes and heads: burn ([`BurnRunner`]) or the CPU
+/// engine (`crate::engine`). Both return the same numbers; the loop around
+/// them (masks, embeddings, decoding, log-probs) is [`Policy::generate_with`].
+pub(crate) trait PassRunner {
+    /// The block stack over one pass, after the last LayerNorm: `[B, q, n]`.
+    fn stream(
+        &mut self,
+        policy: &Policy,
+        plan: &ProgramPlan,
+        pass: Pass,
+        contexts: &Contexts,
+    ) -> Result<Tensor<3>>;
+
+    /// The raw head output of type `token` for stream rows `h` `[B, T, n]`:
+    /// `[B T, out]`, as [`Policy::head_raw`] at inference.
+    fn head(
+        &mut self,
+        policy: &Policy,
+        token: usize,
+        h: Tensor<3>,
+        contexts: &Contexts,
+    ) -> Result<Tensor<2>>;
+}
+
+/// The burn model with a per-layer cache of the real tokens' keys and values.
+struct BurnRunner {
+    cache: Vec<LayerKv>,
+}
+
+impl PassRunner for BurnRunner {
+    fn stream(
+        &mut self,
+        policy: &Policy,
+        plan: &ProgramPlan,
+        pass: Pass,
+        contexts: &Contexts,
+    ) -> Result<Tensor<3>> {
+        let device = pass.x.device();
+        let q = pass.x.dims()[1];
+        let mask = Tensor::<4, Bool>::from_data(
+            TensorData::new(pass.blocked, [1, 1, q, pass.keys]),
+            &device,
+        );
+        let caches = pass.keep.map(|keep| (&mut self.cache, keep));
+        policy.model.forward_stream(
+            &policy.spec,
+            pass.x,
+            &mask,
+            &plan.layers,
+            contexts,
+            caches,
+            false,
+        )
+    }
+
+    fn head(
+        &mut self,
+        policy: &Policy,
+        token: usize,
+        h: Tensor<3>,
+        contexts: &Contexts,
+    ) -> Result<Tensor<2>> {
+        policy.head_raw(token, h, contexts, false)
     }
 }

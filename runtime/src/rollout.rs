@@ -15,6 +15,7 @@
 
 use crate::batch::{Sampler, inputs};
 use crate::data::{Field, Stats};
+use crate::engine::CpuEngine;
 use crate::error::{Result, RuntimeError};
 use crate::policy::{GenerateOptions, Policy};
 use arpc_sim::PushT;
@@ -380,6 +381,9 @@ struct Controller<'a> {
     wants_images: bool,
     /// The generated segments, each with its positions `(index, executed)`.
     segments: Vec<(usize, Vec<(usize, bool)>)>,
+    /// The policy's weights for generation on the CPU (the same numbers as
+    /// burn's generation, several times faster at batch 1).
+    engine: CpuEngine,
 }
 
 impl<'a> Controller<'a> {
@@ -414,6 +418,7 @@ impl<'a> Controller<'a> {
             lookback: Sampler::lookback(ir, 0)?,
             wants_images: Sampler::needed_fields(ir, 0)?.iter().any(|n| n == "img"),
             segments,
+            engine: CpuEngine::new(policy)?,
         })
     }
 
@@ -430,7 +435,8 @@ impl<'a> Controller<'a> {
             &[(0, current)],
             &self.device,
         )?;
-        let out = self.policy.generate(
+        let out = self.engine.generate(
+            self.policy,
             &self.plan,
             inp.values,
             &inp.contexts,

@@ -156,6 +156,53 @@ fn cached_generation_equals_recomputation_and_likelihood_matches() {
 }
 
 #[test]
+fn cpu_engine_generation_equals_burn() {
+    let device = device();
+    let mut checked = 0;
+    for (name, p) in small_policies() {
+        let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+        for prog in 0..p.ir.programs.len() {
+            let plan = p.plan(prog).unwrap();
+            let mut rng = Rng::new(4);
+            let values = random_values(&p, &plan, 2, &mut rng, &device);
+            let ctx = random_contexts(&p, 2, &device);
+            let prompt = prompt_of(&plan, &values);
+            // the first generated position given (prefix conditioning), or none
+            let first: Vec<usize> = (0..plan.length)
+                .filter(|&i| plan.generated[i])
+                .take(1)
+                .collect();
+            for (seed, no_cache, given) in [
+                (None, false, vec![]),
+                (Some(11), false, vec![]),
+                (None, true, vec![]),
+                (Some(5), false, first),
+            ] {
+                let opts = GenerateOptions {
+                    seed,
+                    no_cache,
+                    given,
+                };
+                let want = p.generate(&plan, prompt.clone(), &ctx, &opts).unwrap();
+                let got = engine
+                    .generate(&p, &plan, prompt.clone(), &ctx, &opts)
+                    .unwrap();
+                assert_eq!(got.passes, want.passes);
+                let dv = max_rel_diff(&data(got.values), &data(want.values));
+                let dl = max_rel_diff(&data_n(got.log_probs), &data_n(want.log_probs));
+                assert!(
+                    dv <= 1e-4 && dl <= 1e-3,
+                    "{name}/{}: the CPU engine differs from burn by {dv:e} (values), {dl:e} (log-probs) ({opts:?})",
+                    plan.name
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 40, "{checked}");
+}
+
+#[test]
 fn prefix_conditioned_generation_keeps_the_given_tokens() {
     let device = device();
     let (_, p) = small_policies()

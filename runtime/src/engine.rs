@@ -1,0 +1,1116 @@
+//! A CPU inference engine for generation: the block stack and the heatmap
+//! heads on plain `f32` buffers, with matrix products on the `gemm` kernels.
+//!
+//! Generation at batch 1 runs thousands of small tensor operations (30 blocks
+//! of about 40 ops per pass for Push-T); through burn each costs an
+//! allocation, a dispatch and a copy, which is most of its time. The engine
+//! runs the same arithmetic as [`crate::model`] and [`crate::heads`] in place
+//! on buffers it reuses, and keeps what generation can keep: the real tokens'
+//! keys and values per layer (as [`Policy::generate`] does), and the
+//! cross-attention keys and values of each context, computed once per
+//! generation instead of once per pass.
+//!
+//! [`CpuEngine::generate`] runs the same loop as [`Policy::generate`]
+//! ([`Policy::generate_with`]): masks, embeddings, decoding and `+log p` stay
+//! in burn, only the passes and heatmap heads move here. It equals burn's
+//! results to float rounding (`runtime/tests/exactness.rs` checks every
+//! shipped spec, greedy and seeded, cached and not).
+//!
+//! The engine is a snapshot of a policy's weights: build it again after they
+//! change (training). It runs inference only, with BatchNorm's running
+//! statistics and no dropout.
+
+mod gemm;
+
+use crate::error::{Result, RuntimeError};
+use crate::heads::{ConvUpsample, CorrProj, Predictor};
+use crate::model::{BLOCK_LN_EPS, Block, Contexts, MODEL_LN_EPS};
+use crate::policy::{GenerateOptions, Generated, Pass, PassRunner, Policy};
+use crate::spec::ProgramPlan;
+use arpc_compiler::spec::{FeatureMap, Head};
+use burn::module::Param;
+use burn::nn::conv::Conv2d;
+use burn::nn::{BatchNorm, LayerNorm, Linear};
+use burn::prelude::*;
+use gemm::{Mat, matmul};
+use std::collections::HashMap;
+
+fn vec_of<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| RuntimeError::Input(format!("reading a tensor: {e:?}")))
+}
+
+fn param<const D: usize>(p: &Param<Tensor<D>>) -> Result<Vec<f32>> {
+    vec_of(p.val())
+}
+
+fn shape_error(what: &str) -> RuntimeError {
+    RuntimeError::InvalidIr(format!("the CPU engine's {what} does not fit its input"))
+}
+
+/// `dst = lhs rhs` (`+=` with `accumulate`), or an error naming `what`.
+fn mm(
+    what: &str,
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
+    accumulate: bool,
+) -> Result<()> {
+    if matmul(dst, dst_rs, lhs, rhs, accumulate) {
+        Ok(())
+    } else {
+        Err(shape_error(what))
+    }
+}
+
+/// `y = x W + b`, `W` `[din, dout]` as burn stores it.
+struct Lin {
+    w: Vec<f32>,
+    b: Option<Vec<f32>>,
+    din: usize,
+    dout: usize,
+}
+
+impl Lin {
+    fn new(l: &Linear) -> Result<Self> {
+        let [din, dout] = l.weight.val().dims();
+        Ok(Lin {
+            w: param(&l.weight)?,
+            b: l.bias.as_ref().map(param).transpose()?,
+            din,
+            dout,
+        })
+    }
+
+    /// `[rows, din]` (row stride `rs`) -> `[rows, dout]`.
+    fn forward_strided(&self, x: &[f32], rows: usize, rs: usize) -> Result<Vec<f32>> {
+        let mut y = vec![0.0; rows * self.dout];
+        if let Some(b) = &self.b {
+            for r in y.chunks_exact_mut(self.dout) {
+                r.copy_from_slice(b);
+            }
+        }
+        let lhs = Mat {
+            data: x,
+            rows,
+            cols: self.din,
+            rs,
+            cs: 1,
+        };
+        mm(
+            "linear layer",
+            &mut y,
+            self.dout,
+            lhs,
+            Mat::rows(&self.w, self.din, self.dout),
+            self.b.is_some(),
+        )?;
+        Ok(y)
+    }
+
+    fn forward(&self, x: &[f32], rows: usize) -> Result<Vec<f32>> {
+        self.forward_strided(x, rows, self.din)
+    }
+}
+
+/// A LayerNorm over rows of `n`: affine (`gamma`, optional `beta`) or plain.
+struct Norm {
+    gamma: Option<Vec<f32>>,
+    beta: Option<Vec<f32>>,
+    eps: f32,
+}
+
+impl Norm {
+    fn affine(ln: &LayerNorm, eps: f64) -> Result<Self> {
+        Ok(Norm {
+            gamma: Some(param(&ln.gamma)?),
+            beta: ln.beta.as_ref().map(param).transpose()?,
+            eps: eps as f32,
+        })
+    }
+
+    fn plain(eps: f64) -> Self {
+        Norm {
+            gamma: None,
+            beta: None,
+            eps: eps as f32,
+        }
+    }
+
+    /// Normalised copy of `x` (rows of `n`).
+    fn apply(&self, x: &[f32], n: usize) -> Vec<f32> {
+        let mut y = x.to_vec();
+        self.apply_in_place(&mut y, n);
+        y
+    }
+
+    fn apply_in_place(&self, x: &mut [f32], n: usize) {
+        for row in x.chunks_exact_mut(n) {
+            let mean = row.iter().sum::<f32>() / n as f32;
+            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
+            let inv = 1.0 / (var + self.eps).sqrt();
+            for (j, v) in row.iter_mut().enumerate() {
+                let mut z = (*v - mean) * inv;
+                if let Some(g) = &self.gamma {
+                    z *= g[j];
+                }
+                if let Some(b) = &self.beta {
+                    z += b[j];
+                }
+                *v = z;
+            }
+        }
+    }
+}
+
+/// `e^x` in `f32` to a few ulp, without branches so loops over it vectorise:
+/// `2^k e^r` with `|r| <= ln 2 / 2` and Cephes' `expf` polynomial. Inputs
+/// are clamped to `[-87.3, 88.3]`, where the result is a normal float.
+#[inline]
+fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.3, 88.3);
+    // round to nearest by the 1.5 2^23 trick (|x log2 e| < 2^22; `round`
+    // is a libm call on baseline x86-64)
+    const MAGIC: f32 = 12_582_912.0;
+    let k = (x * LOG2E + MAGIC) - MAGIC;
+    let r = x - k * C1 - k * C2;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+/// `tanh x = 1 - 2 / (e^{2x} + 1)` (absolute error about 1e-7).
+#[inline]
+fn tanh(x: f32) -> f32 {
+    1.0 - 2.0 / (exp(2.0 * x) + 1.0)
+}
+
+/// GELU with the tanh approximation, as `model::gelu_tanh` computes it.
+fn gelu_tanh(x: &mut [f32]) {
+    const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+    for v in x {
+        let x = *v;
+        let inner = (x + x * x * x * 0.044715) * SQRT_2_OVER_PI;
+        *v = x * (tanh(inner) + 1.0) * 0.5;
+    }
+}
+
+/// `x sigmoid(x)`.
+fn silu(x: &mut [f32]) {
+    for v in x {
+        *v /= 1.0 + exp(-*v);
+    }
+}
+
+/// Scaled dot-product attention of `q` queries against `keys` keys, every
+/// head, into `out` (`[q, n]` rows). `q`, `k`, `v` are strided row views of
+/// width `n`; `blocked` is `[q, keys]` (`true` = masked out); a fully blocked
+/// row gives zeros, as burn's fused op does.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "three strided operands, their shapes and the mask"
+)]
+fn attend(
+    out: &mut [f32],
+    q: (&[f32], usize),
+    k: (&[f32], usize),
+    v: (&[f32], usize),
+    queries: usize,
+    keys: usize,
+    n: usize,
+    heads: usize,
+    blocked: Option<&[bool]>,
+) -> Result<()> {
+    let dh = n / heads;
+    let scale = 1.0 / (dh as f32).sqrt();
+    let mut scores = vec![0.0f32; queries * keys];
+    for h in 0..heads {
+        let o = h * dh;
+        let (qd, kd, vd) = (
+            q.0.get(o..).ok_or_else(|| shape_error("attention"))?,
+            k.0.get(o..).ok_or_else(|| shape_error("attention"))?,
+            v.0.get(o..).ok_or_else(|| shape_error("attention"))?,
+        );
+        mm(
+            "attention scores",
+            &mut scores,
+            keys,
+            Mat {
+                data: qd,
+                rows: queries,
+                cols: dh,
+                rs: q.1,
+                cs: 1,
+            },
+            Mat {
+                data: kd,
+                rows: dh,
+                cols: keys,
+                rs: 1,
+                cs: k.1,
+            },
+            false,
+        )?;
+        for (i, row) in scores.chunks_exact_mut(keys).enumerate() {
+            let mut max = f32::NEG_INFINITY;
+            for (j, s) in row.iter_mut().enumerate() {
+                if blocked.is_some_and(|b| b[i * keys + j]) {
+                    *s = f32::NEG_INFINITY;
+                } else {
+                    *s *= scale;
+                    max = max.max(*s);
+                }
+            }
+            if max == f32::NEG_INFINITY {
+                row.fill(0.0);
+                continue;
+            }
+            let mut sum = 0.0;
+            for s in row.iter_mut() {
+                // a blocked key (-inf) gives exactly 0
+                *s = if *s == f32::NEG_INFINITY {
+                    0.0
+                } else {
+                    exp(*s - max)
+                };
+                sum += *s;
+            }
+            for s in row.iter_mut() {
+                *s /= sum;
+            }
+        }
+        let od = out.get_mut(o..).ok_or_else(|| shape_error("attention"))?;
+        mm(
+            "attention output",
+            od,
+            n,
+            Mat::rows(&scores, queries, keys),
+            Mat {
+                data: vd,
+                rows: keys,
+                cols: dh,
+                rs: v.1,
+                cs: 1,
+            },
+            false,
+        )?;
+    }
+    Ok(())
+}
+
+struct Cross {
+    q: Lin,
+    kv: Lin,
+    proj: Lin,
+    norm: Norm,
+}
+
+struct EngineBlock {
+    c_attn: Lin,
+    c_proj: Lin,
+    fc1: Lin,
+    fc2: Lin,
+    ln_attn: Norm,
+    ln_mlp: Norm,
+    cross: Option<Cross>,
+    adaln: Option<Lin>,
+    heads: usize,
+    norm_before_adaln: bool,
+}
+
+impl EngineBlock {
+    fn new(b: &Block) -> Result<Self> {
+        let norm = |ln: &Option<LayerNorm>| match ln {
+            Some(ln) => Norm::affine(ln, BLOCK_LN_EPS),
+            None => Ok(Norm::plain(BLOCK_LN_EPS)),
+        };
+        let cross = match (&b.cond_attn, &b.norm_cond) {
+            (Some(ca), Some(nc)) => Some(Cross {
+                q: Lin::new(&ca.q_attn)?,
+                kv: Lin::new(&ca.kv_attn)?,
+                proj: Lin::new(&ca.c_proj)?,
+                norm: Norm::affine(nc, BLOCK_LN_EPS)?,
+            }),
+            _ => None,
+        };
+        Ok(EngineBlock {
+            c_attn: Lin::new(&b.attn.c_attn)?,
+            c_proj: Lin::new(&b.attn.c_proj)?,
+            fc1: Lin::new(&b.mlp.fc1)?,
+            fc2: Lin::new(&b.mlp.fc2)?,
+            ln_attn: norm(&b.ln_attn)?,
+            ln_mlp: norm(&b.ln_mlp)?,
+            cross,
+            adaln: b.adaln_modulation.as_ref().map(Lin::new).transpose()?,
+            heads: b.n_head,
+            norm_before_adaln: b.norm_before_adaln,
+        })
+    }
+}
+
+/// A `k x k` convolution (stride 1, padding `k / 2`) on channels-last maps,
+/// weights as im2col rows `[(dy, dx, cin), cout]`; depthwise when `depthwise`.
+struct Conv {
+    w: Vec<f32>,
+    b: Option<Vec<f32>>,
+    k: usize,
+    cin: usize,
+    cout: usize,
+    depthwise: bool,
+}
+
+impl Conv {
+    fn new(c: &Conv2d) -> Result<Self> {
+        let [cout, cin_g, kh, kw] = c.weight.val().dims();
+        if kh != kw || kh % 2 == 0 || c.stride != [1, 1] || c.dilation != [1, 1] {
+            return Err(RuntimeError::Unsupported(
+                "the CPU engine runs odd square stride-1 convolutions only".into(),
+            ));
+        }
+        let depthwise = c.groups > 1;
+        if depthwise && (cin_g != 1 || c.groups != cout) {
+            return Err(RuntimeError::Unsupported(
+                "the CPU engine runs depthwise grouped convolutions only".into(),
+            ));
+        }
+        let raw = param(&c.weight)?; // [cout, cin_g, k, k]
+        let k = kh;
+        let cin = if depthwise { cout } else { cin_g };
+        let w = if depthwise {
+            raw // [c, 1, k, k]: tap (dy, dx) of channel c at c k² + dy k + dx
+        } else {
+            let mut w = vec![0.0; k * k * cin * cout];
+            for co in 0..cout {
+                for ci in 0..cin {
+                    for dy in 0..k {
+                        for dx in 0..k {
+                            w[((dy * k + dx) * cin + ci) * cout + co] =
+                                raw[((co * cin + ci) * k + dy) * k + dx];
+                        }
+                    }
+                }
+            }
+            w
+        };
+        Ok(Conv {
+            w,
+            b: c.bias.as_ref().map(param).transpose()?,
+            k,
+            cin,
+            cout,
+            depthwise,
+        })
+    }
+
+    /// `[N, h, w, cin] -> [N, h, w, cout]`.
+    fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+        let (k, cin, cout) = (self.k, self.cin, self.cout);
+        if x.len() != n * h * w * cin {
+            return Err(shape_error("convolution"));
+        }
+        let p = k / 2;
+        let mut y = vec![0.0; n * h * w * cout];
+        if let Some(b) = &self.b {
+            for r in y.chunks_exact_mut(cout) {
+                r.copy_from_slice(b);
+            }
+        }
+        if self.depthwise {
+            for ni in 0..n {
+                for yy in 0..h {
+                    for xx in 0..w {
+                        let o = ((ni * h + yy) * w + xx) * cout;
+                        for dy in 0..k {
+                            let sy = (yy + dy).wrapping_sub(p);
+                            if sy >= h {
+                                continue;
+                            }
+                            for dx in 0..k {
+                                let sx = (xx + dx).wrapping_sub(p);
+                                if sx >= w {
+                                    continue;
+                                }
+                                let i = ((ni * h + sy) * w + sx) * cin;
+                                for c in 0..cout {
+                                    y[o + c] += self.w[(c * k + dy) * k + dx] * x[i + c];
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            return Ok(y);
+        }
+        let rows = n * h * w;
+        let taps = k * k * cin;
+        let cols;
+        let lhs = if k == 1 {
+            Mat::rows(x, rows, cin)
+        } else {
+            let mut c = vec![0.0; rows * taps];
+            for ni in 0..n {
+                for yy in 0..h {
+                    for xx in 0..w {
+                        let r = ((ni * h + yy) * w + xx) * taps;
+                        for dy in 0..k {
+                            let sy = (yy + dy).wrapping_sub(p);
+                            if sy >= h {
+                                continue;
+                            }
+                            for dx in 0..k {
+                                let sx = (xx + dx).wrapping_sub(p);
+                                if sx >= w {
+                                    continue;
+                                }
+                                let i = ((ni * h + sy) * w + sx) * cin;
+                                let o = r + (dy * k + dx) * cin;
+                                c[o..o + cin].copy_from_slice(&x[i..i + cin]);
+                            }
+                        }
+                    }
+                }
+            }
+            cols = c;
+            Mat::rows(&cols, rows, taps)
+        };
+        mm(
+            "convolution",
+            &mut y,
+            cout,
+            lhs,
+            Mat::rows(&self.w, taps, cout),
+            self.b.is_some(),
+        )?;
+        Ok(y)
+    }
+}
+
+/// BatchNorm with running statistics, as `y = x scale + shift` per channel.
+struct Bn {
+    mean: Vec<f32>,
+    inv_std: Vec<f32>,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
+impl Bn {
+    fn new(b: &BatchNorm) -> Result<Self> {
+        let var = vec_of(b.running_var.value_sync())?;
+        Ok(Bn {
+            mean: vec_of(b.running_mean.value_sync())?,
+            inv_std: var
+                .iter()
+                .map(|v| 1.0 / (v + b.epsilon as f32).sqrt())
+                .collect(),
+            gamma: param(&b.gamma)?,
+            beta: param(&b.beta)?,
+        })
+    }
+
+    /// BatchNorm then ELU (alpha 1), in place on channels-last rows.
+    fn elu(&self, x: &mut [f32]) {
+        let c = self.mean.len();
+        for row in x.chunks_exact_mut(c) {
+            for (j, v) in row.iter_mut().enumerate() {
+                let z = (*v - self.mean[j]) * self.inv_std[j] * self.gamma[j] + self.beta[j];
+                *v = if z > 0.0 { z } else { exp(z) - 1.0 };
+            }
+        }
+    }
+}
+
+struct Corr {
+    c0: Conv,
+    b1: Bn,
+    c3: Conv,
+    b4: Bn,
+    c6: Conv,
+    b7: Bn,
+}
+
+impl Corr {
+    fn new(c: &CorrProj) -> Result<Self> {
+        Ok(Corr {
+            c0: Conv::new(&c.c0)?,
+            b1: Bn::new(&c.b1)?,
+            c3: Conv::new(&c.c3)?,
+            b4: Bn::new(&c.b4)?,
+            c6: Conv::new(&c.c6)?,
+            b7: Bn::new(&c.b7)?,
+        })
+    }
+
+    fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+        let mut y = self.c0.forward(x, n, h, w)?;
+        self.b1.elu(&mut y);
+        let mut y = self.c3.forward(&y, n, h, w)?;
+        self.b4.elu(&mut y);
+        let mut y = self.c6.forward(&y, n, h, w)?;
+        self.b7.elu(&mut y);
+        Ok(y)
+    }
+}
+
+fn relu(x: &mut [f32]) {
+    for v in x {
+        *v = v.max(0.0);
+    }
+}
+
+/// A heatmap head: token times feature map, optional correlation projection,
+/// convex upsampling.
+struct Heatmap {
+    /// The learned map, channels-last `[h, w, C]`; `None`: a context map.
+    learned: Option<Vec<f32>>,
+    context: Option<String>,
+    channels: usize,
+    corr: Option<Corr>,
+    out: [Conv; 3],
+    mask: [Conv; 2],
+    up: usize,
+    height: usize,
+    width: usize,
+}
+
+/// `[C, h, w]` planes to channels-last `[h, w, C]`.
+fn channels_last(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
+    let mut y = vec![0.0; c * h * w];
+    for ci in 0..c {
+        for p in 0..h * w {
+            y[p * c + ci] = x[ci * h * w + p];
+        }
+    }
+    y
+}
+
+impl Heatmap {
+    fn new(p: &Predictor, head: &Head) -> Result<Option<Self>> {
+        let (Some(up), Head::Heatmap { map, .. }) = (&p.upsample, head) else {
+            return Ok(None);
+        };
+        let (learned, context, channels, height, width) = match (&p.attn_with, map) {
+            (Some(m), _) => {
+                let [_, c, h, w] = m.val().dims();
+                (Some(channels_last(&param(m)?, c, h, w)), None, c, h, w)
+            }
+            (None, FeatureMap::Context { name, .. }) => (None, Some(name.clone()), 0, 0, 0),
+            (None, FeatureMap::Learned { .. }) => {
+                return Err(RuntimeError::InvalidIr(
+                    "a learned heatmap head without its map".into(),
+                ));
+            }
+        };
+        let ConvUpsample {
+            net_out,
+            net_mask,
+            up: r,
+        } = up;
+        Ok(Some(Heatmap {
+            learned,
+            context,
+            channels,
+            corr: p.corr_proj.as_ref().map(Corr::new).transpose()?,
+            out: [
+                Conv::new(&net_out.c0)?,
+                Conv::new(&net_out.c2)?,
+                Conv::new(&net_out.c4)?,
+            ],
+            mask: [Conv::new(&net_mask.c0)?, Conv::new(&net_mask.c2)?],
+            up: *r,
+            height,
+            width,
+        }))
+    }
+
+    /// Logits `[N, (h r) (w r)]` for token rows `h` `[N, C]`; `maps` are the
+    /// per-batch channels-last context maps when the head reads one, each row
+    /// `i` using batch `i / per_batch`.
+    fn forward(
+        &self,
+        rows: &[f32],
+        count: usize,
+        per_batch: usize,
+        maps: Option<&(Vec<f32>, usize, usize, usize)>,
+    ) -> Result<Vec<f32>> {
+        let (c, h, w) = match (maps, &self.learned) {
+            (_, Some(_)) => (self.channels, self.height, self.width),
+            (Some((_, c, h, w)), None) => (*c, *h, *w),
+            (None, None) => return Err(shape_error("heatmap head")),
+        };
+        if rows.len() != count * c {
+            return Err(shape_error("heatmap head"));
+        }
+        let plane = h * w * c;
+        let mut corr = vec![0.0; count * plane];
+        for i in 0..count {
+            let map = match (&self.learned, maps) {
+                (Some(m), _) => &m[..],
+                (None, Some((m, ..))) => {
+                    let bi = i / per_batch.max(1);
+                    m.get(bi * plane..(bi + 1) * plane)
+                        .ok_or_else(|| shape_error("heatmap head"))?
+                }
+                (None, None) => return Err(shape_error("heatmap head")),
+            };
+            let t = &rows[i * c..(i + 1) * c];
+            let dst = &mut corr[i * plane..(i + 1) * plane];
+            for (d, m) in dst.chunks_exact_mut(c).zip(map.chunks_exact(c)) {
+                for j in 0..c {
+                    d[j] = t[j] * m[j];
+                }
+            }
+        }
+        let x = match &self.corr {
+            Some(cp) => cp.forward(&corr, count, h, w)?,
+            None => corr,
+        };
+        let mut a = self.out[0].forward(&x, count, h, w)?;
+        relu(&mut a);
+        let mut a = self.out[1].forward(&a, count, h, w)?;
+        relu(&mut a);
+        let low = self.out[2].forward(&a, count, h, w)?; // [N, h, w, 1]
+        let mut m = self.mask[0].forward(&x, count, h, w)?;
+        relu(&mut m);
+        let m = self.mask[1].forward(&m, count, h, w)?; // [N, h, w, 9 r²], channel k r² + ij
+        let r = self.up;
+        let rr = r * r;
+        if m.len() != count * h * w * 9 * rr || low.len() != count * h * w {
+            return Err(shape_error("heatmap upsampler"));
+        }
+        let (hr, wr) = (h * r, w * r);
+        let mut out = vec![0.0; count * hr * wr];
+        // per low-resolution cell, loops over the r² sub-pixels `ij` (contiguous
+        // in each tap's channel block), so they vectorise
+        let (mut max, mut sum, mut acc) = (vec![0.0f32; rr], vec![0.0f32; rr], vec![0.0f32; rr]);
+        for ni in 0..count {
+            for y in 0..h {
+                for x in 0..w {
+                    let cell = (ni * h + y) * w + x;
+                    let mc = &m[cell * 9 * rr..(cell + 1) * 9 * rr];
+                    max.fill(f32::NEG_INFINITY);
+                    for wk in mc.chunks_exact(rr) {
+                        for (mx, v) in max.iter_mut().zip(wk) {
+                            *mx = mx.max(v * 0.1);
+                        }
+                    }
+                    sum.fill(0.0);
+                    acc.fill(0.0);
+                    for (kk, wk) in mc.chunks_exact(rr).enumerate() {
+                        let (dy, dx) = (kk / 3, kk % 3);
+                        let (sy, sx) = ((y + dy).wrapping_sub(1), (x + dx).wrapping_sub(1));
+                        let tap = if sy < h && sx < w {
+                            low[(ni * h + sy) * w + sx]
+                        } else {
+                            0.0
+                        };
+                        for ((a, s), (v, mx)) in
+                            acc.iter_mut().zip(sum.iter_mut()).zip(wk.iter().zip(&max))
+                        {
+                            let e = exp(v * 0.1 - mx);
+                            *s += e;
+                            *a += e * tap;
+                        }
+                    }
+                    for i in 0..r {
+                        let o = ni * hr * wr + (y * r + i) * wr + x * r;
+                        for ((dst, a), s) in out[o..o + r]
+                            .iter_mut()
+                            .zip(&acc[i * r..(i + 1) * r])
+                            .zip(&sum[i * r..(i + 1) * r])
+                        {
+                            *dst = a / s;
+                        }
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// A policy's weights as plain buffers, for generation on the CPU.
+pub struct CpuEngine {
+    dim: usize,
+    blocks: Vec<EngineBlock>,
+    /// The LayerNorm after each block, when every block is normalised.
+    layer_norms: Vec<Norm>,
+    final_ln: Option<Norm>,
+    /// The cross-attention context of each block.
+    cross_names: Vec<Option<String>>,
+    /// Heatmap heads by token type (other heads run in burn).
+    heatmaps: Vec<Option<Heatmap>>,
+}
+
+impl CpuEngine {
+    /// Copies `policy`'s weights (its current values: build the engine again
+    /// after training changes them).
+    pub fn new(policy: &Policy) -> Result<Self> {
+        let m = &policy.model;
+        let blocks = m
+            .blocks
+            .iter()
+            .map(EngineBlock::new)
+            .collect::<Result<Vec<_>>>()?;
+        let layer_norms = m
+            .layer_norms
+            .iter()
+            .map(|ln| Norm::affine(ln, MODEL_LN_EPS))
+            .collect::<Result<Vec<_>>>()?;
+        let final_ln = m
+            .final_ln
+            .as_ref()
+            .map(|ln| Norm::affine(ln, MODEL_LN_EPS))
+            .transpose()?;
+        let cross_names = (0..blocks.len())
+            .map(|l| policy.spec.layers.get(l).and_then(|lr| lr.cross.clone()))
+            .collect();
+        let mut heatmaps = Vec::new();
+        for (t, p) in m.token_predictors.iter().enumerate() {
+            let ts = policy.spec.token(t)?;
+            heatmaps.push(match &ts.head {
+                Some(h) => Heatmap::new(p, &h.kind)?,
+                None => None,
+            });
+        }
+        Ok(CpuEngine {
+            dim: policy.spec.dim,
+            blocks,
+            layer_norms,
+            final_ln,
+            cross_names,
+            heatmaps,
+        })
+    }
+
+    /// [`Policy::generate`], with the passes and heatmap heads run here:
+    /// the same values and log-probabilities to float rounding.
+    pub fn generate(
+        &self,
+        policy: &Policy,
+        plan: &ProgramPlan,
+        prompt: Tensor<3>,
+        contexts: &Contexts,
+        opts: &GenerateOptions,
+    ) -> Result<Generated> {
+        if policy.spec.dim != self.dim || policy.model.blocks.len() != self.blocks.len() {
+            return Err(RuntimeError::Input(
+                "the CPU engine was built from another policy".into(),
+            ));
+        }
+        let mut session = Session {
+            engine: self,
+            cache: Vec::new(),
+            cross: HashMap::new(),
+            maps: HashMap::new(),
+        };
+        policy.generate_with(&mut session, plan, prompt, contexts, opts)
+    }
+}
+
+/// One layer's cached keys and values, per batch row: `[P, n]` each.
+#[derive(Default)]
+struct LayerCache {
+    k: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
+    len: usize,
+}
+
+/// The state of one generation: caches and converted contexts.
+struct Session<'e> {
+    engine: &'e CpuEngine,
+    cache: Vec<LayerCache>,
+    /// Cross-attention `[B T, 2n]` keys | values by block, and `T`.
+    cross: HashMap<usize, (Vec<f32>, usize)>,
+    /// Channels-last context maps by name: data, C, h, w.
+    maps: HashMap<String, (Vec<f32>, usize, usize, usize)>,
+}
+
+impl Session<'_> {
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "one block's pass: stream, shape, mask, cache and context"
+    )]
+    fn block(
+        &mut self,
+        l: usize,
+        li: usize,
+        x: &mut [f32],
+        b: usize,
+        q: usize,
+        pass: (&[bool], usize, Option<usize>),
+        contexts: &Contexts,
+    ) -> Result<()> {
+        let e = self.engine;
+        let n = e.dim;
+        let rows = b * q;
+        let (blocked, keys, keep) = pass;
+        let blk = e
+            .blocks
+            .get(l)
+            .ok_or_else(|| RuntimeError::InvalidIr(format!("layer {l} does not exist")))?;
+        let mut modulation: Option<Vec<f32>> = None;
+        if let (Some(cr), Some(name)) = (&blk.cross, e.cross_names.get(l).and_then(|c| c.as_ref()))
+        {
+            if let std::collections::hash_map::Entry::Vacant(slot) = self.cross.entry(l) {
+                let ctx = contexts.token(name)?;
+                let [cb, t, cn] = ctx.dims();
+                if cb != b || cn != n {
+                    return Err(RuntimeError::Input(format!(
+                        "the context `{name}` is [{cb}, {t}, {cn}]; the pass needs [{b}, _, {n}]"
+                    )));
+                }
+                let kv = cr.kv.forward(&vec_of(ctx.clone())?, b * t)?;
+                slot.insert((kv, t));
+            }
+            let (kv, t) = self
+                .cross
+                .get(&l)
+                .ok_or_else(|| shape_error("cross-attention"))?;
+            let t = *t;
+            let qc = cr.q.forward(&cr.norm.apply(x, n), rows)?;
+            let mut a = vec![0.0; rows * n];
+            for bi in 0..b {
+                let kvb = &kv[bi * t * 2 * n..(bi + 1) * t * 2 * n];
+                attend(
+                    &mut a[bi * q * n..(bi + 1) * q * n],
+                    (&qc[bi * q * n..], n),
+                    (kvb, 2 * n),
+                    (&kvb[n..], 2 * n),
+                    q,
+                    t,
+                    n,
+                    blk.heads,
+                    None,
+                )?;
+            }
+            let mut a = cr.proj.forward(&a, rows)?;
+            match &blk.adaln {
+                Some(ada) => {
+                    if blk.norm_before_adaln {
+                        Norm::plain(BLOCK_LN_EPS).apply_in_place(&mut a, n);
+                    }
+                    silu(&mut a);
+                    modulation = Some(ada.forward(&a, rows)?);
+                }
+                None => {
+                    for (xv, av) in x.iter_mut().zip(&a) {
+                        *xv += av;
+                    }
+                }
+            }
+        }
+        // modulation chunks: shift, scale, gate (attention), shift, scale, gate (MLP)
+        let modulate = |h: &mut [f32], m: &[f32], shift: usize, scale: usize| {
+            for (r, hr) in h.chunks_exact_mut(n).enumerate() {
+                let mr = &m[r * 6 * n..(r + 1) * 6 * n];
+                for j in 0..n {
+                    hr[j] = hr[j] * (mr[scale * n + j] + 1.0) + mr[shift * n + j];
+                }
+            }
+        };
+        let h = match &modulation {
+            Some(m) => {
+                let mut h = Norm::plain(BLOCK_LN_EPS).apply(x, n);
+                modulate(&mut h, m, 0, 1);
+                h
+            }
+            None => blk.ln_attn.apply(x, n),
+        };
+        let qkv = blk.c_attn.forward(&h, rows)?; // [rows, 3n]
+        while self.cache.len() <= li {
+            self.cache.push(LayerCache::default());
+        }
+        let cache = &mut self.cache[li];
+        let cached = if keep.is_some() { cache.len } else { 0 };
+        if cached + q != keys {
+            return Err(shape_error("key cache"));
+        }
+        let mut sa = vec![0.0; rows * n];
+        let mut kall = vec![0.0; keys * n];
+        let mut vall = vec![0.0; keys * n];
+        for bi in 0..b {
+            if cached > 0 {
+                let (kc, vc) = (
+                    cache.k.get(bi).ok_or_else(|| shape_error("key cache"))?,
+                    cache.v.get(bi).ok_or_else(|| shape_error("key cache"))?,
+                );
+                kall[..cached * n].copy_from_slice(kc);
+                vall[..cached * n].copy_from_slice(vc);
+            }
+            for i in 0..q {
+                let src = &qkv[(bi * q + i) * 3 * n..(bi * q + i + 1) * 3 * n];
+                let d = (cached + i) * n;
+                kall[d..d + n].copy_from_slice(&src[n..2 * n]);
+                vall[d..d + n].copy_from_slice(&src[2 * n..]);
+            }
+            attend(
+                &mut sa[bi * q * n..(bi + 1) * q * n],
+                (&qkv[bi * q * 3 * n..], 3 * n),
+                (&kall, n),
+                (&vall, n),
+                q,
+                keys,
+                n,
+                blk.heads,
+                Some(blocked),
+            )?;
+            if let Some(keep) = keep.filter(|&k| k > 0) {
+                if cache.k.len() <= bi {
+                    cache.k.push(Vec::new());
+                    cache.v.push(Vec::new());
+                }
+                cache.k[bi].extend_from_slice(&kall[cached * n..(cached + keep) * n]);
+                cache.v[bi].extend_from_slice(&vall[cached * n..(cached + keep) * n]);
+            }
+        }
+        if let Some(keep) = keep {
+            cache.len += keep;
+        }
+        let sa = blk.c_proj.forward(&sa, rows)?;
+        match &modulation {
+            Some(m) => {
+                for (r, (xr, sr)) in x.chunks_exact_mut(n).zip(sa.chunks_exact(n)).enumerate() {
+                    let g = &m[r * 6 * n + 2 * n..r * 6 * n + 3 * n];
+                    for j in 0..n {
+                        xr[j] += g[j] * sr[j];
+                    }
+                }
+            }
+            None => {
+                for (xv, sv) in x.iter_mut().zip(&sa) {
+                    *xv += sv;
+                }
+            }
+        }
+        let h2 = match &modulation {
+            Some(m) => {
+                let mut h = Norm::plain(BLOCK_LN_EPS).apply(x, n);
+                modulate(&mut h, m, 3, 4);
+                h
+            }
+            None => blk.ln_mlp.apply(x, n),
+        };
+        let mut f = blk.fc1.forward(&h2, rows)?;
+        gelu_tanh(&mut f);
+        let f = blk.fc2.forward(&f, rows)?;
+        match &modulation {
+            Some(m) => {
+                for (r, (xr, fr)) in x.chunks_exact_mut(n).zip(f.chunks_exact(n)).enumerate() {
+                    let g = &m[r * 6 * n + 5 * n..(r + 1) * 6 * n];
+                    for j in 0..n {
+                        xr[j] += g[j] * fr[j];
+                    }
+                }
+            }
+            None => {
+                for (xv, fv) in x.iter_mut().zip(&f) {
+                    *xv += fv;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl PassRunner for Session<'_> {
+    fn stream(
+        &mut self,
+        _policy: &Policy,
+        plan: &ProgramPlan,
+        pass: Pass,
+        contexts: &Contexts,
+    ) -> Result<Tensor<3>> {
+        let device = pass.x.device();
+        let [b, q, n] = pass.x.dims();
+        if n != self.engine.dim || pass.blocked.len() != q * pass.keys {
+            return Err(shape_error("pass"));
+        }
+        let mut x = vec_of(pass.x)?;
+        for (li, &l) in plan.layers.iter().enumerate() {
+            self.block(
+                l,
+                li,
+                &mut x,
+                b,
+                q,
+                (&pass.blocked, pass.keys, pass.keep),
+                contexts,
+            )?;
+            if let Some(ln) = self.engine.layer_norms.get(l) {
+                ln.apply_in_place(&mut x, n);
+            }
+        }
+        if let Some(ln) = &self.engine.final_ln {
+            ln.apply_in_place(&mut x, n);
+        }
+        Ok(Tensor::from_data(TensorData::new(x, [b, q, n]), &device))
+    }
+
+    fn head(
+        &mut self,
+        policy: &Policy,
+        token: usize,
+        h: Tensor<3>,
+        contexts: &Contexts,
+    ) -> Result<Tensor<2>> {
+        let Some(Some(hm)) = self.engine.heatmaps.get(token) else {
+            return policy.head_raw(token, h, contexts, false);
+        };
+        let device = h.device();
+        let [b, t, _] = h.dims();
+        if let Some(name) = &hm.context
+            && !self.maps.contains_key(name)
+        {
+            let m = contexts.map(name)?;
+            let [mb, c, mh, mw] = m.dims();
+            let data = vec_of(m.clone())?;
+            let mut cl = Vec::with_capacity(data.len());
+            for bi in 0..mb {
+                cl.extend(channels_last(
+                    &data[bi * c * mh * mw..(bi + 1) * c * mh * mw],
+                    c,
+                    mh,
+                    mw,
+                ));
+            }
+            self.maps.insert(name.clone(), (cl, c, mh, mw));
+        }
+        let maps = hm.context.as_ref().and_then(|name| self.maps.get(name));
+        let logits = hm.forward(&vec_of(h)?, b * t, t, maps)?;
+        let px = logits.len() / (b * t).max(1);
+        Ok(Tensor::from_data(
+            TensorData::new(logits, [b * t, px]),
+            &device,
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_and_tanh_match_libm() {
+        let mut worst = (0.0f32, 0.0f32);
+        for i in -20000..=20000 {
+            let x = i as f32 * 0.004; // -80 ..= 80
+            let rel = (exp(x) - x.exp()).abs() / x.exp();
+            worst.0 = worst.0.max(rel);
+            worst.1 = worst.1.max((tanh(x / 8.0) - (x / 8.0).tanh()).abs());
+        }
+        assert!(worst.0 < 4e-7, "exp: relative error {}", worst.0);
+        assert!(worst.1 < 2e-7, "tanh: absolute error {}", worst.1);
+        assert_eq!(tanh(50.0), 1.0);
+        assert_eq!(tanh(-50.0), -1.0);
+        assert!(exp(-1000.0) < 1e-37 && exp(1000.0).is_finite());
+    }
+}

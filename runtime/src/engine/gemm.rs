@@ -1,0 +1,224 @@
+//! A safe, checked matrix product over `f32` slices, on the `gemm` crate
+//! (the kernels burn-flex itself runs).
+//!
+//! This module is the runtime's only `unsafe` code. The safety argument is
+//! local: [`matmul`] checks that every index each operand's shape and strides
+//! can reach lies inside its slice, and that the destination's strides map
+//! distinct elements to distinct places (so the kernel's writes, which may be
+//! spread over rayon threads, never alias). The borrow checker gives the rest:
+//! the destination is a unique `&mut` borrow, the operands shared borrows.
+
+#![allow(
+    unsafe_code,
+    reason = "the call into gemm's raw-pointer API; see the module docs for the safety argument"
+)]
+
+use rayon::prelude::*;
+
+/// A read-only strided matrix view: element `(i, j)` is `data[i rs + j cs]`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Mat<'a> {
+    pub data: &'a [f32],
+    pub rows: usize,
+    pub cols: usize,
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl<'a> Mat<'a> {
+    /// A dense row-major `rows x cols` matrix.
+    pub fn rows(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        Mat {
+            data,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
+    }
+
+    /// The last index the view reaches, or `None` for an empty view.
+    fn reach(&self) -> Option<usize> {
+        if self.rows == 0 || self.cols == 0 {
+            return None;
+        }
+        Some((self.rows - 1) * self.rs + (self.cols - 1) * self.cs)
+    }
+}
+
+/// Products smaller than this run on the calling thread (burn-flex's threshold).
+const PARALLEL_OPS: usize = 192 * 192 * 192;
+
+/// `dst = lhs rhs` (or `dst += lhs rhs` with `accumulate`), where `dst` is the
+/// `lhs.rows x rhs.cols` matrix at `dst[i dst_rs + j]` (row-major with row
+/// stride `dst_rs`).
+///
+/// Returns `false`, without touching `dst`, when the shapes disagree or a view
+/// reaches past its slice.
+pub(crate) fn matmul(
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
+    accumulate: bool,
+) -> bool {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    if rhs.rows != k || dst_rs < n {
+        return false;
+    }
+    if m == 0 || n == 0 {
+        return true;
+    }
+    let dst_reach = (m - 1) * dst_rs + (n - 1);
+    if dst_reach >= dst.len() {
+        return false;
+    }
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                dst[i * dst_rs..i * dst_rs + n].fill(0.0);
+            }
+        }
+        return true;
+    }
+    let in_bounds = |v: &Mat<'_>| v.reach().is_none_or(|r| r < v.data.len());
+    if !in_bounds(&lhs) || !in_bounds(&rhs) {
+        return false;
+    }
+    // big products: the rows split over the threads, each part one
+    // single-threaded kernel call (gemm's own threading gains little at the
+    // engine's shapes, which are short and wide)
+    let threads = rayon::current_num_threads().min(m / 8);
+    if threads > 1 && m.saturating_mul(n).saturating_mul(k) >= PARALLEL_OPS {
+        let per = m.div_ceil(threads);
+        return dst[..=dst_reach]
+            .par_chunks_mut(per * dst_rs)
+            .enumerate()
+            .map(|(i, part)| {
+                let first = i * per;
+                let lhs = Mat {
+                    data: lhs.data.get(first * lhs.rs..).unwrap_or(&[]),
+                    rows: per.min(m - first),
+                    ..lhs
+                };
+                kernel(part, dst_rs, lhs, rhs, accumulate)
+            })
+            .reduce(|| true, |a, b| a && b);
+    }
+    kernel(dst, dst_rs, lhs, rhs, accumulate)
+}
+
+/// One single-threaded kernel call, after checking its bounds again (the
+/// halves of a split product are checked like any other).
+fn kernel(dst: &mut [f32], dst_rs: usize, lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) -> bool {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    if rhs.rows != k || dst_rs < n || m == 0 || n == 0 || k == 0 {
+        return false;
+    }
+    let in_bounds = |v: &Mat<'_>| v.reach().is_none_or(|r| r < v.data.len());
+    if (m - 1) * dst_rs + (n - 1) >= dst.len() || !in_bounds(&lhs) || !in_bounds(&rhs) {
+        return false;
+    }
+    // SAFETY: every index the kernel reads, (i rs + p cs) for i < rows and
+    // p < cols, is at most `reach() < len` of its slice (checked above);
+    // every index it writes, i dst_rs + j for i < m and j < n, is at most
+    // `(m - 1) dst_rs + n - 1 < dst.len()`, and is distinct for distinct
+    // (i, j) because dst_rs >= n. The slices outlive the call; `dst` is
+    // borrowed uniquely, so it overlaps neither operand; the kernel runs on
+    // this thread only.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+        let mut c = vec![0.0; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k).map(|p| a[i * k + p] * b[p * n + j]).sum();
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn matches_the_naive_product_with_strides() {
+        let (m, k, n) = (5, 7, 3);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        let want = naive(&a, &b, m, k, n);
+        let mut c = vec![0.0; m * n];
+        assert!(matmul(
+            &mut c,
+            n,
+            Mat::rows(&a, m, k),
+            Mat::rows(&b, k, n),
+            false
+        ));
+        for (x, y) in c.iter().zip(&want) {
+            assert!((x - y).abs() < 1e-5);
+        }
+        // b given transposed: bt[j][p] viewed with rs = 1, cs = k
+        let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
+        let view = Mat {
+            data: &bt,
+            rows: k,
+            cols: n,
+            rs: 1,
+            cs: k,
+        };
+        let mut c2 = vec![1.0; m * (n + 2)];
+        assert!(matmul(&mut c2, n + 2, Mat::rows(&a, m, k), view, true));
+        for i in 0..m {
+            for j in 0..n {
+                assert!((c2[i * (n + 2) + j] - 1.0 - want[i * n + j]).abs() < 1e-5);
+            }
+            assert_eq!(c2[i * (n + 2) + n], 1.0);
+        }
+    }
+
+    #[test]
+    fn refuses_views_past_their_slices() {
+        let a = vec![0.0; 6];
+        let mut c = vec![0.0; 4];
+        assert!(!matmul(
+            &mut c,
+            2,
+            Mat::rows(&a, 2, 4),
+            Mat::rows(&a, 4, 2),
+            false
+        ));
+        assert!(!matmul(
+            &mut c,
+            1,
+            Mat::rows(&a, 2, 3),
+            Mat::rows(&a, 3, 2),
+            false
+        ));
+    }
+}
