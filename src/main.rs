@@ -129,6 +129,12 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    #[cfg(feature = "runtime")]
+    if matches!(cli.command, Command::Train(_) | Command::Demo(_)) {
+        // training's big tensors stay in the heap instead of fresh mmaps
+        // (a third of a step's time otherwise); on failure, train untuned
+        let _ = arpc_runtime::allocator::reexec_with_tuned_malloc();
+    }
     match cli.command {
         Command::Check {
             files,

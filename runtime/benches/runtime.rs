@@ -46,28 +46,33 @@ fn time<F: FnMut()>(iters: usize, mut f: F) -> f64 {
     )
 }
 
-fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> (f64, f64) {
+/// One training step: the interleaved pass the loss runs (dead real rows
+/// dropped), the full interleaved pass, and naive per-chunk passes.
+fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f64; 3] {
     let device = Device::flex().autodiff();
     let ir = load(name);
     let policy = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = policy.plan(program).unwrap();
     let v = random_values(&policy, &plan, batch, &mut Rng::new(1), &device);
     let ctx = random_contexts(&policy, batch, &device);
-    let mut out = [0.0; 2];
-    for (k, naive) in [false, true].into_iter().enumerate() {
+    let mut out = [0.0; 3];
+    for (k, out) in out.iter_mut().enumerate() {
         let mut p = policy.clone();
         let mut optim = AdamWConfig::new().init();
-        out[k] = time(iters, || {
-            let loss = if naive {
-                p.loss_naive(&plan, v.clone(), &ctx, true).unwrap()
-            } else {
-                p.loss(&plan, v.clone(), None, &ctx, None, true).unwrap()
-            };
+        *out = time(iters, || {
+            let loss = match k {
+                0 => p.loss(&plan, v.clone(), None, &ctx, None, true),
+                1 => p
+                    .train_pass(&plan, v.clone(), &ctx, true)
+                    .and_then(|pass| p.loss_from_pass(&plan, &pass, v.clone(), &ctx, None)),
+                _ => p.loss_naive(&plan, v.clone(), &ctx, true),
+            }
+            .unwrap();
             let grads = GradientsParams::from_grads(loss.total.backward(), &p.model);
             p.model = optim.step(1e-4, p.model.clone(), grads);
         });
     }
-    (out[0], out[1])
+    out
 }
 
 /// Batch-1 generation: the CPU engine, burn with the KV cache, burn recomputing.
@@ -113,13 +118,16 @@ fn main() {
         );
         return;
     }
+    // as `arpc train` runs: glibc tuned so big tensors are not fresh mmaps
+    let _ = arpc_runtime::allocator::reexec_with_tuned_malloc();
     let quick = std::env::var("ARPC_BENCH_QUICK").is_ok();
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
     println!(
-        "arpc runtime benchmark: burn 0.22.1 flex (CPU), {} logical cores, RAYON_NUM_THREADS={threads}",
+        "arpc runtime benchmark: burn 0.22.1 flex (CPU), {} logical cores, RAYON_NUM_THREADS={threads}, GLIBC_TUNABLES={}",
         std::thread::available_parallelism()
             .map(|n| n.get())
-            .unwrap_or(1)
+            .unwrap_or(1),
+        std::env::var("GLIBC_TUNABLES").unwrap_or_else(|_| "unset".into())
     );
     // ARPC_BENCH_ONLY=train|gen runs one half
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
@@ -127,8 +135,10 @@ fn main() {
     println!(
         "\n## training step (forward + backward + AdamW), after one warm-up step: {train_iters} timed"
     );
-    println!("| layout | batch | interleaved | naive per-chunk | speed-up |");
-    println!("|---|---|---|---|---|");
+    println!(
+        "| layout | batch | interleaved | interleaved, all real rows | naive per-chunk | interleaved vs naive | row pruning |"
+    );
+    println!("|---|---|---|---|---|---|---|");
     let train_specs: &[(&str, usize)] = if only == "gen" {
         &[]
     } else {
@@ -140,10 +150,11 @@ fn main() {
         ]
     };
     for &(name, batch) in train_specs {
-        let (inter, naive) = train_step_time(name, 0, batch, train_iters);
+        let [inter, full, naive] = train_step_time(name, 0, batch, train_iters);
         println!(
-            "| {name} | {batch} | {inter:.3} s | {naive:.3} s | {:.2}x |",
-            naive / inter
+            "| {name} | {batch} | {inter:.3} s | {full:.3} s | {naive:.3} s | {:.2}x | {:.2}x |",
+            naive / inter,
+            full / inter
         );
     }
     let gen_iters = if quick { 1 } else { 5 };

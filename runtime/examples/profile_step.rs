@@ -13,6 +13,7 @@ use burn::prelude::*;
 use std::time::Instant;
 
 fn main() {
+    let _ = arpc_runtime::allocator::reexec_with_tuned_malloc();
     let args: Vec<String> = std::env::args().collect();
     let name = args.get(1).cloned().unwrap_or_else(|| "pusht".into());
     let batch: usize = args.get(2).and_then(|b| b.parse().ok()).unwrap_or(128);

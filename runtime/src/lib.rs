@@ -11,6 +11,7 @@
 //!
 //! The runtime reads only `arpc_compiler::ir`; it never parses specs.
 
+pub mod allocator;
 pub mod batch;
 pub mod checkpoint;
 pub mod data;

@@ -236,6 +236,50 @@ impl Policy {
         })
     }
 
+    /// The empty-token outputs of the interleaved pass, `[B, L, n]`, as
+    /// [`Policy::train_pass`] gives them, without the real-token rows no
+    /// empty token depends on ([`ProgramPlan::live_real`]): for Push-T the
+    /// 16 actions of the last chunk, so 28 stream rows instead of 44. What
+    /// [`Policy::loss`] runs.
+    pub fn train_hat(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        contexts: &Contexts,
+        training: bool,
+    ) -> Result<Tensor<3>> {
+        self.check_values(plan, &values)?;
+        let device = values.device();
+        let l = plan.length;
+        let live = plan.live_real();
+        let all: Vec<usize> = (0..l).collect();
+        let hat = self
+            .model
+            .embed_empty(&plan.types, &plan.index_in_chunk, &device)
+            + self.model.positions(&all, &device);
+        let b = values.dims()[0];
+        let hat = hat.expand([b, l, self.spec.dim]);
+        let x = if live.is_empty() {
+            hat
+        } else {
+            let v = values.select(1, int_tensor(&live, &device));
+            let star =
+                self.embed_real(plan, &live, v, contexts)? + self.model.positions(&live, &device);
+            Tensor::cat(vec![star, hat], 1)
+        };
+        let mask = plan.train_mask_live(&live, &device);
+        let y = self.model.forward_stream(
+            &self.spec,
+            x,
+            &mask,
+            &plan.layers,
+            contexts,
+            None,
+            training,
+        )?;
+        Ok(y.narrow(1, live.len(), l))
+    }
+
     /// One inference-style pass for chunk `chunk`: `[real tokens of all
     /// earlier chunks] ++ [empty tokens of the chunk]`, masked as the training
     /// pass masks them (the naive, one-pass-per-chunk alternative to
@@ -363,8 +407,8 @@ impl Policy {
         weights: Option<Tensor<2>>,
         training: bool,
     ) -> Result<LossOutput> {
-        let pass = self.train_pass(plan, values.clone(), contexts, training)?;
-        self.loss_from_pass(plan, &pass, targets.unwrap_or(values), contexts, weights)
+        let hat = self.train_hat(plan, values.clone(), contexts, training)?;
+        self.loss_from_hat(plan, &hat, targets.unwrap_or(values), contexts, weights)
     }
 
     /// The loss terms from an interleaved pass's outputs.
@@ -372,6 +416,18 @@ impl Policy {
         &self,
         plan: &ProgramPlan,
         pass: &TrainPass,
+        targets: Tensor<3>,
+        contexts: &Contexts,
+        weights: Option<Tensor<2>>,
+    ) -> Result<LossOutput> {
+        self.loss_from_hat(plan, &pass.hat, targets, contexts, weights)
+    }
+
+    /// The loss terms from the empty-token outputs `hat` `[B, L, n]`.
+    pub fn loss_from_hat(
+        &self,
+        plan: &ProgramPlan,
+        hat: &Tensor<3>,
         targets: Tensor<3>,
         contexts: &Contexts,
         weights: Option<Tensor<2>>,
@@ -386,7 +442,7 @@ impl Policy {
             let t = self.spec.token(*token)?;
             let kind = HeadKind::of(t)?;
             let idx = int_tensor(positions, &device);
-            let h = pass.hat.clone().select(1, idx.clone());
+            let h = hat.clone().select(1, idx.clone());
             let raw = self.head_raw(*token, h, contexts, true)?;
             let tg = targets
                 .clone()

@@ -385,6 +385,54 @@ impl ProgramPlan {
         Tensor::<4, Bool>::from_data(TensorData::new(blocked, [1, 1, 2 * l, 2 * l]), device)
     }
 
+    /// The real-token rows the empty tokens need, in sequence order: those
+    /// some empty token attends to, and those some needed real row attends
+    /// to (a fixpoint). The others (a last chunk's real tokens, say) feed no
+    /// empty token's output at any layer, so the training pass can drop them
+    /// exactly ([`crate::Policy::train_hat`]).
+    pub fn live_real(&self) -> Vec<usize> {
+        let l = self.length;
+        let mut live: Vec<bool> = (0..l)
+            .map(|i| (0..l).any(|e| self.hat_star.get(e, i)))
+            .collect();
+        loop {
+            let mut changed = false;
+            for i in 0..l {
+                if !live[i] && (0..l).any(|j| j != i && live[j] && self.star_star.get(j, i)) {
+                    live[i] = true;
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+        (0..l).filter(|&i| live[i]).collect()
+    }
+
+    /// The training mask over `[x*(live) ++ x̂]`: [`ProgramPlan::train_mask`]
+    /// restricted to the real rows `live`.
+    pub fn train_mask_live(&self, live: &[usize], device: &Device) -> Tensor<4, Bool> {
+        let l = self.length;
+        let r = live.len();
+        let s = r + l;
+        let mut blocked = vec![true; s * s];
+        for (qi, &i) in live.iter().enumerate() {
+            for (kj, &j) in live.iter().enumerate() {
+                blocked[qi * s + kj] = !self.star_star.get(i, j);
+            }
+        }
+        for e in 0..l {
+            for (kj, &j) in live.iter().enumerate() {
+                blocked[(r + e) * s + kj] = !self.hat_star.get(e, j);
+            }
+            for j in 0..l {
+                blocked[(r + e) * s + r + j] = !self.hat_hat.get(e, j);
+            }
+        }
+        Tensor::<4, Bool>::from_data(TensorData::new(blocked, [1, 1, s, s]), device)
+    }
+
     /// Positions of each type, in sequence order.
     pub fn positions_of(&self, token: usize) -> Vec<usize> {
         (0..self.length)

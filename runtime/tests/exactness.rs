@@ -60,6 +60,19 @@ fn interleaved_training_equals_per_chunk_passes() {
             let values = random_values(&p, &plan, 2, &mut rng, &device);
             let ctx = random_contexts(&p, 2, &device);
             let pass = p.train_pass(&plan, values.clone(), &ctx, false).unwrap();
+            // the pass the loss runs, without the real rows no empty token needs
+            let hat = p.train_hat(&plan, values.clone(), &ctx, false).unwrap();
+            let d = max_rel_diff(&data(hat), &data(pass.hat.clone()));
+            assert!(
+                d <= 1e-5,
+                "{name}/{}: the pruned pass differs from the full one by {d:e}",
+                plan.name
+            );
+            let live = plan.live_real();
+            if name == "pusht" {
+                // the 16 actions of the last chunk feed no empty token
+                assert_eq!(live.len(), plan.length - 16, "{live:?}");
+            }
             let chunks = plan.chunks.iter().copied().max().unwrap_or(0);
             for c in 0..=chunks {
                 let (out, prefix, cur) =

@@ -1,0 +1,42 @@
+//! Keeping training's large tensors off fresh pages.
+//!
+//! A training step allocates and frees many tensors larger than 32 MB (the
+//! heatmap heads' im2col columns and logits at batch 128). glibc's allocator
+//! serves every allocation above its mmap threshold (dynamic, at most 32 MB)
+//! with a fresh `mmap` and returns it on `free`, so each step touches them
+//! page by page again: about 7 million page faults and a third of a Push-T
+//! step's time spent in the kernel on these machines. Raising the threshold
+//! and the trim threshold keeps the memory in the heap for reuse (measured:
+//! 7.1 M page faults to 1.3 M, 21.7 s to 14.7 s per Push-T step).
+//!
+//! glibc reads its tunables only at start-up, so [`reexec_with_tuned_malloc`]
+//! starts the same program again with `GLIBC_TUNABLES` set. It is a no-op
+//! off glibc, when the variable is already set (by the user, or by the
+//! re-executed process), and when `ARPC_NO_MALLOC_TUNING` is set.
+
+/// The tunables: no mmap for heap allocations, no trimming, 256 MB top pad.
+pub const TUNABLES: &str = "glibc.malloc.mmap_threshold=4294967295:glibc.malloc.trim_threshold=68719476736:glibc.malloc.top_pad=268435456";
+
+/// Re-executes the running program with [`TUNABLES`] when it runs on glibc
+/// without them. Returns only when it did not re-execute: `Ok(())` when there
+/// was nothing to do, the error when the exec failed (the caller then goes on
+/// with the default allocator). Call it first thing, before any output.
+pub fn reexec_with_tuned_malloc() -> std::io::Result<()> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        use std::os::unix::process::CommandExt;
+        if std::env::var_os("GLIBC_TUNABLES").is_some()
+            || std::env::var_os("ARPC_NO_MALLOC_TUNING").is_some()
+        {
+            return Ok(());
+        }
+        let exe = std::env::current_exe()?;
+        let err = std::process::Command::new(exe)
+            .args(std::env::args_os().skip(1))
+            .env("GLIBC_TUNABLES", TUNABLES)
+            .exec();
+        Err(err)
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    Ok(())
+}
