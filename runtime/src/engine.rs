@@ -579,6 +579,85 @@ struct Heatmap {
     up: usize,
     height: usize,
     width: usize,
+    /// With a learned map and no correlation projection, the two first
+    /// convolutions folded with the map (see [`Folded`]): logit branch, then
+    /// weight branch.
+    folded: Option<[Folded; 2]>,
+}
+
+/// A first convolution folded with a constant map. The head's input is
+/// `t[c] map[p, c]` (token times map), so the convolution is
+/// `Σ_c t[c] G[c, p, o]` with `G[c, p, o] = Σ_tap W[tap, c, o] map[p + tap, c]`:
+/// one `[N, C] x [C, h w cout]` product instead of an im2col over `k²` taps,
+/// `k²` times fewer multiply-adds, and exact up to float reassociation.
+struct Folded {
+    /// `[C, (p, o)]`.
+    g: Vec<f32>,
+    bias: Option<Vec<f32>>,
+    cout: usize,
+}
+
+impl Folded {
+    fn new(conv: &Conv, map: &[f32], h: usize, w: usize) -> Option<Self> {
+        let (k, cin, cout) = (conv.k, conv.cin, conv.cout);
+        if conv.depthwise || map.len() != h * w * cin {
+            return None;
+        }
+        let pad = k / 2;
+        let cols = h * w * cout;
+        let mut g = vec![0.0f32; cin * cols];
+        for y in 0..h {
+            for x in 0..w {
+                let p = y * w + x;
+                for dy in 0..k {
+                    let sy = (y + dy).wrapping_sub(pad);
+                    if sy >= h {
+                        continue;
+                    }
+                    for dx in 0..k {
+                        let sx = (x + dx).wrapping_sub(pad);
+                        if sx >= w {
+                            continue;
+                        }
+                        let m = &map[(sy * w + sx) * cin..(sy * w + sx + 1) * cin];
+                        let tap = dy * k + dx;
+                        for (ci, mv) in m.iter().enumerate() {
+                            let wr = &conv.w[(tap * cin + ci) * cout..(tap * cin + ci + 1) * cout];
+                            let gr = &mut g[ci * cols + p * cout..ci * cols + (p + 1) * cout];
+                            for (gv, wv) in gr.iter_mut().zip(wr) {
+                                *gv += mv * wv;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Some(Folded {
+            g,
+            bias: conv.b.clone(),
+            cout,
+        })
+    }
+
+    /// Token rows `[N, C]` -> the convolution's output `[N, h, w, cout]`.
+    fn forward(&self, rows: &[f32], count: usize, c: usize) -> Result<Vec<f32>> {
+        let cols = self.g.len() / c.max(1);
+        let mut y = vec![0.0; count * cols];
+        if let Some(b) = &self.bias {
+            for px in y.chunks_exact_mut(self.cout) {
+                px.copy_from_slice(b);
+            }
+        }
+        mm(
+            "folded convolution",
+            &mut y,
+            cols,
+            Mat::rows(rows, count, c),
+            Mat::rows(&self.g, c, cols),
+            self.bias.is_some(),
+        )?;
+        Ok(y)
+    }
 }
 
 /// `[C, h, w]` planes to channels-last `[h, w, C]`.
@@ -614,41 +693,43 @@ impl Heatmap {
             net_mask,
             up: r,
         } = up;
+        let corr = p.corr_proj.as_ref().map(Corr::new).transpose()?;
+        let out = [
+            Conv::new(&net_out.c0)?,
+            Conv::new(&net_out.c2)?,
+            Conv::new(&net_out.c4)?,
+        ];
+        let mask = [Conv::new(&net_mask.c0)?, Conv::new(&net_mask.c2)?];
+        let folded = match (&learned, &corr) {
+            (Some(m), None) => Folded::new(&out[0], m, height, width)
+                .zip(Folded::new(&mask[0], m, height, width))
+                .map(|(a, b)| [a, b]),
+            _ => None,
+        };
         Ok(Some(Heatmap {
             learned,
             context,
             channels,
-            corr: p.corr_proj.as_ref().map(Corr::new).transpose()?,
-            out: [
-                Conv::new(&net_out.c0)?,
-                Conv::new(&net_out.c2)?,
-                Conv::new(&net_out.c4)?,
-            ],
-            mask: [Conv::new(&net_mask.c0)?, Conv::new(&net_mask.c2)?],
+            corr,
+            out,
+            mask,
             up: *r,
             height,
             width,
+            folded,
         }))
     }
 
-    /// Logits `[N, (h r) (w r)]` for token rows `h` `[N, C]`; `maps` are the
-    /// per-batch channels-last context maps when the head reads one, each row
-    /// `i` using batch `i / per_batch`.
-    fn forward(
+    /// The head's input: token times map, through the correlation
+    /// projection when there is one, channels-last `[N, h, w, c]`.
+    fn corr_input(
         &self,
         rows: &[f32],
         count: usize,
         per_batch: usize,
         maps: Option<&(Vec<f32>, usize, usize, usize)>,
+        (c, h, w): (usize, usize, usize),
     ) -> Result<Vec<f32>> {
-        let (c, h, w) = match (maps, &self.learned) {
-            (_, Some(_)) => (self.channels, self.height, self.width),
-            (Some((_, c, h, w)), None) => (*c, *h, *w),
-            (None, None) => return Err(shape_error("heatmap head")),
-        };
-        if rows.len() != count * c {
-            return Err(shape_error("heatmap head"));
-        }
         let plane = h * w * c;
         let mut corr = vec![0.0; count * plane];
         for i in 0..count {
@@ -669,16 +750,44 @@ impl Heatmap {
                 }
             }
         }
-        let x = match &self.corr {
-            Some(cp) => cp.forward(&corr, count, h, w)?,
-            None => corr,
+        match &self.corr {
+            Some(cp) => cp.forward(&corr, count, h, w),
+            None => Ok(corr),
+        }
+    }
+
+    /// Logits `[N, (h r) (w r)]` for token rows `h` `[N, C]`; `maps` are the
+    /// per-batch channels-last context maps when the head reads one, each row
+    /// `i` using batch `i / per_batch`.
+    fn forward(
+        &self,
+        rows: &[f32],
+        count: usize,
+        per_batch: usize,
+        maps: Option<&(Vec<f32>, usize, usize, usize)>,
+    ) -> Result<Vec<f32>> {
+        let (c, h, w) = match (maps, &self.learned) {
+            (_, Some(_)) => (self.channels, self.height, self.width),
+            (Some((_, c, h, w)), None) => (*c, *h, *w),
+            (None, None) => return Err(shape_error("heatmap head")),
         };
-        let mut a = self.out[0].forward(&x, count, h, w)?;
+        if rows.len() != count * c {
+            return Err(shape_error("heatmap head"));
+        }
+        let (mut a, mut m) = match &self.folded {
+            Some([fo, fm]) => (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?),
+            None => {
+                let x = self.corr_input(rows, count, per_batch, maps, (c, h, w))?;
+                (
+                    self.out[0].forward(&x, count, h, w)?,
+                    self.mask[0].forward(&x, count, h, w)?,
+                )
+            }
+        };
         relu(&mut a);
         let mut a = self.out[1].forward(&a, count, h, w)?;
         relu(&mut a);
         let low = self.out[2].forward(&a, count, h, w)?; // [N, h, w, 1]
-        let mut m = self.mask[0].forward(&x, count, h, w)?;
         relu(&mut m);
         let m = self.mask[1].forward(&m, count, h, w)?; // [N, h, w, 9 r²], channel k r² + ij
         let r = self.up;

@@ -194,17 +194,68 @@ impl CorrProj {
     }
 }
 
+/// A first convolution of a head whose input is token times a constant map,
+/// `x[n, p, c] = t[n, c] map[p, c]`, folded with the map: the convolution is
+/// `Σ_c t[n, c] G[c, p, o]` with `G[c, p, o] = Σ_tap W[o, c, tap] map[p + tap, c]`,
+/// so one `[N, C] x [C, h w cout]` product replaces an im2col over `k²` taps
+/// of `N` maps (`k²` times fewer multiply-adds, no `[N, h, w, k² C]` columns).
+/// `G` is built from the map and weights with differentiable ops, once per
+/// call. Exact up to float reassociation.
+///
+/// `tokens` `[N, C]`, `map` `[1, C, h, w]` -> `[N, h, w, cout]`.
+fn conv_folded(conv: &Conv2d, tokens: Tensor<2>, map: Tensor<4>) -> Tensor<4> {
+    let [_, c, h, w] = map.dims();
+    let wt = conv.weight.val();
+    let [cout, cin, kh, kw] = wt.dims();
+    let (ph, pw) = (kh / 2, kw / 2);
+    let m = map
+        .permute([0, 2, 3, 1])
+        .pad([(ph, ph), (pw, pw), (0, 0)], PadMode::Constant(0.0)); // [1, h+, w+, C]
+    let mut taps = Vec::with_capacity(kh * kw);
+    for dy in 0..kh {
+        for dx in 0..kw {
+            taps.push(
+                m.clone()
+                    .slice([0..1, dy..dy + h, dx..dx + w, 0..c])
+                    .reshape([h * w, c, 1]),
+            );
+        }
+    }
+    let shifted = Tensor::cat(taps, 2).permute([1, 0, 2]); // [C, h w, taps]
+    let wm = wt.permute([1, 2, 3, 0]).reshape([cin, kh * kw, cout]); // [C, taps, cout]
+    let g = shifted.matmul(wm).reshape([c, h * w * cout]);
+    let n = tokens.dims()[0];
+    let y = tokens.matmul(g).reshape([n, h, w, cout]);
+    match &conv.bias {
+        Some(b) => y + b.val().reshape([1, 1, 1, cout]),
+        None => y,
+    }
+}
+
 impl ConvUpsample {
     /// Channels-last `[N, h, w, c]` -> logits `[N, h r, w r]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
-        let [n, h, w, _] = x.dims();
+        let a = conv_cl(&self.net_out.c0, x.clone(), None);
+        let m = conv_cl(&self.net_mask.c0, x, None);
+        self.forward_from_first(a, m)
+    }
+
+    /// Logits for tokens `[N, C]` times the constant map `[1, C, h, w]`
+    /// (a learned map without correlation projection), the first
+    /// convolutions folded with the map ([`conv_folded`]).
+    pub fn forward_folded(&self, tokens: Tensor<2>, map: Tensor<4>) -> Tensor<3> {
+        let a = conv_folded(&self.net_out.c0, tokens.clone(), map.clone());
+        let m = conv_folded(&self.net_mask.c0, tokens, map);
+        self.forward_from_first(a, m)
+    }
+
+    /// The rest of the upsampler from the outputs of the two first
+    /// convolutions (logit branch `a`, weight branch `m0`), `[N, h, w, _]`.
+    fn forward_from_first(&self, a: Tensor<4>, m0: Tensor<4>) -> Tensor<3> {
+        let [n, h, w, _] = a.dims();
         let r = self.up;
         let o = &self.net_out;
-        let low = conv_cl(
-            &o.c4,
-            relu(conv_cl(&o.c2, relu(conv_cl(&o.c0, x.clone(), None)), None)),
-            None,
-        ); // [N, h, w, 1]
+        let low = conv_cl(&o.c4, relu(conv_cl(&o.c2, relu(a), None)), None); // [N, h, w, 1]
         let m = &self.net_mask;
         // convex weights: PyTorch's channel k r² + (i r + j) is produced as
         // channel (i r + j) 9 + k, so the softmax over the 9 taps k runs
@@ -212,7 +263,7 @@ impl ConvUpsample {
         let perm: Vec<usize> = (0..r * r)
             .flat_map(|ij| (0..9).map(move |k| k * r * r + ij))
             .collect();
-        let mask = conv_cl(&m.c2, relu(conv_cl(&m.c0, x, None)), Some(&perm)).mul_scalar(0.1);
+        let mask = conv_cl(&m.c2, relu(m0), Some(&perm)).mul_scalar(0.1);
         let mask = softmax(mask.reshape([n, h, w, r * r, 9]), 4);
         // the 3x3 neighbourhood of each low-resolution logit, zero-padded,
         // taps row-major over (dy, dx)
@@ -352,6 +403,11 @@ impl Predictor {
                 )));
             }
         };
+        if self.attn_with.is_some() && self.corr_proj.is_none() {
+            let logits = up.forward_folded(h, fmap);
+            let [n, hh, ww] = logits.dims();
+            return Ok(logits.reshape([n, hh * ww]));
+        }
         // channels-last from here on: [N, h, w, C]
         let corr = h.reshape([n, 1, 1, c]) * fmap.permute([0, 2, 3, 1]);
         let corr = match &self.corr_proj {
