@@ -307,6 +307,61 @@ fn attend(
     Ok(())
 }
 
+/// The AdaLN modulation of a block: per row `6 n` values, chunks shift,
+/// scale, gate (attention) then shift, scale, gate (MLP).
+const SHIFT_ATTN: usize = 0;
+const GATE_ATTN: usize = 2;
+const SHIFT_MLP: usize = 3;
+const GATE_MLP: usize = 5;
+
+/// The input of a sub-layer: the plain LayerNorm modulated by chunks
+/// `shift` and `shift + 1` (scale) of `modulation`, or the block's own norm.
+fn pre_norm(
+    x: &[f32],
+    n: usize,
+    norm: &Norm,
+    modulation: Option<&[f32]>,
+    shift: usize,
+) -> Vec<f32> {
+    let Some(m) = modulation else {
+        return norm.apply(x, n);
+    };
+    let mut h = Norm::plain(BLOCK_LN_EPS).apply(x, n);
+    for (hr, mr) in h.chunks_exact_mut(n).zip(m.chunks_exact(6 * n)) {
+        let (sh, sc) = (
+            &mr[shift * n..(shift + 1) * n],
+            &mr[(shift + 1) * n..(shift + 2) * n],
+        );
+        for j in 0..n {
+            hr[j] = hr[j] * (sc[j] + 1.0) + sh[j];
+        }
+    }
+    h
+}
+
+/// The residual `x += f`, gated by chunk `gate` of `modulation` when there is one.
+fn add_residual(x: &mut [f32], f: &[f32], n: usize, modulation: Option<&[f32]>, gate: usize) {
+    match modulation {
+        Some(m) => {
+            for ((xr, fr), mr) in x
+                .chunks_exact_mut(n)
+                .zip(f.chunks_exact(n))
+                .zip(m.chunks_exact(6 * n))
+            {
+                let g = &mr[gate * n..(gate + 1) * n];
+                for j in 0..n {
+                    xr[j] += g[j] * fr[j];
+                }
+            }
+        }
+        None => {
+            for (xv, fv) in x.iter_mut().zip(f) {
+                *xv += fv;
+            }
+        }
+    }
+}
+
 struct Cross {
     q: Lin,
     kv: Lin,
@@ -354,6 +409,29 @@ impl EngineBlock {
             heads: b.n_head,
             norm_before_adaln: b.norm_before_adaln,
         })
+    }
+}
+
+/// Every `(output pixel, tap, input pixel)` of a `k x k` stride-1 window
+/// with zero padding `k / 2` over one `h x w` map: taps row-major over
+/// `(dy, dx)`, pixels row-major, out-of-map taps skipped.
+fn for_each_tap(h: usize, w: usize, k: usize, mut f: impl FnMut(usize, usize, usize)) {
+    let p = k / 2;
+    for y in 0..h {
+        for x in 0..w {
+            for dy in 0..k {
+                let sy = (y + dy).wrapping_sub(p);
+                if sy >= h {
+                    continue;
+                }
+                for dx in 0..k {
+                    let sx = (x + dx).wrapping_sub(p);
+                    if sx < w {
+                        f(y * w + x, dy * k + dx, sy * w + sx);
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -417,40 +495,25 @@ impl Conv {
         if x.len() != n * h * w * cin {
             return Err(shape_error("convolution"));
         }
-        let p = k / 2;
         let mut y = vec![0.0; n * h * w * cout];
         if let Some(b) = &self.b {
             for r in y.chunks_exact_mut(cout) {
                 r.copy_from_slice(b);
             }
         }
+        let hw = h * w;
         if self.depthwise {
             for ni in 0..n {
-                for yy in 0..h {
-                    for xx in 0..w {
-                        let o = ((ni * h + yy) * w + xx) * cout;
-                        for dy in 0..k {
-                            let sy = (yy + dy).wrapping_sub(p);
-                            if sy >= h {
-                                continue;
-                            }
-                            for dx in 0..k {
-                                let sx = (xx + dx).wrapping_sub(p);
-                                if sx >= w {
-                                    continue;
-                                }
-                                let i = ((ni * h + sy) * w + sx) * cin;
-                                for c in 0..cout {
-                                    y[o + c] += self.w[(c * k + dy) * k + dx] * x[i + c];
-                                }
-                            }
-                        }
+                let (xn, yn) = (&x[ni * hw * cin..], &mut y[ni * hw * cout..]);
+                for_each_tap(h, w, k, |po, tap, pi| {
+                    for c in 0..cout {
+                        yn[po * cout + c] += self.w[c * k * k + tap] * xn[pi * cin + c];
                     }
-                }
+                });
             }
             return Ok(y);
         }
-        let rows = n * h * w;
+        let rows = n * hw;
         let taps = k * k * cin;
         let cols;
         let lhs = if k == 1 {
@@ -458,26 +521,11 @@ impl Conv {
         } else {
             let mut c = vec![0.0; rows * taps];
             for ni in 0..n {
-                for yy in 0..h {
-                    for xx in 0..w {
-                        let r = ((ni * h + yy) * w + xx) * taps;
-                        for dy in 0..k {
-                            let sy = (yy + dy).wrapping_sub(p);
-                            if sy >= h {
-                                continue;
-                            }
-                            for dx in 0..k {
-                                let sx = (xx + dx).wrapping_sub(p);
-                                if sx >= w {
-                                    continue;
-                                }
-                                let i = ((ni * h + sy) * w + sx) * cin;
-                                let o = r + (dy * k + dx) * cin;
-                                c[o..o + cin].copy_from_slice(&x[i..i + cin]);
-                            }
-                        }
-                    }
-                }
+                let (xn, cn) = (&x[ni * hw * cin..], &mut c[ni * hw * taps..]);
+                for_each_tap(h, w, k, |po, tap, pi| {
+                    let o = po * taps + tap * cin;
+                    cn[o..o + cin].copy_from_slice(&xn[pi * cin..(pi + 1) * cin]);
+                });
             }
             cols = c;
             Mat::rows(&cols, rows, taps)
@@ -603,35 +651,18 @@ impl Folded {
         if conv.depthwise || map.len() != h * w * cin {
             return None;
         }
-        let pad = k / 2;
         let cols = h * w * cout;
         let mut g = vec![0.0f32; cin * cols];
-        for y in 0..h {
-            for x in 0..w {
-                let p = y * w + x;
-                for dy in 0..k {
-                    let sy = (y + dy).wrapping_sub(pad);
-                    if sy >= h {
-                        continue;
-                    }
-                    for dx in 0..k {
-                        let sx = (x + dx).wrapping_sub(pad);
-                        if sx >= w {
-                            continue;
-                        }
-                        let m = &map[(sy * w + sx) * cin..(sy * w + sx + 1) * cin];
-                        let tap = dy * k + dx;
-                        for (ci, mv) in m.iter().enumerate() {
-                            let wr = &conv.w[(tap * cin + ci) * cout..(tap * cin + ci + 1) * cout];
-                            let gr = &mut g[ci * cols + p * cout..ci * cols + (p + 1) * cout];
-                            for (gv, wv) in gr.iter_mut().zip(wr) {
-                                *gv += mv * wv;
-                            }
-                        }
-                    }
+        for_each_tap(h, w, k, |p, tap, src| {
+            let m = &map[src * cin..(src + 1) * cin];
+            for (ci, mv) in m.iter().enumerate() {
+                let wr = &conv.w[(tap * cin + ci) * cout..(tap * cin + ci + 1) * cout];
+                let gr = &mut g[ci * cols + p * cout..ci * cols + (p + 1) * cout];
+                for (gv, wv) in gr.iter_mut().zip(wr) {
+                    *gv += mv * wv;
                 }
             }
-        }
+        });
         Some(Folded {
             g,
             bias: conv.b.clone(),
@@ -1010,30 +1041,11 @@ impl Session<'_> {
                     silu(&mut a);
                     modulation = Some(ada.forward(&a, rows)?);
                 }
-                None => {
-                    for (xv, av) in x.iter_mut().zip(&a) {
-                        *xv += av;
-                    }
-                }
+                None => add_residual(x, &a, n, None, 0),
             }
         }
-        // modulation chunks: shift, scale, gate (attention), shift, scale, gate (MLP)
-        let modulate = |h: &mut [f32], m: &[f32], shift: usize, scale: usize| {
-            for (r, hr) in h.chunks_exact_mut(n).enumerate() {
-                let mr = &m[r * 6 * n..(r + 1) * 6 * n];
-                for j in 0..n {
-                    hr[j] = hr[j] * (mr[scale * n + j] + 1.0) + mr[shift * n + j];
-                }
-            }
-        };
-        let h = match &modulation {
-            Some(m) => {
-                let mut h = Norm::plain(BLOCK_LN_EPS).apply(x, n);
-                modulate(&mut h, m, 0, 1);
-                h
-            }
-            None => blk.ln_attn.apply(x, n),
-        };
+        let modulation = modulation.as_deref();
+        let h = pre_norm(x, n, &blk.ln_attn, modulation, SHIFT_ATTN);
         let qkv = blk.c_attn.forward(&h, rows)?; // [rows, 3n]
         while self.cache.len() <= li {
             self.cache.push(LayerCache::default());
@@ -1085,47 +1097,12 @@ impl Session<'_> {
             cache.len += keep;
         }
         let sa = blk.c_proj.forward(&sa, rows)?;
-        match &modulation {
-            Some(m) => {
-                for (r, (xr, sr)) in x.chunks_exact_mut(n).zip(sa.chunks_exact(n)).enumerate() {
-                    let g = &m[r * 6 * n + 2 * n..r * 6 * n + 3 * n];
-                    for j in 0..n {
-                        xr[j] += g[j] * sr[j];
-                    }
-                }
-            }
-            None => {
-                for (xv, sv) in x.iter_mut().zip(&sa) {
-                    *xv += sv;
-                }
-            }
-        }
-        let h2 = match &modulation {
-            Some(m) => {
-                let mut h = Norm::plain(BLOCK_LN_EPS).apply(x, n);
-                modulate(&mut h, m, 3, 4);
-                h
-            }
-            None => blk.ln_mlp.apply(x, n),
-        };
+        add_residual(x, &sa, n, modulation, GATE_ATTN);
+        let h2 = pre_norm(x, n, &blk.ln_mlp, modulation, SHIFT_MLP);
         let mut f = blk.fc1.forward(&h2, rows)?;
         gelu_tanh(&mut f);
         let f = blk.fc2.forward(&f, rows)?;
-        match &modulation {
-            Some(m) => {
-                for (r, (xr, fr)) in x.chunks_exact_mut(n).zip(f.chunks_exact(n)).enumerate() {
-                    let g = &m[r * 6 * n + 5 * n..(r + 1) * 6 * n];
-                    for j in 0..n {
-                        xr[j] += g[j] * fr[j];
-                    }
-                }
-            }
-            None => {
-                for (xv, fv) in x.iter_mut().zip(&f) {
-                    *xv += fv;
-                }
-            }
-        }
+        add_residual(x, &f, n, modulation, GATE_MLP);
         Ok(())
     }
 }

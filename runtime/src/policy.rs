@@ -207,29 +207,9 @@ impl Policy {
         contexts: &Contexts,
         training: bool,
     ) -> Result<TrainPass> {
-        self.check_values(plan, &values)?;
-        let device = values.device();
+        let all: Vec<usize> = (0..plan.length).collect();
+        let y = self.interleaved(plan, values, &all, contexts, training)?;
         let l = plan.length;
-        let all: Vec<usize> = (0..l).collect();
-        let pos = self.model.positions(&all, &device);
-        let star = self.embed_real(plan, &all, values, contexts)? + pos.clone();
-        let hat = self
-            .model
-            .embed_empty(&plan.types, &plan.index_in_chunk, &device)
-            + pos;
-        let b = star.dims()[0];
-        let hat = hat.expand([b, l, self.spec.dim]);
-        let x = Tensor::cat(vec![star, hat], 1);
-        let mask = plan.train_mask(&device);
-        let y = self.model.forward_stream(
-            &self.spec,
-            x,
-            &mask,
-            &plan.layers,
-            contexts,
-            None,
-            training,
-        )?;
         Ok(TrainPass {
             star: y.clone().narrow(1, 0, l),
             hat: y.narrow(1, l, l),
@@ -248,36 +228,47 @@ impl Policy {
         contexts: &Contexts,
         training: bool,
     ) -> Result<Tensor<3>> {
+        let live = plan.live_real();
+        let y = self.interleaved(plan, values, &live, contexts, training)?;
+        Ok(y.narrow(1, live.len(), plan.length))
+    }
+
+    /// The interleaved stream `[x*(real) ++ x̂]` through the blocks with
+    /// [`ProgramPlan::train_mask_live`]: `[B, real + L, n]`.
+    fn interleaved(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        real: &[usize],
+        contexts: &Contexts,
+        training: bool,
+    ) -> Result<Tensor<3>> {
         self.check_values(plan, &values)?;
         let device = values.device();
         let l = plan.length;
-        let live = plan.live_real();
         let all: Vec<usize> = (0..l).collect();
-        let hat = self
+        let b = values.dims()[0];
+        let hat = (self
             .model
             .embed_empty(&plan.types, &plan.index_in_chunk, &device)
-            + self.model.positions(&all, &device);
-        let b = values.dims()[0];
-        let hat = hat.expand([b, l, self.spec.dim]);
-        let x = if live.is_empty() {
+            + self.model.positions(&all, &device))
+        .expand([b, l, self.spec.dim]);
+        let x = if real.is_empty() {
             hat
         } else {
-            let v = values.select(1, int_tensor(&live, &device));
+            // every row (the full pass) needs no gather
+            let v = if real.len() == l {
+                values
+            } else {
+                values.select(1, int_tensor(real, &device))
+            };
             let star =
-                self.embed_real(plan, &live, v, contexts)? + self.model.positions(&live, &device);
+                self.embed_real(plan, real, v, contexts)? + self.model.positions(real, &device);
             Tensor::cat(vec![star, hat], 1)
         };
-        let mask = plan.train_mask_live(&live, &device);
-        let y = self.model.forward_stream(
-            &self.spec,
-            x,
-            &mask,
-            &plan.layers,
-            contexts,
-            None,
-            training,
-        )?;
-        Ok(y.narrow(1, live.len(), l))
+        let mask = plan.train_mask_live(real, &device);
+        self.model
+            .forward_stream(&self.spec, x, &mask, &plan.layers, contexts, None, training)
     }
 
     /// One inference-style pass for chunk `chunk`: `[real tokens of all

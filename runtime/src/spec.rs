@@ -367,22 +367,8 @@ impl ProgramPlan {
     /// The interleaved training mask `[1, 1, 2L, 2L]` (`true` = blocked) over
     /// `[x* ++ x̂]`.
     pub fn train_mask(&self, device: &Device) -> Tensor<4, Bool> {
-        let l = self.length;
-        let mut blocked = vec![true; 4 * l * l];
-        for i in 0..l {
-            for j in 0..l {
-                if self.star_star.get(i, j) {
-                    blocked[i * 2 * l + j] = false;
-                }
-                if self.hat_star.get(i, j) {
-                    blocked[(l + i) * 2 * l + j] = false;
-                }
-                if self.hat_hat.get(i, j) {
-                    blocked[(l + i) * 2 * l + l + j] = false;
-                }
-            }
-        }
-        Tensor::<4, Bool>::from_data(TensorData::new(blocked, [1, 1, 2 * l, 2 * l]), device)
+        let all: Vec<usize> = (0..self.length).collect();
+        self.train_mask_live(&all, device)
     }
 
     /// The real-token rows the empty tokens need, in sequence order: those

@@ -81,10 +81,7 @@ pub(crate) fn matmul(
         }
         return true;
     }
-    let in_bounds = |v: &Mat<'_>| v.reach().is_none_or(|r| r < v.data.len());
-    if !in_bounds(&lhs) || !in_bounds(&rhs) {
-        return false;
-    }
+    // (each kernel call checks its operands' bounds)
     // big products: the rows split over the threads, each part one
     // single-threaded kernel call (gemm's own threading gains little at the
     // engine's shapes, which are short and wide)
