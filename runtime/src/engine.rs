@@ -33,6 +33,7 @@ use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, LayerNorm, Linear};
 use burn::prelude::*;
 use gemm::{Mat, matmul};
+use rayon::prelude::*;
 use std::collections::HashMap;
 
 fn vec_of<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
@@ -435,10 +436,36 @@ fn for_each_tap(h: usize, w: usize, k: usize, mut f: impl FnMut(usize, usize, us
     }
 }
 
+/// Output channels up to which a convolution runs directly instead of
+/// through an im2col product.
+const DIRECT_COUT: usize = 4;
+
+/// `Σ a_i b_i`, in eight interleaved partial sums (so it vectorises).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ac.zip(bc) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 /// A `k x k` convolution (stride 1, padding `k / 2`) on channels-last maps,
 /// weights as im2col rows `[(dy, dx, cin), cout]`; depthwise when `depthwise`.
 struct Conv {
     w: Vec<f32>,
+    /// For a few output channels: the weights per output channel,
+    /// `[cout, (dy, dx, cin)]`, for a direct convolution (an im2col and a
+    /// matrix-vector product would copy the input `k²` times to read it once).
+    wt: Option<Vec<f32>>,
     b: Option<Vec<f32>>,
     k: usize,
     cin: usize,
@@ -479,8 +506,19 @@ impl Conv {
             }
             w
         };
+        let taps = k * k * cin;
+        let wt = (!depthwise && cout <= DIRECT_COUT).then(|| {
+            let mut t = vec![0.0; cout * taps];
+            for (r, wr) in w.chunks_exact(cout).enumerate() {
+                for (co, v) in wr.iter().enumerate() {
+                    t[co * taps + r] = *v;
+                }
+            }
+            t
+        });
         Ok(Conv {
             w,
+            wt,
             b: c.bias.as_ref().map(param).transpose()?,
             k,
             cin,
@@ -513,8 +551,21 @@ impl Conv {
             }
             return Ok(y);
         }
-        let rows = n * hw;
         let taps = k * k * cin;
+        if let Some(wt) = &self.wt {
+            for ni in 0..n {
+                let (xn, yn) = (&x[ni * hw * cin..], &mut y[ni * hw * cout..]);
+                for_each_tap(h, w, k, |po, tap, pi| {
+                    let xs = &xn[pi * cin..(pi + 1) * cin];
+                    for co in 0..cout {
+                        let ws = &wt[co * taps + tap * cin..co * taps + (tap + 1) * cin];
+                        yn[po * cout + co] += dot(xs, ws);
+                    }
+                });
+            }
+            return Ok(y);
+        }
+        let rows = n * hw;
         let cols;
         let lhs = if k == 1 {
             Mat::rows(x, rows, cin)
@@ -639,11 +690,26 @@ struct Heatmap {
 /// one `[N, C] x [C, h w cout]` product instead of an im2col over `k²` taps,
 /// `k²` times fewer multiply-adds, and exact up to float reassociation.
 struct Folded {
-    /// `[C, (p, o)]`.
+    /// `G` in column blocks: block `b` is `[C, FOLD_BLOCK]` (the last one
+    /// narrower), blocks one after another, so a block streams from memory
+    /// in one sequential read.
     g: Vec<f32>,
+    /// `h w cout`, the columns of `G`.
+    cols: usize,
+    cin: usize,
     bias: Option<Vec<f32>>,
     cout: usize,
 }
+
+/// Token rows from which a heatmap head runs its folded convolutions. `G`
+/// is `k²` times the weights (4.7 MB each for Push-T), read from memory per
+/// call; below this many rows the im2col convolutions, compute-bound on
+/// weights that stay in cache, were faster (Push-T generation, 4 rows: 4.1
+/// ms folded, 1.8 ms im2col, one thread).
+const FOLD_MIN_ROWS: usize = 16;
+
+/// Columns per block of a [`Folded`] map.
+const FOLD_BLOCK: usize = 512;
 
 impl Folded {
     fn new(conv: &Conv, map: &[f32], h: usize, w: usize) -> Option<Self> {
@@ -652,7 +718,7 @@ impl Folded {
             return None;
         }
         let cols = h * w * cout;
-        let mut g = vec![0.0f32; cin * cols];
+        let mut g = vec![0.0f32; cin * cols]; // [C, (p, o)]
         for_each_tap(h, w, k, |p, tap, src| {
             let m = &map[src * cin..(src + 1) * cin];
             for (ci, mv) in m.iter().enumerate() {
@@ -663,31 +729,68 @@ impl Folded {
                 }
             }
         });
+        let mut blocked = Vec::with_capacity(g.len());
+        for lo in (0..cols).step_by(FOLD_BLOCK) {
+            let hi = (lo + FOLD_BLOCK).min(cols);
+            for ci in 0..cin {
+                blocked.extend_from_slice(&g[ci * cols + lo..ci * cols + hi]);
+            }
+        }
         Some(Folded {
-            g,
+            g: blocked,
+            cols,
+            cin,
             bias: conv.b.clone(),
             cout,
         })
     }
 
     /// Token rows `[N, C]` -> the convolution's output `[N, h, w, cout]`.
+    ///
+    /// Generation has a handful of rows and `G` is megabytes, so this is a
+    /// streaming `y_i += t_ic G_c` per column block (each block of `G` read
+    /// once, sequentially, for all rows; the rows' part of `y` stays in L1),
+    /// split over the threads by block: a packed matrix product would copy
+    /// `G` first. Each output is summed over `c` in order.
     fn forward(&self, rows: &[f32], count: usize, c: usize) -> Result<Vec<f32>> {
-        let cols = self.g.len() / c.max(1);
-        let mut y = vec![0.0; count * cols];
-        if let Some(b) = &self.bias {
-            for px in y.chunks_exact_mut(self.cout) {
-                px.copy_from_slice(b);
+        let cols = self.cols;
+        if c != self.cin || rows.len() != count * c || self.g.len() != c * cols {
+            return Err(shape_error("folded convolution"));
+        }
+        let mut y = vec![0.0f32; count * cols];
+        // [block][row][col in block]: each block's rows contiguous
+        y.par_chunks_mut(count * FOLD_BLOCK)
+            .enumerate()
+            .for_each(|(bi, yb)| {
+                let lo = bi * FOLD_BLOCK;
+                let wdt = yb.len() / count.max(1);
+                if let Some(b) = &self.bias {
+                    for yr in yb.chunks_exact_mut(wdt) {
+                        for (j, v) in yr.iter_mut().enumerate() {
+                            *v = b[(lo + j) % self.cout];
+                        }
+                    }
+                }
+                let gb = &self.g[lo * c..(lo + wdt) * c];
+                for (ci, g) in gb.chunks_exact(wdt).enumerate() {
+                    for (i, yr) in yb.chunks_exact_mut(wdt).enumerate() {
+                        let t = rows[i * c + ci];
+                        for (yv, gv) in yr.iter_mut().zip(g) {
+                            *yv += t * gv;
+                        }
+                    }
+                }
+            });
+        // to row-major [N, cols]
+        let mut out = vec![0.0f32; count * cols];
+        for (bi, yb) in y.chunks(count * FOLD_BLOCK).enumerate() {
+            let lo = bi * FOLD_BLOCK;
+            let wdt = yb.len() / count.max(1);
+            for (i, yr) in yb.chunks_exact(wdt).enumerate() {
+                out[i * cols + lo..i * cols + lo + wdt].copy_from_slice(yr);
             }
         }
-        mm(
-            "folded convolution",
-            &mut y,
-            cols,
-            Mat::rows(rows, count, c),
-            Mat::rows(&self.g, c, cols),
-            self.bias.is_some(),
-        )?;
-        Ok(y)
+        Ok(out)
     }
 }
 
@@ -806,8 +909,10 @@ impl Heatmap {
             return Err(shape_error("heatmap head"));
         }
         let (mut a, mut m) = match &self.folded {
-            Some([fo, fm]) => (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?),
-            None => {
+            Some([fo, fm]) if count >= FOLD_MIN_ROWS => {
+                (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?)
+            }
+            _ => {
                 let x = self.corr_input(rows, count, per_batch, maps, (c, h, w))?;
                 (
                     self.out[0].forward(&x, count, h, w)?,
@@ -829,10 +934,14 @@ impl Heatmap {
         let (hr, wr) = (h * r, w * r);
         let mut out = vec![0.0; count * hr * wr];
         // per low-resolution cell, loops over the r² sub-pixels `ij` (contiguous
-        // in each tap's channel block), so they vectorise
-        let (mut max, mut sum, mut acc) = (vec![0.0f32; rr], vec![0.0f32; rr], vec![0.0f32; rr]);
-        for ni in 0..count {
-            for y in 0..h {
+        // in each tap's channel block), so they vectorise; the rows of cells
+        // (r output rows each) split over the threads
+        out.par_chunks_mut(r * wr)
+            .enumerate()
+            .for_each(|(row, dst)| {
+                let (ni, y) = (row / h, row % h);
+                let (mut max, mut sum, mut acc) =
+                    (vec![0.0f32; rr], vec![0.0f32; rr], vec![0.0f32; rr]);
                 for x in 0..w {
                     let cell = (ni * h + y) * w + x;
                     let mc = &m[cell * 9 * rr..(cell + 1) * 9 * rr];
@@ -861,18 +970,17 @@ impl Heatmap {
                         }
                     }
                     for i in 0..r {
-                        let o = ni * hr * wr + (y * r + i) * wr + x * r;
-                        for ((dst, a), s) in out[o..o + r]
+                        let o = i * wr + x * r;
+                        for ((d, a), s) in dst[o..o + r]
                             .iter_mut()
                             .zip(&acc[i * r..(i + 1) * r])
                             .zip(&sum[i * r..(i + 1) * r])
                         {
-                            *dst = a / s;
+                            *d = a / s;
                         }
                     }
                 }
-            }
-        }
+            });
         Ok(out)
     }
 }

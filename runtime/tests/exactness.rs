@@ -215,6 +215,41 @@ fn cpu_engine_generation_equals_burn() {
     assert!(checked >= 40, "{checked}");
 }
 
+/// The engine's heatmap heads fold a learned map into their first
+/// convolutions from 16 token rows on (fewer run im2col, which the test
+/// above covers at batch 2): Push-T's 4 plan tokens at batch 8 take the
+/// folded path.
+#[test]
+fn cpu_engine_folded_heatmap_equals_burn() {
+    let device = device();
+    let (_, p) = small_policies()
+        .into_iter()
+        .find(|(n, _)| n == "pusht")
+        .unwrap();
+    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+    let plan = p.plan(0).unwrap();
+    let mut rng = Rng::new(9);
+    let values = random_values(&p, &plan, 8, &mut rng, &device);
+    let ctx = random_contexts(&p, 8, &device);
+    let prompt = prompt_of(&plan, &values);
+    for seed in [None, Some(3)] {
+        let opts = GenerateOptions {
+            seed,
+            ..GenerateOptions::default()
+        };
+        let want = p.generate(&plan, prompt.clone(), &ctx, &opts).unwrap();
+        let got = engine
+            .generate(&p, &plan, prompt.clone(), &ctx, &opts)
+            .unwrap();
+        let dv = max_rel_diff(&data(got.values), &data(want.values));
+        let dl = max_rel_diff(&data_n(got.log_probs), &data_n(want.log_probs));
+        assert!(
+            dv <= 1e-4 && dl <= 1e-3,
+            "batch 8: the CPU engine differs from burn by {dv:e} (values), {dl:e} (log-probs)"
+        );
+    }
+}
+
 #[test]
 fn prefix_conditioned_generation_keeps_the_given_tokens() {
     let device = device();

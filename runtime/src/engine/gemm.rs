@@ -102,7 +102,85 @@ pub(crate) fn matmul(
             })
             .reduce(|| true, |a, b| a && b);
     }
+    // few rows against a big right operand (a batch-1 pass through a wide
+    // layer): the time is reading the weights from memory, so the threads
+    // split the columns and each reads its part of them once
+    let threads = threads_for_columns(m, k, n);
+    if threads > 1 {
+        return by_columns(dst, dst_rs, lhs, rhs, accumulate, threads);
+    }
     kernel(dst, dst_rs, lhs, rhs, accumulate)
+}
+
+/// Rows below which a product with a right operand of [`WIDE_RHS`] or more
+/// values splits its columns over the threads.
+const FEW_ROWS: usize = 16;
+/// 4 MB of `f32`: beyond a core's L2, where a product of few rows
+/// is bound by reading this operand.
+const WIDE_RHS: usize = 1 << 20;
+
+fn threads_for_columns(m: usize, k: usize, n: usize) -> usize {
+    if m >= FEW_ROWS || k.saturating_mul(n) < WIDE_RHS {
+        return 1;
+    }
+    rayon::current_num_threads().min(n / 64).max(1)
+}
+
+/// [`kernel`] over `threads` column ranges of `rhs`, in parallel, each into
+/// a buffer of its own, copied into `dst` after.
+fn by_columns(
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
+    accumulate: bool,
+    threads: usize,
+) -> bool {
+    let (m, n) = (lhs.rows, rhs.cols);
+    let threads = threads.max(1);
+    if m == 0 || n == 0 {
+        return true;
+    }
+    if dst_rs < n || (m - 1) * dst_rs + n > dst.len() {
+        return false;
+    }
+    // column ranges in multiples of 16 (one AVX-512 register of f32)
+    let per = n.div_ceil(threads).div_ceil(16) * 16;
+    let src: &[f32] = dst;
+    let parts: Vec<Option<(usize, usize, Vec<f32>)>> = (0..threads)
+        .into_par_iter()
+        .map(|t| {
+            let (j0, j1) = ((t * per).min(n), ((t + 1) * per).min(n));
+            let w = j1 - j0;
+            if w == 0 {
+                return Some((j0, 0, Vec::new()));
+            }
+            let mut buf = vec![0.0f32; m * w];
+            if accumulate {
+                for (i, row) in buf.chunks_exact_mut(w).enumerate() {
+                    row.copy_from_slice(src.get(i * dst_rs + j0..i * dst_rs + j1)?);
+                }
+            }
+            let part = Mat {
+                data: rhs.data.get(j0 * rhs.cs..)?,
+                cols: w,
+                ..rhs
+            };
+            kernel(&mut buf, w, lhs, part, accumulate).then_some((j0, w, buf))
+        })
+        .collect();
+    for part in parts {
+        let Some((j0, w, buf)) = part else {
+            return false;
+        };
+        if w == 0 {
+            continue;
+        }
+        for (i, row) in buf.chunks_exact(w).enumerate() {
+            dst[i * dst_rs + j0..i * dst_rs + j0 + w].copy_from_slice(row);
+        }
+    }
+    true
 }
 
 /// One single-threaded kernel call, after checking its bounds again (the
@@ -197,6 +275,43 @@ mod tests {
             }
             assert_eq!(c2[i * (n + 2) + n], 1.0);
         }
+    }
+
+    #[test]
+    fn column_split_equals_one_kernel() {
+        // (CI runs one thread, where `matmul` never splits: call it directly)
+        let (m, k, n) = (3, 40, 150);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        let want = naive(&a, &b, m, k, n);
+        for (threads, accumulate) in [(2, false), (3, true), (20, false)] {
+            let rs = n + 5;
+            let mut c = vec![2.0; m * rs];
+            assert!(by_columns(
+                &mut c,
+                rs,
+                Mat::rows(&a, m, k),
+                Mat::rows(&b, k, n),
+                accumulate,
+                threads
+            ));
+            let base = if accumulate { 2.0 } else { 0.0 };
+            for i in 0..m {
+                for j in 0..n {
+                    assert!((c[i * rs + j] - base - want[i * n + j]).abs() < 1e-4);
+                }
+                assert_eq!(c[i * rs + n], 2.0, "past the columns: untouched");
+            }
+        }
+        let mut short = vec![0.0; m * n - 1];
+        assert!(!by_columns(
+            &mut short,
+            n,
+            Mat::rows(&a, m, k),
+            Mat::rows(&b, k, n),
+            false,
+            2
+        ));
     }
 
     #[test]
