@@ -40,3 +40,56 @@ pub fn reexec_with_tuned_malloc() -> std::io::Result<()> {
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     Ok(())
 }
+
+#[cfg(all(test, target_os = "linux", target_env = "gnu"))]
+mod tests {
+    use super::*;
+    use std::process::Command;
+
+    /// Not a check of its own: the process [`reexec_sets_the_tunables`]
+    /// starts. Under `ARPC_REEXEC_PROBE` it re-executes itself and prints the
+    /// tunables the re-executed process sees.
+    #[test]
+    fn reexec_probe() {
+        if std::env::var_os("ARPC_REEXEC_PROBE").is_none() {
+            return;
+        }
+        let r = reexec_with_tuned_malloc();
+        #[allow(clippy::print_stdout, reason = "the probe reports to its parent")]
+        {
+            println!(
+                "probe: tunables={:?} pid={} result={r:?}",
+                std::env::var("GLIBC_TUNABLES").ok(),
+                std::process::id()
+            );
+        }
+    }
+
+    fn probe(no_tuning: bool) -> String {
+        let exe = std::env::current_exe().unwrap_or_default();
+        let mut cmd = Command::new(exe);
+        cmd.args(["--exact", "allocator::tests::reexec_probe", "--nocapture"])
+            .env("ARPC_REEXEC_PROBE", "1")
+            .env_remove("GLIBC_TUNABLES")
+            .env_remove("ARPC_NO_MALLOC_TUNING");
+        if no_tuning {
+            cmd.env("ARPC_NO_MALLOC_TUNING", "1");
+        }
+        let out = cmd.output().map(|o| o.stdout).unwrap_or_default();
+        String::from_utf8_lossy(&out).into_owned()
+    }
+
+    #[test]
+    fn reexec_sets_the_tunables() {
+        let tuned = probe(false);
+        assert!(
+            tuned.contains(&format!("tunables=Some({TUNABLES:?})")) && tuned.contains("Ok(())"),
+            "the re-executed process must run with the tunables: {tuned}"
+        );
+        let untouched = probe(true);
+        assert!(
+            untouched.contains("tunables=None") && untouched.contains("Ok(())"),
+            "ARPC_NO_MALLOC_TUNING must leave the allocator alone: {untouched}"
+        );
+    }
+}
