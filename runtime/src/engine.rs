@@ -758,6 +758,9 @@ impl Folded {
             return Err(shape_error("folded convolution"));
         }
         let mut y = vec![0.0f32; count * cols];
+        if y.is_empty() {
+            return Ok(y);
+        }
         // [block][row][col in block]: each block's rows contiguous
         y.par_chunks_mut(count * FOLD_BLOCK)
             .enumerate()
@@ -933,6 +936,9 @@ impl Heatmap {
         }
         let (hr, wr) = (h * r, w * r);
         let mut out = vec![0.0; count * hr * wr];
+        if out.is_empty() {
+            return Ok(out);
+        }
         // per low-resolution cell, loops over the r² sub-pixels `ij` (contiguous
         // in each tap's channel block), so they vectorise; the rows of cells
         // (r output rows each) split over the threads
