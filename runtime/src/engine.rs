@@ -705,7 +705,7 @@ struct Folded {
 /// is `k²` times the weights (4.7 MB each for Push-T), read from memory per
 /// call; below this many rows the im2col convolutions, compute-bound on
 /// weights that stay in cache, were faster (Push-T generation, 4 rows: 4.1
-/// ms folded, 1.8 ms im2col, one thread).
+/// ms folded, 2.4 ms im2col, one thread).
 const FOLD_MIN_ROWS: usize = 16;
 
 /// Columns per block of a [`Folded`] map.
