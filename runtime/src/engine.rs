@@ -189,19 +189,14 @@ fn exp(x: f32) -> f32 {
     e * f32::from_bits(((k as i32 + 127) as u32) << 23)
 }
 
-/// `tanh x = 1 - 2 / (e^{2x} + 1)` (absolute error about 1e-7).
-#[inline]
-fn tanh(x: f32) -> f32 {
-    1.0 - 2.0 / (exp(2.0 * x) + 1.0)
-}
-
 /// GELU with the tanh approximation, as `model::gelu_tanh` computes it.
 fn gelu_tanh(x: &mut [f32]) {
     const SQRT_2_OVER_PI: f32 = 0.797_884_6;
     for v in x {
         let x = *v;
         let inner = (x + x * x * x * 0.044715) * SQRT_2_OVER_PI;
-        *v = x * (tanh(inner) + 1.0) * 0.5;
+        // 0.5 (1 + tanh u) = σ(2u)
+        *v = x / (1.0 + exp(-2.0 * inner));
     }
 }
 
@@ -1299,18 +1294,25 @@ mod tests {
     use super::*;
 
     #[test]
-    fn exp_and_tanh_match_libm() {
+    fn exp_and_gelu_match_libm() {
+        const C: f32 = 0.797_884_6;
         let mut worst = (0.0f32, 0.0f32);
         for i in -20000..=20000 {
             let x = i as f32 * 0.004; // -80 ..= 80
             let rel = (exp(x) - x.exp()).abs() / x.exp();
             worst.0 = worst.0.max(rel);
-            worst.1 = worst.1.max((tanh(x / 8.0) - (x / 8.0).tanh()).abs());
+            // the tanh form, with libm's tanh
+            let y = x / 8.0;
+            let want = 0.5 * y * (1.0 + (C * (y + 0.044715 * y * y * y)).tanh());
+            let mut got = [y];
+            gelu_tanh(&mut got);
+            worst.1 = worst.1.max((got[0] - want).abs() / want.abs().max(1.0));
         }
         assert!(worst.0 < 4e-7, "exp: relative error {}", worst.0);
-        assert!(worst.1 < 2e-7, "tanh: absolute error {}", worst.1);
-        assert_eq!(tanh(50.0), 1.0);
-        assert_eq!(tanh(-50.0), -1.0);
+        assert!(worst.1 < 1e-6, "gelu: error {}", worst.1);
+        let mut far = [60.0, -60.0];
+        gelu_tanh(&mut far);
+        assert!(far[0] == 60.0 && far[1].abs() < 1e-30, "{far:?}");
         assert!(exp(-1000.0) < 1e-37 && exp(1000.0).is_finite());
     }
 }

@@ -116,13 +116,17 @@ impl Mlp {
     }
 }
 
-/// GELU with the tanh approximation, `0.5 x (1 + tanh(√(2/π) (x + 0.044715 x³)))`
-/// (x³ as products: burn's `gelu_approximate` uses `powf`, which is slow here).
+/// GELU with the tanh approximation, `0.5 x (1 + tanh(√(2/π) (x + 0.044715 x³)))`,
+/// computed as the identical `x σ(2 √(2/π) x (1 + 0.044715 x²))`
+/// (`0.5 (1 + tanh u) = σ(2u)`): six tensor ops instead of nine and a
+/// sigmoid instead of libm's `tanhf`, 2.6x faster forward + backward at
+/// Push-T's training shapes (`[128, 28, 256]`, one run) and equal to float
+/// rounding (5e-7 there). (x² as a product: burn's `gelu_approximate` uses
+/// `powf`, which is slow here.)
 pub(crate) fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    const SQRT_2_OVER_PI: f64 = 0.797_884_560_802_865_4;
-    let x2 = x.clone() * x.clone();
-    let inner = (x.clone() + x2 * x.clone() * 0.044715) * SQRT_2_OVER_PI;
-    (x * (inner.tanh() + 1.0)) * 0.5
+    const TWO_SQRT_2_OVER_PI: f64 = 2.0 * 0.797_884_560_802_865_4;
+    let t = (x.clone() * x.clone()) * (TWO_SQRT_2_OVER_PI * 0.044715) + TWO_SQRT_2_OVER_PI;
+    x.clone() * burn::tensor::activation::sigmoid(t * x)
 }
 
 /// Self-attention projections (`c_attn`: q | k | v).
