@@ -144,6 +144,18 @@ fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
 /// `[Cout, Cin, k, k]` layout, so checkpoints do not change; `out_perm`
 /// reorders the output channels.
 fn conv_cl(conv: &Conv2d, x: Tensor<4>, out_perm: Option<&[usize]>) -> Tensor<4> {
+    conv_cl_scaled(conv, x, out_perm, None)
+}
+
+/// [`conv_cl`] times `scale`, applied to the weights and bias (a pass over
+/// them instead of over the output, which for the convex weights is
+/// `[N, h, w, 9 r²]`).
+fn conv_cl_scaled(
+    conv: &Conv2d,
+    x: Tensor<4>,
+    out_perm: Option<&[usize]>,
+    scale: Option<f64>,
+) -> Tensor<4> {
     let [n, h, w, c] = x.dims();
     let wt = conv.weight.val();
     let [cout, cin, kh, kw] = wt.dims();
@@ -166,6 +178,10 @@ fn conv_cl(conv: &Conv2d, x: Tensor<4>, out_perm: Option<&[usize]>) -> Tensor<4>
         let idx = crate::model::int_tensor(perm, &wm.device());
         wm = wm.select(1, idx.clone());
         bias = bias.map(|b| b.select(0, idx));
+    }
+    if let Some(sc) = scale {
+        wm = wm.mul_scalar(sc);
+        bias = bias.map(|b| b.mul_scalar(sc));
     }
     let y = cols
         .reshape([n * h * w, kh * kw * cin])
@@ -263,7 +279,8 @@ impl ConvUpsample {
         let perm: Vec<usize> = (0..r * r)
             .flat_map(|ij| (0..9).map(move |k| k * r * r + ij))
             .collect();
-        let mask = conv_cl(&m.c2, relu(m0), Some(&perm)).mul_scalar(0.1);
+        // (the reference's mask scale 0.1, applied to the weights)
+        let mask = conv_cl_scaled(&m.c2, relu(m0), Some(&perm), Some(0.1));
         let mask = softmax(mask.reshape([n, h, w, r * r, 9]), 4);
         // the 3x3 neighbourhood of each low-resolution logit, zero-padded,
         // taps row-major over (dy, dx)
