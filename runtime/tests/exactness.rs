@@ -168,6 +168,37 @@ fn cached_generation_equals_recomputation_and_likelihood_matches() {
     }
 }
 
+/// The small Push-T policy of [`small_policies`].
+fn small_pusht() -> Policy {
+    small_policies()
+        .into_iter()
+        .find(|(n, _)| n == "pusht")
+        .unwrap()
+        .1
+}
+
+/// The CPU engine generates what burn does: the same passes, values to
+/// 1e-4 and log-probabilities to 1e-3.
+fn assert_engine_matches_burn(
+    label: &str,
+    p: &Policy,
+    engine: &arpc_runtime::CpuEngine,
+    plan: &ProgramPlan,
+    prompt: &Tensor<3>,
+    ctx: &arpc_runtime::Contexts,
+    opts: &GenerateOptions,
+) {
+    let want = p.generate(plan, prompt.clone(), ctx, opts).unwrap();
+    let got = engine.generate(p, plan, prompt.clone(), ctx, opts).unwrap();
+    assert_eq!(got.passes, want.passes, "{label}");
+    let dv = max_rel_diff(&data(got.values), &data(want.values));
+    let dl = max_rel_diff(&data_n(got.log_probs), &data_n(want.log_probs));
+    assert!(
+        dv <= 1e-4 && dl <= 1e-3,
+        "{label}: the CPU engine differs from burn by {dv:e} (values), {dl:e} (log-probs) ({opts:?})"
+    );
+}
+
 #[test]
 fn cpu_engine_generation_equals_burn() {
     let device = device();
@@ -196,18 +227,8 @@ fn cpu_engine_generation_equals_burn() {
                     no_cache,
                     given,
                 };
-                let want = p.generate(&plan, prompt.clone(), &ctx, &opts).unwrap();
-                let got = engine
-                    .generate(&p, &plan, prompt.clone(), &ctx, &opts)
-                    .unwrap();
-                assert_eq!(got.passes, want.passes);
-                let dv = max_rel_diff(&data(got.values), &data(want.values));
-                let dl = max_rel_diff(&data_n(got.log_probs), &data_n(want.log_probs));
-                assert!(
-                    dv <= 1e-4 && dl <= 1e-3,
-                    "{name}/{}: the CPU engine differs from burn by {dv:e} (values), {dl:e} (log-probs) ({opts:?})",
-                    plan.name
-                );
+                let label = format!("{name}/{}", plan.name);
+                assert_engine_matches_burn(&label, &p, &engine, &plan, &prompt, &ctx, &opts);
                 checked += 1;
             }
         }
@@ -222,10 +243,7 @@ fn cpu_engine_generation_equals_burn() {
 #[test]
 fn cpu_engine_folded_heatmap_equals_burn() {
     let device = device();
-    let (_, p) = small_policies()
-        .into_iter()
-        .find(|(n, _)| n == "pusht")
-        .unwrap();
+    let p = small_pusht();
     let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
     let plan = p.plan(0).unwrap();
     let mut rng = Rng::new(9);
@@ -237,26 +255,14 @@ fn cpu_engine_folded_heatmap_equals_burn() {
             seed,
             ..GenerateOptions::default()
         };
-        let want = p.generate(&plan, prompt.clone(), &ctx, &opts).unwrap();
-        let got = engine
-            .generate(&p, &plan, prompt.clone(), &ctx, &opts)
-            .unwrap();
-        let dv = max_rel_diff(&data(got.values), &data(want.values));
-        let dl = max_rel_diff(&data_n(got.log_probs), &data_n(want.log_probs));
-        assert!(
-            dv <= 1e-4 && dl <= 1e-3,
-            "batch 8: the CPU engine differs from burn by {dv:e} (values), {dl:e} (log-probs)"
-        );
+        assert_engine_matches_burn("pusht, batch 8", &p, &engine, &plan, &prompt, &ctx, &opts);
     }
 }
 
 #[test]
 fn prefix_conditioned_generation_keeps_the_given_tokens() {
     let device = device();
-    let (_, p) = small_policies()
-        .into_iter()
-        .find(|(n, _)| n == "pusht")
-        .unwrap();
+    let p = small_pusht();
     let plan = p.plan(0).unwrap();
     let mut rng = Rng::new(3);
     let values = random_values(&p, &plan, 2, &mut rng, &device);
