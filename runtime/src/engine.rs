@@ -685,13 +685,8 @@ struct Heatmap {
 /// one `[N, C] x [C, h w cout]` product instead of an im2col over `k²` taps,
 /// `k²` times fewer multiply-adds, and exact up to float reassociation.
 struct Folded {
-    /// `G` in column blocks: block `b` is `[C, FOLD_BLOCK]` (the last one
-    /// narrower), blocks one after another, so a block streams from memory
-    /// in one sequential read.
+    /// `[C, (p, o)]`.
     g: Vec<f32>,
-    /// `h w cout`, the columns of `G`.
-    cols: usize,
-    cin: usize,
     bias: Option<Vec<f32>>,
     cout: usize,
 }
@@ -699,12 +694,10 @@ struct Folded {
 /// Token rows from which a heatmap head runs its folded convolutions. `G`
 /// is `k²` times the weights (4.7 MB each for Push-T), read from memory per
 /// call; below this many rows the im2col convolutions, compute-bound on
-/// weights that stay in cache, were faster (Push-T generation, 4 rows: 4.1
-/// ms folded, 2.4 ms im2col, one thread).
+/// weights that stay in cache, were faster (Push-T generation, 4 rows, one
+/// thread: 3.0 ms folded, 4.1 ms with `G` streamed instead of packed, 2.4
+/// ms im2col). From this many rows on, the packed product is compute-bound.
 const FOLD_MIN_ROWS: usize = 16;
-
-/// Columns per block of a [`Folded`] map.
-const FOLD_BLOCK: usize = 512;
 
 impl Folded {
     fn new(conv: &Conv, map: &[f32], h: usize, w: usize) -> Option<Self> {
@@ -713,7 +706,7 @@ impl Folded {
             return None;
         }
         let cols = h * w * cout;
-        let mut g = vec![0.0f32; cin * cols]; // [C, (p, o)]
+        let mut g = vec![0.0f32; cin * cols];
         for_each_tap(h, w, k, |p, tap, src| {
             let m = &map[src * cin..(src + 1) * cin];
             for (ci, mv) in m.iter().enumerate() {
@@ -724,71 +717,31 @@ impl Folded {
                 }
             }
         });
-        let mut blocked = Vec::with_capacity(g.len());
-        for lo in (0..cols).step_by(FOLD_BLOCK) {
-            let hi = (lo + FOLD_BLOCK).min(cols);
-            for ci in 0..cin {
-                blocked.extend_from_slice(&g[ci * cols + lo..ci * cols + hi]);
-            }
-        }
         Some(Folded {
-            g: blocked,
-            cols,
-            cin,
+            g,
             bias: conv.b.clone(),
             cout,
         })
     }
 
     /// Token rows `[N, C]` -> the convolution's output `[N, h, w, cout]`.
-    ///
-    /// Generation has a handful of rows and `G` is megabytes, so this is a
-    /// streaming `y_i += t_ic G_c` per column block (each block of `G` read
-    /// once, sequentially, for all rows; the rows' part of `y` stays in L1),
-    /// split over the threads by block: a packed matrix product would copy
-    /// `G` first. Each output is summed over `c` in order.
     fn forward(&self, rows: &[f32], count: usize, c: usize) -> Result<Vec<f32>> {
-        let cols = self.cols;
-        if c != self.cin || rows.len() != count * c || self.g.len() != c * cols {
-            return Err(shape_error("folded convolution"));
-        }
-        let mut y = vec![0.0f32; count * cols];
-        if y.is_empty() {
-            return Ok(y);
-        }
-        // [block][row][col in block]: each block's rows contiguous
-        y.par_chunks_mut(count * FOLD_BLOCK)
-            .enumerate()
-            .for_each(|(bi, yb)| {
-                let lo = bi * FOLD_BLOCK;
-                let wdt = yb.len() / count.max(1);
-                if let Some(b) = &self.bias {
-                    for yr in yb.chunks_exact_mut(wdt) {
-                        for (j, v) in yr.iter_mut().enumerate() {
-                            *v = b[(lo + j) % self.cout];
-                        }
-                    }
-                }
-                let gb = &self.g[lo * c..(lo + wdt) * c];
-                for (ci, g) in gb.chunks_exact(wdt).enumerate() {
-                    for (i, yr) in yb.chunks_exact_mut(wdt).enumerate() {
-                        let t = rows[i * c + ci];
-                        for (yv, gv) in yr.iter_mut().zip(g) {
-                            *yv += t * gv;
-                        }
-                    }
-                }
-            });
-        // to row-major [N, cols]
-        let mut out = vec![0.0f32; count * cols];
-        for (bi, yb) in y.chunks(count * FOLD_BLOCK).enumerate() {
-            let lo = bi * FOLD_BLOCK;
-            let wdt = yb.len() / count.max(1);
-            for (i, yr) in yb.chunks_exact(wdt).enumerate() {
-                out[i * cols + lo..i * cols + lo + wdt].copy_from_slice(yr);
+        let cols = self.g.len() / c.max(1);
+        let mut y = vec![0.0; count * cols];
+        if let Some(b) = &self.bias {
+            for px in y.chunks_exact_mut(self.cout) {
+                px.copy_from_slice(b);
             }
         }
-        Ok(out)
+        mm(
+            "folded convolution",
+            &mut y,
+            cols,
+            Mat::rows(rows, count, c),
+            Mat::rows(&self.g, c, cols),
+            self.bias.is_some(),
+        )?;
+        Ok(y)
     }
 }
 
