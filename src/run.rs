@@ -46,6 +46,19 @@ pub struct TrainArgs {
     /// Continue from the latest training state in `--out` (bit-for-bit).
     #[arg(long)]
     pub resume: bool,
+    /// Gradients: `engine` runs the block stack's forward and backward on
+    /// the CPU engine (the default on CPU backends), `burn` all of it
+    /// through burn's autodiff (the default on wgpu).
+    #[arg(long, value_enum)]
+    pub backprop: Option<BackpropChoice>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum BackpropChoice {
+    /// The CPU engine for the block stack, burn for the rest.
+    Engine,
+    /// burn's autodiff for everything.
+    Burn,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -202,6 +215,10 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
         time_limit: args
             .minutes
             .map(|m| Duration::from_secs_f64(m.max(0.0) * 60.0)),
+        backprop: match (args.backprop, args.backend.as_str()) {
+            (Some(BackpropChoice::Burn), _) | (None, "wgpu") => arpc_runtime::Backprop::Burn,
+            _ => arpc_runtime::Backprop::Engine,
+        },
     };
     match train_run(ir, Path::new(&args.data), &opts, &device) {
         Ok(s) => {
@@ -702,6 +719,7 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
         out: train_dir.clone(),
         resume: false,
         time_limit: Some(Duration::from_secs_f64(args.minutes.max(0.0) * 60.0)),
+        backprop: arpc_runtime::Backprop::Engine,
     };
     let summary = train_run(&ir, &data, &opts, &device)?;
     eprintln!(

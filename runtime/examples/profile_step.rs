@@ -1,5 +1,6 @@
-//! Where a Push-T training step spends its time (forward of the transformer,
-//! heads, backward). `cargo run --release -p arpc-runtime --example profile_step [spec] [batch]`
+//! One training step's loss and gradients (no optimiser), the CPU engine's
+//! backprop against burn's autodiff, interleaved rounds.
+//! `cargo run --release -p arpc-runtime --example profile_step [spec] [batch] [rounds]`
 #![allow(
     clippy::print_stdout,
     clippy::unwrap_used,
@@ -7,7 +8,7 @@
     reason = "a profiling example"
 )]
 
-use arpc_runtime::{InitOptions, Policy};
+use arpc_runtime::{Backprop, InitOptions, Policy};
 
 use burn::prelude::*;
 use std::time::Instant;
@@ -17,46 +18,31 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let name = args.get(1).cloned().unwrap_or_else(|| "pusht".into());
     let batch: usize = args.get(2).and_then(|b| b.parse().ok()).unwrap_or(128);
+    let rounds: usize = args.get(3).and_then(|b| b.parse().ok()).unwrap_or(2);
+    let only = std::env::var("ONLY").unwrap_or_default();
     let path = format!("{}/../specs/{name}.arpseq", env!("CARGO_MANIFEST_DIR"));
     let ir = arpc_compiler::compile_file(std::path::Path::new(&path)).unwrap();
-    let device = if std::env::var("NO_AD").is_ok() {
-        Device::flex()
-    } else {
-        Device::flex().autodiff()
-    };
+    let device = Device::flex().autodiff();
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = p.plan(0).unwrap();
-    let d = p.spec.value_width;
-    let values = Tensor::<3>::random(
-        [batch, plan.length, d],
-        burn::tensor::Distribution::Uniform(0.0, 10.0),
-        &device,
-    );
+    let mut rng = arpc_runtime::sample::Rng::new(1);
+    let values = arpc_runtime::synthetic::random_values(&p, &plan, batch, &mut rng, &device);
     let ctx = arpc_runtime::synthetic::random_contexts(&p, batch, &device);
-    for round in 0..3 {
-        let t0 = Instant::now();
-        let pass = p.train_pass(&plan, values.clone(), &ctx, true).unwrap();
-        let _ = pass.hat.clone().sum().into_scalar::<f32>();
-        let t1 = Instant::now();
-        let loss = p
-            .loss_from_pass(&plan, &pass, values.clone(), &ctx, None)
-            .unwrap();
-        let terms: Vec<f32> = loss
-            .terms
-            .iter()
-            .map(|(_, v)| v.clone().into_scalar::<f32>())
-            .collect();
-        let t2 = Instant::now();
-        if std::env::var("NO_AD").is_err() {
-            let grads = loss.total.backward();
+    for round in 0..rounds {
+        for (label, bp) in [("engine", Backprop::Engine), ("burn", Backprop::Burn)] {
+            if !only.is_empty() && only != label {
+                continue;
+            }
+            let t0 = Instant::now();
+            let (loss, grads) = p
+                .loss_gradients(&plan, values.clone(), &ctx, None, bp)
+                .unwrap();
+            let v = loss.total.into_scalar::<f32>();
             drop(grads);
+            println!(
+                "round {round}: {label}: {:.3} s (loss {v})",
+                t0.elapsed().as_secs_f64()
+            );
         }
-        let t3 = Instant::now();
-        println!(
-            "round {round}: transformer forward {:.3} s, heads+loss forward {:.3} s, backward {:.3} s; terms {terms:?}",
-            (t1 - t0).as_secs_f64(),
-            (t2 - t1).as_secs_f64(),
-            (t3 - t2).as_secs_f64()
-        );
     }
 }

@@ -20,7 +20,10 @@
 //! change (training). It runs inference only, with BatchNorm's running
 //! statistics and no dropout.
 
+mod backprop;
 mod gemm;
+
+pub(crate) use backprop::loss_gradients;
 
 use crate::error::{Result, RuntimeError};
 use crate::heads::{ConvUpsample, CorrProj, Predictor};

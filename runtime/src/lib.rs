@@ -33,5 +33,5 @@ pub use burn;
 pub use engine::CpuEngine;
 pub use error::{Result, RuntimeError};
 pub use model::{Cct, Contexts, InitOptions};
-pub use policy::{GenerateOptions, Generated, LossOutput, Policy, TrainPass};
+pub use policy::{Backprop, GenerateOptions, Generated, LossOutput, Policy, TrainPass};
 pub use spec::{ModelSpec, ProgramPlan};

@@ -16,6 +16,7 @@ use crate::sample::Rng;
 use crate::spec::{ModelSpec, ProgramPlan};
 use arpc_compiler::ir::Ir;
 use arpc_compiler::spec::{FeatureMap, Head};
+use burn::optim::GradientsParams;
 use burn::prelude::*;
 use burn::tensor::IndexingUpdateOp;
 
@@ -46,6 +47,20 @@ pub struct LossOutput {
     pub total: Tensor<1>,
     /// `(key, value)` per term, each averaged over its entries.
     pub terms: Vec<(String, Tensor<1>)>,
+}
+
+/// How a training step computes its gradients ([`Policy::loss_gradients`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Backprop {
+    /// The block stack's forward and backward on the CPU engine, by hand;
+    /// embeddings, heads, losses and encoders in burn. The default: several
+    /// times faster on the CPU, where burn's op-by-op autodiff spends a
+    /// narrow model's step on allocation and copies.
+    #[default]
+    Engine,
+    /// Everything through burn's autodiff (the reference path; what a GPU
+    /// backend should run).
+    Burn,
 }
 
 /// How to generate.
@@ -243,6 +258,21 @@ impl Policy {
         contexts: &Contexts,
         training: bool,
     ) -> Result<Tensor<3>> {
+        let x = self.interleaved_input(plan, values, real, contexts)?;
+        let mask = plan.train_mask_live(real, &x.device());
+        self.model
+            .forward_stream(&self.spec, x, &mask, &plan.layers, contexts, None, training)
+    }
+
+    /// The interleaved stream's input `[x*(real) ++ x̂]`, `[B, real + L, n]`:
+    /// embeddings plus positions, before the embedding dropout.
+    pub(crate) fn interleaved_input(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        real: &[usize],
+        contexts: &Contexts,
+    ) -> Result<Tensor<3>> {
         self.check_values(plan, &values)?;
         let device = values.device();
         let l = plan.length;
@@ -266,9 +296,7 @@ impl Policy {
                 self.embed_real(plan, real, v, contexts)? + self.model.positions(real, &device);
             Tensor::cat(vec![star, hat], 1)
         };
-        let mask = plan.train_mask_live(real, &device);
-        self.model
-            .forward_stream(&self.spec, x, &mask, &plan.layers, contexts, None, training)
+        Ok(x)
     }
 
     /// One inference-style pass for chunk `chunk`: `[real tokens of all
@@ -400,6 +428,33 @@ impl Policy {
     ) -> Result<LossOutput> {
         let hat = self.train_hat(plan, values.clone(), contexts, training)?;
         self.loss_from_hat(plan, &hat, targets.unwrap_or(values), contexts, weights)
+    }
+
+    /// The training loss and the gradient of its total with respect to
+    /// every parameter (the policy must live on an autodiff device).
+    /// [`Backprop::Engine`] runs the block stack's forward and backward on
+    /// the CPU engine and the rest in burn; [`Backprop::Burn`] runs all of it
+    /// through burn's autodiff. The two agree to float rounding
+    /// (`runtime/tests/exactness.rs`), and dropout draws from the device's
+    /// seeded generator either way (different masks, the same law).
+    pub fn loss_gradients(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        contexts: &Contexts,
+        weights: Option<Tensor<2>>,
+        backprop: Backprop,
+    ) -> Result<(LossOutput, GradientsParams)> {
+        match backprop {
+            Backprop::Burn => {
+                let loss = self.loss(plan, values, None, contexts, weights, true)?;
+                let grads = GradientsParams::from_grads(loss.total.backward(), &self.model);
+                Ok((loss, grads))
+            }
+            Backprop::Engine => {
+                crate::engine::loss_gradients(self, plan, values, contexts, weights)
+            }
+        }
     }
 
     /// The loss terms from an interleaved pass's outputs.

@@ -399,6 +399,16 @@ impl ProgramPlan {
     /// The training mask over `[x*(live) ++ x̂]`: [`ProgramPlan::train_mask`]
     /// restricted to the real rows `live`.
     pub fn train_mask_live(&self, live: &[usize], device: &Device) -> Tensor<4, Bool> {
+        let s = live.len() + self.length;
+        Tensor::<4, Bool>::from_data(
+            TensorData::new(self.train_blocked_live(live), [1, 1, s, s]),
+            device,
+        )
+    }
+
+    /// [`ProgramPlan::train_mask_live`] as a row-major `[S, S]` buffer
+    /// (`true` = blocked).
+    pub fn train_blocked_live(&self, live: &[usize]) -> Vec<bool> {
         let l = self.length;
         let r = live.len();
         let s = r + l;
@@ -416,7 +426,7 @@ impl ProgramPlan {
                 blocked[(r + e) * s + r + j] = !self.hat_hat.get(e, j);
             }
         }
-        Tensor::<4, Bool>::from_data(TensorData::new(blocked, [1, 1, s, s]), device)
+        blocked
     }
 
     /// Positions of each type, in sequence order.

@@ -135,7 +135,8 @@ pub struct StepReport {
     pub lr: f64,
 }
 
-/// One training step: the interleaved loss, backward, global clipping (when
+/// One training step: the interleaved loss and its gradients
+/// ([`Policy::loss_gradients`], by `backprop`), global clipping (when
 /// the spec sets `clip`), and an optimiser step at the scheduled rate.
 /// `policy` must live on an autodiff device.
 #[allow(
@@ -151,6 +152,7 @@ pub fn train_step(
     weights: Option<Tensor<2>>,
     step: u64,
     total: u64,
+    backprop: crate::policy::Backprop,
 ) -> Result<StepReport> {
     if !values.device().is_autodiff() {
         return Err(RuntimeError::Input(
@@ -158,7 +160,7 @@ pub fn train_step(
         ));
     }
     let train = policy.ir.train.clone();
-    let loss = policy.loss(plan, values, None, contexts, weights, true)?;
+    let (loss, mut grads) = policy.loss_gradients(plan, values, contexts, weights, backprop)?;
     let terms = loss
         .terms
         .iter()
@@ -170,7 +172,6 @@ pub fn train_step(
             "the loss is {value} at step {step}; the weights were not updated"
         )));
     }
-    let mut grads = GradientsParams::from_grads(loss.total.backward(), &policy.model);
     let grad_norm = match train.clip {
         Some(c) => clip_global_norm(&policy.model, &mut grads, c),
         None => clip_global_norm(&policy.model, &mut grads, f64::INFINITY),
@@ -286,6 +287,8 @@ pub struct RunOptions {
     /// Stop after the step that passes this wall-clock budget (the
     /// checkpoint and training state are written as at the end).
     pub time_limit: Option<std::time::Duration>,
+    /// How the gradients are computed (the CPU engine by default).
+    pub backprop: crate::policy::Backprop,
 }
 
 /// A per-step seed, so a resumed run draws what the uninterrupted one drew.
@@ -498,6 +501,7 @@ pub fn run_on_replay(
             Some(weights),
             step,
             opts.steps,
+            opts.backprop,
         )?;
         if let Some(e) = &mut ema {
             e.update(&policy.model);

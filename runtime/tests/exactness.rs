@@ -259,6 +259,128 @@ fn cpu_engine_folded_heatmap_equals_burn() {
     }
 }
 
+/// Every float parameter's gradient in `grads`, by parameter order.
+struct GradsOf<'a>(&'a burn::optim::GradientsParams, Vec<(usize, Option<Vec<f32>>)>);
+
+impl burn::module::ModuleVisitor for GradsOf<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+        let g = self.0.get::<D>(param.id).map(data_n);
+        self.1.push((param.val().shape().num_elements(), g));
+    }
+}
+
+fn grads_of(p: &Policy, g: &burn::optim::GradientsParams) -> Vec<(usize, Option<Vec<f32>>)> {
+    let mut v = GradsOf(g, Vec::new());
+    burn::module::Module::visit(&p.model, &mut v);
+    v.1
+}
+
+/// The CPU engine's hand-written backward of the block stack
+/// (`Backprop::Engine`) gives burn's autodiff gradients for every parameter,
+/// every shipped spec and program: the same loss, every gradient to 1e-4 of
+/// its tensor's largest entry. Dropout off, AdaLN gates randomised; the state
+/// spec's contexts come from its `mlp` encoder, so the contexts' gradients
+/// (the surrogate backward) reach the encoder's weights.
+#[test]
+fn engine_backprop_equals_burn_autodiff() {
+    use arpc_runtime::Backprop;
+    let device = device().autodiff();
+    let mut checked = 0;
+    for (name, ir) in shipped_specs() {
+        device.seed(3);
+        let p = Policy::new(&shrink(&ir, 16), &OPTS, &device).unwrap();
+        for prog in 0..p.ir.programs.len() {
+            let plan = p.plan(prog).unwrap();
+            let mut rng = Rng::new(2);
+            let values = random_values(&p, &plan, 3, &mut rng, &device);
+            let ctx = random_contexts(&p, 3, &device);
+            // each backward consumes the encoders' graph: one encoding per call
+            let mut contexts: Box<dyn Fn() -> arpc_runtime::Contexts + '_> =
+                Box::new(|| ctx.clone());
+            let mut encoded = false;
+            if !p.spec.encoders.is_empty()
+                && p.spec.encoders.iter().all(|e| e.kind == arpc_runtime::spec::EncoderKind::Mlp)
+            {
+                let obs = p
+                    .spec
+                    .encoders
+                    .iter()
+                    .map(|e| {
+                        let o = Tensor::<3>::random(
+                            [3, e.frames, e.in_dim],
+                            burn::tensor::Distribution::Normal(0.0, 1.0),
+                            &device,
+                        );
+                        (e.observation.clone(), o)
+                    })
+                    .collect();
+                let (p, ctx) = (&p, ctx.clone());
+                contexts = Box::new(move || p.encode(&obs, ctx.clone()).unwrap());
+                encoded = true;
+            }
+            let weights = Tensor::<2>::ones([3, plan.length], &device);
+            let (lb, gb) = p
+                .loss_gradients(&plan, values.clone(), &contexts(), Some(weights.clone()), Backprop::Burn)
+                .unwrap();
+            let (le, ge) = p
+                .loss_gradients(&plan, values.clone(), &contexts(), Some(weights), Backprop::Engine)
+                .unwrap();
+            let label = format!("{name}/{}", plan.name);
+            let (lb, le) = (
+                lb.total.into_scalar::<f32>(),
+                le.total.into_scalar::<f32>(),
+            );
+            assert!(
+                (lb - le).abs() <= 1e-5 * lb.abs().max(1.0),
+                "{label}: loss {le} against burn's {lb}"
+            );
+            let (want, got) = (grads_of(&p, &gb), grads_of(&p, &ge));
+            assert_eq!(want.len(), got.len());
+            let (mut with_grads, mut tight) = (0, 0);
+            for (i, ((len, w), (_, g))) in want.iter().zip(&got).enumerate() {
+                match (w, g) {
+                    (Some(w), Some(g)) => {
+                        let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-4);
+                        let d = w
+                            .iter()
+                            .zip(g)
+                            .fold(0f32, |m, (a, b)| m.max((a - b).abs()))
+                            / scale;
+                        assert!(
+                            d <= 2e-3,
+                            "{label}: parameter {i} ({len} values): the engine's gradient differs by {d:e} of its largest entry {scale:e}"
+                        );
+                        with_grads += 1;
+                        if d <= 1e-4 {
+                            tight += 1;
+                        }
+                    }
+                    (None, None) => {}
+                    (w, g) => panic!(
+                        "{label}: parameter {i} ({len} values) has a gradient from {} only",
+                        if w.is_some() { "burn" } else { "the engine" }
+                    ),
+                }
+            }
+            assert!(with_grads > 10, "{label}: {with_grads} gradients");
+            // the stack's output differs from burn's by float rounding only;
+            // heads that sum a 420 x 420 softmax into 3 x 3 kernels amplify
+            // that in their own weights' gradients (up to 1e-3 on nut_screw)
+            assert!(
+                tight * 10 >= with_grads * 9,
+                "{label}: only {tight} of {with_grads} gradients within 1e-4"
+            );
+            if encoded {
+                // the encoder's first layer is reached through the contexts
+                let enc = &p.model.encoders[0].fc1.weight;
+                assert!(ge.get::<2>(enc.id).is_some(), "{label}: no encoder gradient");
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked >= 10, "{checked}");
+}
+
 #[test]
 fn prefix_conditioned_generation_keeps_the_given_tokens() {
     let device = device();

@@ -66,6 +66,7 @@ fn pusht_state_policy_learns_from_the_real_demonstrations() {
             Some(weights.clone()),
             step,
             15,
+            Default::default(),
         )
         .unwrap();
         losses.push(r.loss);
@@ -122,6 +123,7 @@ fn pusht_image_policy_trains_through_the_resnet_encoder() {
             Some(inp.weights),
             step,
             4,
+            Default::default(),
         )
         .unwrap();
         losses.push(r.loss);

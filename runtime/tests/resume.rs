@@ -60,6 +60,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         out: dir.join(out),
         resume,
         time_limit: None,
+        backprop: Default::default(),
     };
     let device = Device::flex();
     // a spent time budget stops the run before its first step, still writing a checkpoint
