@@ -22,8 +22,68 @@
 
 mod backprop;
 mod gemm;
+mod upsample;
 
 pub(crate) use backprop::loss_gradients;
+
+/// A heatmap loss term's value and gradients, weights in burn's layouts
+/// (`[cout, cin, k, k]`, `[cout]`).
+pub(crate) struct HeatmapTerm {
+    pub loss: f32,
+    pub da: Vec<f32>,
+    pub dm0: Vec<f32>,
+    pub c2: (Vec<f32>, Vec<f32>),
+    pub c4: (Vec<f32>, Vec<f32>),
+    pub mask: (Vec<f32>, Vec<f32>),
+}
+
+fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {
+    let [cout, cin, k, _] = c.weight.val().dims();
+    let w = param(&c.weight)?;
+    Ok(upsample::ConvW {
+        m: upsample::conv_matrix(&w, cout, cin, k),
+        b: match &c.bias {
+            Some(b) => param(b)?,
+            None => vec![0.0; cout],
+        },
+        cin,
+        cout,
+        k,
+    })
+}
+
+/// The upsampler and cross-entropy of a heatmap head, forward and backward
+/// (see `engine/upsample.rs`): from the first convolutions' outputs `a`,
+/// `m0` (`[N h w, hidden]` channels-last, `shape` = `(N, h, w)`), soft
+/// `labels` `[N, H W]` and optional row weights.
+pub(crate) fn heatmap_term(
+    up: &ConvUpsample,
+    a: &[f32],
+    m0: &[f32],
+    shape: (usize, usize, usize),
+    labels: &[f32],
+    weights: Option<&[f32]>,
+) -> Result<HeatmapTerm> {
+    let w = upsample::UpsamplerW {
+        c2: conv_w(&up.net_out.c2)?,
+        c4: conv_w(&up.net_out.c4)?,
+        mask: conv_w(&up.net_mask.c2)?,
+        r: up.up,
+    };
+    let (n, h, ww) = shape;
+    let g = upsample::heatmap_term(&w, a, m0, n, h, ww, labels, weights)?;
+    let back = |c: &upsample::ConvW, g: upsample::ConvG| {
+        (upsample::conv_weights(&g.m, c.cout, c.cin, c.k), g.b)
+    };
+    Ok(HeatmapTerm {
+        loss: g.loss,
+        da: g.da,
+        dm0: g.dm0,
+        c2: back(&w.c2, g.c2),
+        c4: back(&w.c4, g.c4),
+        mask: back(&w.mask, g.mask),
+    })
+}
 
 use crate::error::{Result, RuntimeError};
 use crate::heads::{ConvUpsample, CorrProj, Predictor};

@@ -409,7 +409,6 @@ impl Predictor {
         let Some(up) = &self.upsample else {
             return Err(RuntimeError::InvalidIr(format!("`{}` has no head", t.name)));
         };
-        let [n, c] = h.dims();
         let fmap = match (&self.attn_with, map) {
             (Some(p), _) => p.val(),
             (None, Some(m)) => m,
@@ -420,10 +419,29 @@ impl Predictor {
                 )));
             }
         };
+        let (a, m0) = self.first_convs(up, h, fmap, batch_stats);
+        let logits = up.forward_from_first(a, m0);
+        let [n, hh, ww] = logits.dims();
+        Ok(logits.reshape([n, hh * ww]))
+    }
+
+    /// The outputs of a heatmap head's two first convolutions (logit
+    /// branch, weight branch), `[N, h, w, hidden]` channels-last: folded
+    /// with a learned map when there is no correlation projection, else
+    /// through the token-times-map correlation (and its projection).
+    fn first_convs(
+        &self,
+        up: &ConvUpsample,
+        h: Tensor<2>,
+        fmap: Tensor<4>,
+        batch_stats: bool,
+    ) -> (Tensor<4>, Tensor<4>) {
+        let [n, c] = h.dims();
         if self.attn_with.is_some() && self.corr_proj.is_none() {
-            let logits = up.forward_folded(h, fmap);
-            let [n, hh, ww] = logits.dims();
-            return Ok(logits.reshape([n, hh * ww]));
+            return (
+                conv_folded(&up.net_out.c0, h.clone(), fmap.clone()),
+                conv_folded(&up.net_mask.c0, h, fmap),
+            );
         }
         // channels-last from here on: [N, h, w, C]
         let corr = h.reshape([n, 1, 1, c]) * fmap.permute([0, 2, 3, 1]);
@@ -431,9 +449,95 @@ impl Predictor {
             Some(cp) => cp.forward(corr, batch_stats),
             None => corr,
         };
-        let logits = up.forward(corr);
-        let [n, hh, ww] = logits.dims();
-        Ok(logits.reshape([n, hh * ww]))
+        (
+            conv_cl(&up.net_out.c0, corr.clone(), None),
+            conv_cl(&up.net_mask.c0, corr, None),
+        )
+    }
+
+    /// A heatmap head's loss term, `Σ w_n ce_n / max(Σ w, 1)` (the plain
+    /// mean without weights), as [`loss`] computes it from [`Predictor::raw`],
+    /// with the upsampler and the cross-entropy run forward and backward on
+    /// the CPU engine ([`crate::engine`]'s `upsample`). The returned term has
+    /// the loss's value and, through a linear surrogate, its exact gradient
+    /// with respect to the first convolutions' outputs and the upsampler's
+    /// weights; burn differentiates everything before them.
+    pub(crate) fn heatmap_term(
+        &self,
+        t: &TokenSpec,
+        h: Tensor<2>,
+        map: Option<Tensor<4>>,
+        target: Tensor<2>,
+        weights: Option<Tensor<1>>,
+    ) -> Result<Tensor<1>> {
+        let (
+            Some(up),
+            HeadKind::Heatmap {
+                h: hh,
+                w: ww,
+                sigma,
+            },
+        ) = (&self.upsample, HeadKind::of(t)?)
+        else {
+            return Err(RuntimeError::InvalidIr(format!(
+                "`{}` has no heatmap head",
+                t.name
+            )));
+        };
+        let fmap = match (&self.attn_with, map) {
+            (Some(p), _) => p.val(),
+            (None, Some(m)) => m,
+            (None, None) => {
+                return Err(RuntimeError::Input(format!(
+                    "the heatmap head of `{}` needs its feature map",
+                    t.name
+                )));
+            }
+        };
+        let device = h.device();
+        let (a, m0) = self.first_convs(up, h, fmap, true);
+        let [n, lh, lw, _] = a.dims();
+        let labels = soft_labels(&target, hh, ww, sigma, &device)?;
+        let read = |t: Tensor<2>| {
+            t.into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .map_err(|e| RuntimeError::Input(format!("reading a tensor: {e:?}")))
+        };
+        let flat = |t: &Tensor<4>| {
+            let [a, b, c, d] = t.dims();
+            t.clone().reshape([a * b * c, d])
+        };
+        let wts = weights.map(|w| read(w.reshape([1, n]))).transpose()?;
+        let g = crate::engine::heatmap_term(
+            up,
+            &read(flat(&a))?,
+            &read(flat(&m0))?,
+            (n, lh, lw),
+            &read(labels)?,
+            wts.as_deref(),
+        )?;
+        let inner = device.clone().inner();
+        let like4 = |v: Vec<f32>, t: &Tensor<4>| {
+            Tensor::<4>::from_data(TensorData::new(v, t.dims()), &inner)
+        };
+        let mut lin = (a.clone() * like4(g.da, &a)).sum() + (m0.clone() * like4(g.dm0, &m0)).sum();
+        for (conv, (gw, gb)) in [
+            (&up.net_out.c2, g.c2),
+            (&up.net_out.c4, g.c4),
+            (&up.net_mask.c2, g.mask),
+        ] {
+            let w = conv.weight.val();
+            lin = lin + (w.clone() * like4(gw, &w)).sum();
+            if let Some(b) = &conv.bias {
+                let b = b.val();
+                let gb = Tensor::<1>::from_data(TensorData::new(gb, b.dims()), &inner);
+                lin = lin + (b * gb).sum();
+            }
+        }
+        // the value of the loss, the gradient of the surrogate (x - x is 0)
+        Ok(lin.clone() - lin.detach()
+            + Tensor::<1>::from_data(TensorData::new(vec![g.loss], [1]), &device))
     }
 }
 

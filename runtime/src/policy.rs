@@ -478,6 +478,22 @@ impl Policy {
         contexts: &Contexts,
         weights: Option<Tensor<2>>,
     ) -> Result<LossOutput> {
+        self.loss_terms(plan, hat, targets, contexts, weights, false)
+    }
+
+    /// [`Policy::loss_from_hat`]; with `engine_heads`, heatmap terms run
+    /// their upsampler and cross-entropy on the CPU engine
+    /// ([`crate::heads::Predictor::heatmap_term`]: the same value and
+    /// gradients).
+    pub(crate) fn loss_terms(
+        &self,
+        plan: &ProgramPlan,
+        hat: &Tensor<3>,
+        targets: Tensor<3>,
+        contexts: &Contexts,
+        weights: Option<Tensor<2>>,
+        engine_heads: bool,
+    ) -> Result<LossOutput> {
         let device = targets.device();
         let b = targets.dims()[0];
         let mut terms = Vec::new();
@@ -489,7 +505,6 @@ impl Policy {
             let kind = HeadKind::of(t)?;
             let idx = int_tensor(positions, &device);
             let h = hat.clone().select(1, idx.clone());
-            let raw = self.head_raw(*token, h, contexts, true)?;
             let tg = targets
                 .clone()
                 .select(1, idx.clone())
@@ -498,7 +513,19 @@ impl Policy {
             let w = weights
                 .as_ref()
                 .map(|w| w.clone().select(1, idx).reshape([b * positions.len()]));
-            terms.push((key.clone(), heads::loss(&kind, raw, tg, w)?));
+            let term = if engine_heads && matches!(kind, HeadKind::Heatmap { .. }) {
+                let [_, tn, n] = h.dims();
+                let map = self.head_map(*token, tn, contexts)?;
+                let pred =
+                    self.model.token_predictors.get(*token).ok_or_else(|| {
+                        RuntimeError::InvalidIr(format!("no head for type {token}"))
+                    })?;
+                pred.heatmap_term(t, h.reshape([b * tn, n]), map, tg, w)?
+            } else {
+                let raw = self.head_raw(*token, h, contexts, true)?;
+                heads::loss(&kind, raw, tg, w)?
+            };
+            terms.push((key.clone(), term));
         }
         let mut total: Option<Tensor<1>> = None;
         for (_, v) in &terms {

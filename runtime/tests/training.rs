@@ -129,10 +129,32 @@ fn training_steps_lower_the_loss() {
     let mut optim = optimizer(&ir.train).unwrap();
     let v = batch(&p, &device);
     let ctx = Contexts::default();
-    let first = train_step(&mut p, &mut optim, &plan, v.clone(), &ctx, None, 0, 60, Default::default()).unwrap();
+    let first = train_step(
+        &mut p,
+        &mut optim,
+        &plan,
+        v.clone(),
+        &ctx,
+        None,
+        0,
+        60,
+        Default::default(),
+    )
+    .unwrap();
     let mut last = first.clone();
     for step in 1..60 {
-        last = train_step(&mut p, &mut optim, &plan, v.clone(), &ctx, None, step, 60, Default::default()).unwrap();
+        last = train_step(
+            &mut p,
+            &mut optim,
+            &plan,
+            v.clone(),
+            &ctx,
+            None,
+            step,
+            60,
+            Default::default(),
+        )
+        .unwrap();
     }
     assert!(
         last.loss < first.loss - 0.5,
@@ -143,7 +165,18 @@ fn training_steps_lower_the_loss() {
     // a non-autodiff device is refused
     let mut q = Policy::new(&ir, &InitOptions::default(), &Device::flex()).unwrap();
     let vq = batch(&q, &Device::flex());
-    let err = train_step(&mut q, &mut optim, &plan, vq, &ctx, None, 0, 1, Default::default()).unwrap_err();
+    let err = train_step(
+        &mut q,
+        &mut optim,
+        &plan,
+        vq,
+        &ctx,
+        None,
+        0,
+        1,
+        Default::default(),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("autodiff"));
 }
 

@@ -485,7 +485,8 @@ fn attn_forward(
         };
         mm(
             "attention output",
-            o.get_mut(h * dh..).ok_or_else(|| shape_error("attention"))?,
+            o.get_mut(h * dh..)
+                .ok_or_else(|| shape_error("attention"))?,
             n,
             Mat::rows(probs, sq, sk),
             view(v.0, h * dh, sk, dh, v.1)?,
@@ -540,7 +541,8 @@ fn attn_backward(
         // dv = P_droppedᵀ dout
         mm(
             "attention (value gradient)",
-            dv.get_mut(h * dh..).ok_or_else(|| shape_error("attention"))?,
+            dv.get_mut(h * dh..)
+                .ok_or_else(|| shape_error("attention"))?,
             n,
             transposed(probs, sq, sk),
             view(dout, h * dh, sq, dh, n)?,
@@ -572,7 +574,8 @@ fn attn_backward(
         // dq = dS k, dk = dSᵀ q
         mm(
             "attention (query gradient)",
-            dq.get_mut(h * dh..).ok_or_else(|| shape_error("attention"))?,
+            dq.get_mut(h * dh..)
+                .ok_or_else(|| shape_error("attention"))?,
             n,
             Mat::rows(&dp, sq, sk),
             view(k.0, h * dh, sk, dh, k.1)?,
@@ -580,7 +583,8 @@ fn attn_backward(
         )?;
         mm(
             "attention (key gradient)",
-            dk.get_mut(h * dh..).ok_or_else(|| shape_error("attention"))?,
+            dk.get_mut(h * dh..)
+                .ok_or_else(|| shape_error("attention"))?,
             n,
             transposed(&dp, sq, sk),
             view(q.0, h * dh, sq, dh, q.1)?,
@@ -1412,8 +1416,8 @@ pub(crate) fn loss_gradients(
         blocked: &blocked,
     };
     let fwd = trainer.forward(super::vec_of(x.clone())?, &shape, &ctx, seed)?;
-    let y = Tensor::<3>::from_data(TensorData::new(fwd.y.clone(), [b, s, n]), &device)
-        .require_grad();
+    let y =
+        Tensor::<3>::from_data(TensorData::new(fwd.y.clone(), [b, s, n]), &device).require_grad();
     let leaf = |t: &Tensor<3>| {
         if t.is_tracked() {
             t.clone().detach().require_grad()
@@ -1441,7 +1445,7 @@ pub(crate) fn loss_gradients(
             .collect(),
     };
     let hat = y.clone().narrow(1, live.len(), plan.length);
-    let loss = policy.loss_from_hat(plan, &hat, values, &leaves, weights)?;
+    let loss = policy.loss_terms(plan, &hat, values, &leaves, weights, true)?;
     let mut g1 = loss.total.backward();
     let dy = match y.grad(&g1) {
         Some(g) => super::vec_of(g)?,
@@ -1474,7 +1478,12 @@ pub(crate) fn loss_gradients(
         }
     }
     for (k, v) in &contexts.maps {
-        if let Some(g) = leaves.maps.get(k).and_then(|l| l.grad(&g1)).filter(|_| v.is_tracked()) {
+        if let Some(g) = leaves
+            .maps
+            .get(k)
+            .and_then(|l| l.grad(&g1))
+            .filter(|_| v.is_tracked())
+        {
             add(&mut total, surrogate(v, g));
         }
     }

@@ -1,0 +1,437 @@
+//! The training half of a heatmap head's upsampler, on plain `f32` buffers:
+//! everything after the two first convolutions (ReLU, the logit branch's
+//! 3 x 3 convolutions, the convex weights' 1 x 1 convolution and softmax, the
+//! convex combination) and the soft-label cross-entropy, forward and
+//! backward in one call.
+//!
+//! Most of a Push-T step's FLOPs, and most of its memory traffic through
+//! burn: the convex weights are `[N, h, w, 9 r²]` (170 MB at batch 128), and
+//! each of burn's ops on them (softmax, product, sum, and their backward
+//! nodes) is a pass over a fresh tensor of that size. Here each row's
+//! weights live in one small buffer.
+//!
+//! [`heatmap_term`] returns the loss term's value and its gradients with
+//! respect to the two first convolutions' outputs and the upsampler's
+//! weights; [`crate::heads::Predictor::heatmap_term`] turns them into a burn
+//! term with that value and those gradients (a linear surrogate), so the
+//! rest of the graph (the first convolutions, the map, the block stack) is
+//! differentiated by burn as before.
+
+use super::gemm::Mat;
+use super::{exp, mm, shape_error};
+use crate::error::Result;
+use rayon::prelude::*;
+
+/// A `k x k` convolution's weights as the `[(dy, dx, cin), cout]` matrix an
+/// im2col product takes, from burn's `[cout, cin, k, k]`.
+pub(crate) fn conv_matrix(w: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
+    let mut m = vec![0.0; k * k * cin * cout];
+    for o in 0..cout {
+        for c in 0..cin {
+            for t in 0..k * k {
+                m[(t * cin + c) * cout + o] = w[(o * cin + c) * k * k + t];
+            }
+        }
+    }
+    m
+}
+
+/// The inverse of [`conv_matrix`]: a `[(dy, dx, cin), cout]` gradient in
+/// burn's `[cout, cin, k, k]` layout.
+pub(crate) fn conv_weights(m: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
+    let mut w = vec![0.0; k * k * cin * cout];
+    for o in 0..cout {
+        for c in 0..cin {
+            for t in 0..k * k {
+                w[(o * cin + c) * k * k + t] = m[(t * cin + c) * cout + o];
+            }
+        }
+    }
+    w
+}
+
+/// im2col of channels-last maps `[N, h, w, c]` for a `k x k` window, zero
+/// padding `k / 2`: `[N h w, k² c]`, taps row-major over `(dy, dx)`.
+fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
+    let p = k / 2;
+    let per = h * w * c;
+    let mut cols = vec![0.0; x.len() * k * k];
+    cols.par_chunks_mut(h * w * k * k * c)
+        .zip(x.par_chunks(per))
+        .for_each(|(out, img)| {
+            for y in 0..h {
+                for xx in 0..w {
+                    let row = &mut out[(y * w + xx) * k * k * c..(y * w + xx + 1) * k * k * c];
+                    for dy in 0..k {
+                        let sy = (y + dy).wrapping_sub(p);
+                        if sy >= h {
+                            continue;
+                        }
+                        for dx in 0..k {
+                            let sx = (xx + dx).wrapping_sub(p);
+                            if sx >= w {
+                                continue;
+                            }
+                            let t = dy * k + dx;
+                            row[t * c..(t + 1) * c]
+                                .copy_from_slice(&img[(sy * w + sx) * c..(sy * w + sx + 1) * c]);
+                        }
+                    }
+                }
+            }
+        });
+    cols
+}
+
+/// The adjoint of [`im2col`]: sums column gradients back onto the maps.
+fn col2im(cols: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
+    let p = k / 2;
+    let per = h * w * c;
+    let n = cols.len() / (h * w * k * k * c).max(1);
+    let mut x = vec![0.0; n * per];
+    x.par_chunks_mut(per)
+        .zip(cols.par_chunks(h * w * k * k * c))
+        .for_each(|(img, col)| {
+            for y in 0..h {
+                for xx in 0..w {
+                    let row = &col[(y * w + xx) * k * k * c..(y * w + xx + 1) * k * k * c];
+                    for dy in 0..k {
+                        let sy = (y + dy).wrapping_sub(p);
+                        if sy >= h {
+                            continue;
+                        }
+                        for dx in 0..k {
+                            let sx = (xx + dx).wrapping_sub(p);
+                            if sx >= w {
+                                continue;
+                            }
+                            let t = dy * k + dx;
+                            let dst = &mut img[(sy * w + sx) * c..(sy * w + sx + 1) * c];
+                            for (d, v) in dst.iter_mut().zip(&row[t * c..(t + 1) * c]) {
+                                *d += v;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    x
+}
+
+/// One convolution of the upsampler: `[(dy, dx, cin), cout]` weights (see
+/// [`conv_matrix`]), bias, window `k`.
+pub(crate) struct ConvW {
+    pub m: Vec<f32>,
+    pub b: Vec<f32>,
+    pub cin: usize,
+    pub cout: usize,
+    pub k: usize,
+}
+
+/// Gradients of a [`ConvW`]: `[(dy, dx, cin), cout]` and `[cout]`.
+pub(crate) struct ConvG {
+    pub m: Vec<f32>,
+    pub b: Vec<f32>,
+}
+
+impl ConvW {
+    /// `cols` `[rows, k² cin]` -> `[rows, cout]` (times `scale`, bias included).
+    fn forward(&self, cols: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
+        let mut y = vec![0.0; rows * self.cout];
+        for r in y.chunks_exact_mut(self.cout) {
+            for (v, b) in r.iter_mut().zip(&self.b) {
+                *v = b * scale;
+            }
+        }
+        let kc = self.k * self.k * self.cin;
+        if scale == 1.0 {
+            mm(
+                "upsampler convolution",
+                &mut y,
+                self.cout,
+                Mat::rows(cols, rows, kc),
+                Mat::rows(&self.m, kc, self.cout),
+                true,
+            )?;
+        } else {
+            let scaled: Vec<f32> = self.m.iter().map(|v| v * scale).collect();
+            mm(
+                "upsampler convolution",
+                &mut y,
+                self.cout,
+                Mat::rows(cols, rows, kc),
+                Mat::rows(&scaled, kc, self.cout),
+                true,
+            )?;
+        }
+        Ok(y)
+    }
+
+    /// From `dy` (of the scaled output): the weight gradients and `dcols`.
+    fn backward(
+        &self,
+        cols: &[f32],
+        dy: &[f32],
+        rows: usize,
+        scale: f32,
+    ) -> Result<(ConvG, Vec<f32>)> {
+        let kc = self.k * self.k * self.cin;
+        let mut gm = vec![0.0; kc * self.cout];
+        mm(
+            "upsampler convolution (weight gradient)",
+            &mut gm,
+            self.cout,
+            Mat {
+                data: cols,
+                rows: kc,
+                cols: rows,
+                rs: 1,
+                cs: kc,
+            },
+            Mat::rows(dy, rows, self.cout),
+            false,
+        )?;
+        // (a sum over every pixel of every row: in f64)
+        let mut gb64 = vec![0f64; self.cout];
+        for r in dy.chunks_exact(self.cout) {
+            for (g, v) in gb64.iter_mut().zip(r) {
+                *g += f64::from(*v);
+            }
+        }
+        let mut gb: Vec<f32> = gb64.into_iter().map(|v| v as f32).collect();
+        if scale != 1.0 {
+            for v in gm.iter_mut().chain(gb.iter_mut()) {
+                *v *= scale;
+            }
+        }
+        let mut dcols = vec![0.0; rows * kc];
+        let wt = Mat {
+            data: &self.m,
+            rows: self.cout,
+            cols: kc,
+            rs: 1,
+            cs: self.cout,
+        };
+        mm(
+            "upsampler convolution (input gradient)",
+            &mut dcols,
+            kc,
+            Mat::rows(dy, rows, self.cout),
+            wt,
+            false,
+        )?;
+        if scale != 1.0 {
+            for v in &mut dcols {
+                *v *= scale;
+            }
+        }
+        Ok((ConvG { m: gm, b: gb }, dcols))
+    }
+}
+
+/// The upsampler's weights: the logit branch's second and third
+/// convolutions (`net_out.c2`, `c4`) and the convex weights' 1 x 1
+/// convolution (`net_mask.c2`, channels in PyTorch's `k r² + (i r + j)`
+/// order), factor `r`.
+pub(crate) struct UpsamplerW {
+    pub c2: ConvW,
+    pub c4: ConvW,
+    pub mask: ConvW,
+    pub r: usize,
+}
+
+/// What [`heatmap_term`] gives.
+pub(crate) struct TermGrads {
+    /// The term: the rows' weighted mean cross-entropy.
+    pub loss: f32,
+    /// `d term / d a`, `d term / d m0` (`[N, h, w, hidden]` each).
+    pub da: Vec<f32>,
+    pub dm0: Vec<f32>,
+    /// Weight gradients of `c2`, `c4`, `mask`.
+    pub c2: ConvG,
+    pub c4: ConvG,
+    pub mask: ConvG,
+}
+
+/// The reference's scale on the convex weights' logits.
+const MASK_SCALE: f32 = 0.1;
+
+/// The heatmap loss term from the first convolutions' outputs `a` (logit
+/// branch) and `m0` (weight branch), `[N, h, w, hidden]` channels-last, with
+/// its gradients. `labels` `[N, (h r) (w r)]`; `row_weights` `[N]` (the
+/// term is `Σ w_n ce_n / max(Σ w, 1)`), or the plain mean.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "two inputs, their shape, the weights, labels and row weights"
+)]
+pub(crate) fn heatmap_term(
+    up: &UpsamplerW,
+    a: &[f32],
+    m0: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    labels: &[f32],
+    row_weights: Option<&[f32]>,
+) -> Result<TermGrads> {
+    let hid = up.c2.cin;
+    let r = up.r;
+    let rr = r * r;
+    let (hh, ww) = (h * r, w * r);
+    let px = n * h * w;
+    if a.len() != px * hid
+        || m0.len() != px * hid
+        || labels.len() != n * hh * ww
+        || up.mask.cout != 9 * rr
+        || up.c4.cout != 1
+        || up.c2.cout != up.c4.cin
+        || up.mask.cin != hid
+        || row_weights.is_some_and(|wt| wt.len() != n)
+    {
+        return Err(shape_error("heatmap head"));
+    }
+    // forward: the logit branch
+    let a1: Vec<f32> = a.iter().map(|v| v.max(0.0)).collect();
+    let cols1 = im2col(&a1, h, w, hid, up.c2.k);
+    let a2 = up.c2.forward(&cols1, px, 1.0)?;
+    let a3: Vec<f32> = a2.iter().map(|v| v.max(0.0)).collect();
+    let cols3 = im2col(&a3, h, w, up.c2.cout, up.c4.k);
+    let low = up.c4.forward(&cols3, px, 1.0)?; // [N, h, w]
+    // the convex weights' logits, [N h w, 9 r²] in PyTorch's k r² + ij order
+    let mm1: Vec<f32> = m0.iter().map(|v| v.max(0.0)).collect();
+    let logits_m = up.mask.forward(&mm1, px, MASK_SCALE)?;
+    // per row: softmax over the 9 taps, convex combination, log-softmax over
+    // the image, and the backward down to the taps and the weights' logits
+    let count = match row_weights {
+        Some(wt) => wt.iter().sum::<f32>().max(1.0),
+        None => n.max(1) as f32,
+    };
+    let mut dlow = vec![0.0; px];
+    let mut dlogits_m = vec![0.0; px * 9 * rr];
+    let per_row_loss: Vec<f32> = dlow
+        .par_chunks_mut(h * w)
+        .zip(dlogits_m.par_chunks_mut(h * w * 9 * rr))
+        .enumerate()
+        .map(|(i, (dlow, dlm))| {
+            let coef = row_weights.map_or(1.0, |wt| wt[i]) / count;
+            let lm = &logits_m[i * h * w * 9 * rr..(i + 1) * h * w * 9 * rr];
+            let lo = &low[i * h * w..(i + 1) * h * w];
+            let lab = &labels[i * hh * ww..(i + 1) * hh * ww];
+            // the softmax over taps, [h w, r², 9]
+            let mut s = vec![0.0f32; h * w * rr * 9];
+            let mut taps = vec![0.0f32; h * w * 9];
+            for y in 0..h {
+                for x in 0..w {
+                    let cell = y * w + x;
+                    for k in 0..9 {
+                        let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
+                        taps[cell * 9 + k] = if sy < h && sx < w {
+                            lo[sy * w + sx]
+                        } else {
+                            0.0
+                        };
+                    }
+                    for ij in 0..rr {
+                        let sm = &mut s[(cell * rr + ij) * 9..(cell * rr + ij + 1) * 9];
+                        let mut max = f32::NEG_INFINITY;
+                        for k in 0..9 {
+                            sm[k] = lm[cell * 9 * rr + k * rr + ij];
+                            max = max.max(sm[k]);
+                        }
+                        let mut sum = 0.0;
+                        for v in sm.iter_mut() {
+                            *v = exp(*v - max);
+                            sum += *v;
+                        }
+                        for v in sm.iter_mut() {
+                            *v /= sum;
+                        }
+                    }
+                }
+            }
+            // the upsampled logits, [H, W]
+            let mut out = vec![0.0f32; hh * ww];
+            for y in 0..h {
+                for x in 0..w {
+                    let cell = y * w + x;
+                    let t = &taps[cell * 9..cell * 9 + 9];
+                    for ij in 0..rr {
+                        let sm = &s[(cell * rr + ij) * 9..(cell * rr + ij + 1) * 9];
+                        let v: f32 = sm.iter().zip(t).map(|(a, b)| a * b).sum();
+                        out[(y * r + ij / r) * ww + x * r + ij % r] = v;
+                    }
+                }
+            }
+            // cross-entropy against the soft labels, and d/d out
+            let max = out.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let sum: f32 = out.iter().map(|&v| exp(v - max)).sum();
+            let lse = max + sum.ln();
+            let lsum: f32 = lab.iter().sum();
+            let mut ce = 0.0;
+            for (o, l) in out.iter_mut().zip(lab) {
+                ce -= l * (*o - lse);
+                // d ce / d o = softmax Σ l - l
+                *o = (exp(*o - lse) * lsum - l) * coef;
+            }
+            let dout = out;
+            // back through the convex combination and the taps' softmax
+            let mut dtaps = vec![0.0f32; h * w * 9];
+            for y in 0..h {
+                for x in 0..w {
+                    let cell = y * w + x;
+                    let t = &taps[cell * 9..cell * 9 + 9];
+                    for ij in 0..rr {
+                        let d = dout[(y * r + ij / r) * ww + x * r + ij % r];
+                        let sm = &s[(cell * rr + ij) * 9..(cell * rr + ij + 1) * 9];
+                        let mut dot = 0.0;
+                        for k in 0..9 {
+                            dtaps[cell * 9 + k] += d * sm[k];
+                            dot += sm[k] * d * t[k];
+                        }
+                        for k in 0..9 {
+                            dlm[cell * 9 * rr + k * rr + ij] = sm[k] * (d * t[k] - dot);
+                        }
+                    }
+                    for k in 0..9 {
+                        let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
+                        if sy < h && sx < w {
+                            dlow[sy * w + sx] += dtaps[cell * 9 + k];
+                        }
+                    }
+                }
+            }
+            ce * coef
+        })
+        .collect();
+    let loss: f32 = per_row_loss.iter().sum();
+    // back through the weights' 1 x 1 convolution and its ReLU
+    let (gmask, mut dm0) = up.mask.backward(&mm1, &dlogits_m, px, MASK_SCALE)?;
+    for (d, v) in dm0.iter_mut().zip(m0) {
+        if *v <= 0.0 {
+            *d = 0.0;
+        }
+    }
+    // back through the logit branch
+    let (g4, dcols3) = up.c4.backward(&cols3, &dlow, px, 1.0)?;
+    let mut da2 = col2im(&dcols3, h, w, up.c2.cout, up.c4.k);
+    for (d, v) in da2.iter_mut().zip(&a2) {
+        if *v <= 0.0 {
+            *d = 0.0;
+        }
+    }
+    let (g2, dcols1) = up.c2.backward(&cols1, &da2, px, 1.0)?;
+    let mut da = col2im(&dcols1, h, w, hid, up.c2.k);
+    for (d, v) in da.iter_mut().zip(a) {
+        if *v <= 0.0 {
+            *d = 0.0;
+        }
+    }
+    Ok(TermGrads {
+        loss,
+        da,
+        dm0,
+        c2: g2,
+        c4: g4,
+        mask: gmask,
+    })
+}
