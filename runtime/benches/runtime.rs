@@ -1,7 +1,9 @@
 //! Runtime figures at the paper's shapes, CPU backend (flex):
-//! - one training step (forward, backward, AdamW) with attention
-//!   interleaving versus naive per-chunk passes, on the pusht, pusht_flat and
-//!   aloha_paper layouts (and the released aloha layout);
+//! - one training step (forward, backward, AdamW): the CPU engine's
+//!   backprop (`Backprop::Engine`, what `arpc train` runs) against burn's
+//!   autodiff, and in burn attention interleaving versus naive per-chunk
+//!   passes, on the pusht, pusht_flat and aloha_paper layouts (and the
+//!   released aloha layout);
 //! - generation at batch 1 with versus without the KV cache, every spec, and
 //!   the CPU engine (`arpc_runtime::engine`) against burn.
 //!
@@ -16,7 +18,7 @@
 
 use arpc_runtime::sample::Rng;
 use arpc_runtime::synthetic::{random_contexts, random_values};
-use arpc_runtime::{CpuEngine, GenerateOptions, InitOptions, Policy};
+use arpc_runtime::{Backprop, CpuEngine, GenerateOptions, InitOptions, Policy};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use std::path::Path;
@@ -48,27 +50,34 @@ fn time<F: FnMut()>(iters: usize, mut f: F) -> f64 {
 
 /// One training step: the interleaved pass the loss runs (dead real rows
 /// dropped), the full interleaved pass, and naive per-chunk passes.
-fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f64; 3] {
+fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f64; 4] {
     let device = Device::flex().autodiff();
     let ir = load(name);
     let policy = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = policy.plan(program).unwrap();
     let v = random_values(&policy, &plan, batch, &mut Rng::new(1), &device);
     let ctx = random_contexts(&policy, batch, &device);
-    let mut out = [0.0; 3];
+    let mut out = [0.0; 4];
     for (k, out) in out.iter_mut().enumerate() {
         let mut p = policy.clone();
         let mut optim = AdamWConfig::new().init();
         *out = time(iters, || {
-            let loss = match k {
-                0 => p.loss(&plan, v.clone(), None, &ctx, None, true),
-                1 => p
-                    .train_pass(&plan, v.clone(), &ctx, true)
-                    .and_then(|pass| p.loss_from_pass(&plan, &pass, v.clone(), &ctx, None)),
-                _ => p.loss_naive(&plan, v.clone(), &ctx, true),
-            }
-            .unwrap();
-            let grads = GradientsParams::from_grads(loss.total.backward(), &p.model);
+            let grads = if k == 0 {
+                // what `arpc train` runs on the CPU
+                p.loss_gradients(&plan, v.clone(), &ctx, None, Backprop::Engine)
+                    .unwrap()
+                    .1
+            } else {
+                let loss = match k {
+                    1 => p.loss(&plan, v.clone(), None, &ctx, None, true),
+                    2 => p
+                        .train_pass(&plan, v.clone(), &ctx, true)
+                        .and_then(|pass| p.loss_from_pass(&plan, &pass, v.clone(), &ctx, None)),
+                    _ => p.loss_naive(&plan, v.clone(), &ctx, true),
+                }
+                .unwrap();
+                GradientsParams::from_grads(loss.total.backward(), &p.model)
+            };
             p.model = optim.step(1e-4, p.model.clone(), grads);
         });
     }
@@ -136,9 +145,9 @@ fn main() {
         "\n## training step (forward + backward + AdamW), after one warm-up step: {train_iters} timed"
     );
     println!(
-        "| layout | batch | interleaved | interleaved, all real rows | naive per-chunk | interleaved vs naive | row pruning |"
+        "| layout | batch | CPU engine backprop | burn: interleaved | burn: interleaved, all real rows | burn: naive per-chunk | engine vs burn | interleaved vs naive (burn) | row pruning (burn) |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let train_specs: &[(&str, usize)] = if only == "gen" {
         &[]
     } else {
@@ -150,9 +159,10 @@ fn main() {
         ]
     };
     for &(name, batch) in train_specs {
-        let [inter, full, naive] = train_step_time(name, 0, batch, train_iters);
+        let [engine, inter, full, naive] = train_step_time(name, 0, batch, train_iters);
         println!(
-            "| {name} | {batch} | {inter:.3} s | {full:.3} s | {naive:.3} s | {:.2}x | {:.2}x |",
+            "| {name} | {batch} | {engine:.3} s | {inter:.3} s | {full:.3} s | {naive:.3} s | {:.2}x | {:.2}x | {:.2}x |",
+            inter / engine,
             naive / inter,
             full / inter
         );
