@@ -14,10 +14,21 @@ use arpc_runtime::{InitOptions, Policy};
 use burn::prelude::*;
 use common::*;
 
-fn tmp(name: &str) -> std::path::PathBuf {
+/// A scratch folder, removed when dropped (also when the test fails).
+struct Scratch(std::path::PathBuf);
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A scratch folder and the checkpoint path in it.
+fn tmp(name: &str) -> (Scratch, std::path::PathBuf) {
     let dir = std::env::temp_dir().join(format!("arpc-ckpt-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    dir.join("model.safetensors")
+    let path = dir.join("model.safetensors");
+    (Scratch(dir), path)
 }
 
 fn tiny(width: u64, layers: u64) -> arpc_compiler::ir::Ir {
@@ -42,7 +53,7 @@ fn save_and_load_round_trip_with_metadata() {
     let device = Device::flex();
     let ir = tiny(16, 2);
     let p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
-    let path = tmp("roundtrip");
+    let (_scratch, path) = tmp("roundtrip");
     let stats = serde_json::json!({"action": {"min": [-1.0, -2.0], "max": [1.0, 2.0]}});
     save(&p, &stats, &path).unwrap();
     assert!(
@@ -70,7 +81,7 @@ fn save_and_load_round_trip_with_metadata() {
 #[test]
 fn another_spec_is_refused_with_the_difference() {
     let device = Device::flex();
-    let path = tmp("otherspec");
+    let (_scratch, path) = tmp("otherspec");
     save(
         &Policy::new(&tiny(16, 2), &InitOptions::default(), &device).unwrap(),
         &serde_json::Value::Null,
@@ -97,7 +108,7 @@ fn mismatched_shapes_are_refused_by_name() {
     let narrow = tiny(16, 2);
     let mut wide_policy = Policy::new(&tiny(32, 2), &InitOptions::default(), &device).unwrap();
     wide_policy.ir = narrow.clone();
-    let path = tmp("shapes");
+    let (_scratch, path) = tmp("shapes");
     save(&wide_policy, &serde_json::Value::Null, &path).unwrap();
     let err = load(&narrow, &path, &device).unwrap_err().to_string();
     assert!(
@@ -110,7 +121,7 @@ fn mismatched_shapes_are_refused_by_name() {
 fn corrupt_and_foreign_files_are_refused() {
     let device = Device::flex();
     let ir = tiny(16, 2);
-    let path = tmp("corrupt");
+    let (_scratch, path) = tmp("corrupt");
     std::fs::write(&path, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json").unwrap();
     let err = load(&ir, &path, &device).unwrap_err().to_string();
     assert!(err.contains("not a safetensors file"), "{err}");

@@ -46,8 +46,17 @@ fn reads_the_real_pusht_demonstrations() {
     );
 }
 
-/// A copy of the store with only the small arrays.
-fn small_copy(tag: &str) -> PathBuf {
+/// A scratch folder, removed when dropped (also when the test fails).
+struct Scratch(PathBuf);
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A copy of the store with only the small arrays (removed with the guard).
+fn small_copy(tag: &str) -> (Scratch, PathBuf) {
     let dst = std::env::temp_dir().join(format!("arpc-replay-{}-{tag}.zarr", std::process::id()));
     let _ = std::fs::remove_dir_all(&dst);
     let src = pusht();
@@ -66,7 +75,7 @@ fn small_copy(tag: &str) -> PathBuf {
             std::fs::copy(e.path(), dst.join(arr).join(e.file_name())).unwrap();
         }
     }
-    dst
+    (Scratch(dst.clone()), dst)
 }
 
 fn open_err(p: &Path) -> String {
@@ -81,7 +90,7 @@ fn a_missing_store_says_where_to_get_the_data() {
 
 #[test]
 fn a_missing_array_is_named() {
-    let p = small_copy("missing");
+    let (_scratch, p) = small_copy("missing");
     let rb = ReplayBuffer::open(&p).unwrap();
     let e = rb.read("keypoint").unwrap_err().to_string();
     assert!(e.contains("data/keypoint") && e.contains("missing"), "{e}");
@@ -92,7 +101,7 @@ fn a_missing_array_is_named() {
 
 #[test]
 fn a_wrong_shape_is_named() {
-    let p = small_copy("shape");
+    let (_scratch, p) = small_copy("shape");
     let z = p.join("data/state/.zarray");
     let text = std::fs::read_to_string(&z)
         .unwrap()
@@ -107,7 +116,7 @@ fn a_wrong_shape_is_named() {
 
 #[test]
 fn a_truncated_chunk_is_named() {
-    let p = small_copy("truncated");
+    let (_scratch, p) = small_copy("truncated");
     let chunk = p.join("data/action/3.0");
     let bytes = std::fs::read(&chunk).unwrap();
     std::fs::write(&chunk, &bytes[..bytes.len() / 2]).unwrap();
@@ -134,7 +143,7 @@ fn rewrite<T: zarrs::array::ElementOwned + Clone>(
 
 #[test]
 fn episode_ends_out_of_order_are_refused() {
-    let p = small_copy("order");
+    let (_scratch, p) = small_copy("order");
     rewrite::<i64>(&p, "/meta/episode_ends", |v| v.swap(10, 11));
     let e = open_err(&p);
     assert!(
@@ -145,7 +154,7 @@ fn episode_ends_out_of_order_are_refused() {
 
 #[test]
 fn nan_values_are_refused_with_their_row() {
-    let p = small_copy("nan");
+    let (_scratch, p) = small_copy("nan");
     rewrite::<f32>(&p, "/data/action", |v| v[2 * 1234 + 1] = f32::NAN);
     let rb = ReplayBuffer::open(&p).unwrap();
     let e = rb.read("action").unwrap_err().to_string();
@@ -258,6 +267,7 @@ fn written_replay_buffers_read_back() {
     let dir = std::env::temp_dir().join(format!("arpc-write-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
+    let _scratch = Scratch(dir.clone());
     let path = dir.join("demo.zarr");
     let state = arpc_runtime::data::Field {
         shape: vec![5, 2],
