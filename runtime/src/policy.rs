@@ -445,6 +445,11 @@ impl Policy {
         weights: Option<Tensor<2>>,
         backprop: Backprop,
     ) -> Result<(LossOutput, GradientsParams)> {
+        if !values.device().is_autodiff() {
+            return Err(RuntimeError::Input(
+                "gradients need an autodiff device (`Device::flex().autodiff()`)".into(),
+            ));
+        }
         match backprop {
             Backprop::Burn => {
                 let loss = self.loss(plan, values, None, contexts, weights, true)?;

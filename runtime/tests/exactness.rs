@@ -395,6 +395,19 @@ fn engine_backprop_equals_burn_autodiff() {
         }
     }
     assert!(checked >= 10, "{checked}");
+    // without autodiff: an error naming it, from either path
+    let p = small_pusht();
+    let plan = p.plan(0).unwrap();
+    let d = p.model.pos_emb.weight.val().device();
+    let values = random_values(&p, &plan, 1, &mut Rng::new(1), &d);
+    let ctx = random_contexts(&p, 1, &d);
+    for bp in [Backprop::Engine, Backprop::Burn] {
+        let e = p
+            .loss_gradients(&plan, values.clone(), &ctx, None, bp)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("autodiff"), "{e}");
+    }
 }
 
 #[test]

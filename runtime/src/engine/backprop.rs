@@ -1499,3 +1499,26 @@ pub(crate) fn loss_gradients(
     trainer.register(&mut grads, &inner);
     Ok((loss, grads))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dropout_masks_drop_at_the_rate_and_repeat_by_seed() {
+        let (len, p) = (200_001, 0.1);
+        let m = dropout_mask(len, p, 42);
+        assert_eq!(m.len(), len);
+        let dropped = m.iter().filter(|&&v| v == 0.0).count() as f64 / len as f64;
+        // 4 standard deviations of a binomial rate at this length
+        assert!(
+            (dropped - p).abs() < 4.0 * (p * (1.0 - p) / len as f64).sqrt(),
+            "{dropped}"
+        );
+        let keep = (1.0 / (1.0 - p)) as f32;
+        assert!(m.iter().all(|&v| v == 0.0 || v == keep));
+        assert_eq!(m, dropout_mask(len, p, 42));
+        assert_ne!(m, dropout_mask(len, p, 43));
+        assert!(dropout_mask(len, 0.0, 42).is_empty());
+    }
+}
