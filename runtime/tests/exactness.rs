@@ -280,8 +280,9 @@ fn grads_of(p: &Policy, g: &burn::optim::GradientsParams) -> Vec<(usize, Option<
 
 /// The CPU engine's hand-written backward of the block stack
 /// (`Backprop::Engine`) gives burn's autodiff gradients for every parameter,
-/// every shipped spec and program: the same loss, every gradient to 1e-4 of
-/// its tensor's largest entry. Dropout off, AdaLN gates randomised; the state
+/// every shipped spec and program: the same loss, every gradient to 5e-3 of
+/// its tensor's largest entry and nine in ten to 1e-4, with the batch split
+/// over three threads. Dropout off, AdaLN gates randomised; the state
 /// spec's contexts come from its `mlp` encoder, so the contexts' gradients
 /// (the surrogate backward) reach the encoder's weights.
 #[test]
@@ -334,15 +335,22 @@ fn engine_backprop_equals_burn_autodiff() {
                     Backprop::Burn,
                 )
                 .unwrap();
-            let (le, ge) = p
-                .loss_gradients(
+            // three threads: the engine splits the batch of 3 into three parts
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(3)
+                .build()
+                .unwrap();
+            let engine_ctx = contexts();
+            let (le, ge) = pool.install(|| {
+                p.loss_gradients(
                     &plan,
                     values.clone(),
-                    &contexts(),
+                    &engine_ctx,
                     Some(weights),
                     Backprop::Engine,
                 )
-                .unwrap();
+                .unwrap()
+            });
             let label = format!("{name}/{}", plan.name);
             let (lb, le) = (lb.total.into_scalar::<f32>(), le.total.into_scalar::<f32>());
             assert!(

@@ -62,6 +62,7 @@ fn transposed(data: &[f32], rows: usize, cols: usize) -> Mat<'_> {
 
 /// A linear layer `y = x W + b` (`W` `[din, dout]`, as burn stores it) and
 /// the gradients of its weights.
+#[derive(Clone)]
 struct Lin {
     w: Vec<f32>,
     b: Option<Vec<f32>>,
@@ -218,6 +219,7 @@ fn normalize_backward(dxhat: &[f32], normed: &Normed, n: usize, dx: &mut [f32]) 
 }
 
 /// A LayerNorm, affine (`gamma`, optional `beta`) or plain, with its gradients.
+#[derive(Clone)]
 struct Ln {
     gamma: Option<Vec<f32>>,
     beta: Option<Vec<f32>>,
@@ -691,6 +693,7 @@ fn residual_backward(
     df
 }
 
+#[derive(Clone)]
 struct Cross {
     q: Lin,
     kv: Lin,
@@ -698,6 +701,7 @@ struct Cross {
     norm: Ln,
 }
 
+#[derive(Clone)]
 struct TBlock {
     c_attn: Lin,
     c_proj: Lin,
@@ -851,6 +855,7 @@ pub(crate) struct InputGrads {
 
 /// A snapshot of a model's blocks for one training step: forward, backward,
 /// and the weights' gradients.
+#[derive(Clone)]
 pub(crate) struct StackTrainer {
     n: usize,
     blocks: Vec<TBlock>,
@@ -1293,6 +1298,47 @@ impl StackTrainer {
         })
     }
 
+    /// Adds `other`'s weight gradients into this trainer's (the same
+    /// weights, another part of the batch).
+    fn add_grads(&mut self, other: &StackTrainer) {
+        fn add(a: &mut [f32], b: &[f32]) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
+        fn add_ln(a: &mut Ln, b: &Ln) {
+            add(&mut a.gg, &b.gg);
+            add(&mut a.gbeta, &b.gbeta);
+        }
+        fn add_lin(a: &mut Lin, b: &Lin) {
+            add(&mut a.gw, &b.gw);
+            add(&mut a.gb, &b.gb);
+        }
+        for (a, b) in self.blocks.iter_mut().zip(&other.blocks) {
+            add_lin(&mut a.c_attn, &b.c_attn);
+            add_lin(&mut a.c_proj, &b.c_proj);
+            add_lin(&mut a.fc1, &b.fc1);
+            add_lin(&mut a.fc2, &b.fc2);
+            if let (Some(x), Some(y)) = (&mut a.cross, &b.cross) {
+                add_lin(&mut x.q, &y.q);
+                add_lin(&mut x.kv, &y.kv);
+                add_lin(&mut x.proj, &y.proj);
+                add_ln(&mut x.norm, &y.norm);
+            }
+            if let (Some(x), Some(y)) = (&mut a.adaln, &b.adaln) {
+                add_lin(x, y);
+            }
+            add_ln(&mut a.ln_attn, &b.ln_attn);
+            add_ln(&mut a.ln_mlp, &b.ln_mlp);
+            if let (Some(x), Some(y)) = (&mut a.after, &b.after) {
+                add_ln(x, y);
+            }
+        }
+        if let (Some(x), Some(y)) = (&mut self.final_ln, &other.final_ln) {
+            add_ln(x, y);
+        }
+    }
+
     /// Adds every weight's gradient to `grads` (tensors on `device`, the
     /// gradients' device: the inner one of an autodiff device).
     pub fn register(&self, grads: &mut GradientsParams, device: &Device) {
@@ -1393,7 +1439,7 @@ pub(crate) fn loss_gradients(
             tokens: tk,
         });
     }
-    let mut trainer = StackTrainer::new(&policy.model, &policy.spec, &plan.layers, &per_layer)?;
+    let trainer = StackTrainer::new(&policy.model, &policy.spec, &plan.layers, &per_layer)?;
     let dropout = policy
         .model
         .blocks
@@ -1410,14 +1456,46 @@ pub(crate) fn loss_gradients(
     } else {
         None
     };
-    let shape = StreamShape {
-        batch: b,
-        rows: s,
-        blocked: &blocked,
-    };
-    let fwd = trainer.forward(super::vec_of(x.clone())?, &shape, &ctx, seed)?;
-    let y =
-        Tensor::<3>::from_data(TensorData::new(fwd.y.clone(), [b, s, n]), &device).require_grad();
+    // the batch in one part per thread, each forward and backward on its
+    // own (every op but the weights' gradients is per batch row; those are
+    // summed after), so the per-row loops and the small attention products
+    // run on every core
+    let parts = rayon::current_num_threads().clamp(1, b.max(1));
+    let per = b.div_ceil(parts).max(1);
+    let xs = super::vec_of(x.clone())?;
+    let part_inputs: Vec<(usize, Vec<f32>, Vec<Context>)> = (0..b)
+        .step_by(per)
+        .map(|b0| {
+            let nb = per.min(b - b0);
+            let xp = xs[b0 * s * n..(b0 + nb) * s * n].to_vec();
+            let cp = ctx
+                .iter()
+                .map(|c| Context {
+                    data: c.data[b0 * c.tokens * n..(b0 + nb) * c.tokens * n].to_vec(),
+                    tokens: c.tokens,
+                })
+                .collect();
+            (nb, xp, cp)
+        })
+        .collect();
+    let fwds: Vec<Forward> = part_inputs
+        .par_iter()
+        .enumerate()
+        .map(|(i, (nb, xp, cp))| {
+            let shape = StreamShape {
+                batch: *nb,
+                rows: s,
+                blocked: &blocked,
+            };
+            let seed = seed.map(|sd| sd ^ (i as u64).wrapping_mul(0xA24B_AED4_963E_E407));
+            trainer.forward(xp.clone(), &shape, cp, seed)
+        })
+        .collect::<Result<_>>()?;
+    let mut ys = Vec::with_capacity(b * s * n);
+    for f in &fwds {
+        ys.extend_from_slice(&f.y);
+    }
+    let y = Tensor::<3>::from_data(TensorData::new(ys, [b, s, n]), &device).require_grad();
     let leaf = |t: &Tensor<3>| {
         if t.is_tracked() {
             t.clone().detach().require_grad()
@@ -1451,7 +1529,41 @@ pub(crate) fn loss_gradients(
         Some(g) => super::vec_of(g)?,
         None => vec![0.0; b * s * n],
     };
-    let dinputs = trainer.backward(fwd, dy, &shape, &ctx)?;
+    let mut trainers: Vec<StackTrainer> = (0..fwds.len()).map(|_| trainer.clone()).collect();
+    let mut b0 = 0;
+    let mut jobs = Vec::new();
+    for ((t, f), (nb, _, cp)) in trainers.iter_mut().zip(fwds).zip(&part_inputs) {
+        jobs.push((t, f, dy[b0 * s * n..(b0 + nb) * s * n].to_vec(), *nb, cp));
+        b0 += nb;
+    }
+    let grads_in: Vec<InputGrads> = jobs
+        .into_par_iter()
+        .map(|(t, f, d, nb, cp)| {
+            let shape = StreamShape {
+                batch: nb,
+                rows: s,
+                blocked: &blocked,
+            };
+            t.backward(f, d, &shape, cp)
+        })
+        .collect::<Result<_>>()?;
+    let mut dinputs = InputGrads {
+        x: Vec::with_capacity(b * s * n),
+        contexts: vec![Vec::new(); ctx.len()],
+    };
+    for g in grads_in {
+        dinputs.x.extend(g.x);
+        for (acc, c) in dinputs.contexts.iter_mut().zip(g.contexts) {
+            acc.extend(c);
+        }
+    }
+    let (first, rest) = trainers
+        .split_first_mut()
+        .ok_or_else(|| shape_error("batch"))?;
+    for t in rest.iter() {
+        first.add_grads(t);
+    }
+    let trainer = first;
     let inner = device.clone().inner();
     let mut total = None;
     if x.is_tracked() {
