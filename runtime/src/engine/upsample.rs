@@ -317,85 +317,109 @@ pub(crate) fn heatmap_term(
             let lm = &logits_m[i * h * w * 9 * rr..(i + 1) * h * w * 9 * rr];
             let lo = &low[i * h * w..(i + 1) * h * w];
             let lab = &labels[i * hh * ww..(i + 1) * hh * ww];
-            // the softmax over taps, [h w, r², 9]
-            let mut s = vec![0.0f32; h * w * rr * 9];
+            // per cell: the taps, the softmax over them for each of the r²
+            // sub-pixels (`s`, [h w, 9, r²] like the logits, so the loops
+            // run over the r² contiguous sub-pixels), the convex output
+            let mut s = vec![0.0f32; h * w * 9 * rr];
             let mut taps = vec![0.0f32; h * w * 9];
+            let mut out = vec![0.0f32; hh * ww];
+            let mut max = vec![0.0f32; rr];
+            let mut sum = vec![0.0f32; rr];
+            let mut oc = vec![0.0f32; rr];
             for y in 0..h {
                 for x in 0..w {
                     let cell = y * w + x;
-                    for k in 0..9 {
+                    let t = &mut taps[cell * 9..cell * 9 + 9];
+                    for (k, tk) in t.iter_mut().enumerate() {
                         let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
-                        taps[cell * 9 + k] = if sy < h && sx < w {
+                        *tk = if sy < h && sx < w {
                             lo[sy * w + sx]
                         } else {
                             0.0
                         };
                     }
-                    for ij in 0..rr {
-                        let sm = &mut s[(cell * rr + ij) * 9..(cell * rr + ij + 1) * 9];
-                        let mut max = f32::NEG_INFINITY;
-                        for k in 0..9 {
-                            sm[k] = lm[cell * 9 * rr + k * rr + ij];
-                            max = max.max(sm[k]);
-                        }
-                        let mut sum = 0.0;
-                        for v in sm.iter_mut() {
-                            *v = exp(*v - max);
-                            sum += *v;
-                        }
-                        for v in sm.iter_mut() {
-                            *v /= sum;
+                    let l = &lm[cell * 9 * rr..(cell + 1) * 9 * rr];
+                    let sc = &mut s[cell * 9 * rr..(cell + 1) * 9 * rr];
+                    max.copy_from_slice(&l[..rr]);
+                    for k in 1..9 {
+                        for (m, v) in max.iter_mut().zip(&l[k * rr..(k + 1) * rr]) {
+                            *m = m.max(*v);
                         }
                     }
-                }
-            }
-            // the upsampled logits, [H, W]
-            let mut out = vec![0.0f32; hh * ww];
-            for y in 0..h {
-                for x in 0..w {
-                    let cell = y * w + x;
-                    let t = &taps[cell * 9..cell * 9 + 9];
-                    for ij in 0..rr {
-                        let sm = &s[(cell * rr + ij) * 9..(cell * rr + ij + 1) * 9];
-                        let v: f32 = sm.iter().zip(t).map(|(a, b)| a * b).sum();
-                        out[(y * r + ij / r) * ww + x * r + ij % r] = v;
+                    sum.fill(0.0);
+                    for k in 0..9 {
+                        for (((e, v), m), su) in sc[k * rr..(k + 1) * rr]
+                            .iter_mut()
+                            .zip(&l[k * rr..(k + 1) * rr])
+                            .zip(&max)
+                            .zip(sum.iter_mut())
+                        {
+                            *e = exp(v - m);
+                            *su += *e;
+                        }
+                    }
+                    for v in sum.iter_mut() {
+                        *v = 1.0 / *v;
+                    }
+                    oc.fill(0.0);
+                    for k in 0..9 {
+                        let tk = t[k];
+                        for ((e, inv), o) in sc[k * rr..(k + 1) * rr]
+                            .iter_mut()
+                            .zip(&sum)
+                            .zip(oc.iter_mut())
+                        {
+                            *e *= inv;
+                            *o += *e * tk;
+                        }
+                    }
+                    for i in 0..r {
+                        let row = (y * r + i) * ww + x * r;
+                        out[row..row + r].copy_from_slice(&oc[i * r..(i + 1) * r]);
                     }
                 }
             }
             // cross-entropy against the soft labels, and d/d out
-            let max = out.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            let sum: f32 = out.iter().map(|&v| exp(v - max)).sum();
-            let lse = max + sum.ln();
+            let mx = out.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let se: f32 = out.iter().map(|&v| exp(v - mx)).sum();
+            let lse = mx + se.ln();
             let lsum: f32 = lab.iter().sum();
             let mut ce = 0.0;
-            for (o, l) in out.iter_mut().zip(lab) {
-                ce -= l * (*o - lse);
+            let mut dout = vec![0.0f32; hh * ww];
+            for ((d, o), l) in dout.iter_mut().zip(&out).zip(lab) {
+                ce -= l * (o - lse);
                 // d ce / d o = softmax Σ l - l
-                *o = (exp(*o - lse) * lsum - l) * coef;
+                *d = (exp(o - lse) * lsum - l) * coef;
             }
-            let dout = out;
-            // back through the convex combination and the taps' softmax
-            let mut dtaps = vec![0.0f32; h * w * 9];
+            // back through the convex combination (d out / d logit_k =
+            // s_k (t_k - out)) and onto the taps
+            let mut dc = vec![0.0f32; rr];
             for y in 0..h {
                 for x in 0..w {
                     let cell = y * w + x;
-                    let t = &taps[cell * 9..cell * 9 + 9];
-                    for ij in 0..rr {
-                        let d = dout[(y * r + ij / r) * ww + x * r + ij % r];
-                        let sm = &s[(cell * rr + ij) * 9..(cell * rr + ij + 1) * 9];
-                        let mut dot = 0.0;
-                        for k in 0..9 {
-                            dtaps[cell * 9 + k] += d * sm[k];
-                            dot += sm[k] * d * t[k];
-                        }
-                        for k in 0..9 {
-                            dlm[cell * 9 * rr + k * rr + ij] = sm[k] * (d * t[k] - dot);
-                        }
+                    for i in 0..r {
+                        let row = (y * r + i) * ww + x * r;
+                        dc[i * r..(i + 1) * r].copy_from_slice(&dout[row..row + r]);
+                        oc[i * r..(i + 1) * r].copy_from_slice(&out[row..row + r]);
                     }
+                    let t = &taps[cell * 9..cell * 9 + 9];
+                    let sc = &s[cell * 9 * rr..(cell + 1) * 9 * rr];
+                    let dl = &mut dlm[cell * 9 * rr..(cell + 1) * 9 * rr];
                     for k in 0..9 {
+                        let tk = t[k];
+                        let mut dt = 0.0;
+                        for (((g, e), d), o) in dl[k * rr..(k + 1) * rr]
+                            .iter_mut()
+                            .zip(&sc[k * rr..(k + 1) * rr])
+                            .zip(&dc)
+                            .zip(&oc)
+                        {
+                            *g = e * d * (tk - o);
+                            dt += d * e;
+                        }
                         let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
                         if sy < h && sx < w {
-                            dlow[sy * w + sx] += dtaps[cell * 9 + k];
+                            dlow[sy * w + sx] += dt;
                         }
                     }
                 }
