@@ -253,6 +253,63 @@ pub(crate) struct TermGrads {
     pub mask: ConvG,
 }
 
+/// One cell's convex weights and output: the softmax over the 9 taps of
+/// each of the r² sub-pixels, `[9, r²]`, and `Σ_k s_k t_k`, `[r²]`.
+struct CellScratch {
+    s: Vec<f32>,
+    oc: Vec<f32>,
+    max: Vec<f32>,
+    inv: Vec<f32>,
+}
+
+impl CellScratch {
+    fn new(rr: usize) -> Self {
+        CellScratch {
+            s: vec![0.0; 9 * rr],
+            oc: vec![0.0; rr],
+            max: vec![0.0; rr],
+            inv: vec![0.0; rr],
+        }
+    }
+
+    /// From the cell's logits `l` (`[9, r²]`) and taps `t`.
+    fn forward(&mut self, l: &[f32], t: &[f32]) {
+        let rr = self.oc.len();
+        self.max.copy_from_slice(&l[..rr]);
+        for k in 1..9 {
+            for (m, v) in self.max.iter_mut().zip(&l[k * rr..(k + 1) * rr]) {
+                *m = m.max(*v);
+            }
+        }
+        self.inv.fill(0.0);
+        for k in 0..9 {
+            for (((e, v), m), su) in self.s[k * rr..(k + 1) * rr]
+                .iter_mut()
+                .zip(&l[k * rr..(k + 1) * rr])
+                .zip(&self.max)
+                .zip(self.inv.iter_mut())
+            {
+                *e = exp(v - m);
+                *su += *e;
+            }
+        }
+        for v in self.inv.iter_mut() {
+            *v = 1.0 / *v;
+        }
+        self.oc.fill(0.0);
+        for (k, &tk) in t.iter().enumerate().take(9) {
+            for ((e, inv), o) in self.s[k * rr..(k + 1) * rr]
+                .iter_mut()
+                .zip(&self.inv)
+                .zip(self.oc.iter_mut())
+            {
+                *e *= inv;
+                *o += *e * tk;
+            }
+        }
+    }
+}
+
 /// The reference's scale on the convex weights' logits.
 const MASK_SCALE: f32 = 0.1;
 
@@ -318,14 +375,12 @@ pub(crate) fn heatmap_term(
             let lo = &low[i * h * w..(i + 1) * h * w];
             let lab = &labels[i * hh * ww..(i + 1) * hh * ww];
             // per cell: the taps, the softmax over them for each of the r²
-            // sub-pixels (`s`, [h w, 9, r²] like the logits, so the loops
-            // run over the r² contiguous sub-pixels), the convex output
-            let mut s = vec![0.0f32; h * w * 9 * rr];
+            // sub-pixels (`[9, r²]` like the logits, so the loops run over
+            // the r² contiguous sub-pixels; recomputed in the backward
+            // rather than kept, so it stays in L1), the convex output
             let mut taps = vec![0.0f32; h * w * 9];
             let mut out = vec![0.0f32; hh * ww];
-            let mut max = vec![0.0f32; rr];
-            let mut sum = vec![0.0f32; rr];
-            let mut oc = vec![0.0f32; rr];
+            let mut scratch = CellScratch::new(rr);
             for y in 0..h {
                 for x in 0..w {
                     let cell = y * w + x;
@@ -338,44 +393,10 @@ pub(crate) fn heatmap_term(
                             0.0
                         };
                     }
-                    let l = &lm[cell * 9 * rr..(cell + 1) * 9 * rr];
-                    let sc = &mut s[cell * 9 * rr..(cell + 1) * 9 * rr];
-                    max.copy_from_slice(&l[..rr]);
-                    for k in 1..9 {
-                        for (m, v) in max.iter_mut().zip(&l[k * rr..(k + 1) * rr]) {
-                            *m = m.max(*v);
-                        }
-                    }
-                    sum.fill(0.0);
-                    for k in 0..9 {
-                        for (((e, v), m), su) in sc[k * rr..(k + 1) * rr]
-                            .iter_mut()
-                            .zip(&l[k * rr..(k + 1) * rr])
-                            .zip(&max)
-                            .zip(sum.iter_mut())
-                        {
-                            *e = exp(v - m);
-                            *su += *e;
-                        }
-                    }
-                    for v in sum.iter_mut() {
-                        *v = 1.0 / *v;
-                    }
-                    oc.fill(0.0);
-                    for k in 0..9 {
-                        let tk = t[k];
-                        for ((e, inv), o) in sc[k * rr..(k + 1) * rr]
-                            .iter_mut()
-                            .zip(&sum)
-                            .zip(oc.iter_mut())
-                        {
-                            *e *= inv;
-                            *o += *e * tk;
-                        }
-                    }
+                    scratch.forward(&lm[cell * 9 * rr..(cell + 1) * 9 * rr], t);
                     for i in 0..r {
                         let row = (y * r + i) * ww + x * r;
-                        out[row..row + r].copy_from_slice(&oc[i * r..(i + 1) * r]);
+                        out[row..row + r].copy_from_slice(&scratch.oc[i * r..(i + 1) * r]);
                     }
                 }
             }
@@ -397,13 +418,13 @@ pub(crate) fn heatmap_term(
             for y in 0..h {
                 for x in 0..w {
                     let cell = y * w + x;
+                    let t = &taps[cell * 9..cell * 9 + 9];
+                    scratch.forward(&lm[cell * 9 * rr..(cell + 1) * 9 * rr], t);
                     for i in 0..r {
                         let row = (y * r + i) * ww + x * r;
                         dc[i * r..(i + 1) * r].copy_from_slice(&dout[row..row + r]);
-                        oc[i * r..(i + 1) * r].copy_from_slice(&out[row..row + r]);
                     }
-                    let t = &taps[cell * 9..cell * 9 + 9];
-                    let sc = &s[cell * 9 * rr..(cell + 1) * 9 * rr];
+                    let (sc, oc) = (&scratch.s, &scratch.oc);
                     let dl = &mut dlm[cell * 9 * rr..(cell + 1) * 9 * rr];
                     for k in 0..9 {
                         let tk = t[k];
@@ -412,7 +433,7 @@ pub(crate) fn heatmap_term(
                             .iter_mut()
                             .zip(&sc[k * rr..(k + 1) * rr])
                             .zip(&dc)
-                            .zip(&oc)
+                            .zip(oc)
                         {
                             *g = e * d * (tk - o);
                             dt += d * e;
