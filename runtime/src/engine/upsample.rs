@@ -18,7 +18,7 @@
 //! differentiated by burn as before.
 
 use super::gemm::Mat;
-use super::{exp, mm, shape_error};
+use super::{exp, for_each_tap, mm, shape_error};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -229,6 +229,76 @@ impl ConvW {
     }
 }
 
+impl ConvW {
+    /// A convolution to one channel, run directly over the taps (no
+    /// im2col of `x`: for one output channel that buffer would be `k²`
+    /// times the input, read once): `[N, h, w, cin]` -> `[N, h, w]`.
+    fn forward_one(&self, x: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
+        let c = self.cin;
+        if self.cout != 1 || x.len() % (h * w * c).max(1) != 0 {
+            return Err(shape_error("upsampler convolution"));
+        }
+        let mut y = vec![self.b.first().copied().unwrap_or(0.0); x.len() / c];
+        y.par_chunks_mut(h * w)
+            .zip(x.par_chunks(h * w * c))
+            .for_each(|(yr, xr)| {
+                for_each_tap(h, w, self.k, |p, t, q| {
+                    let wt = &self.m[t * c..(t + 1) * c];
+                    let xs = &xr[q * c..(q + 1) * c];
+                    yr[p] += wt.iter().zip(xs).map(|(a, b)| a * b).sum::<f32>();
+                });
+            });
+        Ok(y)
+    }
+
+    /// The backward of [`ConvW::forward_one`] from `dy` `[N, h, w]`: the
+    /// weight gradients and `dx`.
+    fn backward_one(&self, x: &[f32], dy: &[f32], h: usize, w: usize) -> Result<(ConvG, Vec<f32>)> {
+        let c = self.cin;
+        let kk = self.k * self.k;
+        if self.cout != 1 || x.len() != dy.len() * c {
+            return Err(shape_error("upsampler convolution"));
+        }
+        let mut dx = vec![0.0; x.len()];
+        let parts: Vec<(Vec<f64>, f64)> = dx
+            .par_chunks_mut(h * w * c)
+            .zip(x.par_chunks(h * w * c))
+            .zip(dy.par_chunks(h * w))
+            .map(|((dxr, xr), dyr)| {
+                let mut gm = vec![0f64; kk * c];
+                for_each_tap(h, w, self.k, |p, t, q| {
+                    let d = dyr[p];
+                    let wt = &self.m[t * c..(t + 1) * c];
+                    for ((o, g), (wv, xv)) in dxr[q * c..(q + 1) * c]
+                        .iter_mut()
+                        .zip(&mut gm[t * c..(t + 1) * c])
+                        .zip(wt.iter().zip(&xr[q * c..(q + 1) * c]))
+                    {
+                        *o += d * wv;
+                        *g += f64::from(d * xv);
+                    }
+                });
+                (gm, dyr.iter().map(|&v| f64::from(v)).sum())
+            })
+            .collect();
+        let mut gm = vec![0f64; kk * c];
+        let mut gb = 0f64;
+        for (g, b) in parts {
+            for (a, v) in gm.iter_mut().zip(g) {
+                *a += v;
+            }
+            gb += b;
+        }
+        Ok((
+            ConvG {
+                m: gm.into_iter().map(|v| v as f32).collect(),
+                b: vec![gb as f32],
+            },
+            dx,
+        ))
+    }
+}
+
 /// The upsampler's weights: the logit branch's second and third
 /// convolutions (`net_out.c2`, `c4`) and the convex weights' 1 x 1
 /// convolution (`net_mask.c2`, channels in PyTorch's `k r² + (i r + j)`
@@ -352,8 +422,7 @@ pub(crate) fn heatmap_term(
     let cols1 = im2col(&a1, h, w, hid, up.c2.k);
     let a2 = up.c2.forward(&cols1, px, 1.0)?;
     let a3: Vec<f32> = a2.iter().map(|v| v.max(0.0)).collect();
-    let cols3 = im2col(&a3, h, w, up.c2.cout, up.c4.k);
-    let low = up.c4.forward(&cols3, px, 1.0)?; // [N, h, w]
+    let low = up.c4.forward_one(&a3, h, w)?; // [N, h, w]
     // the convex weights' logits, [N h w, 9 r²] in PyTorch's k r² + ij order
     let mm1: Vec<f32> = m0.iter().map(|v| v.max(0.0)).collect();
     let logits_m = up.mask.forward(&mm1, px, MASK_SCALE)?;
@@ -457,8 +526,7 @@ pub(crate) fn heatmap_term(
         }
     }
     // back through the logit branch
-    let (g4, dcols3) = up.c4.backward(&cols3, &dlow, px, 1.0)?;
-    let mut da2 = col2im(&dcols3, h, w, up.c2.cout, up.c4.k);
+    let (g4, mut da2) = up.c4.backward_one(&a3, &dlow, h, w)?;
     for (d, v) in da2.iter_mut().zip(&a2) {
         if *v <= 0.0 {
             *d = 0.0;
