@@ -235,7 +235,7 @@ impl ConvW {
     /// times the input, read once): `[N, h, w, cin]` -> `[N, h, w]`.
     fn forward_one(&self, x: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
         let c = self.cin;
-        if self.cout != 1 || x.len() % (h * w * c).max(1) != 0 {
+        if self.cout != 1 || !x.len().is_multiple_of((h * w * c).max(1)) {
             return Err(shape_error("upsampler convolution"));
         }
         let mut y = vec![self.b.first().copied().unwrap_or(0.0); x.len() / c];
