@@ -744,22 +744,31 @@ pub fn soft_labels(
         .map_err(|e| RuntimeError::Input(format!("pixel targets: {e:?}")))?;
     let mut out = vec![0f32; n * h * w];
     let cut = (-4.5f64).exp();
+    let s2 = 2.0 * sigma * sigma;
+    // the Gaussian is separable, exp(-(dx² + dy²) / 2σ²) = gx gy: h + w
+    // exponentials a row instead of h w (ALOHA's 480 x 640 labels), the
+    // same values to f64 rounding; the cut still tests the whole exponent
+    let mut vals = vec![0f64; h * w];
     for i in 0..n {
         let x = f64::from(data.get(i * 2).copied().unwrap_or(0.0));
         let y = f64::from(data.get(i * 2 + 1).copied().unwrap_or(0.0));
+        let gx: Vec<f64> = (0..w)
+            .map(|c| (-(c as f64 - x).powi(2) / s2).exp())
+            .collect();
+        let gy: Vec<f64> = (0..h)
+            .map(|r| (-(r as f64 - y).powi(2) / s2).exp())
+            .collect();
         let row = &mut out[i * h * w..(i + 1) * h * w];
         let mut sum = 0f64;
-        let mut vals = vec![0f64; h * w];
         for r in 0..h {
             for c in 0..w {
-                let d2 = (c as f64 - x).powi(2) + (r as f64 - y).powi(2);
-                let v = (-d2 / (2.0 * sigma * sigma)).exp();
+                let v = gx[c] * gy[r];
                 let v = if v < cut { 0.0 } else { v };
                 vals[r * w + c] = v;
                 sum += v;
             }
         }
-        for (o, v) in row.iter_mut().zip(vals) {
+        for (o, v) in row.iter_mut().zip(&vals) {
             *o = (v / (sum + 1e-6)) as f32;
         }
     }
