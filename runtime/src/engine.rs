@@ -1,5 +1,7 @@
-//! A CPU inference engine for generation: the block stack and the heatmap
-//! heads on plain `f32` buffers, with matrix products on the `gemm` kernels.
+//! A CPU engine: the block stack and the heatmap heads on plain `f32`
+//! buffers, with matrix products on the `gemm` kernels, for generation
+//! ([`CpuEngine`]) and for training's gradients (`backprop.rs`,
+//! `upsample.rs`, through [`Policy::loss_gradients`]).
 //!
 //! Generation at batch 1 runs thousands of small tensor operations (30 blocks
 //! of about 40 ops per pass for Push-T); through burn each costs an
@@ -16,9 +18,10 @@
 //! results to float rounding (`runtime/tests/exactness.rs` checks every
 //! shipped spec, greedy and seeded, cached and not).
 //!
-//! The engine is a snapshot of a policy's weights: build it again after they
-//! change (training). It runs inference only, with BatchNorm's running
-//! statistics and no dropout.
+//! A [`CpuEngine`] is a snapshot of a policy's weights: build it again after
+//! they change (training). It runs inference, with BatchNorm's running
+//! statistics and no dropout. The training half reads the weights afresh at
+//! every step and keeps nothing between steps.
 
 mod backprop;
 mod gemm;
