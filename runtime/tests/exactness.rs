@@ -418,6 +418,95 @@ fn engine_backprop_equals_burn_autodiff() {
     }
 }
 
+/// A smooth model (GMM head, no heatmap ReLUs) with every dropout at 0.5:
+/// the engine's gradient, with the masks a seed fixes, against central
+/// finite differences of the engine's own loss with the same masks, for
+/// weights behind every dropout site (cross-attention, its AdaLN, the
+/// self-attention, the MLP).
+#[test]
+fn engine_backprop_with_dropout_matches_finite_differences() {
+    use arpc_runtime::Backprop;
+    use burn::module::Param;
+    let spec = "spec fd {
+  dataset d: zarr_replay path \"d.zarr\" {
+    field state: [5]
+    field action: [2]
+  }
+  observe state: vector[5] frames 2 from data.state
+  encoder vision: mlp on state tokens 2 dim 16
+  token pos: control continuous[2] embed linear
+  token action: continuous[2] embed linear head gmm(2)
+  sequence {
+    pos x2 chunk 1 from data.action |> window(2)
+    action x6 chunk 3 from data.action |> window(6)
+  }
+  model {
+    layers 2 dim 16 heads 2 mlp 32 dropout 0.5
+    cross vision adaln
+  }
+}";
+    let device = device().autodiff();
+    device.seed(1);
+    let opts = InitOptions {
+        zero_adaln: false,
+        dropout: Some(0.5),
+    };
+    let p = Policy::new(&compile("fd.arpseq", spec), &opts, &device).unwrap();
+    let plan = p.plan(0).unwrap();
+    let values = random_values(&p, &plan, 2, &mut Rng::new(3), &device);
+    let ctx = random_contexts(&p, 2, &device);
+    let loss_at = |q: &Policy, seed: u64| {
+        device.seed(seed);
+        let (l, _) = q
+            .loss_gradients(&plan, values.clone(), &ctx, None, Backprop::Engine)
+            .unwrap();
+        f64::from(l.total.into_scalar::<f32>())
+    };
+    // the masks are live: another seed, another loss
+    assert!((loss_at(&p, 11) - loss_at(&p, 12)).abs() > 1e-4);
+    device.seed(11);
+    let (_, grads) = p
+        .loss_gradients(&plan, values.clone(), &ctx, None, Backprop::Engine)
+        .unwrap();
+    type Pick = fn(&mut Policy) -> &mut Param<Tensor<2>>;
+    let picks: [(&str, Pick); 5] = [
+        ("cross kv", |q| {
+            &mut q.model.blocks[0].cond_attn.as_mut().unwrap().kv_attn.weight
+        }),
+        ("adaln", |q| {
+            &mut q.model.blocks[0].adaln_modulation.as_mut().unwrap().weight
+        }),
+        ("c_attn", |q| &mut q.model.blocks[1].attn.c_attn.weight),
+        ("fc1", |q| &mut q.model.blocks[0].mlp.fc1.weight),
+        ("fc2", |q| &mut q.model.blocks[1].mlp.fc2.weight),
+    ];
+    let eps = 1e-2;
+    for (name, pick) in picks {
+        let mut base = p.clone();
+        let param = pick(&mut base).clone();
+        let g = data_n(grads.get::<2>(param.id).unwrap());
+        let w = data_n(param.val());
+        let dims = param.val().dims();
+        for e in [0, w.len() / 2, w.len() - 1] {
+            let mut f = [0.0; 2];
+            for (k, sign) in [1.0f32, -1.0].into_iter().enumerate() {
+                let mut q = p.clone();
+                let mut wv = w.clone();
+                wv[e] += sign * eps;
+                *pick(&mut q) =
+                    Param::from_tensor(Tensor::<2>::from_data(TensorData::new(wv, dims), &device));
+                f[k] = loss_at(&q, 11);
+            }
+            let fd = (f[0] - f[1]) / (2.0 * f64::from(eps));
+            let got = f64::from(g[e]);
+            assert!(
+                (fd - got).abs() <= 1e-3 + 3e-2 * got.abs(),
+                "{name}[{e}]: the engine's gradient {got:e}, finite differences {fd:e}"
+            );
+        }
+    }
+}
+
 #[test]
 fn prefix_conditioned_generation_keeps_the_given_tokens() {
     let device = device();
