@@ -30,6 +30,15 @@ fn device() -> Device {
 
 const OPTS: InitOptions = InitOptions::PROBE;
 
+/// burn's device generator is process-wide: the dropout test below seeds it
+/// and needs every draw between its calls, so it runs alone (`write`) and
+/// the tests that draw (every other one) share (`read`).
+static DEVICE_RNG: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn shared_rng() -> std::sync::RwLockReadGuard<'static, ()> {
+    DEVICE_RNG.read().unwrap_or_else(|e| e.into_inner())
+}
+
 fn small_policies() -> Vec<(String, Policy)> {
     let device = device();
     shipped_specs()
@@ -51,6 +60,7 @@ fn rows(t: Tensor<3>, idx: &[usize]) -> Vec<f32> {
 
 #[test]
 fn interleaved_training_equals_per_chunk_passes() {
+    let _rng = shared_rng();
     let device = device();
     let mut checked = 0;
     for (name, p) in small_policies() {
@@ -108,6 +118,7 @@ fn prompt_of(plan: &ProgramPlan, values: &Tensor<3>) -> Tensor<3> {
 
 #[test]
 fn cached_generation_equals_recomputation_and_likelihood_matches() {
+    let _rng = shared_rng();
     let device = device();
     for (name, p) in small_policies() {
         for prog in 0..p.ir.programs.len() {
@@ -201,6 +212,7 @@ fn assert_engine_matches_burn(
 
 #[test]
 fn cpu_engine_generation_equals_burn() {
+    let _rng = shared_rng();
     let device = device();
     let mut checked = 0;
     for (name, p) in small_policies() {
@@ -242,6 +254,7 @@ fn cpu_engine_generation_equals_burn() {
 /// folded path.
 #[test]
 fn cpu_engine_folded_heatmap_equals_burn() {
+    let _rng = shared_rng();
     let device = device();
     let p = small_pusht();
     let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
@@ -287,6 +300,7 @@ fn grads_of(p: &Policy, g: &burn::optim::GradientsParams) -> Vec<(usize, Option<
 /// (the surrogate backward) reach the encoder's weights.
 #[test]
 fn engine_backprop_equals_burn_autodiff() {
+    let _rng = shared_rng();
     use arpc_runtime::Backprop;
     let device = device().autodiff();
     let mut checked = 0;
@@ -425,6 +439,7 @@ fn engine_backprop_equals_burn_autodiff() {
 /// self-attention, the MLP).
 #[test]
 fn engine_backprop_with_dropout_matches_finite_differences() {
+    let _rng = DEVICE_RNG.write().unwrap_or_else(|e| e.into_inner());
     use arpc_runtime::Backprop;
     use burn::module::Param;
     let spec = "spec fd {
@@ -509,6 +524,7 @@ fn engine_backprop_with_dropout_matches_finite_differences() {
 
 #[test]
 fn prefix_conditioned_generation_keeps_the_given_tokens() {
+    let _rng = shared_rng();
     let device = device();
     let p = small_pusht();
     let plan = p.plan(0).unwrap();
@@ -562,6 +578,7 @@ fn prefix_conditioned_generation_keeps_the_given_tokens() {
 /// Central finite differences of a head loss against autodiff.
 #[test]
 fn head_loss_gradients_match_finite_differences() {
+    let _rng = shared_rng();
     let device = device().autodiff();
     let cases: Vec<(HeadKind, usize, Vec<f32>)> = vec![
         (

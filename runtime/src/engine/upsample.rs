@@ -83,41 +83,6 @@ fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
     cols
 }
 
-/// The adjoint of [`im2col`]: sums column gradients back onto the maps.
-fn col2im(cols: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
-    let p = k / 2;
-    let per = h * w * c;
-    let n = cols.len() / (h * w * k * k * c).max(1);
-    let mut x = vec![0.0; n * per];
-    x.par_chunks_mut(per)
-        .zip(cols.par_chunks(h * w * k * k * c))
-        .for_each(|(img, col)| {
-            for y in 0..h {
-                for xx in 0..w {
-                    let row = &col[(y * w + xx) * k * k * c..(y * w + xx + 1) * k * k * c];
-                    for dy in 0..k {
-                        let sy = (y + dy).wrapping_sub(p);
-                        if sy >= h {
-                            continue;
-                        }
-                        for dx in 0..k {
-                            let sx = (xx + dx).wrapping_sub(p);
-                            if sx >= w {
-                                continue;
-                            }
-                            let t = dy * k + dx;
-                            let dst = &mut img[(sy * w + sx) * c..(sy * w + sx + 1) * c];
-                            for (d, v) in dst.iter_mut().zip(&row[t * c..(t + 1) * c]) {
-                                *d += v;
-                            }
-                        }
-                    }
-                }
-            }
-        });
-    x
-}
-
 /// One convolution of the upsampler: `[(dy, dx, cin), cout]` weights (see
 /// [`conv_matrix`]), bias, window `k`.
 pub(crate) struct ConvW {
@@ -168,13 +133,9 @@ impl ConvW {
     }
 
     /// From `dy` (of the scaled output): the weight gradients and `dcols`.
-    fn backward(
-        &self,
-        cols: &[f32],
-        dy: &[f32],
-        rows: usize,
-        scale: f32,
-    ) -> Result<(ConvG, Vec<f32>)> {
+    /// The weight gradients from the input's `cols` and `dy` (of the
+    /// scaled output).
+    fn weight_grads(&self, cols: &[f32], dy: &[f32], rows: usize, scale: f32) -> Result<ConvG> {
         let kc = self.k * self.k * self.cin;
         let mut gm = vec![0.0; kc * self.cout];
         mm(
@@ -204,6 +165,52 @@ impl ConvW {
                 *v *= scale;
             }
         }
+        Ok(ConvG { m: gm, b: gb })
+    }
+
+    /// `dx` of the (unscaled) `k x k` convolution from `dy` `[N, h, w,
+    /// cout]`: `dy` convolved with the flipped, transposed kernel, as one
+    /// im2col product of the forward's shape (`k²` output channels' worth
+    /// of columns and a `[k² cout, cin]` matrix), instead of `dy Wᵀ` into
+    /// `k² cin` columns and their col2im (a product with only `cout` inner
+    /// terms, twice as slow here).
+    fn input_grad(&self, dy: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
+        let (kk, cin, cout) = (self.k * self.k, self.cin, self.cout);
+        if !dy.len().is_multiple_of((h * w * cout).max(1)) {
+            return Err(shape_error("upsampler convolution (input gradient)"));
+        }
+        let rows = dy.len() / cout;
+        // tap t of dy's window is tap kk - 1 - t of x's
+        let mut m2 = vec![0.0; kk * cout * cin];
+        for t in 0..kk {
+            for co in 0..cout {
+                for ci in 0..cin {
+                    m2[(t * cout + co) * cin + ci] = self.m[((kk - 1 - t) * cin + ci) * cout + co];
+                }
+            }
+        }
+        let cols = im2col(dy, h, w, cout, self.k);
+        let mut dx = vec![0.0; rows * cin];
+        mm(
+            "upsampler convolution (input gradient)",
+            &mut dx,
+            cin,
+            Mat::rows(&cols, rows, kk * cout),
+            Mat::rows(&m2, kk * cout, cin),
+            false,
+        )?;
+        Ok(dx)
+    }
+
+    fn backward(
+        &self,
+        cols: &[f32],
+        dy: &[f32],
+        rows: usize,
+        scale: f32,
+    ) -> Result<(ConvG, Vec<f32>)> {
+        let g = self.weight_grads(cols, dy, rows, scale)?;
+        let kc = self.k * self.k * self.cin;
         let mut dcols = vec![0.0; rows * kc];
         let wt = Mat {
             data: &self.m,
@@ -225,7 +232,7 @@ impl ConvW {
                 *v *= scale;
             }
         }
-        Ok((ConvG { m: gm, b: gb }, dcols))
+        Ok((g, dcols))
     }
 }
 
@@ -532,8 +539,9 @@ pub(crate) fn heatmap_term(
             *d = 0.0;
         }
     }
-    let (g2, dcols1) = up.c2.backward(&cols1, &da2, px, 1.0)?;
-    let mut da = col2im(&dcols1, h, w, hid, up.c2.k);
+    let g2 = up.c2.weight_grads(&cols1, &da2, px, 1.0)?;
+    drop(cols1);
+    let mut da = up.c2.input_grad(&da2, h, w)?;
     for (d, v) in da.iter_mut().zip(a) {
         if *v <= 0.0 {
             *d = 0.0;
