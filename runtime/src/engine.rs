@@ -134,6 +134,7 @@ fn mm(
 }
 
 /// `y = x W + b`, `W` `[din, dout]` as burn stores it.
+#[derive(Clone)]
 struct Lin {
     w: Vec<f32>,
     b: Option<Vec<f32>>,
@@ -273,6 +274,36 @@ fn silu(x: &mut [f32]) {
     }
 }
 
+/// The softmax of one row of scores in place, `-inf` where blocked; a fully
+/// blocked row gives zeros (as burn's fused attention does).
+fn softmax_row(row: &mut [f32], blocked: Option<&[bool]>, scale: f32) {
+    let mut max = f32::NEG_INFINITY;
+    for (j, s) in row.iter_mut().enumerate() {
+        if blocked.is_some_and(|b| b[j]) {
+            *s = f32::NEG_INFINITY;
+        } else {
+            *s *= scale;
+            max = max.max(*s);
+        }
+    }
+    if max == f32::NEG_INFINITY {
+        row.fill(0.0);
+        return;
+    }
+    let mut sum = 0.0;
+    for s in row.iter_mut() {
+        *s = if *s == f32::NEG_INFINITY {
+            0.0
+        } else {
+            exp(*s - max)
+        };
+        sum += *s;
+    }
+    for s in row.iter_mut() {
+        *s /= sum;
+    }
+}
+
 /// Scaled dot-product attention of `q` queries against `keys` keys, every
 /// head, into `out` (`[q, n]` rows). `q`, `k`, `v` are strided row views of
 /// width `n`; `blocked` is `[q, keys]` (`true` = masked out); a fully blocked
@@ -323,32 +354,7 @@ fn attend(
             false,
         )?;
         for (i, row) in scores.chunks_exact_mut(keys).enumerate() {
-            let mut max = f32::NEG_INFINITY;
-            for (j, s) in row.iter_mut().enumerate() {
-                if blocked.is_some_and(|b| b[i * keys + j]) {
-                    *s = f32::NEG_INFINITY;
-                } else {
-                    *s *= scale;
-                    max = max.max(*s);
-                }
-            }
-            if max == f32::NEG_INFINITY {
-                row.fill(0.0);
-                continue;
-            }
-            let mut sum = 0.0;
-            for s in row.iter_mut() {
-                // a blocked key (-inf) gives exactly 0
-                *s = if *s == f32::NEG_INFINITY {
-                    0.0
-                } else {
-                    exp(*s - max)
-                };
-                sum += *s;
-            }
-            for s in row.iter_mut() {
-                *s /= sum;
-            }
+            softmax_row(row, blocked.map(|b| &b[i * keys..(i + 1) * keys]), scale);
         }
         let od = out.get_mut(o..).ok_or_else(|| shape_error("attention"))?;
         mm(
@@ -388,7 +394,12 @@ fn pre_norm(
     let Some(m) = modulation else {
         return norm.apply(x, n);
     };
-    let mut h = Norm::plain(BLOCK_LN_EPS).apply(x, n);
+    modulate(&Norm::plain(BLOCK_LN_EPS).apply(x, n), m, n, shift)
+}
+
+/// `xhat (1 + scale) + shift` with chunks `shift`, `shift + 1` of `m`.
+fn modulate(xhat: &[f32], m: &[f32], n: usize, shift: usize) -> Vec<f32> {
+    let mut h = xhat.to_vec();
     for (hr, mr) in h.chunks_exact_mut(n).zip(m.chunks_exact(6 * n)) {
         let (sh, sc) = (
             &mr[shift * n..(shift + 1) * n],

@@ -23,7 +23,10 @@
 //! on every shipped spec's layout (dropout off).
 
 use super::gemm::Mat;
-use super::{exp, shape_error};
+use super::{
+    GATE_ATTN, GATE_MLP, SHIFT_ATTN, SHIFT_MLP, add_residual, exp, gelu_tanh, mm, modulate, param,
+    shape_error, silu, softmax_row,
+};
 use crate::error::{Result, RuntimeError};
 use crate::model::{BLOCK_LN_EPS, Block, Cct, MODEL_LN_EPS};
 use crate::spec::ModelSpec;
@@ -32,22 +35,6 @@ use burn::nn::{LayerNorm, Linear};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use rayon::prelude::*;
-
-fn values<const D: usize>(p: &Param<Tensor<D>>) -> Result<Vec<f32>> {
-    super::param(p)
-}
-
-/// `dst = lhs rhs` (`+=` with `accumulate`), or an error naming `what`.
-fn mm(
-    what: &str,
-    dst: &mut [f32],
-    dst_rs: usize,
-    lhs: Mat<'_>,
-    rhs: Mat<'_>,
-    accumulate: bool,
-) -> Result<()> {
-    super::mm(what, dst, dst_rs, lhs, rhs, accumulate)
-}
 
 /// The transpose of a dense row-major `rows x cols` matrix, as a view.
 fn transposed(data: &[f32], rows: usize, cols: usize) -> Mat<'_> {
@@ -64,10 +51,8 @@ fn transposed(data: &[f32], rows: usize, cols: usize) -> Mat<'_> {
 /// the gradients of its weights.
 #[derive(Clone)]
 struct Lin {
-    w: Vec<f32>,
-    b: Option<Vec<f32>>,
-    din: usize,
-    dout: usize,
+    /// The weights, as generation runs them.
+    l: super::Lin,
     ids: (ParamId, Option<ParamId>),
     gw: Vec<f32>,
     gb: Vec<f32>,
@@ -75,81 +60,59 @@ struct Lin {
 
 impl Lin {
     fn new(l: &Linear) -> Result<Self> {
-        let [din, dout] = l.weight.val().dims();
-        let b = l.bias.as_ref().map(values).transpose()?;
+        let e = super::Lin::new(l)?;
         Ok(Lin {
-            w: values(&l.weight)?,
-            gb: if b.is_some() {
-                vec![0.0; dout]
+            gw: vec![0.0; e.din * e.dout],
+            gb: if e.b.is_some() {
+                vec![0.0; e.dout]
             } else {
                 Vec::new()
             },
-            b,
-            din,
-            dout,
             ids: (l.weight.id, l.bias.as_ref().map(|b| b.id)),
-            gw: vec![0.0; din * dout],
+            l: e,
         })
     }
 
     /// `[rows, din]` -> `[rows, dout]`.
     fn forward(&self, x: &[f32], rows: usize) -> Result<Vec<f32>> {
-        let mut y = vec![0.0; rows * self.dout];
-        if let Some(b) = &self.b {
-            for r in y.chunks_exact_mut(self.dout) {
-                r.copy_from_slice(b);
-            }
-        }
-        mm(
-            "linear layer",
-            &mut y,
-            self.dout,
-            Mat::rows(x, rows, self.din),
-            Mat::rows(&self.w, self.din, self.dout),
-            self.b.is_some(),
-        )?;
-        Ok(y)
+        self.l.forward(x, rows)
     }
 
     /// Accumulates `dW += xᵀ dy`, `db += Σ dy` and returns `dx = dy Wᵀ`.
     fn backward(&mut self, x: &[f32], dy: &[f32], rows: usize) -> Result<Vec<f32>> {
-        self.backward_weights(x, dy, rows)?;
-        let mut dx = vec![0.0; rows * self.din];
-        mm(
-            "linear layer (input gradient)",
-            &mut dx,
-            self.din,
-            Mat::rows(dy, rows, self.dout),
-            transposed(&self.w, self.din, self.dout),
-            false,
-        )?;
-        Ok(dx)
-    }
-
-    /// The weight gradients only (the input is a constant).
-    fn backward_weights(&mut self, x: &[f32], dy: &[f32], rows: usize) -> Result<()> {
+        let (din, dout) = (self.l.din, self.l.dout);
         mm(
             "linear layer (weight gradient)",
             &mut self.gw,
-            self.dout,
-            transposed(x, rows, self.din),
-            Mat::rows(dy, rows, self.dout),
+            dout,
+            transposed(x, rows, din),
+            Mat::rows(dy, rows, dout),
             true,
         )?;
-        if self.b.is_some() {
-            for r in dy.chunks_exact(self.dout) {
+        if self.l.b.is_some() {
+            for r in dy.chunks_exact(dout) {
                 for (g, v) in self.gb.iter_mut().zip(r) {
                     *g += v;
                 }
             }
         }
-        Ok(())
+        let mut dx = vec![0.0; rows * din];
+        mm(
+            "linear layer (input gradient)",
+            &mut dx,
+            din,
+            Mat::rows(dy, rows, dout),
+            transposed(&self.l.w, din, dout),
+            false,
+        )?;
+        Ok(dx)
     }
 
     fn register(&self, grads: &mut GradientsParams, device: &Device) {
-        register(grads, self.ids.0, &self.gw, [self.din, self.dout], device);
+        let (din, dout) = (self.l.din, self.l.dout);
+        register(grads, self.ids.0, &self.gw, [din, dout], device);
         if let Some(id) = self.ids.1 {
-            register(grads, id, &self.gb, [self.dout], device);
+            register(grads, id, &self.gb, [dout], device);
         }
     }
 }
@@ -231,11 +194,11 @@ struct Ln {
 
 impl Ln {
     fn affine(ln: &LayerNorm, eps: f64) -> Result<Self> {
-        let gamma = values(&ln.gamma)?;
+        let gamma = param(&ln.gamma)?;
         let n = gamma.len();
         Ok(Ln {
             gamma: Some(gamma),
-            beta: ln.beta.as_ref().map(values).transpose()?,
+            beta: ln.beta.as_ref().map(param).transpose()?,
             eps: eps as f32,
             ids: (Some(ln.gamma.id), ln.beta.as_ref().map(|b| b.id)),
             gg: vec![0.0; n],
@@ -343,6 +306,15 @@ fn dropout_mask(len: usize, p: f64, seed: u64) -> Vec<f32> {
     m
 }
 
+/// Part `i` of `len` values of a dropout mask (empty: nothing dropped).
+fn mask_part(mask: &[f32], i: usize, len: usize) -> &[f32] {
+    if mask.is_empty() {
+        mask
+    } else {
+        &mask[i * len..(i + 1) * len]
+    }
+}
+
 /// `x *= mask` (no-op for an empty mask).
 fn apply(x: &mut [f32], mask: &[f32]) {
     if mask.is_empty() {
@@ -394,36 +366,6 @@ fn view(data: &[f32], offset: usize, rows: usize, cols: usize, rs: usize) -> Res
         rs,
         cs: 1,
     })
-}
-
-/// The softmax of one row of scores in place, `-inf` where blocked; a fully
-/// blocked row gives zeros (as burn's fused attention does).
-fn softmax_row(row: &mut [f32], blocked: Option<&[bool]>, scale: f32) {
-    let mut max = f32::NEG_INFINITY;
-    for (j, s) in row.iter_mut().enumerate() {
-        if blocked.is_some_and(|b| b[j]) {
-            *s = f32::NEG_INFINITY;
-        } else {
-            *s *= scale;
-            max = max.max(*s);
-        }
-    }
-    if max == f32::NEG_INFINITY {
-        row.fill(0.0);
-        return;
-    }
-    let mut sum = 0.0;
-    for s in row.iter_mut() {
-        *s = if *s == f32::NEG_INFINITY {
-            0.0
-        } else {
-            exp(*s - max)
-        };
-        sum += *s;
-    }
-    for s in row.iter_mut() {
-        *s /= sum;
-    }
 }
 
 /// One batch row's attention: `q` `[sq, ·]` (row stride `qs`), `k`, `v`
@@ -479,7 +421,7 @@ fn attn_forward(
             for ((d, p), m) in dropped
                 .iter_mut()
                 .zip(ph.iter())
-                .zip(&pmask[h * sq * sk..(h + 1) * sq * sk])
+                .zip(mask_part(pmask, h, sq * sk))
             {
                 *d = p * m;
             }
@@ -527,11 +469,7 @@ fn attn_backward(
     };
     for h in 0..heads {
         let ph = &p[h * sq * sk..(h + 1) * sq * sk];
-        let mh = if pmask.is_empty() {
-            &[][..]
-        } else {
-            &pmask[h * sq * sk..(h + 1) * sq * sk]
-        };
+        let mh = mask_part(pmask, h, sq * sk);
         let probs: &[f32] = if mh.is_empty() {
             ph
         } else {
@@ -596,27 +534,6 @@ fn attn_backward(
     Ok(())
 }
 
-/// The AdaLN modulation's chunks, per row of `6 n`.
-const SHIFT_ATTN: usize = 0;
-const GATE_ATTN: usize = 2;
-const SHIFT_MLP: usize = 3;
-const GATE_MLP: usize = 5;
-
-/// `xhat (1 + scale) + shift` with chunks `shift`, `shift + 1` of `m`.
-fn modulate(xhat: &[f32], m: &[f32], n: usize, shift: usize) -> Vec<f32> {
-    let mut h = xhat.to_vec();
-    for (hr, mr) in h.chunks_exact_mut(n).zip(m.chunks_exact(6 * n)) {
-        let (sh, sc) = (
-            &mr[shift * n..(shift + 1) * n],
-            &mr[(shift + 1) * n..(shift + 2) * n],
-        );
-        for j in 0..n {
-            hr[j] = hr[j] * (sc[j] + 1.0) + sh[j];
-        }
-    }
-    h
-}
-
 /// The backward of [`modulate`]: writes `dshift`, `dscale` into `dm` and
 /// returns `dxhat`.
 fn modulate_backward(
@@ -643,30 +560,7 @@ fn modulate_backward(
     dxhat
 }
 
-/// `x += gate ⊙ f` (or `x += f` without a modulation).
-fn residual(x: &mut [f32], f: &[f32], m: Option<&[f32]>, n: usize, gate: usize) {
-    match m {
-        Some(m) => {
-            for ((xr, fr), mr) in x
-                .chunks_exact_mut(n)
-                .zip(f.chunks_exact(n))
-                .zip(m.chunks_exact(6 * n))
-            {
-                let g = &mr[gate * n..(gate + 1) * n];
-                for j in 0..n {
-                    xr[j] += g[j] * fr[j];
-                }
-            }
-        }
-        None => {
-            for (a, b) in x.iter_mut().zip(f) {
-                *a += b;
-            }
-        }
-    }
-}
-
-/// The backward of [`residual`] for the branch: `df = dx ⊙ gate`, and
+/// The backward of [`add_residual`] for the branch: `df = dx ⊙ gate`, and
 /// `dgate = dx ⊙ f` into `dm`.
 fn residual_backward(
     dx: &[f32],
@@ -777,6 +671,31 @@ impl TBlock {
             v.push(&c.norm);
         }
         v.extend(self.after.as_ref());
+        v
+    }
+
+    /// [`TBlock::lins`], mutable, in the same order.
+    fn lins_mut(&mut self) -> Vec<&mut Lin> {
+        let mut v = vec![
+            &mut self.c_attn,
+            &mut self.c_proj,
+            &mut self.fc1,
+            &mut self.fc2,
+        ];
+        if let Some(c) = &mut self.cross {
+            v.extend([&mut c.q, &mut c.kv, &mut c.proj]);
+        }
+        v.extend(self.adaln.as_mut());
+        v
+    }
+
+    /// [`TBlock::lns`], mutable, in the same order.
+    fn lns_mut(&mut self) -> Vec<&mut Ln> {
+        let mut v = vec![&mut self.ln_attn, &mut self.ln_mlp];
+        if let Some(c) = &mut self.cross {
+            v.push(&mut c.norm);
+        }
+        v.extend(self.after.as_mut());
         v
     }
 }
@@ -950,11 +869,7 @@ impl StackTrainer {
                     .zip(p.par_chunks_mut(per_p))
                     .enumerate()
                     .try_for_each(|(bi, (o, p))| {
-                        let pm = if pmask.is_empty() {
-                            &[][..]
-                        } else {
-                            &pmask[bi * per_p..(bi + 1) * per_p]
-                        };
+                        let pm = mask_part(&pmask, bi, per_p);
                         attn_forward(
                             sh,
                             (&q[bi * s * n..], n),
@@ -979,7 +894,8 @@ impl StackTrainer {
                         } else {
                             a
                         };
-                        let so: Vec<f32> = a2.iter().map(|&v| v * sigmoid(v)).collect();
+                        let mut so = a2.clone();
+                        silu(&mut so);
                         t.m = ad.forward(&so, r)?;
                         t.silu_in = a2;
                         t.silu_out = so;
@@ -1024,11 +940,7 @@ impl StackTrainer {
                 .enumerate()
                 .try_for_each(|(bi, (o, p))| {
                     let base = bi * s * 3 * n;
-                    let pm = if pmask.is_empty() {
-                        &[][..]
-                    } else {
-                        &pmask[bi * per_p..(bi + 1) * per_p]
-                    };
+                    let pm = mask_part(&pmask, bi, per_p);
                     attn_forward(
                         sh,
                         (&qkv[base..], 3 * n),
@@ -1043,7 +955,7 @@ impl StackTrainer {
             let mut sa = blk.c_proj.forward(&o, r)?;
             let sa_mask = drop(r * n, blk.p_resid, 4);
             apply(&mut sa, &sa_mask);
-            residual(&mut x, &sa, m, n, GATE_ATTN);
+            add_residual(&mut x, &sa, n, m, GATE_ATTN);
             // MLP
             let (h2, n2) = match m {
                 Some(m) => {
@@ -1053,16 +965,14 @@ impl StackTrainer {
                 None => blk.ln_mlp.forward(&x, n),
             };
             let u = blk.fc1.forward(&h2, r)?;
-            let mut g: Vec<f32> = u
-                .iter()
-                .map(|&v| v * sigmoid(2.0 * GELU_C * v * (1.0 + GELU_A * v * v)))
-                .collect();
+            let mut g = u.clone();
+            gelu_tanh(&mut g);
             let g_mask = drop(g.len(), blk.p_mlp, 5);
             apply(&mut g, &g_mask);
             let mut f = blk.fc2.forward(&g, r)?;
             let f_mask = drop(f.len(), blk.p_mlp, 6);
             apply(&mut f, &f_mask);
-            residual(&mut x, &f, m, n, GATE_MLP);
+            add_residual(&mut x, &f, n, m, GATE_MLP);
             if let Some(ln) = &blk.after {
                 let (y, normed) = ln.forward(&x, n);
                 x = y;
@@ -1102,19 +1012,19 @@ impl StackTrainer {
         })
     }
 
-    /// The backward of `fwd` from `dy` (`[B S, n]`): accumulates every
-    /// weight's gradient and returns the inputs'.
+    /// The backward of `fwd` from `dy` (`[B S, n]`, `blocked` the forward's
+    /// mask): accumulates every weight's gradient and returns the inputs'.
     pub fn backward(
         &mut self,
         fwd: Forward,
         dy: Vec<f32>,
-        shape: &StreamShape<'_>,
+        blocked: &[bool],
         contexts: &[Context],
     ) -> Result<InputGrads> {
         let n = self.n;
         let (b, s) = (fwd.batch, fwd.rows);
         let r = b * s;
-        if dy.len() != r * n || shape.blocked.len() != s * s {
+        if dy.len() != r * n || blocked.len() != s * s {
             return Err(shape_error("stream gradient"));
         }
         let mut dctx: Vec<Vec<f32>> = contexts.iter().map(|c| vec![0.0; c.data.len()]).collect();
@@ -1181,11 +1091,7 @@ impl StackTrainer {
                 .enumerate()
                 .try_for_each(|(bi, dst)| {
                     let base = bi * s * 3 * n;
-                    let pm = if pmask.is_empty() {
-                        &[][..]
-                    } else {
-                        &pmask[bi * per_p..(bi + 1) * per_p]
-                    };
+                    let pm = mask_part(pmask, bi, per_p);
                     let mut dq = vec![0.0; s * n];
                     let mut dk = vec![0.0; s * n];
                     let mut dv = vec![0.0; s * n];
@@ -1256,11 +1162,7 @@ impl StackTrainer {
                     .zip(dkv.par_chunks_mut(tk * 2 * n))
                     .enumerate()
                     .try_for_each(|(bi, (dq, dkv))| {
-                        let pm = if pmask.is_empty() {
-                            &[][..]
-                        } else {
-                            &pmask[bi * per_p..(bi + 1) * per_p]
-                        };
+                        let pm = mask_part(pmask, bi, per_p);
                         let mut dk = vec![0.0; tk * n];
                         let mut dv = vec![0.0; tk * n];
                         attn_backward(
@@ -1306,36 +1208,19 @@ impl StackTrainer {
                 *x += y;
             }
         }
-        fn add_ln(a: &mut Ln, b: &Ln) {
-            add(&mut a.gg, &b.gg);
-            add(&mut a.gbeta, &b.gbeta);
-        }
-        fn add_lin(a: &mut Lin, b: &Lin) {
-            add(&mut a.gw, &b.gw);
-            add(&mut a.gb, &b.gb);
-        }
         for (a, b) in self.blocks.iter_mut().zip(&other.blocks) {
-            add_lin(&mut a.c_attn, &b.c_attn);
-            add_lin(&mut a.c_proj, &b.c_proj);
-            add_lin(&mut a.fc1, &b.fc1);
-            add_lin(&mut a.fc2, &b.fc2);
-            if let (Some(x), Some(y)) = (&mut a.cross, &b.cross) {
-                add_lin(&mut x.q, &y.q);
-                add_lin(&mut x.kv, &y.kv);
-                add_lin(&mut x.proj, &y.proj);
-                add_ln(&mut x.norm, &y.norm);
+            for (x, y) in a.lins_mut().into_iter().zip(b.lins()) {
+                add(&mut x.gw, &y.gw);
+                add(&mut x.gb, &y.gb);
             }
-            if let (Some(x), Some(y)) = (&mut a.adaln, &b.adaln) {
-                add_lin(x, y);
-            }
-            add_ln(&mut a.ln_attn, &b.ln_attn);
-            add_ln(&mut a.ln_mlp, &b.ln_mlp);
-            if let (Some(x), Some(y)) = (&mut a.after, &b.after) {
-                add_ln(x, y);
+            for (x, y) in a.lns_mut().into_iter().zip(b.lns()) {
+                add(&mut x.gg, &y.gg);
+                add(&mut x.gbeta, &y.gbeta);
             }
         }
         if let (Some(x), Some(y)) = (&mut self.final_ln, &other.final_ln) {
-            add_ln(x, y);
+            add(&mut x.gg, &y.gg);
+            add(&mut x.gbeta, &y.gbeta);
         }
     }
 
@@ -1371,6 +1256,16 @@ impl burn::module::ModuleVisitor for Merge<'_> {
             };
             self.into.register::<D>(param.id, g);
         }
+    }
+}
+
+/// A tracked tensor's value as a fresh leaf (its gradient is then read
+/// off the heads' backward); an untracked one as it is.
+fn leaf<const D: usize>(t: &Tensor<D>) -> Tensor<D> {
+    if t.is_tracked() {
+        t.clone().detach().require_grad()
+    } else {
+        t.clone()
     }
 }
 
@@ -1463,32 +1358,31 @@ pub(crate) fn loss_gradients(
     let parts = rayon::current_num_threads().clamp(1, b.max(1));
     let per = b.div_ceil(parts).max(1);
     let xs = super::vec_of(x.clone())?;
-    let part_inputs: Vec<(usize, Vec<f32>, Vec<Context>)> = (0..b)
+    let xparts: Vec<Vec<f32>> = xs.chunks(per * s * n).map(<[f32]>::to_vec).collect();
+    let cparts: Vec<Vec<Context>> = (0..b)
         .step_by(per)
         .map(|b0| {
             let nb = per.min(b - b0);
-            let xp = xs[b0 * s * n..(b0 + nb) * s * n].to_vec();
-            let cp = ctx
-                .iter()
+            ctx.iter()
                 .map(|c| Context {
                     data: c.data[b0 * c.tokens * n..(b0 + nb) * c.tokens * n].to_vec(),
                     tokens: c.tokens,
                 })
-                .collect();
-            (nb, xp, cp)
+                .collect()
         })
         .collect();
-    let fwds: Vec<Forward> = part_inputs
-        .par_iter()
+    let fwds: Vec<Forward> = xparts
+        .into_par_iter()
+        .zip(cparts.par_iter())
         .enumerate()
-        .map(|(i, (nb, xp, cp))| {
+        .map(|(i, (xp, cp))| {
             let shape = StreamShape {
-                batch: *nb,
+                batch: xp.len() / (s * n).max(1),
                 rows: s,
                 blocked: &blocked,
             };
             let seed = seed.map(|sd| sd ^ (i as u64).wrapping_mul(0xA24B_AED4_963E_E407));
-            trainer.forward(xp.clone(), &shape, cp, seed)
+            trainer.forward(xp, &shape, cp, seed)
         })
         .collect::<Result<_>>()?;
     let mut ys = Vec::with_capacity(b * s * n);
@@ -1496,13 +1390,6 @@ pub(crate) fn loss_gradients(
         ys.extend_from_slice(&f.y);
     }
     let y = Tensor::<3>::from_data(TensorData::new(ys, [b, s, n]), &device).require_grad();
-    let leaf = |t: &Tensor<3>| {
-        if t.is_tracked() {
-            t.clone().detach().require_grad()
-        } else {
-            t.clone()
-        }
-    };
     let leaves = crate::model::Contexts {
         tokens: contexts
             .tokens
@@ -1512,14 +1399,7 @@ pub(crate) fn loss_gradients(
         maps: contexts
             .maps
             .iter()
-            .map(|(k, v)| {
-                let t = if v.is_tracked() {
-                    v.clone().detach().require_grad()
-                } else {
-                    v.clone()
-                };
-                (k.clone(), t)
-            })
+            .map(|(k, v)| (k.clone(), leaf(v)))
             .collect(),
     };
     let hat = y.clone().narrow(1, live.len(), plan.length);
@@ -1530,22 +1410,12 @@ pub(crate) fn loss_gradients(
         None => vec![0.0; b * s * n],
     };
     let mut trainers: Vec<StackTrainer> = (0..fwds.len()).map(|_| trainer.clone()).collect();
-    let mut b0 = 0;
-    let mut jobs = Vec::new();
-    for ((t, f), (nb, _, cp)) in trainers.iter_mut().zip(fwds).zip(&part_inputs) {
-        jobs.push((t, f, dy[b0 * s * n..(b0 + nb) * s * n].to_vec(), *nb, cp));
-        b0 += nb;
-    }
-    let grads_in: Vec<InputGrads> = jobs
-        .into_par_iter()
-        .map(|(t, f, d, nb, cp)| {
-            let shape = StreamShape {
-                batch: nb,
-                rows: s,
-                blocked: &blocked,
-            };
-            t.backward(f, d, &shape, cp)
-        })
+    let grads_in: Vec<InputGrads> = trainers
+        .par_iter_mut()
+        .zip(fwds)
+        .zip(dy.par_chunks(per * s * n))
+        .zip(cparts.par_iter())
+        .map(|(((t, f), d), cp)| t.backward(f, d.to_vec(), &blocked, cp))
         .collect::<Result<_>>()?;
     let mut dinputs = InputGrads {
         x: Vec::with_capacity(b * s * n),
