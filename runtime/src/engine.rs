@@ -28,30 +28,18 @@ mod gemm;
 mod upsample;
 
 pub(crate) use backprop::loss_gradients;
-
-/// A heatmap loss term's value and gradients, weights in burn's layouts
-/// (`[cout, cin, k, k]`, `[cout]`).
-pub(crate) struct HeatmapTerm {
-    pub loss: f32,
-    pub da: Vec<f32>,
-    pub dm0: Vec<f32>,
-    pub c2: (Vec<f32>, Vec<f32>),
-    pub c4: (Vec<f32>, Vec<f32>),
-    pub mask: (Vec<f32>, Vec<f32>),
-}
+pub(crate) use upsample::ConvG as ConvGrads;
 
 fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {
-    let [cout, cin, k, _] = c.weight.val().dims();
-    let w = param(&c.weight)?;
+    let conv = Conv::new(c)?;
+    if conv.depthwise {
+        return Err(RuntimeError::Unsupported(
+            "a heatmap upsampler's convolutions are dense".into(),
+        ));
+    }
     Ok(upsample::ConvW {
-        m: upsample::conv_matrix(&w, cout, cin, k),
-        b: match &c.bias {
-            Some(b) => param(b)?,
-            None => vec![0.0; cout],
-        },
-        cin,
-        cout,
-        k,
+        b: conv.b.clone().unwrap_or_else(|| vec![0.0; conv.cout]),
+        conv,
     })
 }
 
@@ -66,7 +54,7 @@ pub(crate) fn heatmap_term(
     shape: (usize, usize, usize),
     labels: &[f32],
     weights: Option<&[f32]>,
-) -> Result<HeatmapTerm> {
+) -> Result<upsample::TermGrads> {
     let w = upsample::UpsamplerW {
         c2: conv_w(&up.net_out.c2)?,
         c4: conv_w(&up.net_out.c4)?,
@@ -74,18 +62,7 @@ pub(crate) fn heatmap_term(
         r: up.up,
     };
     let (n, h, ww) = shape;
-    let g = upsample::heatmap_term(&w, a, m0, n, h, ww, labels, weights)?;
-    let back = |c: &upsample::ConvW, g: upsample::ConvG| {
-        (upsample::conv_weights(&g.m, c.cout, c.cin, c.k), g.b)
-    };
-    Ok(HeatmapTerm {
-        loss: g.loss,
-        da: g.da,
-        dm0: g.dm0,
-        c2: back(&w.c2, g.c2),
-        c4: back(&w.c4, g.c4),
-        mask: back(&w.mask, g.mask),
-    })
+    upsample::heatmap_term(&w, a, m0, n, h, ww, labels, weights)
 }
 
 use crate::error::{Result, RuntimeError};
@@ -508,6 +485,23 @@ fn for_each_tap(h: usize, w: usize, k: usize, mut f: impl FnMut(usize, usize, us
     }
 }
 
+/// im2col of channels-last maps `[N, h, w, c]` for a `k x k` window, zero
+/// padding `k / 2`: `[N h w, k² c]`, taps row-major over `(dy, dx)`, the
+/// maps in parallel.
+fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
+    let taps = k * k * c;
+    let mut cols = vec![0.0; x.len() * k * k];
+    cols.par_chunks_mut((h * w * taps).max(1))
+        .zip(x.par_chunks((h * w * c).max(1)))
+        .for_each(|(cn, xn)| {
+            for_each_tap(h, w, k, |po, tap, pi| {
+                let o = po * taps + tap * c;
+                cn[o..o + c].copy_from_slice(&xn[pi * c..(pi + 1) * c]);
+            });
+        });
+    cols
+}
+
 /// Output channels up to which a convolution runs directly instead of
 /// through an im2col product.
 const DIRECT_COUT: usize = 4;
@@ -625,16 +619,17 @@ impl Conv {
         }
         let taps = k * k * cin;
         if let Some(wt) = &self.wt {
-            for ni in 0..n {
-                let (xn, yn) = (&x[ni * hw * cin..], &mut y[ni * hw * cout..]);
-                for_each_tap(h, w, k, |po, tap, pi| {
-                    let xs = &xn[pi * cin..(pi + 1) * cin];
-                    for co in 0..cout {
-                        let ws = &wt[co * taps + tap * cin..co * taps + (tap + 1) * cin];
-                        yn[po * cout + co] += dot(xs, ws);
-                    }
+            y.par_chunks_mut((hw * cout).max(1))
+                .zip(x.par_chunks((hw * cin).max(1)))
+                .for_each(|(yn, xn)| {
+                    for_each_tap(h, w, k, |po, tap, pi| {
+                        let xs = &xn[pi * cin..(pi + 1) * cin];
+                        for co in 0..cout {
+                            let ws = &wt[co * taps + tap * cin..co * taps + (tap + 1) * cin];
+                            yn[po * cout + co] += dot(xs, ws);
+                        }
+                    });
                 });
-            }
             return Ok(y);
         }
         let rows = n * hw;
@@ -642,15 +637,7 @@ impl Conv {
         let lhs = if k == 1 {
             Mat::rows(x, rows, cin)
         } else {
-            let mut c = vec![0.0; rows * taps];
-            for ni in 0..n {
-                let (xn, cn) = (&x[ni * hw * cin..], &mut c[ni * hw * taps..]);
-                for_each_tap(h, w, k, |po, tap, pi| {
-                    let o = po * taps + tap * cin;
-                    cn[o..o + cin].copy_from_slice(&xn[pi * cin..(pi + 1) * cin]);
-                });
-            }
-            cols = c;
+            cols = im2col(x, h, w, cin, k);
             Mat::rows(&cols, rows, taps)
         };
         mm(

@@ -522,7 +522,7 @@ impl Predictor {
             Tensor::<4>::from_data(TensorData::new(v, t.dims()), &inner)
         };
         let mut lin = (a.clone() * like4(g.da, &a)).sum() + (m0.clone() * like4(g.dm0, &m0)).sum();
-        for (conv, (gw, gb)) in [
+        for (conv, crate::engine::ConvGrads { m: gw, b: gb }) in [
             (&up.net_out.c2, g.c2),
             (&up.net_out.c4, g.c4),
             (&up.net_mask.c2, g.mask),

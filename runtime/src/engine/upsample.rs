@@ -18,27 +18,13 @@
 //! differentiated by burn as before.
 
 use super::gemm::Mat;
-use super::{exp, for_each_tap, mm, shape_error};
+use super::{exp, for_each_tap, im2col, mm, shape_error};
 use crate::error::Result;
 use rayon::prelude::*;
 
-/// A `k x k` convolution's weights as the `[(dy, dx, cin), cout]` matrix an
-/// im2col product takes, from burn's `[cout, cin, k, k]`.
-pub(crate) fn conv_matrix(w: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
-    let mut m = vec![0.0; k * k * cin * cout];
-    for o in 0..cout {
-        for c in 0..cin {
-            for t in 0..k * k {
-                m[(t * cin + c) * cout + o] = w[(o * cin + c) * k * k + t];
-            }
-        }
-    }
-    m
-}
-
-/// The inverse of [`conv_matrix`]: a `[(dy, dx, cin), cout]` gradient in
-/// burn's `[cout, cin, k, k]` layout.
-pub(crate) fn conv_weights(m: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
+/// A `[(dy, dx, cin), cout]` gradient (the layout of the engine's
+/// convolution weights) in burn's `[cout, cin, k, k]`.
+fn conv_weights(m: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
     let mut w = vec![0.0; k * k * cin * cout];
     for o in 0..cout {
         for c in 0..cin {
@@ -50,47 +36,11 @@ pub(crate) fn conv_weights(m: &[f32], cout: usize, cin: usize, k: usize) -> Vec<
     w
 }
 
-/// im2col of channels-last maps `[N, h, w, c]` for a `k x k` window, zero
-/// padding `k / 2`: `[N h w, k² c]`, taps row-major over `(dy, dx)`.
-fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
-    let p = k / 2;
-    let per = h * w * c;
-    let mut cols = vec![0.0; x.len() * k * k];
-    cols.par_chunks_mut(h * w * k * k * c)
-        .zip(x.par_chunks(per))
-        .for_each(|(out, img)| {
-            for y in 0..h {
-                for xx in 0..w {
-                    let row = &mut out[(y * w + xx) * k * k * c..(y * w + xx + 1) * k * k * c];
-                    for dy in 0..k {
-                        let sy = (y + dy).wrapping_sub(p);
-                        if sy >= h {
-                            continue;
-                        }
-                        for dx in 0..k {
-                            let sx = (xx + dx).wrapping_sub(p);
-                            if sx >= w {
-                                continue;
-                            }
-                            let t = dy * k + dx;
-                            row[t * c..(t + 1) * c]
-                                .copy_from_slice(&img[(sy * w + sx) * c..(sy * w + sx + 1) * c]);
-                        }
-                    }
-                }
-            }
-        });
-    cols
-}
-
-/// One convolution of the upsampler: `[(dy, dx, cin), cout]` weights (see
-/// [`conv_matrix`]), bias, window `k`.
+/// One convolution of the upsampler: the engine's dense convolution and
+/// its bias (zeros where it has none).
 pub(crate) struct ConvW {
-    pub m: Vec<f32>,
+    pub conv: super::Conv,
     pub b: Vec<f32>,
-    pub cin: usize,
-    pub cout: usize,
-    pub k: usize,
 }
 
 /// Gradients of a [`ConvW`]: `[(dy, dx, cin), cout]` and `[cout]`.
@@ -100,48 +50,54 @@ pub(crate) struct ConvG {
 }
 
 impl ConvW {
+    fn k(&self) -> usize {
+        self.conv.k
+    }
+
+    fn cin(&self) -> usize {
+        self.conv.cin
+    }
+
+    fn cout(&self) -> usize {
+        self.conv.cout
+    }
+
     /// `cols` `[rows, k² cin]` -> `[rows, cout]` (times `scale`, bias included).
     fn forward(&self, cols: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
-        let mut y = vec![0.0; rows * self.cout];
-        for r in y.chunks_exact_mut(self.cout) {
+        let mut y = vec![0.0; rows * self.cout()];
+        for r in y.chunks_exact_mut(self.cout()) {
             for (v, b) in r.iter_mut().zip(&self.b) {
                 *v = b * scale;
             }
         }
-        let kc = self.k * self.k * self.cin;
-        if scale == 1.0 {
-            mm(
-                "upsampler convolution",
-                &mut y,
-                self.cout,
-                Mat::rows(cols, rows, kc),
-                Mat::rows(&self.m, kc, self.cout),
-                true,
-            )?;
+        let kc = self.k() * self.k() * self.cin();
+        let scaled: Vec<f32>;
+        let m = if scale == 1.0 {
+            &self.conv.w
         } else {
-            let scaled: Vec<f32> = self.m.iter().map(|v| v * scale).collect();
-            mm(
-                "upsampler convolution",
-                &mut y,
-                self.cout,
-                Mat::rows(cols, rows, kc),
-                Mat::rows(&scaled, kc, self.cout),
-                true,
-            )?;
-        }
+            scaled = self.conv.w.iter().map(|v| v * scale).collect();
+            &scaled
+        };
+        mm(
+            "upsampler convolution",
+            &mut y,
+            self.cout(),
+            Mat::rows(cols, rows, kc),
+            Mat::rows(m, kc, self.cout()),
+            true,
+        )?;
         Ok(y)
     }
 
-    /// From `dy` (of the scaled output): the weight gradients and `dcols`.
     /// The weight gradients from the input's `cols` and `dy` (of the
     /// scaled output).
     fn weight_grads(&self, cols: &[f32], dy: &[f32], rows: usize, scale: f32) -> Result<ConvG> {
-        let kc = self.k * self.k * self.cin;
-        let mut gm = vec![0.0; kc * self.cout];
+        let kc = self.k() * self.k() * self.cin();
+        let mut gm = vec![0.0; kc * self.cout()];
         mm(
             "upsampler convolution (weight gradient)",
             &mut gm,
-            self.cout,
+            self.cout(),
             Mat {
                 data: cols,
                 rows: kc,
@@ -149,12 +105,12 @@ impl ConvW {
                 rs: 1,
                 cs: kc,
             },
-            Mat::rows(dy, rows, self.cout),
+            Mat::rows(dy, rows, self.cout()),
             false,
         )?;
         // (a sum over every pixel of every row: in f64)
-        let mut gb64 = vec![0f64; self.cout];
-        for r in dy.chunks_exact(self.cout) {
+        let mut gb64 = vec![0f64; self.cout()];
+        for r in dy.chunks_exact(self.cout()) {
             for (g, v) in gb64.iter_mut().zip(r) {
                 *g += f64::from(*v);
             }
@@ -175,7 +131,7 @@ impl ConvW {
     /// `k² cin` columns and their col2im (a product with only `cout` inner
     /// terms, twice as slow here).
     fn input_grad(&self, dy: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
-        let (kk, cin, cout) = (self.k * self.k, self.cin, self.cout);
+        let (kk, cin, cout) = (self.k() * self.k(), self.cin(), self.cout());
         if !dy.len().is_multiple_of((h * w * cout).max(1)) {
             return Err(shape_error("upsampler convolution (input gradient)"));
         }
@@ -185,11 +141,12 @@ impl ConvW {
         for t in 0..kk {
             for co in 0..cout {
                 for ci in 0..cin {
-                    m2[(t * cout + co) * cin + ci] = self.m[((kk - 1 - t) * cin + ci) * cout + co];
+                    m2[(t * cout + co) * cin + ci] =
+                        self.conv.w[((kk - 1 - t) * cin + ci) * cout + co];
                 }
             }
         }
-        let cols = im2col(dy, h, w, cout, self.k);
+        let cols = im2col(dy, h, w, cout, self.k());
         let mut dx = vec![0.0; rows * cin];
         mm(
             "upsampler convolution (input gradient)",
@@ -210,20 +167,20 @@ impl ConvW {
         scale: f32,
     ) -> Result<(ConvG, Vec<f32>)> {
         let g = self.weight_grads(cols, dy, rows, scale)?;
-        let kc = self.k * self.k * self.cin;
+        let kc = self.k() * self.k() * self.cin();
         let mut dcols = vec![0.0; rows * kc];
         let wt = Mat {
-            data: &self.m,
-            rows: self.cout,
+            data: &self.conv.w,
+            rows: self.cout(),
             cols: kc,
             rs: 1,
-            cs: self.cout,
+            cs: self.cout(),
         };
         mm(
             "upsampler convolution (input gradient)",
             &mut dcols,
             kc,
-            Mat::rows(dy, rows, self.cout),
+            Mat::rows(dy, rows, self.cout()),
             wt,
             false,
         )?;
@@ -237,33 +194,13 @@ impl ConvW {
 }
 
 impl ConvW {
-    /// A convolution to one channel, run directly over the taps (no
-    /// im2col of `x`: for one output channel that buffer would be `k²`
-    /// times the input, read once): `[N, h, w, cin]` -> `[N, h, w]`.
-    fn forward_one(&self, x: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
-        let c = self.cin;
-        if self.cout != 1 || !x.len().is_multiple_of((h * w * c).max(1)) {
-            return Err(shape_error("upsampler convolution"));
-        }
-        let mut y = vec![self.b.first().copied().unwrap_or(0.0); x.len() / c];
-        y.par_chunks_mut(h * w)
-            .zip(x.par_chunks(h * w * c))
-            .for_each(|(yr, xr)| {
-                for_each_tap(h, w, self.k, |p, t, q| {
-                    let wt = &self.m[t * c..(t + 1) * c];
-                    let xs = &xr[q * c..(q + 1) * c];
-                    yr[p] += wt.iter().zip(xs).map(|(a, b)| a * b).sum::<f32>();
-                });
-            });
-        Ok(y)
-    }
-
-    /// The backward of [`ConvW::forward_one`] from `dy` `[N, h, w]`: the
+    /// The backward of a convolution to one channel (which the engine runs
+    /// directly over the taps, without an im2col) from `dy` `[N, h, w]`: the
     /// weight gradients and `dx`.
     fn backward_one(&self, x: &[f32], dy: &[f32], h: usize, w: usize) -> Result<(ConvG, Vec<f32>)> {
-        let c = self.cin;
-        let kk = self.k * self.k;
-        if self.cout != 1 || x.len() != dy.len() * c {
+        let c = self.cin();
+        let kk = self.k() * self.k();
+        if self.cout() != 1 || x.len() != dy.len() * c {
             return Err(shape_error("upsampler convolution"));
         }
         let mut dx = vec![0.0; x.len()];
@@ -273,9 +210,9 @@ impl ConvW {
             .zip(dy.par_chunks(h * w))
             .map(|((dxr, xr), dyr)| {
                 let mut gm = vec![0f64; kk * c];
-                for_each_tap(h, w, self.k, |p, t, q| {
+                for_each_tap(h, w, self.k(), |p, t, q| {
                     let d = dyr[p];
-                    let wt = &self.m[t * c..(t + 1) * c];
+                    let wt = &self.conv.w[t * c..(t + 1) * c];
                     for ((o, g), (wv, xv)) in dxr[q * c..(q + 1) * c]
                         .iter_mut()
                         .zip(&mut gm[t * c..(t + 1) * c])
@@ -324,7 +261,8 @@ pub(crate) struct TermGrads {
     /// `d term / d a`, `d term / d m0` (`[N, h, w, hidden]` each).
     pub da: Vec<f32>,
     pub dm0: Vec<f32>,
-    /// Weight gradients of `c2`, `c4`, `mask`.
+    /// Weight gradients of `c2`, `c4`, `mask`, in burn's layouts
+    /// (`[cout, cin, k, k]`, `[cout]`).
     pub c2: ConvG,
     pub c4: ConvG,
     pub mask: ConvG,
@@ -408,7 +346,7 @@ pub(crate) fn heatmap_term(
     labels: &[f32],
     row_weights: Option<&[f32]>,
 ) -> Result<TermGrads> {
-    let hid = up.c2.cin;
+    let hid = up.c2.cin();
     let r = up.r;
     let rr = r * r;
     let (hh, ww) = (h * r, w * r);
@@ -416,20 +354,20 @@ pub(crate) fn heatmap_term(
     if a.len() != px * hid
         || m0.len() != px * hid
         || labels.len() != n * hh * ww
-        || up.mask.cout != 9 * rr
-        || up.c4.cout != 1
-        || up.c2.cout != up.c4.cin
-        || up.mask.cin != hid
+        || up.mask.cout() != 9 * rr
+        || up.c4.cout() != 1
+        || up.c2.cout() != up.c4.cin()
+        || up.mask.cin() != hid
         || row_weights.is_some_and(|wt| wt.len() != n)
     {
         return Err(shape_error("heatmap head"));
     }
     // forward: the logit branch
     let a1: Vec<f32> = a.iter().map(|v| v.max(0.0)).collect();
-    let cols1 = im2col(&a1, h, w, hid, up.c2.k);
+    let cols1 = im2col(&a1, h, w, hid, up.c2.k());
     let a2 = up.c2.forward(&cols1, px, 1.0)?;
     let a3: Vec<f32> = a2.iter().map(|v| v.max(0.0)).collect();
-    let low = up.c4.forward_one(&a3, h, w)?; // [N, h, w]
+    let low = up.c4.conv.forward(&a3, n, h, w)?; // [N, h, w]
     // the convex weights' logits, [N h w, 9 r²] in PyTorch's k r² + ij order
     let mm1: Vec<f32> = m0.iter().map(|v| v.max(0.0)).collect();
     let logits_m = up.mask.forward(&mm1, px, MASK_SCALE)?;
@@ -547,12 +485,16 @@ pub(crate) fn heatmap_term(
             *d = 0.0;
         }
     }
+    let burn_layout = |c: &ConvW, g: ConvG| ConvG {
+        m: conv_weights(&g.m, c.cout(), c.cin(), c.k()),
+        b: g.b,
+    };
     Ok(TermGrads {
         loss,
         da,
         dm0,
-        c2: g2,
-        c4: g4,
-        mask: gmask,
+        c2: burn_layout(&up.c2, g2),
+        c4: burn_layout(&up.c4, g4),
+        mask: burn_layout(&up.mask, gmask),
     })
 }
