@@ -79,7 +79,8 @@ use gemm::{Mat, matmul};
 use rayon::prelude::*;
 use std::collections::HashMap;
 
-fn vec_of<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+/// A tensor's values as `f32`.
+pub(crate) fn vec_of<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
     t.into_data()
         .convert::<f32>()
         .try_into_vec::<f32>()

@@ -409,20 +409,24 @@ impl Predictor {
         let Some(up) = &self.upsample else {
             return Err(RuntimeError::InvalidIr(format!("`{}` has no head", t.name)));
         };
-        let fmap = match (&self.attn_with, map) {
-            (Some(p), _) => p.val(),
-            (None, Some(m)) => m,
-            (None, None) => {
-                return Err(RuntimeError::Input(format!(
-                    "the heatmap head of `{}` needs its feature map",
-                    t.name
-                )));
-            }
-        };
+        let fmap = self.feature_map(t, map)?;
         let (a, m0) = self.first_convs(up, h, fmap, batch_stats);
         let logits = up.forward_from_first(a, m0);
         let [n, hh, ww] = logits.dims();
         Ok(logits.reshape([n, hh * ww]))
+    }
+
+    /// The feature map a heatmap head multiplies its token into: its learned
+    /// map, or the context's (`map`).
+    fn feature_map(&self, t: &TokenSpec, map: Option<Tensor<4>>) -> Result<Tensor<4>> {
+        match (&self.attn_with, map) {
+            (Some(p), _) => Ok(p.val()),
+            (None, Some(m)) => Ok(m),
+            (None, None) => Err(RuntimeError::Input(format!(
+                "the heatmap head of `{}` needs its feature map",
+                t.name
+            ))),
+        }
     }
 
     /// The outputs of a heatmap head's two first convolutions (logit
@@ -484,26 +488,12 @@ impl Predictor {
                 t.name
             )));
         };
-        let fmap = match (&self.attn_with, map) {
-            (Some(p), _) => p.val(),
-            (None, Some(m)) => m,
-            (None, None) => {
-                return Err(RuntimeError::Input(format!(
-                    "the heatmap head of `{}` needs its feature map",
-                    t.name
-                )));
-            }
-        };
+        let fmap = self.feature_map(t, map)?;
         let device = h.device();
         let (a, m0) = self.first_convs(up, h, fmap, true);
         let [n, lh, lw, _] = a.dims();
         let labels = soft_labels(&target, hh, ww, sigma, &device)?;
-        let read = |t: Tensor<2>| {
-            t.into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .map_err(|e| RuntimeError::Input(format!("reading a tensor: {e:?}")))
-        };
+        let read = crate::engine::vec_of::<2>;
         let flat = |t: &Tensor<4>| {
             let [a, b, c, d] = t.dims();
             t.clone().reshape([a * b * c, d])

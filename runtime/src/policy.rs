@@ -362,6 +362,14 @@ impl Policy {
         Ok((y, prefix, cur))
     }
 
+    /// The head of token type `token`.
+    fn predictor(&self, token: usize) -> Result<&crate::heads::Predictor> {
+        self.model
+            .token_predictors
+            .get(token)
+            .ok_or_else(|| RuntimeError::InvalidIr(format!("no head for type {token}")))
+    }
+
     /// The feature map a heatmap head of `token` reads, per row: `[B T, C, h, w]`.
     fn head_map(
         &self,
@@ -400,12 +408,7 @@ impl Policy {
     ) -> Result<Tensor<2>> {
         let [b, t, n] = h.dims();
         let map = self.head_map(token, t, contexts)?;
-        let pred = self
-            .model
-            .token_predictors
-            .get(token)
-            .ok_or_else(|| RuntimeError::InvalidIr(format!("no head for type {token}")))?;
-        pred.raw(
+        self.predictor(token)?.raw(
             self.spec.token(token)?,
             h.reshape([b * t, n]),
             map,
@@ -521,11 +524,8 @@ impl Policy {
             let term = if engine_heads && matches!(kind, HeadKind::Heatmap { .. }) {
                 let [_, tn, n] = h.dims();
                 let map = self.head_map(*token, tn, contexts)?;
-                let pred =
-                    self.model.token_predictors.get(*token).ok_or_else(|| {
-                        RuntimeError::InvalidIr(format!("no head for type {token}"))
-                    })?;
-                pred.heatmap_term(t, h.reshape([b * tn, n]), map, tg, w)?
+                self.predictor(*token)?
+                    .heatmap_term(t, h.reshape([b * tn, n]), map, tg, w)?
             } else {
                 let raw = self.head_raw(*token, h, contexts, true)?;
                 heads::loss(&kind, raw, tg, w)?
