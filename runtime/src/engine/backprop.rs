@@ -1409,7 +1409,10 @@ pub(crate) fn loss_gradients(
         Some(g) => super::vec_of(g)?,
         None => vec![0.0; b * s * n],
     };
-    let mut trainers: Vec<StackTrainer> = (0..fwds.len()).map(|_| trainer.clone()).collect();
+    // one gradient accumulator per part: the first part's is the trainer
+    // itself, the others copies of it (fresh, zero gradients)
+    let mut trainers: Vec<StackTrainer> = (1..fwds.len()).map(|_| trainer.clone()).collect();
+    trainers.insert(0, trainer);
     let grads_in: Vec<InputGrads> = trainers
         .par_iter_mut()
         .zip(fwds)
