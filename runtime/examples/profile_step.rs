@@ -1,5 +1,5 @@
-//! One training step's loss and gradients (no optimiser), the CPU engine's
-//! backprop against burn's autodiff, interleaved rounds.
+//! One training step's loss and gradients, then burn's AdamW step (timed
+//! apart), the CPU engine's backprop against burn's autodiff, interleaved rounds.
 //! `cargo run --release -p arpc-runtime --example profile_step [spec] [batch] [rounds]`
 #![allow(
     clippy::print_stdout,
@@ -23,7 +23,8 @@ fn main() {
     let path = format!("{}/../specs/{name}.arpseq", env!("CARGO_MANIFEST_DIR"));
     let ir = arpc_compiler::compile_file(std::path::Path::new(&path)).unwrap();
     let device = Device::flex().autodiff();
-    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
+    let mut p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
+    let mut optim = burn::optim::AdamWConfig::new().init();
     let plan = p.plan(0).unwrap();
     let mut rng = arpc_runtime::sample::Rng::new(1);
     let values = arpc_runtime::synthetic::random_values(&p, &plan, batch, &mut rng, &device);
@@ -38,10 +39,12 @@ fn main() {
                 .loss_gradients(&plan, values.clone(), &ctx, None, bp)
                 .unwrap();
             let v = loss.total.into_scalar::<f32>();
-            drop(grads);
+            let t1 = Instant::now();
+            p.model = optim.step(1e-4, p.model.clone(), grads);
             println!(
-                "round {round}: {label}: {:.3} s (loss {v})",
-                t0.elapsed().as_secs_f64()
+                "round {round}: {label}: {:.3} s (loss {v}), optimiser {:.3} s",
+                t1.duration_since(t0).as_secs_f64(),
+                t1.elapsed().as_secs_f64()
             );
         }
     }

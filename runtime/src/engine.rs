@@ -195,8 +195,7 @@ impl Norm {
 
     fn apply_in_place(&self, x: &mut [f32], n: usize) {
         for row in x.chunks_exact_mut(n) {
-            let mean = row.iter().sum::<f32>() / n as f32;
-            let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
+            let (mean, var) = mean_var(row);
             let inv = 1.0 / (var + self.eps).sqrt();
             for (j, v) in row.iter_mut().enumerate() {
                 let mut z = (*v - mean) * inv;
@@ -252,6 +251,60 @@ fn silu(x: &mut [f32]) {
     }
 }
 
+/// Lanes of the reductions below: one AVX-512 register of `f32`.
+const LANES: usize = 16;
+
+/// `fold` over `x` in [`LANES`] interleaved partial results, combined at the
+/// end: a float reduction in order is one long dependency chain the compiler
+/// may not reorder, so it runs at one add per latency; these run a vector
+/// add per cycle. The result differs from the in-order sum by rounding only.
+#[inline]
+fn reduce(x: &[f32], init: f32, fold: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut acc = [init; LANES];
+    let chunks = x.chunks_exact(LANES);
+    let tail = chunks.remainder().iter().fold(init, |a, &v| fold(a, v));
+    for c in chunks {
+        for i in 0..LANES {
+            acc[i] = fold(acc[i], c[i]);
+        }
+    }
+    // the lanes pairwise (a tree the compiler unrolls into shuffles)
+    let mut width = LANES;
+    while width > 1 {
+        width /= 2;
+        for i in 0..width {
+            acc[i] = fold(acc[i], acc[i + width]);
+        }
+    }
+    fold(acc[0], tail)
+}
+
+/// `Σ x` (see [`reduce`]).
+#[inline]
+pub(crate) fn sum_of(x: &[f32]) -> f32 {
+    reduce(x, 0.0, |a, v| a + v)
+}
+
+/// The mean and the (biased) variance of a row.
+#[inline]
+pub(crate) fn mean_var(row: &[f32]) -> (f32, f32) {
+    let n = row.len().max(1) as f32;
+    let mean = sum_of(row) / n;
+    let mut acc = [0.0f32; LANES];
+    let chunks = row.chunks_exact(LANES);
+    let tail: f32 = chunks
+        .remainder()
+        .iter()
+        .map(|v| (v - mean) * (v - mean))
+        .sum();
+    for c in chunks {
+        for i in 0..LANES {
+            acc[i] += (c[i] - mean) * (c[i] - mean);
+        }
+    }
+    (mean, (sum_of(&acc) + tail) / n)
+}
+
 /// The softmax of one row of scores in place, `-inf` where blocked; a fully
 /// blocked row gives zeros (as burn's fused attention does).
 fn softmax_row(row: &mut [f32], blocked: Option<&[bool]>, scale: f32) {
@@ -303,6 +356,24 @@ fn attend(
 ) -> Result<()> {
     let dh = n / heads;
     let scale = 1.0 / (dh as f32).sqrt();
+    if queries * keys * dh <= SMALL_ATTENTION {
+        attend_small(out, q, k, v, (queries, keys, n, heads), blocked, scale)
+    } else {
+        attend_products(out, q, k, v, (queries, keys, n, heads), blocked, scale)
+    }
+}
+
+/// [`attend`] through two matrix products per head.
+fn attend_products(
+    out: &mut [f32],
+    q: (&[f32], usize),
+    k: (&[f32], usize),
+    v: (&[f32], usize),
+    (queries, keys, n, heads): (usize, usize, usize, usize),
+    blocked: Option<&[bool]>,
+    scale: f32,
+) -> Result<()> {
+    let dh = n / heads;
     let mut scores = vec![0.0f32; queries * keys];
     for h in 0..heads {
         let o = h * dh;
@@ -349,6 +420,63 @@ fn attend(
             },
             false,
         )?;
+    }
+    Ok(())
+}
+
+/// Per-head products (queries x keys x head width) up to which [`attend`]
+/// runs its own loops instead of two matrix products per head: batch-1
+/// generation's heads are 8 wide against a few dozen keys, where a product
+/// call costs more than its arithmetic.
+const SMALL_ATTENTION: usize = 16 * 1024;
+
+/// [`attend`] for small heads, one query row at a time: the head's keys
+/// transposed once (`[dh, keys]`), so the scores accumulate over contiguous
+/// keys and the output over contiguous head channels.
+fn attend_small(
+    out: &mut [f32],
+    q: (&[f32], usize),
+    k: (&[f32], usize),
+    v: (&[f32], usize),
+    (queries, keys, n, heads): (usize, usize, usize, usize),
+    blocked: Option<&[bool]>,
+    scale: f32,
+) -> Result<()> {
+    let dh = n / heads;
+    fn row(m: (&[f32], usize), i: usize, o: usize, dh: usize) -> Result<&[f32]> {
+        m.0.get(i * m.1 + o..i * m.1 + o + dh)
+            .ok_or_else(|| shape_error("attention"))
+    }
+    if out.len() < queries.saturating_sub(1) * n + n
+        || blocked.is_some_and(|b| b.len() < queries * keys)
+    {
+        return Err(shape_error("attention"));
+    }
+    let mut kt = vec![0.0f32; dh * keys];
+    let mut s = vec![0.0f32; keys];
+    for h in 0..heads {
+        let o = h * dh;
+        for j in 0..keys {
+            for (d, kv) in row(k, j, o, dh)?.iter().enumerate() {
+                kt[d * keys + j] = *kv;
+            }
+        }
+        for i in 0..queries {
+            s.fill(0.0);
+            for (d, qv) in row(q, i, o, dh)?.iter().enumerate() {
+                for (sv, kv) in s.iter_mut().zip(&kt[d * keys..(d + 1) * keys]) {
+                    *sv += qv * kv;
+                }
+            }
+            softmax_row(&mut s, blocked.map(|b| &b[i * keys..(i + 1) * keys]), scale);
+            let dst = &mut out[i * n + o..i * n + o + dh];
+            dst.fill(0.0);
+            for (j, p) in s.iter().enumerate() {
+                for (dv, vv) in dst.iter_mut().zip(row(v, j, o, dh)?) {
+                    *dv += p * vv;
+                }
+            }
+        }
     }
     Ok(())
 }
@@ -508,7 +636,7 @@ fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
 const DIRECT_COUT: usize = 4;
 
 /// `Σ a_i b_i`, in eight interleaved partial sums (so it vectorises).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
     let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f32 = ac
@@ -875,8 +1003,7 @@ impl Heatmap {
     fn corr_input(
         &self,
         rows: &[f32],
-        count: usize,
-        per_batch: usize,
+        (count, first, per_batch): (usize, usize, usize),
         maps: Option<&(Vec<f32>, usize, usize, usize)>,
         (c, h, w): (usize, usize, usize),
     ) -> Result<Vec<f32>> {
@@ -886,7 +1013,7 @@ impl Heatmap {
             let map = match (&self.learned, maps) {
                 (Some(m), _) => &m[..],
                 (None, Some((m, ..))) => {
-                    let bi = i / per_batch.max(1);
+                    let bi = (first + i) / per_batch.max(1);
                     m.get(bi * plane..(bi + 1) * plane)
                         .ok_or_else(|| shape_error("heatmap head"))?
                 }
@@ -909,11 +1036,43 @@ impl Heatmap {
     /// Logits `[N, (h r) (w r)]` for token rows `h` `[N, C]`; `maps` are the
     /// per-batch channels-last context maps when the head reads one, each row
     /// `i` using batch `i / per_batch`.
+    ///
+    /// The rows split into one group per thread, each running the whole
+    /// head: a generation step's few tokens then each keep their maps in
+    /// their core's cache through every convolution, with no hand-over
+    /// between the threads inside the head.
     fn forward(
         &self,
         rows: &[f32],
         count: usize,
         per_batch: usize,
+        maps: Option<&(Vec<f32>, usize, usize, usize)>,
+    ) -> Result<Vec<f32>> {
+        let c = rows.len() / count.max(1);
+        if rows.len() != count * c {
+            return Err(shape_error("heatmap head"));
+        }
+        let groups = rayon::current_num_threads().min(count).max(1);
+        let per = count.div_ceil(groups).max(1);
+        let parts = (0..count.div_ceil(per))
+            .into_par_iter()
+            .map(|g| {
+                let (first, last) = (g * per, ((g + 1) * per).min(count));
+                self.forward_rows(
+                    &rows[first * c..last * c],
+                    (last - first, first, per_batch),
+                    maps,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(parts.concat())
+    }
+
+    /// [`Heatmap::forward`] over the rows `first..first + count`.
+    fn forward_rows(
+        &self,
+        rows: &[f32],
+        (count, first, per_batch): (usize, usize, usize),
         maps: Option<&(Vec<f32>, usize, usize, usize)>,
     ) -> Result<Vec<f32>> {
         let (c, h, w) = match (maps, &self.learned) {
@@ -929,7 +1088,7 @@ impl Heatmap {
                 (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?)
             }
             _ => {
-                let x = self.corr_input(rows, count, per_batch, maps, (c, h, w))?;
+                let x = self.corr_input(rows, (count, first, per_batch), maps, (c, h, w))?;
                 (
                     self.out[0].forward(&x, count, h, w)?,
                     self.mask[0].forward(&x, count, h, w)?,
@@ -1310,6 +1469,59 @@ impl PassRunner for Session<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn small_attention_equals_the_products() {
+        // 3 queries against 5 keys, 2 heads of 4, strided operands, one
+        // fully blocked row, one row with a single key
+        let (queries, keys, n, heads) = (3, 5, 8, 2);
+        let val = |i: usize, f: f32| ((i as f32) * f).sin();
+        let q: Vec<f32> = (0..queries * 11).map(|i| val(i, 0.37)).collect();
+        let k: Vec<f32> = (0..keys * 9).map(|i| val(i, 0.53)).collect();
+        let v: Vec<f32> = (0..keys * 10).map(|i| val(i, 0.71)).collect();
+        let mut blocked = vec![false; queries * keys];
+        blocked[keys..2 * keys].fill(true);
+        for j in 1..keys {
+            blocked[2 * keys + j] = true;
+        }
+        let scale = 0.5;
+        for mask in [None, Some(&blocked[..])] {
+            let (mut a, mut b) = (vec![9.0; queries * n], vec![7.0; queries * n]);
+            let ops = (queries, keys, n, heads);
+            attend_small(&mut a, (&q, 11), (&k, 9), (&v, 10), ops, mask, scale).unwrap();
+            attend_products(&mut b, (&q, 11), (&k, 9), (&v, 10), ops, mask, scale).unwrap();
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-6, "{a:?}\n{b:?}");
+            }
+            if mask.is_some() {
+                assert!(
+                    a[n..2 * n].iter().all(|&x| x == 0.0),
+                    "a blocked row is zero"
+                );
+                assert_eq!(a[2 * n..2 * n + 4], v[..4], "one key: its value");
+            }
+        }
+        let mut short = vec![0.0; n];
+        let ops = (queries, keys, n, heads);
+        assert!(attend_small(&mut short, (&q, 11), (&k, 9), (&v, 10), ops, None, scale).is_err());
+    }
+
+    #[test]
+    fn lane_reductions_match_the_sums_in_order() {
+        for len in [0, 1, 15, 16, 17, 64, 100] {
+            let x: Vec<f32> = (0..len).map(|i| ((i as f32) * 0.77).sin() + 0.3).collect();
+            let want: f64 = x.iter().map(|&v| f64::from(v)).sum();
+            assert!((f64::from(sum_of(&x)) - want).abs() < 1e-5, "{len}");
+            let mean = want / len.max(1) as f64;
+            let var: f64 = x
+                .iter()
+                .map(|&v| (f64::from(v) - mean).powi(2))
+                .sum::<f64>()
+                / len.max(1) as f64;
+            let (m, s) = mean_var(&x);
+            assert!((f64::from(m) - mean).abs() < 1e-6 && (f64::from(s) - var).abs() < 1e-6);
+        }
+    }
 
     #[test]
     fn exp_and_gelu_match_libm() {

@@ -215,6 +215,12 @@ fn cpu_engine_generation_equals_burn() {
     let _rng = shared_rng();
     let device = device();
     let mut checked = 0;
+    // three threads: a heatmap head splits its token rows into three groups
+    // (each with its own batch rows of a context map)
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(3)
+        .build()
+        .unwrap();
     for (name, p) in small_policies() {
         let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
         for prog in 0..p.ir.programs.len() {
@@ -240,7 +246,9 @@ fn cpu_engine_generation_equals_burn() {
                     given,
                 };
                 let label = format!("{name}/{}", plan.name);
-                assert_engine_matches_burn(&label, &p, &engine, &plan, &prompt, &ctx, &opts);
+                pool.install(|| {
+                    assert_engine_matches_burn(&label, &p, &engine, &plan, &prompt, &ctx, &opts)
+                });
                 checked += 1;
             }
         }

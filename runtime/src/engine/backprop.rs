@@ -24,8 +24,8 @@
 
 use super::gemm::Mat;
 use super::{
-    GATE_ATTN, GATE_MLP, SHIFT_ATTN, SHIFT_MLP, add_residual, exp, gelu_tanh, mm, modulate, param,
-    shape_error, silu, softmax_row,
+    GATE_ATTN, GATE_MLP, SHIFT_ATTN, SHIFT_MLP, add_residual, dot, exp, gelu_tanh, mean_var, mm,
+    modulate, param, shape_error, silu, softmax_row, sum_of,
 };
 use crate::error::{Result, RuntimeError};
 use crate::model::{BLOCK_LN_EPS, Block, Cct, MODEL_LN_EPS};
@@ -147,8 +147,7 @@ fn normalize(x: &[f32], n: usize, eps: f32) -> Normed {
         .zip(xhat.chunks_exact_mut(n))
         .zip(rstd.iter_mut())
     {
-        let mean = row.iter().sum::<f32>() / n as f32;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
+        let (mean, var) = mean_var(row);
         let inv = 1.0 / (var + eps).sqrt();
         for (o, v) in out.iter_mut().zip(row) {
             *o = (v - mean) * inv;
@@ -167,14 +166,8 @@ fn normalize_backward(dxhat: &[f32], normed: &Normed, n: usize, dx: &mut [f32]) 
         .zip(&normed.rstd)
         .zip(dx.chunks_exact_mut(n))
     {
-        let mut m1 = 0.0;
-        let mut m2 = 0.0;
-        for (a, b) in d.iter().zip(xh) {
-            m1 += a;
-            m2 += a * b;
-        }
-        m1 /= n as f32;
-        m2 /= n as f32;
+        let m1 = sum_of(d) / n as f32;
+        let m2 = dot(d, xh) / n as f32;
         for ((o, a), b) in out.iter_mut().zip(d).zip(xh) {
             *o += r * (a - m1 - b * m2);
         }
@@ -506,9 +499,9 @@ fn attn_backward(
         apply(&mut dp, mh);
         // softmax: dS = P (dP - Σ P dP), times the score scale
         for (drow, prow) in dp.chunks_exact_mut(sk).zip(ph.chunks_exact(sk)) {
-            let dot: f32 = drow.iter().zip(prow).map(|(a, b)| a * b).sum();
+            let pd = dot(drow, prow);
             for (d, p) in drow.iter_mut().zip(prow) {
-                *d = p * (*d - dot) * scale;
+                *d = p * (*d - pd) * scale;
             }
         }
         // dq = dS k, dk = dSᵀ q

@@ -18,7 +18,7 @@
 //! differentiated by burn as before.
 
 use super::gemm::Mat;
-use super::{exp, for_each_tap, im2col, mm, shape_error};
+use super::{dot, exp, for_each_tap, im2col, mm, shape_error};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -442,16 +442,13 @@ pub(crate) fn heatmap_term(
                     let dl = &mut dlm[cell * 9 * rr..(cell + 1) * 9 * rr];
                     for k in 0..9 {
                         let tk = t[k];
-                        let mut dt = 0.0;
-                        for (((g, e), d), o) in dl[k * rr..(k + 1) * rr]
-                            .iter_mut()
-                            .zip(&sc[k * rr..(k + 1) * rr])
-                            .zip(&dc)
-                            .zip(oc)
+                        let ek = &sc[k * rr..(k + 1) * rr];
+                        for (((g, e), d), o) in
+                            dl[k * rr..(k + 1) * rr].iter_mut().zip(ek).zip(&dc).zip(oc)
                         {
                             *g = e * d * (tk - o);
-                            dt += d * e;
                         }
+                        let dt = dot(&dc, ek);
                         let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
                         if sy < h && sx < w {
                             dlow[sy * w + sx] += dt;
