@@ -75,7 +75,7 @@ use burn::module::Param;
 use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, LayerNorm, Linear};
 use burn::prelude::*;
-use gemm::{Mat, matmul};
+use gemm::{Mat, PARALLEL_OPS, matmul};
 use rayon::prelude::*;
 use std::collections::HashMap;
 
@@ -1260,95 +1260,127 @@ struct Session<'e> {
     maps: HashMap<String, (Vec<f32>, usize, usize, usize)>,
 }
 
-impl Session<'_> {
+/// The rows `r0..r1` of a pass's `b q` rows that one thread runs, and the
+/// pass's shape.
+#[derive(Clone, Copy)]
+struct Rows {
+    r0: usize,
+    r1: usize,
+    b: usize,
+    q: usize,
+}
+
+impl Rows {
+    /// The runs of these rows inside one batch entry: `(batch, first, last)`
+    /// with `first..last` the query indices inside the entry's `q`.
+    fn by_batch(self) -> impl Iterator<Item = (usize, usize, usize)> {
+        let q = self.q.max(1);
+        (self.r0 / q..self.r1.div_ceil(q).min(self.b)).map(move |bi| {
+            let first = self.r0.max(bi * q) - bi * q;
+            let last = self.r1.min((bi + 1) * q) - bi * q;
+            (bi, first, last)
+        })
+    }
+}
+
+/// How a thread's `qkv` rows `[r1 - r0, 3n]` become the whole pass's
+/// `[b q, 3n]`: as they are on one thread, handed over on two.
+type Exchange<'a> = dyn FnMut(Vec<f32>) -> Result<Vec<f32>> + 'a;
+
+impl CpuEngine {
+    /// The widest output of the blocks' linear layers.
+    fn widest(&self) -> usize {
+        self.blocks
+            .iter()
+            .flat_map(|b| {
+                [&b.c_attn, &b.c_proj, &b.fc1, &b.fc2]
+                    .into_iter()
+                    .chain(b.adaln.as_ref())
+                    .chain(b.cross.iter().flat_map(|c| [&c.q, &c.kv, &c.proj]))
+                    .map(|l| l.dout.max(l.din))
+            })
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// One block over the rows `rows` of a pass, in place on `x` (those
+    /// rows, `[r1 - r0, n]`). Self-attention needs every row's keys:
+    /// `exchange` turns this thread's `qkv` into the pass's. Returns the
+    /// pass's `qkv`, from which the caller caches the real rows' keys.
     #[allow(
         clippy::too_many_arguments,
-        reason = "one block's pass: stream, shape, mask, cache and context"
+        reason = "one block's pass: rows, mask, cache, context and the hand-over"
     )]
     fn block(
-        &mut self,
+        &self,
         l: usize,
-        li: usize,
         x: &mut [f32],
-        b: usize,
-        q: usize,
-        pass: (&[bool], usize, Option<usize>),
-        contexts: &Contexts,
-    ) -> Result<()> {
-        let e = self.engine;
-        let n = e.dim;
-        let rows = b * q;
-        let (blocked, keys, keep) = pass;
-        let blk = e
+        rows: Rows,
+        (blocked, keys): (&[bool], usize),
+        cache: Option<&LayerCache>,
+        cross: Option<&(Vec<f32>, usize)>,
+        exchange: &mut Exchange<'_>,
+    ) -> Result<Vec<f32>> {
+        let n = self.dim;
+        let own = rows.r1 - rows.r0;
+        let q = rows.q;
+        let blk = self
             .blocks
             .get(l)
             .ok_or_else(|| RuntimeError::InvalidIr(format!("layer {l} does not exist")))?;
+        if x.len() != own * n {
+            return Err(shape_error("pass"));
+        }
         let mut modulation: Option<Vec<f32>> = None;
-        if let (Some(cr), Some(name)) = (&blk.cross, e.cross_names.get(l).and_then(|c| c.as_ref()))
-        {
-            if let std::collections::hash_map::Entry::Vacant(slot) = self.cross.entry(l) {
-                let ctx = contexts.token(name)?;
-                let [cb, t, cn] = ctx.dims();
-                if cb != b || cn != n {
-                    return Err(RuntimeError::Input(format!(
-                        "the context `{name}` is [{cb}, {t}, {cn}]; the pass needs [{b}, _, {n}]"
-                    )));
-                }
-                let kv = cr.kv.forward(&vec_of(ctx.clone())?, b * t)?;
-                slot.insert((kv, t));
-            }
-            let (kv, t) = self
-                .cross
-                .get(&l)
-                .ok_or_else(|| shape_error("cross-attention"))?;
+        if let Some(cr) = &blk.cross {
+            let (kv, t) = cross.ok_or_else(|| shape_error("cross-attention"))?;
             let t = *t;
-            let qc = cr.q.forward(&cr.norm.apply(x, n), rows)?;
-            let mut a = vec![0.0; rows * n];
-            for bi in 0..b {
-                let kvb = &kv[bi * t * 2 * n..(bi + 1) * t * 2 * n];
+            let qc = cr.q.forward(&cr.norm.apply(x, n), own)?;
+            let mut a = vec![0.0; own * n];
+            for (bi, first, last) in rows.by_batch() {
+                let at = (bi * q + first - rows.r0) * n;
+                let kvb = kv
+                    .get(bi * t * 2 * n..(bi + 1) * t * 2 * n)
+                    .ok_or_else(|| shape_error("cross-attention"))?;
                 attend(
-                    &mut a[bi * q * n..(bi + 1) * q * n],
-                    (&qc[bi * q * n..], n),
+                    &mut a[at..at + (last - first) * n],
+                    (&qc[at..], n),
                     (kvb, 2 * n),
                     (&kvb[n..], 2 * n),
-                    q,
+                    last - first,
                     t,
                     n,
                     blk.heads,
                     None,
                 )?;
             }
-            let mut a = cr.proj.forward(&a, rows)?;
+            let mut a = cr.proj.forward(&a, own)?;
             match &blk.adaln {
                 Some(ada) => {
                     if blk.norm_before_adaln {
                         Norm::plain(BLOCK_LN_EPS).apply_in_place(&mut a, n);
                     }
                     silu(&mut a);
-                    modulation = Some(ada.forward(&a, rows)?);
+                    modulation = Some(ada.forward(&a, own)?);
                 }
                 None => add_residual(x, &a, n, None, 0),
             }
         }
         let modulation = modulation.as_deref();
         let h = pre_norm(x, n, &blk.ln_attn, modulation, SHIFT_ATTN);
-        let qkv = blk.c_attn.forward(&h, rows)?; // [rows, 3n]
-        while self.cache.len() <= li {
-            self.cache.push(LayerCache::default());
-        }
-        let cache = &mut self.cache[li];
-        let cached = if keep.is_some() { cache.len } else { 0 };
-        if cached + q != keys {
+        let qkv = exchange(blk.c_attn.forward(&h, own)?)?; // [b q, 3n]
+        let cached = cache.map_or(0, |c| c.len);
+        if cached + q != keys || qkv.len() != rows.b * q * 3 * n {
             return Err(shape_error("key cache"));
         }
-        let mut sa = vec![0.0; rows * n];
+        let mut sa = vec![0.0; own * n];
         let mut kall = vec![0.0; keys * n];
         let mut vall = vec![0.0; keys * n];
-        for bi in 0..b {
-            if cached > 0 {
+        for (bi, first, last) in rows.by_batch() {
+            if let Some(c) = cache.filter(|_| cached > 0) {
                 let (kc, vc) = (
-                    cache.k.get(bi).ok_or_else(|| shape_error("key cache"))?,
-                    cache.v.get(bi).ok_or_else(|| shape_error("key cache"))?,
+                    c.k.get(bi).ok_or_else(|| shape_error("key cache"))?,
+                    c.v.get(bi).ok_or_else(|| shape_error("key cache"))?,
                 );
                 kall[..cached * n].copy_from_slice(kc);
                 vall[..cached * n].copy_from_slice(vc);
@@ -1359,37 +1391,285 @@ impl Session<'_> {
                 kall[d..d + n].copy_from_slice(&src[n..2 * n]);
                 vall[d..d + n].copy_from_slice(&src[2 * n..]);
             }
+            let at = (bi * q + first - rows.r0) * n;
             attend(
-                &mut sa[bi * q * n..(bi + 1) * q * n],
-                (&qkv[bi * q * 3 * n..], 3 * n),
+                &mut sa[at..at + (last - first) * n],
+                (&qkv[(bi * q + first) * 3 * n..], 3 * n),
                 (&kall, n),
                 (&vall, n),
-                q,
+                last - first,
                 keys,
                 n,
                 blk.heads,
-                Some(blocked),
+                Some(&blocked[first * keys..last * keys]),
             )?;
-            if let Some(keep) = keep.filter(|&k| k > 0) {
-                if cache.k.len() <= bi {
-                    cache.k.push(Vec::new());
-                    cache.v.push(Vec::new());
-                }
-                cache.k[bi].extend_from_slice(&kall[cached * n..(cached + keep) * n]);
-                cache.v[bi].extend_from_slice(&vall[cached * n..(cached + keep) * n]);
-            }
         }
-        if let Some(keep) = keep {
-            cache.len += keep;
-        }
-        let sa = blk.c_proj.forward(&sa, rows)?;
+        let sa = blk.c_proj.forward(&sa, own)?;
         add_residual(x, &sa, n, modulation, GATE_ATTN);
         let h2 = pre_norm(x, n, &blk.ln_mlp, modulation, SHIFT_MLP);
-        let mut f = blk.fc1.forward(&h2, rows)?;
+        let mut f = blk.fc1.forward(&h2, own)?;
         gelu_tanh(&mut f);
-        let f = blk.fc2.forward(&f, rows)?;
+        let f = blk.fc2.forward(&f, own)?;
         add_residual(x, &f, n, modulation, GATE_MLP);
+        if let Some(ln) = self.layer_norms.get(l) {
+            ln.apply_in_place(x, n);
+        }
+        Ok(qkv)
+    }
+
+    /// Every layer of `layers` over the rows `rows` (`x`: those rows), then
+    /// the final LayerNorm. Returns each layer's pass `qkv` when `keep_qkv`.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "a pass's rows, mask, caches, contexts and the hand-over"
+    )]
+    fn stack(
+        &self,
+        layers: &[usize],
+        x: &mut [f32],
+        rows: Rows,
+        pass: (&[bool], usize, bool),
+        caches: &[LayerCache],
+        cross: &HashMap<usize, (Vec<f32>, usize)>,
+        exchange: &mut Exchange<'_>,
+    ) -> Result<Vec<Vec<f32>>> {
+        let (blocked, keys, keep_qkv) = pass;
+        let mut kept = Vec::new();
+        for (li, &l) in layers.iter().enumerate() {
+            let qkv = self.block(
+                l,
+                x,
+                rows,
+                (blocked, keys),
+                caches.get(li),
+                cross.get(&l),
+                exchange,
+            )?;
+            if keep_qkv {
+                kept.push(qkv);
+            }
+        }
+        if let Some(ln) = &self.final_ln {
+            ln.apply_in_place(x, self.dim);
+        }
+        Ok(kept)
+    }
+}
+
+/// A barrier for the two threads of a split pass that spins (a pass waits
+/// once per layer, a few microseconds apart, where a futex wake-up would cost
+/// as much as the layer), yielding after a while, and that a thread leaving
+/// early (an error, a panic) releases for good.
+struct SpinBarrier {
+    arrived: std::sync::atomic::AtomicUsize,
+    generation: std::sync::atomic::AtomicUsize,
+    poisoned: std::sync::atomic::AtomicBool,
+    threads: usize,
+}
+
+impl SpinBarrier {
+    fn new(threads: usize) -> Self {
+        SpinBarrier {
+            arrived: 0.into(),
+            generation: 0.into(),
+            poisoned: false.into(),
+            threads,
+        }
+    }
+
+    /// Waits for every thread; an error once a thread has left early.
+    fn wait(&self) -> Result<()> {
+        use std::sync::atomic::Ordering::{AcqRel, Acquire, Release};
+        let generation = self.generation.load(Acquire);
+        if self.arrived.fetch_add(1, AcqRel) + 1 == self.threads {
+            self.arrived.store(0, Release);
+            self.generation.fetch_add(1, Release);
+            return Ok(());
+        }
+        let mut spins = 0u32;
+        while self.generation.load(Acquire) == generation {
+            if self.poisoned.load(Acquire) {
+                return Err(RuntimeError::Input(PARTNER_LEFT.into()));
+            }
+            if spins < 1 << 16 {
+                spins += 1;
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
         Ok(())
+    }
+
+    /// Whether `e` is the error [`SpinBarrier::wait`] gives a thread whose
+    /// partner left.
+    fn left_first(&self, e: &RuntimeError) -> bool {
+        matches!(e, RuntimeError::Input(m) if m == PARTNER_LEFT)
+    }
+
+    fn poison(&self) {
+        self.poisoned
+            .store(true, std::sync::atomic::Ordering::Release);
+    }
+}
+
+const PARTNER_LEFT: &str = "the other thread of a generation pass stopped";
+
+/// Poisons the barrier when its thread leaves without disarming it (an
+/// error or a panic), so the other thread does not wait for ever.
+struct LeaveGuard<'a>(&'a SpinBarrier, bool);
+
+impl Drop for LeaveGuard<'_> {
+    fn drop(&mut self) {
+        if !self.1 {
+            self.0.poison();
+        }
+    }
+}
+
+/// Whether a pass of `rows` rows splits over two threads (each running
+/// the whole stack on half the rows, handing each other the keys once per
+/// layer): when rayon has two threads or more, there are rows for both,
+/// and every product of the layers is small enough that it would run on
+/// one thread anyway ([`PARALLEL_OPS`]), so the split does not compete with
+/// the pool. Batch-1 Push-T generation (6 and 20 rows of width 64) splits;
+/// ALOHA's 101 rows of width 512 split each product over the pool instead.
+fn split_rows(rows: usize, widest: usize, dim: usize) -> bool {
+    rows >= 4
+        && rayon::current_num_threads() >= 2
+        && rows.saturating_mul(widest).saturating_mul(dim) < PARALLEL_OPS
+}
+
+impl Session<'_> {
+    /// The cross-attention keys and values of block `l`'s context, once per
+    /// generation.
+    fn cross_kv(&mut self, l: usize, b: usize, contexts: &Contexts) -> Result<()> {
+        let e = self.engine;
+        let (Some(cr), Some(name)) = (
+            e.blocks.get(l).and_then(|blk| blk.cross.as_ref()),
+            e.cross_names.get(l).and_then(|c| c.as_ref()),
+        ) else {
+            return Ok(());
+        };
+        if let std::collections::hash_map::Entry::Vacant(slot) = self.cross.entry(l) {
+            let ctx = contexts.token(name)?;
+            let [cb, t, cn] = ctx.dims();
+            if cb != b || cn != e.dim {
+                return Err(RuntimeError::Input(format!(
+                    "the context `{name}` is [{cb}, {t}, {cn}]; the pass needs [{b}, _, {}]",
+                    e.dim
+                )));
+            }
+            let kv = cr.kv.forward(&vec_of(ctx.clone())?, b * t)?;
+            slot.insert((kv, t));
+        }
+        Ok(())
+    }
+
+    /// The block stack over a pass's rows `x` (`[b q, n]`), on this thread
+    /// or split over two (see [`split_rows`]); with the cache, the real rows'
+    /// keys and values join it.
+    fn run_stack(
+        &mut self,
+        layers: &[usize],
+        x: Vec<f32>,
+        (b, q): (usize, usize),
+        (blocked, keys, keep): (&[bool], usize, Option<usize>),
+    ) -> Result<Vec<f32>> {
+        let e = self.engine;
+        let n = e.dim;
+        let rows = b * q;
+        while self.cache.len() < layers.len() {
+            self.cache.push(LayerCache::default());
+        }
+        let caches: &[LayerCache] = if keep.is_some() { &self.cache } else { &[] };
+        let cross = &self.cross;
+        let keep_qkv = keep.is_some_and(|k| k > 0);
+        let all = Rows {
+            r0: 0,
+            r1: rows,
+            b,
+            q,
+        };
+        let (x, kept) = if split_rows(rows, e.widest(), n) {
+            let half = rows / 2;
+            let barrier = SpinBarrier::new(2);
+            let slots: [[std::sync::Mutex<Vec<f32>>; 2]; 2] = Default::default();
+            let panicked = || RuntimeError::Input("a generation thread panicked".into());
+            let lock = |m: &std::sync::Mutex<Vec<f32>>| {
+                m.lock().map(|g| g.clone()).map_err(|_| panicked())
+            };
+            let halves = [
+                std::sync::Mutex::new(x[..half * n].to_vec()),
+                std::sync::Mutex::new(x[half * n..].to_vec()),
+            ];
+            let run = |me: usize| -> Result<(Vec<f32>, Vec<Vec<f32>>)> {
+                let mut guard = LeaveGuard(&barrier, false);
+                let mut x = std::mem::take(&mut *halves[me].lock().map_err(|_| panicked())?);
+                let mut layer = 0usize;
+                let mut exchange = |own: Vec<f32>| -> Result<Vec<f32>> {
+                    let parity = layer % 2;
+                    layer += 1;
+                    *slots[me][parity].lock().map_err(|_| panicked())? = own;
+                    barrier.wait()?;
+                    Ok([lock(&slots[0][parity])?, lock(&slots[1][parity])?].concat())
+                };
+                let r = if me == 0 {
+                    Rows { r1: half, ..all }
+                } else {
+                    Rows { r0: half, ..all }
+                };
+                let pass = (blocked, keys, keep_qkv && me == 0);
+                let out = e.stack(layers, &mut x, r, pass, caches, cross, &mut exchange);
+                guard.1 = out.is_ok();
+                out.map(|kept| (x, kept))
+            };
+            // on rayon's own threads (the first two of the pool; others
+            // return at once), so the halves never wait for a core that a
+            // pool thread holds
+            let mut parts = rayon::broadcast(|ctx| (ctx.index() < 2).then(|| run(ctx.index())))
+                .into_iter()
+                .flatten();
+            let (Some(a), Some(b)) = (parts.next(), parts.next()) else {
+                return Err(shape_error("pass"));
+            };
+            // the first thread to fail names the problem; the other only
+            // saw it leave
+            let ((mut xa, kept), (xb, _)) = match (a, b) {
+                (Ok(a), Ok(b)) => (a, b),
+                (Err(e), Ok(_)) | (Ok(_), Err(e)) => return Err(e),
+                (Err(ea), Err(eb)) => {
+                    return Err(if barrier.left_first(&ea) { eb } else { ea });
+                }
+            };
+            xa.extend_from_slice(&xb);
+            (xa, kept)
+        } else {
+            let mut x = x;
+            let mut exchange = |own: Vec<f32>| -> Result<Vec<f32>> { Ok(own) };
+            let pass = (blocked, keys, keep_qkv);
+            let kept = e.stack(layers, &mut x, all, pass, caches, cross, &mut exchange)?;
+            (x, kept)
+        };
+        if let Some(keep) = keep {
+            for (cache, qkv) in self.cache.iter_mut().zip(&kept) {
+                for bi in 0..b {
+                    if cache.k.len() <= bi {
+                        cache.k.push(Vec::new());
+                        cache.v.push(Vec::new());
+                    }
+                    for i in 0..keep.min(q) {
+                        let src = &qkv[(bi * q + i) * 3 * n..(bi * q + i + 1) * 3 * n];
+                        cache.k[bi].extend_from_slice(&src[n..2 * n]);
+                        cache.v[bi].extend_from_slice(&src[2 * n..]);
+                    }
+                }
+            }
+            for cache in self.cache.iter_mut().take(layers.len()) {
+                cache.len += keep;
+            }
+        }
+        Ok(x)
     }
 }
 
@@ -1406,24 +1686,15 @@ impl PassRunner for Session<'_> {
         if n != self.engine.dim || pass.blocked.len() != q * pass.keys {
             return Err(shape_error("pass"));
         }
-        let mut x = vec_of(pass.x)?;
-        for (li, &l) in plan.layers.iter().enumerate() {
-            self.block(
-                l,
-                li,
-                &mut x,
-                b,
-                q,
-                (&pass.blocked, pass.keys, pass.keep),
-                contexts,
-            )?;
-            if let Some(ln) = self.engine.layer_norms.get(l) {
-                ln.apply_in_place(&mut x, n);
-            }
+        for &l in &plan.layers {
+            self.cross_kv(l, b, contexts)?;
         }
-        if let Some(ln) = &self.engine.final_ln {
-            ln.apply_in_place(&mut x, n);
-        }
+        let x = self.run_stack(
+            &plan.layers,
+            vec_of(pass.x)?,
+            (b, q),
+            (&pass.blocked, pass.keys, pass.keep),
+        )?;
         Ok(Tensor::from_data(TensorData::new(x, [b, q, n]), &device))
     }
 
@@ -1504,6 +1775,37 @@ mod tests {
         let mut short = vec![0.0; n];
         let ops = (queries, keys, n, heads);
         assert!(attend_small(&mut short, (&q, 11), (&k, 9), (&v, 10), ops, None, scale).is_err());
+    }
+
+    #[test]
+    fn spin_barrier_orders_rounds_and_releases_when_a_thread_leaves() {
+        let barrier = SpinBarrier::new(2);
+        let log = std::sync::Mutex::new(Vec::new());
+        std::thread::scope(|s| {
+            for _ in 0..2 {
+                let (barrier, log) = (&barrier, &log);
+                s.spawn(move || {
+                    for round in 0..200 {
+                        log.lock().unwrap().push(round);
+                        barrier.wait().unwrap();
+                    }
+                });
+            }
+        });
+        // nobody starts round r + 1 before both finished round r
+        let log = log.into_inner().unwrap();
+        assert!(
+            log.chunks(2).enumerate().all(|(r, c)| c == [r, r]),
+            "{log:?}"
+        );
+        let barrier = SpinBarrier::new(2);
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                let _guard = LeaveGuard(&barrier, false); // leaves early
+            });
+            let e = barrier.wait().unwrap_err();
+            assert!(barrier.left_first(&e), "{e}");
+        });
     }
 
     #[test]

@@ -47,7 +47,7 @@ impl<'a> Mat<'a> {
 }
 
 /// Products smaller than this run on the calling thread (burn-flex's threshold).
-const PARALLEL_OPS: usize = 192 * 192 * 192;
+pub(crate) const PARALLEL_OPS: usize = 192 * 192 * 192;
 
 /// `dst = lhs rhs` (or `dst += lhs rhs` with `accumulate`), where `dst` is the
 /// `lhs.rows x rhs.cols` matrix at `dst[i dst_rs + j]` (row-major with row
