@@ -452,8 +452,9 @@ fn attend_small(
     {
         return Err(shape_error("attention"));
     }
+    // every head's scores, `[heads, queries, keys]`, then one softmax over all
     let mut kt = vec![0.0f32; dh * keys];
-    let mut s = vec![0.0f32; keys];
+    let mut sc = vec![0.0f32; heads * queries * keys];
     for h in 0..heads {
         let o = h * dh;
         for j in 0..keys {
@@ -462,13 +463,19 @@ fn attend_small(
             }
         }
         for i in 0..queries {
-            s.fill(0.0);
+            let s = &mut sc[(h * queries + i) * keys..(h * queries + i + 1) * keys];
             for (d, qv) in row(q, i, o, dh)?.iter().enumerate() {
                 for (sv, kv) in s.iter_mut().zip(&kt[d * keys..(d + 1) * keys]) {
                     *sv += qv * kv;
                 }
             }
-            softmax_row(&mut s, blocked.map(|b| &b[i * keys..(i + 1) * keys]), scale);
+        }
+    }
+    softmax_rows(&mut sc, keys, queries, blocked, scale);
+    for h in 0..heads {
+        let o = h * dh;
+        for i in 0..queries {
+            let s = &sc[(h * queries + i) * keys..(h * queries + i + 1) * keys];
             let dst = &mut out[i * n + o..i * n + o + dh];
             dst.fill(0.0);
             for (j, p) in s.iter().enumerate() {
@@ -479,6 +486,52 @@ fn attend_small(
         }
     }
     Ok(())
+}
+
+/// [`softmax_row`] over every row of `sc` (rows of `keys`; row `r` masked
+/// by row `r % queries` of `blocked`), with the same arithmetic, in passes
+/// over the whole block: the exponentials of many short rows then run as
+/// one long vectorised loop instead of one short loop per row.
+fn softmax_rows(sc: &mut [f32], keys: usize, queries: usize, blocked: Option<&[bool]>, scale: f32) {
+    if keys == 0 || queries == 0 {
+        return;
+    }
+    for (r, row) in sc.chunks_exact_mut(keys).enumerate() {
+        match blocked {
+            Some(b) => {
+                let i = r % queries;
+                for (s, &bl) in row.iter_mut().zip(&b[i * keys..(i + 1) * keys]) {
+                    *s = if bl { f32::NEG_INFINITY } else { *s * scale };
+                }
+            }
+            None => row.iter_mut().for_each(|s| *s *= scale),
+        }
+    }
+    // each row less its largest score (-inf stays -inf; a fully blocked
+    // row is left at -inf)
+    let mut empty = vec![false; sc.len() / keys];
+    for (row, e) in sc.chunks_exact_mut(keys).zip(empty.iter_mut()) {
+        let max = row.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+        *e = max == f32::NEG_INFINITY;
+        if !*e {
+            row.iter_mut().for_each(|s| *s -= max);
+        }
+    }
+    for s in sc.iter_mut() {
+        let e = exp(*s);
+        *s = if *s == f32::NEG_INFINITY { 0.0 } else { e };
+    }
+    for (row, e) in sc.chunks_exact_mut(keys).zip(&empty) {
+        if *e {
+            row.fill(0.0);
+            continue;
+        }
+        let mut sum = 0.0;
+        for s in row.iter() {
+            sum += s;
+        }
+        row.iter_mut().for_each(|s| *s /= sum);
+    }
 }
 
 /// The AdaLN modulation of a block: per row `6 n` values, chunks shift,
@@ -870,6 +923,96 @@ struct Heatmap {
     /// convolutions folded with the map (see [`Folded`]): logit branch, then
     /// weight branch.
     folded: Option<[Folded; 2]>,
+    /// With a learned map and no correlation projection, the two first
+    /// convolutions as one over the map's im2col (see [`Scaled`]).
+    scaled: Option<Scaled>,
+}
+
+/// The two first convolutions of a head over a constant map, for a few
+/// token rows: the head's input is `t[c] map[p, c]`, so the convolution is
+/// `im2col(map) W'` with `W'[(tap, c), o] = t[c] W[(tap, c), o]`. The
+/// map's im2col is built once, and each token scales the weights (of both
+/// convolutions side by side, one product for both) instead of building
+/// its own input and copying it `k²` times. Exact up to float rounding
+/// (the token multiplies the weight instead of the map).
+struct Scaled {
+    /// `im2col(map)`: `[h w, k² C]`.
+    cols: Vec<f32>,
+    /// `[k² C, cout_a + cout_m]`: the logit branch's weights, then the
+    /// convex weights branch's.
+    w: Vec<f32>,
+    bias: Vec<f32>,
+    /// The logit branch's output channels.
+    split: usize,
+    /// The map's channels.
+    c: usize,
+}
+
+impl Scaled {
+    fn new(a: &Conv, m: &Conv, map: &[f32], h: usize, w: usize) -> Option<Self> {
+        if a.depthwise || m.depthwise || a.k != m.k || a.cin != m.cin || map.len() != h * w * a.cin
+        {
+            return None;
+        }
+        let cout = a.cout + m.cout;
+        let rows = a.k * a.k * a.cin;
+        let mut wt = Vec::with_capacity(rows * cout);
+        for r in 0..rows {
+            wt.extend_from_slice(a.w.get(r * a.cout..(r + 1) * a.cout)?);
+            wt.extend_from_slice(m.w.get(r * m.cout..(r + 1) * m.cout)?);
+        }
+        let bias_of = |c: &Conv| c.b.clone().unwrap_or_else(|| vec![0.0; c.cout]);
+        Some(Scaled {
+            cols: im2col(map, h, w, a.cin, a.k),
+            w: wt,
+            bias: [bias_of(a), bias_of(m)].concat(),
+            split: a.cout,
+            c: a.cin,
+        })
+    }
+
+    /// Token rows `[N, C]` -> both convolutions' outputs, `[N, h, w, cout]` each.
+    fn forward(&self, rows: &[f32], count: usize) -> Result<(Vec<f32>, Vec<f32>)> {
+        let (c, cout) = (self.c, self.bias.len());
+        let kc = self.w.len() / cout.max(1);
+        let hw = self.cols.len() / kc.max(1);
+        if rows.len() != count * c || c == 0 {
+            return Err(shape_error("heatmap head"));
+        }
+        let split = self.split;
+        let mut a = Vec::with_capacity(count * hw * split);
+        let mut m = Vec::with_capacity(count * hw * (cout - split));
+        let mut ws = vec![0.0; self.w.len()];
+        let mut y = vec![0.0; hw * cout];
+        for t in rows.chunks_exact(c) {
+            for (r, (dst, src)) in ws
+                .chunks_exact_mut(cout)
+                .zip(self.w.chunks_exact(cout))
+                .enumerate()
+            {
+                let tc = t[r % c];
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d = s * tc;
+                }
+            }
+            for px in y.chunks_exact_mut(cout) {
+                px.copy_from_slice(&self.bias);
+            }
+            mm(
+                "convolution",
+                &mut y,
+                cout,
+                Mat::rows(&self.cols, hw, kc),
+                Mat::rows(&ws, kc, cout),
+                true,
+            )?;
+            for px in y.chunks_exact(cout) {
+                a.extend_from_slice(&px[..split]);
+                m.extend_from_slice(&px[split..]);
+            }
+        }
+        Ok((a, m))
+    }
 }
 
 /// A first convolution folded with a constant map. The head's input is
@@ -984,6 +1127,10 @@ impl Heatmap {
                 .map(|(a, b)| [a, b]),
             _ => None,
         };
+        let scaled = match (&learned, &corr) {
+            (Some(m), None) => Scaled::new(&out[0], &mask[0], m, height, width),
+            _ => None,
+        };
         Ok(Some(Heatmap {
             learned,
             context,
@@ -995,6 +1142,7 @@ impl Heatmap {
             height,
             width,
             folded,
+            scaled,
         }))
     }
 
@@ -1083,10 +1231,11 @@ impl Heatmap {
         if rows.len() != count * c {
             return Err(shape_error("heatmap head"));
         }
-        let (mut a, mut m) = match &self.folded {
-            Some([fo, fm]) if count >= FOLD_MIN_ROWS => {
+        let (mut a, mut m) = match (&self.folded, &self.scaled) {
+            (Some([fo, fm]), _) if count >= FOLD_MIN_ROWS => {
                 (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?)
             }
+            (_, Some(sc)) => sc.forward(rows, count)?,
             _ => {
                 let x = self.corr_input(rows, (count, first, per_batch), maps, (c, h, w))?;
                 (
