@@ -61,6 +61,9 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f
     for (k, out) in out.iter_mut().enumerate() {
         let mut p = policy.clone();
         let mut optim = AdamWConfig::new().init();
+        // the engine's column (the one the targets are about) is the median
+        // of three steps: one step on this shared machine varies by 10-20 %
+        let iters = if k == 0 { iters.max(3) } else { iters };
         *out = time(iters, || {
             let grads = if k == 0 {
                 // what `arpc train` runs on the CPU
@@ -101,6 +104,9 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], usize
             no_cache: k == 2,
             given: vec![],
         };
+        // the engine's batch-1 generation takes milliseconds: the median of
+        // many runs
+        let iters = if k == 0 { 8 * iters + 1 } else { iters };
         *out = time(iters, || {
             let g = if k == 0 {
                 engine.generate(&p, &plan, v.clone(), &ctx, &opts)
@@ -142,7 +148,8 @@ fn main() {
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
     let train_iters = 1;
     println!(
-        "\n## training step (forward + backward + AdamW), after one warm-up step: {train_iters} timed"
+        "\n## training step (forward + backward + AdamW), after one warm-up step: the engine the median of {} steps, burn {train_iters}",
+        train_iters.max(3)
     );
     println!(
         "| layout | batch | CPU engine backprop | burn: interleaved | burn: interleaved, all real rows | burn: naive per-chunk | engine vs burn | interleaved vs naive (burn) | row pruning (burn) |"
@@ -168,7 +175,10 @@ fn main() {
         );
     }
     let gen_iters = if quick { 1 } else { 5 };
-    println!("\n## generation at batch 1, median of {gen_iters}");
+    println!(
+        "\n## generation at batch 1, median of {} (engine) and {gen_iters} (burn)",
+        8 * gen_iters + 1
+    );
     println!(
         "| spec | passes | CPU engine | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) |"
     );
