@@ -356,6 +356,9 @@ fn attend(
 ) -> Result<()> {
     let dh = n / heads;
     let scale = 1.0 / (dh as f32).sqrt();
+    if blocked.is_some_and(|b| b.len() < queries * keys) {
+        return Err(shape_error("attention mask"));
+    }
     if queries * keys * dh <= SMALL_ATTENTION {
         attend_small(out, q, k, v, (queries, keys, n, heads), blocked, scale)
     } else {
@@ -374,14 +377,14 @@ fn attend_products(
     scale: f32,
 ) -> Result<()> {
     let dh = n / heads;
-    let mut scores = vec![0.0f32; queries * keys];
-    for h in 0..heads {
+    let head = |h: usize| -> Result<Vec<f32>> {
         let o = h * dh;
         let (qd, kd, vd) = (
             q.0.get(o..).ok_or_else(|| shape_error("attention"))?,
             k.0.get(o..).ok_or_else(|| shape_error("attention"))?,
             v.0.get(o..).ok_or_else(|| shape_error("attention"))?,
         );
+        let mut scores = vec![0.0f32; queries * keys];
         mm(
             "attention scores",
             &mut scores,
@@ -402,14 +405,12 @@ fn attend_products(
             },
             false,
         )?;
-        for (i, row) in scores.chunks_exact_mut(keys).enumerate() {
-            softmax_row(row, blocked.map(|b| &b[i * keys..(i + 1) * keys]), scale);
-        }
-        let od = out.get_mut(o..).ok_or_else(|| shape_error("attention"))?;
+        softmax_rows(&mut scores, keys, queries, blocked, scale);
+        let mut oh = vec![0.0f32; queries * dh];
         mm(
             "attention output",
-            od,
-            n,
+            &mut oh,
+            dh,
             Mat::rows(&scores, queries, keys),
             Mat {
                 data: vd,
@@ -420,6 +421,25 @@ fn attend_products(
             },
             false,
         )?;
+        Ok(oh)
+    };
+    // the heads over the threads when there is enough work in them (ALOHA's
+    // 101 queries against 101 and 301 keys); each head's products are too
+    // small to split themselves
+    let parts: Vec<Vec<f32>> = if heads > 1 && queries * keys * n >= PARALLEL_OPS / 4 {
+        (0..heads)
+            .into_par_iter()
+            .map(head)
+            .collect::<Result<_>>()?
+    } else {
+        (0..heads).map(head).collect::<Result<_>>()?
+    };
+    for (h, oh) in parts.iter().enumerate() {
+        for (i, src) in oh.chunks_exact(dh.max(1)).enumerate() {
+            out.get_mut(i * n + h * dh..i * n + (h + 1) * dh)
+                .ok_or_else(|| shape_error("attention"))?
+                .copy_from_slice(src);
+        }
     }
     Ok(())
 }
@@ -1924,6 +1944,24 @@ mod tests {
         let mut short = vec![0.0; n];
         let ops = (queries, keys, n, heads);
         assert!(attend_small(&mut short, (&q, 11), (&k, 9), (&v, 10), ops, None, scale).is_err());
+        // heads enough for the products path to run them over the threads
+        let (queries, keys, n, heads) = (40, 60, 768, 12);
+        assert!(queries * keys * n >= PARALLEL_OPS / 4);
+        let q: Vec<f32> = (0..queries * n).map(|i| val(i, 0.37)).collect();
+        let k: Vec<f32> = (0..keys * n).map(|i| val(i, 0.53)).collect();
+        let v: Vec<f32> = (0..keys * n).map(|i| val(i, 0.71)).collect();
+        let blocked: Vec<bool> = (0..queries * keys).map(|i| i % 7 == 3).collect();
+        let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
+        let ops = (queries, keys, n, heads);
+        let mask = Some(&blocked[..]);
+        attend_small(&mut a, (&q, n), (&k, n), (&v, n), ops, mask, scale).unwrap();
+        attend_products(&mut b, (&q, n), (&k, n), (&v, n), ops, mask, scale).unwrap();
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-5, "{worst}");
     }
 
     #[test]
