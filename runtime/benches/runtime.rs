@@ -8,7 +8,8 @@
 //!   the CPU engine (`arpc_runtime::engine`) against burn.
 //!
 //! Ratios are measured in one run. `cargo bench -p arpc-runtime --bench runtime`;
-//! `ARPC_BENCH_QUICK=1` runs one iteration of each.
+//! `ARPC_BENCH_QUICK=1` runs one iteration of each, `ARPC_BENCH_ONLY=train|gen`
+//! one half, `ARPC_BENCH_SPECS=pusht,aloha` those specs.
 #![allow(
     clippy::print_stdout,
     clippy::unwrap_used,
@@ -165,7 +166,10 @@ fn main() {
             ("aloha", 8),
         ]
     };
-    for &(name, batch) in train_specs {
+    // ARPC_BENCH_SPECS=pusht,aloha runs those specs only
+    let specs = std::env::var("ARPC_BENCH_SPECS").unwrap_or_default();
+    let wanted = |name: &str| specs.is_empty() || specs.split(',').any(|s| s == name);
+    for &(name, batch) in train_specs.iter().filter(|(n, _)| wanted(n)) {
         let [engine, inter, full, naive] = train_step_time(name, 0, batch, train_iters);
         println!(
             "| {name} | {batch} | {engine:.3} s | {inter:.3} s | {full:.3} s | {naive:.3} s | {:.2}x | {:.2}x | {:.2}x |",
@@ -195,7 +199,7 @@ fn main() {
             "nut_screw",
         ]
     };
-    for &name in gen_specs {
+    for &name in gen_specs.iter().filter(|n| wanted(n)) {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
             let ([engine, cached, full], passes) = generation_time(name, prog, gen_iters);
