@@ -256,6 +256,53 @@ fn cpu_engine_generation_equals_burn() {
     assert!(checked >= 40, "{checked}");
 }
 
+/// Rollouts generate from several threads at once with one engine (`arpc
+/// eval --threads`): their split passes share rayon's pool (every worker
+/// takes its broadcast jobs in one order, so two passes never wait on each
+/// other's halves) and give what one thread alone gives.
+#[test]
+fn concurrent_generations_share_the_pool() {
+    let _rng = shared_rng();
+    let device = device();
+    let p = small_pusht();
+    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+    let plan = p.plan(0).unwrap();
+    let mut rng = Rng::new(21);
+    let values = random_values(&p, &plan, 1, &mut rng, &device);
+    let ctx = random_contexts(&p, 1, &device);
+    let prompt = prompt_of(&plan, &values);
+    let opts = GenerateOptions::default();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let alone = data(
+        pool.install(|| engine.generate(&p, &plan, prompt.clone(), &ctx, &opts))
+            .unwrap()
+            .values,
+    );
+    let results: Vec<Vec<Vec<f32>>> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..3)
+            .map(|_| {
+                s.spawn(|| {
+                    (0..20)
+                        .map(|_| {
+                            let g = pool
+                                .install(|| engine.generate(&p, &plan, prompt.clone(), &ctx, &opts))
+                                .unwrap();
+                            data(g.values)
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        workers.into_iter().map(|w| w.join().unwrap()).collect()
+    });
+    for r in results.iter().flatten() {
+        assert_eq!(r, &alone, "a concurrent generation differs");
+    }
+}
+
 /// The engine's heatmap heads fold a learned map into their first
 /// convolutions from 16 token rows on (fewer run im2col, which the test
 /// above covers at batch 2): Push-T's 4 plan tokens at batch 8 take the
