@@ -1,7 +1,9 @@
 //! A CPU engine: the block stack and the heatmap heads on plain `f32`
 //! buffers, with matrix products on the `gemm` kernels, for generation
 //! ([`CpuEngine`]) and for training's gradients (`backprop.rs`,
-//! `upsample.rs`, through [`Policy::loss_gradients`]).
+//! `upsample.rs`, through [`Policy::loss_gradients`]). `attention.rs` is
+//! the attention both share; `split.rs` splits a small generation pass
+//! over two threads; `gemm.rs` is the checked wrapper over the kernels.
 //!
 //! Generation at batch 1 runs thousands of small tensor operations (30 blocks
 //! of about 40 ops per pass for Push-T); through burn each costs an
@@ -23,8 +25,10 @@
 //! statistics and no dropout. The training half reads the weights afresh at
 //! every step and keeps nothing between steps.
 
+mod attention;
 mod backprop;
 mod gemm;
+mod split;
 mod upsample;
 
 pub(crate) use backprop::loss_gradients;
@@ -71,12 +75,14 @@ use crate::model::{BLOCK_LN_EPS, Block, Contexts, MODEL_LN_EPS};
 use crate::policy::{GenerateOptions, Generated, Pass, PassRunner, Policy};
 use crate::spec::ProgramPlan;
 use arpc_compiler::spec::{FeatureMap, Head};
+use attention::{attend, softmax_row};
 use burn::module::Param;
 use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, LayerNorm, Linear};
 use burn::prelude::*;
-use gemm::{Mat, PARALLEL_OPS, matmul};
+use gemm::{Mat, matmul};
 use rayon::prelude::*;
+use split::{Exchange, LeaveGuard, Rows, SpinBarrier, split_rows};
 use std::collections::HashMap;
 
 /// A tensor's values as `f32`.
@@ -303,255 +309,6 @@ pub(crate) fn mean_var(row: &[f32]) -> (f32, f32) {
         }
     }
     (mean, (sum_of(&acc) + tail) / n)
-}
-
-/// The softmax of one row of scores in place, `-inf` where blocked; a fully
-/// blocked row gives zeros (as burn's fused attention does).
-fn softmax_row(row: &mut [f32], blocked: Option<&[bool]>, scale: f32) {
-    let mut max = f32::NEG_INFINITY;
-    for (j, s) in row.iter_mut().enumerate() {
-        if blocked.is_some_and(|b| b[j]) {
-            *s = f32::NEG_INFINITY;
-        } else {
-            *s *= scale;
-            max = max.max(*s);
-        }
-    }
-    if max == f32::NEG_INFINITY {
-        row.fill(0.0);
-        return;
-    }
-    let mut sum = 0.0;
-    for s in row.iter_mut() {
-        *s = if *s == f32::NEG_INFINITY {
-            0.0
-        } else {
-            exp(*s - max)
-        };
-        sum += *s;
-    }
-    for s in row.iter_mut() {
-        *s /= sum;
-    }
-}
-
-/// Scaled dot-product attention of `q` queries against `keys` keys, every
-/// head, into `out` (`[q, n]` rows). `q`, `k`, `v` are strided row views of
-/// width `n`; `blocked` is `[q, keys]` (`true` = masked out); a fully blocked
-/// row gives zeros, as burn's fused op does.
-#[allow(
-    clippy::too_many_arguments,
-    reason = "three strided operands, their shapes and the mask"
-)]
-fn attend(
-    out: &mut [f32],
-    q: (&[f32], usize),
-    k: (&[f32], usize),
-    v: (&[f32], usize),
-    queries: usize,
-    keys: usize,
-    n: usize,
-    heads: usize,
-    blocked: Option<&[bool]>,
-) -> Result<()> {
-    let dh = n / heads;
-    let scale = 1.0 / (dh as f32).sqrt();
-    if blocked.is_some_and(|b| b.len() < queries * keys) {
-        return Err(shape_error("attention mask"));
-    }
-    if queries * keys * dh <= SMALL_ATTENTION {
-        attend_small(out, q, k, v, (queries, keys, n, heads), blocked, scale)
-    } else {
-        attend_products(out, q, k, v, (queries, keys, n, heads), blocked, scale)
-    }
-}
-
-/// [`attend`] through two matrix products per head.
-fn attend_products(
-    out: &mut [f32],
-    q: (&[f32], usize),
-    k: (&[f32], usize),
-    v: (&[f32], usize),
-    (queries, keys, n, heads): (usize, usize, usize, usize),
-    blocked: Option<&[bool]>,
-    scale: f32,
-) -> Result<()> {
-    let dh = n / heads;
-    let head = |h: usize| -> Result<Vec<f32>> {
-        let o = h * dh;
-        let (qd, kd, vd) = (
-            q.0.get(o..).ok_or_else(|| shape_error("attention"))?,
-            k.0.get(o..).ok_or_else(|| shape_error("attention"))?,
-            v.0.get(o..).ok_or_else(|| shape_error("attention"))?,
-        );
-        let mut scores = vec![0.0f32; queries * keys];
-        mm(
-            "attention scores",
-            &mut scores,
-            keys,
-            Mat {
-                data: qd,
-                rows: queries,
-                cols: dh,
-                rs: q.1,
-                cs: 1,
-            },
-            Mat {
-                data: kd,
-                rows: dh,
-                cols: keys,
-                rs: 1,
-                cs: k.1,
-            },
-            false,
-        )?;
-        softmax_rows(&mut scores, keys, queries, blocked, scale);
-        let mut oh = vec![0.0f32; queries * dh];
-        mm(
-            "attention output",
-            &mut oh,
-            dh,
-            Mat::rows(&scores, queries, keys),
-            Mat {
-                data: vd,
-                rows: keys,
-                cols: dh,
-                rs: v.1,
-                cs: 1,
-            },
-            false,
-        )?;
-        Ok(oh)
-    };
-    // the heads over the threads when there is enough work in them (ALOHA's
-    // 101 queries against 101 and 301 keys); each head's products are too
-    // small to split themselves
-    let parts: Vec<Vec<f32>> = if heads > 1 && queries * keys * n >= PARALLEL_OPS / 4 {
-        (0..heads)
-            .into_par_iter()
-            .map(head)
-            .collect::<Result<_>>()?
-    } else {
-        (0..heads).map(head).collect::<Result<_>>()?
-    };
-    for (h, oh) in parts.iter().enumerate() {
-        for (i, src) in oh.chunks_exact(dh.max(1)).enumerate() {
-            out.get_mut(i * n + h * dh..i * n + (h + 1) * dh)
-                .ok_or_else(|| shape_error("attention"))?
-                .copy_from_slice(src);
-        }
-    }
-    Ok(())
-}
-
-/// Per-head products (queries x keys x head width) up to which [`attend`]
-/// runs its own loops instead of two matrix products per head: batch-1
-/// generation's heads are 8 wide against a few dozen keys, where a product
-/// call costs more than its arithmetic.
-const SMALL_ATTENTION: usize = 16 * 1024;
-
-/// [`attend`] for small heads, one query row at a time: the head's keys
-/// transposed once (`[dh, keys]`), so the scores accumulate over contiguous
-/// keys and the output over contiguous head channels.
-fn attend_small(
-    out: &mut [f32],
-    q: (&[f32], usize),
-    k: (&[f32], usize),
-    v: (&[f32], usize),
-    (queries, keys, n, heads): (usize, usize, usize, usize),
-    blocked: Option<&[bool]>,
-    scale: f32,
-) -> Result<()> {
-    let dh = n / heads;
-    fn row(m: (&[f32], usize), i: usize, o: usize, dh: usize) -> Result<&[f32]> {
-        m.0.get(i * m.1 + o..i * m.1 + o + dh)
-            .ok_or_else(|| shape_error("attention"))
-    }
-    if out.len() < queries.saturating_sub(1) * n + n
-        || blocked.is_some_and(|b| b.len() < queries * keys)
-    {
-        return Err(shape_error("attention"));
-    }
-    // every head's scores, `[heads, queries, keys]`, then one softmax over all
-    let mut kt = vec![0.0f32; dh * keys];
-    let mut sc = vec![0.0f32; heads * queries * keys];
-    for h in 0..heads {
-        let o = h * dh;
-        for j in 0..keys {
-            for (d, kv) in row(k, j, o, dh)?.iter().enumerate() {
-                kt[d * keys + j] = *kv;
-            }
-        }
-        for i in 0..queries {
-            let s = &mut sc[(h * queries + i) * keys..(h * queries + i + 1) * keys];
-            for (d, qv) in row(q, i, o, dh)?.iter().enumerate() {
-                for (sv, kv) in s.iter_mut().zip(&kt[d * keys..(d + 1) * keys]) {
-                    *sv += qv * kv;
-                }
-            }
-        }
-    }
-    softmax_rows(&mut sc, keys, queries, blocked, scale);
-    for h in 0..heads {
-        let o = h * dh;
-        for i in 0..queries {
-            let s = &sc[(h * queries + i) * keys..(h * queries + i + 1) * keys];
-            let dst = &mut out[i * n + o..i * n + o + dh];
-            dst.fill(0.0);
-            for (j, p) in s.iter().enumerate() {
-                for (dv, vv) in dst.iter_mut().zip(row(v, j, o, dh)?) {
-                    *dv += p * vv;
-                }
-            }
-        }
-    }
-    Ok(())
-}
-
-/// [`softmax_row`] over every row of `sc` (rows of `keys`; row `r` masked
-/// by row `r % queries` of `blocked`), with the same arithmetic, in passes
-/// over the whole block: the exponentials of many short rows then run as
-/// one long vectorised loop instead of one short loop per row.
-fn softmax_rows(sc: &mut [f32], keys: usize, queries: usize, blocked: Option<&[bool]>, scale: f32) {
-    if keys == 0 || queries == 0 {
-        return;
-    }
-    for (r, row) in sc.chunks_exact_mut(keys).enumerate() {
-        match blocked {
-            Some(b) => {
-                let i = r % queries;
-                for (s, &bl) in row.iter_mut().zip(&b[i * keys..(i + 1) * keys]) {
-                    *s = if bl { f32::NEG_INFINITY } else { *s * scale };
-                }
-            }
-            None => row.iter_mut().for_each(|s| *s *= scale),
-        }
-    }
-    // each row less its largest score (-inf stays -inf; a fully blocked
-    // row is left at -inf)
-    let mut empty = vec![false; sc.len() / keys];
-    for (row, e) in sc.chunks_exact_mut(keys).zip(empty.iter_mut()) {
-        let max = row.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
-        *e = max == f32::NEG_INFINITY;
-        if !*e {
-            row.iter_mut().for_each(|s| *s -= max);
-        }
-    }
-    for s in sc.iter_mut() {
-        let e = exp(*s);
-        *s = if *s == f32::NEG_INFINITY { 0.0 } else { e };
-    }
-    for (row, e) in sc.chunks_exact_mut(keys).zip(&empty) {
-        if *e {
-            row.fill(0.0);
-            continue;
-        }
-        let mut sum = 0.0;
-        for s in row.iter() {
-            sum += s;
-        }
-        row.iter_mut().for_each(|s| *s /= sum);
-    }
 }
 
 /// The AdaLN modulation of a block: per row `6 n` values, chunks shift,
@@ -1429,33 +1186,6 @@ struct Session<'e> {
     maps: HashMap<String, (Vec<f32>, usize, usize, usize)>,
 }
 
-/// The rows `r0..r1` of a pass's `b q` rows that one thread runs, and the
-/// pass's shape.
-#[derive(Clone, Copy)]
-struct Rows {
-    r0: usize,
-    r1: usize,
-    b: usize,
-    q: usize,
-}
-
-impl Rows {
-    /// The runs of these rows inside one batch entry: `(batch, first, last)`
-    /// with `first..last` the query indices inside the entry's `q`.
-    fn by_batch(self) -> impl Iterator<Item = (usize, usize, usize)> {
-        let q = self.q.max(1);
-        (self.r0 / q..self.r1.div_ceil(q).min(self.b)).map(move |bi| {
-            let first = self.r0.max(bi * q) - bi * q;
-            let last = self.r1.min((bi + 1) * q) - bi * q;
-            (bi, first, last)
-        })
-    }
-}
-
-/// How a thread's `qkv` rows `[r1 - r0, 3n]` become the whole pass's
-/// `[b q, 3n]`: as they are on one thread, handed over on two.
-type Exchange<'a> = dyn FnMut(Vec<f32>) -> Result<Vec<f32>> + 'a;
-
 impl CpuEngine {
     /// The widest output of the blocks' linear layers.
     fn widest(&self) -> usize {
@@ -1623,90 +1353,6 @@ impl CpuEngine {
         }
         Ok(kept)
     }
-}
-
-/// A barrier for the two threads of a split pass that spins (a pass waits
-/// once per layer, a few microseconds apart, where a futex wake-up would cost
-/// as much as the layer), yielding after a while, and that a thread leaving
-/// early (an error, a panic) releases for good.
-struct SpinBarrier {
-    arrived: std::sync::atomic::AtomicUsize,
-    generation: std::sync::atomic::AtomicUsize,
-    poisoned: std::sync::atomic::AtomicBool,
-    threads: usize,
-}
-
-impl SpinBarrier {
-    fn new(threads: usize) -> Self {
-        SpinBarrier {
-            arrived: 0.into(),
-            generation: 0.into(),
-            poisoned: false.into(),
-            threads,
-        }
-    }
-
-    /// Waits for every thread; an error once a thread has left early.
-    fn wait(&self) -> Result<()> {
-        use std::sync::atomic::Ordering::{AcqRel, Acquire, Release};
-        let generation = self.generation.load(Acquire);
-        if self.arrived.fetch_add(1, AcqRel) + 1 == self.threads {
-            self.arrived.store(0, Release);
-            self.generation.fetch_add(1, Release);
-            return Ok(());
-        }
-        let mut spins = 0u32;
-        while self.generation.load(Acquire) == generation {
-            if self.poisoned.load(Acquire) {
-                return Err(RuntimeError::Input(PARTNER_LEFT.into()));
-            }
-            if spins < 1 << 16 {
-                spins += 1;
-                std::hint::spin_loop();
-            } else {
-                std::thread::yield_now();
-            }
-        }
-        Ok(())
-    }
-
-    /// Whether `e` is the error [`SpinBarrier::wait`] gives a thread whose
-    /// partner left.
-    fn left_first(&self, e: &RuntimeError) -> bool {
-        matches!(e, RuntimeError::Input(m) if m == PARTNER_LEFT)
-    }
-
-    fn poison(&self) {
-        self.poisoned
-            .store(true, std::sync::atomic::Ordering::Release);
-    }
-}
-
-const PARTNER_LEFT: &str = "the other thread of a generation pass stopped";
-
-/// Poisons the barrier when its thread leaves without disarming it (an
-/// error or a panic), so the other thread does not wait for ever.
-struct LeaveGuard<'a>(&'a SpinBarrier, bool);
-
-impl Drop for LeaveGuard<'_> {
-    fn drop(&mut self) {
-        if !self.1 {
-            self.0.poison();
-        }
-    }
-}
-
-/// Whether a pass of `rows` rows splits over two threads (each running
-/// the whole stack on half the rows, handing each other the keys once per
-/// layer): when rayon has two threads or more, there are rows for both,
-/// and every product of the layers is small enough that it would run on
-/// one thread anyway ([`PARALLEL_OPS`]), so the split does not compete with
-/// the pool. Batch-1 Push-T generation (6 and 20 rows of width 64) splits;
-/// ALOHA's 101 rows of width 512 split each product over the pool instead.
-fn split_rows(rows: usize, widest: usize, dim: usize) -> bool {
-    rows >= 4
-        && rayon::current_num_threads() >= 2
-        && rows.saturating_mul(widest).saturating_mul(dim) < PARALLEL_OPS
 }
 
 impl Session<'_> {
@@ -1909,91 +1555,6 @@ impl PassRunner for Session<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn small_attention_equals_the_products() {
-        // 3 queries against 5 keys, 2 heads of 4, strided operands, one
-        // fully blocked row, one row with a single key
-        let (queries, keys, n, heads) = (3, 5, 8, 2);
-        let val = |i: usize, f: f32| ((i as f32) * f).sin();
-        let q: Vec<f32> = (0..queries * 11).map(|i| val(i, 0.37)).collect();
-        let k: Vec<f32> = (0..keys * 9).map(|i| val(i, 0.53)).collect();
-        let v: Vec<f32> = (0..keys * 10).map(|i| val(i, 0.71)).collect();
-        let mut blocked = vec![false; queries * keys];
-        blocked[keys..2 * keys].fill(true);
-        for j in 1..keys {
-            blocked[2 * keys + j] = true;
-        }
-        let scale = 0.5;
-        for mask in [None, Some(&blocked[..])] {
-            let (mut a, mut b) = (vec![9.0; queries * n], vec![7.0; queries * n]);
-            let ops = (queries, keys, n, heads);
-            attend_small(&mut a, (&q, 11), (&k, 9), (&v, 10), ops, mask, scale).unwrap();
-            attend_products(&mut b, (&q, 11), (&k, 9), (&v, 10), ops, mask, scale).unwrap();
-            for (x, y) in a.iter().zip(&b) {
-                assert!((x - y).abs() < 1e-6, "{a:?}\n{b:?}");
-            }
-            if mask.is_some() {
-                assert!(
-                    a[n..2 * n].iter().all(|&x| x == 0.0),
-                    "a blocked row is zero"
-                );
-                assert_eq!(a[2 * n..2 * n + 4], v[..4], "one key: its value");
-            }
-        }
-        let mut short = vec![0.0; n];
-        let ops = (queries, keys, n, heads);
-        assert!(attend_small(&mut short, (&q, 11), (&k, 9), (&v, 10), ops, None, scale).is_err());
-        // heads enough for the products path to run them over the threads
-        let (queries, keys, n, heads) = (40, 60, 768, 12);
-        assert!(queries * keys * n >= PARALLEL_OPS / 4);
-        let q: Vec<f32> = (0..queries * n).map(|i| val(i, 0.37)).collect();
-        let k: Vec<f32> = (0..keys * n).map(|i| val(i, 0.53)).collect();
-        let v: Vec<f32> = (0..keys * n).map(|i| val(i, 0.71)).collect();
-        let blocked: Vec<bool> = (0..queries * keys).map(|i| i % 7 == 3).collect();
-        let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
-        let ops = (queries, keys, n, heads);
-        let mask = Some(&blocked[..]);
-        attend_small(&mut a, (&q, n), (&k, n), (&v, n), ops, mask, scale).unwrap();
-        attend_products(&mut b, (&q, n), (&k, n), (&v, n), ops, mask, scale).unwrap();
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max);
-        assert!(worst < 1e-5, "{worst}");
-    }
-
-    #[test]
-    fn spin_barrier_orders_rounds_and_releases_when_a_thread_leaves() {
-        let barrier = SpinBarrier::new(2);
-        let log = std::sync::Mutex::new(Vec::new());
-        std::thread::scope(|s| {
-            for _ in 0..2 {
-                let (barrier, log) = (&barrier, &log);
-                s.spawn(move || {
-                    for round in 0..200 {
-                        log.lock().unwrap().push(round);
-                        barrier.wait().unwrap();
-                    }
-                });
-            }
-        });
-        // nobody starts round r + 1 before both finished round r
-        let log = log.into_inner().unwrap();
-        assert!(
-            log.chunks(2).enumerate().all(|(r, c)| c == [r, r]),
-            "{log:?}"
-        );
-        let barrier = SpinBarrier::new(2);
-        std::thread::scope(|s| {
-            s.spawn(|| {
-                let _guard = LeaveGuard(&barrier, false); // leaves early
-            });
-            let e = barrier.wait().unwrap_err();
-            assert!(barrier.left_first(&e), "{e}");
-        });
-    }
 
     #[test]
     fn lane_reductions_match_the_sums_in_order() {

@@ -1,0 +1,373 @@
+//! Scaled dot-product attention on plain buffers: its own loops for the
+//! small heads of batch-1 generation, two products per head (over the
+//! threads when there is work enough) otherwise, and the softmax both share
+//! with the training engine.
+
+use super::gemm::{Mat, PARALLEL_OPS};
+use super::{exp, mm, shape_error};
+use crate::error::Result;
+use rayon::prelude::*;
+
+/// The softmax of one row of scores in place, `-inf` where blocked; a fully
+/// blocked row gives zeros (as burn's fused attention does).
+pub(crate) fn softmax_row(row: &mut [f32], blocked: Option<&[bool]>, scale: f32) {
+    let mut max = f32::NEG_INFINITY;
+    for (j, s) in row.iter_mut().enumerate() {
+        if blocked.is_some_and(|b| b[j]) {
+            *s = f32::NEG_INFINITY;
+        } else {
+            *s *= scale;
+            max = max.max(*s);
+        }
+    }
+    if max == f32::NEG_INFINITY {
+        row.fill(0.0);
+        return;
+    }
+    let mut sum = 0.0;
+    for s in row.iter_mut() {
+        *s = if *s == f32::NEG_INFINITY {
+            0.0
+        } else {
+            exp(*s - max)
+        };
+        sum += *s;
+    }
+    for s in row.iter_mut() {
+        *s /= sum;
+    }
+}
+
+/// Scaled dot-product attention of `q` queries against `keys` keys, every
+/// head, into `out` (`[q, n]` rows). `q`, `k`, `v` are strided row views of
+/// width `n`; `blocked` is `[q, keys]` (`true` = masked out); a fully blocked
+/// row gives zeros, as burn's fused op does.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "three strided operands, their shapes and the mask"
+)]
+pub(super) fn attend(
+    out: &mut [f32],
+    q: (&[f32], usize),
+    k: (&[f32], usize),
+    v: (&[f32], usize),
+    queries: usize,
+    keys: usize,
+    n: usize,
+    heads: usize,
+    blocked: Option<&[bool]>,
+) -> Result<()> {
+    let dh = n / heads;
+    let scale = 1.0 / (dh as f32).sqrt();
+    if blocked.is_some_and(|b| b.len() < queries * keys) {
+        return Err(shape_error("attention mask"));
+    }
+    let ops = Operands {
+        q,
+        k,
+        v,
+        queries,
+        keys,
+        n,
+        heads,
+        blocked,
+        scale,
+    };
+    if queries * keys * dh <= SMALL_ATTENTION {
+        attend_small(out, &ops)
+    } else {
+        attend_products(out, &ops)
+    }
+}
+
+/// One attention's operands: `q`, `k`, `v` strided row views of width `n`
+/// (data, row stride), `queries` against `keys`, `heads` heads, `blocked`
+/// `[queries, keys]` (`true` = masked out), the score scale.
+#[derive(Clone, Copy)]
+struct Operands<'a> {
+    q: (&'a [f32], usize),
+    k: (&'a [f32], usize),
+    v: (&'a [f32], usize),
+    queries: usize,
+    keys: usize,
+    n: usize,
+    heads: usize,
+    blocked: Option<&'a [bool]>,
+    scale: f32,
+}
+
+/// [`attend`] through two matrix products per head.
+fn attend_products(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
+    let (q, k, v) = (ops.q, ops.k, ops.v);
+    let (queries, keys, n, heads) = (ops.queries, ops.keys, ops.n, ops.heads);
+    let dh = n / heads;
+    let head = |h: usize| -> Result<Vec<f32>> {
+        let o = h * dh;
+        let (qd, kd, vd) = (
+            q.0.get(o..).ok_or_else(|| shape_error("attention"))?,
+            k.0.get(o..).ok_or_else(|| shape_error("attention"))?,
+            v.0.get(o..).ok_or_else(|| shape_error("attention"))?,
+        );
+        let mut scores = vec![0.0f32; queries * keys];
+        mm(
+            "attention scores",
+            &mut scores,
+            keys,
+            Mat {
+                data: qd,
+                rows: queries,
+                cols: dh,
+                rs: q.1,
+                cs: 1,
+            },
+            Mat {
+                data: kd,
+                rows: dh,
+                cols: keys,
+                rs: 1,
+                cs: k.1,
+            },
+            false,
+        )?;
+        softmax_rows(&mut scores, keys, queries, ops.blocked, ops.scale);
+        let mut oh = vec![0.0f32; queries * dh];
+        mm(
+            "attention output",
+            &mut oh,
+            dh,
+            Mat::rows(&scores, queries, keys),
+            Mat {
+                data: vd,
+                rows: keys,
+                cols: dh,
+                rs: v.1,
+                cs: 1,
+            },
+            false,
+        )?;
+        Ok(oh)
+    };
+    // the heads over the threads when there is enough work in them (ALOHA's
+    // 101 queries against 101 and 301 keys); each head's products are too
+    // small to split themselves
+    let parts: Vec<Vec<f32>> = if heads > 1 && queries * keys * n >= PARALLEL_OPS / 4 {
+        (0..heads)
+            .into_par_iter()
+            .map(head)
+            .collect::<Result<_>>()?
+    } else {
+        (0..heads).map(head).collect::<Result<_>>()?
+    };
+    for (h, oh) in parts.iter().enumerate() {
+        for (i, src) in oh.chunks_exact(dh.max(1)).enumerate() {
+            out.get_mut(i * n + h * dh..i * n + (h + 1) * dh)
+                .ok_or_else(|| shape_error("attention"))?
+                .copy_from_slice(src);
+        }
+    }
+    Ok(())
+}
+
+/// Per-head products (queries x keys x head width) up to which [`attend`]
+/// runs its own loops instead of two matrix products per head: batch-1
+/// generation's heads are 8 wide against a few dozen keys, where a product
+/// call costs more than its arithmetic.
+const SMALL_ATTENTION: usize = 16 * 1024;
+
+/// [`attend`] for small heads by its own loops: each head's keys
+/// transposed once (`[dh, keys]`), so the scores accumulate over contiguous
+/// keys, one softmax over every head's scores, the output accumulated over
+/// contiguous head channels.
+fn attend_small(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
+    let Operands {
+        q,
+        k,
+        v,
+        queries,
+        keys,
+        n,
+        heads,
+        blocked,
+        scale,
+    } = *ops;
+    let dh = n / heads;
+    fn row(m: (&[f32], usize), i: usize, o: usize, dh: usize) -> Result<&[f32]> {
+        m.0.get(i * m.1 + o..i * m.1 + o + dh)
+            .ok_or_else(|| shape_error("attention"))
+    }
+    if out.len() < queries.saturating_sub(1) * n + n
+        || blocked.is_some_and(|b| b.len() < queries * keys)
+    {
+        return Err(shape_error("attention"));
+    }
+    // every head's scores, `[heads, queries, keys]`, then one softmax over all
+    let mut kt = vec![0.0f32; dh * keys];
+    let mut sc = vec![0.0f32; heads * queries * keys];
+    for h in 0..heads {
+        let o = h * dh;
+        for j in 0..keys {
+            for (d, kv) in row(k, j, o, dh)?.iter().enumerate() {
+                kt[d * keys + j] = *kv;
+            }
+        }
+        for i in 0..queries {
+            let s = &mut sc[(h * queries + i) * keys..(h * queries + i + 1) * keys];
+            for (d, qv) in row(q, i, o, dh)?.iter().enumerate() {
+                for (sv, kv) in s.iter_mut().zip(&kt[d * keys..(d + 1) * keys]) {
+                    *sv += qv * kv;
+                }
+            }
+        }
+    }
+    softmax_rows(&mut sc, keys, queries, blocked, scale);
+    for h in 0..heads {
+        let o = h * dh;
+        for i in 0..queries {
+            let s = &sc[(h * queries + i) * keys..(h * queries + i + 1) * keys];
+            let dst = &mut out[i * n + o..i * n + o + dh];
+            dst.fill(0.0);
+            for (j, p) in s.iter().enumerate() {
+                for (dv, vv) in dst.iter_mut().zip(row(v, j, o, dh)?) {
+                    *dv += p * vv;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// [`softmax_row`] over every row of `sc` (rows of `keys`; row `r` masked
+/// by row `r % queries` of `blocked`), with the same arithmetic, in passes
+/// over the whole block: the exponentials of many short rows then run as
+/// one long vectorised loop instead of one short loop per row.
+fn softmax_rows(sc: &mut [f32], keys: usize, queries: usize, blocked: Option<&[bool]>, scale: f32) {
+    if keys == 0 || queries == 0 {
+        return;
+    }
+    for (r, row) in sc.chunks_exact_mut(keys).enumerate() {
+        match blocked {
+            Some(b) => {
+                let i = r % queries;
+                for (s, &bl) in row.iter_mut().zip(&b[i * keys..(i + 1) * keys]) {
+                    *s = if bl { f32::NEG_INFINITY } else { *s * scale };
+                }
+            }
+            None => row.iter_mut().for_each(|s| *s *= scale),
+        }
+    }
+    // each row less its largest score (-inf stays -inf; a fully blocked
+    // row is left at -inf)
+    let mut empty = vec![false; sc.len() / keys];
+    for (row, e) in sc.chunks_exact_mut(keys).zip(empty.iter_mut()) {
+        let max = row.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+        *e = max == f32::NEG_INFINITY;
+        if !*e {
+            row.iter_mut().for_each(|s| *s -= max);
+        }
+    }
+    for s in sc.iter_mut() {
+        let e = exp(*s);
+        *s = if *s == f32::NEG_INFINITY { 0.0 } else { e };
+    }
+    for (row, e) in sc.chunks_exact_mut(keys).zip(&empty) {
+        if *e {
+            row.fill(0.0);
+            continue;
+        }
+        let mut sum = 0.0;
+        for s in row.iter() {
+            sum += s;
+        }
+        row.iter_mut().for_each(|s| *s /= sum);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_attention_equals_the_products() {
+        // 3 queries against 5 keys, 2 heads of 4, strided operands, one
+        // fully blocked row, one row with a single key
+        let (queries, keys, n, heads) = (3, 5, 8, 2);
+        let val = |i: usize, f: f32| ((i as f32) * f).sin();
+        let q: Vec<f32> = (0..queries * 11).map(|i| val(i, 0.37)).collect();
+        let k: Vec<f32> = (0..keys * 9).map(|i| val(i, 0.53)).collect();
+        let v: Vec<f32> = (0..keys * 10).map(|i| val(i, 0.71)).collect();
+        let mut blocked = vec![false; queries * keys];
+        blocked[keys..2 * keys].fill(true);
+        for j in 1..keys {
+            blocked[2 * keys + j] = true;
+        }
+        let scale = 0.5;
+        for mask in [None, Some(&blocked[..])] {
+            let (mut a, mut b) = (vec![9.0; queries * n], vec![7.0; queries * n]);
+            let ops = Operands {
+                q: (&q, 11),
+                k: (&k, 9),
+                v: (&v, 10),
+                queries,
+                keys,
+                n,
+                heads,
+                blocked: mask,
+                scale,
+            };
+            attend_small(&mut a, &ops).unwrap();
+            attend_products(&mut b, &ops).unwrap();
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-6, "{a:?}\n{b:?}");
+            }
+            if mask.is_some() {
+                assert!(
+                    a[n..2 * n].iter().all(|&x| x == 0.0),
+                    "a blocked row is zero"
+                );
+                assert_eq!(a[2 * n..2 * n + 4], v[..4], "one key: its value");
+            }
+        }
+        // an output too short for the queries is an error, not a panic
+        let mut short = vec![0.0; n];
+        let ops = Operands {
+            q: (&q, 11),
+            k: (&k, 9),
+            v: (&v, 10),
+            queries,
+            keys,
+            n,
+            heads,
+            blocked: None,
+            scale,
+        };
+        assert!(attend_small(&mut short, &ops).is_err());
+        assert!(attend_products(&mut short, &ops).is_err());
+        // heads enough for the products path to run them over the threads
+        let (queries, keys, n, heads) = (40, 60, 768, 12);
+        assert!(queries * keys * n >= PARALLEL_OPS / 4);
+        let q: Vec<f32> = (0..queries * n).map(|i| val(i, 0.37)).collect();
+        let k: Vec<f32> = (0..keys * n).map(|i| val(i, 0.53)).collect();
+        let v: Vec<f32> = (0..keys * n).map(|i| val(i, 0.71)).collect();
+        let blocked: Vec<bool> = (0..queries * keys).map(|i| i % 7 == 3).collect();
+        let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
+        let ops = Operands {
+            q: (&q, n),
+            k: (&k, n),
+            v: (&v, n),
+            queries,
+            keys,
+            n,
+            heads,
+            blocked: Some(&blocked[..]),
+            scale,
+        };
+        attend_small(&mut a, &ops).unwrap();
+        attend_products(&mut b, &ops).unwrap();
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-5, "{worst}");
+    }
+}

@@ -1,0 +1,153 @@
+//! Splitting a generation pass over two threads: the rows each thread
+//! runs, how they hand each other the keys and values, and the barrier they
+//! meet at once per layer.
+
+use super::gemm::PARALLEL_OPS;
+use crate::error::{Result, RuntimeError};
+
+/// The rows `r0..r1` of a pass's `b q` rows that one thread runs, and the
+/// pass's shape.
+#[derive(Clone, Copy)]
+pub(super) struct Rows {
+    pub r0: usize,
+    pub r1: usize,
+    pub b: usize,
+    pub q: usize,
+}
+
+impl Rows {
+    /// The runs of these rows inside one batch entry: `(batch, first, last)`
+    /// with `first..last` the query indices inside the entry's `q`.
+    pub fn by_batch(self) -> impl Iterator<Item = (usize, usize, usize)> {
+        let q = self.q.max(1);
+        (self.r0 / q..self.r1.div_ceil(q).min(self.b)).map(move |bi| {
+            let first = self.r0.max(bi * q) - bi * q;
+            let last = self.r1.min((bi + 1) * q) - bi * q;
+            (bi, first, last)
+        })
+    }
+}
+
+/// How a thread's `qkv` rows `[r1 - r0, 3n]` become the whole pass's
+/// `[b q, 3n]`: as they are on one thread, handed over on two.
+pub(super) type Exchange<'a> = dyn FnMut(Vec<f32>) -> Result<Vec<f32>> + 'a;
+
+/// A barrier for the two threads of a split pass that spins (a pass waits
+/// once per layer, a few microseconds apart, where a futex wake-up would cost
+/// as much as the layer), yielding after a while, and that a thread leaving
+/// early (an error, a panic) releases for good.
+pub(super) struct SpinBarrier {
+    arrived: std::sync::atomic::AtomicUsize,
+    generation: std::sync::atomic::AtomicUsize,
+    poisoned: std::sync::atomic::AtomicBool,
+    threads: usize,
+}
+
+impl SpinBarrier {
+    pub fn new(threads: usize) -> Self {
+        SpinBarrier {
+            arrived: 0.into(),
+            generation: 0.into(),
+            poisoned: false.into(),
+            threads,
+        }
+    }
+
+    /// Waits for every thread; an error once a thread has left early.
+    pub fn wait(&self) -> Result<()> {
+        use std::sync::atomic::Ordering::{AcqRel, Acquire, Release};
+        let generation = self.generation.load(Acquire);
+        if self.arrived.fetch_add(1, AcqRel) + 1 == self.threads {
+            self.arrived.store(0, Release);
+            self.generation.fetch_add(1, Release);
+            return Ok(());
+        }
+        let mut spins = 0u32;
+        while self.generation.load(Acquire) == generation {
+            if self.poisoned.load(Acquire) {
+                return Err(RuntimeError::Input(PARTNER_LEFT.into()));
+            }
+            if spins < 1 << 16 {
+                spins += 1;
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether `e` is the error [`SpinBarrier::wait`] gives a thread whose
+    /// partner left.
+    pub fn left_first(&self, e: &RuntimeError) -> bool {
+        matches!(e, RuntimeError::Input(m) if m == PARTNER_LEFT)
+    }
+
+    fn poison(&self) {
+        self.poisoned
+            .store(true, std::sync::atomic::Ordering::Release);
+    }
+}
+
+const PARTNER_LEFT: &str = "the other thread of a generation pass stopped";
+
+/// Poisons the barrier when its thread leaves without disarming it (an
+/// error or a panic), so the other thread does not wait for ever.
+pub(super) struct LeaveGuard<'a>(pub &'a SpinBarrier, pub bool);
+
+impl Drop for LeaveGuard<'_> {
+    fn drop(&mut self) {
+        if !self.1 {
+            self.0.poison();
+        }
+    }
+}
+
+/// Whether a pass of `rows` rows splits over two threads (each running
+/// the whole stack on half the rows, handing each other the keys once per
+/// layer): when rayon has two threads or more, there are rows for both,
+/// and every product of the layers is small enough that it would run on
+/// one thread anyway ([`PARALLEL_OPS`]), so the split does not compete with
+/// the pool. Batch-1 Push-T generation (6 and 20 rows of width 64) splits;
+/// ALOHA's 101 rows of width 512 split each product over the pool instead.
+pub(super) fn split_rows(rows: usize, widest: usize, dim: usize) -> bool {
+    rows >= 4
+        && rayon::current_num_threads() >= 2
+        && rows.saturating_mul(widest).saturating_mul(dim) < PARALLEL_OPS
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spin_barrier_orders_rounds_and_releases_when_a_thread_leaves() {
+        let barrier = SpinBarrier::new(2);
+        let log = std::sync::Mutex::new(Vec::new());
+        std::thread::scope(|s| {
+            for _ in 0..2 {
+                let (barrier, log) = (&barrier, &log);
+                s.spawn(move || {
+                    for round in 0..200 {
+                        log.lock().unwrap().push(round);
+                        barrier.wait().unwrap();
+                    }
+                });
+            }
+        });
+        // nobody starts round r + 1 before both finished round r
+        let log = log.into_inner().unwrap();
+        assert!(
+            log.chunks(2).enumerate().all(|(r, c)| c == [r, r]),
+            "{log:?}"
+        );
+        let barrier = SpinBarrier::new(2);
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                let _guard = LeaveGuard(&barrier, false); // leaves early
+            });
+            let e = barrier.wait().unwrap_err();
+            assert!(barrier.left_first(&e), "{e}");
+        });
+    }
+}
