@@ -75,14 +75,14 @@ use crate::model::{BLOCK_LN_EPS, Block, Contexts, MODEL_LN_EPS};
 use crate::policy::{GenerateOptions, Generated, Pass, PassRunner, Policy};
 use crate::spec::ProgramPlan;
 use arpc_compiler::spec::{FeatureMap, Head};
-use attention::{attend, softmax_row};
+use attention::{attend, softmax_rows};
 use burn::module::Param;
 use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, LayerNorm, Linear};
 use burn::prelude::*;
 use gemm::{Mat, matmul};
 use rayon::prelude::*;
-use split::{Exchange, LeaveGuard, Rows, SpinBarrier, split_rows};
+use split::{Exchange, Rows, run_split, split_rows};
 use std::collections::HashMap;
 
 /// A tensor's values as `f32`.
@@ -260,35 +260,34 @@ fn silu(x: &mut [f32]) {
 /// Lanes of the reductions below: one AVX-512 register of `f32`.
 const LANES: usize = 16;
 
-/// `fold` over `x` in [`LANES`] interleaved partial results, combined at the
-/// end: a float reduction in order is one long dependency chain the compiler
+/// `Σ f(x_i)` in [`LANES`] interleaved partial sums, combined pairwise at
+/// the end: a float sum in order is one long dependency chain the compiler
 /// may not reorder, so it runs at one add per latency; these run a vector
 /// add per cycle. The result differs from the in-order sum by rounding only.
 #[inline]
-fn reduce(x: &[f32], init: f32, fold: impl Fn(f32, f32) -> f32) -> f32 {
-    let mut acc = [init; LANES];
+fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; LANES];
     let chunks = x.chunks_exact(LANES);
-    let tail = chunks.remainder().iter().fold(init, |a, &v| fold(a, v));
+    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
     for c in chunks {
         for i in 0..LANES {
-            acc[i] = fold(acc[i], c[i]);
+            acc[i] += f(c[i]);
         }
     }
-    // the lanes pairwise (a tree the compiler unrolls into shuffles)
     let mut width = LANES;
     while width > 1 {
         width /= 2;
         for i in 0..width {
-            acc[i] = fold(acc[i], acc[i + width]);
+            acc[i] += acc[i + width];
         }
     }
-    fold(acc[0], tail)
+    acc[0] + tail
 }
 
-/// `Σ x` (see [`reduce`]).
+/// `Σ x` (see [`lane_sum`]).
 #[inline]
 pub(crate) fn sum_of(x: &[f32]) -> f32 {
-    reduce(x, 0.0, |a, v| a + v)
+    lane_sum(x, |v| v)
 }
 
 /// The mean and the (biased) variance of a row.
@@ -296,19 +295,7 @@ pub(crate) fn sum_of(x: &[f32]) -> f32 {
 pub(crate) fn mean_var(row: &[f32]) -> (f32, f32) {
     let n = row.len().max(1) as f32;
     let mean = sum_of(row) / n;
-    let mut acc = [0.0f32; LANES];
-    let chunks = row.chunks_exact(LANES);
-    let tail: f32 = chunks
-        .remainder()
-        .iter()
-        .map(|v| (v - mean) * (v - mean))
-        .sum();
-    for c in chunks {
-        for i in 0..LANES {
-            acc[i] += (c[i] - mean) * (c[i] - mean);
-        }
-    }
-    (mean, (sum_of(&acc) + tail) / n)
+    (mean, lane_sum(row, |v| (v - mean) * (v - mean)) / n)
 }
 
 /// The AdaLN modulation of a block: per row `6 n` values, chunks shift,
@@ -1092,6 +1079,9 @@ impl Heatmap {
 /// A policy's weights as plain buffers, for generation on the CPU.
 pub struct CpuEngine {
     dim: usize,
+    /// The widest input or output of the blocks' linear layers (whether a
+    /// pass splits over two threads, see [`split_rows`]).
+    widest: usize,
     blocks: Vec<EngineBlock>,
     /// The LayerNorm after each block, when every block is normalised.
     layer_norms: Vec<Norm>,
@@ -1133,8 +1123,20 @@ impl CpuEngine {
                 None => None,
             });
         }
+        let widest = blocks
+            .iter()
+            .flat_map(|b| {
+                [&b.c_attn, &b.c_proj, &b.fc1, &b.fc2]
+                    .into_iter()
+                    .chain(b.adaln.as_ref())
+                    .chain(b.cross.iter().flat_map(|c| [&c.q, &c.kv, &c.proj]))
+                    .map(|l| l.dout.max(l.din))
+            })
+            .max()
+            .unwrap_or(0);
         Ok(CpuEngine {
             dim: policy.spec.dim,
+            widest,
             blocks,
             layer_norms,
             final_ln,
@@ -1187,21 +1189,6 @@ struct Session<'e> {
 }
 
 impl CpuEngine {
-    /// The widest output of the blocks' linear layers.
-    fn widest(&self) -> usize {
-        self.blocks
-            .iter()
-            .flat_map(|b| {
-                [&b.c_attn, &b.c_proj, &b.fc1, &b.fc2]
-                    .into_iter()
-                    .chain(b.adaln.as_ref())
-                    .chain(b.cross.iter().flat_map(|c| [&c.q, &c.kv, &c.proj]))
-                    .map(|l| l.dout.max(l.din))
-            })
-            .max()
-            .unwrap_or(0)
-    }
-
     /// One block over the rows `rows` of a pass, in place on `x` (those
     /// rows, `[r1 - r0, n]`). Self-attention needs every row's keys:
     /// `exchange` turns this thread's `qkv` into the pass's. Returns the
@@ -1406,59 +1393,17 @@ impl Session<'_> {
             b,
             q,
         };
-        let (x, kept) = if split_rows(rows, e.widest(), n) {
+        let (x, kept) = if split_rows(rows, e.widest, n) {
             let half = rows / 2;
-            let barrier = SpinBarrier::new(2);
-            let slots: [[std::sync::Mutex<Vec<f32>>; 2]; 2] = Default::default();
-            let panicked = || RuntimeError::Input("a generation thread panicked".into());
-            let lock = |m: &std::sync::Mutex<Vec<f32>>| {
-                m.lock().map(|g| g.clone()).map_err(|_| panicked())
-            };
-            let halves = [
-                std::sync::Mutex::new(x[..half * n].to_vec()),
-                std::sync::Mutex::new(x[half * n..].to_vec()),
-            ];
-            let run = |me: usize| -> Result<(Vec<f32>, Vec<Vec<f32>>)> {
-                let mut guard = LeaveGuard(&barrier, false);
-                let mut x = std::mem::take(&mut *halves[me].lock().map_err(|_| panicked())?);
-                let mut layer = 0usize;
-                let mut exchange = |own: Vec<f32>| -> Result<Vec<f32>> {
-                    let parity = layer % 2;
-                    layer += 1;
-                    *slots[me][parity].lock().map_err(|_| panicked())? = own;
-                    barrier.wait()?;
-                    Ok([lock(&slots[0][parity])?, lock(&slots[1][parity])?].concat())
-                };
+            run_split(x, half * n, |me, x, exchange| {
                 let r = if me == 0 {
                     Rows { r1: half, ..all }
                 } else {
                     Rows { r0: half, ..all }
                 };
                 let pass = (blocked, keys, keep_qkv && me == 0);
-                let out = e.stack(layers, &mut x, r, pass, caches, cross, &mut exchange);
-                guard.1 = out.is_ok();
-                out.map(|kept| (x, kept))
-            };
-            // on rayon's own threads (the first two of the pool; others
-            // return at once), so the halves never wait for a core that a
-            // pool thread holds
-            let mut parts = rayon::broadcast(|ctx| (ctx.index() < 2).then(|| run(ctx.index())))
-                .into_iter()
-                .flatten();
-            let (Some(a), Some(b)) = (parts.next(), parts.next()) else {
-                return Err(shape_error("pass"));
-            };
-            // the first thread to fail names the problem; the other only
-            // saw it leave
-            let ((mut xa, kept), (xb, _)) = match (a, b) {
-                (Ok(a), Ok(b)) => (a, b),
-                (Err(e), Ok(_)) | (Ok(_), Err(e)) => return Err(e),
-                (Err(ea), Err(eb)) => {
-                    return Err(if barrier.left_first(&ea) { eb } else { ea });
-                }
-            };
-            xa.extend_from_slice(&xb);
-            (xa, kept)
+                e.stack(layers, x, r, pass, caches, cross, exchange)
+            })?
         } else {
             let mut x = x;
             let mut exchange = |own: Vec<f32>| -> Result<Vec<f32>> { Ok(own) };

@@ -190,6 +190,28 @@ fn small_pusht() -> Policy {
 
 /// The CPU engine generates what burn does: the same passes, values to
 /// 1e-4 and log-probabilities to 1e-3.
+/// The small Push-T policy, its CPU engine and main program, and a prompt
+/// (control tokens of random values) with random contexts at `batch`.
+fn small_pusht_prompt(
+    batch: usize,
+    seed: u64,
+) -> (
+    Policy,
+    arpc_runtime::CpuEngine,
+    ProgramPlan,
+    Tensor<3>,
+    arpc_runtime::Contexts,
+) {
+    let device = device();
+    let p = small_pusht();
+    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+    let plan = p.plan(0).unwrap();
+    let values = random_values(&p, &plan, batch, &mut Rng::new(seed), &device);
+    let ctx = random_contexts(&p, batch, &device);
+    let prompt = prompt_of(&plan, &values);
+    (p, engine, plan, prompt, ctx)
+}
+
 fn assert_engine_matches_burn(
     label: &str,
     p: &Policy,
@@ -263,14 +285,7 @@ fn cpu_engine_generation_equals_burn() {
 #[test]
 fn concurrent_generations_share_the_pool() {
     let _rng = shared_rng();
-    let device = device();
-    let p = small_pusht();
-    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
-    let plan = p.plan(0).unwrap();
-    let mut rng = Rng::new(21);
-    let values = random_values(&p, &plan, 1, &mut rng, &device);
-    let ctx = random_contexts(&p, 1, &device);
-    let prompt = prompt_of(&plan, &values);
+    let (p, engine, plan, prompt, ctx) = small_pusht_prompt(1, 21);
     let opts = GenerateOptions::default();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(2)
@@ -310,14 +325,7 @@ fn concurrent_generations_share_the_pool() {
 #[test]
 fn cpu_engine_folded_heatmap_equals_burn() {
     let _rng = shared_rng();
-    let device = device();
-    let p = small_pusht();
-    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
-    let plan = p.plan(0).unwrap();
-    let mut rng = Rng::new(9);
-    let values = random_values(&p, &plan, 8, &mut rng, &device);
-    let ctx = random_contexts(&p, 8, &device);
-    let prompt = prompt_of(&plan, &values);
+    let (p, engine, plan, prompt, ctx) = small_pusht_prompt(8, 9);
     for seed in [None, Some(3)] {
         let opts = GenerateOptions {
             seed,

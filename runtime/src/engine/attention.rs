@@ -8,36 +8,6 @@ use super::{exp, mm, shape_error};
 use crate::error::Result;
 use rayon::prelude::*;
 
-/// The softmax of one row of scores in place, `-inf` where blocked; a fully
-/// blocked row gives zeros (as burn's fused attention does).
-pub(crate) fn softmax_row(row: &mut [f32], blocked: Option<&[bool]>, scale: f32) {
-    let mut max = f32::NEG_INFINITY;
-    for (j, s) in row.iter_mut().enumerate() {
-        if blocked.is_some_and(|b| b[j]) {
-            *s = f32::NEG_INFINITY;
-        } else {
-            *s *= scale;
-            max = max.max(*s);
-        }
-    }
-    if max == f32::NEG_INFINITY {
-        row.fill(0.0);
-        return;
-    }
-    let mut sum = 0.0;
-    for s in row.iter_mut() {
-        *s = if *s == f32::NEG_INFINITY {
-            0.0
-        } else {
-            exp(*s - max)
-        };
-        sum += *s;
-    }
-    for s in row.iter_mut() {
-        *s /= sum;
-    }
-}
-
 /// Scaled dot-product attention of `q` queries against `keys` keys, every
 /// head, into `out` (`[q, n]` rows). `q`, `k`, `v` are strided row views of
 /// width `n`; `blocked` is `[q, keys]` (`true` = masked out); a fully blocked
@@ -59,9 +29,6 @@ pub(super) fn attend(
 ) -> Result<()> {
     let dh = n / heads;
     let scale = 1.0 / (dh as f32).sqrt();
-    if blocked.is_some_and(|b| b.len() < queries * keys) {
-        return Err(shape_error("attention mask"));
-    }
     let ops = Operands {
         q,
         k,
@@ -129,7 +96,7 @@ fn attend_products(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
             },
             false,
         )?;
-        softmax_rows(&mut scores, keys, queries, ops.blocked, ops.scale);
+        softmax_rows(&mut scores, keys, queries, ops.blocked, ops.scale)?;
         let mut oh = vec![0.0f32; queries * dh];
         mm(
             "attention output",
@@ -195,9 +162,7 @@ fn attend_small(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
         m.0.get(i * m.1 + o..i * m.1 + o + dh)
             .ok_or_else(|| shape_error("attention"))
     }
-    if out.len() < queries.saturating_sub(1) * n + n
-        || blocked.is_some_and(|b| b.len() < queries * keys)
-    {
+    if out.len() < queries.saturating_sub(1) * n + n {
         return Err(shape_error("attention"));
     }
     // every head's scores, `[heads, queries, keys]`, then one softmax over all
@@ -219,7 +184,7 @@ fn attend_small(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
             }
         }
     }
-    softmax_rows(&mut sc, keys, queries, blocked, scale);
+    softmax_rows(&mut sc, keys, queries, blocked, scale)?;
     for h in 0..heads {
         let o = h * dh;
         for i in 0..queries {
@@ -236,13 +201,26 @@ fn attend_small(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
     Ok(())
 }
 
-/// [`softmax_row`] over every row of `sc` (rows of `keys`; row `r` masked
-/// by row `r % queries` of `blocked`), with the same arithmetic, in passes
-/// over the whole block: the exponentials of many short rows then run as
-/// one long vectorised loop instead of one short loop per row.
-fn softmax_rows(sc: &mut [f32], keys: usize, queries: usize, blocked: Option<&[bool]>, scale: f32) {
+/// The softmax of every row of `sc` in place (rows of `keys`; row `r`
+/// masked by row `r % queries` of `blocked`, `true` = masked out, `-inf`
+/// there); a fully blocked row gives zeros, as burn's fused attention does.
+/// Each step runs as one pass over the whole block (scale and mask, less
+/// the row's largest score, the exponentials, the sums in order, the
+/// division), so the exponentials of many short rows run as one long
+/// vectorised loop. Generation's attention and the training engine's
+/// share it.
+pub(crate) fn softmax_rows(
+    sc: &mut [f32],
+    keys: usize,
+    queries: usize,
+    blocked: Option<&[bool]>,
+    scale: f32,
+) -> Result<()> {
     if keys == 0 || queries == 0 {
-        return;
+        return Ok(());
+    }
+    if blocked.is_some_and(|b| b.len() < queries * keys) {
+        return Err(shape_error("attention mask"));
     }
     for (r, row) in sc.chunks_exact_mut(keys).enumerate() {
         match blocked {
@@ -280,6 +258,7 @@ fn softmax_rows(sc: &mut [f32], keys: usize, queries: usize, blocked: Option<&[b
         }
         row.iter_mut().for_each(|s| *s /= sum);
     }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -300,20 +279,20 @@ mod tests {
         for j in 1..keys {
             blocked[2 * keys + j] = true;
         }
-        let scale = 0.5;
+        let ops = |blocked| Operands {
+            q: (&q, 11),
+            k: (&k, 9),
+            v: (&v, 10),
+            queries,
+            keys,
+            n,
+            heads,
+            blocked,
+            scale: 0.5,
+        };
         for mask in [None, Some(&blocked[..])] {
             let (mut a, mut b) = (vec![9.0; queries * n], vec![7.0; queries * n]);
-            let ops = Operands {
-                q: (&q, 11),
-                k: (&k, 9),
-                v: (&v, 10),
-                queries,
-                keys,
-                n,
-                heads,
-                blocked: mask,
-                scale,
-            };
+            let ops = ops(mask);
             attend_small(&mut a, &ops).unwrap();
             attend_products(&mut b, &ops).unwrap();
             for (x, y) in a.iter().zip(&b) {
@@ -329,19 +308,13 @@ mod tests {
         }
         // an output too short for the queries is an error, not a panic
         let mut short = vec![0.0; n];
-        let ops = Operands {
-            q: (&q, 11),
-            k: (&k, 9),
-            v: (&v, 10),
-            queries,
-            keys,
-            n,
-            heads,
-            blocked: None,
-            scale,
-        };
-        assert!(attend_small(&mut short, &ops).is_err());
-        assert!(attend_products(&mut short, &ops).is_err());
+        assert!(attend_small(&mut short, &ops(None)).is_err());
+        assert!(attend_products(&mut short, &ops(None)).is_err());
+        // so is a mask too short for them
+        let mut out = vec![0.0; queries * n];
+        let cut = Some(&blocked[..keys]);
+        assert!(attend_small(&mut out, &ops(cut)).is_err());
+        assert!(attend_products(&mut out, &ops(cut)).is_err());
         // heads enough for the products path to run them over the threads
         let (queries, keys, n, heads) = (40, 60, 768, 12);
         assert!(queries * keys * n >= PARALLEL_OPS / 4);
@@ -359,7 +332,7 @@ mod tests {
             n,
             heads,
             blocked: Some(&blocked[..]),
-            scale,
+            scale: 0.5,
         };
         attend_small(&mut a, &ops).unwrap();
         attend_products(&mut b, &ops).unwrap();

@@ -25,7 +25,7 @@
 use super::gemm::Mat;
 use super::{
     GATE_ATTN, GATE_MLP, SHIFT_ATTN, SHIFT_MLP, add_residual, dot, exp, gelu_tanh, mean_var, mm,
-    modulate, param, shape_error, silu, softmax_row, sum_of,
+    modulate, param, shape_error, silu, softmax_rows, sum_of,
 };
 use crate::error::{Result, RuntimeError};
 use crate::model::{BLOCK_LN_EPS, Block, Cct, MODEL_LN_EPS};
@@ -405,9 +405,7 @@ fn attn_forward(
             },
             false,
         )?;
-        for (i, row) in ph.chunks_exact_mut(sk).enumerate() {
-            softmax_row(row, blocked.map(|b| &b[i * sk..(i + 1) * sk]), scale);
-        }
+        softmax_rows(ph, sk, sq, blocked, scale)?;
         let probs: &[f32] = if pmask.is_empty() {
             ph
         } else {

@@ -4,6 +4,7 @@
 
 use super::gemm::PARALLEL_OPS;
 use crate::error::{Result, RuntimeError};
+use std::sync::Mutex;
 
 /// The rows `r0..r1` of a pass's `b q` rows that one thread runs, and the
 /// pass's shape.
@@ -36,7 +37,7 @@ pub(super) type Exchange<'a> = dyn FnMut(Vec<f32>) -> Result<Vec<f32>> + 'a;
 /// once per layer, a few microseconds apart, where a futex wake-up would cost
 /// as much as the layer), yielding after a while, and that a thread leaving
 /// early (an error, a panic) releases for good.
-pub(super) struct SpinBarrier {
+struct SpinBarrier {
     arrived: std::sync::atomic::AtomicUsize,
     generation: std::sync::atomic::AtomicUsize,
     poisoned: std::sync::atomic::AtomicBool,
@@ -44,7 +45,7 @@ pub(super) struct SpinBarrier {
 }
 
 impl SpinBarrier {
-    pub fn new(threads: usize) -> Self {
+    fn new(threads: usize) -> Self {
         SpinBarrier {
             arrived: 0.into(),
             generation: 0.into(),
@@ -54,7 +55,7 @@ impl SpinBarrier {
     }
 
     /// Waits for every thread; an error once a thread has left early.
-    pub fn wait(&self) -> Result<()> {
+    fn wait(&self) -> Result<()> {
         use std::sync::atomic::Ordering::{AcqRel, Acquire, Release};
         let generation = self.generation.load(Acquire);
         if self.arrived.fetch_add(1, AcqRel) + 1 == self.threads {
@@ -77,12 +78,6 @@ impl SpinBarrier {
         Ok(())
     }
 
-    /// Whether `e` is the error [`SpinBarrier::wait`] gives a thread whose
-    /// partner left.
-    pub fn left_first(&self, e: &RuntimeError) -> bool {
-        matches!(e, RuntimeError::Input(m) if m == PARTNER_LEFT)
-    }
-
     fn poison(&self) {
         self.poisoned
             .store(true, std::sync::atomic::Ordering::Release);
@@ -91,9 +86,15 @@ impl SpinBarrier {
 
 const PARTNER_LEFT: &str = "the other thread of a generation pass stopped";
 
+/// Whether `e` is the error [`SpinBarrier::wait`] gives a thread whose
+/// partner left.
+fn partner_left(e: &RuntimeError) -> bool {
+    matches!(e, RuntimeError::Input(m) if m == PARTNER_LEFT)
+}
+
 /// Poisons the barrier when its thread leaves without disarming it (an
 /// error or a panic), so the other thread does not wait for ever.
-pub(super) struct LeaveGuard<'a>(pub &'a SpinBarrier, pub bool);
+struct LeaveGuard<'a>(&'a SpinBarrier, bool);
 
 impl Drop for LeaveGuard<'_> {
     fn drop(&mut self) {
@@ -101,6 +102,61 @@ impl Drop for LeaveGuard<'_> {
             self.0.poison();
         }
     }
+}
+
+/// Runs `work` on two of rayon's threads (the first two of the pool; others
+/// return at once, so the halves never wait for a core a pool thread
+/// holds): thread `me` on its part of `x` (`0..at`, then `at..`), the two
+/// handing each other their `qkv` rows through the [`Exchange`] each gets,
+/// once per layer at a [`SpinBarrier`]. Returns both parts joined and
+/// thread 0's result; the first thread to fail names the problem (the
+/// other only saw it leave).
+pub(super) fn run_split<R: Send>(
+    x: Vec<f32>,
+    at: usize,
+    work: impl Fn(usize, &mut Vec<f32>, &mut Exchange<'_>) -> Result<R> + Sync,
+) -> Result<(Vec<f32>, R)> {
+    let barrier = SpinBarrier::new(2);
+    // each thread's rows, by layer parity: a thread writes its slot of one
+    // parity while its partner may still read the other's
+    let slots: [[Mutex<Vec<f32>>; 2]; 2] = Default::default();
+    let panicked = || RuntimeError::Input("a generation thread panicked".into());
+    let mut x = x;
+    let tail = x.split_off(at.min(x.len()));
+    let parts = [Mutex::new(x), Mutex::new(tail)];
+    let run = |me: usize| -> Result<(Vec<f32>, R)> {
+        let mut guard = LeaveGuard(&barrier, false);
+        let mut x = std::mem::take(&mut *parts[me].lock().map_err(|_| panicked())?);
+        let mut layer = 0usize;
+        let mut exchange = |own: Vec<f32>| -> Result<Vec<f32>> {
+            let parity = layer % 2;
+            layer += 1;
+            *slots[me][parity].lock().map_err(|_| panicked())? = own;
+            barrier.wait()?;
+            // both slots locked in one order by both threads
+            let first = slots[0][parity].lock().map_err(|_| panicked())?;
+            let second = slots[1][parity].lock().map_err(|_| panicked())?;
+            Ok([&first[..], &second[..]].concat())
+        };
+        let out = work(me, &mut x, &mut exchange);
+        guard.1 = out.is_ok();
+        out.map(|r| (x, r))
+    };
+    let mut done = rayon::broadcast(|ctx| (ctx.index() < 2).then(|| run(ctx.index())))
+        .into_iter()
+        .flatten();
+    let (Some(a), Some(b)) = (done.next(), done.next()) else {
+        return Err(RuntimeError::Input(
+            "a split pass needs two threads in the pool".into(),
+        ));
+    };
+    let ((mut xa, r), (xb, _)) = match (a, b) {
+        (Ok(a), Ok(b)) => (a, b),
+        (Err(e), Ok(_)) | (Ok(_), Err(e)) => return Err(e),
+        (Err(ea), Err(eb)) => return Err(if partner_left(&ea) { eb } else { ea }),
+    };
+    xa.extend_from_slice(&xb);
+    Ok((xa, r))
 }
 
 /// Whether a pass of `rows` rows splits over two threads (each running
@@ -147,7 +203,7 @@ mod tests {
                 let _guard = LeaveGuard(&barrier, false); // leaves early
             });
             let e = barrier.wait().unwrap_err();
-            assert!(barrier.left_first(&e), "{e}");
+            assert!(partner_left(&e), "{e}");
         });
     }
 }
