@@ -69,6 +69,27 @@ pub(crate) fn heatmap_term(
     upsample::heatmap_term(&w, a, m0, n, h, ww, labels, weights)
 }
 
+/// [`heatmap_term`] from the correlation `corr` (`[N h w, c]`
+/// channels-last), the two first convolutions included
+/// (`upsample::heatmap_term_from_corr`).
+pub(crate) fn heatmap_term_from_corr(
+    up: &ConvUpsample,
+    corr: &[f32],
+    shape: (usize, usize, usize),
+    labels: &[f32],
+    weights: Option<&[f32]>,
+) -> Result<upsample::CorrTermGrads> {
+    let first = upsample::FirstW::new(&conv_w(&up.net_out.c0)?, &conv_w(&up.net_mask.c0)?)?;
+    let w = upsample::UpsamplerW {
+        c2: conv_w(&up.net_out.c2)?,
+        c4: conv_w(&up.net_out.c4)?,
+        mask: conv_w(&up.net_mask.c2)?,
+        r: up.up,
+    };
+    let (n, h, ww) = shape;
+    upsample::heatmap_term_from_corr(&first, &w, corr, n, h, ww, labels, weights)
+}
+
 use crate::error::{Result, RuntimeError};
 use crate::heads::{ConvUpsample, CorrProj, Predictor};
 use crate::model::{BLOCK_LN_EPS, Block, Contexts, MODEL_LN_EPS};

@@ -440,23 +440,34 @@ impl Predictor {
         fmap: Tensor<4>,
         batch_stats: bool,
     ) -> (Tensor<4>, Tensor<4>) {
-        let [n, c] = h.dims();
-        if self.attn_with.is_some() && self.corr_proj.is_none() {
+        if self.folded() {
             return (
                 conv_folded(&up.net_out.c0, h.clone(), fmap.clone()),
                 conv_folded(&up.net_mask.c0, h, fmap),
             );
         }
-        // channels-last from here on: [N, h, w, C]
-        let corr = h.reshape([n, 1, 1, c]) * fmap.permute([0, 2, 3, 1]);
-        let corr = match &self.corr_proj {
-            Some(cp) => cp.forward(corr, batch_stats),
-            None => corr,
-        };
+        let corr = self.correlation(h, fmap, batch_stats);
         (
             conv_cl(&up.net_out.c0, corr.clone(), None),
             conv_cl(&up.net_mask.c0, corr, None),
         )
+    }
+
+    /// Whether the token-times-map product folds into the first
+    /// convolutions (a learned map, no correlation projection).
+    fn folded(&self) -> bool {
+        self.attn_with.is_some() && self.corr_proj.is_none()
+    }
+
+    /// The token-times-map correlation, through its projection when there
+    /// is one: `[N, h, w, c]` channels-last.
+    fn correlation(&self, h: Tensor<2>, fmap: Tensor<4>, batch_stats: bool) -> Tensor<4> {
+        let [n, c] = h.dims();
+        let corr = h.reshape([n, 1, 1, c]) * fmap.permute([0, 2, 3, 1]);
+        match &self.corr_proj {
+            Some(cp) => cp.forward(corr, batch_stats),
+            None => corr,
+        }
     }
 
     /// A heatmap head's loss term, `Σ w_n ce_n / max(Σ w, 1)` (the plain
@@ -490,8 +501,7 @@ impl Predictor {
         };
         let fmap = self.feature_map(t, map)?;
         let device = h.device();
-        let (a, m0) = self.first_convs(up, h, fmap, true);
-        let [n, lh, lw, _] = a.dims();
+        let n = h.dims()[0];
         let labels = soft_labels(&target, hh, ww, sigma, &device)?;
         let read = crate::engine::vec_of::<2>;
         let flat = |t: &Tensor<4>| {
@@ -499,24 +509,49 @@ impl Predictor {
             t.clone().reshape([a * b * c, d])
         };
         let wts = weights.map(|w| read(w.reshape([1, n]))).transpose()?;
-        let g = crate::engine::heatmap_term(
-            up,
-            &read(flat(&a))?,
-            &read(flat(&m0))?,
-            (n, lh, lw),
-            &read(labels)?,
-            wts.as_deref(),
-        )?;
         let inner = device.clone().inner();
         let like4 = |v: Vec<f32>, t: &Tensor<4>| {
             Tensor::<4>::from_data(TensorData::new(v, t.dims()), &inner)
         };
-        let mut lin = (a.clone() * like4(g.da, &a)).sum() + (m0.clone() * like4(g.dm0, &m0)).sum();
+        // the linear surrogate: Σ input · d term / d input over what burn
+        // differentiates further, plus Σ weight · gradient
+        let (mut lin, g, first) = if self.folded() {
+            let (a, m0) = self.first_convs(up, h, fmap, true);
+            let [_, lh, lw, _] = a.dims();
+            let mut g = crate::engine::heatmap_term(
+                up,
+                &read(flat(&a))?,
+                &read(flat(&m0))?,
+                (n, lh, lw),
+                &read(labels)?,
+                wts.as_deref(),
+            )?;
+            let lin = (a.clone() * like4(std::mem::take(&mut g.da), &a)).sum()
+                + (m0.clone() * like4(std::mem::take(&mut g.dm0), &m0)).sum();
+            (lin, g, None)
+        } else {
+            // the first convolutions run on the engine too
+            let corr = self.correlation(h, fmap, true);
+            let [_, lh, lw, _] = corr.dims();
+            let g = crate::engine::heatmap_term_from_corr(
+                up,
+                &read(flat(&corr))?,
+                (n, lh, lw),
+                &read(labels)?,
+                wts.as_deref(),
+            )?;
+            let lin = (corr.clone() * like4(g.dcorr, &corr)).sum();
+            (lin, g.term, Some((g.out_c0, g.mask_c0)))
+        };
+        let firsts = first.map(|(o, m)| [(&up.net_out.c0, o), (&up.net_mask.c0, m)]);
         for (conv, crate::engine::ConvGrads { m: gw, b: gb }) in [
             (&up.net_out.c2, g.c2),
             (&up.net_out.c4, g.c4),
             (&up.net_mask.c2, g.mask),
-        ] {
+        ]
+        .into_iter()
+        .chain(firsts.into_iter().flatten())
+        {
             let w = conv.weight.val();
             lin = lin + (w.clone() * like4(gw, &w)).sum();
             if let Some(b) = &conv.bias {

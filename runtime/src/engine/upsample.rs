@@ -268,10 +268,134 @@ pub(crate) struct TermGrads {
     pub mask: ConvG,
 }
 
-/// One cell's convex weights and output: the softmax over the 9 taps of
-/// each of the r² sub-pixels, `[9, r²]`, and `Σ_k s_k t_k`, `[r²]`.
+/// A heatmap head's two first convolutions (`net_out.c0`, `net_mask.c0`:
+/// both `k x k` from the correlation's channels to the hidden width) as one
+/// convolution to twice the hidden width, so both branches share one im2col
+/// and one product, forward and backward.
+pub(crate) struct FirstW {
+    both: ConvW,
+    hidden: usize,
+}
+
+impl FirstW {
+    pub(crate) fn new(out: &ConvW, mask: &ConvW) -> Result<Self> {
+        let (k, cin, hid) = (out.k(), out.cin(), out.cout());
+        if mask.k() != k || mask.cin() != cin || mask.cout() != hid {
+            return Err(shape_error("heatmap head (first convolutions)"));
+        }
+        let mut w = Vec::with_capacity(2 * out.conv.w.len());
+        for (ro, rm) in out
+            .conv
+            .w
+            .chunks_exact(hid)
+            .zip(mask.conv.w.chunks_exact(hid))
+        {
+            w.extend_from_slice(ro);
+            w.extend_from_slice(rm);
+        }
+        let b: Vec<f32> = out.b.iter().chain(&mask.b).copied().collect();
+        Ok(FirstW {
+            both: ConvW {
+                conv: super::Conv {
+                    w,
+                    wt: None,
+                    b: Some(b.clone()),
+                    k,
+                    cin,
+                    cout: 2 * hid,
+                    depthwise: false,
+                },
+                b,
+            },
+            hidden: hid,
+        })
+    }
+
+    /// Splits gradients of the joint convolution (engine layout) into the two
+    /// convolutions' gradients in burn's layout.
+    fn split(&self, g: &ConvG) -> (ConvG, ConvG) {
+        let (hid, rows) = (self.hidden, self.both.k() * self.both.k() * self.both.cin());
+        let half = |lo: usize| {
+            let mut m = Vec::with_capacity(rows * hid);
+            for r in g.m.chunks_exact(2 * hid) {
+                m.extend_from_slice(&r[lo..lo + hid]);
+            }
+            ConvG {
+                m: conv_weights(&m, hid, self.both.cin(), self.both.k()),
+                b: g.b[lo..lo + hid].to_vec(),
+            }
+        };
+        (half(0), half(hid))
+    }
+}
+
+/// What [`heatmap_term_from_corr`] gives: the upsampler's term and
+/// gradients (`term.da` and `term.dm0` emptied: they are the first
+/// convolutions' outputs' gradients, carried on to those below), the first
+/// convolutions' weight gradients (burn's layout) and `d term / d corr`.
+pub(crate) struct CorrTermGrads {
+    pub term: TermGrads,
+    pub out_c0: ConvG,
+    pub mask_c0: ConvG,
+    pub dcorr: Vec<f32>,
+}
+
+/// [`heatmap_term`] from the correlation `corr` (`[N, h, w, c]`
+/// channels-last) through the two first convolutions, run here too (the
+/// heads whose correlation is not folded into their first convolutions:
+/// context maps, correlation projections).
+#[allow(
+    clippy::too_many_arguments,
+    reason = "heatmap_term's arguments and the first convolutions"
+)]
+pub(crate) fn heatmap_term_from_corr(
+    first: &FirstW,
+    up: &UpsamplerW,
+    corr: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+    labels: &[f32],
+    row_weights: Option<&[f32]>,
+) -> Result<CorrTermGrads> {
+    let (px, hid, c) = (n * h * w, first.hidden, first.both.cin());
+    if corr.len() != px * c {
+        return Err(shape_error("heatmap head (correlation)"));
+    }
+    let cols = im2col(corr, h, w, c, first.both.k());
+    let y = first.both.forward(&cols, px, 1.0)?; // [px, 2 hid]
+    let mut a = Vec::with_capacity(px * hid);
+    let mut m0 = Vec::with_capacity(px * hid);
+    for r in y.chunks_exact(2 * hid) {
+        a.extend_from_slice(&r[..hid]);
+        m0.extend_from_slice(&r[hid..]);
+    }
+    drop(y);
+    let mut term = heatmap_term(up, &a, &m0, n, h, w, labels, row_weights)?;
+    drop((a, m0));
+    let mut dy = Vec::with_capacity(px * 2 * hid);
+    for (da, dm) in term.da.chunks_exact(hid).zip(term.dm0.chunks_exact(hid)) {
+        dy.extend_from_slice(da);
+        dy.extend_from_slice(dm);
+    }
+    term.da = Vec::new();
+    term.dm0 = Vec::new();
+    let g = first.both.weight_grads(&cols, &dy, px, 1.0)?;
+    drop(cols);
+    let dcorr = first.both.input_grad(&dy, h, w)?;
+    let (out_c0, mask_c0) = first.split(&g);
+    Ok(CorrTermGrads {
+        term,
+        out_c0,
+        mask_c0,
+        dcorr,
+    })
+}
+
+/// One cell's convex weights: the softmax over the 9 taps of each of the r²
+/// sub-pixels, computed in place of the cell's logits (`[9, r²]`), and the
+/// convex output `Σ_k s_k t_k` (`[r²]`).
 struct CellScratch {
-    s: Vec<f32>,
     oc: Vec<f32>,
     max: Vec<f32>,
     inv: Vec<f32>,
@@ -280,15 +404,15 @@ struct CellScratch {
 impl CellScratch {
     fn new(rr: usize) -> Self {
         CellScratch {
-            s: vec![0.0; 9 * rr],
             oc: vec![0.0; rr],
             max: vec![0.0; rr],
             inv: vec![0.0; rr],
         }
     }
 
-    /// From the cell's logits `l` (`[9, r²]`) and taps `t`.
-    fn forward(&mut self, l: &[f32], t: &[f32]) {
+    /// Turns the cell's logits `l` (`[9, r²]`) into the softmax weights and
+    /// sets `oc` from the taps `t`.
+    fn forward(&mut self, l: &mut [f32], t: &[f32]) {
         let rr = self.oc.len();
         self.max.copy_from_slice(&l[..rr]);
         for k in 1..9 {
@@ -298,13 +422,12 @@ impl CellScratch {
         }
         self.inv.fill(0.0);
         for k in 0..9 {
-            for (((e, v), m), su) in self.s[k * rr..(k + 1) * rr]
+            for ((e, m), su) in l[k * rr..(k + 1) * rr]
                 .iter_mut()
-                .zip(&l[k * rr..(k + 1) * rr])
                 .zip(&self.max)
                 .zip(self.inv.iter_mut())
             {
-                *e = exp(v - m);
+                *e = exp(*e - m);
                 *su += *e;
             }
         }
@@ -313,7 +436,7 @@ impl CellScratch {
         }
         self.oc.fill(0.0);
         for (k, &tk) in t.iter().enumerate().take(9) {
-            for ((e, inv), o) in self.s[k * rr..(k + 1) * rr]
+            for ((e, inv), o) in l[k * rr..(k + 1) * rr]
                 .iter_mut()
                 .zip(&self.inv)
                 .zip(self.oc.iter_mut())
@@ -370,7 +493,9 @@ pub(crate) fn heatmap_term(
     let low = up.c4.conv.forward(&a3, n, h, w)?; // [N, h, w]
     // the convex weights' logits, [N h w, 9 r²] in PyTorch's k r² + ij order
     let mm1: Vec<f32> = m0.iter().map(|v| v.max(0.0)).collect();
-    let logits_m = up.mask.forward(&mm1, px, MASK_SCALE)?;
+    // (the same buffer then holds the softmax weights, then their logits'
+    // gradients: each pass over a cell reads what the last one wrote)
+    let mut logits_m = up.mask.forward(&mm1, px, MASK_SCALE)?;
     // per row: softmax over the 9 taps, convex combination, log-softmax over
     // the image, and the backward down to the taps and the weights' logits
     let count = match row_weights {
@@ -378,20 +503,17 @@ pub(crate) fn heatmap_term(
         None => n.max(1) as f32,
     };
     let mut dlow = vec![0.0; px];
-    let mut dlogits_m = vec![0.0; px * 9 * rr];
     let per_row_loss: Vec<f32> = dlow
         .par_chunks_mut(h * w)
-        .zip(dlogits_m.par_chunks_mut(h * w * 9 * rr))
+        .zip(logits_m.par_chunks_mut(h * w * 9 * rr))
         .enumerate()
-        .map(|(i, (dlow, dlm))| {
+        .map(|(i, (dlow, lm))| {
             let coef = row_weights.map_or(1.0, |wt| wt[i]) / count;
-            let lm = &logits_m[i * h * w * 9 * rr..(i + 1) * h * w * 9 * rr];
             let lo = &low[i * h * w..(i + 1) * h * w];
             let lab = &labels[i * hh * ww..(i + 1) * hh * ww];
             // per cell: the taps, the softmax over them for each of the r²
             // sub-pixels (`[9, r²]` like the logits, so the loops run over
-            // the r² contiguous sub-pixels; recomputed in the backward
-            // rather than kept, so it stays in L1), the convex output
+            // the r² contiguous sub-pixels), the convex output
             let mut taps = vec![0.0f32; h * w * 9];
             let mut out = vec![0.0f32; hh * ww];
             let mut scratch = CellScratch::new(rr);
@@ -407,7 +529,7 @@ pub(crate) fn heatmap_term(
                             0.0
                         };
                     }
-                    scratch.forward(&lm[cell * 9 * rr..(cell + 1) * 9 * rr], t);
+                    scratch.forward(&mut lm[cell * 9 * rr..(cell + 1) * 9 * rr], t);
                     for i in 0..r {
                         let row = (y * r + i) * ww + x * r;
                         out[row..row + r].copy_from_slice(&scratch.oc[i * r..(i + 1) * r]);
@@ -429,26 +551,24 @@ pub(crate) fn heatmap_term(
             // back through the convex combination (d out / d logit_k =
             // s_k (t_k - out)) and onto the taps
             let mut dc = vec![0.0f32; rr];
+            let mut oc = vec![0.0f32; rr];
             for y in 0..h {
                 for x in 0..w {
                     let cell = y * w + x;
                     let t = &taps[cell * 9..cell * 9 + 9];
-                    scratch.forward(&lm[cell * 9 * rr..(cell + 1) * 9 * rr], t);
                     for i in 0..r {
                         let row = (y * r + i) * ww + x * r;
                         dc[i * r..(i + 1) * r].copy_from_slice(&dout[row..row + r]);
+                        oc[i * r..(i + 1) * r].copy_from_slice(&out[row..row + r]);
                     }
-                    let (sc, oc) = (&scratch.s, &scratch.oc);
-                    let dl = &mut dlm[cell * 9 * rr..(cell + 1) * 9 * rr];
+                    let sc = &mut lm[cell * 9 * rr..(cell + 1) * 9 * rr];
                     for k in 0..9 {
                         let tk = t[k];
-                        let ek = &sc[k * rr..(k + 1) * rr];
-                        for (((g, e), d), o) in
-                            dl[k * rr..(k + 1) * rr].iter_mut().zip(ek).zip(&dc).zip(oc)
-                        {
-                            *g = e * d * (tk - o);
-                        }
+                        let ek = &mut sc[k * rr..(k + 1) * rr];
                         let dt = dot(&dc, ek);
+                        for ((e, d), o) in ek.iter_mut().zip(&dc).zip(&oc) {
+                            *e = *e * d * (tk - o);
+                        }
                         let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
                         if sy < h && sx < w {
                             dlow[sy * w + sx] += dt;
@@ -459,6 +579,7 @@ pub(crate) fn heatmap_term(
             ce * coef
         })
         .collect();
+    let dlogits_m = logits_m;
     let loss: f32 = per_row_loss.iter().sum();
     // back through the weights' 1 x 1 convolution and its ReLU
     let (gmask, mut dm0) = up.mask.backward(&mm1, &dlogits_m, px, MASK_SCALE)?;
