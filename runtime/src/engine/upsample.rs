@@ -22,6 +22,17 @@ use super::{dot, exp, for_each_tap, im2col, mm, shape_error};
 use crate::error::Result;
 use rayon::prelude::*;
 
+/// The column sums of `rows x cols` row-major `x`, in f64.
+fn column_sums(x: &[f32], cols: usize) -> Vec<f64> {
+    let mut s = vec![0f64; cols];
+    for r in x.chunks_exact(cols.max(1)) {
+        for (g, v) in s.iter_mut().zip(r) {
+            *g += f64::from(*v);
+        }
+    }
+    s
+}
+
 /// A `[(dy, dx, cin), cout]` gradient (the layout of the engine's
 /// convolution weights) in burn's `[cout, cin, k, k]`.
 fn conv_weights(m: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
@@ -89,9 +100,34 @@ impl ConvW {
         Ok(y)
     }
 
+    /// `cols` `[rows, k² cin]` -> `[rows, cout]` times `scale`, without the
+    /// bias (which the caller adds where it next reads the output).
+    fn forward_unbiased(&self, cols: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
+        let mut y = vec![0.0; rows * self.cout()];
+        let kc = self.k() * self.k() * self.cin();
+        let scaled: Vec<f32> = self.conv.w.iter().map(|v| v * scale).collect();
+        mm(
+            "upsampler convolution",
+            &mut y,
+            self.cout(),
+            Mat::rows(cols, rows, kc),
+            Mat::rows(&scaled, kc, self.cout()),
+            false,
+        )?;
+        Ok(y)
+    }
+
     /// The weight gradients from the input's `cols` and `dy` (of the
-    /// scaled output).
-    fn weight_grads(&self, cols: &[f32], dy: &[f32], rows: usize, scale: f32) -> Result<ConvG> {
+    /// scaled output); `dy_sums`, `dy`'s column sums, where the caller has
+    /// them already.
+    fn weight_grads(
+        &self,
+        cols: &[f32],
+        dy: &[f32],
+        rows: usize,
+        scale: f32,
+        dy_sums: Option<Vec<f64>>,
+    ) -> Result<ConvG> {
         let kc = self.k() * self.k() * self.cin();
         let mut gm = vec![0.0; kc * self.cout()];
         mm(
@@ -109,12 +145,11 @@ impl ConvW {
             false,
         )?;
         // (a sum over every pixel of every row: in f64)
-        let mut gb64 = vec![0f64; self.cout()];
-        for r in dy.chunks_exact(self.cout()) {
-            for (g, v) in gb64.iter_mut().zip(r) {
-                *g += f64::from(*v);
-            }
-        }
+        let gb64 = match dy_sums {
+            Some(s) if s.len() == self.cout() => s,
+            Some(_) => return Err(shape_error("upsampler convolution (bias gradient)")),
+            None => column_sums(dy, self.cout()),
+        };
         let mut gb: Vec<f32> = gb64.into_iter().map(|v| v as f32).collect();
         if scale != 1.0 {
             for v in gm.iter_mut().chain(gb.iter_mut()) {
@@ -165,8 +200,9 @@ impl ConvW {
         dy: &[f32],
         rows: usize,
         scale: f32,
+        dy_sums: Option<Vec<f64>>,
     ) -> Result<(ConvG, Vec<f32>)> {
-        let g = self.weight_grads(cols, dy, rows, scale)?;
+        let g = self.weight_grads(cols, dy, rows, scale, dy_sums)?;
         let kc = self.k() * self.k() * self.cin();
         let mut dcols = vec![0.0; rows * kc];
         let wt = Mat {
@@ -380,7 +416,7 @@ pub(crate) fn heatmap_term_from_corr(
     }
     term.da = Vec::new();
     term.dm0 = Vec::new();
-    let g = first.both.weight_grads(&cols, &dy, px, 1.0)?;
+    let g = first.both.weight_grads(&cols, &dy, px, 1.0, None)?;
     drop(cols);
     let dcorr = first.both.input_grad(&dy, h, w)?;
     let (out_c0, mask_c0) = first.split(&g);
@@ -495,7 +531,8 @@ pub(crate) fn heatmap_term(
     let mm1: Vec<f32> = m0.iter().map(|v| v.max(0.0)).collect();
     // (the same buffer then holds the softmax weights, then their logits'
     // gradients: each pass over a cell reads what the last one wrote)
-    let mut logits_m = up.mask.forward(&mm1, px, MASK_SCALE)?;
+    let mut logits_m = up.mask.forward_unbiased(&mm1, px, MASK_SCALE)?;
+    let mask_bias: Vec<f32> = up.mask.b.iter().map(|b| b * MASK_SCALE).collect();
     // per row: softmax over the 9 taps, convex combination, log-softmax over
     // the image, and the backward down to the taps and the weights' logits
     let count = match row_weights {
@@ -503,7 +540,7 @@ pub(crate) fn heatmap_term(
         None => n.max(1) as f32,
     };
     let mut dlow = vec![0.0; px];
-    let per_row_loss: Vec<f32> = dlow
+    let per_row: Vec<(f32, Vec<f64>)> = dlow
         .par_chunks_mut(h * w)
         .zip(logits_m.par_chunks_mut(h * w * 9 * rr))
         .enumerate()
@@ -529,7 +566,11 @@ pub(crate) fn heatmap_term(
                             0.0
                         };
                     }
-                    scratch.forward(&mut lm[cell * 9 * rr..(cell + 1) * 9 * rr], t);
+                    let l = &mut lm[cell * 9 * rr..(cell + 1) * 9 * rr];
+                    for (v, b) in l.iter_mut().zip(&mask_bias) {
+                        *v += b;
+                    }
+                    scratch.forward(l, t);
                     for i in 0..r {
                         let row = (y * r + i) * ww + x * r;
                         out[row..row + r].copy_from_slice(&scratch.oc[i * r..(i + 1) * r]);
@@ -552,6 +593,8 @@ pub(crate) fn heatmap_term(
             // s_k (t_k - out)) and onto the taps
             let mut dc = vec![0.0f32; rr];
             let mut oc = vec![0.0f32; rr];
+            // the row's sums of the logits' gradients (the bias gradient)
+            let mut dsum = vec![0f64; 9 * rr];
             for y in 0..h {
                 for x in 0..w {
                     let cell = y * w + x;
@@ -566,8 +609,14 @@ pub(crate) fn heatmap_term(
                         let tk = t[k];
                         let ek = &mut sc[k * rr..(k + 1) * rr];
                         let dt = dot(&dc, ek);
-                        for ((e, d), o) in ek.iter_mut().zip(&dc).zip(&oc) {
+                        for (((e, d), o), g) in ek
+                            .iter_mut()
+                            .zip(&dc)
+                            .zip(&oc)
+                            .zip(&mut dsum[k * rr..(k + 1) * rr])
+                        {
                             *e = *e * d * (tk - o);
+                            *g += f64::from(*e);
                         }
                         let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
                         if sy < h && sx < w {
@@ -576,13 +625,22 @@ pub(crate) fn heatmap_term(
                     }
                 }
             }
-            ce * coef
+            (ce * coef, dsum)
         })
         .collect();
     let dlogits_m = logits_m;
-    let loss: f32 = per_row_loss.iter().sum();
+    let mut loss = 0.0;
+    let mut dsums = vec![0f64; 9 * rr];
+    for (l, d) in per_row {
+        loss += l;
+        for (a, v) in dsums.iter_mut().zip(d) {
+            *a += v;
+        }
+    }
     // back through the weights' 1 x 1 convolution and its ReLU
-    let (gmask, mut dm0) = up.mask.backward(&mm1, &dlogits_m, px, MASK_SCALE)?;
+    let (gmask, mut dm0) = up
+        .mask
+        .backward(&mm1, &dlogits_m, px, MASK_SCALE, Some(dsums))?;
     for (d, v) in dm0.iter_mut().zip(m0) {
         if *v <= 0.0 {
             *d = 0.0;
@@ -595,7 +653,7 @@ pub(crate) fn heatmap_term(
             *d = 0.0;
         }
     }
-    let g2 = up.c2.weight_grads(&cols1, &da2, px, 1.0)?;
+    let g2 = up.c2.weight_grads(&cols1, &da2, px, 1.0, None)?;
     drop(cols1);
     let mut da = up.c2.input_grad(&da2, h, w)?;
     for (d, v) in da.iter_mut().zip(a) {
