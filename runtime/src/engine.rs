@@ -708,96 +708,6 @@ struct Heatmap {
     /// convolutions folded with the map (see [`Folded`]): logit branch, then
     /// weight branch.
     folded: Option<[Folded; 2]>,
-    /// With a learned map and no correlation projection, the two first
-    /// convolutions as one over the map's im2col (see [`Scaled`]).
-    scaled: Option<Scaled>,
-}
-
-/// The two first convolutions of a head over a constant map, for a few
-/// token rows: the head's input is `t[c] map[p, c]`, so the convolution is
-/// `im2col(map) W'` with `W'[(tap, c), o] = t[c] W[(tap, c), o]`. The
-/// map's im2col is built once, and each token scales the weights (of both
-/// convolutions side by side, one product for both) instead of building
-/// its own input and copying it `k²` times. Exact up to float rounding
-/// (the token multiplies the weight instead of the map).
-struct Scaled {
-    /// `im2col(map)`: `[h w, k² C]`.
-    cols: Vec<f32>,
-    /// `[k² C, cout_a + cout_m]`: the logit branch's weights, then the
-    /// convex weights branch's.
-    w: Vec<f32>,
-    bias: Vec<f32>,
-    /// The logit branch's output channels.
-    split: usize,
-    /// The map's channels.
-    c: usize,
-}
-
-impl Scaled {
-    fn new(a: &Conv, m: &Conv, map: &[f32], h: usize, w: usize) -> Option<Self> {
-        if a.depthwise || m.depthwise || a.k != m.k || a.cin != m.cin || map.len() != h * w * a.cin
-        {
-            return None;
-        }
-        let cout = a.cout + m.cout;
-        let rows = a.k * a.k * a.cin;
-        let mut wt = Vec::with_capacity(rows * cout);
-        for r in 0..rows {
-            wt.extend_from_slice(a.w.get(r * a.cout..(r + 1) * a.cout)?);
-            wt.extend_from_slice(m.w.get(r * m.cout..(r + 1) * m.cout)?);
-        }
-        let bias_of = |c: &Conv| c.b.clone().unwrap_or_else(|| vec![0.0; c.cout]);
-        Some(Scaled {
-            cols: im2col(map, h, w, a.cin, a.k),
-            w: wt,
-            bias: [bias_of(a), bias_of(m)].concat(),
-            split: a.cout,
-            c: a.cin,
-        })
-    }
-
-    /// Token rows `[N, C]` -> both convolutions' outputs, `[N, h, w, cout]` each.
-    fn forward(&self, rows: &[f32], count: usize) -> Result<(Vec<f32>, Vec<f32>)> {
-        let (c, cout) = (self.c, self.bias.len());
-        let kc = self.w.len() / cout.max(1);
-        let hw = self.cols.len() / kc.max(1);
-        if rows.len() != count * c || c == 0 {
-            return Err(shape_error("heatmap head"));
-        }
-        let split = self.split;
-        let mut a = Vec::with_capacity(count * hw * split);
-        let mut m = Vec::with_capacity(count * hw * (cout - split));
-        let mut ws = vec![0.0; self.w.len()];
-        let mut y = vec![0.0; hw * cout];
-        for t in rows.chunks_exact(c) {
-            for (r, (dst, src)) in ws
-                .chunks_exact_mut(cout)
-                .zip(self.w.chunks_exact(cout))
-                .enumerate()
-            {
-                let tc = t[r % c];
-                for (d, s) in dst.iter_mut().zip(src) {
-                    *d = s * tc;
-                }
-            }
-            for px in y.chunks_exact_mut(cout) {
-                px.copy_from_slice(&self.bias);
-            }
-            mm(
-                "convolution",
-                &mut y,
-                cout,
-                Mat::rows(&self.cols, hw, kc),
-                Mat::rows(&ws, kc, cout),
-                true,
-            )?;
-            for px in y.chunks_exact(cout) {
-                a.extend_from_slice(&px[..split]);
-                m.extend_from_slice(&px[split..]);
-            }
-        }
-        Ok((a, m))
-    }
 }
 
 /// A first convolution folded with a constant map. The head's input is
@@ -805,20 +715,17 @@ impl Scaled {
 /// `Σ_c t[c] G[c, p, o]` with `G[c, p, o] = Σ_tap W[tap, c, o] map[p + tap, c]`:
 /// one `[N, C] x [C, h w cout]` product instead of an im2col over `k²` taps,
 /// `k²` times fewer multiply-adds, and exact up to float reassociation.
+/// `G` (4.7 MB per convolution for Push-T) is read from memory at every
+/// call, yet even for a generation step's few tokens this beats the im2col
+/// product with the token's scale on the weights, which the engine ran below
+/// 16 rows before (Push-T generation, two threads of two plan tokens: the
+/// head 1.9-2.3 ms folded against 2.35-2.6 ms; the same on one thread).
 struct Folded {
     /// `[C, (p, o)]`.
     g: Vec<f32>,
     bias: Option<Vec<f32>>,
     cout: usize,
 }
-
-/// Token rows from which a heatmap head runs its folded convolutions. `G`
-/// is `k²` times the weights (4.7 MB each for Push-T), read from memory per
-/// call; below this many rows the im2col convolutions, compute-bound on
-/// weights that stay in cache, were faster (Push-T generation, 4 rows, one
-/// thread: 3.0 ms folded, 4.1 ms with `G` streamed instead of packed, 2.4
-/// ms im2col). From this many rows on, the packed product is compute-bound.
-const FOLD_MIN_ROWS: usize = 16;
 
 impl Folded {
     fn new(conv: &Conv, map: &[f32], h: usize, w: usize) -> Option<Self> {
@@ -912,10 +819,6 @@ impl Heatmap {
                 .map(|(a, b)| [a, b]),
             _ => None,
         };
-        let scaled = match (&learned, &corr) {
-            (Some(m), None) => Scaled::new(&out[0], &mask[0], m, height, width),
-            _ => None,
-        };
         Ok(Some(Heatmap {
             learned,
             context,
@@ -927,7 +830,6 @@ impl Heatmap {
             height,
             width,
             folded,
-            scaled,
         }))
     }
 
@@ -1016,12 +918,9 @@ impl Heatmap {
         if rows.len() != count * c {
             return Err(shape_error("heatmap head"));
         }
-        let (mut a, mut m) = match (&self.folded, &self.scaled) {
-            (Some([fo, fm]), _) if count >= FOLD_MIN_ROWS => {
-                (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?)
-            }
-            (_, Some(sc)) => sc.forward(rows, count)?,
-            _ => {
+        let (mut a, mut m) = match &self.folded {
+            Some([fo, fm]) => (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?),
+            None => {
                 let x = self.corr_input(rows, (count, first, per_batch), maps, (c, h, w))?;
                 (
                     self.out[0].forward(&x, count, h, w)?,

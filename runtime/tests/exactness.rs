@@ -319,9 +319,9 @@ fn concurrent_generations_share_the_pool() {
 }
 
 /// The engine's heatmap heads fold a learned map into their first
-/// convolutions from 16 token rows on (fewer run im2col, which the test
-/// above covers at batch 2): Push-T's 4 plan tokens at batch 8 take the
-/// folded path.
+/// convolutions (the test above covers batch 2, with a row group per
+/// thread); here Push-T's 4 plan tokens at batch 8, 32 rows in one product
+/// per thread.
 #[test]
 fn cpu_engine_folded_heatmap_equals_burn() {
     let _rng = shared_rng();
