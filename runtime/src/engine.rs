@@ -59,14 +59,18 @@ pub(crate) fn heatmap_term(
     labels: &[f32],
     weights: Option<&[f32]>,
 ) -> Result<upsample::TermGrads> {
-    let w = upsample::UpsamplerW {
+    let (n, h, ww) = shape;
+    upsample::heatmap_term(&upsampler_w(up)?, a, m0, n, h, ww, labels, weights)
+}
+
+/// A head's upsampler weights after its first convolutions.
+fn upsampler_w(up: &ConvUpsample) -> Result<upsample::UpsamplerW> {
+    Ok(upsample::UpsamplerW {
         c2: conv_w(&up.net_out.c2)?,
         c4: conv_w(&up.net_out.c4)?,
         mask: conv_w(&up.net_mask.c2)?,
         r: up.up,
-    };
-    let (n, h, ww) = shape;
-    upsample::heatmap_term(&w, a, m0, n, h, ww, labels, weights)
+    })
 }
 
 /// [`heatmap_term`] from the correlation `corr` (`[N h w, c]`
@@ -80,14 +84,8 @@ pub(crate) fn heatmap_term_from_corr(
     weights: Option<&[f32]>,
 ) -> Result<upsample::CorrTermGrads> {
     let first = upsample::FirstW::new(&conv_w(&up.net_out.c0)?, &conv_w(&up.net_mask.c0)?)?;
-    let w = upsample::UpsamplerW {
-        c2: conv_w(&up.net_out.c2)?,
-        c4: conv_w(&up.net_out.c4)?,
-        mask: conv_w(&up.net_mask.c2)?,
-        r: up.up,
-    };
     let (n, h, ww) = shape;
-    upsample::heatmap_term_from_corr(&first, &w, corr, n, h, ww, labels, weights)
+    upsample::heatmap_term_from_corr(&first, &upsampler_w(up)?, corr, n, h, ww, labels, weights)
 }
 
 use crate::error::{Result, RuntimeError};

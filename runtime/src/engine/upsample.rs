@@ -73,12 +73,16 @@ impl ConvW {
         self.conv.cout
     }
 
-    /// `cols` `[rows, k² cin]` -> `[rows, cout]` (times `scale`, bias included).
-    fn forward(&self, cols: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
+    /// `cols` `[rows, k² cin]` -> `[rows, cout]` (times `scale`), with the
+    /// bias, or without it for a caller that adds it where it next reads
+    /// the output.
+    fn forward(&self, cols: &[f32], rows: usize, scale: f32, bias: bool) -> Result<Vec<f32>> {
         let mut y = vec![0.0; rows * self.cout()];
-        for r in y.chunks_exact_mut(self.cout()) {
-            for (v, b) in r.iter_mut().zip(&self.b) {
-                *v = b * scale;
+        if bias {
+            for r in y.chunks_exact_mut(self.cout()) {
+                for (v, b) in r.iter_mut().zip(&self.b) {
+                    *v = b * scale;
+                }
             }
         }
         let kc = self.k() * self.k() * self.cin();
@@ -95,24 +99,7 @@ impl ConvW {
             self.cout(),
             Mat::rows(cols, rows, kc),
             Mat::rows(m, kc, self.cout()),
-            true,
-        )?;
-        Ok(y)
-    }
-
-    /// `cols` `[rows, k² cin]` -> `[rows, cout]` times `scale`, without the
-    /// bias (which the caller adds where it next reads the output).
-    fn forward_unbiased(&self, cols: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
-        let mut y = vec![0.0; rows * self.cout()];
-        let kc = self.k() * self.k() * self.cin();
-        let scaled: Vec<f32> = self.conv.w.iter().map(|v| v * scale).collect();
-        mm(
-            "upsampler convolution",
-            &mut y,
-            self.cout(),
-            Mat::rows(cols, rows, kc),
-            Mat::rows(&scaled, kc, self.cout()),
-            false,
+            bias,
         )?;
         Ok(y)
     }
@@ -399,7 +386,7 @@ pub(crate) fn heatmap_term_from_corr(
         return Err(shape_error("heatmap head (correlation)"));
     }
     let cols = im2col(corr, h, w, c, first.both.k());
-    let y = first.both.forward(&cols, px, 1.0)?; // [px, 2 hid]
+    let y = first.both.forward(&cols, px, 1.0, true)?; // [px, 2 hid]
     let mut a = Vec::with_capacity(px * hid);
     let mut m0 = Vec::with_capacity(px * hid);
     for r in y.chunks_exact(2 * hid) {
@@ -524,14 +511,14 @@ pub(crate) fn heatmap_term(
     // forward: the logit branch
     let a1: Vec<f32> = a.iter().map(|v| v.max(0.0)).collect();
     let cols1 = im2col(&a1, h, w, hid, up.c2.k());
-    let a2 = up.c2.forward(&cols1, px, 1.0)?;
+    let a2 = up.c2.forward(&cols1, px, 1.0, true)?;
     let a3: Vec<f32> = a2.iter().map(|v| v.max(0.0)).collect();
     let low = up.c4.conv.forward(&a3, n, h, w)?; // [N, h, w]
     // the convex weights' logits, [N h w, 9 r²] in PyTorch's k r² + ij order
     let mm1: Vec<f32> = m0.iter().map(|v| v.max(0.0)).collect();
     // (the same buffer then holds the softmax weights, then their logits'
     // gradients: each pass over a cell reads what the last one wrote)
-    let mut logits_m = up.mask.forward_unbiased(&mm1, px, MASK_SCALE)?;
+    let mut logits_m = up.mask.forward(&mm1, px, MASK_SCALE, false)?;
     let mask_bias: Vec<f32> = up.mask.b.iter().map(|b| b * MASK_SCALE).collect();
     // per row: softmax over the 9 taps, convex combination, log-softmax over
     // the image, and the backward down to the taps and the weights' logits
