@@ -31,8 +31,11 @@ fn device() -> Device {
 const OPTS: InitOptions = InitOptions::PROBE;
 
 /// burn's device generator is process-wide: the dropout test below seeds it
-/// and needs every draw between its calls, so it runs alone (`write`) and
-/// the tests that draw (every other one) share (`read`).
+/// and needs every draw between its calls, and the engine-against-autodiff
+/// test seeds it for the weights its tolerance was set on, so those run
+/// alone (`write`) and the tests that draw (every other one) share (`read`).
+/// (Under `read`, another test's draws or seeding interleave with a test's
+/// own: its weights and inputs differ from run to run.)
 static DEVICE_RNG: std::sync::RwLock<()> = std::sync::RwLock::new(());
 
 fn shared_rng() -> std::sync::RwLockReadGuard<'static, ()> {
@@ -363,7 +366,7 @@ fn grads_of(p: &Policy, g: &burn::optim::GradientsParams) -> Vec<(usize, Option<
 /// (the surrogate backward) reach the encoder's weights.
 #[test]
 fn engine_backprop_equals_burn_autodiff() {
-    let _rng = shared_rng();
+    let _rng = DEVICE_RNG.write().unwrap_or_else(|e| e.into_inner());
     use arpc_runtime::Backprop;
     let device = device().autodiff();
     let mut checked = 0;
