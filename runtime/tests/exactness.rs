@@ -191,8 +191,6 @@ fn small_pusht() -> Policy {
         .1
 }
 
-/// The CPU engine generates what burn does: the same passes, values to
-/// 1e-4 and log-probabilities to 1e-3.
 /// The small Push-T policy, its CPU engine and main program, and a prompt
 /// (control tokens of random values) with random contexts at `batch`.
 fn small_pusht_prompt(
@@ -215,6 +213,8 @@ fn small_pusht_prompt(
     (p, engine, plan, prompt, ctx)
 }
 
+/// The CPU engine generates what burn does: the same passes, values to
+/// 1e-4 and log-probabilities to 1e-3.
 fn assert_engine_matches_burn(
     label: &str,
     p: &Policy,
@@ -322,9 +322,9 @@ fn concurrent_generations_share_the_pool() {
 }
 
 /// The engine's heatmap heads fold a learned map into their first
-/// convolutions (the test above covers batch 2, with a row group per
-/// thread); here Push-T's 4 plan tokens at batch 8, 32 rows in one product
-/// per thread.
+/// convolutions (the test above covers batch 2, a few rows per group);
+/// here Push-T's 4 plan tokens at batch 8: 32 rows, many to each thread's
+/// group, spanning several batch entries.
 #[test]
 fn cpu_engine_folded_heatmap_equals_burn() {
     let _rng = shared_rng();

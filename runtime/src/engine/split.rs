@@ -40,16 +40,19 @@ pub(super) type Exchange<'a> = dyn FnMut(Vec<f32>) -> Result<Vec<f32>> + 'a;
 struct SpinBarrier {
     arrived: std::sync::atomic::AtomicUsize,
     generation: std::sync::atomic::AtomicUsize,
-    poisoned: std::sync::atomic::AtomicBool,
+    /// The first thread that left early, [`NOBODY`] while none has.
+    left_first: std::sync::atomic::AtomicUsize,
     threads: usize,
 }
+
+const NOBODY: usize = usize::MAX;
 
 impl SpinBarrier {
     fn new(threads: usize) -> Self {
         SpinBarrier {
             arrived: 0.into(),
             generation: 0.into(),
-            poisoned: false.into(),
+            left_first: NOBODY.into(),
             threads,
         }
     }
@@ -65,7 +68,7 @@ impl SpinBarrier {
         }
         let mut spins = 0u32;
         while self.generation.load(Acquire) == generation {
-            if self.poisoned.load(Acquire) {
+            if self.left_first.load(Acquire) != NOBODY {
                 return Err(RuntimeError::Input(PARTNER_LEFT.into()));
             }
             if spins < 1 << 16 {
@@ -78,28 +81,32 @@ impl SpinBarrier {
         Ok(())
     }
 
-    fn poison(&self) {
-        self.poisoned
-            .store(true, std::sync::atomic::Ordering::Release);
+    /// Records that thread `me` left early (the first one to leave keeps
+    /// the record).
+    fn poison(&self, me: usize) {
+        use std::sync::atomic::Ordering::{AcqRel, Acquire};
+        let _ = self
+            .left_first
+            .compare_exchange(NOBODY, me, AcqRel, Acquire);
+    }
+
+    /// The first thread that left early.
+    fn left_first(&self) -> Option<usize> {
+        let t = self.left_first.load(std::sync::atomic::Ordering::Acquire);
+        (t != NOBODY).then_some(t)
     }
 }
 
 const PARTNER_LEFT: &str = "the other thread of a generation pass stopped";
 
-/// Whether `e` is the error [`SpinBarrier::wait`] gives a thread whose
-/// partner left.
-fn partner_left(e: &RuntimeError) -> bool {
-    matches!(e, RuntimeError::Input(m) if m == PARTNER_LEFT)
-}
-
-/// Poisons the barrier when its thread leaves without disarming it (an
-/// error or a panic), so the other thread does not wait for ever.
-struct LeaveGuard<'a>(&'a SpinBarrier, bool);
+/// Poisons the barrier when its thread (`.1`) leaves without disarming it
+/// (`.2`: an error or a panic), so the other thread does not wait for ever.
+struct LeaveGuard<'a>(&'a SpinBarrier, usize, bool);
 
 impl Drop for LeaveGuard<'_> {
     fn drop(&mut self) {
-        if !self.1 {
-            self.0.poison();
+        if !self.2 {
+            self.0.poison(self.1);
         }
     }
 }
@@ -109,7 +116,7 @@ impl Drop for LeaveGuard<'_> {
 /// holds): thread `me` on its part of `x` (`0..at`, then `at..`), the two
 /// handing each other their `qkv` rows through the [`Exchange`] each gets,
 /// once per layer at a [`SpinBarrier`]. Returns both parts joined and
-/// thread 0's result; the first thread to fail names the problem (the
+/// thread 0's result; the first thread to leave names the problem (the
 /// other only saw it leave).
 pub(super) fn run_split<R: Send>(
     x: Vec<f32>,
@@ -125,7 +132,7 @@ pub(super) fn run_split<R: Send>(
     let tail = x.split_off(at.min(x.len()));
     let parts = [Mutex::new(x), Mutex::new(tail)];
     let run = |me: usize| -> Result<(Vec<f32>, R)> {
-        let mut guard = LeaveGuard(&barrier, false);
+        let mut guard = LeaveGuard(&barrier, me, false);
         let mut x = std::mem::take(&mut *parts[me].lock().map_err(|_| panicked())?);
         let mut layer = 0usize;
         let mut exchange = |own: Vec<f32>| -> Result<Vec<f32>> {
@@ -139,7 +146,7 @@ pub(super) fn run_split<R: Send>(
             Ok([&first[..], &second[..]].concat())
         };
         let out = work(me, &mut x, &mut exchange);
-        guard.1 = out.is_ok();
+        guard.2 = out.is_ok();
         out.map(|r| (x, r))
     };
     let mut done = rayon::broadcast(|ctx| (ctx.index() < 2).then(|| run(ctx.index())))
@@ -153,7 +160,13 @@ pub(super) fn run_split<R: Send>(
     let ((mut xa, r), (xb, _)) = match (a, b) {
         (Ok(a), Ok(b)) => (a, b),
         (Err(e), Ok(_)) | (Ok(_), Err(e)) => return Err(e),
-        (Err(ea), Err(eb)) => return Err(if partner_left(&ea) { eb } else { ea }),
+        (Err(ea), Err(eb)) => {
+            return Err(if barrier.left_first() == Some(1) {
+                eb
+            } else {
+                ea
+            });
+        }
     };
     xa.extend_from_slice(&xb);
     Ok((xa, r))
@@ -200,10 +213,46 @@ mod tests {
         let barrier = SpinBarrier::new(2);
         std::thread::scope(|s| {
             s.spawn(|| {
-                let _guard = LeaveGuard(&barrier, false); // leaves early
+                let _guard = LeaveGuard(&barrier, 1, false); // leaves early
             });
             let e = barrier.wait().unwrap_err();
-            assert!(partner_left(&e), "{e}");
+            assert!(e.to_string().contains(PARTNER_LEFT), "{e}");
+            assert_eq!(barrier.left_first(), Some(1));
+            // a thread leaving after it keeps the first one's record
+            barrier.poison(0);
+            assert_eq!(barrier.left_first(), Some(1));
         });
+    }
+
+    #[test]
+    fn a_split_pass_reports_the_failing_threads_error() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for failing in [0, 1] {
+            let r = pool.install(|| {
+                run_split(vec![1.0, 2.0, 3.0], 1, |me, _x, exchange| {
+                    if me == failing {
+                        return Err(RuntimeError::Input("boom".into()));
+                    }
+                    exchange(vec![0.0])?;
+                    Ok(())
+                })
+            });
+            let e = r.err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(e.contains("boom"), "thread {failing} failed: {e}");
+        }
+        // both halves, joined, and each thread's hand-over seen by both
+        let (x, seen) = pool
+            .install(|| {
+                run_split(vec![1.0, 2.0, 3.0], 1, |me, x, exchange| {
+                    x.iter_mut().for_each(|v| *v *= 10.0);
+                    exchange(vec![me as f32])
+                })
+            })
+            .unwrap();
+        assert_eq!(x, [10.0, 20.0, 30.0]);
+        assert_eq!(seen, [0.0, 1.0]);
     }
 }

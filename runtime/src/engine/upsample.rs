@@ -181,15 +181,9 @@ impl ConvW {
         Ok(dx)
     }
 
-    fn backward(
-        &self,
-        cols: &[f32],
-        dy: &[f32],
-        rows: usize,
-        scale: f32,
-        dy_sums: Option<Vec<f64>>,
-    ) -> Result<(ConvG, Vec<f32>)> {
-        let g = self.weight_grads(cols, dy, rows, scale, dy_sums)?;
+    /// The gradient with respect to the input's `cols` from `dy` (of the
+    /// scaled output): `dy Wᵀ` (for a 1 x 1 convolution, the input's).
+    fn cols_grad(&self, dy: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
         let kc = self.k() * self.k() * self.cin();
         let mut dcols = vec![0.0; rows * kc];
         let wt = Mat {
@@ -212,7 +206,7 @@ impl ConvW {
                 *v *= scale;
             }
         }
-        Ok((g, dcols))
+        Ok(dcols)
     }
 }
 
@@ -396,13 +390,13 @@ pub(crate) fn heatmap_term_from_corr(
     drop(y);
     let mut term = heatmap_term(up, &a, &m0, n, h, w, labels, row_weights)?;
     drop((a, m0));
+    let (da, dm0) = (std::mem::take(&mut term.da), std::mem::take(&mut term.dm0));
     let mut dy = Vec::with_capacity(px * 2 * hid);
-    for (da, dm) in term.da.chunks_exact(hid).zip(term.dm0.chunks_exact(hid)) {
-        dy.extend_from_slice(da);
-        dy.extend_from_slice(dm);
+    for (a, m) in da.chunks_exact(hid).zip(dm0.chunks_exact(hid)) {
+        dy.extend_from_slice(a);
+        dy.extend_from_slice(m);
     }
-    term.da = Vec::new();
-    term.dm0 = Vec::new();
+    drop((da, dm0));
     let g = first.both.weight_grads(&cols, &dy, px, 1.0, None)?;
     drop(cols);
     let dcorr = first.both.input_grad(&dy, h, w)?;
@@ -625,9 +619,10 @@ pub(crate) fn heatmap_term(
         }
     }
     // back through the weights' 1 x 1 convolution and its ReLU
-    let (gmask, mut dm0) = up
+    let gmask = up
         .mask
-        .backward(&mm1, &dlogits_m, px, MASK_SCALE, Some(dsums))?;
+        .weight_grads(&mm1, &dlogits_m, px, MASK_SCALE, Some(dsums))?;
+    let mut dm0 = up.mask.cols_grad(&dlogits_m, px, MASK_SCALE)?;
     for (d, v) in dm0.iter_mut().zip(m0) {
         if *v <= 0.0 {
             *d = 0.0;
