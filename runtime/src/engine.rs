@@ -248,14 +248,20 @@ fn exp(x: f32) -> f32 {
     // round to nearest by the 1.5 2^23 trick (|x log2 e| < 2^22; `round`
     // is a libm call on baseline x86-64)
     const MAGIC: f32 = 12_582_912.0;
-    let k = (x * LOG2E + MAGIC) - MAGIC;
+    let kb = x * LOG2E + MAGIC;
+    let k = kb - MAGIC;
     let r = x - k * C1 - k * C2;
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
         + 0.5;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    // 2^k from the low mantissa bits of `kb`, which hold k in two's
+    // complement: the same bits as `k as i32`, whose saturating float-to-int
+    // conversion kept these loops from vectorising (GELU over ALOHA's
+    // `[101, 2048]` 0.40 ms with it, 0.17 ms without)
+    let ki = kb.to_bits().wrapping_sub(MAGIC.to_bits());
+    e * f32::from_bits(ki.wrapping_add(127) << 23)
 }
 
 /// GELU with the tanh approximation, as `model::gelu_tanh` computes it.
@@ -490,7 +496,8 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// A `k x k` convolution (stride 1, padding `k / 2`) on channels-last maps,
-/// weights as im2col rows `[(dy, dx, cin), cout]`; depthwise when `depthwise`.
+/// weights as im2col rows `[(dy, dx, cin), cout]`; depthwise when
+/// `depthwise`, its weights then `[(dy, dx), c]`.
 struct Conv {
     w: Vec<f32>,
     /// For a few output channels: the weights per output channel,
@@ -522,7 +529,16 @@ impl Conv {
         let k = kh;
         let cin = if depthwise { cout } else { cin_g };
         let w = if depthwise {
-            raw // [c, 1, k, k]: tap (dy, dx) of channel c at c k² + dy k + dx
+            // [c, 1, k, k] to [(dy, dx), c]: a tap's weights contiguous
+            // over the channels, as the pixels are
+            let kk = k * k;
+            let mut w = vec![0.0; kk * cout];
+            for co in 0..cout {
+                for tap in 0..kk {
+                    w[tap * cout + co] = raw[co * kk + tap];
+                }
+            }
+            w
         } else {
             let mut w = vec![0.0; k * k * cin * cout];
             for co in 0..cout {
@@ -558,6 +574,31 @@ impl Conv {
         })
     }
 
+    /// Two convolutions of one input as one: `a`'s output channels, then
+    /// `b`'s.
+    fn joined(a: &Conv, b: &Conv) -> Result<Conv> {
+        if a.k != b.k || a.cin != b.cin || a.depthwise || b.depthwise {
+            return Err(shape_error("heatmap head"));
+        }
+        let cout = a.cout + b.cout;
+        let mut w = Vec::with_capacity(a.w.len() + b.w.len());
+        for (ra, rb) in a.w.chunks_exact(a.cout).zip(b.w.chunks_exact(b.cout)) {
+            w.extend_from_slice(ra);
+            w.extend_from_slice(rb);
+        }
+        let bias = |c: &Conv| c.b.clone().unwrap_or_else(|| vec![0.0; c.cout]);
+        let b_all = (a.b.is_some() || b.b.is_some()).then(|| [bias(a), bias(b)].concat());
+        Ok(Conv {
+            w,
+            wt: None,
+            b: b_all,
+            k: a.k,
+            cin: a.cin,
+            cout,
+            depthwise: false,
+        })
+    }
+
     /// `[N, h, w, cin] -> [N, h, w, cout]`.
     fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let (k, cin, cout) = (self.k, self.cin, self.cout);
@@ -575,8 +616,9 @@ impl Conv {
             for ni in 0..n {
                 let (xn, yn) = (&x[ni * hw * cin..], &mut y[ni * hw * cout..]);
                 for_each_tap(h, w, k, |po, tap, pi| {
-                    for c in 0..cout {
-                        yn[po * cout + c] += self.w[c * k * k + tap] * xn[pi * cin + c];
+                    let (yp, xp) = (&mut yn[po * cout..(po + 1) * cout], &xn[pi * cin..]);
+                    for ((yv, wv), xv) in yp.iter_mut().zip(&self.w[tap * cout..]).zip(xp) {
+                        *yv += wv * xv;
                     }
                 });
             }
@@ -698,14 +740,19 @@ struct Heatmap {
     channels: usize,
     corr: Option<Corr>,
     out: [Conv; 3],
-    mask: [Conv; 2],
-    up: usize,
+    /// The weight branch's first convolution, and its 1 x 1 convolution to
+    /// the convex weights with the upsampling fused in (see [`ConvexUp`]).
+    mask: (Conv, ConvexUp),
     height: usize,
     width: usize,
     /// With a learned map and no correlation projection, the two first
     /// convolutions folded with the map (see [`Folded`]): logit branch, then
     /// weight branch.
     folded: Option<[Folded; 2]>,
+    /// Without folding: both first convolutions as one, to the logit
+    /// branch's channels then the weight branch's (one im2col of the input
+    /// and one wider product instead of two).
+    first: Option<Conv>,
 }
 
 /// A first convolution folded with a constant map. The head's input is
@@ -782,6 +829,197 @@ fn channels_last(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
     y
 }
 
+/// The weight branch's last (1 x 1) convolution fused with the convex
+/// upsampling it feeds: for a few cells at a time and a block of sub-pixels,
+/// the product to those sub-pixels' 9 tap weights (`[cells, 9 s]`, a core's
+/// L2) and then their softmax over the taps and the weighted sum of the
+/// low-resolution logits. The `[N h w, 9 r²]` weights (11 MB per ALOHA
+/// token) are never stored whole, and no pass reads them back from memory.
+/// The columns are the convolution's, regrouped by sub-pixel block (tap-major
+/// inside a block), so each output is the same sum as the plain
+/// convolution's.
+struct ConvexUp {
+    /// `[cin, (block, tap, sub-pixel of the block)]`.
+    w: Vec<f32>,
+    /// The bias in the same column order (zeros without one).
+    b: Vec<f32>,
+    cin: usize,
+    r: usize,
+    /// Sub-pixel rows per block.
+    rows_per_block: usize,
+}
+
+/// Sub-pixels per [`ConvexUp`] block, at least: a product of at least
+/// `9 x 64` columns keeps the kernel's wide tiles busy.
+const CONVEX_BLOCK: usize = 64;
+
+impl ConvexUp {
+    fn new(c: &Conv, r: usize) -> Result<Self> {
+        let rr = r * r;
+        if c.k != 1 || c.depthwise || c.cout != 9 * rr || r == 0 {
+            return Err(shape_error("heatmap upsampler"));
+        }
+        let rows_per_block = CONVEX_BLOCK.div_ceil(r).min(r);
+        let (cin, cout) = (c.cin, c.cout);
+        // new column of channel (tap k, sub-pixel ij), ij in sub-pixel rows
+        // i0..i1 of its block: 9 r i0 + k (i1 - i0) r + (ij - i0 r)
+        let column = |k: usize, ij: usize| {
+            let i0 = (ij / r) / rows_per_block * rows_per_block;
+            let s = (rows_per_block.min(r - i0)) * r;
+            9 * r * i0 + k * s + (ij - i0 * r)
+        };
+        let mut w = vec![0.0; cin * cout];
+        let mut b = vec![0.0; cout];
+        for k in 0..9 {
+            for ij in 0..rr {
+                let (from, to) = (k * rr + ij, column(k, ij));
+                for ci in 0..cin {
+                    w[ci * cout + to] = c.w[ci * cout + from];
+                }
+                if let Some(cb) = &c.b {
+                    b[to] = cb[from];
+                }
+            }
+        }
+        Ok(ConvexUp {
+            w,
+            b,
+            cin,
+            r,
+            rows_per_block,
+        })
+    }
+
+    /// The hidden features `m` `[N, h, w, cin]` and low-resolution logits
+    /// `low` `[N, h, w]` -> the upsampled logits `[N, h r, w r]`.
+    fn forward(
+        &self,
+        m: &[f32],
+        low: &[f32],
+        (count, h, w): (usize, usize, usize),
+    ) -> Result<Vec<f32>> {
+        let (r, cin) = (self.r, self.cin);
+        let cells = count * h * w;
+        if m.len() != cells * cin || low.len() != cells {
+            return Err(shape_error("heatmap upsampler"));
+        }
+        let (hr, wr) = (h * r, w * r);
+        let mut out = vec![0.0; count * hr * wr];
+        if out.is_empty() {
+            return Ok(out);
+        }
+        // rows of cells (r output rows each) split into one task per thread
+        let cell_rows = count * h;
+        let per = cell_rows.div_ceil(rayon::current_num_threads().max(1));
+        out.par_chunks_mut(per * r * wr)
+            .enumerate()
+            .map(|(task, dst)| {
+                let first = task * per; // first cell row (batch entry, y)
+                let n_rows = dst.len() / (r * wr);
+                let (c0, nc) = (first * w, n_rows * w);
+                let cells = m
+                    .get(c0 * cin..(c0 + nc) * cin)
+                    .ok_or_else(|| shape_error("heatmap upsampler"))?;
+                let lhs = Mat::rows(cells, nc, cin);
+                let mut buf = vec![0.0f32; nc * 9 * r * self.rows_per_block];
+                let mut i0 = 0;
+                while i0 < r {
+                    let i1 = (i0 + self.rows_per_block).min(r);
+                    let s = (i1 - i0) * r;
+                    let col0 = 9 * r * i0;
+                    let rhs = Mat {
+                        data: &self.w[col0..],
+                        rows: cin,
+                        cols: 9 * s,
+                        rs: self.w.len() / cin.max(1),
+                        cs: 1,
+                    };
+                    if !gemm::matmul_here(&mut buf, 9 * s, lhs, rhs, false) {
+                        return Err(shape_error("heatmap upsampler"));
+                    }
+                    let bias = &self.b[col0..col0 + 9 * s];
+                    self.combine(
+                        &buf[..nc * 9 * s],
+                        bias,
+                        low,
+                        (first, n_rows),
+                        (h, w),
+                        (i0, i1),
+                        dst,
+                    );
+                    i0 = i1;
+                }
+                Ok(())
+            })
+            .collect::<Result<()>>()?;
+        Ok(out)
+    }
+
+    /// One block's softmax over the taps and weighted sum, for the cell rows
+    /// `first..first + n_rows` into their output rows `dst`.
+    #[allow(clippy::too_many_arguments, reason = "one block of one task")]
+    fn combine(
+        &self,
+        buf: &[f32],
+        bias: &[f32],
+        low: &[f32],
+        (first, n_rows): (usize, usize),
+        (h, w): (usize, usize),
+        (i0, i1): (usize, usize),
+        dst: &mut [f32],
+    ) {
+        let r = self.r;
+        let wr = w * r;
+        let s = (i1 - i0) * r;
+        let (mut max, mut sum, mut acc) = (vec![0.0f32; s], vec![0.0f32; s], vec![0.0f32; s]);
+        for (cr, row) in (first..first + n_rows).enumerate() {
+            let (ni, y) = (row / h, row % h);
+            for x in 0..w {
+                let cell = cr * w + x;
+                let mc = &buf[cell * 9 * s..(cell + 1) * 9 * s];
+                max.fill(f32::NEG_INFINITY);
+                for (wk, bk) in mc.chunks_exact(s).zip(bias.chunks_exact(s)) {
+                    for ((mx, v), b) in max.iter_mut().zip(wk).zip(bk) {
+                        *mx = mx.max((v + b) * 0.1);
+                    }
+                }
+                sum.fill(0.0);
+                acc.fill(0.0);
+                for (kk, (wk, bk)) in mc.chunks_exact(s).zip(bias.chunks_exact(s)).enumerate() {
+                    let (dy, dx) = (kk / 3, kk % 3);
+                    let (sy, sx) = ((y + dy).wrapping_sub(1), (x + dx).wrapping_sub(1));
+                    let tap = if sy < h && sx < w {
+                        low[(ni * h + sy) * w + sx]
+                    } else {
+                        0.0
+                    };
+                    for (((a, sm), (v, b)), mx) in acc
+                        .iter_mut()
+                        .zip(sum.iter_mut())
+                        .zip(wk.iter().zip(bk))
+                        .zip(&max)
+                    {
+                        let e = exp((v + b) * 0.1 - mx);
+                        *sm += e;
+                        *a += e * tap;
+                    }
+                }
+                for i in i0..i1 {
+                    let o = (cr * r + i) * wr + x * r;
+                    let k = (i - i0) * r;
+                    for ((d, a), sm) in dst[o..o + r]
+                        .iter_mut()
+                        .zip(&acc[k..k + r])
+                        .zip(&sum[k..k + r])
+                    {
+                        *d = a / sm;
+                    }
+                }
+            }
+        }
+    }
+}
+
 impl Heatmap {
     fn new(p: &Predictor, head: &Head) -> Result<Option<Self>> {
         let (Some(up), Head::Heatmap { map, .. }) = (&p.upsample, head) else {
@@ -810,21 +1048,28 @@ impl Heatmap {
             Conv::new(&net_out.c2)?,
             Conv::new(&net_out.c4)?,
         ];
-        let mask = [Conv::new(&net_mask.c0)?, Conv::new(&net_mask.c2)?];
+        let mask = (
+            Conv::new(&net_mask.c0)?,
+            ConvexUp::new(&Conv::new(&net_mask.c2)?, *r)?,
+        );
         let folded = match (&learned, &corr) {
             (Some(m), None) => Folded::new(&out[0], m, height, width)
-                .zip(Folded::new(&mask[0], m, height, width))
+                .zip(Folded::new(&mask.0, m, height, width))
                 .map(|(a, b)| [a, b]),
             _ => None,
         };
+        let first = match folded {
+            Some(_) => None,
+            None => Some(Conv::joined(&out[0], &mask.0)?),
+        };
         Ok(Some(Heatmap {
+            first,
             learned,
             context,
             channels,
             corr,
             out,
             mask,
-            up: *r,
             height,
             width,
             folded,
@@ -920,10 +1165,19 @@ impl Heatmap {
             Some([fo, fm]) => (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?),
             None => {
                 let x = self.corr_input(rows, (count, first, per_batch), maps, (c, h, w))?;
-                (
-                    self.out[0].forward(&x, count, h, w)?,
-                    self.mask[0].forward(&x, count, h, w)?,
-                )
+                let first = self
+                    .first
+                    .as_ref()
+                    .ok_or_else(|| shape_error("heatmap head"))?;
+                let both = first.forward(&x, count, h, w)?;
+                // each pixel's channels: the logit branch's, then the weight branch's
+                let split = self.out[0].cout.min(first.cout);
+                let (mut a, mut m) = (Vec::new(), Vec::new());
+                for px in both.chunks_exact(first.cout) {
+                    a.extend_from_slice(&px[..split]);
+                    m.extend_from_slice(&px[split..]);
+                }
+                (a, m)
             }
         };
         relu(&mut a);
@@ -931,65 +1185,7 @@ impl Heatmap {
         relu(&mut a);
         let low = self.out[2].forward(&a, count, h, w)?; // [N, h, w, 1]
         relu(&mut m);
-        let m = self.mask[1].forward(&m, count, h, w)?; // [N, h, w, 9 r²], channel k r² + ij
-        let r = self.up;
-        let rr = r * r;
-        if m.len() != count * h * w * 9 * rr || low.len() != count * h * w {
-            return Err(shape_error("heatmap upsampler"));
-        }
-        let (hr, wr) = (h * r, w * r);
-        let mut out = vec![0.0; count * hr * wr];
-        if out.is_empty() {
-            return Ok(out);
-        }
-        // per low-resolution cell, loops over the r² sub-pixels `ij` (contiguous
-        // in each tap's channel block), so they vectorise; the rows of cells
-        // (r output rows each) split over the threads
-        out.par_chunks_mut(r * wr)
-            .enumerate()
-            .for_each(|(row, dst)| {
-                let (ni, y) = (row / h, row % h);
-                let (mut max, mut sum, mut acc) =
-                    (vec![0.0f32; rr], vec![0.0f32; rr], vec![0.0f32; rr]);
-                for x in 0..w {
-                    let cell = (ni * h + y) * w + x;
-                    let mc = &m[cell * 9 * rr..(cell + 1) * 9 * rr];
-                    max.fill(f32::NEG_INFINITY);
-                    for wk in mc.chunks_exact(rr) {
-                        for (mx, v) in max.iter_mut().zip(wk) {
-                            *mx = mx.max(v * 0.1);
-                        }
-                    }
-                    sum.fill(0.0);
-                    acc.fill(0.0);
-                    for (kk, wk) in mc.chunks_exact(rr).enumerate() {
-                        let (dy, dx) = (kk / 3, kk % 3);
-                        let (sy, sx) = ((y + dy).wrapping_sub(1), (x + dx).wrapping_sub(1));
-                        let tap = if sy < h && sx < w {
-                            low[(ni * h + sy) * w + sx]
-                        } else {
-                            0.0
-                        };
-                        for ((a, s), (v, mx)) in
-                            acc.iter_mut().zip(sum.iter_mut()).zip(wk.iter().zip(&max))
-                        {
-                            let e = exp(v * 0.1 - mx);
-                            *s += e;
-                            *a += e * tap;
-                        }
-                    }
-                    for i in 0..r {
-                        let o = i * wr + x * r;
-                        for ((d, a), s) in dst[o..o + r]
-                            .iter_mut()
-                            .zip(&acc[i * r..(i + 1) * r])
-                            .zip(&sum[i * r..(i + 1) * r])
-                        {
-                            *d = a / s;
-                        }
-                    }
-                }
-            });
+        let out = self.mask.1.forward(&m, &low, (count, h, w))?;
         Ok(out)
     }
 }
@@ -1433,6 +1629,76 @@ mod tests {
                 / len.max(1) as f64;
             let (m, s) = mean_var(&x);
             assert!((f64::from(m) - mean).abs() < 1e-6 && (f64::from(s) - var).abs() < 1e-6);
+        }
+    }
+
+    /// The fused weight product and upsampling equals the plain 1 x 1
+    /// convolution then the convex upsampling, for upsampling factors whose
+    /// sub-pixel rows make one block (8), several (32), or several with a
+    /// shorter last one (10: blocks of 7 and 3 rows), and with several
+    /// batch entries split over the threads.
+    #[test]
+    fn fused_convex_upsampling_equals_the_plain_one() {
+        let mut seed = 1u32;
+        let mut rand = move || {
+            seed = seed.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        for (r, count, h, w) in [(8, 1, 3, 4), (32, 2, 2, 3), (10, 3, 3, 2)] {
+            let (cin, rr) = (5, r * r);
+            let conv = Conv {
+                w: (0..cin * 9 * rr).map(|_| rand() * 20.0).collect(),
+                wt: None,
+                b: Some((0..9 * rr).map(|_| rand() * 10.0).collect()),
+                k: 1,
+                cin,
+                cout: 9 * rr,
+                depthwise: false,
+            };
+            let cells = count * h * w;
+            let m: Vec<f32> = (0..cells * cin).map(|_| rand()).collect();
+            let low: Vec<f32> = (0..cells).map(|_| rand() * 4.0).collect();
+            let fused = ConvexUp::new(&conv, r).unwrap();
+            assert_eq!(fused.rows_per_block, CONVEX_BLOCK.div_ceil(r).min(r));
+            let got = pool.install(|| fused.forward(&m, &low, (count, h, w)).unwrap());
+            let (hr, wr) = (h * r, w * r);
+            assert_eq!(got.len(), count * hr * wr);
+            for cell in 0..cells {
+                let (ni, y, x) = (cell / (h * w), cell / w % h, cell % w);
+                for ij in 0..rr {
+                    let logit = |k: usize| {
+                        let c = k * rr + ij;
+                        let dot: f32 = (0..cin)
+                            .map(|ci| m[cell * cin + ci] * conv.w[ci * conv.cout + c])
+                            .sum();
+                        0.1 * (dot + conv.b.as_ref().unwrap()[c])
+                    };
+                    let mx = (0..9).map(logit).fold(f32::NEG_INFINITY, f32::max);
+                    let (mut sum, mut acc) = (0.0, 0.0);
+                    for k in 0..9 {
+                        let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
+                        let tap = if sy < h && sx < w {
+                            low[(ni * h + sy) * w + sx]
+                        } else {
+                            0.0
+                        };
+                        let e = (logit(k) - mx).exp();
+                        sum += e;
+                        acc += e * tap;
+                    }
+                    let want = acc / sum;
+                    let at = (ni * hr + y * r + ij / r) * wr + x * r + ij % r;
+                    assert!(
+                        (got[at] - want).abs() <= 1e-5 * want.abs().max(1.0),
+                        "r {r}, cell {cell}, sub-pixel {ij}: {} against {want}",
+                        got[at]
+                    );
+                }
+            }
         }
     }
 
