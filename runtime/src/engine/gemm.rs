@@ -87,6 +87,14 @@ pub(crate) fn matmul(
     // engine's shapes, which are short and wide)
     let threads = rayon::current_num_threads().min(m / 8);
     if threads > 1 && m.saturating_mul(n).saturating_mul(k) >= PARALLEL_OPS {
+        // up to a few hundred rows (a batch-1 pass through ALOHA's 101
+        // tokens) the threads split the columns instead: each kernel call
+        // then packs half the right operand, once, for all the rows
+        // (101 x 512 x 3072 on two threads: 139-184 GFLOP/s split by rows,
+        // 161-214 by columns; 101 x 2048 x 512: 141-203 against 180-234)
+        if m < COLUMN_SPLIT_ROWS && n >= 64 * threads {
+            return by_columns(dst, dst_rs, lhs, rhs, accumulate, threads);
+        }
         let per = m.div_ceil(threads);
         return dst[..=dst_reach]
             .par_chunks_mut(per * dst_rs)
@@ -111,6 +119,10 @@ pub(crate) fn matmul(
     }
     kernel(dst, dst_rs, lhs, rhs, accumulate)
 }
+
+/// Rows below which a product big enough to split over the threads splits
+/// its columns rather than its rows.
+const COLUMN_SPLIT_ROWS: usize = 256;
 
 /// Rows below which a product with a right operand of [`WIDE_RHS`] or more
 /// values splits its columns over the threads.
@@ -327,6 +339,42 @@ mod tests {
             false,
             2
         ));
+    }
+
+    /// In a pool of two threads, products big enough to split: 101 rows
+    /// split their columns, 300 their rows, 8 (a wide right operand) their
+    /// columns; each equals the naive product, with and without accumulating.
+    #[test]
+    fn split_products_equal_the_naive_one() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for (m, k, n) in [(101, 64, 1200), (300, 64, 400), (8, 512, 2100)] {
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+            let want = naive(&a, &b, m, k, n);
+            for accumulate in [false, true] {
+                let mut c = vec![1.0; m * n];
+                let ok = pool.install(|| {
+                    matmul(
+                        &mut c,
+                        n,
+                        Mat::rows(&a, m, k),
+                        Mat::rows(&b, k, n),
+                        accumulate,
+                    )
+                });
+                assert!(ok);
+                let base = if accumulate { 1.0 } else { 0.0 };
+                for (x, y) in c.iter().zip(&want) {
+                    assert!(
+                        (x - base - y).abs() < 1e-3 * y.abs().max(1.0),
+                        "{m}x{k}x{n}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
