@@ -27,11 +27,13 @@
 
 mod attention;
 mod backprop;
+mod corr;
 mod gemm;
 mod split;
 mod upsample;
 
 pub(crate) use backprop::loss_gradients;
+pub(crate) use corr::ProjTermGrads;
 pub(crate) use upsample::ConvG as ConvGrads;
 
 fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {
@@ -86,6 +88,54 @@ pub(crate) fn heatmap_term_from_corr(
     let first = upsample::FirstW::new(&conv_w(&up.net_out.c0)?, &conv_w(&up.net_mask.c0)?)?;
     let (n, h, ww) = shape;
     upsample::heatmap_term_from_corr(&first, &upsampler_w(up)?, corr, n, h, ww, labels, weights)
+}
+
+/// [`heatmap_term_from_corr`] from the correlation projection's input
+/// `corr0` (`[N h w, C]`, token times map), the projection run here too
+/// with BatchNorm's batch statistics (`corr::projected_term`).
+pub(crate) fn heatmap_term_projected(
+    proj: &CorrProj,
+    up: &ConvUpsample,
+    corr0: &[f32],
+    shape: (usize, usize, usize),
+    labels: &[f32],
+    weights: Option<&[f32]>,
+) -> Result<corr::ProjTermGrads> {
+    let bn = |b: &BatchNorm| -> Result<corr::BnW> {
+        Ok(corr::BnW {
+            gamma: param(&b.gamma)?,
+            beta: param(&b.beta)?,
+            eps: b.epsilon as f32,
+        })
+    };
+    let dw = Conv::new(&proj.c3)?;
+    if !dw.depthwise {
+        return Err(RuntimeError::Unsupported(
+            "a correlation projection's middle convolution is depthwise".into(),
+        ));
+    }
+    let weights_of = corr::CorrW {
+        c0: conv_w(&proj.c0)?,
+        b1: bn(&proj.b1)?,
+        c3: corr::DepthW {
+            b: dw.b.clone().unwrap_or_else(|| vec![0.0; dw.cout]),
+            w: dw.w,
+            k: dw.k,
+        },
+        b4: bn(&proj.b4)?,
+        c6: conv_w(&proj.c6)?,
+        b7: bn(&proj.b7)?,
+    };
+    let first = upsample::FirstW::new(&conv_w(&up.net_out.c0)?, &conv_w(&up.net_mask.c0)?)?;
+    corr::projected_term(
+        &weights_of,
+        &first,
+        &upsampler_w(up)?,
+        corr0,
+        shape,
+        labels,
+        weights,
+    )
 }
 
 use crate::error::{Result, RuntimeError};

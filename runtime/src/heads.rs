@@ -117,15 +117,7 @@ fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
             .detach()
             .mul_scalar(count / (count - 1.0).max(1.0))
             .reshape([c]);
-        let m = b.momentum;
-        let device = x.device();
-        let rm = b.running_mean.value_sync().to_device(&device);
-        let rv = b.running_var.value_sync().to_device(&device);
-        b.running_mean.update(
-            (rm.mul_scalar(1.0 - m) + mean.clone().detach().reshape([c]).mul_scalar(m)).detach(),
-        );
-        b.running_var
-            .update((rv.mul_scalar(1.0 - m) + unbiased.mul_scalar(m)).detach());
+        update_running(b, mean.clone().detach().reshape([c]), unbiased);
         (mean, var)
     } else {
         (
@@ -136,6 +128,19 @@ fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
     let g = b.gamma.val().reshape([1, 1, 1, c]);
     let be = b.beta.val().reshape([1, 1, 1, c]);
     (x - mean) / (var.add_scalar(b.epsilon)).sqrt() * g + be
+}
+
+/// Folds a batch's mean and unbiased variance (`[C]` each) into a
+/// BatchNorm's running statistics with its momentum.
+fn update_running(b: &BatchNorm, mean: Tensor<1>, unbiased: Tensor<1>) {
+    let m = b.momentum;
+    let device = mean.device();
+    let rm = b.running_mean.value_sync().to_device(&device);
+    let rv = b.running_var.value_sync().to_device(&device);
+    b.running_mean
+        .update((rm.mul_scalar(1.0 - m) + mean.mul_scalar(m)).detach());
+    b.running_var
+        .update((rv.mul_scalar(1.0 - m) + unbiased.mul_scalar(m)).detach());
 }
 
 /// A `k x k` convolution (stride 1, padding `k / 2`, one group) on
@@ -515,6 +520,8 @@ impl Predictor {
         };
         // the linear surrogate: Σ input · d term / d input over what burn
         // differentiates further, plus Σ weight · gradient
+        let inner_device = inner.clone();
+        let mut projection = Vec::new();
         let (mut lin, g, first) = if self.folded() {
             let (a, m0) = self.first_convs(up, h, fmap, true);
             let [_, lh, lw, _] = a.dims();
@@ -529,6 +536,44 @@ impl Predictor {
             let lin = (a.clone() * like4(std::mem::take(&mut g.da), &a)).sum()
                 + (m0.clone() * like4(std::mem::take(&mut g.dm0), &m0)).sum();
             (lin, g, None)
+        } else if let Some(cp) = &self.corr_proj {
+            // the projection and the first convolutions run on the engine
+            // too; burn differentiates token times map
+            let [nn, c] = h.dims();
+            let corr0 = h.reshape([nn, 1, 1, c]) * fmap.permute([0, 2, 3, 1]);
+            let [_, lh, lw, _] = corr0.dims();
+            let g = crate::engine::heatmap_term_projected(
+                cp,
+                up,
+                &read(flat(&corr0))?,
+                (n, lh, lw),
+                &read(labels)?,
+                wts.as_deref(),
+            )?;
+            let crate::engine::ProjTermGrads {
+                inner,
+                c0,
+                c3,
+                c6,
+                bn: [g1, g4, g7],
+            } = g;
+            let mut lin = (corr0.clone() * like4(inner.dcorr, &corr0)).sum();
+            for (b, bg) in [(&cp.b1, g1), (&cp.b4, g4), (&cp.b7, g7)] {
+                let vec1 = |v: Vec<f32>| {
+                    let len = v.len();
+                    Tensor::<1>::from_data(TensorData::new(v, [len]), &inner_device)
+                };
+                lin = lin
+                    + (b.gamma.val() * vec1(bg.gamma)).sum()
+                    + (b.beta.val() * vec1(bg.beta)).sum();
+                let stat = |v: Vec<f32>| {
+                    let len = v.len();
+                    Tensor::<1>::from_data(TensorData::new(v, [len]), &device)
+                };
+                update_running(b, stat(bg.mean), stat(bg.var));
+            }
+            projection = vec![(&cp.c0, c0), (&cp.c3, c3), (&cp.c6, c6)];
+            (lin, inner.term, Some((inner.out_c0, inner.mask_c0)))
         } else {
             // the first convolutions run on the engine too
             let corr = self.correlation(h, fmap, true);
@@ -551,6 +596,7 @@ impl Predictor {
         ]
         .into_iter()
         .chain(firsts.into_iter().flatten())
+        .chain(projection)
         {
             let w = conv.weight.val();
             lin = lin + (w.clone() * like4(gw, &w)).sum();

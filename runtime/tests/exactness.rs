@@ -364,6 +364,41 @@ fn grads_of(p: &Policy, g: &burn::optim::GradientsParams) -> Vec<(usize, Option<
 /// over three threads. Dropout off, AdaLN gates randomised; the state
 /// spec's contexts come from its `mlp` encoder, so the contexts' gradients
 /// (the surrogate backward) reach the encoder's weights.
+/// The heads' BatchNorms (in correlation projections): each one's running
+/// mean, then its running variance.
+fn batch_norms(p: &Policy) -> Vec<&burn::nn::BatchNorm> {
+    p.model
+        .token_predictors
+        .iter()
+        .filter_map(|tp| tp.corr_proj.as_ref())
+        .flat_map(|cp| [&cp.b1, &cp.b4, &cp.b7])
+        .collect()
+}
+
+fn running_stats(p: &Policy) -> Vec<Vec<f32>> {
+    batch_norms(p)
+        .into_iter()
+        .flat_map(|b| [b.running_mean.value_sync(), b.running_var.value_sync()])
+        .map(data_n)
+        .collect()
+}
+
+/// Sets the running statistics from this thread: the first write and read
+/// merge (average) whatever other threads left, the second sets the value.
+fn set_running_stats(p: &Policy, stats: &[Vec<f32>]) {
+    let device = device();
+    for (b, mv) in batch_norms(p).into_iter().zip(stats.chunks_exact(2)) {
+        let t =
+            |v: &Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &device);
+        for _ in 0..2 {
+            b.running_mean.update(t(&mv[0]));
+            b.running_var.update(t(&mv[1]));
+            b.running_mean.value_sync();
+            b.running_var.value_sync();
+        }
+    }
+}
+
 #[test]
 fn engine_backprop_equals_burn_autodiff() {
     let _rng = DEVICE_RNG.write().unwrap_or_else(|e| e.into_inner());
@@ -406,6 +441,7 @@ fn engine_backprop_equals_burn_autodiff() {
                 encoded = true;
             }
             let weights = Tensor::<2>::ones([3, plan.length], &device);
+            let before = running_stats(&p);
             let (lb, gb) = p
                 .loss_gradients(
                     &plan,
@@ -415,6 +451,10 @@ fn engine_backprop_equals_burn_autodiff() {
                     Backprop::Burn,
                 )
                 .unwrap();
+            // the BatchNorms' running statistics as burn's step left them,
+            // then back to where they were for the engine's
+            let after_burn = running_stats(&p);
+            set_running_stats(&p, &before);
             // three threads: the engine splits the batch of 3 into three parts
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(3)
@@ -432,6 +472,34 @@ fn engine_backprop_equals_burn_autodiff() {
                 .unwrap()
             });
             let label = format!("{name}/{}", plan.name);
+            // burn's running statistics keep one value per thread until a
+            // read on that thread: the step whose statistics are compared
+            // runs on this one
+            set_running_stats(&p, &before);
+            p.loss_gradients(
+                &plan,
+                values.clone(),
+                &contexts(),
+                Some(Tensor::<2>::ones([3, plan.length], &device)),
+                Backprop::Engine,
+            )
+            .unwrap();
+            let after_engine = running_stats(&p);
+            assert_eq!(after_burn.len(), after_engine.len());
+            for (i, (want, got)) in after_burn.iter().zip(&after_engine).enumerate() {
+                let d = max_rel_diff(got, want);
+                assert!(
+                    d <= 1e-4,
+                    "{label}: running statistic {i} differs from burn's by {d:e}"
+                );
+            }
+            if name.starts_with("aloha") {
+                assert!(!after_engine.is_empty(), "{label}: no BatchNorm");
+                assert!(
+                    after_engine.iter().zip(&before).any(|(a, b)| a != b),
+                    "{label}: a step left the running statistics as they were"
+                );
+            }
             let (lb, le) = (lb.total.into_scalar::<f32>(), le.total.into_scalar::<f32>());
             assert!(
                 (lb - le).abs() <= 1e-5 * lb.abs().max(1.0),

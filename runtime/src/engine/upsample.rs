@@ -35,7 +35,7 @@ fn column_sums(x: &[f32], cols: usize) -> Vec<f64> {
 
 /// A `[(dy, dx, cin), cout]` gradient (the layout of the engine's
 /// convolution weights) in burn's `[cout, cin, k, k]`.
-fn conv_weights(m: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
+pub(super) fn conv_weights(m: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
     let mut w = vec![0.0; k * k * cin * cout];
     for o in 0..cout {
         for c in 0..cin {
@@ -61,22 +61,28 @@ pub(crate) struct ConvG {
 }
 
 impl ConvW {
-    fn k(&self) -> usize {
+    pub(super) fn k(&self) -> usize {
         self.conv.k
     }
 
-    fn cin(&self) -> usize {
+    pub(super) fn cin(&self) -> usize {
         self.conv.cin
     }
 
-    fn cout(&self) -> usize {
+    pub(super) fn cout(&self) -> usize {
         self.conv.cout
     }
 
     /// `cols` `[rows, k² cin]` -> `[rows, cout]` (times `scale`), with the
     /// bias, or without it for a caller that adds it where it next reads
     /// the output.
-    fn forward(&self, cols: &[f32], rows: usize, scale: f32, bias: bool) -> Result<Vec<f32>> {
+    pub(super) fn forward(
+        &self,
+        cols: &[f32],
+        rows: usize,
+        scale: f32,
+        bias: bool,
+    ) -> Result<Vec<f32>> {
         let mut y = vec![0.0; rows * self.cout()];
         if bias {
             for r in y.chunks_exact_mut(self.cout()) {
@@ -107,7 +113,7 @@ impl ConvW {
     /// The weight gradients from the input's `cols` and `dy` (of the
     /// scaled output); `dy_sums`, `dy`'s column sums, where the caller has
     /// them already.
-    fn weight_grads(
+    pub(super) fn weight_grads(
         &self,
         cols: &[f32],
         dy: &[f32],
@@ -183,7 +189,7 @@ impl ConvW {
 
     /// The gradient with respect to the input's `cols` from `dy` (of the
     /// scaled output): `dy Wᵀ` (for a 1 x 1 convolution, the input's).
-    fn cols_grad(&self, dy: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
+    pub(super) fn cols_grad(&self, dy: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
         let kc = self.k() * self.k() * self.cin();
         let mut dcols = vec![0.0; rows * kc];
         let wt = Mat {

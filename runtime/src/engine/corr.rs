@@ -1,0 +1,363 @@
+//! The training half of a heatmap head's correlation projection (ALOHA's
+//! `corr_dim`), on plain `f32` buffers: `1 x 1 -> BN -> ELU -> 5 x 5
+//! depthwise -> BN -> ELU -> 1 x 1 -> BN -> ELU`, BatchNorm with the batch's
+//! statistics, forward and backward around [`heatmap_term_from_corr`].
+//!
+//! Through burn these ran at a few GFLOP/s: each BatchNorm, ELU and their
+//! backward nodes is a pass over a fresh `[N, h, w, c]` tensor (12 MB per
+//! ALOHA head at batch 8), about 1.3 s of a 8 s ALOHA step. Here each
+//! BatchNorm and ELU is one pass forward and two backward, over the threads.
+//!
+//! The batch statistics are returned for the caller to fold into the
+//! BatchNorms' running statistics, as burn's path does
+//! (`heads::update_running`).
+
+use super::upsample::{
+    ConvG, ConvW, CorrTermGrads, FirstW, UpsamplerW, conv_weights, heatmap_term_from_corr,
+};
+use super::{exp, for_each_tap, shape_error};
+use crate::error::Result;
+use rayon::prelude::*;
+
+/// Rows per parallel part of the per-channel passes.
+const PART_ROWS: usize = 1024;
+
+/// A BatchNorm's affine weights.
+pub(crate) struct BnW {
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+    pub eps: f32,
+}
+
+/// A depthwise `k x k` convolution: weights `[(dy, dx), c]`, bias `[c]`.
+pub(crate) struct DepthW {
+    pub w: Vec<f32>,
+    pub b: Vec<f32>,
+    pub k: usize,
+}
+
+/// The projection's weights.
+pub(crate) struct CorrW {
+    pub c0: ConvW,
+    pub b1: BnW,
+    pub c3: DepthW,
+    pub b4: BnW,
+    pub c6: ConvW,
+    pub b7: BnW,
+}
+
+/// A BatchNorm's gradients and the batch's statistics: the mean and the
+/// unbiased variance (what the running statistics take).
+pub(crate) struct BnG {
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+    pub mean: Vec<f32>,
+    pub var: Vec<f32>,
+}
+
+/// What [`projected_term`] gives: the head's term with `dcorr` now the
+/// gradient of the projection's input, and the projection's gradients
+/// (burn's layouts: `[cout, cin, k, k]`, the depthwise one `[c, 1, k, k]`).
+pub(crate) struct ProjTermGrads {
+    pub inner: CorrTermGrads,
+    pub c0: ConvG,
+    pub c3: ConvG,
+    pub c6: ConvG,
+    pub bn: [BnG; 3],
+}
+
+/// One BatchNorm and ELU's forward state: the normalised input, the
+/// output, `1 / sqrt(var + eps)`, the batch statistics.
+struct BnState {
+    xhat: Vec<f32>,
+    y: Vec<f32>,
+    inv: Vec<f32>,
+    mean: Vec<f32>,
+    var_unbiased: Vec<f32>,
+}
+
+/// Per-channel sums of `f(row value, channel)` over rows of `c`, in f64,
+/// the rows in parallel parts.
+fn channel_sums(x: &[f32], c: usize, f: impl Fn(f32, usize) -> f64 + Sync) -> Vec<f64> {
+    x.par_chunks(PART_ROWS * c.max(1))
+        .map(|part| {
+            let mut s = vec![0f64; c];
+            for row in part.chunks_exact(c.max(1)) {
+                for (j, (a, v)) in s.iter_mut().zip(row).enumerate() {
+                    *a += f(*v, j);
+                }
+            }
+            s
+        })
+        .reduce(
+            || vec![0f64; c],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x += y;
+                }
+                a
+            },
+        )
+}
+
+impl BnW {
+    /// BatchNorm with the batch's statistics (biased variance, as burn's
+    /// `batch_norm` normalises), then ELU (alpha 1), over `z` `[P, c]`.
+    fn forward(&self, z: &[f32]) -> Result<BnState> {
+        let c = self.gamma.len();
+        if c == 0 || !z.len().is_multiple_of(c) || self.beta.len() != c {
+            return Err(shape_error("correlation projection (BatchNorm)"));
+        }
+        let rows = z.len() / c;
+        let p = rows.max(1) as f64;
+        let mean64: Vec<f64> = channel_sums(z, c, |v, _| f64::from(v))
+            .into_iter()
+            .map(|s| s / p)
+            .collect();
+        let var64: Vec<f64> = channel_sums(z, c, |v, j| (f64::from(v) - mean64[j]).powi(2))
+            .into_iter()
+            .map(|s| s / p)
+            .collect();
+        let mean: Vec<f32> = mean64.iter().map(|&m| m as f32).collect();
+        let inv: Vec<f32> = var64
+            .iter()
+            .map(|&v| 1.0 / (v as f32 + self.eps).sqrt())
+            .collect();
+        let var_unbiased = var64
+            .iter()
+            .map(|&v| (v * p / (p - 1.0).max(1.0)) as f32)
+            .collect();
+        let mut xhat = vec![0.0; z.len()];
+        let mut y = vec![0.0; z.len()];
+        xhat.par_chunks_mut(PART_ROWS * c)
+            .zip(y.par_chunks_mut(PART_ROWS * c))
+            .zip(z.par_chunks(PART_ROWS * c))
+            .for_each(|((xh, yp), zp)| {
+                for ((xr, yr), zr) in xh
+                    .chunks_exact_mut(c)
+                    .zip(yp.chunks_exact_mut(c))
+                    .zip(zp.chunks_exact(c))
+                {
+                    for j in 0..c {
+                        let n = (zr[j] - mean[j]) * inv[j];
+                        xr[j] = n;
+                        let u = n * self.gamma[j] + self.beta[j];
+                        yr[j] = if u > 0.0 { u } else { exp(u) - 1.0 };
+                    }
+                }
+            });
+        Ok(BnState {
+            xhat,
+            y,
+            inv,
+            mean,
+            var_unbiased,
+        })
+    }
+
+    /// The gradient of the BatchNorm's input from `dy` (of the ELU's
+    /// output), in place; the affine weights' gradients.
+    fn backward(&self, s: &BnState, dy: &mut [f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let c = self.gamma.len();
+        if dy.len() != s.y.len() {
+            return Err(shape_error("correlation projection (BatchNorm)"));
+        }
+        let rows = (dy.len() / c.max(1)).max(1) as f32;
+        // through the ELU: 1 above 0, e^u = y + 1 below
+        dy.par_chunks_mut(PART_ROWS * c)
+            .zip(s.y.par_chunks(PART_ROWS * c))
+            .for_each(|(d, y)| {
+                for (dv, yv) in d.iter_mut().zip(y) {
+                    if *yv <= 0.0 {
+                        *dv *= yv + 1.0;
+                    }
+                }
+            });
+        let dbeta = channel_sums(dy, c, |v, _| f64::from(v));
+        let dgamma = {
+            let both: Vec<f32> = dy
+                .iter()
+                .zip(&s.xhat)
+                .map(|(d, x)| d * x)
+                .collect::<Vec<f32>>();
+            channel_sums(&both, c, |v, _| f64::from(v))
+        };
+        let (db, dg): (Vec<f32>, Vec<f32>) = (
+            dbeta.iter().map(|&v| v as f32).collect(),
+            dgamma.iter().map(|&v| v as f32).collect(),
+        );
+        // dz = gamma inv (du - Σdu / P - xhat Σ(du xhat) / P)
+        dy.par_chunks_mut(PART_ROWS * c)
+            .zip(s.xhat.par_chunks(PART_ROWS * c))
+            .for_each(|(d, xh)| {
+                for (dr, xr) in d.chunks_exact_mut(c).zip(xh.chunks_exact(c)) {
+                    for j in 0..c {
+                        dr[j] = self.gamma[j]
+                            * s.inv[j]
+                            * (dr[j] - db[j] / rows - xr[j] * dg[j] / rows);
+                    }
+                }
+            });
+        Ok((dg, db))
+    }
+}
+
+impl DepthW {
+    fn channels(&self) -> usize {
+        self.b.len()
+    }
+
+    /// `x` `[N, h, w, c]` -> `[N, h, w, c]`, the maps in parallel.
+    fn forward(&self, x: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
+        let c = self.channels();
+        let plane = h * w * c;
+        if plane == 0 || !x.len().is_multiple_of(plane) || self.w.len() != self.k * self.k * c {
+            return Err(shape_error(
+                "correlation projection (depthwise convolution)",
+            ));
+        }
+        let mut y = vec![0.0; x.len()];
+        y.par_chunks_mut(plane)
+            .zip(x.par_chunks(plane))
+            .for_each(|(yn, xn)| {
+                for px in yn.chunks_exact_mut(c) {
+                    px.copy_from_slice(&self.b);
+                }
+                for_each_tap(h, w, self.k, |po, tap, pi| {
+                    let (yp, xp) = (&mut yn[po * c..(po + 1) * c], &xn[pi * c..(pi + 1) * c]);
+                    for ((yv, wv), xv) in yp.iter_mut().zip(&self.w[tap * c..]).zip(xp) {
+                        *yv += wv * xv;
+                    }
+                });
+            });
+        Ok(y)
+    }
+
+    /// From the input `x` and `dy`: `dx` and the gradients in burn's
+    /// `[c, 1, k, k]` and `[c]`.
+    fn backward(&self, x: &[f32], dy: &[f32], h: usize, w: usize) -> Result<(Vec<f32>, ConvG)> {
+        let (c, kk) = (self.channels(), self.k * self.k);
+        let plane = h * w * c;
+        if plane == 0 || x.len() != dy.len() || !x.len().is_multiple_of(plane) {
+            return Err(shape_error(
+                "correlation projection (depthwise convolution)",
+            ));
+        }
+        let mut dx = vec![0.0; x.len()];
+        let (gw, gb) = dx
+            .par_chunks_mut(plane)
+            .zip(x.par_chunks(plane).zip(dy.par_chunks(plane)))
+            .map(|(dxn, (xn, dyn_))| {
+                let mut gw = vec![0f64; kk * c];
+                for_each_tap(h, w, self.k, |po, tap, pi| {
+                    let d = &dyn_[po * c..(po + 1) * c];
+                    let wt = &self.w[tap * c..(tap + 1) * c];
+                    for (((o, g), (dv, wv)), xv) in dxn[pi * c..(pi + 1) * c]
+                        .iter_mut()
+                        .zip(&mut gw[tap * c..(tap + 1) * c])
+                        .zip(d.iter().zip(wt))
+                        .zip(&xn[pi * c..(pi + 1) * c])
+                    {
+                        *o += dv * wv;
+                        *g += f64::from(dv * xv);
+                    }
+                });
+                let mut gb = vec![0f64; c];
+                for row in dyn_.chunks_exact(c) {
+                    for (g, v) in gb.iter_mut().zip(row) {
+                        *g += f64::from(*v);
+                    }
+                }
+                (gw, gb)
+            })
+            .reduce(
+                || (vec![0f64; kk * c], vec![0f64; c]),
+                |(mut aw, mut ab), (bw, bb)| {
+                    for (x, y) in aw.iter_mut().zip(bw) {
+                        *x += y;
+                    }
+                    for (x, y) in ab.iter_mut().zip(bb) {
+                        *x += y;
+                    }
+                    (aw, ab)
+                },
+            );
+        // [(dy, dx), c] to burn's [c, 1, k, k]
+        let mut m = vec![0.0; kk * c];
+        for tap in 0..kk {
+            for ch in 0..c {
+                m[ch * kk + tap] = gw[tap * c + ch] as f32;
+            }
+        }
+        Ok((
+            dx,
+            ConvG {
+                m,
+                b: gb.into_iter().map(|v| v as f32).collect(),
+            },
+        ))
+    }
+}
+
+/// A 1 x 1 convolution's gradients in burn's layout.
+fn burn_1x1(c: &ConvW, g: ConvG) -> ConvG {
+    ConvG {
+        m: conv_weights(&g.m, c.cout(), c.cin(), 1),
+        b: g.b,
+    }
+}
+
+/// [`heatmap_term_from_corr`] from the projection's input `corr0` (`[N, h,
+/// w, C]`, token times map), the projection run forward here with the
+/// batch's statistics and backward after the term.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "heatmap_term_from_corr's arguments and the projection"
+)]
+pub(crate) fn projected_term(
+    proj: &CorrW,
+    first: &FirstW,
+    up: &UpsamplerW,
+    corr0: &[f32],
+    (n, h, w): (usize, usize, usize),
+    labels: &[f32],
+    row_weights: Option<&[f32]>,
+) -> Result<ProjTermGrads> {
+    let px = n * h * w;
+    if proj.c0.k() != 1 || proj.c6.k() != 1 || corr0.len() != px * proj.c0.cin() {
+        return Err(shape_error("correlation projection"));
+    }
+    let z1 = proj.c0.forward(corr0, px, 1.0, true)?;
+    let s1 = proj.b1.forward(&z1)?;
+    drop(z1);
+    let z2 = proj.c3.forward(&s1.y, h, w)?;
+    let s2 = proj.b4.forward(&z2)?;
+    drop(z2);
+    let z3 = proj.c6.forward(&s2.y, px, 1.0, true)?;
+    let s3 = proj.b7.forward(&z3)?;
+    drop(z3);
+    let mut inner = heatmap_term_from_corr(first, up, &s3.y, n, h, w, labels, row_weights)?;
+    // back through the projection
+    let mut d = std::mem::take(&mut inner.dcorr);
+    let (g7, b7) = proj.b7.backward(&s3, &mut d)?;
+    let g6 = proj.c6.weight_grads(&s2.y, &d, px, 1.0, None)?;
+    let mut d = proj.c6.cols_grad(&d, px, 1.0)?;
+    let (g4, b4) = proj.b4.backward(&s2, &mut d)?;
+    let (mut d, g3) = proj.c3.backward(&s1.y, &d, h, w)?;
+    let (g1, b1) = proj.b1.backward(&s1, &mut d)?;
+    let g0 = proj.c0.weight_grads(corr0, &d, px, 1.0, None)?;
+    inner.dcorr = proj.c0.cols_grad(&d, px, 1.0)?;
+    let stats = |s: BnState, gamma: Vec<f32>, beta: Vec<f32>| BnG {
+        gamma,
+        beta,
+        mean: s.mean,
+        var: s.var_unbiased,
+    };
+    Ok(ProjTermGrads {
+        inner,
+        c0: burn_1x1(&proj.c0, g0),
+        c3: g3,
+        c6: burn_1x1(&proj.c6, g6),
+        bn: [stats(s1, g1, b1), stats(s2, g4, b4), stats(s3, g7, b7)],
+    })
+}
