@@ -87,12 +87,15 @@ pub(crate) fn matmul(
     // engine's shapes, which are short and wide)
     let threads = rayon::current_num_threads().min(m / 8);
     if threads > 1 && m.saturating_mul(n).saturating_mul(k) >= PARALLEL_OPS {
-        // up to a few hundred rows (a batch-1 pass through ALOHA's 101
-        // tokens) the threads split the columns instead: each kernel call
-        // then packs half the right operand, once, for all the rows
-        // (101 x 512 x 3072 on two threads: 139-184 GFLOP/s split by rows,
-        // 161-214 by columns; 101 x 2048 x 512: 141-203 against 180-234)
-        if m < COLUMN_SPLIT_ROWS && n >= 64 * threads {
+        // up to 256 rows (a batch-1 pass through ALOHA's 101 tokens, the
+        // convex weights' gradient with its 256 hidden channels) the threads
+        // split the columns instead: each kernel call then packs half the
+        // right operand, once, for all the rows (on two threads, GFLOP/s
+        // split by rows against by columns: 101 x 512 x 3072 139-184
+        // against 161-214, 101 x 2048 x 512 141-203 against 180-234,
+        // 256 x 24000 x 9216 131-151 against 165-244; from 512 rows up the
+        // rows split is as fast or faster)
+        if m <= COLUMN_SPLIT_ROWS && n >= 64 * threads {
             return by_columns(dst, dst_rs, lhs, rhs, accumulate, threads);
         }
         let per = m.div_ceil(threads);
@@ -120,7 +123,7 @@ pub(crate) fn matmul(
     kernel(dst, dst_rs, lhs, rhs, accumulate)
 }
 
-/// Rows below which a product big enough to split over the threads splits
+/// Rows up to which a product big enough to split over the threads splits
 /// its columns rather than its rows.
 const COLUMN_SPLIT_ROWS: usize = 256;
 
