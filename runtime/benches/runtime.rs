@@ -36,17 +36,22 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn time<F: FnMut()>(iters: usize, mut f: F) -> f64 {
+fn time<F: FnMut()>(iters: usize, f: F) -> f64 {
+    timings(iters, f).0
+}
+
+/// The median and the fastest of `iters` runs after a warm-up.
+fn timings<F: FnMut()>(iters: usize, mut f: F) -> (f64, f64) {
     f(); // warm-up
-    median(
-        (0..iters)
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                t.elapsed().as_secs_f64()
-            })
-            .collect(),
-    )
+    let v: Vec<f64> = (0..iters)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .collect();
+    let fastest = v.iter().copied().fold(f64::INFINITY, f64::min);
+    (median(v), fastest)
 }
 
 /// One training step: the interleaved pass the loss runs (dead real rows
@@ -88,8 +93,9 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f
     out
 }
 
-/// Batch-1 generation: the CPU engine, burn with the KV cache, burn recomputing.
-fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], usize) {
+/// Batch-1 generation: the CPU engine, burn with the KV cache, burn
+/// recomputing (medians), the engine's fastest run, and the passes.
+fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], f64, usize) {
     let device = Device::flex();
     let ir = load(name);
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
@@ -99,6 +105,7 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], usize
     let ctx = random_contexts(&p, 1, &device);
     let mut passes = 0;
     let mut out = [0.0; 3];
+    let mut fastest = 0.0;
     for (k, out) in out.iter_mut().enumerate() {
         let opts = GenerateOptions {
             seed: None,
@@ -108,7 +115,7 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], usize
         // the engine's batch-1 generation takes milliseconds: the median of
         // many runs
         let iters = if k == 0 { 8 * iters + 1 } else { iters };
-        *out = time(iters, || {
+        let (median, min) = timings(iters, || {
             let g = if k == 0 {
                 engine.generate(&p, &plan, v.clone(), &ctx, &opts)
             } else {
@@ -117,8 +124,12 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], usize
             .unwrap();
             passes = g.passes;
         });
+        *out = median;
+        if k == 0 {
+            fastest = min;
+        }
     }
-    (out, passes)
+    (out, fastest, passes)
 }
 
 fn main() {
@@ -180,13 +191,13 @@ fn main() {
     }
     let gen_iters = if quick { 1 } else { 5 };
     println!(
-        "\n## generation at batch 1, median of {} (engine) and {gen_iters} (burn)",
+        "\n## generation at batch 1, median of {} (engine) and {gen_iters} (burn); the engine's fastest run beside its median (this machine's neighbours slow whole stretches of runs)",
         8 * gen_iters + 1
     );
     println!(
-        "| spec | passes | CPU engine | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) |"
+        "| spec | passes | CPU engine | CPU engine, fastest | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     let gen_specs: &[&str] = if only == "train" {
         &[]
     } else {
@@ -202,11 +213,12 @@ fn main() {
     for &name in gen_specs.iter().filter(|n| wanted(n)) {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
-            let ([engine, cached, full], passes) = generation_time(name, prog, gen_iters);
+            let ([engine, cached, full], fastest, passes) = generation_time(name, prog, gen_iters);
             println!(
-                "| {name}/{} | {passes} | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x |",
+                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x |",
                 ir.programs[prog].name,
                 engine * 1e3,
+                fastest * 1e3,
                 cached * 1e3,
                 full * 1e3,
                 cached / engine,
