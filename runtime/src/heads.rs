@@ -478,10 +478,13 @@ impl Predictor {
     /// A heatmap head's loss term, `Σ w_n ce_n / max(Σ w, 1)` (the plain
     /// mean without weights), as [`loss`] computes it from [`Predictor::raw`],
     /// with the upsampler and the cross-entropy run forward and backward on
-    /// the CPU engine ([`crate::engine`]'s `upsample`). The returned term has
-    /// the loss's value and, through a linear surrogate, its exact gradient
-    /// with respect to the first convolutions' outputs and the upsampler's
-    /// weights; burn differentiates everything before them.
+    /// the CPU engine ([`crate::engine`]'s `upsample`), and with them the
+    /// first convolutions (unless folded into a learned map) and the
+    /// correlation projection (`corr`). The returned term has the loss's
+    /// value and, through a linear surrogate, its exact gradient with respect
+    /// to what the engine's part reads (the first convolutions' outputs, the
+    /// correlation, or token times map) and the engine-run weights; burn
+    /// differentiates everything before them.
     pub(crate) fn heatmap_term(
         &self,
         t: &TokenSpec,
