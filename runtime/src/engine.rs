@@ -15,7 +15,7 @@
 //! generation instead of once per pass.
 //!
 //! [`CpuEngine::generate`] runs the same loop as [`Policy::generate`]
-//! ([`Policy::generate_with`]): masks, embeddings, decoding and `+log p` stay
+//! (`Policy::generate_with`): masks, embeddings, decoding and `+log p` stay
 //! in burn, only the passes and heatmap heads move here. It equals burn's
 //! results to float rounding (`runtime/tests/exactness.rs` checks every
 //! shipped spec, greedy and seeded, cached and not).

@@ -263,7 +263,7 @@ impl ConvUpsample {
 
     /// Logits for tokens `[N, C]` times the constant map `[1, C, h, w]`
     /// (a learned map without correlation projection), the first
-    /// convolutions folded with the map ([`conv_folded`]).
+    /// convolutions folded with the map (`conv_folded`).
     pub fn forward_folded(&self, tokens: Tensor<2>, map: Tensor<4>) -> Tensor<3> {
         let a = conv_folded(&self.net_out.c0, tokens.clone(), map.clone());
         let m = conv_folded(&self.net_mask.c0, tokens, map);
