@@ -1342,12 +1342,21 @@ struct LayerCache {
     len: usize,
 }
 
+/// One block's cross-attention context for a generation: `[B T, 2n]` keys |
+/// values, `T`, and per batch row the keys transposed by head
+/// (`attention::keys_by_head`, for passes of few queries).
+struct CrossKv {
+    kv: Vec<f32>,
+    t: usize,
+    kt: Vec<Vec<f32>>,
+}
+
 /// The state of one generation: caches and converted contexts.
 struct Session<'e> {
     engine: &'e CpuEngine,
     cache: Vec<LayerCache>,
-    /// Cross-attention `[B T, 2n]` keys | values by block, and `T`.
-    cross: HashMap<usize, (Vec<f32>, usize)>,
+    /// Cross-attention keys and values by block.
+    cross: HashMap<usize, CrossKv>,
     /// Channels-last context maps by name: data, C, h, w.
     maps: HashMap<String, (Vec<f32>, usize, usize, usize)>,
 }
@@ -1368,7 +1377,7 @@ impl CpuEngine {
         rows: Rows,
         (blocked, keys): (&[bool], usize),
         cache: Option<&LayerCache>,
-        cross: Option<&(Vec<f32>, usize)>,
+        cross: Option<&CrossKv>,
         exchange: &mut Exchange<'_>,
     ) -> Result<Vec<f32>> {
         let n = self.dim;
@@ -1383,7 +1392,7 @@ impl CpuEngine {
         }
         let mut modulation: Option<Vec<f32>> = None;
         if let Some(cr) = &blk.cross {
-            let (kv, t) = cross.ok_or_else(|| shape_error("cross-attention"))?;
+            let CrossKv { kv, t, kt } = cross.ok_or_else(|| shape_error("cross-attention"))?;
             let t = *t;
             let qc = cr.q.forward(&cr.norm.apply(x, n), own)?;
             let mut a = vec![0.0; own * n];
@@ -1392,17 +1401,31 @@ impl CpuEngine {
                 let kvb = kv
                     .get(bi * t * 2 * n..(bi + 1) * t * 2 * n)
                     .ok_or_else(|| shape_error("cross-attention"))?;
-                attend(
-                    &mut a[at..at + (last - first) * n],
-                    (&qc[at..], n),
-                    (kvb, 2 * n),
-                    (&kvb[n..], 2 * n),
-                    last - first,
-                    t,
-                    n,
-                    blk.heads,
-                    None,
-                )?;
+                let values = kvb.get(n..).ok_or_else(|| shape_error("cross-attention"))?;
+                let dst = &mut a[at..at + (last - first) * n];
+                match kt.get(bi) {
+                    Some(ktb) if last - first <= attention::FEW_QUERIES => attention::attend_few(
+                        dst,
+                        (&qc[at..], n),
+                        ktb,
+                        (values, 2 * n),
+                        last - first,
+                        t,
+                        n,
+                        blk.heads,
+                    )?,
+                    _ => attend(
+                        dst,
+                        (&qc[at..], n),
+                        (kvb, 2 * n),
+                        (values, 2 * n),
+                        last - first,
+                        t,
+                        n,
+                        blk.heads,
+                        None,
+                    )?,
+                }
             }
             let mut a = cr.proj.forward(&a, own)?;
             match &blk.adaln {
@@ -1480,7 +1503,7 @@ impl CpuEngine {
         rows: Rows,
         pass: (&[bool], usize, bool),
         caches: &[LayerCache],
-        cross: &HashMap<usize, (Vec<f32>, usize)>,
+        cross: &HashMap<usize, CrossKv>,
         exchange: &mut Exchange<'_>,
     ) -> Result<Vec<Vec<f32>>> {
         let (blocked, keys, keep_qkv) = pass;
@@ -1509,7 +1532,8 @@ impl CpuEngine {
 impl Session<'_> {
     /// The cross-attention keys and values of block `l`'s context, once per
     /// generation.
-    fn cross_kv(&mut self, l: usize, b: usize, contexts: &Contexts) -> Result<()> {
+    /// With `few` (a pass of few queries), also its keys transposed by head.
+    fn cross_kv(&mut self, l: usize, b: usize, contexts: &Contexts, few: bool) -> Result<()> {
         let e = self.engine;
         let (Some(cr), Some(name)) = (
             e.blocks.get(l).and_then(|blk| blk.cross.as_ref()),
@@ -1527,7 +1551,26 @@ impl Session<'_> {
                 )));
             }
             let kv = cr.kv.forward(&vec_of(ctx.clone())?, b * t)?;
-            slot.insert((kv, t));
+            slot.insert(CrossKv {
+                kv,
+                t,
+                kt: Vec::new(),
+            });
+        }
+        let heads = e.blocks.get(l).map_or(1, |blk| blk.heads);
+        if let Some(c) = self.cross.get_mut(&l)
+            && few
+            && c.kt.is_empty()
+        {
+            let (n, t) = (e.dim, c.t);
+            c.kt = (0..b)
+                .map(|bi| {
+                    let kvb =
+                        c.kv.get(bi * t * 2 * n..(bi + 1) * t * 2 * n)
+                            .ok_or_else(|| shape_error("cross-attention"))?;
+                    attention::keys_by_head((kvb, 2 * n), t, n, heads)
+                })
+                .collect::<Result<_>>()?;
         }
         Ok(())
     }
@@ -1611,7 +1654,7 @@ impl PassRunner for Session<'_> {
             return Err(shape_error("pass"));
         }
         for &l in &plan.layers {
-            self.cross_kv(l, b, contexts)?;
+            self.cross_kv(l, b, contexts, q <= attention::FEW_QUERIES)?;
         }
         let x = self.run_stack(
             &plan.layers,

@@ -146,9 +146,83 @@ const SMALL_ATTENTION: usize = 16 * 1024;
 /// keys, one softmax over every head's scores, the output accumulated over
 /// contiguous head channels.
 fn attend_small(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
+    let kt = keys_by_head(ops.k, ops.keys, ops.n, ops.heads)?;
+    attend_small_kt(out, ops, &kt)
+}
+
+fn row(m: (&[f32], usize), i: usize, o: usize, dh: usize) -> Result<&[f32]> {
+    m.0.get(i * m.1 + o..i * m.1 + o + dh)
+        .ok_or_else(|| shape_error("attention"))
+}
+
+/// The keys `k` (`keys` strided rows of width `n`) transposed head by head,
+/// `[heads, dh, keys]`: what [`attend_small`] reads.
+pub(super) fn keys_by_head(
+    k: (&[f32], usize),
+    keys: usize,
+    n: usize,
+    heads: usize,
+) -> Result<Vec<f32>> {
+    let dh = n / heads.max(1);
+    let mut kt = vec![0.0f32; heads * dh * keys];
+    for h in 0..heads {
+        let o = h * dh;
+        for j in 0..keys {
+            for (d, kv) in row(k, j, o, dh)?.iter().enumerate() {
+                kt[(h * dh + d) * keys + j] = *kv;
+            }
+        }
+    }
+    Ok(kt)
+}
+
+/// Queries up to which a cross-attention runs on its context's keys
+/// transposed once per generation ([`keys_by_head`], [`attend_few`]):
+/// a paper-order ALOHA waypoint pass's 2 queries against 301 keys, where
+/// the two products per head spend their time packing the keys.
+pub(super) const FEW_QUERIES: usize = 8;
+
+/// [`attend`] without a mask by [`attend_small`]'s loops, the keys given
+/// transposed by head (`kt`, from [`keys_by_head`]).
+#[allow(
+    clippy::too_many_arguments,
+    reason = "attend's operands, the keys transposed"
+)]
+pub(super) fn attend_few(
+    out: &mut [f32],
+    q: (&[f32], usize),
+    kt: &[f32],
+    v: (&[f32], usize),
+    queries: usize,
+    keys: usize,
+    n: usize,
+    heads: usize,
+) -> Result<()> {
+    if heads == 0 {
+        return Err(shape_error("attention"));
+    }
+    let dh = n / heads;
+    let ops = Operands {
+        q,
+        k: (kt, 0),
+        v,
+        queries,
+        keys,
+        n,
+        heads,
+        blocked: None,
+        scale: 1.0 / (dh as f32).sqrt(),
+    };
+    if kt.len() != heads * dh * keys {
+        return Err(shape_error("attention"));
+    }
+    attend_small_kt(out, &ops, kt)
+}
+
+/// [`attend_small`] with the keys transposed by head (`ops.k` unused).
+fn attend_small_kt(out: &mut [f32], ops: &Operands<'_>, kt: &[f32]) -> Result<()> {
     let Operands {
         q,
-        k,
         v,
         queries,
         keys,
@@ -156,25 +230,17 @@ fn attend_small(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
         heads,
         blocked,
         scale,
+        ..
     } = *ops;
     let dh = n / heads;
-    fn row(m: (&[f32], usize), i: usize, o: usize, dh: usize) -> Result<&[f32]> {
-        m.0.get(i * m.1 + o..i * m.1 + o + dh)
-            .ok_or_else(|| shape_error("attention"))
-    }
-    if out.len() < queries.saturating_sub(1) * n + n {
+    if out.len() < queries.saturating_sub(1) * n + n || kt.len() < heads * dh * keys {
         return Err(shape_error("attention"));
     }
     // every head's scores, `[heads, queries, keys]`, then one softmax over all
-    let mut kt = vec![0.0f32; dh * keys];
     let mut sc = vec![0.0f32; heads * queries * keys];
     for h in 0..heads {
         let o = h * dh;
-        for j in 0..keys {
-            for (d, kv) in row(k, j, o, dh)?.iter().enumerate() {
-                kt[d * keys + j] = *kv;
-            }
-        }
+        let kt = &kt[h * dh * keys..(h + 1) * dh * keys];
         for i in 0..queries {
             let s = &mut sc[(h * queries + i) * keys..(h * queries + i + 1) * keys];
             for (d, qv) in row(q, i, o, dh)?.iter().enumerate() {
@@ -342,5 +408,64 @@ mod tests {
             .map(|(x, y)| (x - y).abs())
             .fold(0.0, f32::max);
         assert!(worst < 1e-5, "{worst}");
+    }
+    /// A few queries against keys transposed once (a paper-order ALOHA
+    /// waypoint pass's cross-attention: 2 queries, 301 keys, strided keys
+    /// and values in one `[keys, 2n]` buffer) give what [`attend`] gives.
+    #[test]
+    fn few_queries_on_transposed_keys_equal_attend() {
+        let val = |i: usize, f: f32| ((i as f32) * f).sin();
+        let (queries, keys, n, heads) = (2, 301, 256, 4);
+        assert!(
+            queries * keys * (n / heads) > SMALL_ATTENTION,
+            "attend runs its products"
+        );
+        let q: Vec<f32> = (0..queries * n).map(|i| val(i, 0.37)).collect();
+        let kv: Vec<f32> = (0..keys * 2 * n).map(|i| val(i, 0.53)).collect();
+        let kt = keys_by_head((&kv, 2 * n), keys, n, heads).unwrap();
+        let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
+        attend_few(
+            &mut a,
+            (&q, n),
+            &kt,
+            (&kv[n..], 2 * n),
+            queries,
+            keys,
+            n,
+            heads,
+        )
+        .unwrap();
+        attend(
+            &mut b,
+            (&q, n),
+            (&kv, 2 * n),
+            (&kv[n..], 2 * n),
+            queries,
+            keys,
+            n,
+            heads,
+            None,
+        )
+        .unwrap();
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-5, "{worst}");
+        assert!(a.iter().any(|v| v.abs() > 1e-3));
+        assert!(
+            attend_few(
+                &mut a,
+                (&q, n),
+                &kt[1..],
+                (&kv[n..], 2 * n),
+                queries,
+                keys,
+                n,
+                heads
+            )
+            .is_err()
+        );
     }
 }
