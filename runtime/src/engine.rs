@@ -33,7 +33,6 @@ mod split;
 mod upsample;
 
 pub(crate) use backprop::loss_gradients;
-pub(crate) use corr::ProjTermGrads;
 pub(crate) use upsample::ConvG as ConvGrads;
 
 fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {
@@ -75,6 +74,11 @@ fn upsampler_w(up: &ConvUpsample) -> Result<upsample::UpsamplerW> {
     })
 }
 
+/// A head's two first convolutions as one (`upsample::FirstW`).
+fn first_w(up: &ConvUpsample) -> Result<upsample::FirstW> {
+    upsample::FirstW::new(&conv_w(&up.net_out.c0)?, &conv_w(&up.net_mask.c0)?)
+}
+
 /// [`heatmap_term`] from the correlation `corr` (`[N h w, c]`
 /// channels-last), the two first convolutions included
 /// (`upsample::heatmap_term_from_corr`).
@@ -85,7 +89,7 @@ pub(crate) fn heatmap_term_from_corr(
     labels: &[f32],
     weights: Option<&[f32]>,
 ) -> Result<upsample::CorrTermGrads> {
-    let first = upsample::FirstW::new(&conv_w(&up.net_out.c0)?, &conv_w(&up.net_mask.c0)?)?;
+    let first = first_w(up)?;
     let (n, h, ww) = shape;
     upsample::heatmap_term_from_corr(&first, &upsampler_w(up)?, corr, n, h, ww, labels, weights)
 }
@@ -119,14 +123,13 @@ pub(crate) fn heatmap_term_projected(
         b1: bn(&proj.b1)?,
         c3: corr::DepthW {
             b: dw.b.clone().unwrap_or_else(|| vec![0.0; dw.cout]),
-            w: dw.w,
-            k: dw.k,
+            conv: dw,
         },
         b4: bn(&proj.b4)?,
         c6: conv_w(&proj.c6)?,
         b7: bn(&proj.b7)?,
     };
-    let first = upsample::FirstW::new(&conv_w(&up.net_out.c0)?, &conv_w(&up.net_mask.c0)?)?;
+    let first = first_w(up)?;
     corr::projected_term(
         &weights_of,
         &first,
@@ -144,7 +147,7 @@ use crate::model::{BLOCK_LN_EPS, Block, Contexts, MODEL_LN_EPS};
 use crate::policy::{GenerateOptions, Generated, Pass, PassRunner, Policy};
 use crate::spec::ProgramPlan;
 use arpc_compiler::spec::{FeatureMap, Head};
-use attention::{attend, softmax_rows};
+use attention::{Keys, attend, softmax_rows};
 use burn::module::Param;
 use burn::nn::conv::Conv2d;
 use burn::nn::{BatchNorm, LayerNorm, Linear};
@@ -545,6 +548,33 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// Rows of `width` values (a joined convolution's pixels) split into their
+/// first `split` values and the rest.
+fn split_channels(x: &[f32], width: usize, split: usize) -> (Vec<f32>, Vec<f32>) {
+    let split = split.min(width);
+    let rows = x.len() / width.max(1);
+    let (mut a, mut b) = (
+        Vec::with_capacity(rows * split),
+        Vec::with_capacity(rows * (width - split)),
+    );
+    for r in x.chunks_exact(width.max(1)) {
+        a.extend_from_slice(&r[..split]);
+        b.extend_from_slice(&r[split..]);
+    }
+    (a, b)
+}
+
+/// The rows of `a` (`wa` wide) and `b` (`wb` wide) side by side: the
+/// inverse of [`split_channels`].
+fn join_channels(a: &[f32], wa: usize, b: &[f32], wb: usize) -> Vec<f32> {
+    let mut y = Vec::with_capacity(a.len() + b.len());
+    for (ra, rb) in a.chunks_exact(wa.max(1)).zip(b.chunks_exact(wb.max(1))) {
+        y.extend_from_slice(ra);
+        y.extend_from_slice(rb);
+    }
+    y
+}
+
 /// A `k x k` convolution (stride 1, padding `k / 2`) on channels-last maps,
 /// weights as im2col rows `[(dy, dx, cin), cout]`; depthwise when
 /// `depthwise`, its weights then `[(dy, dx), c]`.
@@ -631,11 +661,7 @@ impl Conv {
             return Err(shape_error("heatmap head"));
         }
         let cout = a.cout + b.cout;
-        let mut w = Vec::with_capacity(a.w.len() + b.w.len());
-        for (ra, rb) in a.w.chunks_exact(a.cout).zip(b.w.chunks_exact(b.cout)) {
-            w.extend_from_slice(ra);
-            w.extend_from_slice(rb);
-        }
+        let w = join_channels(&a.w, a.cout, &b.w, b.cout);
         let bias = |c: &Conv| c.b.clone().unwrap_or_else(|| vec![0.0; c.cout]);
         let b_all = (a.b.is_some() || b.b.is_some()).then(|| [bias(a), bias(b)].concat());
         Ok(Conv {
@@ -649,7 +675,8 @@ impl Conv {
         })
     }
 
-    /// `[N, h, w, cin] -> [N, h, w, cout]`.
+    /// `[N, h, w, cin] -> [N, h, w, cout]` (depthwise: the maps in
+    /// parallel).
     fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let (k, cin, cout) = (self.k, self.cin, self.cout);
         if x.len() != n * h * w * cin {
@@ -663,15 +690,16 @@ impl Conv {
         }
         let hw = h * w;
         if self.depthwise {
-            for ni in 0..n {
-                let (xn, yn) = (&x[ni * hw * cin..], &mut y[ni * hw * cout..]);
-                for_each_tap(h, w, k, |po, tap, pi| {
-                    let (yp, xp) = (&mut yn[po * cout..(po + 1) * cout], &xn[pi * cin..]);
-                    for ((yv, wv), xv) in yp.iter_mut().zip(&self.w[tap * cout..]).zip(xp) {
-                        *yv += wv * xv;
-                    }
+            y.par_chunks_mut((hw * cout).max(1))
+                .zip(x.par_chunks((hw * cin).max(1)))
+                .for_each(|(yn, xn)| {
+                    for_each_tap(h, w, k, |po, tap, pi| {
+                        let (yp, xp) = (&mut yn[po * cout..(po + 1) * cout], &xn[pi * cin..]);
+                        for ((yv, wv), xv) in yp.iter_mut().zip(&self.w[tap * cout..]).zip(xp) {
+                            *yv += wv * xv;
+                        }
+                    });
                 });
-            }
             return Ok(y);
         }
         let taps = k * k * cin;
@@ -795,14 +823,19 @@ struct Heatmap {
     mask: (Conv, ConvexUp),
     height: usize,
     width: usize,
-    /// With a learned map and no correlation projection, the two first
-    /// convolutions folded with the map (see [`Folded`]): logit branch, then
-    /// weight branch.
-    folded: Option<[Folded; 2]>,
-    /// Without folding: both first convolutions as one, to the logit
-    /// branch's channels then the weight branch's (one im2col of the input
-    /// and one wider product instead of two).
-    first: Option<Conv>,
+    /// The two first convolutions (logit branch, then weight branch).
+    first: FirstConvs,
+}
+
+/// A heatmap head's two first convolutions in generation.
+enum FirstConvs {
+    /// With a learned map and no correlation projection: folded with the
+    /// map (see [`Folded`]).
+    Folded([Folded; 2]),
+    /// Otherwise: as one convolution to the logit branch's channels then
+    /// the weight branch's ([`Conv::joined`]: one im2col of the input and
+    /// one wider product instead of two).
+    Joined(Conv),
 }
 
 /// A first convolution folded with a constant map. The head's input is
@@ -984,7 +1017,7 @@ impl ConvexUp {
                         rs: self.w.len() / cin.max(1),
                         cs: 1,
                     };
-                    if !gemm::matmul_here(&mut buf, 9 * s, lhs, rhs, false) {
+                    if !gemm::kernel(&mut buf, 9 * s, lhs, rhs, false) {
                         return Err(shape_error("heatmap upsampler"));
                     }
                     let bias = &self.b[col0..col0 + 9 * s];
@@ -1109,8 +1142,8 @@ impl Heatmap {
             _ => None,
         };
         let first = match folded {
-            Some(_) => None,
-            None => Some(Conv::joined(&out[0], &mask.0)?),
+            Some(f) => FirstConvs::Folded(f),
+            None => FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?),
         };
         Ok(Some(Heatmap {
             first,
@@ -1122,7 +1155,6 @@ impl Heatmap {
             mask,
             height,
             width,
-            folded,
         }))
     }
 
@@ -1211,23 +1243,13 @@ impl Heatmap {
         if rows.len() != count * c {
             return Err(shape_error("heatmap head"));
         }
-        let (mut a, mut m) = match &self.folded {
-            Some([fo, fm]) => (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?),
-            None => {
+        let (mut a, mut m) = match &self.first {
+            FirstConvs::Folded([fo, fm]) => {
+                (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?)
+            }
+            FirstConvs::Joined(both) => {
                 let x = self.corr_input(rows, (count, first, per_batch), maps, (c, h, w))?;
-                let first = self
-                    .first
-                    .as_ref()
-                    .ok_or_else(|| shape_error("heatmap head"))?;
-                let both = first.forward(&x, count, h, w)?;
-                // each pixel's channels: the logit branch's, then the weight branch's
-                let split = self.out[0].cout.min(first.cout);
-                let (mut a, mut m) = (Vec::new(), Vec::new());
-                for px in both.chunks_exact(first.cout) {
-                    a.extend_from_slice(&px[..split]);
-                    m.extend_from_slice(&px[split..]);
-                }
-                (a, m)
+                split_channels(&both.forward(&x, count, h, w)?, both.cout, self.out[0].cout)
             }
         };
         relu(&mut a);
@@ -1403,29 +1425,21 @@ impl CpuEngine {
                     .ok_or_else(|| shape_error("cross-attention"))?;
                 let values = kvb.get(n..).ok_or_else(|| shape_error("cross-attention"))?;
                 let dst = &mut a[at..at + (last - first) * n];
-                match kt.get(bi) {
-                    Some(ktb) if last - first <= attention::FEW_QUERIES => attention::attend_few(
-                        dst,
-                        (&qc[at..], n),
-                        ktb,
-                        (values, 2 * n),
-                        last - first,
-                        t,
-                        n,
-                        blk.heads,
-                    )?,
-                    _ => attend(
-                        dst,
-                        (&qc[at..], n),
-                        (kvb, 2 * n),
-                        (values, 2 * n),
-                        last - first,
-                        t,
-                        n,
-                        blk.heads,
-                        None,
-                    )?,
-                }
+                let keys = match kt.get(bi) {
+                    Some(ktb) if last - first <= attention::FEW_QUERIES => Keys::ByHead(ktb),
+                    _ => Keys::Rows(kvb, 2 * n),
+                };
+                attend(
+                    dst,
+                    (&qc[at..], n),
+                    keys,
+                    (values, 2 * n),
+                    last - first,
+                    t,
+                    n,
+                    blk.heads,
+                    None,
+                )?;
             }
             let mut a = cr.proj.forward(&a, own)?;
             match &blk.adaln {
@@ -1468,7 +1482,7 @@ impl CpuEngine {
             attend(
                 &mut sa[at..at + (last - first) * n],
                 (&qkv[(bi * q + first) * 3 * n..], 3 * n),
-                (&kall, n),
+                Keys::Rows(&kall, n),
                 (&vall, n),
                 last - first,
                 keys,

@@ -130,6 +130,13 @@ fn batch_norm(b: &BatchNorm, x: Tensor<4>, batch: bool) -> Tensor<4> {
     (x - mean) / (var.add_scalar(b.epsilon)).sqrt() * g + be
 }
 
+/// Tokens `[N, C]` times their maps `[N, C, h, w]`, channels-last
+/// `[N, h, w, C]`.
+fn token_times_map(h: Tensor<2>, fmap: Tensor<4>) -> Tensor<4> {
+    let [n, c] = h.dims();
+    h.reshape([n, 1, 1, c]) * fmap.permute([0, 2, 3, 1])
+}
+
 /// Folds a batch's mean and unbiased variance (`[C]` each) into a
 /// BatchNorm's running statistics with its momentum.
 fn update_running(b: &BatchNorm, mean: Tensor<1>, unbiased: Tensor<1>) {
@@ -467,8 +474,7 @@ impl Predictor {
     /// The token-times-map correlation, through its projection when there
     /// is one: `[N, h, w, c]` channels-last.
     fn correlation(&self, h: Tensor<2>, fmap: Tensor<4>, batch_stats: bool) -> Tensor<4> {
-        let [n, c] = h.dims();
-        let corr = h.reshape([n, 1, 1, c]) * fmap.permute([0, 2, 3, 1]);
+        let corr = token_times_map(h, fmap);
         match &self.corr_proj {
             Some(cp) => cp.forward(corr, batch_stats),
             None => corr,
@@ -521,9 +527,12 @@ impl Predictor {
         let like4 = |v: Vec<f32>, t: &Tensor<4>| {
             Tensor::<4>::from_data(TensorData::new(v, t.dims()), &inner)
         };
+        let vec1 = |v: Vec<f32>, device: &Device| {
+            let len = v.len();
+            Tensor::<1>::from_data(TensorData::new(v, [len]), device)
+        };
         // the linear surrogate: Σ input · d term / d input over what burn
         // differentiates further, plus Σ weight · gradient
-        let inner_device = inner.clone();
         let mut projection = Vec::new();
         let (mut lin, g, first) = if self.folded() {
             let (a, m0) = self.first_convs(up, h, fmap, true);
@@ -539,56 +548,46 @@ impl Predictor {
             let lin = (a.clone() * like4(std::mem::take(&mut g.da), &a)).sum()
                 + (m0.clone() * like4(std::mem::take(&mut g.dm0), &m0)).sum();
             (lin, g, None)
-        } else if let Some(cp) = &self.corr_proj {
-            // the projection and the first convolutions run on the engine
-            // too; burn differentiates token times map
-            let [nn, c] = h.dims();
-            let corr0 = h.reshape([nn, 1, 1, c]) * fmap.permute([0, 2, 3, 1]);
-            let [_, lh, lw, _] = corr0.dims();
-            let g = crate::engine::heatmap_term_projected(
-                cp,
-                up,
-                &read(flat(&corr0))?,
-                (n, lh, lw),
-                &read(labels)?,
-                wts.as_deref(),
-            )?;
-            let crate::engine::ProjTermGrads {
-                inner,
-                c0,
-                c3,
-                c6,
-                bn: [g1, g4, g7],
-            } = g;
-            let mut lin = (corr0.clone() * like4(inner.dcorr, &corr0)).sum();
-            for (b, bg) in [(&cp.b1, g1), (&cp.b4, g4), (&cp.b7, g7)] {
-                let vec1 = |v: Vec<f32>| {
-                    let len = v.len();
-                    Tensor::<1>::from_data(TensorData::new(v, [len]), &inner_device)
-                };
-                lin = lin
-                    + (b.gamma.val() * vec1(bg.gamma)).sum()
-                    + (b.beta.val() * vec1(bg.beta)).sum();
-                let stat = |v: Vec<f32>| {
-                    let len = v.len();
-                    Tensor::<1>::from_data(TensorData::new(v, [len]), &device)
-                };
-                update_running(b, stat(bg.mean), stat(bg.var));
-            }
-            projection = vec![(&cp.c0, c0), (&cp.c3, c3), (&cp.c6, c6)];
-            (lin, inner.term, Some((inner.out_c0, inner.mask_c0)))
         } else {
-            // the first convolutions run on the engine too
-            let corr = self.correlation(h, fmap, true);
+            // the first convolutions, and the correlation projection when
+            // there is one, run on the engine too; burn differentiates
+            // token times map
+            let corr = token_times_map(h, fmap);
             let [_, lh, lw, _] = corr.dims();
-            let g = crate::engine::heatmap_term_from_corr(
-                up,
-                &read(flat(&corr))?,
-                (n, lh, lw),
-                &read(labels)?,
-                wts.as_deref(),
-            )?;
-            let lin = (corr.clone() * like4(g.dcorr, &corr)).sum();
+            let (corr_v, labels_v) = (read(flat(&corr))?, read(labels)?);
+            let shape = (n, lh, lw);
+            let mut extra = None;
+            let g = match &self.corr_proj {
+                Some(cp) => {
+                    let p = crate::engine::heatmap_term_projected(
+                        cp,
+                        up,
+                        &corr_v,
+                        shape,
+                        &labels_v,
+                        wts.as_deref(),
+                    )?;
+                    extra = Some((cp, p.c0, p.c3, p.c6, p.bn));
+                    p.inner
+                }
+                None => crate::engine::heatmap_term_from_corr(
+                    up,
+                    &corr_v,
+                    shape,
+                    &labels_v,
+                    wts.as_deref(),
+                )?,
+            };
+            let mut lin = (corr.clone() * like4(g.dcorr, &corr)).sum();
+            if let Some((cp, c0, c3, c6, [g1, g4, g7])) = extra {
+                for (b, bg) in [(&cp.b1, g1), (&cp.b4, g4), (&cp.b7, g7)] {
+                    lin = lin
+                        + (b.gamma.val() * vec1(bg.gamma, &inner)).sum()
+                        + (b.beta.val() * vec1(bg.beta, &inner)).sum();
+                    update_running(b, vec1(bg.mean, &device), vec1(bg.var, &device));
+                }
+                projection = vec![(&cp.c0, c0), (&cp.c3, c3), (&cp.c6, c6)];
+            }
             (lin, g.term, Some((g.out_c0, g.mask_c0)))
         };
         let firsts = first.map(|(o, m)| [(&up.net_out.c0, o), (&up.net_mask.c0, m)]);

@@ -357,15 +357,7 @@ fn grads_of(p: &Policy, g: &burn::optim::GradientsParams) -> Vec<(usize, Option<
     v.1
 }
 
-/// The CPU engine's hand-written backward of the block stack
-/// (`Backprop::Engine`) gives burn's autodiff gradients for every parameter,
-/// every shipped spec and program: the same loss, every gradient to 5e-3 of
-/// its tensor's largest entry and nine in ten to 1e-4, with the batch split
-/// over three threads. Dropout off, AdaLN gates randomised; the state
-/// spec's contexts come from its `mlp` encoder, so the contexts' gradients
-/// (the surrogate backward) reach the encoder's weights.
-/// The heads' BatchNorms (in correlation projections): each one's running
-/// mean, then its running variance.
+/// The heads' BatchNorms (in correlation projections).
 fn batch_norms(p: &Policy) -> Vec<&burn::nn::BatchNorm> {
     p.model
         .token_predictors
@@ -375,6 +367,7 @@ fn batch_norms(p: &Policy) -> Vec<&burn::nn::BatchNorm> {
         .collect()
 }
 
+/// Each of the heads' BatchNorms' running mean, then its running variance.
 fn running_stats(p: &Policy) -> Vec<Vec<f32>> {
     batch_norms(p)
         .into_iter()
@@ -399,6 +392,13 @@ fn set_running_stats(p: &Policy, stats: &[Vec<f32>]) {
     }
 }
 
+/// The CPU engine's hand-written backward of the block stack
+/// (`Backprop::Engine`) gives burn's autodiff gradients for every parameter,
+/// every shipped spec and program: the same loss, every gradient to 5e-3 of
+/// its tensor's largest entry and nine in ten to 1e-4, with the batch split
+/// over three threads. Dropout off, AdaLN gates randomised; the state
+/// spec's contexts come from its `mlp` encoder, so the contexts' gradients
+/// (the surrogate backward) reach the encoder's weights.
 #[test]
 fn engine_backprop_equals_burn_autodiff() {
     let _rng = DEVICE_RNG.write().unwrap_or_else(|e| e.into_inner());
@@ -451,10 +451,8 @@ fn engine_backprop_equals_burn_autodiff() {
                     Backprop::Burn,
                 )
                 .unwrap();
-            // the BatchNorms' running statistics as burn's step left them,
-            // then back to where they were for the engine's
+            // the BatchNorms' running statistics as burn's step left them
             let after_burn = running_stats(&p);
-            set_running_stats(&p, &before);
             // three threads: the engine splits the batch of 3 into three parts
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(3)
@@ -472,9 +470,10 @@ fn engine_backprop_equals_burn_autodiff() {
                 .unwrap()
             });
             let label = format!("{name}/{}", plan.name);
-            // burn's running statistics keep one value per thread until a
-            // read on that thread: the step whose statistics are compared
-            // runs on this one
+            // back to where they were, and the engine's step whose
+            // statistics are compared on this thread: burn's running
+            // statistics keep one value per thread until a read on that
+            // thread (the pooled step above left its own)
             set_running_stats(&p, &before);
             p.loss_gradients(
                 &plan,

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 pub(super) fn attend(
     out: &mut [f32],
     q: (&[f32], usize),
-    k: (&[f32], usize),
+    k: Keys<'_>,
     v: (&[f32], usize),
     queries: usize,
     keys: usize,
@@ -27,6 +27,9 @@ pub(super) fn attend(
     heads: usize,
     blocked: Option<&[bool]>,
 ) -> Result<()> {
+    if heads == 0 {
+        return Err(shape_error("attention"));
+    }
     let dh = n / heads;
     let scale = 1.0 / (dh as f32).sqrt();
     let ops = Operands {
@@ -40,20 +43,29 @@ pub(super) fn attend(
         blocked,
         scale,
     };
-    if queries * keys * dh <= SMALL_ATTENTION {
+    if queries * keys * dh <= SMALL_ATTENTION || matches!(k, Keys::ByHead(_)) {
         attend_small(out, &ops)
     } else {
         attend_products(out, &ops)
     }
 }
 
-/// One attention's operands: `q`, `k`, `v` strided row views of width `n`
-/// (data, row stride), `queries` against `keys`, `heads` heads, `blocked`
-/// `[queries, keys]` (`true` = masked out), the score scale.
+/// An attention's keys: strided rows of width `n` (data, row stride), or
+/// already transposed by head, `[heads, dh, keys]` ([`keys_by_head`]),
+/// which [`attend`] runs by its own loops whatever the size.
+#[derive(Clone, Copy)]
+pub(super) enum Keys<'a> {
+    Rows(&'a [f32], usize),
+    ByHead(&'a [f32]),
+}
+
+/// One attention's operands: `q`, `v` strided row views of width `n`
+/// (data, row stride), the keys, `queries` against `keys`, `heads` heads,
+/// `blocked` `[queries, keys]` (`true` = masked out), the score scale.
 #[derive(Clone, Copy)]
 struct Operands<'a> {
     q: (&'a [f32], usize),
-    k: (&'a [f32], usize),
+    k: Keys<'a>,
     v: (&'a [f32], usize),
     queries: usize,
     keys: usize,
@@ -65,7 +77,12 @@ struct Operands<'a> {
 
 /// [`attend`] through two matrix products per head.
 fn attend_products(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
-    let (q, k, v) = (ops.q, ops.k, ops.v);
+    // (the products read the keys' rows; `attend` sends keys by head to
+    // attend_small)
+    let Keys::Rows(kdata, kstride) = ops.k else {
+        return attend_small(out, ops);
+    };
+    let (q, k, v) = (ops.q, (kdata, kstride), ops.v);
     let (queries, keys, n, heads) = (ops.queries, ops.keys, ops.n, ops.heads);
     let dh = n / heads;
     let head = |h: usize| -> Result<Vec<f32>> {
@@ -146,8 +163,13 @@ const SMALL_ATTENTION: usize = 16 * 1024;
 /// keys, one softmax over every head's scores, the output accumulated over
 /// contiguous head channels.
 fn attend_small(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
-    let kt = keys_by_head(ops.k, ops.keys, ops.n, ops.heads)?;
-    attend_small_kt(out, ops, &kt)
+    match ops.k {
+        Keys::Rows(k, rs) => {
+            let kt = keys_by_head((k, rs), ops.keys, ops.n, ops.heads)?;
+            attend_small_kt(out, ops, &kt)
+        }
+        Keys::ByHead(kt) => attend_small_kt(out, ops, kt),
+    }
 }
 
 fn row(m: (&[f32], usize), i: usize, o: usize, dh: usize) -> Result<&[f32]> {
@@ -177,49 +199,12 @@ pub(super) fn keys_by_head(
 }
 
 /// Queries up to which a cross-attention runs on its context's keys
-/// transposed once per generation ([`keys_by_head`], [`attend_few`]):
+/// transposed once per generation ([`keys_by_head`], [`Keys::ByHead`]):
 /// a paper-order ALOHA waypoint pass's 2 queries against 301 keys, where
 /// the two products per head spend their time packing the keys.
 pub(super) const FEW_QUERIES: usize = 8;
 
-/// [`attend`] without a mask by [`attend_small`]'s loops, the keys given
-/// transposed by head (`kt`, from [`keys_by_head`]).
-#[allow(
-    clippy::too_many_arguments,
-    reason = "attend's operands, the keys transposed"
-)]
-pub(super) fn attend_few(
-    out: &mut [f32],
-    q: (&[f32], usize),
-    kt: &[f32],
-    v: (&[f32], usize),
-    queries: usize,
-    keys: usize,
-    n: usize,
-    heads: usize,
-) -> Result<()> {
-    if heads == 0 {
-        return Err(shape_error("attention"));
-    }
-    let dh = n / heads;
-    let ops = Operands {
-        q,
-        k: (kt, 0),
-        v,
-        queries,
-        keys,
-        n,
-        heads,
-        blocked: None,
-        scale: 1.0 / (dh as f32).sqrt(),
-    };
-    if kt.len() != heads * dh * keys {
-        return Err(shape_error("attention"));
-    }
-    attend_small_kt(out, &ops, kt)
-}
-
-/// [`attend_small`] with the keys transposed by head (`ops.k` unused).
+/// [`attend_small`] on the keys transposed by head (`kt`).
 fn attend_small_kt(out: &mut [f32], ops: &Operands<'_>, kt: &[f32]) -> Result<()> {
     let Operands {
         q,
@@ -233,7 +218,7 @@ fn attend_small_kt(out: &mut [f32], ops: &Operands<'_>, kt: &[f32]) -> Result<()
         ..
     } = *ops;
     let dh = n / heads;
-    if out.len() < queries.saturating_sub(1) * n + n || kt.len() < heads * dh * keys {
+    if out.len() < queries.saturating_sub(1) * n + n || kt.len() != heads * dh * keys {
         return Err(shape_error("attention"));
     }
     // every head's scores, `[heads, queries, keys]`, then one softmax over all
@@ -347,7 +332,7 @@ mod tests {
         }
         let ops = |blocked| Operands {
             q: (&q, 11),
-            k: (&k, 9),
+            k: Keys::Rows(&k, 9),
             v: (&v, 10),
             queries,
             keys,
@@ -391,7 +376,7 @@ mod tests {
         let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
         let ops = Operands {
             q: (&q, n),
-            k: (&k, n),
+            k: Keys::Rows(&k, n),
             v: (&v, n),
             queries,
             keys,
@@ -424,21 +409,22 @@ mod tests {
         let kv: Vec<f32> = (0..keys * 2 * n).map(|i| val(i, 0.53)).collect();
         let kt = keys_by_head((&kv, 2 * n), keys, n, heads).unwrap();
         let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
-        attend_few(
+        attend(
             &mut a,
             (&q, n),
-            &kt,
+            Keys::ByHead(&kt),
             (&kv[n..], 2 * n),
             queries,
             keys,
             n,
             heads,
+            None,
         )
         .unwrap();
         attend(
             &mut b,
             (&q, n),
-            (&kv, 2 * n),
+            Keys::Rows(&kv, 2 * n),
             (&kv[n..], 2 * n),
             queries,
             keys,
@@ -455,15 +441,16 @@ mod tests {
         assert!(worst < 1e-5, "{worst}");
         assert!(a.iter().any(|v| v.abs() > 1e-3));
         assert!(
-            attend_few(
+            attend(
                 &mut a,
                 (&q, n),
-                &kt[1..],
+                Keys::ByHead(&kt[1..]),
                 (&kv[n..], 2 * n),
                 queries,
                 keys,
                 n,
-                heads
+                heads,
+                None,
             )
             .is_err()
         );

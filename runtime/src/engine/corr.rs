@@ -5,22 +5,22 @@
 //!
 //! Through burn these ran at a few GFLOP/s: each BatchNorm, ELU and their
 //! backward nodes is a pass over a fresh `[N, h, w, c]` tensor (12 MB per
-//! ALOHA head at batch 8), about 1.3 s of a 8 s ALOHA step. Here each
-//! BatchNorm and ELU is one pass forward and two backward, over the threads.
+//! ALOHA head at batch 8): burn's backward over the heads took 0.84 s of an
+//! 8 s ALOHA step, 0.12 s with this. Here each BatchNorm and ELU is three
+//! passes forward (mean, variance, output) and three backward, over the
+//! threads.
 //!
 //! The batch statistics are returned for the caller to fold into the
 //! BatchNorms' running statistics, as burn's path does
 //! (`heads::update_running`).
 
 use super::upsample::{
-    ConvG, ConvW, CorrTermGrads, FirstW, UpsamplerW, conv_weights, heatmap_term_from_corr,
+    ConvG, ConvW, CorrTermGrads, FirstW, PART_ROWS, UpsamplerW, column_sums_of, conv_weights,
+    heatmap_term_from_corr,
 };
 use super::{exp, for_each_tap, shape_error};
 use crate::error::Result;
 use rayon::prelude::*;
-
-/// Rows per parallel part of the per-channel passes.
-const PART_ROWS: usize = 1024;
 
 /// A BatchNorm's affine weights.
 pub(crate) struct BnW {
@@ -29,11 +29,11 @@ pub(crate) struct BnW {
     pub eps: f32,
 }
 
-/// A depthwise `k x k` convolution: weights `[(dy, dx), c]`, bias `[c]`.
+/// A depthwise `k x k` convolution (the engine's, weights `[(dy, dx), c]`)
+/// and its bias (zeros where it has none).
 pub(crate) struct DepthW {
-    pub w: Vec<f32>,
+    pub conv: super::Conv,
     pub b: Vec<f32>,
-    pub k: usize,
 }
 
 /// The projection's weights.
@@ -76,30 +76,6 @@ struct BnState {
     var_unbiased: Vec<f32>,
 }
 
-/// Per-channel sums of `f(row value, channel)` over rows of `c`, in f64,
-/// the rows in parallel parts.
-fn channel_sums(x: &[f32], c: usize, f: impl Fn(f32, usize) -> f64 + Sync) -> Vec<f64> {
-    x.par_chunks(PART_ROWS * c.max(1))
-        .map(|part| {
-            let mut s = vec![0f64; c];
-            for row in part.chunks_exact(c.max(1)) {
-                for (j, (a, v)) in s.iter_mut().zip(row).enumerate() {
-                    *a += f(*v, j);
-                }
-            }
-            s
-        })
-        .reduce(
-            || vec![0f64; c],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(b) {
-                    *x += y;
-                }
-                a
-            },
-        )
-}
-
 impl BnW {
     /// BatchNorm with the batch's statistics (biased variance, as burn's
     /// `batch_norm` normalises), then ELU (alpha 1), over `z` `[P, c]`.
@@ -110,11 +86,11 @@ impl BnW {
         }
         let rows = z.len() / c;
         let p = rows.max(1) as f64;
-        let mean64: Vec<f64> = channel_sums(z, c, |v, _| f64::from(v))
+        let mean64: Vec<f64> = column_sums_of(z, c, |v, _| f64::from(v))
             .into_iter()
             .map(|s| s / p)
             .collect();
-        let var64: Vec<f64> = channel_sums(z, c, |v, j| (f64::from(v) - mean64[j]).powi(2))
+        let var64: Vec<f64> = column_sums_of(z, c, |v, j| (f64::from(v) - mean64[j]).powi(2))
             .into_iter()
             .map(|s| s / p)
             .collect();
@@ -173,18 +149,35 @@ impl BnW {
                     }
                 }
             });
-        let dbeta = channel_sums(dy, c, |v, _| f64::from(v));
-        let dgamma = {
-            let both: Vec<f32> = dy
-                .iter()
-                .zip(&s.xhat)
-                .map(|(d, x)| d * x)
-                .collect::<Vec<f32>>();
-            channel_sums(&both, c, |v, _| f64::from(v))
-        };
+        // Σ du and Σ du x̂ per channel, in one pass
+        let (db, dg) = dy
+            .par_chunks(PART_ROWS * c)
+            .zip(s.xhat.par_chunks(PART_ROWS * c))
+            .map(|(d, xh)| {
+                let (mut sb, mut sg) = (vec![0f64; c], vec![0f64; c]);
+                for (dr, xr) in d.chunks_exact(c).zip(xh.chunks_exact(c)) {
+                    for j in 0..c {
+                        sb[j] += f64::from(dr[j]);
+                        sg[j] += f64::from(dr[j] * xr[j]);
+                    }
+                }
+                (sb, sg)
+            })
+            .reduce(
+                || (vec![0f64; c], vec![0f64; c]),
+                |(mut ab, mut ag), (bb, bg)| {
+                    for (x, y) in ab.iter_mut().zip(bb) {
+                        *x += y;
+                    }
+                    for (x, y) in ag.iter_mut().zip(bg) {
+                        *x += y;
+                    }
+                    (ab, ag)
+                },
+            );
         let (db, dg): (Vec<f32>, Vec<f32>) = (
-            dbeta.iter().map(|&v| v as f32).collect(),
-            dgamma.iter().map(|&v| v as f32).collect(),
+            db.into_iter().map(|v| v as f32).collect(),
+            dg.into_iter().map(|v| v as f32).collect(),
         );
         // dz = gamma inv (du - Σdu / P - xhat Σ(du xhat) / P)
         dy.par_chunks_mut(PART_ROWS * c)
@@ -207,36 +200,22 @@ impl DepthW {
         self.b.len()
     }
 
-    /// `x` `[N, h, w, c]` -> `[N, h, w, c]`, the maps in parallel.
+    /// `x` `[N, h, w, c]` -> `[N, h, w, c]`.
     fn forward(&self, x: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
-        let c = self.channels();
-        let plane = h * w * c;
-        if plane == 0 || !x.len().is_multiple_of(plane) || self.w.len() != self.k * self.k * c {
+        let plane = h * w * self.channels();
+        if plane == 0 || !x.len().is_multiple_of(plane) {
             return Err(shape_error(
                 "correlation projection (depthwise convolution)",
             ));
         }
-        let mut y = vec![0.0; x.len()];
-        y.par_chunks_mut(plane)
-            .zip(x.par_chunks(plane))
-            .for_each(|(yn, xn)| {
-                for px in yn.chunks_exact_mut(c) {
-                    px.copy_from_slice(&self.b);
-                }
-                for_each_tap(h, w, self.k, |po, tap, pi| {
-                    let (yp, xp) = (&mut yn[po * c..(po + 1) * c], &xn[pi * c..(pi + 1) * c]);
-                    for ((yv, wv), xv) in yp.iter_mut().zip(&self.w[tap * c..]).zip(xp) {
-                        *yv += wv * xv;
-                    }
-                });
-            });
-        Ok(y)
+        self.conv.forward(x, x.len() / plane, h, w)
     }
 
     /// From the input `x` and `dy`: `dx` and the gradients in burn's
     /// `[c, 1, k, k]` and `[c]`.
     fn backward(&self, x: &[f32], dy: &[f32], h: usize, w: usize) -> Result<(Vec<f32>, ConvG)> {
-        let (c, kk) = (self.channels(), self.k * self.k);
+        let (c, k) = (self.channels(), self.conv.k);
+        let kk = k * k;
         let plane = h * w * c;
         if plane == 0 || x.len() != dy.len() || !x.len().is_multiple_of(plane) {
             return Err(shape_error(
@@ -249,9 +228,9 @@ impl DepthW {
             .zip(x.par_chunks(plane).zip(dy.par_chunks(plane)))
             .map(|(dxn, (xn, dyn_))| {
                 let mut gw = vec![0f64; kk * c];
-                for_each_tap(h, w, self.k, |po, tap, pi| {
+                for_each_tap(h, w, k, |po, tap, pi| {
                     let d = &dyn_[po * c..(po + 1) * c];
-                    let wt = &self.w[tap * c..(tap + 1) * c];
+                    let wt = &self.conv.w[tap * c..(tap + 1) * c];
                     for (((o, g), (dv, wv)), xv) in dxn[pi * c..(pi + 1) * c]
                         .iter_mut()
                         .zip(&mut gw[tap * c..(tap + 1) * c])

@@ -199,24 +199,17 @@ fn by_columns(
     true
 }
 
-/// [`matmul`] on the calling thread alone, for a caller that already runs
-/// one part of a split job per thread.
-pub(crate) fn matmul_here(
+/// One single-threaded kernel call, after checking its bounds again (the
+/// halves of a split product are checked like any other): [`matmul`] on
+/// the calling thread alone, for a caller that already runs one part of a
+/// split job per thread; `false` for an empty product too.
+pub(crate) fn kernel(
     dst: &mut [f32],
     dst_rs: usize,
     lhs: Mat<'_>,
     rhs: Mat<'_>,
     accumulate: bool,
 ) -> bool {
-    if lhs.rows == 0 || rhs.cols == 0 {
-        return rhs.rows == lhs.cols;
-    }
-    kernel(dst, dst_rs, lhs, rhs, accumulate)
-}
-
-/// One single-threaded kernel call, after checking its bounds again (the
-/// halves of a split product are checked like any other).
-fn kernel(dst: &mut [f32], dst_rs: usize, lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) -> bool {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     if rhs.rows != k || dst_rs < n || m == 0 || n == 0 || k == 0 {
         return false;

@@ -18,19 +18,42 @@
 //! differentiated by burn as before.
 
 use super::gemm::Mat;
-use super::{dot, exp, for_each_tap, im2col, mm, shape_error};
+use super::{dot, exp, for_each_tap, im2col, join_channels, mm, shape_error, split_channels};
 use crate::error::Result;
 use rayon::prelude::*;
 
-/// The column sums of `rows x cols` row-major `x`, in f64.
-fn column_sums(x: &[f32], cols: usize) -> Vec<f64> {
-    let mut s = vec![0f64; cols];
-    for r in x.chunks_exact(cols.max(1)) {
-        for (g, v) in s.iter_mut().zip(r) {
-            *g += f64::from(*v);
+/// Rows per parallel part of the per-column passes.
+pub(super) const PART_ROWS: usize = 1024;
+
+/// Per-column sums of `f(value, column)` over the rows of `cols` of `x`,
+/// in f64, the rows in parallel parts.
+pub(super) fn column_sums_of(
+    x: &[f32],
+    cols: usize,
+    f: impl Fn(f32, usize) -> f64 + Sync,
+) -> Vec<f64> {
+    let add = |mut a: Vec<f64>, b: Vec<f64>| {
+        for (x, y) in a.iter_mut().zip(b) {
+            *x += y;
         }
-    }
-    s
+        a
+    };
+    x.par_chunks(PART_ROWS * cols.max(1))
+        .map(|part| {
+            let mut s = vec![0f64; cols];
+            for row in part.chunks_exact(cols.max(1)) {
+                for (j, (a, v)) in s.iter_mut().zip(row).enumerate() {
+                    *a += f(*v, j);
+                }
+            }
+            s
+        })
+        .reduce(|| vec![0f64; cols], add)
+}
+
+/// The column sums of `rows x cols` row-major `x`, in f64.
+pub(super) fn column_sums(x: &[f32], cols: usize) -> Vec<f64> {
+    column_sums_of(x, cols, |v, _| f64::from(v))
 }
 
 /// A `[(dy, dx, cin), cout]` gradient (the layout of the engine's
@@ -302,34 +325,14 @@ pub(crate) struct FirstW {
 
 impl FirstW {
     pub(crate) fn new(out: &ConvW, mask: &ConvW) -> Result<Self> {
-        let (k, cin, hid) = (out.k(), out.cin(), out.cout());
-        if mask.k() != k || mask.cin() != cin || mask.cout() != hid {
+        let hid = out.cout();
+        if mask.k() != out.k() || mask.cin() != out.cin() || mask.cout() != hid {
             return Err(shape_error("heatmap head (first convolutions)"));
         }
-        let mut w = Vec::with_capacity(2 * out.conv.w.len());
-        for (ro, rm) in out
-            .conv
-            .w
-            .chunks_exact(hid)
-            .zip(mask.conv.w.chunks_exact(hid))
-        {
-            w.extend_from_slice(ro);
-            w.extend_from_slice(rm);
-        }
-        let b: Vec<f32> = out.b.iter().chain(&mask.b).copied().collect();
+        let conv = super::Conv::joined(&out.conv, &mask.conv)?;
+        let b = [out.b.as_slice(), &mask.b].concat();
         Ok(FirstW {
-            both: ConvW {
-                conv: super::Conv {
-                    w,
-                    wt: None,
-                    b: Some(b.clone()),
-                    k,
-                    cin,
-                    cout: 2 * hid,
-                    depthwise: false,
-                },
-                b,
-            },
+            both: ConvW { conv, b },
             hidden: hid,
         })
     }
@@ -337,18 +340,14 @@ impl FirstW {
     /// Splits gradients of the joint convolution (engine layout) into the two
     /// convolutions' gradients in burn's layout.
     fn split(&self, g: &ConvG) -> (ConvG, ConvG) {
-        let (hid, rows) = (self.hidden, self.both.k() * self.both.k() * self.both.cin());
-        let half = |lo: usize| {
-            let mut m = Vec::with_capacity(rows * hid);
-            for r in g.m.chunks_exact(2 * hid) {
-                m.extend_from_slice(&r[lo..lo + hid]);
-            }
-            ConvG {
-                m: conv_weights(&m, hid, self.both.cin(), self.both.k()),
-                b: g.b[lo..lo + hid].to_vec(),
-            }
+        let hid = self.hidden;
+        let (mo, mm) = split_channels(&g.m, 2 * hid, hid);
+        let (bo, bm) = g.b.split_at(hid.min(g.b.len()));
+        let half = |m: &[f32], b: &[f32]| ConvG {
+            m: conv_weights(m, hid, self.both.cin(), self.both.k()),
+            b: b.to_vec(),
         };
-        (half(0), half(hid))
+        (half(&mo, bo), half(&mm, bm))
     }
 }
 
@@ -387,21 +386,12 @@ pub(crate) fn heatmap_term_from_corr(
     }
     let cols = im2col(corr, h, w, c, first.both.k());
     let y = first.both.forward(&cols, px, 1.0, true)?; // [px, 2 hid]
-    let mut a = Vec::with_capacity(px * hid);
-    let mut m0 = Vec::with_capacity(px * hid);
-    for r in y.chunks_exact(2 * hid) {
-        a.extend_from_slice(&r[..hid]);
-        m0.extend_from_slice(&r[hid..]);
-    }
+    let (a, m0) = split_channels(&y, 2 * hid, hid);
     drop(y);
     let mut term = heatmap_term(up, &a, &m0, n, h, w, labels, row_weights)?;
     drop((a, m0));
     let (da, dm0) = (std::mem::take(&mut term.da), std::mem::take(&mut term.dm0));
-    let mut dy = Vec::with_capacity(px * 2 * hid);
-    for (a, m) in da.chunks_exact(hid).zip(dm0.chunks_exact(hid)) {
-        dy.extend_from_slice(a);
-        dy.extend_from_slice(m);
-    }
+    let dy = join_channels(&da, hid, &dm0, hid);
     drop((da, dm0));
     let g = first.both.weight_grads(&cols, &dy, px, 1.0, None)?;
     drop(cols);
