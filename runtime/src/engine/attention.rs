@@ -408,43 +408,11 @@ mod tests {
         let q: Vec<f32> = (0..queries * n).map(|i| val(i, 0.37)).collect();
         let kv: Vec<f32> = (0..keys * 2 * n).map(|i| val(i, 0.53)).collect();
         let kt = keys_by_head((&kv, 2 * n), keys, n, heads).unwrap();
-        let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
-        attend(
-            &mut a,
-            (&q, n),
-            Keys::ByHead(&kt),
-            (&kv[n..], 2 * n),
-            queries,
-            keys,
-            n,
-            heads,
-            None,
-        )
-        .unwrap();
-        attend(
-            &mut b,
-            (&q, n),
-            Keys::Rows(&kv, 2 * n),
-            (&kv[n..], 2 * n),
-            queries,
-            keys,
-            n,
-            heads,
-            None,
-        )
-        .unwrap();
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max);
-        assert!(worst < 1e-5, "{worst}");
-        assert!(a.iter().any(|v| v.abs() > 1e-3));
-        assert!(
+        let run = |out: &mut [f32], k: Keys<'_>| {
             attend(
-                &mut a,
+                out,
                 (&q, n),
-                Keys::ByHead(&kt[1..]),
+                k,
                 (&kv[n..], 2 * n),
                 queries,
                 keys,
@@ -452,7 +420,17 @@ mod tests {
                 heads,
                 None,
             )
-            .is_err()
-        );
+        };
+        let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
+        run(&mut a, Keys::ByHead(&kt)).unwrap();
+        run(&mut b, Keys::Rows(&kv, 2 * n)).unwrap();
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        assert!(worst < 1e-5, "{worst}");
+        assert!(a.iter().any(|v| v.abs() > 1e-3));
+        assert!(run(&mut a, Keys::ByHead(&kt[1..])).is_err());
     }
 }
