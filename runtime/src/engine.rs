@@ -513,17 +513,31 @@ fn for_each_tap(h: usize, w: usize, k: usize, mut f: impl FnMut(usize, usize, us
 /// padding `k / 2`: `[N h w, k² c]`, taps row-major over `(dy, dx)`, the
 /// maps in parallel.
 fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
-    let taps = k * k * c;
-    let mut cols = vec![0.0; x.len() * k * k];
-    cols.par_chunks_mut((h * w * taps).max(1))
-        .zip(x.par_chunks((h * w * c).max(1)))
-        .for_each(|(cn, xn)| {
-            for_each_tap(h, w, k, |po, tap, pi| {
-                let o = po * taps + tap * c;
-                cn[o..o + c].copy_from_slice(&xn[pi * c..(pi + 1) * c]);
-            });
-        });
-    cols
+    // each row written once, its padding taps as zeros (the buffer is not
+    // zeroed first: at ALOHA's shapes these are 0.1 to 0.4 GB per call)
+    let map = h * w * c;
+    let p = k / 2;
+    gemm::par_build(x.len() * k * k, (map * k * k).max(1), |n, f| {
+        let Some(xn) = x.get(n * map..(n + 1) * map) else {
+            return;
+        };
+        for y in 0..h {
+            for xo in 0..w {
+                for dy in 0..k {
+                    let sy = (y + dy).wrapping_sub(p);
+                    for dx in 0..k {
+                        let sx = (xo + dx).wrapping_sub(p);
+                        if sy < h && sx < w {
+                            let pi = sy * w + sx;
+                            f.slice(&xn[pi * c..(pi + 1) * c]);
+                        } else {
+                            f.zeros(c);
+                        }
+                    }
+                }
+            }
+        }
+    })
 }
 
 /// Output channels up to which a convolution runs directly instead of

@@ -15,6 +15,7 @@ use burn::nn::{BatchNorm, BatchNormConfig, DropoutConfig, Linear, PaddingConfig2
 use burn::prelude::*;
 use burn::tensor::activation::{elu, gelu, log_softmax, relu, softmax};
 use burn::tensor::ops::PadMode;
+use rayon::prelude::*;
 
 const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 /// GaussianNLL's variance floor (PyTorch's `eps`).
@@ -516,7 +517,7 @@ impl Predictor {
         let fmap = self.feature_map(t, map)?;
         let device = h.device();
         let n = h.dims()[0];
-        let labels = soft_labels(&target, hh, ww, sigma, &device)?;
+        let labels = soft_label_values(&target, hh, ww, sigma)?;
         let read = crate::engine::vec_of::<2>;
         let flat = |t: &Tensor<4>| {
             let [a, b, c, d] = t.dims();
@@ -542,7 +543,7 @@ impl Predictor {
                 &read(flat(&a))?,
                 &read(flat(&m0))?,
                 (n, lh, lw),
-                &read(labels)?,
+                &labels,
                 wts.as_deref(),
             )?;
             let lin = (a.clone() * like4(std::mem::take(&mut g.da), &a)).sum()
@@ -554,7 +555,7 @@ impl Predictor {
             // token times map
             let corr = token_times_map(h, fmap);
             let [_, lh, lw, _] = corr.dims();
-            let (corr_v, labels_v) = (read(flat(&corr))?, read(labels)?);
+            let (corr_v, labels_v) = (read(flat(&corr))?, labels);
             let shape = (n, lh, lw);
             let mut extra = None;
             let g = match &self.corr_proj {
@@ -810,6 +811,21 @@ pub fn soft_labels(
     device: &Device,
 ) -> Result<Tensor<2>> {
     let n = target.dims()[0];
+    let out = soft_label_values(target, h, w, sigma)?;
+    Ok(Tensor::<2>::from_data(
+        TensorData::new(out, [n, h * w]),
+        device,
+    ))
+}
+
+/// [`soft_labels`]' values, row-major `[N, H W]`, the rows in parallel.
+pub(crate) fn soft_label_values(
+    target: &Tensor<2>,
+    h: usize,
+    w: usize,
+    sigma: f64,
+) -> Result<Vec<f32>> {
+    let n = target.dims()[0];
     let data = target
         .clone()
         .into_data()
@@ -821,34 +837,29 @@ pub fn soft_labels(
     // the Gaussian is separable, exp(-(dx² + dy²) / 2σ²) = gx gy: h + w
     // exponentials a row instead of h w (ALOHA's 480 x 640 labels), the
     // same values to f64 rounding; the cut still tests the whole exponent
-    let mut vals = vec![0f64; h * w];
-    for i in 0..n {
-        let x = f64::from(data.get(i * 2).copied().unwrap_or(0.0));
-        let y = f64::from(data.get(i * 2 + 1).copied().unwrap_or(0.0));
-        let gx: Vec<f64> = (0..w)
-            .map(|c| (-(c as f64 - x).powi(2) / s2).exp())
-            .collect();
-        let gy: Vec<f64> = (0..h)
-            .map(|r| (-(r as f64 - y).powi(2) / s2).exp())
-            .collect();
-        let row = &mut out[i * h * w..(i + 1) * h * w];
-        let mut sum = 0f64;
-        for r in 0..h {
-            for c in 0..w {
-                let v = gx[c] * gy[r];
-                let v = if v < cut { 0.0 } else { v };
-                vals[r * w + c] = v;
-                sum += v;
+    out.par_chunks_mut((h * w).max(1))
+        .enumerate()
+        .for_each(|(i, row)| {
+            let x = f64::from(data.get(i * 2).copied().unwrap_or(0.0));
+            let y = f64::from(data.get(i * 2 + 1).copied().unwrap_or(0.0));
+            let gx: Vec<f64> = (0..w)
+                .map(|c| (-(c as f64 - x).powi(2) / s2).exp())
+                .collect();
+            let gy: Vec<f64> = (0..h)
+                .map(|r| (-(r as f64 - y).powi(2) / s2).exp())
+                .collect();
+            let cut_at = |v: f64| if v < cut { 0.0 } else { v };
+            let sum: f64 = gy
+                .iter()
+                .map(|&g| gx.iter().map(|&f| cut_at(f * g)).sum::<f64>())
+                .sum();
+            for (orow, &g) in row.chunks_exact_mut(w.max(1)).zip(&gy) {
+                for (o, &f) in orow.iter_mut().zip(&gx) {
+                    *o = (cut_at(f * g) / (sum + 1e-6)) as f32;
+                }
             }
-        }
-        for (o, v) in row.iter_mut().zip(&vals) {
-            *o = (v / (sum + 1e-6)) as f32;
-        }
-    }
-    Ok(Tensor::<2>::from_data(
-        TensorData::new(out, [n, h * w]),
-        device,
-    ))
+        });
+    Ok(out)
 }
 
 /// Picks values from a head's raw output: the mean / mode (greedy) or a

@@ -7,6 +7,14 @@
 //! distinct elements to distinct places (so the kernel's writes, which may be
 //! spread over rayon threads, never alias). The borrow checker gives the rest:
 //! the destination is a unique `&mut` borrow, the operands shared borrows.
+//!
+//! Two builders return fresh buffers without zeroing them first (a training
+//! step's largest buffers, the convex weights' logits and the im2col columns,
+//! are written whole right after; zeroing them ran on one thread, about 5 % of
+//! an ALOHA step): [`product`], whose every element the kernel writes, and
+//! [`par_build`], whose every element its fill writes or, where a fill stops
+//! short, it zeroes. Each sets the buffer's length only once all of it is
+//! written.
 
 #![allow(
     unsafe_code,
@@ -14,6 +22,7 @@
 )]
 
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// A read-only strided matrix view: element `(i, j)` is `data[i rs + j cs]`.
 #[derive(Clone, Copy, Debug)]
@@ -62,8 +71,69 @@ pub(crate) fn matmul(
     rhs: Mat<'_>,
     accumulate: bool,
 ) -> bool {
+    matmul_into(dst, dst_rs, lhs, rhs, accumulate)
+}
+
+/// A fresh row-major `lhs.rows x rhs.cols` buffer holding `lhs rhs`, never
+/// zeroed before the kernel writes it; `None` when the shapes disagree or a
+/// view reaches past its slice.
+pub(crate) fn product(lhs: Mat<'_>, rhs: Mat<'_>) -> Option<Vec<f32>> {
+    let len = lhs.rows.checked_mul(rhs.cols)?;
+    let mut v = Vec::with_capacity(len);
+    let fresh = v.spare_capacity_mut().get_mut(..len)?;
+    if !matmul_into(fresh, rhs.cols, lhs, rhs, false) {
+        return None;
+    }
+    // SAFETY: `matmul_into` returned true for a destination of row stride
+    // `cols` without accumulating, so it wrote every element `i cols + j`
+    // (i < rows, j < cols) of the first `len` (see `Dst`): all of them.
+    unsafe { v.set_len(len) };
+    Some(v)
+}
+
+/// A destination element: a value, or a fresh buffer's slot, which the
+/// products only write. Both have `f32`'s layout.
+trait Dst: Send + Sync + Sized {
+    /// Whether the element may be read: false for a fresh slot, where a
+    /// product that accumulates is refused.
+    const READABLE: bool;
+    fn put(&mut self, v: f32);
+    /// The value (only called where `READABLE`).
+    fn value(&self) -> f32;
+}
+
+impl Dst for f32 {
+    const READABLE: bool = true;
+    fn put(&mut self, v: f32) {
+        *self = v;
+    }
+    fn value(&self) -> f32 {
+        *self
+    }
+}
+
+impl Dst for MaybeUninit<f32> {
+    const READABLE: bool = false;
+    fn put(&mut self, v: f32) {
+        self.write(v);
+    }
+    fn value(&self) -> f32 {
+        0.0
+    }
+}
+
+/// [`matmul`] into either kind of element. When it returns true without
+/// accumulating, every element `i dst_rs + j` (i < rows, j < cols) has been
+/// written.
+fn matmul_into<T: Dst>(
+    dst: &mut [T],
+    dst_rs: usize,
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
+    accumulate: bool,
+) -> bool {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    if rhs.rows != k || dst_rs < n {
+    if rhs.rows != k || dst_rs < n || (accumulate && !T::READABLE) {
         return false;
     }
     if m == 0 || n == 0 {
@@ -76,7 +146,9 @@ pub(crate) fn matmul(
     if k == 0 {
         if !accumulate {
             for i in 0..m {
-                dst[i * dst_rs..i * dst_rs + n].fill(0.0);
+                dst[i * dst_rs..i * dst_rs + n]
+                    .iter_mut()
+                    .for_each(|v| v.put(0.0));
             }
         }
         return true;
@@ -109,7 +181,7 @@ pub(crate) fn matmul(
                     rows: per.min(m - first),
                     ..lhs
                 };
-                kernel(part, dst_rs, lhs, rhs, accumulate)
+                kernel_into(part, dst_rs, lhs, rhs, accumulate)
             })
             .reduce(|| true, |a, b| a && b);
     }
@@ -120,7 +192,7 @@ pub(crate) fn matmul(
     if threads > 1 {
         return by_columns(dst, dst_rs, lhs, rhs, accumulate, threads);
     }
-    kernel(dst, dst_rs, lhs, rhs, accumulate)
+    kernel_into(dst, dst_rs, lhs, rhs, accumulate)
 }
 
 /// Rows up to which a product big enough to split over the threads splits
@@ -144,8 +216,8 @@ fn threads_for_columns(m: usize, k: usize, n: usize) -> usize {
 
 /// [`kernel`] over `threads` column ranges of `rhs`, in parallel, each into
 /// a buffer of its own, copied into `dst` after.
-fn by_columns(
-    dst: &mut [f32],
+fn by_columns<T: Dst>(
+    dst: &mut [T],
     dst_rs: usize,
     lhs: Mat<'_>,
     rhs: Mat<'_>,
@@ -162,7 +234,7 @@ fn by_columns(
     }
     // column ranges in multiples of 16 (one AVX-512 register of f32)
     let per = n.div_ceil(threads).div_ceil(16) * 16;
-    let src: &[f32] = dst;
+    let src: &[T] = dst;
     let parts: Vec<Option<(usize, usize, Vec<f32>)>> = (0..threads)
         .into_par_iter()
         .map(|t| {
@@ -174,7 +246,10 @@ fn by_columns(
             let mut buf = vec![0.0f32; m * w];
             if accumulate {
                 for (i, row) in buf.chunks_exact_mut(w).enumerate() {
-                    row.copy_from_slice(src.get(i * dst_rs + j0..i * dst_rs + j1)?);
+                    let from = src.get(i * dst_rs + j0..i * dst_rs + j1)?;
+                    for (b, v) in row.iter_mut().zip(from) {
+                        *b = v.value();
+                    }
                 }
             }
             let part = Mat {
@@ -193,7 +268,12 @@ fn by_columns(
             continue;
         }
         for (i, row) in buf.chunks_exact(w).enumerate() {
-            dst[i * dst_rs + j0..i * dst_rs + j0 + w].copy_from_slice(row);
+            for (d, &v) in dst[i * dst_rs + j0..i * dst_rs + j0 + w]
+                .iter_mut()
+                .zip(row)
+            {
+                d.put(v);
+            }
         }
     }
     true
@@ -210,8 +290,20 @@ pub(crate) fn kernel(
     rhs: Mat<'_>,
     accumulate: bool,
 ) -> bool {
+    kernel_into(dst, dst_rs, lhs, rhs, accumulate)
+}
+
+/// [`kernel`] into either kind of element; without accumulating it writes
+/// every destination element and reads none.
+fn kernel_into<T: Dst>(
+    dst: &mut [T],
+    dst_rs: usize,
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
+    accumulate: bool,
+) -> bool {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    if rhs.rows != k || dst_rs < n || m == 0 || n == 0 || k == 0 {
+    if rhs.rows != k || dst_rs < n || m == 0 || n == 0 || k == 0 || (accumulate && !T::READABLE) {
         return false;
     }
     let in_bounds = |v: &Mat<'_>| v.reach().is_none_or(|r| r < v.data.len());
@@ -224,13 +316,17 @@ pub(crate) fn kernel(
     // `(m - 1) dst_rs + n - 1 < dst.len()`, and is distinct for distinct
     // (i, j) because dst_rs >= n. The slices outlive the call; `dst` is
     // borrowed uniquely, so it overlaps neither operand; the kernel runs on
-    // this thread only.
+    // this thread only. Both kinds of element have `f32`'s layout. Without
+    // `accumulate` (always so for a fresh slot, checked above) gemm is told
+    // not to read `dst` (gemm-common 0.19 then zeroes alpha, and its kernels
+    // store the first depth block's sums without loading, reading back only
+    // what they wrote), and it writes every element (i, j).
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst.as_mut_ptr().cast::<f32>(),
             1,
             dst_rs as isize,
             accumulate,
@@ -249,6 +345,63 @@ pub(crate) fn kernel(
         );
     }
     true
+}
+
+/// Writes a fresh buffer's chunk from its start, in order (see
+/// [`par_build`]).
+pub(crate) struct Fill<'a> {
+    out: &'a mut [MaybeUninit<f32>],
+    at: usize,
+}
+
+impl Fill<'_> {
+    /// Appends `v` (as much of it as the chunk has room for).
+    pub fn slice(&mut self, v: &[f32]) {
+        let rest = self.out.get_mut(self.at..).unwrap_or_default();
+        let n = v.len().min(rest.len());
+        for (d, &s) in rest[..n].iter_mut().zip(v) {
+            d.write(s);
+        }
+        self.at += n;
+    }
+
+    /// Appends `n` zeros (as many as the chunk has room for).
+    pub fn zeros(&mut self, n: usize) {
+        let rest = self.out.get_mut(self.at..).unwrap_or_default();
+        let n = n.min(rest.len());
+        for d in &mut rest[..n] {
+            d.write(0.0);
+        }
+        self.at += n;
+    }
+}
+
+/// A fresh buffer of `len` values, its chunks of `chunk` (the last may be
+/// shorter) written in parallel by `fill(i, ..)` for chunk `i`, in order;
+/// whatever a fill leaves unwritten at its chunk's end is zero. The buffer
+/// is not zeroed first.
+pub(crate) fn par_build(
+    len: usize,
+    chunk: usize,
+    fill: impl Fn(usize, &mut Fill<'_>) + Sync,
+) -> Vec<f32> {
+    let mut v = Vec::with_capacity(len);
+    v.spare_capacity_mut()[..len]
+        .par_chunks_mut(chunk.max(1))
+        .enumerate()
+        .for_each(|(i, out)| {
+            let mut f = Fill { out, at: 0 };
+            fill(i, &mut f);
+            let at = f.at;
+            for d in f.out.get_mut(at..).unwrap_or_default() {
+                d.write(0.0);
+            }
+        });
+    // SAFETY: the chunks cover the first `len` slots; in each, `Fill` wrote
+    // its first `at` (`at` counts only slots written, and never passes the
+    // chunk's end), and the loop after the fill wrote the rest.
+    unsafe { v.set_len(len) };
+    v
 }
 
 #[cfg(test)]
@@ -372,6 +525,48 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A fresh product equals the naive one through every split (one kernel
+    /// call, the rows', the columns') and refuses what `matmul` refuses.
+    #[test]
+    fn fresh_products_equal_the_naive_one() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for (m, k, n) in [(5, 7, 3), (101, 64, 1200), (300, 64, 400), (8, 512, 2100)] {
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+            let want = naive(&a, &b, m, k, n);
+            let c = pool
+                .install(|| product(Mat::rows(&a, m, k), Mat::rows(&b, k, n)))
+                .unwrap();
+            assert_eq!(c.len(), m * n);
+            for (x, y) in c.iter().zip(&want) {
+                assert!((x - y).abs() < 1e-3 * y.abs().max(1.0), "{m}x{k}x{n}");
+            }
+        }
+        let a = vec![1.0; 6];
+        assert!(product(Mat::rows(&a, 2, 3), Mat::rows(&a, 2, 3)).is_none());
+        assert!(product(Mat::rows(&a, 2, 4), Mat::rows(&a, 4, 2)).is_none());
+        let zero_depth = product(Mat::rows(&a, 2, 0), Mat::rows(&a, 0, 3)).unwrap();
+        assert_eq!(zero_depth, vec![0.0; 6]);
+    }
+
+    /// Each chunk holds what its fill wrote, in order, then zeros; a fill
+    /// that writes past its chunk stops at its end.
+    #[test]
+    fn built_buffers_hold_their_fills_then_zeros() {
+        let v = par_build(10, 4, |i, f| {
+            f.slice(&[i as f32 + 1.0; 3][..3 - i.min(3)]);
+            if i == 0 {
+                f.zeros(1);
+                f.slice(&[9.0; 5]);
+            }
+        });
+        assert_eq!(v, [1.0, 1.0, 1.0, 0.0, 2.0, 2.0, 0.0, 0.0, 3.0, 0.0]);
+        assert!(par_build(0, 4, |_, f| f.slice(&[1.0])).is_empty());
     }
 
     #[test]

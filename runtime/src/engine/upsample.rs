@@ -106,14 +106,6 @@ impl ConvW {
         scale: f32,
         bias: bool,
     ) -> Result<Vec<f32>> {
-        let mut y = vec![0.0; rows * self.cout()];
-        if bias {
-            for r in y.chunks_exact_mut(self.cout()) {
-                for (v, b) in r.iter_mut().zip(&self.b) {
-                    *v = b * scale;
-                }
-            }
-        }
         let kc = self.k() * self.k() * self.cin();
         let scaled: Vec<f32>;
         let m = if scale == 1.0 {
@@ -122,14 +114,20 @@ impl ConvW {
             scaled = self.conv.w.iter().map(|v| v * scale).collect();
             &scaled
         };
-        mm(
-            "upsampler convolution",
-            &mut y,
-            self.cout(),
-            Mat::rows(cols, rows, kc),
-            Mat::rows(m, kc, self.cout()),
-            bias,
-        )?;
+        let (lhs, rhs) = (Mat::rows(cols, rows, kc), Mat::rows(m, kc, self.cout()));
+        if !bias {
+            // (a fresh buffer: the convex weights' logits, 0.9 GB per ALOHA
+            // head, are not zeroed before the product writes them)
+            return super::gemm::product(lhs, rhs)
+                .ok_or_else(|| shape_error("upsampler convolution"));
+        }
+        let mut y = vec![0.0; rows * self.cout()];
+        for r in y.chunks_exact_mut(self.cout()) {
+            for (v, b) in r.iter_mut().zip(&self.b) {
+                *v = b * scale;
+            }
+        }
+        mm("upsampler convolution", &mut y, self.cout(), lhs, rhs, true)?;
         Ok(y)
     }
 
@@ -405,6 +403,21 @@ pub(crate) fn heatmap_term_from_corr(
     })
 }
 
+/// `max(x, 0)`, in parallel.
+fn relu(x: &[f32]) -> Vec<f32> {
+    x.par_iter().map(|v| v.max(0.0)).collect()
+}
+
+/// Zeroes the gradients `d` where the ReLU's input `x` was not positive, in
+/// parallel.
+fn relu_backward(d: &mut [f32], x: &[f32]) {
+    d.par_iter_mut().zip(x).for_each(|(d, v)| {
+        if *v <= 0.0 {
+            *d = 0.0;
+        }
+    });
+}
+
 /// One cell's convex weights: the softmax over the 9 taps of each of the r²
 /// sub-pixels, computed in place of the cell's logits (`[9, r²]`), and the
 /// convex output `Σ_k s_k t_k` (`[r²]`).
@@ -499,13 +512,13 @@ pub(crate) fn heatmap_term(
         return Err(shape_error("heatmap head"));
     }
     // forward: the logit branch
-    let a1: Vec<f32> = a.iter().map(|v| v.max(0.0)).collect();
+    let a1 = relu(a);
     let cols1 = im2col(&a1, h, w, hid, up.c2.k());
     let a2 = up.c2.forward(&cols1, px, 1.0, true)?;
-    let a3: Vec<f32> = a2.iter().map(|v| v.max(0.0)).collect();
+    let a3 = relu(&a2);
     let low = up.c4.conv.forward(&a3, n, h, w)?; // [N, h, w]
     // the convex weights' logits, [N h w, 9 r²] in PyTorch's k r² + ij order
-    let mm1: Vec<f32> = m0.iter().map(|v| v.max(0.0)).collect();
+    let mm1 = relu(m0);
     // (the same buffer then holds the softmax weights, then their logits'
     // gradients: each pass over a cell reads what the last one wrote)
     let mut logits_m = up.mask.forward(&mm1, px, MASK_SCALE, false)?;
@@ -619,26 +632,14 @@ pub(crate) fn heatmap_term(
         .mask
         .weight_grads(&mm1, &dlogits_m, px, MASK_SCALE, Some(dsums))?;
     let mut dm0 = up.mask.cols_grad(&dlogits_m, px, MASK_SCALE)?;
-    for (d, v) in dm0.iter_mut().zip(m0) {
-        if *v <= 0.0 {
-            *d = 0.0;
-        }
-    }
+    relu_backward(&mut dm0, m0);
     // back through the logit branch
     let (g4, mut da2) = up.c4.backward_one(&a3, &dlow, h, w)?;
-    for (d, v) in da2.iter_mut().zip(&a2) {
-        if *v <= 0.0 {
-            *d = 0.0;
-        }
-    }
+    relu_backward(&mut da2, &a2);
     let g2 = up.c2.weight_grads(&cols1, &da2, px, 1.0, None)?;
     drop(cols1);
     let mut da = up.c2.input_grad(&da2, h, w)?;
-    for (d, v) in da.iter_mut().zip(a) {
-        if *v <= 0.0 {
-            *d = 0.0;
-        }
-    }
+    relu_backward(&mut da, a);
     let burn_layout = |c: &ConvW, g: ConvG| ConvG {
         m: conv_weights(&g.m, c.cout(), c.cin(), c.k()),
         b: g.b,
