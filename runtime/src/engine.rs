@@ -174,6 +174,12 @@ fn shape_error(what: &str) -> RuntimeError {
 }
 
 /// `dst = lhs rhs` (`+=` with `accumulate`), or an error naming `what`.
+/// [`gemm::product`] (a fresh buffer, not zeroed first), or the shape
+/// error naming `what`.
+fn fresh(what: &str, lhs: Mat<'_>, rhs: Mat<'_>) -> Result<Vec<f32>> {
+    gemm::product(lhs, rhs).ok_or_else(|| shape_error(what))
+}
+
 fn mm(
     what: &str,
     dst: &mut [f32],
@@ -211,12 +217,6 @@ impl Lin {
 
     /// `[rows, din]` (row stride `rs`) -> `[rows, dout]`.
     fn forward_strided(&self, x: &[f32], rows: usize, rs: usize) -> Result<Vec<f32>> {
-        let mut y = vec![0.0; rows * self.dout];
-        if let Some(b) = &self.b {
-            for r in y.chunks_exact_mut(self.dout) {
-                r.copy_from_slice(b);
-            }
-        }
         let lhs = Mat {
             data: x,
             rows,
@@ -224,13 +224,20 @@ impl Lin {
             rs,
             cs: 1,
         };
+        let Some(b) = &self.b else {
+            return fresh("linear layer", lhs, Mat::rows(&self.w, self.din, self.dout));
+        };
+        let mut y = vec![0.0; rows * self.dout];
+        for r in y.chunks_exact_mut(self.dout) {
+            r.copy_from_slice(b);
+        }
         mm(
             "linear layer",
             &mut y,
             self.dout,
             lhs,
             Mat::rows(&self.w, self.din, self.dout),
-            self.b.is_some(),
+            true,
         )?;
         Ok(y)
     }

@@ -24,8 +24,8 @@
 
 use super::gemm::Mat;
 use super::{
-    GATE_ATTN, GATE_MLP, SHIFT_ATTN, SHIFT_MLP, add_residual, dot, exp, gelu_tanh, mean_var, mm,
-    modulate, param, shape_error, silu, softmax_rows, sum_of,
+    GATE_ATTN, GATE_MLP, SHIFT_ATTN, SHIFT_MLP, add_residual, dot, exp, fresh, gelu_tanh, mean_var,
+    mm, modulate, param, shape_error, silu, softmax_rows, sum_of,
 };
 use crate::error::{Result, RuntimeError};
 use crate::model::{BLOCK_LN_EPS, Block, Cct, MODEL_LN_EPS};
@@ -96,16 +96,11 @@ impl Lin {
                 }
             }
         }
-        let mut dx = vec![0.0; rows * din];
-        mm(
+        fresh(
             "linear layer (input gradient)",
-            &mut dx,
-            din,
             Mat::rows(dy, rows, dout),
             transposed(&self.l.w, din, dout),
-            false,
-        )?;
-        Ok(dx)
+        )
     }
 
     fn register(&self, grads: &mut GradientsParams, device: &Device) {

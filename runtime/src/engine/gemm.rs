@@ -98,8 +98,6 @@ trait Dst: Send + Sync + Sized {
     /// product that accumulates is refused.
     const READABLE: bool;
     fn put(&mut self, v: f32);
-    /// The value (only called where `READABLE`).
-    fn value(&self) -> f32;
 }
 
 impl Dst for f32 {
@@ -107,18 +105,12 @@ impl Dst for f32 {
     fn put(&mut self, v: f32) {
         *self = v;
     }
-    fn value(&self) -> f32 {
-        *self
-    }
 }
 
 impl Dst for MaybeUninit<f32> {
     const READABLE: bool = false;
     fn put(&mut self, v: f32) {
         self.write(v);
-    }
-    fn value(&self) -> f32 {
-        0.0
     }
 }
 
@@ -214,8 +206,8 @@ fn threads_for_columns(m: usize, k: usize, n: usize) -> usize {
     rayon::current_num_threads().min(n / 64).max(1)
 }
 
-/// [`kernel`] over `threads` column ranges of `rhs`, in parallel, each into
-/// a buffer of its own, copied into `dst` after.
+/// [`kernel`] over `threads` column ranges of `rhs`, in parallel, each
+/// thread writing its columns of `dst` in place.
 fn by_columns<T: Dst>(
     dst: &mut [T],
     dst_rs: usize,
@@ -224,59 +216,70 @@ fn by_columns<T: Dst>(
     accumulate: bool,
     threads: usize,
 ) -> bool {
-    let (m, n) = (lhs.rows, rhs.cols);
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     let threads = threads.max(1);
+    if rhs.rows != k || dst_rs < n || (accumulate && !T::READABLE) {
+        return false;
+    }
     if m == 0 || n == 0 {
         return true;
     }
-    if dst_rs < n || (m - 1) * dst_rs + n > dst.len() {
+    if k == 0 || (m - 1) * dst_rs + n > dst.len() || !in_bounds(&lhs) || !in_bounds(&rhs) {
         return false;
     }
     // column ranges in multiples of 16 (one AVX-512 register of f32)
     let per = n.div_ceil(threads).div_ceil(16) * 16;
-    let src: &[T] = dst;
-    let parts: Vec<Option<(usize, usize, Vec<f32>)>> = (0..threads)
+    let out = Columns(dst.as_mut_ptr().cast::<f32>());
+    (0..threads)
         .into_par_iter()
         .map(|t| {
             let (j0, j1) = ((t * per).min(n), ((t + 1) * per).min(n));
-            let w = j1 - j0;
-            if w == 0 {
-                return Some((j0, 0, Vec::new()));
-            }
-            let mut buf = vec![0.0f32; m * w];
-            if accumulate {
-                for (i, row) in buf.chunks_exact_mut(w).enumerate() {
-                    let from = src.get(i * dst_rs + j0..i * dst_rs + j1)?;
-                    for (b, v) in row.iter_mut().zip(from) {
-                        *b = v.value();
-                    }
-                }
+            if j1 == j0 {
+                return true;
             }
             let part = Mat {
-                data: rhs.data.get(j0 * rhs.cs..)?,
-                cols: w,
+                data: rhs.data.get(j0 * rhs.cs..).unwrap_or_default(),
+                cols: j1 - j0,
                 ..rhs
             };
-            kernel(&mut buf, w, lhs, part, accumulate).then_some((j0, w, buf))
-        })
-        .collect();
-    for part in parts {
-        let Some((j0, w, buf)) = part else {
-            return false;
-        };
-        if w == 0 {
-            continue;
-        }
-        for (i, row) in buf.chunks_exact(w).enumerate() {
-            for (d, &v) in dst[i * dst_rs + j0..i * dst_rs + j0 + w]
-                .iter_mut()
-                .zip(row)
-            {
-                d.put(v);
+            if !in_bounds(&part) {
+                return false;
             }
-        }
+            // SAFETY: this call writes (and, accumulating, reads) the
+            // elements i dst_rs + j for i < m and j0 <= j < j1 only: inside
+            // `dst` ((m - 1) dst_rs + n <= len, checked above), distinct for
+            // distinct (i, j) (dst_rs >= n), and disjoint from every other
+            // thread's, whose column ranges do not overlap this one. `dst`
+            // stays uniquely borrowed for the whole call, so nothing else
+            // touches it; the operands are in bounds (checked) and are
+            // shared borrows. A fresh slot is never read (`accumulate` is
+            // false for one, checked above).
+            unsafe { call_gemm(out.at(j0), dst_rs, lhs, part, accumulate) };
+            true
+        })
+        .reduce(|| true, |a, b| a && b)
+}
+
+/// A destination whose column ranges threads write apart ([`by_columns`]).
+struct Columns(*mut f32);
+
+// SAFETY: the pointer is only offset and handed to `call_gemm` by
+// `by_columns`, whose threads write disjoint elements of it while the
+// destination it points into stays uniquely borrowed.
+unsafe impl Send for Columns {}
+unsafe impl Sync for Columns {}
+
+impl Columns {
+    /// The pointer to column `j` of the first row (a method, so a closure
+    /// captures the whole `Columns`, not its raw pointer field).
+    fn at(&self, j: usize) -> *mut f32 {
+        self.0.wrapping_add(j)
     }
-    true
+}
+
+/// Whether every index the view reaches lies inside its slice.
+fn in_bounds(v: &Mat<'_>) -> bool {
+    v.reach().is_none_or(|r| r < v.data.len())
 }
 
 /// One single-threaded kernel call, after checking its bounds again (the
@@ -306,7 +309,6 @@ fn kernel_into<T: Dst>(
     if rhs.rows != k || dst_rs < n || m == 0 || n == 0 || k == 0 || (accumulate && !T::READABLE) {
         return false;
     }
-    let in_bounds = |v: &Mat<'_>| v.reach().is_none_or(|r| r < v.data.len());
     if (m - 1) * dst_rs + (n - 1) >= dst.len() || !in_bounds(&lhs) || !in_bounds(&rhs) {
         return false;
     }
@@ -316,17 +318,31 @@ fn kernel_into<T: Dst>(
     // `(m - 1) dst_rs + n - 1 < dst.len()`, and is distinct for distinct
     // (i, j) because dst_rs >= n. The slices outlive the call; `dst` is
     // borrowed uniquely, so it overlaps neither operand; the kernel runs on
-    // this thread only. Both kinds of element have `f32`'s layout. Without
-    // `accumulate` (always so for a fresh slot, checked above) gemm is told
-    // not to read `dst` (gemm-common 0.19 then zeroes alpha, and its kernels
-    // store the first depth block's sums without loading, reading back only
-    // what they wrote), and it writes every element (i, j).
+    // this thread only. A fresh slot is never read (checked above).
+    unsafe { call_gemm(dst.as_mut_ptr().cast::<f32>(), dst_rs, lhs, rhs, accumulate) };
+    true
+}
+
+/// gemm's `dst (+)= lhs rhs` into the row-major `lhs.rows x rhs.cols`
+/// matrix at `dst[i dst_rs + j]`, on this thread.
+///
+/// # Safety
+/// The operands' views lie inside their slices; `dst` is valid for writes
+/// (and, with `accumulate`, reads of initialised values) at every
+/// `i dst_rs + j` (i < rows, j < cols), `dst_rs >= cols`, and nothing else
+/// reads or writes those elements during the call. Both element kinds have
+/// `f32`'s layout. Without `accumulate` gemm is told not to read `dst`
+/// (gemm-common 0.19 then zeroes alpha, and its kernels store the first
+/// depth block's sums without loading, reading back only what they wrote),
+/// and it writes every element.
+unsafe fn call_gemm(dst: *mut f32, dst_rs: usize, lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
+    // SAFETY: the caller's contract, above.
     unsafe {
         gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().cast::<f32>(),
+            lhs.rows,
+            rhs.cols,
+            lhs.cols,
+            dst,
             1,
             dst_rs as isize,
             accumulate,
@@ -344,7 +360,6 @@ fn kernel_into<T: Dst>(
             gemm::Parallelism::None,
         );
     }
-    true
 }
 
 /// Writes a fresh buffer's chunk from its start, in order (see

@@ -18,7 +18,9 @@
 //! differentiated by burn as before.
 
 use super::gemm::Mat;
-use super::{dot, exp, for_each_tap, im2col, join_channels, mm, shape_error, split_channels};
+use super::{
+    dot, exp, for_each_tap, fresh, im2col, join_channels, mm, shape_error, split_channels,
+};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -118,8 +120,7 @@ impl ConvW {
         if !bias {
             // (a fresh buffer: the convex weights' logits, 0.9 GB per ALOHA
             // head, are not zeroed before the product writes them)
-            return super::gemm::product(lhs, rhs)
-                .ok_or_else(|| shape_error("upsampler convolution"));
+            return fresh("upsampler convolution", lhs, rhs);
         }
         let mut y = vec![0.0; rows * self.cout()];
         for r in y.chunks_exact_mut(self.cout()) {
@@ -143,11 +144,8 @@ impl ConvW {
         dy_sums: Option<Vec<f64>>,
     ) -> Result<ConvG> {
         let kc = self.k() * self.k() * self.cin();
-        let mut gm = vec![0.0; kc * self.cout()];
-        mm(
+        let mut gm = fresh(
             "upsampler convolution (weight gradient)",
-            &mut gm,
-            self.cout(),
             Mat {
                 data: cols,
                 rows: kc,
@@ -156,7 +154,6 @@ impl ConvW {
                 cs: kc,
             },
             Mat::rows(dy, rows, self.cout()),
-            false,
         )?;
         // (a sum over every pixel of every row: in f64)
         let gb64 = match dy_sums {
@@ -196,23 +193,17 @@ impl ConvW {
             }
         }
         let cols = im2col(dy, h, w, cout, self.k());
-        let mut dx = vec![0.0; rows * cin];
-        mm(
+        fresh(
             "upsampler convolution (input gradient)",
-            &mut dx,
-            cin,
             Mat::rows(&cols, rows, kk * cout),
             Mat::rows(&m2, kk * cout, cin),
-            false,
-        )?;
-        Ok(dx)
+        )
     }
 
     /// The gradient with respect to the input's `cols` from `dy` (of the
     /// scaled output): `dy Wᵀ` (for a 1 x 1 convolution, the input's).
     pub(super) fn cols_grad(&self, dy: &[f32], rows: usize, scale: f32) -> Result<Vec<f32>> {
         let kc = self.k() * self.k() * self.cin();
-        let mut dcols = vec![0.0; rows * kc];
         let wt = Mat {
             data: &self.conv.w,
             rows: self.cout(),
@@ -220,13 +211,10 @@ impl ConvW {
             rs: 1,
             cs: self.cout(),
         };
-        mm(
+        let mut dcols = fresh(
             "upsampler convolution (input gradient)",
-            &mut dcols,
-            kc,
             Mat::rows(dy, rows, self.cout()),
             wt,
-            false,
         )?;
         if scale != 1.0 {
             for v in &mut dcols {
