@@ -114,6 +114,12 @@ impl Dst for MaybeUninit<f32> {
     }
 }
 
+/// Whether a product's shapes agree (and its rows of `dst_rs` hold its
+/// columns), and an accumulating one has values to add to.
+fn agree<T: Dst>(lhs: Mat<'_>, rhs: Mat<'_>, dst_rs: usize, accumulate: bool) -> bool {
+    rhs.rows == lhs.cols && dst_rs >= rhs.cols && (T::READABLE || !accumulate)
+}
+
 /// [`matmul`] into either kind of element. When it returns true without
 /// accumulating, every element `i dst_rs + j` (i < rows, j < cols) has been
 /// written.
@@ -125,7 +131,7 @@ fn matmul_into<T: Dst>(
     accumulate: bool,
 ) -> bool {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    if rhs.rows != k || dst_rs < n || (accumulate && !T::READABLE) {
+    if !agree::<T>(lhs, rhs, dst_rs, accumulate) {
         return false;
     }
     if m == 0 || n == 0 {
@@ -218,7 +224,7 @@ fn by_columns<T: Dst>(
 ) -> bool {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     let threads = threads.max(1);
-    if rhs.rows != k || dst_rs < n || (accumulate && !T::READABLE) {
+    if !agree::<T>(lhs, rhs, dst_rs, accumulate) {
         return false;
     }
     if m == 0 || n == 0 {
@@ -306,7 +312,7 @@ fn kernel_into<T: Dst>(
     accumulate: bool,
 ) -> bool {
     let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    if rhs.rows != k || dst_rs < n || m == 0 || n == 0 || k == 0 || (accumulate && !T::READABLE) {
+    if !agree::<T>(lhs, rhs, dst_rs, accumulate) || m == 0 || n == 0 || k == 0 {
         return false;
     }
     if (m - 1) * dst_rs + (n - 1) >= dst.len() || !in_bounds(&lhs) || !in_bounds(&rhs) {
