@@ -495,25 +495,31 @@ impl EngineBlock {
 
 /// Every `(output pixel, tap, input pixel)` of a `k x k` stride-1 window
 /// with zero padding `k / 2` over one `h x w` map: taps row-major over
-/// `(dy, dx)`, pixels row-major, out-of-map taps skipped.
-fn for_each_tap(h: usize, w: usize, k: usize, mut f: impl FnMut(usize, usize, usize)) {
+/// `(dy, dx)`, pixels row-major, the input pixel `None` for an out-of-map
+/// tap.
+fn for_each_window(h: usize, w: usize, k: usize, mut f: impl FnMut(usize, usize, Option<usize>)) {
     let p = k / 2;
     for y in 0..h {
         for x in 0..w {
             for dy in 0..k {
                 let sy = (y + dy).wrapping_sub(p);
-                if sy >= h {
-                    continue;
-                }
                 for dx in 0..k {
                     let sx = (x + dx).wrapping_sub(p);
-                    if sx < w {
-                        f(y * w + x, dy * k + dx, sy * w + sx);
-                    }
+                    let src = (sy < h && sx < w).then_some(sy * w + sx);
+                    f(y * w + x, dy * k + dx, src);
                 }
             }
         }
     }
+}
+
+/// [`for_each_window`] without its out-of-map taps.
+fn for_each_tap(h: usize, w: usize, k: usize, mut f: impl FnMut(usize, usize, usize)) {
+    for_each_window(h, w, k, |po, tap, src| {
+        if let Some(pi) = src {
+            f(po, tap, pi);
+        }
+    });
 }
 
 /// im2col of channels-last maps `[N, h, w, c]` for a `k x k` window, zero
@@ -523,27 +529,14 @@ fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
     // each row written once, its padding taps as zeros (the buffer is not
     // zeroed first: at ALOHA's shapes these are 0.1 to 0.4 GB per call)
     let map = h * w * c;
-    let p = k / 2;
     gemm::par_build(x.len() * k * k, (map * k * k).max(1), |n, f| {
         let Some(xn) = x.get(n * map..(n + 1) * map) else {
             return;
         };
-        for y in 0..h {
-            for xo in 0..w {
-                for dy in 0..k {
-                    let sy = (y + dy).wrapping_sub(p);
-                    for dx in 0..k {
-                        let sx = (xo + dx).wrapping_sub(p);
-                        if sy < h && sx < w {
-                            let pi = sy * w + sx;
-                            f.slice(&xn[pi * c..(pi + 1) * c]);
-                        } else {
-                            f.zeros(c);
-                        }
-                    }
-                }
-            }
-        }
+        for_each_window(h, w, k, |_, _, src| match src {
+            Some(pi) => f.slice(&xn[pi * c..(pi + 1) * c]),
+            None => f.zeros(c),
+        });
     })
 }
 

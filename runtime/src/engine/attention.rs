@@ -316,6 +316,14 @@ pub(crate) fn softmax_rows(
 mod tests {
     use super::*;
 
+    /// Largest |a - b|.
+    fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
     #[test]
     fn small_attention_equals_the_products() {
         // 3 queries against 5 keys, 2 heads of 4, strided operands, one
@@ -387,11 +395,7 @@ mod tests {
         };
         attend_small(&mut a, &ops).unwrap();
         attend_products(&mut b, &ops).unwrap();
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max);
+        let worst = max_abs_diff(&a, &b);
         assert!(worst < 1e-5, "{worst}");
     }
     /// A few queries against keys transposed once (a paper-order ALOHA
@@ -424,11 +428,7 @@ mod tests {
         let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
         run(&mut a, Keys::ByHead(&kt)).unwrap();
         run(&mut b, Keys::Rows(&kv, 2 * n)).unwrap();
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max);
+        let worst = max_abs_diff(&a, &b);
         assert!(worst < 1e-5, "{worst}");
         assert!(a.iter().any(|v| v.abs() > 1e-3));
         assert!(run(&mut a, Keys::ByHead(&kt[1..])).is_err());

@@ -58,22 +58,6 @@ impl<'a> Mat<'a> {
 /// Products smaller than this run on the calling thread (burn-flex's threshold).
 pub(crate) const PARALLEL_OPS: usize = 192 * 192 * 192;
 
-/// `dst = lhs rhs` (or `dst += lhs rhs` with `accumulate`), where `dst` is the
-/// `lhs.rows x rhs.cols` matrix at `dst[i dst_rs + j]` (row-major with row
-/// stride `dst_rs`).
-///
-/// Returns `false`, without touching `dst`, when the shapes disagree or a view
-/// reaches past its slice.
-pub(crate) fn matmul(
-    dst: &mut [f32],
-    dst_rs: usize,
-    lhs: Mat<'_>,
-    rhs: Mat<'_>,
-    accumulate: bool,
-) -> bool {
-    matmul_into(dst, dst_rs, lhs, rhs, accumulate)
-}
-
 /// A fresh row-major `lhs.rows x rhs.cols` buffer holding `lhs rhs`, never
 /// zeroed before the kernel writes it; `None` when the shapes disagree or a
 /// view reaches past its slice.
@@ -81,10 +65,10 @@ pub(crate) fn product(lhs: Mat<'_>, rhs: Mat<'_>) -> Option<Vec<f32>> {
     let len = lhs.rows.checked_mul(rhs.cols)?;
     let mut v = Vec::with_capacity(len);
     let fresh = v.spare_capacity_mut().get_mut(..len)?;
-    if !matmul_into(fresh, rhs.cols, lhs, rhs, false) {
+    if !matmul(fresh, rhs.cols, lhs, rhs, false) {
         return None;
     }
-    // SAFETY: `matmul_into` returned true for a destination of row stride
+    // SAFETY: `matmul` returned true for a destination of row stride
     // `cols` without accumulating, so it wrote every element `i cols + j`
     // (i < rows, j < cols) of the first `len` (see `Dst`): all of them.
     unsafe { v.set_len(len) };
@@ -93,7 +77,7 @@ pub(crate) fn product(lhs: Mat<'_>, rhs: Mat<'_>) -> Option<Vec<f32>> {
 
 /// A destination element: a value, or a fresh buffer's slot, which the
 /// products only write. Both have `f32`'s layout.
-trait Dst: Send + Sync + Sized {
+pub(crate) trait Dst: Send + Sync + Sized {
     /// Whether the element may be read: false for a fresh slot, where a
     /// product that accumulates is refused.
     const READABLE: bool;
@@ -120,10 +104,14 @@ fn agree<T: Dst>(lhs: Mat<'_>, rhs: Mat<'_>, dst_rs: usize, accumulate: bool) ->
     rhs.rows == lhs.cols && dst_rs >= rhs.cols && (T::READABLE || !accumulate)
 }
 
-/// [`matmul`] into either kind of element. When it returns true without
-/// accumulating, every element `i dst_rs + j` (i < rows, j < cols) has been
-/// written.
-fn matmul_into<T: Dst>(
+/// `dst = lhs rhs` (or `dst += lhs rhs` with `accumulate`), where `dst` is the
+/// `lhs.rows x rhs.cols` matrix at `dst[i dst_rs + j]` (row-major with row
+/// stride `dst_rs`), of values or of a fresh buffer's slots. When it returns
+/// true without accumulating, every such element has been written.
+///
+/// Returns `false`, without touching `dst`, when the shapes disagree or a view
+/// reaches past its slice.
+pub(crate) fn matmul<T: Dst>(
     dst: &mut [T],
     dst_rs: usize,
     lhs: Mat<'_>,
@@ -179,7 +167,7 @@ fn matmul_into<T: Dst>(
                     rows: per.min(m - first),
                     ..lhs
                 };
-                kernel_into(part, dst_rs, lhs, rhs, accumulate)
+                kernel(part, dst_rs, lhs, rhs, accumulate)
             })
             .reduce(|| true, |a, b| a && b);
     }
@@ -190,7 +178,7 @@ fn matmul_into<T: Dst>(
     if threads > 1 {
         return by_columns(dst, dst_rs, lhs, rhs, accumulate, threads);
     }
-    kernel_into(dst, dst_rs, lhs, rhs, accumulate)
+    kernel(dst, dst_rs, lhs, rhs, accumulate)
 }
 
 /// Rows up to which a product big enough to split over the threads splits
@@ -291,20 +279,9 @@ fn in_bounds(v: &Mat<'_>) -> bool {
 /// One single-threaded kernel call, after checking its bounds again (the
 /// halves of a split product are checked like any other): [`matmul`] on
 /// the calling thread alone, for a caller that already runs one part of a
-/// split job per thread; `false` for an empty product too.
-pub(crate) fn kernel(
-    dst: &mut [f32],
-    dst_rs: usize,
-    lhs: Mat<'_>,
-    rhs: Mat<'_>,
-    accumulate: bool,
-) -> bool {
-    kernel_into(dst, dst_rs, lhs, rhs, accumulate)
-}
-
-/// [`kernel`] into either kind of element; without accumulating it writes
-/// every destination element and reads none.
-fn kernel_into<T: Dst>(
+/// split job per thread; `false` for an empty product too. Without
+/// accumulating it writes every destination element and reads none.
+pub(crate) fn kernel<T: Dst>(
     dst: &mut [T],
     dst_rs: usize,
     lhs: Mat<'_>,
