@@ -505,7 +505,8 @@ fn for_each_window(h: usize, w: usize, k: usize, mut f: impl FnMut(usize, usize,
                 let sy = (y + dy).wrapping_sub(p);
                 for dx in 0..k {
                     let sx = (x + dx).wrapping_sub(p);
-                    let src = (sy < h && sx < w).then_some(sy * w + sx);
+                    // (lazily: an off-map row or column has wrapped, and its index would overflow)
+                    let src = (sy < h && sx < w).then(|| sy * w + sx);
                     f(y * w + x, dy * k + dx, src);
                 }
             }
