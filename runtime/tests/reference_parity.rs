@@ -13,7 +13,7 @@ mod common;
 use arpc_runtime::checkpoint::load_reference;
 use arpc_runtime::heads::{HeadKind, gmm_split, soft_labels};
 use arpc_runtime::model::int_tensor;
-use arpc_runtime::{GenerateOptions, InitOptions, Policy};
+use arpc_runtime::{Backprop, GenerateOptions, InitOptions, Policy};
 use burn::prelude::*;
 use common::*;
 
@@ -408,9 +408,11 @@ fn reference_parity_greedy_generation() {
 #[test]
 fn reference_parity_batchnorm_running_statistics() {
     // one loss computation updates the running statistics as PyTorch does
-    let device = Device::flex();
+    // (momentum 0.1, the unbiased batch variance): burn's loss, and the
+    // training step's gradients through burn's autodiff and through the
+    // engine's backward, which computes the statistics itself
     for fx in &Fixture::all() {
-        let names: Vec<String> = fx
+        let mut names: Vec<String> = fx
             .tensors
             .tensors
             .keys()
@@ -422,41 +424,49 @@ fn reference_parity_batchnorm_running_statistics() {
         if names.is_empty() {
             continue;
         }
-        let p = policy(fx, &device);
-        let plan = p.plan(0).unwrap();
-        let ctx = fx.contexts("contexts_compute_loss", &device);
-        p.loss(
-            &plan,
-            fx.values("input.tokens", &device),
-            Some(targets(fx, &device)),
-            &ctx,
-            weights(fx, &device),
-            false,
-        )
-        .unwrap();
-        let mut names = names;
         names.sort();
-        for n in names {
-            // token_predictors.<t>.corr_proj.<i>.running_<x>
-            let parts: Vec<&str> = n.split('.').collect();
-            let t: usize = parts[1].parse().unwrap();
-            let cp = p.model.token_predictors[t].corr_proj.as_ref().unwrap();
-            let bn = match parts[3] {
-                "1" => &cp.b1,
-                "4" => &cp.b4,
-                _ => &cp.b7,
+        for path in ["loss", "burn autodiff", "engine backward"] {
+            let device = match path {
+                "loss" => Device::flex(),
+                _ => Device::flex().autodiff(),
             };
-            let v = if parts[4] == "running_mean" {
-                bn.running_mean.value_sync()
-            } else {
-                bn.running_var.value_sync()
-            };
-            assert_close(
-                fx,
-                &format!("bn_after_one_compute_loss.{n}"),
-                data_n(v),
-                TOL,
-            );
+            let p = policy(fx, &device);
+            let plan = p.plan(0).unwrap();
+            let ctx = fx.contexts("contexts_compute_loss", &device);
+            let (values, w) = (fx.values("input.tokens", &device), weights(fx, &device));
+            match path {
+                "loss" => {
+                    p.loss(&plan, values, Some(targets(fx, &device)), &ctx, w, false)
+                        .unwrap();
+                }
+                _ => {
+                    let bp = match path {
+                        "engine backward" => Backprop::Engine,
+                        _ => Backprop::Burn,
+                    };
+                    p.loss_gradients(&plan, values, &ctx, w, bp)
+                        .unwrap_or_else(|e| panic!("{} ({path}): {e}", fx.name));
+                }
+            }
+            for n in &names {
+                // token_predictors.<t>.corr_proj.<i>.running_<x>
+                let parts: Vec<&str> = n.split('.').collect();
+                let t: usize = parts[1].parse().unwrap();
+                let cp = p.model.token_predictors[t].corr_proj.as_ref().unwrap();
+                let bn = match parts[3] {
+                    "1" => &cp.b1,
+                    "4" => &cp.b4,
+                    _ => &cp.b7,
+                };
+                let v = if parts[4] == "running_mean" {
+                    bn.running_mean.value_sync()
+                } else {
+                    bn.running_var.value_sync()
+                };
+                let key = format!("bn_after_one_compute_loss.{n}");
+                let d = max_rel_diff(&data_n(v), &fx.t(&key).data);
+                assert!(d <= TOL, "{} ({path}): `{key}` differs by {d:e}", fx.name);
+            }
         }
     }
 }
