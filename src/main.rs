@@ -104,8 +104,7 @@ enum Command {
         #[arg(long)]
         png: Option<String>,
     },
-    /// Train a policy on a Diffusion Policy replay buffer (program 0 of the spec).
-    /// Train a spec on a replay buffer (progress bar, checkpoints, metrics, loss curve).
+    /// Train a spec's policy on a Diffusion Policy replay buffer (progress bar, checkpoints, metrics, loss curve).
     #[cfg(feature = "runtime")]
     Train(run::TrainArgs),
     /// Evaluate a checkpoint closed loop in Push-T: success rate and mean max coverage.
