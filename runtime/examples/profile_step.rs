@@ -34,6 +34,7 @@ fn main() {
             if !only.is_empty() && only != label {
                 continue;
             }
+            let f0 = faults();
             let t0 = Instant::now();
             let (loss, grads) = p
                 .loss_gradients(&plan, values.clone(), &ctx, None, bp)
@@ -42,10 +43,34 @@ fn main() {
             let t1 = Instant::now();
             p.model = optim.step(1e-4, p.model.clone(), grads);
             println!(
-                "round {round}: {label}: {:.3} s (loss {v}), optimiser {:.3} s",
+                "round {round}: {label}: {:.3} s (loss {v}), optimiser {:.3} s, {} page faults, {} MB resident",
                 t1.duration_since(t0).as_secs_f64(),
-                t1.elapsed().as_secs_f64()
+                t1.elapsed().as_secs_f64(),
+                faults() - f0,
+                resident_mb()
             );
         }
     }
+}
+
+/// Minor page faults of this process so far (0 off Linux).
+fn faults() -> u64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // the fields after the parenthesised command name; minflt is field 10
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    rest.split_whitespace()
+        .nth(7)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
+/// Resident memory in MB (0 off Linux).
+fn resident_mb() -> u64 {
+    let statm = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
+    let pages: u64 = statm
+        .split_whitespace()
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    pages * 4096 / 1_000_000
 }
