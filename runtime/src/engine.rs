@@ -324,6 +324,17 @@ fn exp(x: f32) -> f32 {
     e * f32::from_bits(ki.wrapping_add(127) << 23)
 }
 
+/// ELU (alpha 1): `x` above 0, `e^x - 1` at or below. Both sides are
+/// computed and one selected (`exp` clamps, so the unused side stays
+/// finite), which lets the loops over it vectorise; a branch around `exp`
+/// kept them scalar (a BatchNorm and ELU over ALOHA's `[24000, 128]`
+/// correlation maps took 20 ms).
+#[inline]
+pub(crate) fn elu(x: f32) -> f32 {
+    let below = exp(x) - 1.0;
+    if x > 0.0 { x } else { below }
+}
+
 /// GELU with the tanh approximation, as `model::gelu_tanh` computes it.
 fn gelu_tanh(x: &mut [f32]) {
     const SQRT_2_OVER_PI: f32 = 0.797_884_6;
@@ -778,9 +789,13 @@ impl Bn {
     fn elu(&self, x: &mut [f32]) {
         let c = self.mean.len();
         for row in x.chunks_exact_mut(c) {
-            for (j, v) in row.iter_mut().enumerate() {
-                let z = (*v - self.mean[j]) * self.inv_std[j] * self.gamma[j] + self.beta[j];
-                *v = if z > 0.0 { z } else { exp(z) - 1.0 };
+            for (v, ((m, s), (g, b))) in row.iter_mut().zip(
+                self.mean
+                    .iter()
+                    .zip(&self.inv_std)
+                    .zip(self.gamma.iter().zip(&self.beta)),
+            ) {
+                *v = elu((*v - m) * s * g + b);
             }
         }
     }
@@ -1845,5 +1860,22 @@ mod tests {
         gelu_tanh(&mut far);
         assert!(far[0] == 60.0 && far[1].abs() < 1e-30, "{far:?}");
         assert!(exp(-1000.0) < 1e-37 && exp(1000.0).is_finite());
+    }
+
+    #[test]
+    fn elu_is_the_identity_above_zero_and_exp_minus_one_below() {
+        for i in -4000..=4000 {
+            let x = i as f32 * 0.01;
+            let want = if x > 0.0 { x } else { x.exp_m1() };
+            assert!(
+                (elu(x) - want).abs() <= 1e-6,
+                "elu({x}) = {} against {want}",
+                elu(x)
+            );
+        }
+        // the side not taken stays finite, and NaN propagates
+        assert_eq!(elu(1e30), 1e30);
+        assert!((elu(-1e30) + 1.0).abs() < 1e-6);
+        assert!(elu(f32::NAN).is_nan());
     }
 }

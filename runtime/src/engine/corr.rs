@@ -18,7 +18,7 @@ use super::upsample::{
     ConvG, ConvW, CorrTermGrads, FirstW, PART_ROWS, UpsamplerW, column_sums_of, conv_weights,
     heatmap_term_from_corr,
 };
-use super::{exp, for_each_tap, shape_error};
+use super::{elu, for_each_tap, shape_error};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -114,11 +114,16 @@ impl BnW {
                     .zip(yp.chunks_exact_mut(c))
                     .zip(zp.chunks_exact(c))
                 {
-                    for j in 0..c {
-                        let n = (zr[j] - mean[j]) * inv[j];
-                        xr[j] = n;
-                        let u = n * self.gamma[j] + self.beta[j];
-                        yr[j] = if u > 0.0 { u } else { exp(u) - 1.0 };
+                    // zipped, not indexed, so the loop vectorises
+                    for (((xv, yv), zv), ((m, iv), (g, b))) in xr
+                        .iter_mut()
+                        .zip(yr)
+                        .zip(zr)
+                        .zip(mean.iter().zip(&inv).zip(self.gamma.iter().zip(&self.beta)))
+                    {
+                        let n = (zv - m) * iv;
+                        *xv = n;
+                        *yv = elu(n * g + b);
                     }
                 }
             });
@@ -156,9 +161,9 @@ impl BnW {
             .map(|(d, xh)| {
                 let (mut sb, mut sg) = (vec![0f64; c], vec![0f64; c]);
                 for (dr, xr) in d.chunks_exact(c).zip(xh.chunks_exact(c)) {
-                    for j in 0..c {
-                        sb[j] += f64::from(dr[j]);
-                        sg[j] += f64::from(dr[j] * xr[j]);
+                    for (((b, g), dv), xv) in sb.iter_mut().zip(sg.iter_mut()).zip(dr).zip(xr) {
+                        *b += f64::from(*dv);
+                        *g += f64::from(dv * xv);
                     }
                 }
                 (sb, sg)
@@ -184,10 +189,12 @@ impl BnW {
             .zip(s.xhat.par_chunks(PART_ROWS * c))
             .for_each(|(d, xh)| {
                 for (dr, xr) in d.chunks_exact_mut(c).zip(xh.chunks_exact(c)) {
-                    for j in 0..c {
-                        dr[j] = self.gamma[j]
-                            * s.inv[j]
-                            * (dr[j] - db[j] / rows - xr[j] * dg[j] / rows);
+                    for ((dv, xv), ((g, iv), (b, gg))) in dr
+                        .iter_mut()
+                        .zip(xr)
+                        .zip(self.gamma.iter().zip(&s.inv).zip(db.iter().zip(&dg)))
+                    {
+                        *dv = g * iv * (*dv - b / rows - xv * gg / rows);
                     }
                 }
             });
