@@ -33,6 +33,7 @@ mod split;
 mod upsample;
 
 pub(crate) use backprop::loss_gradients;
+pub(crate) use corr::{token_times_map, token_times_map_backward};
 pub(crate) use upsample::ConvG as ConvGrads;
 
 fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {

@@ -486,12 +486,14 @@ impl Predictor {
     /// mean without weights), as [`loss`] computes it from [`Predictor::raw`],
     /// with the upsampler and the cross-entropy run forward and backward on
     /// the CPU engine ([`crate::engine`]'s `upsample`), and with them the
-    /// first convolutions (unless folded into a learned map) and the
-    /// correlation projection (`corr`). The returned term has the loss's
-    /// value and, through a linear surrogate, its exact gradient with respect
-    /// to what the engine's part reads (the first convolutions' outputs, the
-    /// correlation, or token times map) and the engine-run weights; burn
-    /// differentiates everything before them.
+    /// first convolutions (unless folded into a learned map), and otherwise
+    /// token times map and the correlation projection (`corr`). `map` is a
+    /// context's maps `[B, C, h, w]`, one per batch entry for its
+    /// `N / B` consecutive rows of `h` (a learned map serves every row). The
+    /// returned term has the loss's value and, through a linear surrogate,
+    /// its exact gradient with respect to what the engine's part reads (the
+    /// first convolutions' outputs, or the rows and the maps) and the
+    /// engine-run weights; burn differentiates everything before them.
     pub(crate) fn heatmap_term(
         &self,
         t: &TokenSpec,
@@ -550,12 +552,16 @@ impl Predictor {
                 + (m0.clone() * like4(std::mem::take(&mut g.dm0), &m0)).sum();
             (lin, g, None)
         } else {
-            // the first convolutions, and the correlation projection when
-            // there is one, run on the engine too; burn differentiates
-            // token times map
-            let corr = token_times_map(h, fmap);
-            let [_, lh, lw, _] = corr.dims();
-            let (corr_v, labels_v) = (read(flat(&corr))?, labels);
+            // token times map, the first convolutions, and the correlation
+            // projection when there is one, run on the engine too; burn
+            // differentiates the rows and the maps (`fmap` `[M, C, h, w]`:
+            // one per batch entry, or the learned one for every row)
+            let [m, c, lh, lw] = fmap.dims();
+            let rows_v = read(h.clone())?;
+            let maps_v = read(fmap.clone().reshape([m, c * lh * lw]))?;
+            let tm_shape = (n, c, lh * lw);
+            let corr_v = crate::engine::token_times_map(&rows_v, &maps_v, tm_shape)?;
+            let labels_v = labels;
             let shape = (n, lh, lw);
             let mut extra = None;
             let g = match &self.corr_proj {
@@ -579,7 +585,12 @@ impl Predictor {
                     wts.as_deref(),
                 )?,
             };
-            let mut lin = (corr.clone() * like4(g.dcorr, &corr)).sum();
+            let (dh, dmaps) =
+                crate::engine::token_times_map_backward(&rows_v, &maps_v, &g.dcorr, tm_shape)?;
+            drop(corr_v);
+            let mut lin = (h.clone() * Tensor::<2>::from_data(TensorData::new(dh, [n, c]), &inner))
+                .sum()
+                + (fmap.clone() * like4(dmaps, &fmap)).sum();
             if let Some((cp, c0, c3, c6, [g1, g4, g7])) = extra {
                 for (b, bg) in [(&cp.b1, g1), (&cp.b4, g4), (&cp.b7, g7)] {
                     lin = lin

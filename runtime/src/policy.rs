@@ -523,7 +523,9 @@ impl Policy {
                 .map(|w| w.clone().select(1, idx).reshape([b * positions.len()]));
             let term = if engine_heads && matches!(kind, HeadKind::Heatmap { .. }) {
                 let [_, tn, n] = h.dims();
-                let map = self.head_map(*token, tn, contexts)?;
+                // one map per batch entry, not repeated per row: the
+                // engine's token times map reads each for its rows
+                let map = self.head_map(*token, 1, contexts)?;
                 self.predictor(*token)?
                     .heatmap_term(t, h.reshape([b * tn, n]), map, tg, w)?
             } else {

@@ -392,6 +392,29 @@ fn set_running_stats(p: &Policy, stats: &[Vec<f32>]) {
     }
 }
 
+/// Push-T with a correlation projection on its learned-map heads: no
+/// shipped spec has one, and there the engine runs token times map (and
+/// differentiates the map, a parameter whose gradient the engine test
+/// compares) instead of folding the map into the first convolutions.
+fn learned_map_with_projection() -> Option<(String, arpc_compiler::ir::Ir)> {
+    use arpc_compiler::spec::{FeatureMap, Head};
+    let (_, mut ir) = shipped_specs().into_iter().find(|(n, _)| n == "pusht")?;
+    let mut changed = false;
+    for t in &mut ir.tokens {
+        if let Some(h) = &mut t.head
+            && let Head::Heatmap {
+                map: FeatureMap::Learned { .. },
+                corr_dim,
+                ..
+            } = &mut h.kind
+        {
+            *corr_dim = 8;
+            changed = true;
+        }
+    }
+    changed.then(|| ("pusht (learned map, correlation projection)".into(), ir))
+}
+
 /// The CPU engine's hand-written backward of the block stack
 /// (`Backprop::Engine`) gives burn's autodiff gradients for every parameter,
 /// every shipped spec and program: the same loss, every gradient to 5e-3 of
@@ -405,7 +428,10 @@ fn engine_backprop_equals_burn_autodiff() {
     use arpc_runtime::Backprop;
     let device = device().autodiff();
     let mut checked = 0;
-    for (name, ir) in shipped_specs() {
+    for (name, ir) in shipped_specs()
+        .into_iter()
+        .chain(learned_map_with_projection())
+    {
         device.seed(3);
         let p = Policy::new(&shrink(&ir, 16), &OPTS, &device).unwrap();
         for prog in 0..p.ir.programs.len() {

@@ -347,3 +347,163 @@ pub(crate) fn projected_term(
         bn: [stats(s1, g1, b1), stats(s2, g4, b4), stats(s3, g7, b7)],
     })
 }
+
+/// Token rows times their feature maps, the heatmap heads' correlation:
+/// `corr[i, p, c] = t[i, c] map[i / per, c, p]` channels-last `[N, hw, C]`,
+/// from the rows `t` `[N, C]` and the channels-first maps `[M, C, hw]`, each
+/// shared by `per = N / M` consecutive rows (one map per batch entry, or
+/// one learned map for every row). The same products burn's
+/// `h[:, None, None, :] * map.permute(0, 2, 3, 1)` forms, without the
+/// maps repeated per row first.
+pub(crate) fn token_times_map(
+    t: &[f32],
+    maps: &[f32],
+    (count, c, hw): (usize, usize, usize),
+) -> Result<Vec<f32>> {
+    let (mcl, per) = maps_channels_last(t, maps, (count, c, hw))?;
+    Ok(super::gemm::par_build(count * hw * c, hw * c, |i, f| {
+        let (ti, map) = (&t[i * c..(i + 1) * c], &mcl[i / per * hw * c..]);
+        let mut row = vec![0.0f32; c];
+        for mp in map.chunks_exact(c).take(hw) {
+            for ((r, a), b) in row.iter_mut().zip(ti).zip(mp) {
+                *r = a * b;
+            }
+            f.slice(&row);
+        }
+    }))
+}
+
+/// The backward of [`token_times_map`] from `dcorr` (`[N, hw, C]`): the
+/// rows' gradients `[N, C]` (`Σ_p map dcorr`) and the maps' `[M, C, hw]`
+/// (`Σ` over each map's rows of `t dcorr`).
+pub(crate) fn token_times_map_backward(
+    t: &[f32],
+    maps: &[f32],
+    dcorr: &[f32],
+    (count, c, hw): (usize, usize, usize),
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let (mcl, per) = maps_channels_last(t, maps, (count, c, hw))?;
+    if dcorr.len() != count * hw * c {
+        return Err(shape_error("heatmap head (token times map)"));
+    }
+    let dt: Vec<f32> = (0..count)
+        .into_par_iter()
+        .flat_map_iter(|i| {
+            let map = &mcl[i / per * hw * c..(i / per + 1) * hw * c];
+            let d = &dcorr[i * hw * c..(i + 1) * hw * c];
+            let mut acc = vec![0.0f32; c];
+            for (mp, dp) in map.chunks_exact(c).zip(d.chunks_exact(c)) {
+                for ((a, m), g) in acc.iter_mut().zip(mp).zip(dp) {
+                    *a += m * g;
+                }
+            }
+            acc
+        })
+        .collect();
+    // channels-last [M, hw, C], each (map, pixel) row summed over the map's rows
+    let m = count / per;
+    let dcl: Vec<f32> = (0..m * hw)
+        .into_par_iter()
+        .flat_map_iter(|mp| {
+            let (mi, p) = (mp / hw, mp % hw);
+            let mut acc = vec![0.0f32; c];
+            for i in mi * per..(mi + 1) * per {
+                let (ti, d) = (&t[i * c..(i + 1) * c], &dcorr[(i * hw + p) * c..]);
+                for ((a, tv), g) in acc.iter_mut().zip(ti).zip(d) {
+                    *a += tv * g;
+                }
+            }
+            acc
+        })
+        .collect();
+    let mut dmaps = vec![0.0f32; m * c * hw];
+    for (dm, dl) in dmaps.chunks_exact_mut(c * hw).zip(dcl.chunks_exact(hw * c)) {
+        for (p, row) in dl.chunks_exact(c).enumerate() {
+            for (ci, v) in row.iter().enumerate() {
+                dm[ci * hw + p] = *v;
+            }
+        }
+    }
+    Ok((dt, dmaps))
+}
+
+/// The maps channels-last (`[M, hw, C]`) and the rows per map, after
+/// checking the shapes.
+fn maps_channels_last(
+    t: &[f32],
+    maps: &[f32],
+    (count, c, hw): (usize, usize, usize),
+) -> Result<(Vec<f32>, usize)> {
+    let plane = c * hw;
+    let m = maps.len() / plane.max(1);
+    if t.len() != count * c || plane == 0 || m == 0 || maps.len() != m * plane || count % m != 0 {
+        return Err(shape_error("heatmap head (token times map)"));
+    }
+    let mut mcl = vec![0.0f32; maps.len()];
+    for (dst, src) in mcl.chunks_exact_mut(plane).zip(maps.chunks_exact(plane)) {
+        for (ci, ch) in src.chunks_exact(hw).enumerate() {
+            for (p, v) in ch.iter().enumerate() {
+                dst[p * c + ci] = *v;
+            }
+        }
+    }
+    Ok((mcl, count / m))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::prelude::*;
+    use burn::tensor::Distribution;
+
+    /// The engine's token times map and its backward give burn's products
+    /// and autodiff gradients, with the maps shared by several rows (one per
+    /// batch entry) or by all (a learned map).
+    #[test]
+    fn token_times_map_and_its_backward_match_burn() {
+        let device = Device::flex().autodiff();
+        let normal = Distribution::Normal(0.0, 1.0);
+        for (count, m, c, h, w) in [(6, 3, 5, 2, 3), (4, 1, 3, 3, 2), (2, 2, 16, 1, 4)] {
+            let t = Tensor::<2>::random([count, c], normal, &device).require_grad();
+            let maps = Tensor::<4>::random([m, c, h, w], normal, &device).require_grad();
+            let per = count / m;
+            let rows = maps
+                .clone()
+                .reshape([m, 1, c, h, w])
+                .expand([m, per, c, h, w])
+                .reshape([count, c, h, w]);
+            let corr = t.clone().reshape([count, 1, 1, c]) * rows.permute([0, 2, 3, 1]);
+            let d = Tensor::<4>::random([count, h, w, c], normal, &device.clone().inner());
+            let grads = (corr.clone() * Tensor::from_inner(d.clone()))
+                .sum()
+                .backward();
+            let read = |x: Tensor<2>| super::super::vec_of(x).unwrap();
+            let (tv, mv) = (
+                read(t.clone().inner()),
+                read(maps.clone().inner().reshape([m, c * h * w])),
+            );
+            let shape = (count, c, h * w);
+            let got = token_times_map(&tv, &mv, shape).unwrap();
+            let want = read(corr.inner().reshape([count, h * w * c]));
+            assert_eq!(got, want, "{shape:?}: the products");
+            let dv = read(d.reshape([count, h * w * c]));
+            let (dt, dm) = token_times_map_backward(&tv, &mv, &dv, shape).unwrap();
+            let close = |a: &[f32], b: &[f32]| {
+                a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5)
+            };
+            let wt = read(t.grad(&grads).unwrap());
+            let wm = read(maps.grad(&grads).unwrap().reshape([m, c * h * w]));
+            assert!(
+                close(&dt, &wt),
+                "{shape:?}: row gradients {dt:?} against {wt:?}"
+            );
+            assert!(
+                close(&dm, &wm),
+                "{shape:?}: map gradients {dm:?} against {wm:?}"
+            );
+        }
+        // rows that the maps do not divide, and a short map buffer
+        assert!(token_times_map(&[0.0; 6], &[0.0; 8], (3, 2, 2)).is_err());
+        assert!(token_times_map(&[0.0; 4], &[0.0; 3], (2, 2, 2)).is_err());
+    }
+}
