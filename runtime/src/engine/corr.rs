@@ -360,7 +360,8 @@ pub(crate) fn token_times_map(
     maps: &[f32],
     (count, c, hw): (usize, usize, usize),
 ) -> Result<Vec<f32>> {
-    let (mcl, per) = maps_channels_last(t, maps, (count, c, hw))?;
+    let (mcl, m) = maps_channels_last(t, maps, (count, c, hw))?;
+    let per = (count / m).max(1);
     Ok(super::gemm::par_build(count * hw * c, hw * c, |i, f| {
         let (ti, map) = (&t[i * c..(i + 1) * c], &mcl[i / per * hw * c..]);
         let mut row = vec![0.0f32; c];
@@ -382,7 +383,8 @@ pub(crate) fn token_times_map_backward(
     dcorr: &[f32],
     (count, c, hw): (usize, usize, usize),
 ) -> Result<(Vec<f32>, Vec<f32>)> {
-    let (mcl, per) = maps_channels_last(t, maps, (count, c, hw))?;
+    let (mcl, m) = maps_channels_last(t, maps, (count, c, hw))?;
+    let per = count / m;
     if dcorr.len() != count * hw * c {
         return Err(shape_error("heatmap head (token times map)"));
     }
@@ -401,7 +403,6 @@ pub(crate) fn token_times_map_backward(
         })
         .collect();
     // channels-last [M, hw, C], each (map, pixel) row summed over the map's rows
-    let m = count / per;
     let dcl: Vec<f32> = (0..m * hw)
         .into_par_iter()
         .flat_map_iter(|mp| {
@@ -427,8 +428,8 @@ pub(crate) fn token_times_map_backward(
     Ok((dt, dmaps))
 }
 
-/// The maps channels-last (`[M, hw, C]`) and the rows per map, after
-/// checking the shapes.
+/// The maps channels-last (`[M, hw, C]`) and their number `M` (at least
+/// one, and dividing the rows), after checking the shapes.
 fn maps_channels_last(
     t: &[f32],
     maps: &[f32],
@@ -447,7 +448,7 @@ fn maps_channels_last(
             }
         }
     }
-    Ok((mcl, count / m))
+    Ok((mcl, m))
 }
 
 #[cfg(test)]
@@ -505,5 +506,13 @@ mod tests {
         // rows that the maps do not divide, and a short map buffer
         assert!(token_times_map(&[0.0; 6], &[0.0; 8], (3, 2, 2)).is_err());
         assert!(token_times_map(&[0.0; 4], &[0.0; 3], (2, 2, 2)).is_err());
+        // no rows: nothing, and zero map gradients
+        assert!(
+            token_times_map(&[], &[1.0; 4], (0, 2, 2))
+                .unwrap()
+                .is_empty()
+        );
+        let (dt, dm) = token_times_map_backward(&[], &[1.0; 4], &[], (0, 2, 2)).unwrap();
+        assert!(dt.is_empty() && dm == vec![0.0; 4]);
     }
 }
