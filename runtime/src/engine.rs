@@ -34,6 +34,7 @@ mod upsample;
 
 pub(crate) use backprop::loss_gradients;
 pub(crate) use corr::{token_times_map, token_times_map_backward};
+pub(crate) use gemm::par_build;
 pub(crate) use upsample::ConvG as ConvGrads;
 
 fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {

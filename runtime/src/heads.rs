@@ -15,7 +15,6 @@ use burn::nn::{BatchNorm, BatchNormConfig, DropoutConfig, Linear, PaddingConfig2
 use burn::prelude::*;
 use burn::tensor::activation::{elu, gelu, log_softmax, relu, softmax};
 use burn::tensor::ops::PadMode;
-use rayon::prelude::*;
 
 const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 /// GaussianNLL's variance floor (PyTorch's `eps`).
@@ -842,34 +841,52 @@ pub(crate) fn soft_label_values(
         .into_data()
         .try_to_vec::<f32>()
         .map_err(|e| RuntimeError::Input(format!("pixel targets: {e:?}")))?;
-    let mut out = vec![0f32; n * h * w];
     let cut = (-4.5f64).exp();
     let s2 = 2.0 * sigma * sigma;
     // the Gaussian is separable, exp(-(dx² + dy²) / 2σ²) = gx gy: h + w
     // exponentials a row instead of h w (ALOHA's 480 x 640 labels), the
-    // same values to f64 rounding; the cut still tests the whole exponent
-    out.par_chunks_mut((h * w).max(1))
-        .enumerate()
-        .for_each(|(i, row)| {
-            let x = f64::from(data.get(i * 2).copied().unwrap_or(0.0));
-            let y = f64::from(data.get(i * 2 + 1).copied().unwrap_or(0.0));
-            let gx: Vec<f64> = (0..w)
-                .map(|c| (-(c as f64 - x).powi(2) / s2).exp())
-                .collect();
-            let gy: Vec<f64> = (0..h)
-                .map(|r| (-(r as f64 - y).powi(2) / s2).exp())
-                .collect();
-            let cut_at = |v: f64| if v < cut { 0.0 } else { v };
-            let sum: f64 = gy
-                .iter()
-                .map(|&g| gx.iter().map(|&f| cut_at(f * g)).sum::<f64>())
-                .sum();
-            for (orow, &g) in row.chunks_exact_mut(w.max(1)).zip(&gy) {
-                for (o, &f) in orow.iter_mut().zip(&gx) {
-                    *o = (cut_at(f * g) / (sum + 1e-6)) as f32;
-                }
+    // same values to f64 rounding; the cut still tests the whole exponent.
+    // With gx, gy <= 1 a product is under the cut wherever either factor
+    // is, so only the window of rows and columns at or above it (3σ
+    // around the point) is computed; the rest of each row, most of an
+    // ALOHA label, is written as zeros. The same values as testing every
+    // pixel: the skipped products are cut to zero, and the sums only skip
+    // zeros.
+    let out = crate::engine::par_build(n * h * w, (h * w).max(1), |i, f| {
+        let x = f64::from(data.get(i * 2).copied().unwrap_or(0.0));
+        let y = f64::from(data.get(i * 2 + 1).copied().unwrap_or(0.0));
+        let gx: Vec<f64> = (0..w)
+            .map(|c| (-(c as f64 - x).powi(2) / s2).exp())
+            .collect();
+        let gy: Vec<f64> = (0..h)
+            .map(|r| (-(r as f64 - y).powi(2) / s2).exp())
+            .collect();
+        let cut_at = |v: f64| if v < cut { 0.0 } else { v };
+        // a NaN point makes every product NaN, as testing every pixel does
+        let nan = x.is_nan() || y.is_nan();
+        let kept = |v: f64| v >= cut || nan;
+        let c0 = gx.iter().position(|&v| kept(v)).unwrap_or(w);
+        let c1 = gx.iter().rposition(|&v| kept(v)).map_or(c0, |c| c + 1);
+        let window = &gx[c0..c1];
+        let sum: f64 = gy
+            .iter()
+            .filter(|&&g| kept(g))
+            .map(|&g| window.iter().map(|&v| cut_at(v * g)).sum::<f64>())
+            .sum();
+        let mut row = vec![0f32; window.len()];
+        for &g in &gy {
+            if !kept(g) || window.is_empty() {
+                f.zeros(w);
+                continue;
             }
-        });
+            for (o, &v) in row.iter_mut().zip(window) {
+                *o = (cut_at(v * g) / (sum + 1e-6)) as f32;
+            }
+            f.zeros(c0);
+            f.slice(&row);
+            f.zeros(w - c1);
+        }
+    });
     Ok(out)
 }
 
@@ -1012,5 +1029,68 @@ fn decode_code(t: &TokenSpec, j: usize, code: usize) -> f32 {
             (lo + code as f64 * (hi - lo) / (nb - 1) as f64) as f32
         }
         _ => code as f32,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every pixel's Gaussian, cut and normalised, as the labels were
+    /// computed before they skipped the pixels outside the 3σ window.
+    fn dense_labels(points: &[(f32, f32)], h: usize, w: usize, sigma: f64) -> Vec<f32> {
+        let (cut, s2) = ((-4.5f64).exp(), 2.0 * sigma * sigma);
+        let cut_at = |v: f64| if v < cut { 0.0 } else { v };
+        let mut out = Vec::new();
+        for &(x, y) in points {
+            let (x, y) = (f64::from(x), f64::from(y));
+            let gx: Vec<f64> = (0..w)
+                .map(|c| (-(c as f64 - x).powi(2) / s2).exp())
+                .collect();
+            let gy: Vec<f64> = (0..h)
+                .map(|r| (-(r as f64 - y).powi(2) / s2).exp())
+                .collect();
+            let sum: f64 = gy
+                .iter()
+                .map(|&g| gx.iter().map(|&f| cut_at(f * g)).sum::<f64>())
+                .sum();
+            for &g in &gy {
+                for &f in &gx {
+                    out.push((cut_at(f * g) / (sum + 1e-6)) as f32);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn soft_labels_skip_only_zeros() {
+        let device = Device::flex();
+        let (h, w) = (24, 32);
+        let points = [
+            (10.0, 7.0),
+            (0.0, 0.0),
+            (31.4, 23.6),
+            (-5.0, 3.0),
+            (50.0, 50.0),
+            (12.3, -0.7),
+        ];
+        for sigma in [1.0, 1.5, 4.0] {
+            let flat: Vec<f32> = points.iter().flat_map(|&(x, y)| [x, y]).collect();
+            let t = Tensor::<2>::from_data(TensorData::new(flat, [points.len(), 2]), &device);
+            let got = soft_label_values(&t, h, w, sigma).unwrap();
+            let want = dense_labels(&points, h, w, sigma);
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "sigma {sigma}"
+            );
+            assert_eq!(got.len(), want.len());
+        }
+        // a NaN point still gives NaN labels, not zeros
+        let t = Tensor::<2>::from_data(TensorData::new(vec![f32::NAN, 3.0], [1, 2]), &device);
+        let got = soft_label_values(&t, h, w, 1.5).unwrap();
+        assert!(got.iter().all(|v| v.is_nan()));
     }
 }
