@@ -855,12 +855,7 @@ pub(crate) fn soft_label_values(
     let out = crate::engine::par_build(n * h * w, (h * w).max(1), |i, f| {
         let x = f64::from(data.get(i * 2).copied().unwrap_or(0.0));
         let y = f64::from(data.get(i * 2 + 1).copied().unwrap_or(0.0));
-        let gx: Vec<f64> = (0..w)
-            .map(|c| (-(c as f64 - x).powi(2) / s2).exp())
-            .collect();
-        let gy: Vec<f64> = (0..h)
-            .map(|r| (-(r as f64 - y).powi(2) / s2).exp())
-            .collect();
+        let (gx, gy) = gaussian_factors((x, y), h, w, s2);
         let cut_at = |v: f64| if v < cut { 0.0 } else { v };
         // a NaN point makes every product NaN, as testing every pixel does
         let nan = x.is_nan() || y.is_nan();
@@ -888,6 +883,16 @@ pub(crate) fn soft_label_values(
         }
     });
     Ok(out)
+}
+
+/// The separable factors of the Gaussian `exp(-((c - x)² + (r - y)²) / s2)`
+/// around the point: one per column, one per row.
+fn gaussian_factors((x, y): (f64, f64), h: usize, w: usize, s2: f64) -> (Vec<f64>, Vec<f64>) {
+    let g = |d: f64| (-d.powi(2) / s2).exp();
+    (
+        (0..w).map(|c| g(c as f64 - x)).collect(),
+        (0..h).map(|r| g(r as f64 - y)).collect(),
+    )
 }
 
 /// Picks values from a head's raw output: the mean / mode (greedy) or a
@@ -1036,20 +1041,16 @@ fn decode_code(t: &TokenSpec, j: usize, code: usize) -> f32 {
 mod tests {
     use super::*;
 
-    /// Every pixel's Gaussian, cut and normalised, as the labels were
-    /// computed before they skipped the pixels outside the 3σ window.
+    /// Every pixel's Gaussian (the same separable factors), cut and
+    /// normalised, as the labels were computed before they skipped the
+    /// pixels outside the 3σ window.
     fn dense_labels(points: &[(f32, f32)], h: usize, w: usize, sigma: f64) -> Vec<f32> {
         let (cut, s2) = ((-4.5f64).exp(), 2.0 * sigma * sigma);
         let cut_at = |v: f64| if v < cut { 0.0 } else { v };
         let mut out = Vec::new();
         for &(x, y) in points {
             let (x, y) = (f64::from(x), f64::from(y));
-            let gx: Vec<f64> = (0..w)
-                .map(|c| (-(c as f64 - x).powi(2) / s2).exp())
-                .collect();
-            let gy: Vec<f64> = (0..h)
-                .map(|r| (-(r as f64 - y).powi(2) / s2).exp())
-                .collect();
+            let (gx, gy) = gaussian_factors((x, y), h, w, s2);
             let sum: f64 = gy
                 .iter()
                 .map(|&g| gx.iter().map(|&f| cut_at(f * g)).sum::<f64>())
