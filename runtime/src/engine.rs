@@ -175,13 +175,13 @@ fn shape_error(what: &str) -> RuntimeError {
     RuntimeError::InvalidIr(format!("the CPU engine's {what} does not fit its input"))
 }
 
-/// `dst = lhs rhs` (`+=` with `accumulate`), or an error naming `what`.
 /// [`gemm::product`] (a fresh buffer, not zeroed first), or the shape
 /// error naming `what`.
 fn fresh(what: &str, lhs: Mat<'_>, rhs: Mat<'_>) -> Result<Vec<f32>> {
     gemm::product(lhs, rhs).ok_or_else(|| shape_error(what))
 }
 
+/// `dst = lhs rhs` (`+=` with `accumulate`), or an error naming `what`.
 fn mm(
     what: &str,
     dst: &mut [f32],
@@ -1199,26 +1199,14 @@ impl Heatmap {
         maps: Option<&(Vec<f32>, usize, usize, usize)>,
         (c, h, w): (usize, usize, usize),
     ) -> Result<Vec<f32>> {
-        let plane = h * w * c;
-        let mut corr = vec![0.0; count * plane];
-        for i in 0..count {
-            let map = match (&self.learned, maps) {
-                (Some(m), _) => &m[..],
-                (None, Some((m, ..))) => {
-                    let bi = (first + i) / per_batch.max(1);
-                    m.get(bi * plane..(bi + 1) * plane)
-                        .ok_or_else(|| shape_error("heatmap head"))?
-                }
-                (None, None) => return Err(shape_error("heatmap head")),
-            };
-            let t = &rows[i * c..(i + 1) * c];
-            let dst = &mut corr[i * plane..(i + 1) * plane];
-            for (d, m) in dst.chunks_exact_mut(c).zip(map.chunks_exact(c)) {
-                for j in 0..c {
-                    d[j] = t[j] * m[j];
-                }
+        let shape = (count, c, h * w);
+        let corr = match (&self.learned, maps) {
+            (Some(m), _) => corr::times_maps(rows, m, shape, |_| 0)?,
+            (None, Some((m, ..))) => {
+                corr::times_maps(rows, m, shape, |i| (first + i) / per_batch.max(1))?
             }
-        }
+            (None, None) => return Err(shape_error("heatmap head")),
+        };
         match &self.corr {
             Some(cp) => cp.forward(&corr, count, h, w),
             None => Ok(corr),

@@ -560,7 +560,6 @@ impl Predictor {
             let maps_v = read(fmap.clone().reshape([m, c * lh * lw]))?;
             let tm_shape = (n, c, lh * lw);
             let corr_v = crate::engine::token_times_map(&rows_v, &maps_v, tm_shape)?;
-            let labels_v = labels;
             let shape = (n, lh, lw);
             let mut extra = None;
             let g = match &self.corr_proj {
@@ -570,7 +569,7 @@ impl Predictor {
                         up,
                         &corr_v,
                         shape,
-                        &labels_v,
+                        &labels,
                         wts.as_deref(),
                     )?;
                     extra = Some((cp, p.c0, p.c3, p.c6, p.bn));
@@ -580,13 +579,13 @@ impl Predictor {
                     up,
                     &corr_v,
                     shape,
-                    &labels_v,
+                    &labels,
                     wts.as_deref(),
                 )?,
             };
+            drop(corr_v);
             let (dh, dmaps) =
                 crate::engine::token_times_map_backward(&rows_v, &maps_v, &g.dcorr, tm_shape)?;
-            drop(corr_v);
             let mut lin = (h.clone() * Tensor::<2>::from_data(TensorData::new(dh, [n, c]), &inner))
                 .sum()
                 + (fmap.clone() * like4(dmaps, &fmap)).sum();

@@ -362,16 +362,37 @@ pub(crate) fn token_times_map(
 ) -> Result<Vec<f32>> {
     let (mcl, m) = maps_channels_last(t, maps, (count, c, hw))?;
     let per = (count / m).max(1);
-    Ok(super::gemm::par_build(count * hw * c, hw * c, |i, f| {
-        let (ti, map) = (&t[i * c..(i + 1) * c], &mcl[i / per * hw * c..]);
-        let mut row = vec![0.0f32; c];
-        for mp in map.chunks_exact(c).take(hw) {
-            for ((r, a), b) in row.iter_mut().zip(ti).zip(mp) {
-                *r = a * b;
+    times_maps(t, &mcl, (count, c, hw), |i| i / per)
+}
+
+/// Token rows `t` `[N, C]` times channels-last maps (`[M, hw, C]`, row `i`
+/// reading map `map_of(i)`): `[N, hw, C]`, the rows in parallel. Training's
+/// [`token_times_map`] and generation's heatmap heads form their
+/// correlation with it.
+pub(crate) fn times_maps(
+    t: &[f32],
+    maps: &[f32],
+    (count, c, hw): (usize, usize, usize),
+    map_of: impl Fn(usize) -> usize + Sync,
+) -> Result<Vec<f32>> {
+    let plane = hw * c;
+    if t.len() != count * c || (0..count).any(|i| (map_of(i) + 1) * plane > maps.len()) {
+        return Err(shape_error("heatmap head (token times map)"));
+    }
+    Ok(super::gemm::par_build(
+        count * plane,
+        plane.max(1),
+        |i, f| {
+            let (ti, map) = (&t[i * c..(i + 1) * c], &maps[map_of(i) * plane..]);
+            let mut row = vec![0.0f32; c];
+            for mp in map.chunks_exact(c.max(1)).take(hw) {
+                for ((r, a), b) in row.iter_mut().zip(ti).zip(mp) {
+                    *r = a * b;
+                }
+                f.slice(&row);
             }
-            f.slice(&row);
-        }
-    }))
+        },
+    ))
 }
 
 /// The backward of [`token_times_map`] from `dcorr` (`[N, hw, C]`): the
