@@ -104,7 +104,8 @@ enum Command {
         #[arg(long)]
         png: Option<String>,
     },
-    /// Train a spec's policy on a Diffusion Policy replay buffer (progress bar, checkpoints, metrics, loss curve).
+    /// Train a spec's policy (its first program, if it branches) on a Diffusion Policy replay buffer
+    /// (progress bar, checkpoints, metrics, loss curve).
     #[cfg(feature = "runtime")]
     Train(run::TrainArgs),
     /// Evaluate a checkpoint closed loop in Push-T: success rate and mean max coverage.

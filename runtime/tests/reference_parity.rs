@@ -425,25 +425,23 @@ fn reference_parity_batchnorm_running_statistics() {
             continue;
         }
         names.sort();
-        for path in ["loss", "burn autodiff", "engine backward"] {
-            let device = match path {
-                "loss" => Device::flex(),
-                _ => Device::flex().autodiff(),
+        // `None`: burn's loss alone; else the gradients through that backprop
+        for backprop in [None, Some(Backprop::Burn), Some(Backprop::Engine)] {
+            let device = match backprop {
+                None => Device::flex(),
+                Some(_) => Device::flex().autodiff(),
             };
+            let path = backprop.map_or("loss".to_string(), |bp| format!("{bp:?} backprop"));
             let p = policy(fx, &device);
             let plan = p.plan(0).unwrap();
             let ctx = fx.contexts("contexts_compute_loss", &device);
             let (values, w) = (fx.values("input.tokens", &device), weights(fx, &device));
-            match path {
-                "loss" => {
+            match backprop {
+                None => {
                     p.loss(&plan, values, Some(targets(fx, &device)), &ctx, w, false)
                         .unwrap();
                 }
-                _ => {
-                    let bp = match path {
-                        "engine backward" => Backprop::Engine,
-                        _ => Backprop::Burn,
-                    };
+                Some(bp) => {
                     p.loss_gradients(&plan, values, &ctx, w, bp)
                         .unwrap_or_else(|e| panic!("{} ({path}): {e}", fx.name));
                 }
