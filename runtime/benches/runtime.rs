@@ -132,6 +132,53 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], f64, 
     (out, fastest, passes)
 }
 
+/// The processor's name as Linux gives it, or "unknown".
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// The widest vector instructions the matrix kernels can use here.
+fn simd() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "AVX-512";
+        }
+        if std::arch::is_x86_feature_detected!("fma") {
+            return "AVX2 + FMA";
+        }
+    }
+    "no AVX2"
+}
+
+/// Names the machine and measures what a large float32 matrix product runs
+/// at on it (burn-flex's, 2048 x 2048 x 2048, median of 5), the figure the
+/// issue's targets assume to be about 300 GFLOP/s: absolute times from two
+/// machines compare only through it.
+fn machine() {
+    let device = Device::flex();
+    let n = 2048;
+    let a = Tensor::<2>::random([n, n], burn::tensor::Distribution::Default, &device);
+    let b = Tensor::<2>::random([n, n], burn::tensor::Distribution::Default, &device);
+    let s = time(5, || {
+        let _ = a.clone().matmul(b.clone()).into_data();
+    });
+    let gflops = 2.0 * (n as f64).powi(3) / s / 1e9;
+    println!(
+        "\n## machine: {} ({}); a {n} x {n} x {n} float32 product (burn-flex) runs at {gflops:.0} GFLOP/s",
+        cpu_name(),
+        simd()
+    );
+}
+
 fn main() {
     if !std::env::args().any(|a| a == "--bench") {
         // `cargo test --all-targets` runs this binary without `--bench`: only
@@ -158,6 +205,10 @@ fn main() {
     );
     // ARPC_BENCH_ONLY=train|gen runs one half
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
+    machine();
+    if only == "machine" {
+        return;
+    }
     let train_iters = 1;
     println!(
         "\n## training step (forward + backward + AdamW), after one warm-up step: the engine the median of {} steps, burn {train_iters}",
