@@ -159,23 +159,35 @@ fn simd() -> &'static str {
     "no AVX2"
 }
 
-/// Names the machine and measures what a large float32 matrix product runs
-/// at on it (burn-flex's, 2048 x 2048 x 2048, median of 5), the figure the
-/// issue's targets assume to be about 300 GFLOP/s: absolute times from two
-/// machines compare only through it.
+/// Names the machine and measures what large float32 matrix products run at
+/// on it (the median of 5 after a warm-up): burn-flex's and the engine's at
+/// 2048 x 2048 x 2048, and the engine's at the shape of an ALOHA step's
+/// convex-weights products (24000 x 256 x 9216, three per head, half the
+/// step's FLOPs). The targets assume about 300 GFLOP/s: absolute
+/// times from two machines compare only through these.
 fn machine() {
     let device = Device::flex();
     let n = 2048;
     let a = Tensor::<2>::random([n, n], burn::tensor::Distribution::Default, &device);
     let b = Tensor::<2>::random([n, n], burn::tensor::Distribution::Default, &device);
-    let s = time(5, || {
-        let _ = a.clone().matmul(b.clone()).into_data();
-    });
-    let gflops = 2.0 * (n as f64).powi(3) / s / 1e9;
+    let square = 2.0 * (n as f64).powi(3) / 1e9;
+    let burn_rate = square
+        / time(5, || {
+            let _ = a.clone().matmul(b.clone()).into_data();
+        });
+    let rate = |m: usize, k: usize, n: usize| {
+        let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
+        let s = time(5, || {
+            std::hint::black_box(arpc_runtime::engine::product(&a, &b, m, k, n).unwrap());
+        });
+        2.0 * (m * k * n) as f64 / s / 1e9
+    };
     println!(
-        "\n## machine: {} ({}); a {n} x {n} x {n} float32 product (burn-flex) runs at {gflops:.0} GFLOP/s",
+        "\n## machine: {} ({}): float32 products at {n} x {n} x {n} run at {burn_rate:.0} GFLOP/s (burn-flex) and {:.0} GFLOP/s (the engine); at 24000 x 256 x 9216 (ALOHA's convex weights) the engine's run at {:.0} GFLOP/s",
         cpu_name(),
-        simd()
+        simd(),
+        rate(n, n, n),
+        rate(24000, 256, 9216)
     );
 }
 

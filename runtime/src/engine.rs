@@ -181,6 +181,22 @@ fn fresh(what: &str, lhs: Mat<'_>, rhs: Mat<'_>) -> Result<Vec<f32>> {
     gemm::product(lhs, rhs).ok_or_else(|| shape_error(what))
 }
 
+/// The row-major `[m, n]` product of row-major `a` `[m, k]` and `b` `[k, n]`
+/// through the engine's matrix products (the `gemm` kernels, split over
+/// rayon's threads as every product in a training step is): what the
+/// benchmark measures to name a machine's matrix rate. An error when a
+/// slice's length is not its shape's.
+pub fn product(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Result<Vec<f32>> {
+    if Some(a.len()) != m.checked_mul(k) || Some(b.len()) != k.checked_mul(n) {
+        return Err(RuntimeError::Input(format!(
+            "a [{m}, {k}] x [{k}, {n}] product needs {m} x {k} and {k} x {n} values, not {} and {}",
+            a.len(),
+            b.len()
+        )));
+    }
+    fresh("matrix product", Mat::rows(a, m, k), Mat::rows(b, k, n))
+}
+
 /// `dst = lhs rhs` (`+=` with `accumulate`), or an error naming `what`.
 fn mm(
     what: &str,
@@ -363,7 +379,7 @@ const LANES: usize = 16;
 /// may not reorder, so it runs at one add per latency; these run a vector
 /// add per cycle. The result differs from the in-order sum by rounding only.
 #[inline]
-fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+pub(crate) fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0.0f32; LANES];
     let chunks = x.chunks_exact(LANES);
     let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
@@ -372,6 +388,12 @@ fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
             acc[i] += f(c[i]);
         }
     }
+    pairwise(acc) + tail
+}
+
+/// The lanes' partial sums added pairwise.
+#[inline]
+fn pairwise(mut acc: [f32; LANES]) -> f32 {
     let mut width = LANES;
     while width > 1 {
         width /= 2;
@@ -379,7 +401,47 @@ fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
             acc[i] += acc[i + width];
         }
     }
-    acc[0] + tail
+    acc[0]
+}
+
+/// `Σ f(a_i, b_i)` over two slices (up to the shorter one's end), in lanes
+/// as [`lane_sum`].
+#[inline]
+pub(crate) fn lane_sum2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f32; LANES];
+    let (ac, bc) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(&x, &y)| f(x, y))
+        .sum();
+    for (x, y) in ac.zip(bc) {
+        for i in 0..LANES {
+            acc[i] += f(x[i], y[i]);
+        }
+    }
+    pairwise(acc) + tail
+}
+
+/// The largest of `x` (NaNs ignored, as `f32::max` does; `-inf` for none),
+/// in lanes: a fold of `f32::max` in order does not vectorise.
+#[inline]
+pub(crate) fn lane_max(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let chunks = x.chunks_exact(LANES);
+    let tail = chunks
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    for c in chunks {
+        for i in 0..LANES {
+            acc[i] = acc[i].max(c[i]);
+        }
+    }
+    acc.iter().fold(tail, |m, &v| m.max(v))
 }
 
 /// `Σ x` (see [`lane_sum`]).
@@ -1744,7 +1806,7 @@ mod tests {
 
     #[test]
     fn lane_reductions_match_the_sums_in_order() {
-        for len in [0, 1, 15, 16, 17, 64, 100] {
+        for len in [0usize, 1, 15, 16, 17, 64, 100] {
             let x: Vec<f32> = (0..len).map(|i| ((i as f32) * 0.77).sin() + 0.3).collect();
             let want: f64 = x.iter().map(|&v| f64::from(v)).sum();
             assert!((f64::from(sum_of(&x)) - want).abs() < 1e-5, "{len}");
@@ -1756,7 +1818,32 @@ mod tests {
                 / len.max(1) as f64;
             let (m, s) = mean_var(&x);
             assert!((f64::from(m) - mean).abs() < 1e-6 && (f64::from(s) - var).abs() < 1e-6);
+            // two slices, the second one longer: up to the shorter's end
+            let y: Vec<f32> = (0..len + 3).map(|i| (i as f32 * 0.31).cos()).collect();
+            let want: f64 = x
+                .iter()
+                .zip(&y)
+                .map(|(&a, &b)| f64::from(a) * f64::from(b - 0.5))
+                .sum();
+            let got = lane_sum2(&x, &y, |a, b| a * (b - 0.5));
+            assert!((f64::from(got) - want).abs() < 1e-5, "{len}");
+            assert_eq!(got, lane_sum2(&y, &x, |b, a| a * (b - 0.5)), "{len}");
+            // the largest value wherever it lies, NaNs ignored as f32::max does
+            let folded = x.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+            assert_eq!(lane_max(&x), folded, "{len}");
+            for at in [0, len / 2, len.saturating_sub(1)]
+                .into_iter()
+                .filter(|&i| i < len)
+            {
+                let mut z = x.clone();
+                z[at] = 9.0;
+                assert_eq!(lane_max(&z), 9.0, "{len} {at}");
+                z[at] = f32::NAN;
+                let folded = z.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+                assert_eq!(lane_max(&z), folded, "{len} {at}");
+            }
         }
+        assert_eq!(lane_max(&[f32::NAN; 20]), f32::NEG_INFINITY);
     }
 
     /// The fused weight product and upsampling equals the plain 1 x 1

@@ -19,7 +19,8 @@
 
 use super::gemm::Mat;
 use super::{
-    dot, exp, for_each_tap, fresh, im2col, join_channels, mm, shape_error, split_channels,
+    dot, exp, for_each_tap, fresh, im2col, join_channels, lane_max, lane_sum, lane_sum2, mm,
+    shape_error, split_channels, sum_of,
 };
 use crate::error::Result;
 use rayon::prelude::*;
@@ -556,17 +557,19 @@ pub(crate) fn heatmap_term(
                 }
             }
             // cross-entropy against the soft labels, and d/d out
-            let mx = out.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            let se: f32 = out.iter().map(|&v| exp(v - mx)).sum();
-            let lse = mx + se.ln();
-            let lsum: f32 = lab.iter().sum();
-            let mut ce = 0.0;
-            let mut dout = vec![0.0f32; hh * ww];
-            for ((d, o), l) in dout.iter_mut().zip(&out).zip(lab) {
-                ce -= l * (o - lse);
-                // d ce / d o = softmax Σ l - l
-                *d = (exp(o - lse) * lsum - l) * coef;
-            }
+            // (every sum over the image's pixels in lanes: in order, each is
+            // one dependency chain, and these loops took as long as the
+            // cells' softmax over nine times as many values)
+            let mx = lane_max(&out);
+            let lse = mx + lane_sum(&out, |v| exp(v - mx)).ln();
+            let lsum = sum_of(lab);
+            let ce = -lane_sum2(lab, &out, |l, o| l * (o - lse));
+            // d ce / d o = softmax Σ l - l
+            let dout: Vec<f32> = out
+                .iter()
+                .zip(lab)
+                .map(|(o, l)| (exp(o - lse) * lsum - l) * coef)
+                .collect();
             // back through the convex combination (d out / d logit_k =
             // s_k (t_k - out)) and onto the taps
             let mut dc = vec![0.0f32; rr];
