@@ -7,7 +7,10 @@
 //! - generation at batch 1 with versus without the KV cache, every spec, and
 //!   the CPU engine (`arpc_runtime::engine`) against burn.
 //!
-//! Ratios are measured in one run. `cargo bench -p arpc-runtime --bench runtime`;
+//! It first names the machine and measures its large matrix products' rate,
+//! and ends with the issue's figures (the reference's times, the targets)
+//! beside the engine's, with each as a share of a product rate, which
+//! compares across machines. Ratios are measured in one run. `cargo bench -p arpc-runtime --bench runtime`;
 //! `ARPC_BENCH_QUICK=1` runs one iteration of each, `ARPC_BENCH_ONLY=train|gen`
 //! one half, `ARPC_BENCH_SPECS=pusht,aloha` those specs.
 #![allow(
@@ -165,7 +168,7 @@ fn simd() -> &'static str {
 /// convex-weights products (24000 x 256 x 9216, three per head, half the
 /// step's FLOPs). The issue's targets assume about 300 GFLOP/s: absolute
 /// times from two machines compare only through these.
-fn machine() {
+fn machine() -> f64 {
     let device = Device::flex();
     let n = 2048;
     let a = Tensor::<2>::random([n, n], burn::tensor::Distribution::Default, &device);
@@ -182,13 +185,69 @@ fn machine() {
         });
         2.0 * (m * k * n) as f64 / s / 1e9
     };
+    let (square_rate, convex_rate) = (rate(n, n, n), rate(24000, 256, 9216));
     println!(
-        "\n## machine: {} ({}): float32 products at {n} x {n} x {n} run at {burn_rate:.0} GFLOP/s (burn-flex) and {:.0} GFLOP/s (the engine); at 24000 x 256 x 9216 (ALOHA's convex weights) the engine's run at {:.0} GFLOP/s",
+        "\n## machine: {} ({}): float32 products at {n} x {n} x {n} run at {burn_rate:.0} GFLOP/s (burn-flex) and {square_rate:.0} GFLOP/s (the engine); at 24000 x 256 x 9216 (ALOHA's convex weights) the engine's run at {convex_rate:.0} GFLOP/s",
         cpu_name(),
         simd(),
-        rate(n, n, n),
-        rate(24000, 256, 9216)
     );
+    square_rate.max(convex_rate)
+}
+
+/// The issue's figures: what, the reference's time (arp.py on PyTorch CPU,
+/// 2 threads, on the machine the issue names) and the target in seconds,
+/// and the reference's matrix-product work in GFLOP.
+const AGAINST: [(&str, f64, f64, f64); 5] = [
+    ("Push-T training step, batch 128", 4.15, 2.0, 84.0 + 167.0),
+    ("Push-T generation, batch 1", 0.032, 0.006, 0.57),
+    (
+        "ALOHA training step (released layout), batch 8",
+        11.9,
+        6.0,
+        458.0 + 924.0,
+    ),
+    (
+        "ALOHA generation (released layout), batch 1",
+        0.037,
+        0.025,
+        5.9,
+    ),
+    ("ALOHA generation (paper order), batch 1", 0.360, 0.040, 5.9),
+];
+
+/// The engine's figures beside [`AGAINST`]'s, with the reference's work
+/// over the engine's time as a rate, and that rate as a share of this
+/// machine's measured product rate and the target's as a share of the
+/// 300 GFLOP/s the issue assumes (the share compares across machines; the
+/// engine does less work than the reference's count in places, so it can
+/// pass 100 %).
+fn against(measured: &[Option<f64>; 5], machine_rate: f64) {
+    println!(
+        "\n## against the reference implementation and the targets (the reference's figures and the 300 GFLOP/s were measured on the issue's machine, not this one)"
+    );
+    println!(
+        "| figure | CPU engine | reference (arp.py) | target | reference's work per engine time | share of this machine's {machine_rate:.0} GFLOP/s | target's share of 300 GFLOP/s |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    let show = |t: f64| {
+        if t < 1.0 {
+            format!("{:.1} ms", t * 1e3)
+        } else {
+            format!("{t:.2} s")
+        }
+    };
+    for (&(what, reference, target, gflop), got) in AGAINST.iter().zip(measured) {
+        let Some(t) = got else { continue };
+        let rate = gflop / t;
+        println!(
+            "| {what} | {} | {} | {} | {rate:.0} GFLOP/s | {:.0} % | {:.0} % |",
+            show(*t),
+            show(reference),
+            show(target),
+            100.0 * rate / machine_rate,
+            100.0 * gflop / target / 300.0
+        );
+    }
 }
 
 fn main() {
@@ -217,10 +276,12 @@ fn main() {
     );
     // ARPC_BENCH_ONLY=train|gen runs one half
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
-    machine();
+    let machine_rate = machine();
     if only == "machine" {
         return;
     }
+    // the engine's figures for [`AGAINST`], as they are measured
+    let mut measured = [None; 5];
     let train_iters = 1;
     println!(
         "\n## training step (forward + backward + AdamW), after one warm-up step: the engine the median of {} steps, burn {train_iters}",
@@ -245,6 +306,11 @@ fn main() {
     let wanted = |name: &str| specs.is_empty() || specs.split(',').any(|s| s == name);
     for &(name, batch) in train_specs.iter().filter(|(n, _)| wanted(n)) {
         let [engine, inter, full, naive] = train_step_time(name, 0, batch, train_iters);
+        match name {
+            "pusht" => measured[0] = Some(engine),
+            "aloha" => measured[2] = Some(engine),
+            _ => {}
+        }
         println!(
             "| {name} | {batch} | {engine:.3} s | {inter:.3} s | {full:.3} s | {naive:.3} s | {:.2}x | {:.2}x | {:.2}x |",
             inter / engine,
@@ -277,6 +343,12 @@ fn main() {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
             let ([engine, cached, full], fastest, passes) = generation_time(name, prog, gen_iters);
+            match name {
+                "pusht" => measured[1] = Some(engine),
+                "aloha" => measured[3] = Some(engine),
+                "aloha_paper" => measured[4] = Some(engine),
+                _ => {}
+            }
             println!(
                 "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x |",
                 ir.programs[prog].name,
@@ -289,4 +361,5 @@ fn main() {
             );
         }
     }
+    against(&measured, machine_rate);
 }
