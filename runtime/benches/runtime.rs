@@ -196,23 +196,34 @@ fn machine() -> f64 {
 
 /// The issue's figures: what, the reference's time (arp.py on PyTorch CPU,
 /// 2 threads, on the machine the issue names) and the target in seconds,
-/// and the reference's matrix-product work in GFLOP.
-const AGAINST: [(&str, f64, f64, f64); 5] = [
-    ("Push-T training step, batch 128", 4.15, 2.0, 84.0 + 167.0),
-    ("Push-T generation, batch 1", 0.032, 0.006, 0.57),
+/// and the reference's matrix-product work in GFLOP where the issue gives
+/// it (not for the paper's order).
+const AGAINST: [(&str, f64, f64, Option<f64>); 5] = [
+    (
+        "Push-T training step, batch 128",
+        4.15,
+        2.0,
+        Some(84.0 + 167.0),
+    ),
+    ("Push-T generation, batch 1", 0.032, 0.006, Some(0.57)),
     (
         "ALOHA training step (released layout), batch 8",
         11.9,
         6.0,
-        458.0 + 924.0,
+        Some(458.0 + 924.0),
     ),
     (
         "ALOHA generation (released layout), batch 1",
         0.037,
         0.025,
-        5.9,
+        Some(5.9),
     ),
-    ("ALOHA generation (paper order), batch 1", 0.360, 0.040, 5.9),
+    (
+        "ALOHA generation (paper order), batch 1",
+        0.360,
+        0.040,
+        None,
+    ),
 ];
 
 /// The engine's figures beside [`AGAINST`]'s, with the reference's work
@@ -238,14 +249,20 @@ fn against(measured: &[Option<f64>; 5], machine_rate: f64) {
     };
     for (&(what, reference, target, gflop), got) in AGAINST.iter().zip(measured) {
         let Some(t) = got else { continue };
-        let rate = gflop / t;
+        let rates = match gflop {
+            Some(g) => format!(
+                "{:.0} GFLOP/s | {:.0} % | {:.0} %",
+                g / t,
+                100.0 * g / t / machine_rate,
+                100.0 * g / target / 300.0
+            ),
+            None => "(no work count given) | | ".into(),
+        };
         println!(
-            "| {what} | {} | {} | {} | {rate:.0} GFLOP/s | {:.0} % | {:.0} % |",
+            "| {what} | {} | {} | {} | {rates} |",
             show(*t),
             show(reference),
             show(target),
-            100.0 * rate / machine_rate,
-            100.0 * gflop / target / 300.0
         );
     }
 }
