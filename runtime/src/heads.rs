@@ -1063,6 +1063,26 @@ mod tests {
         out
     }
 
+    /// The labels from the Gaussian's whole exponent at every pixel, without
+    /// the separable factors (which the code and [`dense_labels`] share).
+    fn direct_labels(points: &[(f32, f32)], h: usize, w: usize, sigma: f64) -> Vec<f64> {
+        let (cut, s2) = ((-4.5f64).exp(), 2.0 * sigma * sigma);
+        let mut out = Vec::new();
+        for &(x, y) in points {
+            let (x, y) = (f64::from(x), f64::from(y));
+            let g: Vec<f64> = (0..h * w)
+                .map(|p| {
+                    let (r, c) = ((p / w) as f64, (p % w) as f64);
+                    let v = (-((c - x).powi(2) + (r - y).powi(2)) / s2).exp();
+                    if v < cut { 0.0 } else { v }
+                })
+                .collect();
+            let sum: f64 = g.iter().sum();
+            out.extend(g.iter().map(|v| v / (sum + 1e-6)));
+        }
+        out
+    }
+
     #[test]
     fn soft_labels_skip_only_zeros() {
         let device = Device::flex();
@@ -1087,6 +1107,16 @@ mod tests {
                 "sigma {sigma}"
             );
             assert_eq!(got.len(), want.len());
+            // and the factors are the Gaussian's: every pixel's whole
+            // exponent gives the same labels to f32 rounding
+            let direct = direct_labels(&points, h, w, sigma);
+            assert_eq!(got.len(), direct.len());
+            for (i, (&a, &b)) in got.iter().zip(&direct).enumerate() {
+                assert!(
+                    (f64::from(a) - b).abs() <= 1e-6 * b.abs() + 1e-12,
+                    "sigma {sigma}, pixel {i}: {a} against {b}"
+                );
+            }
         }
         // a NaN point still gives NaN labels, not zeros
         let t = Tensor::<2>::from_data(TensorData::new(vec![f32::NAN, 3.0], [1, 2]), &device);
