@@ -9,10 +9,12 @@
 //!
 //! It first names the machine and measures its large matrix products' rate,
 //! and ends with the issue's figures (the reference's times, the targets)
-//! beside the engine's, with each as a share of a product rate, which
-//! compares across machines. Ratios are measured in one run. `cargo bench -p arpc-runtime --bench runtime`;
-//! `ARPC_BENCH_QUICK=1` runs one iteration of each, `ARPC_BENCH_ONLY=train|gen`
-//! one half, `ARPC_BENCH_SPECS=pusht,aloha` those specs.
+//! beside the engine's, each also as a share of a product rate, which
+//! compares across machines. Ratios are measured in one run.
+//!
+//! `cargo bench -p arpc-runtime --bench runtime`; `ARPC_BENCH_QUICK=1` runs
+//! one iteration of each, `ARPC_BENCH_ONLY=train|gen|machine` one part,
+//! `ARPC_BENCH_SPECS=pusht,aloha` those specs.
 #![allow(
     clippy::print_stdout,
     clippy::unwrap_used,
@@ -167,14 +169,15 @@ fn simd() -> &'static str {
 /// 2048 x 2048 x 2048, and the engine's at the shape of an ALOHA step's
 /// convex-weights products (24000 x 256 x 9216, three per head, half the
 /// step's FLOPs). The issue's targets assume about 300 GFLOP/s: absolute
-/// times from two machines compare only through these.
+/// times from two machines compare only through these. Returns the
+/// engine's faster rate, the one [`against`] takes for the machine's.
 fn machine() -> f64 {
     let device = Device::flex();
     let n = 2048;
     let a = Tensor::<2>::random([n, n], burn::tensor::Distribution::Default, &device);
     let b = Tensor::<2>::random([n, n], burn::tensor::Distribution::Default, &device);
-    let square = 2.0 * (n as f64).powi(3) / 1e9;
-    let burn_rate = square
+    let burn_rate = 2.0 * (n as f64).powi(3)
+        / 1e9
         / time(5, || {
             let _ = a.clone().matmul(b.clone()).into_data();
         });
@@ -194,32 +197,52 @@ fn machine() -> f64 {
     square_rate.max(convex_rate)
 }
 
-/// The issue's figures: what, the reference's time (arp.py on PyTorch CPU,
-/// 2 threads, on the machine the issue names) and the target in seconds,
-/// and the reference's matrix-product work in GFLOP where the issue gives
-/// it (not for the paper's order).
-const AGAINST: [(&str, f64, f64, Option<f64>); 5] = [
+/// What a figure of the issue times.
+#[derive(Clone, Copy, PartialEq)]
+enum Figure {
+    /// A training step of the spec at the benchmark's batch.
+    Step(&'static str),
+    /// A batch-1 generation of the spec's first program.
+    Generation(&'static str),
+}
+
+/// The issue's figures: what, which run of the benchmark it is, the
+/// reference's time (arp.py on PyTorch CPU, 2 threads, on the machine the
+/// issue names) and the target in seconds, and the reference's
+/// matrix-product work in GFLOP where the issue gives it (not for the
+/// paper's order).
+const AGAINST: [(&str, Figure, f64, f64, Option<f64>); 5] = [
     (
         "Push-T training step, batch 128",
+        Figure::Step("pusht"),
         4.15,
         2.0,
         Some(84.0 + 167.0),
     ),
-    ("Push-T generation, batch 1", 0.032, 0.006, Some(0.57)),
+    (
+        "Push-T generation, batch 1",
+        Figure::Generation("pusht"),
+        0.032,
+        0.006,
+        Some(0.57),
+    ),
     (
         "ALOHA training step (released layout), batch 8",
+        Figure::Step("aloha"),
         11.9,
         6.0,
         Some(458.0 + 924.0),
     ),
     (
         "ALOHA generation (released layout), batch 1",
+        Figure::Generation("aloha"),
         0.037,
         0.025,
         Some(5.9),
     ),
     (
         "ALOHA generation (paper order), batch 1",
+        Figure::Generation("aloha_paper"),
         0.360,
         0.040,
         None,
@@ -232,7 +255,7 @@ const AGAINST: [(&str, f64, f64, Option<f64>); 5] = [
 /// 300 GFLOP/s the issue assumes (the share compares across machines; the
 /// engine does less work than the reference's count in places, so it can
 /// pass 100 %).
-fn against(measured: &[Option<f64>; 5], machine_rate: f64) {
+fn against(measured: &[(Figure, f64)], machine_rate: f64) {
     println!(
         "\n## against the reference implementation and the targets (the reference's figures and the 300 GFLOP/s were measured on the issue's machine, not this one)"
     );
@@ -247,8 +270,10 @@ fn against(measured: &[Option<f64>; 5], machine_rate: f64) {
             format!("{t:.2} s")
         }
     };
-    for (&(what, reference, target, gflop), got) in AGAINST.iter().zip(measured) {
-        let Some(t) = got else { continue };
+    for &(what, figure, reference, target, gflop) in &AGAINST {
+        let Some(t) = measured.iter().find(|(f, _)| *f == figure).map(|(_, t)| t) else {
+            continue;
+        };
         let rates = match gflop {
             Some(g) => format!(
                 "{:.0} GFLOP/s | {:.0} % | {:.0} %",
@@ -291,14 +316,14 @@ fn main() {
             .unwrap_or(1),
         std::env::var("GLIBC_TUNABLES").unwrap_or_else(|_| "unset".into())
     );
-    // ARPC_BENCH_ONLY=train|gen runs one half
+    // ARPC_BENCH_ONLY=train|gen|machine runs one part
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
     let machine_rate = machine();
     if only == "machine" {
         return;
     }
-    // the engine's figures for [`AGAINST`], as they are measured
-    let mut measured = [None; 5];
+    // the engine's figures, as they are measured, for [`AGAINST`]
+    let mut measured = Vec::new();
     let train_iters = 1;
     println!(
         "\n## training step (forward + backward + AdamW), after one warm-up step: the engine the median of {} steps, burn {train_iters}",
@@ -323,11 +348,7 @@ fn main() {
     let wanted = |name: &str| specs.is_empty() || specs.split(',').any(|s| s == name);
     for &(name, batch) in train_specs.iter().filter(|(n, _)| wanted(n)) {
         let [engine, inter, full, naive] = train_step_time(name, 0, batch, train_iters);
-        match name {
-            "pusht" => measured[0] = Some(engine),
-            "aloha" => measured[2] = Some(engine),
-            _ => {}
-        }
+        measured.push((Figure::Step(name), engine));
         println!(
             "| {name} | {batch} | {engine:.3} s | {inter:.3} s | {full:.3} s | {naive:.3} s | {:.2}x | {:.2}x | {:.2}x |",
             inter / engine,
@@ -360,11 +381,8 @@ fn main() {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
             let ([engine, cached, full], fastest, passes) = generation_time(name, prog, gen_iters);
-            match name {
-                "pusht" => measured[1] = Some(engine),
-                "aloha" => measured[3] = Some(engine),
-                "aloha_paper" => measured[4] = Some(engine),
-                _ => {}
+            if prog == 0 {
+                measured.push((Figure::Generation(name), engine));
             }
             println!(
                 "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x |",

@@ -380,28 +380,8 @@ const LANES: usize = 16;
 /// add per cycle. The result differs from the in-order sum by rounding only.
 #[inline]
 pub(crate) fn lane_sum(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let chunks = x.chunks_exact(LANES);
-    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
-    for c in chunks {
-        for i in 0..LANES {
-            acc[i] += f(c[i]);
-        }
-    }
-    pairwise(acc) + tail
-}
-
-/// The lanes' partial sums added pairwise.
-#[inline]
-fn pairwise(mut acc: [f32; LANES]) -> f32 {
-    let mut width = LANES;
-    while width > 1 {
-        width /= 2;
-        for i in 0..width {
-            acc[i] += acc[i + width];
-        }
-    }
-    acc[0]
+    // (the same slice twice: the compiler loads each value once)
+    lane_sum2(x, x, |v, _| f(v))
 }
 
 /// `Σ f(a_i, b_i)` over two slices (up to the shorter one's end), in lanes
@@ -423,7 +403,15 @@ pub(crate) fn lane_sum2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f3
             acc[i] += f(x[i], y[i]);
         }
     }
-    pairwise(acc) + tail
+    // the lanes' partial sums added pairwise
+    let mut width = LANES;
+    while width > 1 {
+        width /= 2;
+        for i in 0..width {
+            acc[i] += acc[i + width];
+        }
+    }
+    acc[0] + tail
 }
 
 /// The largest of `x` (NaNs ignored, as `f32::max` does; `-inf` for none),
@@ -1803,6 +1791,25 @@ impl PassRunner for Session<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_public_product_is_the_naive_one_and_checks_its_shapes() {
+        let (m, k, n) = (5, 3, 4);
+        let a: Vec<f32> = (0..m * k).map(|i| i as f32 * 0.5 - 3.0).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| 1.0 - i as f32 * 0.25).collect();
+        let c = product(&a, &b, m, k, n).unwrap();
+        for i in 0..m {
+            for j in 0..n {
+                let want: f32 = (0..k).map(|p| a[i * k + p] * b[p * n + j]).sum();
+                assert!((c[i * n + j] - want).abs() < 1e-5, "{i} {j}");
+            }
+        }
+        assert_eq!(c.len(), m * n);
+        let err = product(&a, &b, m, k + 1, n).unwrap_err().to_string();
+        assert!(err.contains("[5, 4] x [4, 4]"), "{err}");
+        assert!(product(&a, &b[1..], m, k, n).is_err());
+        assert_eq!(product(&[], &[], 0, 0, 7).unwrap(), Vec::<f32>::new());
+    }
 
     #[test]
     fn lane_reductions_match_the_sums_in_order() {
