@@ -98,9 +98,11 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f
     out
 }
 
-/// Batch-1 generation: the CPU engine, burn with the KV cache, burn
-/// recomputing (medians), the engine's fastest run, and the passes.
-fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], f64, usize) {
+/// Batch-1 generation, greedy: the CPU engine with log-probabilities and
+/// without them (values only: its heatmap heads search for their pixel),
+/// burn with the KV cache, burn recomputing (medians), the engine's fastest
+/// run with log-probabilities, and the passes.
+fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, usize) {
     let device = Device::flex();
     let ir = load(name);
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
@@ -109,19 +111,19 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 3], f64, 
     let v = random_values(&p, &plan, 1, &mut Rng::new(1), &device);
     let ctx = random_contexts(&p, 1, &device);
     let mut passes = 0;
-    let mut out = [0.0; 3];
+    let mut out = [0.0; 4];
     let mut fastest = 0.0;
     for (k, out) in out.iter_mut().enumerate() {
         let opts = GenerateOptions {
-            seed: None,
-            no_cache: k == 2,
-            given: vec![],
+            no_cache: k == 3,
+            values_only: k == 1,
+            ..GenerateOptions::default()
         };
         // the engine's batch-1 generation takes milliseconds: the median of
         // many runs
-        let iters = if k == 0 { 8 * iters + 1 } else { iters };
+        let iters = if k < 2 { 8 * iters + 1 } else { iters };
         let (median, min) = timings(iters, || {
-            let g = if k == 0 {
+            let g = if k < 2 {
                 engine.generate(&p, &plan, v.clone(), &ctx, &opts)
             } else {
                 p.generate(&plan, v.clone(), &ctx, &opts)
@@ -202,7 +204,9 @@ fn machine() -> f64 {
 enum Figure {
     /// A training step of the spec at the benchmark's batch.
     Step(&'static str),
-    /// A batch-1 generation of the spec's first program.
+    /// A batch-1 greedy generation of the spec's first program, values
+    /// only (as the reference's `generate`, which computes no
+    /// log-probability).
     Generation(&'static str),
 }
 
@@ -362,9 +366,9 @@ fn main() {
         8 * gen_iters + 1
     );
     println!(
-        "| spec | passes | CPU engine | CPU engine, fastest | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) |"
+        "| spec | passes | CPU engine | CPU engine, fastest | CPU engine, values only | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let gen_specs: &[&str] = if only == "train" {
         &[]
     } else {
@@ -380,15 +384,17 @@ fn main() {
     for &name in gen_specs.iter().filter(|n| wanted(n)) {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
-            let ([engine, cached, full], fastest, passes) = generation_time(name, prog, gen_iters);
+            let ([engine, values, cached, full], fastest, passes) =
+                generation_time(name, prog, gen_iters);
             if prog == 0 {
-                measured.push((Figure::Generation(name), engine));
+                measured.push((Figure::Generation(name), values));
             }
             println!(
-                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x |",
+                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x |",
                 ir.programs[prog].name,
                 engine * 1e3,
                 fastest * 1e3,
+                values * 1e3,
                 cached * 1e3,
                 full * 1e3,
                 cached / engine,

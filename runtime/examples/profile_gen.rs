@@ -23,7 +23,11 @@ fn main() {
     let burn = std::env::var("BURN").is_ok();
     let t = Instant::now();
     for _ in 0..n {
-        let opts = GenerateOptions::default();
+        // VALUES=1: values only (greedy heatmap heads search for their pixel)
+        let opts = GenerateOptions {
+            values_only: std::env::var("VALUES").is_ok(),
+            ..GenerateOptions::default()
+        };
         if burn {
             p.generate(&plan, v.clone(), &ctx, &opts).unwrap();
         } else {

@@ -29,6 +29,7 @@ mod attention;
 mod backprop;
 mod corr;
 mod gemm;
+mod peak;
 mod split;
 mod upsample;
 
@@ -1012,6 +1013,10 @@ struct ConvexUp {
     r: usize,
     /// Sub-pixel rows per block.
     rows_per_block: usize,
+    /// Per tap, over the sub-pixels: the largest norm of a weight column
+    /// and the least and largest bias (the greedy search's bounds,
+    /// `engine/peak.rs`).
+    tap_range: [(f32, f32, f32); 9],
 }
 
 /// Sub-pixels per [`ConvexUp`] block, at least: a product of at least
@@ -1046,12 +1051,25 @@ impl ConvexUp {
                 }
             }
         }
+        let mut tap_range = [(0.0f32, f32::INFINITY, f32::NEG_INFINITY); 9];
+        for (k, range) in tap_range.iter_mut().enumerate() {
+            for ij in 0..rr {
+                let col = k * rr + ij;
+                let norm = (0..cin)
+                    .map(|ci| c.w[ci * cout + col].powi(2))
+                    .sum::<f32>()
+                    .sqrt();
+                let bias = c.b.as_ref().map_or(0.0, |b| b[col]);
+                *range = (range.0.max(norm), range.1.min(bias), range.2.max(bias));
+            }
+        }
         Ok(ConvexUp {
             w,
             b,
             cin,
             r,
             rows_per_block,
+            tap_range,
         })
     }
 
@@ -1139,49 +1157,74 @@ impl ConvexUp {
         let (mut max, mut sum, mut acc) = (vec![0.0f32; s], vec![0.0f32; s], vec![0.0f32; s]);
         for (cr, row) in (first..first + n_rows).enumerate() {
             let (ni, y) = (row / h, row % h);
+            let map = &low[ni * h * w..(ni + 1) * h * w];
             for x in 0..w {
                 let cell = cr * w + x;
-                let mc = &buf[cell * 9 * s..(cell + 1) * 9 * s];
-                max.fill(f32::NEG_INFINITY);
-                for (wk, bk) in mc.chunks_exact(s).zip(bias.chunks_exact(s)) {
-                    for ((mx, v), b) in max.iter_mut().zip(wk).zip(bk) {
-                        *mx = mx.max((v + b) * 0.1);
-                    }
-                }
-                sum.fill(0.0);
-                acc.fill(0.0);
-                for (kk, (wk, bk)) in mc.chunks_exact(s).zip(bias.chunks_exact(s)).enumerate() {
-                    let (dy, dx) = (kk / 3, kk % 3);
-                    let (sy, sx) = ((y + dy).wrapping_sub(1), (x + dx).wrapping_sub(1));
-                    let tap = if sy < h && sx < w {
-                        low[(ni * h + sy) * w + sx]
-                    } else {
-                        0.0
-                    };
-                    for (((a, sm), (v, b)), mx) in acc
-                        .iter_mut()
-                        .zip(sum.iter_mut())
-                        .zip(wk.iter().zip(bk))
-                        .zip(&max)
-                    {
-                        let e = exp((v + b) * 0.1 - mx);
-                        *sm += e;
-                        *a += e * tap;
-                    }
-                }
+                cell_logits(
+                    &buf[cell * 9 * s..(cell + 1) * 9 * s],
+                    bias,
+                    &taps_around(map, (y, x), (h, w)),
+                    (&mut max, &mut sum),
+                    &mut acc,
+                );
                 for i in i0..i1 {
                     let o = (cr * r + i) * wr + x * r;
                     let k = (i - i0) * r;
-                    for ((d, a), sm) in dst[o..o + r]
-                        .iter_mut()
-                        .zip(&acc[k..k + r])
-                        .zip(&sum[k..k + r])
-                    {
-                        *d = a / sm;
-                    }
+                    dst[o..o + r].copy_from_slice(&acc[k..k + r]);
                 }
             }
         }
+    }
+}
+
+/// The low-resolution logits of the 3 x 3 cells around `(y, x)` in one map
+/// `[h, w]`, taps row-major over `(dy, dx)`, zero outside the map (the
+/// unfold's padding).
+fn taps_around(low: &[f32], (y, x): (usize, usize), (h, w): (usize, usize)) -> [f32; 9] {
+    let mut taps = [0.0; 9];
+    for (kk, t) in taps.iter_mut().enumerate() {
+        let (sy, sx) = ((y + kk / 3).wrapping_sub(1), (x + kk % 3).wrapping_sub(1));
+        if sy < h && sx < w {
+            *t = low.get(sy * w + sx).copied().unwrap_or(0.0);
+        }
+    }
+    taps
+}
+
+/// One cell's block of `s` sub-pixels: the softmax over the 9 taps of the
+/// weights `mc` `[9, s]` (plus `bias`, times 0.1), and the weighted sum of
+/// the taps' logits, into `out` `[s]`. Each output is a convex combination
+/// of the `taps`, so it lies between their least and largest.
+fn cell_logits(
+    mc: &[f32],
+    bias: &[f32],
+    taps: &[f32; 9],
+    (max, sum): (&mut [f32], &mut [f32]),
+    out: &mut [f32],
+) {
+    let s = out.len();
+    max.fill(f32::NEG_INFINITY);
+    for (wk, bk) in mc.chunks_exact(s).zip(bias.chunks_exact(s)) {
+        for ((mx, v), b) in max.iter_mut().zip(wk).zip(bk) {
+            *mx = mx.max((v + b) * 0.1);
+        }
+    }
+    sum.fill(0.0);
+    out.fill(0.0);
+    for ((wk, bk), &tap) in mc.chunks_exact(s).zip(bias.chunks_exact(s)).zip(taps) {
+        for (((a, sm), (v, b)), mx) in out
+            .iter_mut()
+            .zip(sum.iter_mut())
+            .zip(wk.iter().zip(bk))
+            .zip(max.iter())
+        {
+            let e = exp((v + b) * 0.1 - mx);
+            *sm += e;
+            *a += e * tap;
+        }
+    }
+    for (a, sm) in out.iter_mut().zip(sum.iter()) {
+        *a /= sm;
     }
 }
 
@@ -1246,7 +1289,7 @@ impl Heatmap {
         &self,
         rows: &[f32],
         (count, first, per_batch): (usize, usize, usize),
-        maps: Option<&(Vec<f32>, usize, usize, usize)>,
+        maps: Option<&MapCl>,
         (c, h, w): (usize, usize, usize),
     ) -> Result<Vec<f32>> {
         let shape = (count, c, h * w);
@@ -1276,7 +1319,7 @@ impl Heatmap {
         rows: &[f32],
         count: usize,
         per_batch: usize,
-        maps: Option<&(Vec<f32>, usize, usize, usize)>,
+        maps: Option<&MapCl>,
     ) -> Result<Vec<f32>> {
         let c = rows.len() / count.max(1);
         if rows.len() != count * c {
@@ -1298,18 +1341,23 @@ impl Heatmap {
         Ok(parts.concat())
     }
 
+    /// The input's channels and the map's height and width.
+    fn dims(&self, maps: Option<&MapCl>) -> Result<(usize, usize, usize)> {
+        match (maps, &self.learned) {
+            (_, Some(_)) => Ok((self.channels, self.height, self.width)),
+            (Some((_, c, h, w)), None) => Ok((*c, *h, *w)),
+            (None, None) => Err(shape_error("heatmap head")),
+        }
+    }
+
     /// [`Heatmap::forward`] over the rows `first..first + count`.
     fn forward_rows(
         &self,
         rows: &[f32],
         (count, first, per_batch): (usize, usize, usize),
-        maps: Option<&(Vec<f32>, usize, usize, usize)>,
+        maps: Option<&MapCl>,
     ) -> Result<Vec<f32>> {
-        let (c, h, w) = match (maps, &self.learned) {
-            (_, Some(_)) => (self.channels, self.height, self.width),
-            (Some((_, c, h, w)), None) => (*c, *h, *w),
-            (None, None) => return Err(shape_error("heatmap head")),
-        };
+        let (c, h, w) = self.dims(maps)?;
         if rows.len() != count * c {
             return Err(shape_error("heatmap head"));
         }
@@ -1443,6 +1491,10 @@ struct CrossKv {
     kt: Vec<Vec<f32>>,
 }
 
+/// A context map converted for the heatmap heads: channels-last data
+/// `[B, h, w, C]`, then `C`, `h`, `w`.
+type MapCl = (Vec<f32>, usize, usize, usize);
+
 /// The state of one generation: caches and converted contexts.
 struct Session<'e> {
     engine: &'e CpuEngine,
@@ -1450,7 +1502,7 @@ struct Session<'e> {
     /// Cross-attention keys and values by block.
     cross: HashMap<usize, CrossKv>,
     /// Channels-last context maps by name: data, C, h, w.
-    maps: HashMap<String, (Vec<f32>, usize, usize, usize)>,
+    maps: HashMap<String, MapCl>,
 }
 
 impl CpuEngine {
@@ -1756,14 +1808,46 @@ impl PassRunner for Session<'_> {
         h: Tensor<3>,
         contexts: &Contexts,
     ) -> Result<Tensor<2>> {
-        let Some(Some(hm)) = self.engine.heatmaps.get(token) else {
+        let engine = self.engine;
+        let Some(Some(hm)) = engine.heatmaps.get(token) else {
             return policy.head_raw(token, h, contexts, false);
         };
         let device = h.device();
         let [b, t, _] = h.dims();
-        if let Some(name) = &hm.context
-            && !self.maps.contains_key(name)
-        {
+        let maps = self.context_map(hm, contexts)?;
+        let logits = hm.forward(&vec_of(h)?, b * t, t, maps)?;
+        let px = logits.len() / (b * t).max(1);
+        Ok(Tensor::from_data(
+            TensorData::new(logits, [b * t, px]),
+            &device,
+        ))
+    }
+
+    fn heatmap_argmax(
+        &mut self,
+        _policy: &Policy,
+        token: usize,
+        h: Tensor<3>,
+        contexts: &Contexts,
+    ) -> Result<Option<Vec<usize>>> {
+        let engine = self.engine;
+        let Some(Some(hm)) = engine.heatmaps.get(token) else {
+            return Ok(None);
+        };
+        let [b, t, _] = h.dims();
+        let maps = self.context_map(hm, contexts)?;
+        hm.argmax(&vec_of(h)?, (b * t, t), maps)
+    }
+}
+
+impl Session<'_> {
+    /// The channels-last context map a heatmap head reads (converted once
+    /// per generation), or `None` for a head with a learned map.
+    fn context_map(&mut self, hm: &Heatmap, contexts: &Contexts) -> Result<Option<&MapCl>> {
+        let Some(name) = &hm.context else {
+            return Ok(None);
+        };
+        if !self.maps.contains_key(name) {
             let m = contexts.map(name)?;
             let [mb, c, mh, mw] = m.dims();
             let data = vec_of(m.clone())?;
@@ -1778,13 +1862,7 @@ impl PassRunner for Session<'_> {
             }
             self.maps.insert(name.clone(), (cl, c, mh, mw));
         }
-        let maps = hm.context.as_ref().and_then(|name| self.maps.get(name));
-        let logits = hm.forward(&vec_of(h)?, b * t, t, maps)?;
-        let px = logits.len() / (b * t).max(1);
-        Ok(Tensor::from_data(
-            TensorData::new(logits, [b * t, px]),
-            &device,
-        ))
+        Ok(self.maps.get(name))
     }
 }
 

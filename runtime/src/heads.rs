@@ -975,11 +975,22 @@ pub fn decode(
                     None => argmax(logits),
                     Some(g) => g.categorical(&softmax_row(logits)),
                 };
-                rows.push(vec![(idx % w) as f32, (idx / w) as f32]);
+                rows.push(pixel_of(idx, *w));
             }
         }
     }
     Ok(rows)
+}
+
+/// A pixel's index in a map `w` wide as its value `(x, y)` (the reference's
+/// `token_format='xy'`).
+fn pixel_of(idx: usize, w: usize) -> Vec<f32> {
+    vec![(idx % w) as f32, (idx / w) as f32]
+}
+
+/// [`pixel_of`] for each index.
+pub(crate) fn pixels_of(idx: &[usize], w: usize) -> Vec<Vec<f32>> {
+    idx.iter().map(|&i| pixel_of(i, w)).collect()
 }
 
 fn probs_of_dims(raw: &[f32], n: usize, out: usize, sizes: &[usize]) -> Vec<Vec<Vec<f32>>> {

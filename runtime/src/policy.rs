@@ -75,6 +75,13 @@ pub struct GenerateOptions {
     /// positions are all given runs no forward pass; a partly given chunk is
     /// generated and the given values replace the drawn ones.
     pub given: Vec<usize>,
+    /// Draw the values without their log-probabilities
+    /// ([`Generated::log_probs`] is then `None`): what a controller needs.
+    /// A greedy heatmap head of the CPU engine then finds its pixel without
+    /// the whole heatmap (the same pixel, see `engine/peak.rs`), since only
+    /// the log-probability's normaliser needs every logit. Seeded draws are
+    /// the same either way.
+    pub values_only: bool,
 }
 
 /// A generated sequence.
@@ -83,8 +90,9 @@ pub struct Generated {
     /// `[B, L, d]`: the prompt's control values and every generated value.
     pub values: Tensor<3>,
     /// `+log p` of each position's value given what came before, `[B, L]`
-    /// (0 at control and given positions).
-    pub log_probs: Tensor<2>,
+    /// (0 at control and given positions); `None` with
+    /// [`GenerateOptions::values_only`].
+    pub log_probs: Option<Tensor<2>>,
     /// Forward passes run.
     pub passes: usize,
 }
@@ -654,7 +662,7 @@ impl Policy {
         let device = prompt.device();
         let [b, l, d] = prompt.dims();
         let mut values = prompt;
-        let mut log_probs = Tensor::<2>::zeros([b, l], &device);
+        let mut log_probs = (!opts.values_only).then(|| Tensor::<2>::zeros([b, l], &device));
         let mut rng = opts.seed.map(Rng::new);
         let given = |p: &usize| opts.given.contains(p);
         let mut cached: Vec<usize> = Vec::new();
@@ -752,8 +760,22 @@ impl Policy {
                 let run: Vec<usize> = step.predicts[k..e].to_vec();
                 let ts = self.spec.token(t)?;
                 let kind = HeadKind::of(ts)?;
-                let raw = runner.head(self, t, out.clone().narrow(1, k, e - k), contexts)?;
-                let drawn = heads::decode(&kind, ts, raw.clone(), rng.as_mut())?;
+                let h = out.clone().narrow(1, k, e - k);
+                // a greedy pixel without the whole heatmap, when the runner can
+                let peaks = match kind {
+                    HeadKind::Heatmap { w, .. } if opts.values_only && rng.is_none() => runner
+                        .heatmap_argmax(self, t, h.clone(), contexts)?
+                        .map(|idx| heads::pixels_of(&idx, w)),
+                    _ => None,
+                };
+                let (raw, drawn) = match peaks {
+                    Some(drawn) => (None, drawn),
+                    None => {
+                        let raw = runner.head(self, t, h, contexts)?;
+                        let drawn = heads::decode(&kind, ts, raw.clone(), rng.as_mut())?;
+                        (Some(raw), drawn)
+                    }
+                };
                 // write the drawn values (given ones are kept) and their log-probs
                 let mut flat = vec![0f32; b * run.len() * d];
                 // read back only when part of the run is given
@@ -787,13 +809,18 @@ impl Policy {
                     new.clone() - values.select(1, idx.clone()),
                     IndexingUpdateOp::Add,
                 );
-                let tg = new.narrow(2, 0, ts.dim).reshape([b * run.len(), ts.dim]);
-                let lp = heads::log_prob(&kind, raw, tg).reshape([b, run.len()]);
-                let keep: Vec<f32> = (0..b)
-                    .flat_map(|_| run.iter().map(|p| if given(p) { 0.0 } else { 1.0 }))
-                    .collect();
-                let keep = Tensor::<2>::from_data(TensorData::new(keep, [b, run.len()]), &device);
-                log_probs = log_probs.select_assign(1, idx, lp * keep, IndexingUpdateOp::Add);
+                if let (Some(raw), Some(lps)) = (raw, log_probs.as_mut()) {
+                    let tg = new.narrow(2, 0, ts.dim).reshape([b * run.len(), ts.dim]);
+                    let lp = heads::log_prob(&kind, raw, tg).reshape([b, run.len()]);
+                    let keep: Vec<f32> = (0..b)
+                        .flat_map(|_| run.iter().map(|p| if given(p) { 0.0 } else { 1.0 }))
+                        .collect();
+                    let keep =
+                        Tensor::<2>::from_data(TensorData::new(keep, [b, run.len()]), &device);
+                    *lps = lps
+                        .clone()
+                        .select_assign(1, idx, lp * keep, IndexingUpdateOp::Add);
+                }
                 k = e;
             }
         }
@@ -841,6 +868,19 @@ pub(crate) trait PassRunner {
         h: Tensor<3>,
         contexts: &Contexts,
     ) -> Result<Tensor<2>>;
+
+    /// The greedy pixel (an index into the `H W` map) of each stream row of
+    /// heatmap head `token`, when the runner finds it without the whole
+    /// heatmap; `None`: decode [`PassRunner::head`]'s logits instead.
+    fn heatmap_argmax(
+        &mut self,
+        _policy: &Policy,
+        _token: usize,
+        _h: Tensor<3>,
+        _contexts: &Contexts,
+    ) -> Result<Option<Vec<usize>>> {
+        Ok(None)
+    }
 }
 
 /// The burn model with a per-layer cache of the real tokens' keys and values.

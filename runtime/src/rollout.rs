@@ -442,6 +442,7 @@ impl<'a> Controller<'a> {
             &inp.contexts,
             &GenerateOptions {
                 seed: gen_seed,
+                values_only: true,
                 ..Default::default()
             },
         )?;

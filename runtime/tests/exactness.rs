@@ -139,7 +139,7 @@ fn cached_generation_equals_recomputation_and_likelihood_matches() {
                         &GenerateOptions {
                             seed,
                             no_cache,
-                            given: vec![],
+                            ..GenerateOptions::default()
                         },
                     )
                     .unwrap()
@@ -159,7 +159,7 @@ fn cached_generation_equals_recomputation_and_likelihood_matches() {
                     p.log_likelihood(&plan, cached.values.clone(), &ctx)
                         .unwrap(),
                 );
-                let lp = data_n(cached.log_probs.clone());
+                let lp = data_n(cached.log_probs.clone().unwrap());
                 // positions with a non-zero generation log-prob were generated
                 for (i, (x, y)) in ll.iter().zip(&lp).enumerate() {
                     let pos = i % plan.length;
@@ -228,7 +228,11 @@ fn assert_engine_matches_burn(
     let got = engine.generate(p, plan, prompt.clone(), ctx, opts).unwrap();
     assert_eq!(got.passes, want.passes, "{label}");
     let dv = max_rel_diff(&data(got.values), &data(want.values));
-    let dl = max_rel_diff(&data_n(got.log_probs), &data_n(want.log_probs));
+    let dl = match (got.log_probs, want.log_probs) {
+        (Some(g), Some(w)) => max_rel_diff(&data_n(g), &data_n(w)),
+        (None, None) if opts.values_only => 0.0,
+        _ => panic!("{label}: log-probabilities given against values_only ({opts:?})"),
+    };
     assert!(
         dv <= 1e-4 && dl <= 1e-3,
         "{label}: the CPU engine differs from burn by {dv:e} (values), {dl:e} (log-probs) ({opts:?})"
@@ -259,16 +263,22 @@ fn cpu_engine_generation_equals_burn() {
                 .filter(|&i| plan.generated[i])
                 .take(1)
                 .collect();
-            for (seed, no_cache, given) in [
-                (None, false, vec![]),
-                (Some(11), false, vec![]),
-                (None, true, vec![]),
-                (Some(5), false, first),
+            // values only: greedy heatmap heads search for their pixel
+            // (engine/peak.rs), against burn's whole heatmaps
+            for (seed, no_cache, given, values_only) in [
+                (None, false, vec![], false),
+                (Some(11), false, vec![], false),
+                (None, true, vec![], false),
+                (Some(5), false, first.clone(), false),
+                (None, false, vec![], true),
+                (None, false, first, true),
+                (Some(11), false, vec![], true),
             ] {
                 let opts = GenerateOptions {
                     seed,
                     no_cache,
                     given,
+                    values_only,
                 };
                 let label = format!("{name}/{}", plan.name);
                 pool.install(|| {
@@ -278,7 +288,7 @@ fn cpu_engine_generation_equals_burn() {
             }
         }
     }
-    assert!(checked >= 40, "{checked}");
+    assert!(checked >= 70, "{checked}");
 }
 
 /// Rollouts generate from several threads at once with one engine (`arpc
@@ -329,9 +339,10 @@ fn concurrent_generations_share_the_pool() {
 fn cpu_engine_folded_heatmap_equals_burn() {
     let _rng = shared_rng();
     let (p, engine, plan, prompt, ctx) = small_pusht_prompt(8, 9);
-    for seed in [None, Some(3)] {
+    for (seed, values_only) in [(None, false), (Some(3), false), (None, true)] {
         let opts = GenerateOptions {
             seed,
+            values_only,
             ..GenerateOptions::default()
         };
         assert_engine_matches_burn("pusht, batch 8", &p, &engine, &plan, &prompt, &ctx, &opts);
@@ -708,9 +719,8 @@ fn prefix_conditioned_generation_keeps_the_given_tokens() {
             prompt,
             &ctx,
             &GenerateOptions {
-                seed: None,
-                no_cache: false,
                 given: given.clone(),
+                ..GenerateOptions::default()
             },
         )
         .unwrap();

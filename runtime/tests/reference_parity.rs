@@ -384,9 +384,9 @@ fn reference_parity_greedy_generation() {
                     prompt.clone(),
                     &ctx,
                     &GenerateOptions {
-                        seed: None,
                         no_cache,
                         given: given.clone(),
+                        ..GenerateOptions::default()
                     },
                 )
                 .unwrap();
