@@ -82,6 +82,9 @@ pub(crate) trait Dst: Send + Sync + Sized {
     /// product that accumulates is refused.
     const READABLE: bool;
     fn put(&mut self, v: f32);
+    /// The element's value (only called where `READABLE`; a fresh slot
+    /// gives 0 without reading).
+    fn get(&self) -> f32;
 }
 
 impl Dst for f32 {
@@ -89,12 +92,18 @@ impl Dst for f32 {
     fn put(&mut self, v: f32) {
         *self = v;
     }
+    fn get(&self) -> f32 {
+        *self
+    }
 }
 
 impl Dst for MaybeUninit<f32> {
     const READABLE: bool = false;
     fn put(&mut self, v: f32) {
         self.write(v);
+    }
+    fn get(&self) -> f32 {
+        0.0
     }
 }
 
@@ -171,6 +180,11 @@ pub(crate) fn matmul<T: Dst>(
             })
             .reduce(|| true, |a, b| a && b);
     }
+    // very few rows against a big right operand (a batch-1 pass of one or
+    // two tokens through a wide layer): reading the weights is all the time
+    if m <= STREAM_ROWS && k.saturating_mul(n) >= WIDE_RHS && rhs.cs == 1 {
+        return stream_rows(dst, dst_rs, lhs, rhs, accumulate);
+    }
     // few rows against a big right operand (a batch-1 pass through a wide
     // layer): the time is reading the weights from memory, so the threads
     // split the columns and each reads its part of them once
@@ -192,6 +206,77 @@ const FEW_ROWS: usize = 16;
 /// bound by reading this operand from memory, and two cores read it faster
 /// than one (about 14 GB/s against 11 here).
 const WIDE_RHS: usize = 1 << 18;
+
+/// Rows up to which a product with a right operand of [`WIDE_RHS`] or more
+/// values streams that operand ([`stream_rows`]) instead of calling the
+/// kernels.
+const STREAM_ROWS: usize = 4;
+
+/// `dst (+)= lhs rhs` for a few rows of `lhs` against a big row-major `rhs`,
+/// reading `rhs` once, in order: each thread takes a contiguous range of
+/// its rows (the depth) and adds each row, times the `lhs` rows' entries,
+/// into its own partial sums, which stay in L1; the partials are summed
+/// after. The kernels pack and tile the weights for reuse that a product of
+/// one or two rows does not have, and read them at 8-11 GB/s here against
+/// 20-25 for a plain stream of the same 79 MB (the four ALOHA blocks' weights
+/// per batch-1 pass of two tokens). Safe code: the caller checked the
+/// shapes (`agree`), and slicing checks every index.
+fn stream_rows<T: Dst>(
+    dst: &mut [T],
+    dst_rs: usize,
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
+    accumulate: bool,
+) -> bool {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
+    if !in_bounds(&lhs) || !in_bounds(&rhs) || rhs.cs != 1 {
+        return false;
+    }
+    let threads = rayon::current_num_threads().clamp(1, k);
+    let per = k.div_ceil(threads);
+    let partials: Vec<Vec<f32>> = (0..threads)
+        .into_par_iter()
+        .map(|t| {
+            let mut acc = vec![0.0f32; m * n];
+            let (p0, p1) = ((t * per).min(k), ((t + 1) * per).min(k));
+            let row = |p: usize| &rhs.data[p * rhs.rs..p * rhs.rs + n];
+            let a = |i: usize, p: usize| lhs.data[i * lhs.rs + p * lhs.cs];
+            // four rows of the weights per sweep of the partial sums
+            let mut p = p0;
+            while p + 4 <= p1 {
+                let (w0, w1, w2, w3) = (row(p), row(p + 1), row(p + 2), row(p + 3));
+                for (i, y) in acc.chunks_exact_mut(n).enumerate() {
+                    let (a0, a1, a2, a3) = (a(i, p), a(i, p + 1), a(i, p + 2), a(i, p + 3));
+                    for ((((y, x0), x1), x2), x3) in y.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
+                        *y += a0 * x0 + a1 * x1 + a2 * x2 + a3 * x3;
+                    }
+                }
+                p += 4;
+            }
+            for p in p..p1 {
+                let w0 = row(p);
+                for (i, y) in acc.chunks_exact_mut(n).enumerate() {
+                    let a0 = a(i, p);
+                    for (y, x0) in y.iter_mut().zip(w0) {
+                        *y += a0 * x0;
+                    }
+                }
+            }
+            acc
+        })
+        .collect();
+    for i in 0..m {
+        let out = &mut dst[i * dst_rs..i * dst_rs + n];
+        for (j, d) in out.iter_mut().enumerate() {
+            let mut v = partials.iter().fold(0.0f32, |s, part| s + part[i * n + j]);
+            if accumulate {
+                v += d.get();
+            }
+            d.put(v);
+        }
+    }
+    true
+}
 
 fn threads_for_columns(m: usize, k: usize, n: usize) -> usize {
     if m >= FEW_ROWS || k.saturating_mul(n) < WIDE_RHS {
@@ -487,6 +572,62 @@ mod tests {
             false,
             2
         ));
+    }
+
+    /// One to five rows against a right operand of [`WIDE_RHS`] values or
+    /// more stream it ([`stream_rows`], up to [`STREAM_ROWS`] rows) in pools
+    /// of one, two and three threads (depth ranges of 300 rows split
+    /// unevenly, a remainder below the sweep of four rows): each equals the
+    /// naive product, accumulating or not, into a wider destination, with a
+    /// transposed left operand, and into a fresh buffer.
+    #[test]
+    fn few_rows_stream_the_right_operand() {
+        let (k, n) = (301, 900);
+        assert!(k * n >= WIDE_RHS);
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            for m in 1..=STREAM_ROWS + 1 {
+                let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+                let want = naive(&a, &b, m, k, n);
+                let close = |x: f32, y: f32| (x - y).abs() < 1e-4 * y.abs().max(1.0);
+                for accumulate in [false, true] {
+                    let rs = n + 3;
+                    let mut c = vec![1.0; m * rs];
+                    let ok = pool.install(|| {
+                        matmul(
+                            &mut c,
+                            rs,
+                            Mat::rows(&a, m, k),
+                            Mat::rows(&b, k, n),
+                            accumulate,
+                        )
+                    });
+                    assert!(ok);
+                    let base = if accumulate { 1.0 } else { 0.0 };
+                    for i in 0..m {
+                        for j in 0..n {
+                            assert!(close(c[i * rs + j] - base, want[i * n + j]), "{m} rows");
+                        }
+                        assert_eq!(c[i * rs + n], 1.0, "past the columns: untouched");
+                    }
+                }
+                // the left operand transposed: at[p][i], rs = 1, cs = m
+                let at: Vec<f32> = (0..k * m).map(|x| a[(x % m) * k + x / m]).collect();
+                let view = Mat {
+                    data: &at,
+                    rows: m,
+                    cols: k,
+                    rs: 1,
+                    cs: m,
+                };
+                let fresh = pool.install(|| product(view, Mat::rows(&b, k, n))).unwrap();
+                assert!(fresh.iter().zip(&want).all(|(&x, &y)| close(x, y)), "{m}");
+            }
+        }
     }
 
     /// In a pool of two threads, products big enough to split: 101 rows
