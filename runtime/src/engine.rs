@@ -910,6 +910,16 @@ struct Heatmap {
     first: FirstConvs,
 }
 
+/// A heatmap head's two branches before the upsampling.
+struct Branches {
+    /// The logit branch's low-resolution logits, `[N, h, w]`.
+    low: Vec<f32>,
+    /// The weight branch's hidden features after its ReLU, `[N, h, w, cin]`.
+    hidden: Vec<f32>,
+    h: usize,
+    w: usize,
+}
+
 /// A heatmap head's two first convolutions in generation.
 enum FirstConvs {
     /// With a learned map and no correlation projection: folded with the
@@ -1357,6 +1367,18 @@ impl Heatmap {
         (count, first, per_batch): (usize, usize, usize),
         maps: Option<&MapCl>,
     ) -> Result<Vec<f32>> {
+        let b = self.branches(rows, (count, first, per_batch), maps)?;
+        self.mask.1.forward(&b.hidden, &b.low, (count, b.h, b.w))
+    }
+
+    /// Both branches before the upsampling, for the token rows
+    /// `first..first + count`.
+    fn branches(
+        &self,
+        rows: &[f32],
+        (count, first, per_batch): (usize, usize, usize),
+        maps: Option<&MapCl>,
+    ) -> Result<Branches> {
         let (c, h, w) = self.dims(maps)?;
         if rows.len() != count * c {
             return Err(shape_error("heatmap head"));
@@ -1375,8 +1397,12 @@ impl Heatmap {
         relu(&mut a);
         let low = self.out[2].forward(&a, count, h, w)?; // [N, h, w, 1]
         relu(&mut m);
-        let out = self.mask.1.forward(&m, &low, (count, h, w))?;
-        Ok(out)
+        Ok(Branches {
+            low,
+            hidden: m,
+            h,
+            w,
+        })
     }
 }
 

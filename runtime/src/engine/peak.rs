@@ -20,10 +20,7 @@
 //! log-probability is asked for ([`crate::GenerateOptions::values_only`]):
 //! the log-probability's normaliser needs every logit.
 
-use super::{
-    ConvexUp, FirstConvs, Heatmap, MapCl, Mat, cell_logits, gemm, relu, shape_error,
-    split_channels, taps_around,
-};
+use super::{Branches, ConvexUp, Heatmap, MapCl, Mat, cell_logits, gemm, shape_error, taps_around};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -78,29 +75,15 @@ impl Heatmap {
         (count, per_batch): (usize, usize),
         maps: Option<&MapCl>,
     ) -> Result<Option<Vec<usize>>> {
-        let (c, h, w) = self.dims(maps)?;
+        let Branches {
+            low,
+            hidden: m,
+            h,
+            w,
+        } = self.branches(rows, (count, 0, per_batch), maps)?;
         let hw = h * w;
-        if rows.len() != count * c || hw == 0 {
-            return Err(shape_error("heatmap head"));
-        }
-        // both branches' first convolutions and the logit branch, as
-        // `forward_rows` runs them
-        let (mut a, mut m) = match &self.first {
-            FirstConvs::Folded([fo, fm]) => {
-                (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?)
-            }
-            FirstConvs::Joined(both) => {
-                let x = self.corr_input(rows, (count, 0, per_batch), maps, (c, h, w))?;
-                split_channels(&both.forward(&x, count, h, w)?, both.cout, self.out[0].cout)
-            }
-        };
-        relu(&mut a);
-        let mut a = self.out[1].forward(&a, count, h, w)?;
-        relu(&mut a);
-        let low = self.out[2].forward(&a, count, h, w)?; // [N, h, w, 1]
-        relu(&mut m);
         let cin = self.mask.1.cin;
-        if low.len() != count * hw || m.len() != count * hw * cin {
+        if hw == 0 || low.len() != count * hw || m.len() != count * hw * cin {
             return Err(shape_error("heatmap head"));
         }
         if low.iter().chain(&m).any(|v| v.is_nan()) {
