@@ -21,21 +21,38 @@ fn main() {
     // BURN=1 profiles burn's path instead of the CPU engine's
     let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
     let burn = std::env::var("BURN").is_ok();
-    let t = Instant::now();
-    for _ in 0..n {
-        // VALUES=1: values only (greedy heatmap heads search for their pixel)
+    // VALUES=1: values only (greedy heatmap heads search for their pixel);
+    // BOTH=1: alternate the two, timing each apart
+    let both = std::env::var("BOTH").is_ok();
+    let values = std::env::var("VALUES").is_ok();
+    let mut spent = [0.0f64; 2];
+    for i in 0..n {
+        let values_only = if both { i % 2 == 1 } else { values };
         let opts = GenerateOptions {
-            values_only: std::env::var("VALUES").is_ok(),
+            values_only,
             ..GenerateOptions::default()
         };
+        let t = Instant::now();
         if burn {
             p.generate(&plan, v.clone(), &ctx, &opts).unwrap();
         } else {
             engine.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
         }
+        spent[usize::from(values_only)] += t.elapsed().as_secs_f64();
     }
-    println!(
-        "{name}: {:.2} ms per generation",
-        t.elapsed().as_secs_f64() * 1e3 / n as f64
-    );
+    let runs = |k: usize| {
+        if both {
+            n / 2 + (n % 2) * (1 - k)
+        } else {
+            n
+        }
+    };
+    for (k, label) in ["with log-probabilities", "values only"].iter().enumerate() {
+        if spent[k] > 0.0 {
+            println!(
+                "{name}: {:.2} ms per generation, {label}",
+                spent[k] * 1e3 / runs(k).max(1) as f64
+            );
+        }
+    }
 }

@@ -20,7 +20,9 @@
 //! log-probability is asked for ([`crate::GenerateOptions::values_only`]):
 //! the log-probability's normaliser needs every logit.
 
-use super::{Branches, ConvexUp, Heatmap, MapCl, Mat, cell_logits, gemm, shape_error, taps_around};
+use super::{
+    Branches, ConvexUp, Heatmap, MapCl, Mat, cell_logits, gemm, lane_sum2, shape_error, taps_around,
+};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -167,7 +169,7 @@ impl ConvexUp {
     /// sorted by value. The box and the result are widened for float
     /// rounding; without the box, the bound would be the largest tap.
     fn bound(&self, taps: &[f32; 9], m: &[f32]) -> f32 {
-        let norm = f64::from(m.iter().map(|v| v * v).sum::<f32>().sqrt());
+        let norm = f64::from(lane_sum2(m, m, |a, b| a * b).sqrt());
         let mut by_value: [(f64, f64, f64); 9] = [(0.0, 0.0, 0.0); 9];
         for ((slot, &t), &(norm_k, b_lo, b_hi)) in
             by_value.iter_mut().zip(taps).zip(&self.tap_range)
@@ -183,14 +185,16 @@ impl ConvexUp {
             .iter()
             .map(|v| v.2)
             .fold(f64::NEG_INFINITY, f64::max);
-        let mut best = f64::NEG_INFINITY;
-        for split in 0..=9 {
-            let (mut num, mut den) = (0.0, 0.0);
-            for (k, &(t, lo, hi)) in by_value.iter().enumerate() {
-                let e = (if k < split { hi } else { lo } - top).exp();
-                num += e * t;
-                den += e;
-            }
+        // the splits in turn: all taps at their lower end, then the largest
+        // tap moved to its upper end, then the next, ...
+        let ends = by_value.map(|(t, lo, hi)| (t, (lo - top).exp(), (hi - top).exp()));
+        let (mut num, mut den) = ends
+            .iter()
+            .fold((0.0, 0.0), |(n, d), &(t, lo, _)| (n + lo * t, d + lo));
+        let mut best = num / den;
+        for &(t, lo, hi) in &ends {
+            num += (hi - lo) * t;
+            den += hi - lo;
             best = best.max(num / den);
         }
         let size = taps.iter().fold(0.0f32, |s, t| s.max(t.abs()));
