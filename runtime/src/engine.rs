@@ -3,7 +3,8 @@
 //! ([`CpuEngine`]) and for training's gradients (`backprop.rs`,
 //! `upsample.rs`, through [`Policy::loss_gradients`]). `attention.rs` is
 //! the attention both share; `split.rs` splits a small generation pass
-//! over two threads; `gemm.rs` is the checked wrapper over the kernels.
+//! over two threads; `gemm.rs` is the checked wrapper over the kernels;
+//! `peak.rs` finds a greedy heatmap pixel without the whole heatmap.
 //!
 //! Generation at batch 1 runs thousands of small tensor operations (30 blocks
 //! of about 40 ops per pass for Push-T); through burn each costs an
