@@ -41,11 +41,7 @@ fn main() {
         spent[usize::from(values_only)] += t.elapsed().as_secs_f64();
     }
     let runs = |k: usize| {
-        if both {
-            n / 2 + (n % 2) * (1 - k)
-        } else {
-            n
-        }
+        if both { n / 2 + (n % 2) * (1 - k) } else { n }
     };
     for (k, label) in ["with log-probabilities", "values only"].iter().enumerate() {
         if spent[k] > 0.0 {
