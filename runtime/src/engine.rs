@@ -1114,39 +1114,57 @@ impl ConvexUp {
                 let cells = m
                     .get(c0 * cin..(c0 + nc) * cin)
                     .ok_or_else(|| shape_error("heatmap upsampler"))?;
-                let lhs = Mat::rows(cells, nc, cin);
-                let mut buf = vec![0.0f32; nc * 9 * r * self.rows_per_block];
-                let mut i0 = 0;
-                while i0 < r {
-                    let i1 = (i0 + self.rows_per_block).min(r);
-                    let s = (i1 - i0) * r;
-                    let col0 = 9 * r * i0;
-                    let rhs = Mat {
-                        data: &self.w[col0..],
-                        rows: cin,
-                        cols: 9 * s,
-                        rs: self.w.len() / cin.max(1),
-                        cs: 1,
-                    };
-                    if !gemm::kernel(&mut buf, 9 * s, lhs, rhs, false) {
-                        return Err(shape_error("heatmap upsampler"));
-                    }
-                    let bias = &self.b[col0..col0 + 9 * s];
-                    self.combine(
-                        &buf[..nc * 9 * s],
-                        bias,
-                        low,
-                        (first, n_rows),
-                        (h, w),
-                        (i0, i1),
-                        dst,
-                    );
-                    i0 = i1;
-                }
-                Ok(())
+                self.blocks(cells, |(i0, i1), buf, bias| {
+                    self.combine(buf, bias, low, (first, n_rows), (h, w), (i0, i1), dst);
+                    Ok(true)
+                })
             })
             .collect::<Result<()>>()?;
         Ok(out)
+    }
+
+    /// The product of the hidden features `m` `[cells, cin]` with each block
+    /// of sub-pixel rows' weights in turn, handed to `f` with the block's
+    /// rows `(i0, i1)`, its products `[cells, 9 s]` and its bias `[9 s]`
+    /// (`s = (i1 - i0) r` sub-pixels, tap-major). `f` returns whether to go
+    /// on.
+    fn blocks(
+        &self,
+        m: &[f32],
+        mut f: impl FnMut((usize, usize), &[f32], &[f32]) -> Result<bool>,
+    ) -> Result<()> {
+        let (r, cin) = (self.r, self.cin);
+        let nc = m.len() / cin.max(1);
+        if m.len() != nc * cin {
+            return Err(shape_error("heatmap upsampler"));
+        }
+        let lhs = Mat::rows(m, nc, cin);
+        let mut buf = vec![0.0f32; nc * 9 * r * self.rows_per_block];
+        let mut i0 = 0;
+        while i0 < r {
+            let i1 = (i0 + self.rows_per_block).min(r);
+            let s = (i1 - i0) * r;
+            let col0 = 9 * r * i0;
+            let rhs = Mat {
+                data: self.w.get(col0..).unwrap_or_default(),
+                rows: cin,
+                cols: 9 * s,
+                rs: self.w.len() / cin.max(1),
+                cs: 1,
+            };
+            if !gemm::kernel(&mut buf, 9 * s, lhs, rhs, false) {
+                return Err(shape_error("heatmap upsampler"));
+            }
+            let bias = self
+                .b
+                .get(col0..col0 + 9 * s)
+                .ok_or_else(|| shape_error("heatmap upsampler"))?;
+            if !f((i0, i1), &buf[..nc * 9 * s], bias)? {
+                return Ok(());
+            }
+            i0 = i1;
+        }
+        Ok(())
     }
 
     /// One block's softmax over the taps and weighted sum, for the cell rows

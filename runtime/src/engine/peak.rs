@@ -20,9 +20,7 @@
 //! log-probability is asked for ([`crate::GenerateOptions::values_only`]):
 //! the log-probability's normaliser needs every logit.
 
-use super::{
-    Branches, ConvexUp, Heatmap, MapCl, Mat, cell_logits, gemm, lane_sum2, shape_error, taps_around,
-};
+use super::{Branches, ConvexUp, Heatmap, MapCl, cell_logits, lane_sum2, shape_error, taps_around};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -223,29 +221,11 @@ impl ConvexUp {
             .map(|&p| taps_around(low, (p / w, p % w), (h, w)))
             .collect();
         let span = self.rows_per_block * r;
-        let mut buf = vec![0.0f32; nc * 9 * span];
         let (mut max, mut sum, mut acc) = (vec![0.0; span], vec![0.0; span], vec![0.0; span]);
-        let lhs = Mat::rows(m, nc, cin);
         let mut best: Option<Peak> = None;
-        let mut i0 = 0;
-        while i0 < r {
-            let i1 = (i0 + self.rows_per_block).min(r);
+        let mut nan = false;
+        self.blocks(m, |(i0, i1), buf, bias| {
             let s = (i1 - i0) * r;
-            let col0 = 9 * r * i0;
-            let rhs = Mat {
-                data: self.w.get(col0..).unwrap_or_default(),
-                rows: cin,
-                cols: 9 * s,
-                rs: self.w.len() / cin.max(1),
-                cs: 1,
-            };
-            if !gemm::kernel(&mut buf, 9 * s, lhs, rhs, false) {
-                return Err(shape_error("heatmap upsampler"));
-            }
-            let bias = self
-                .b
-                .get(col0..col0 + 9 * s)
-                .ok_or_else(|| shape_error("heatmap upsampler"))?;
             for (ci, (&p, tp)) in cells.iter().zip(&taps).enumerate() {
                 let (y, x) = (p / w, p % w);
                 cell_logits(
@@ -257,7 +237,8 @@ impl ConvexUp {
                 );
                 for (k, &value) in acc[..s].iter().enumerate() {
                     if value.is_nan() {
-                        return Ok(None);
+                        nan = true;
+                        return Ok(false);
                     }
                     let index = (y * r + i0 + k / r) * wr + x * r + k % r;
                     let p = Peak { value, index };
@@ -266,7 +247,10 @@ impl ConvexUp {
                     }
                 }
             }
-            i0 = i1;
+            Ok(true)
+        })?;
+        if nan {
+            return Ok(None);
         }
         Ok(best)
     }
