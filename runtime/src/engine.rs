@@ -1114,7 +1114,7 @@ impl ConvexUp {
                 let cells = m
                     .get(c0 * cin..(c0 + nc) * cin)
                     .ok_or_else(|| shape_error("heatmap upsampler"))?;
-                self.blocks(cells, |(i0, i1), buf, bias| {
+                self.blocks(cells, 0..self.block_count(), |(i0, i1), buf, bias| {
                     self.combine(buf, bias, low, (first, n_rows), (h, w), (i0, i1), dst);
                     Ok(true)
                 })
@@ -1123,14 +1123,21 @@ impl ConvexUp {
         Ok(out)
     }
 
+    /// How many blocks of sub-pixel rows [`ConvexUp::blocks`] walks.
+    fn block_count(&self) -> usize {
+        self.r.div_ceil(self.rows_per_block.max(1))
+    }
+
     /// The product of the hidden features `m` `[cells, cin]` with each block
-    /// of sub-pixel rows' weights in turn, handed to `f` with the block's
-    /// rows `(i0, i1)`, its products `[cells, 9 s]` and its bias `[9 s]`
+    /// of sub-pixel rows' weights in turn (the blocks `which`, of
+    /// [`ConvexUp::block_count`]), handed to `f` with the block's rows
+    /// `(i0, i1)`, its products `[cells, 9 s]` and its bias `[9 s]`
     /// (`s = (i1 - i0) r` sub-pixels, tap-major). `f` returns whether to go
     /// on.
     fn blocks(
         &self,
         m: &[f32],
+        which: std::ops::Range<usize>,
         mut f: impl FnMut((usize, usize), &[f32], &[f32]) -> Result<bool>,
     ) -> Result<()> {
         let (r, cin) = (self.r, self.cin);
@@ -1140,8 +1147,9 @@ impl ConvexUp {
         }
         let lhs = Mat::rows(m, nc, cin);
         let mut buf = vec![0.0f32; nc * 9 * r * self.rows_per_block];
-        let mut i0 = 0;
-        while i0 < r {
+        let end = (which.end * self.rows_per_block).min(r);
+        let mut i0 = which.start * self.rows_per_block;
+        while i0 < end {
             let i1 = (i0 + self.rows_per_block).min(r);
             let s = (i1 - i0) * r;
             let col0 = 9 * r * i0;

@@ -24,9 +24,10 @@ use super::{Branches, ConvexUp, Heatmap, MapCl, cell_logits, lane_sum2, shape_er
 use crate::error::Result;
 use rayon::prelude::*;
 
-/// Cells per thread in one round of the search: enough rows for the
-/// kernel's tiles, few enough that a round rarely evaluates a cell the
-/// bound would have skipped.
+/// Cells per thread in one round of the search (a round evaluates its
+/// cells together, the threads splitting the blocks of sub-pixel rows):
+/// enough rows for the kernel's tiles, few enough that a round rarely
+/// evaluates a cell the bound would have skipped.
 const CELLS_PER_ROUND: usize = 4;
 
 /// Relative width added to a cell's bound: the rounding of a weighted mean
@@ -118,7 +119,8 @@ impl ConvexUp {
             })
             .collect();
         order.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-        let per_round = CELLS_PER_ROUND * rayon::current_num_threads().max(1);
+        let threads = rayon::current_num_threads().max(1);
+        let per_round = CELLS_PER_ROUND * threads;
         let mut best: Option<Peak> = None;
         let mut next = 0;
         let mut cells = Vec::with_capacity(per_round);
@@ -137,10 +139,16 @@ impl ConvexUp {
             if cells.is_empty() {
                 break;
             }
-            let peaks = rows
-                .par_chunks(CELLS_PER_ROUND * cin)
-                .zip(cells.par_chunks(CELLS_PER_ROUND))
-                .map(|(mc, cs)| self.peak_of(mc, cs, low, (h, w)))
+            // the round's cells together, the blocks of sub-pixel rows split
+            // over the threads: each thread reads its part of the weights once
+            let blocks = self.block_count();
+            let per = blocks.div_ceil(threads.min(blocks).max(1)).max(1);
+            let peaks = (0..blocks.div_ceil(per))
+                .into_par_iter()
+                .map(|t| {
+                    let which = t * per..((t + 1) * per).min(blocks);
+                    self.peak_of(&rows, &cells, low, (h, w), which)
+                })
                 .collect::<Result<Vec<_>>>()?;
             for p in peaks {
                 let Some(p) = p else { return Ok(None) };
@@ -200,16 +208,18 @@ impl ConvexUp {
         (best.min(largest) as f32) + BOUND_SLACK * size
     }
 
-    /// The best pixel in the cells `cells` of one map (`low` `[h, w]`),
-    /// whose hidden features are `m` `[cells, cin]`: the same blocks,
-    /// kernel and softmax as [`ConvexUp::forward`]. `None` when a logit
-    /// is NaN.
+    /// The best pixel of the blocks of sub-pixel rows `which` in the cells
+    /// `cells` of one map (`low` `[h, w]`), whose hidden features are `m`
+    /// `[cells, cin]`: the same blocks, kernel and softmax as
+    /// [`ConvexUp::forward`]. `None` when a logit is NaN, or when `which`
+    /// holds no block.
     fn peak_of(
         &self,
         m: &[f32],
         cells: &[usize],
         low: &[f32],
         (h, w): (usize, usize),
+        which: std::ops::Range<usize>,
     ) -> Result<Option<Peak>> {
         let (r, cin, nc) = (self.r, self.cin, cells.len());
         if m.len() != nc * cin || low.len() != h * w || cells.iter().any(|&p| p >= h * w) {
@@ -224,7 +234,7 @@ impl ConvexUp {
         let (mut max, mut sum, mut acc) = (vec![0.0; span], vec![0.0; span], vec![0.0; span]);
         let mut best: Option<Peak> = None;
         let mut nan = false;
-        self.blocks(m, |(i0, i1), buf, bias| {
+        self.blocks(m, which, |(i0, i1), buf, bias| {
             let s = (i1 - i0) * r;
             for (ci, (&p, tp)) in cells.iter().zip(&taps).enumerate() {
                 let (y, x) = (p / w, p % w);
