@@ -33,19 +33,30 @@ impl Rows {
 /// `[b q, 3n]`: as they are on one thread, handed over on two.
 pub(super) type Exchange<'a> = dyn FnMut(Vec<f32>) -> Result<Vec<f32>> + 'a;
 
-/// A barrier for the two threads of a split pass that spins (a pass waits
-/// once per layer, a few microseconds apart, where a futex wake-up would cost
-/// as much as the layer), yielding after a while, and that a thread leaving
-/// early (an error, a panic) releases for good.
+/// A barrier for the two threads of a split pass. It spins first (a pass
+/// waits once per layer, a few microseconds apart, where a futex wake-up
+/// would cost as much as the layer), then sleeps: when another process holds
+/// a core, the partner may be off it for milliseconds, and spinning (or
+/// yielding, which the scheduler need not honour) would take the core from
+/// it. A thread leaving early (an error, a panic) releases it for good.
 struct SpinBarrier {
     arrived: std::sync::atomic::AtomicUsize,
     generation: std::sync::atomic::AtomicUsize,
     /// The first thread that left early, [`NOBODY`] while none has.
     left_first: std::sync::atomic::AtomicUsize,
     threads: usize,
+    /// Threads asleep (or about to be) on `wake`; the thread that releases
+    /// a round takes `lock` and notifies only when there is one.
+    sleepers: std::sync::atomic::AtomicUsize,
+    lock: Mutex<()>,
+    wake: std::sync::Condvar,
 }
 
 const NOBODY: usize = usize::MAX;
+
+/// Spins before a wait sleeps: about 30-70 microseconds (a `pause` takes
+/// tens of cycles), well above a layer's imbalance between the two halves.
+const SPINS: u32 = 1 << 10;
 
 impl SpinBarrier {
     fn new(threads: usize) -> Self {
@@ -54,40 +65,71 @@ impl SpinBarrier {
             generation: 0.into(),
             left_first: NOBODY.into(),
             threads,
+            sleepers: 0.into(),
+            lock: Mutex::new(()),
+            wake: std::sync::Condvar::new(),
         }
     }
 
     /// Waits for every thread; an error once a thread has left early.
     fn wait(&self) -> Result<()> {
-        use std::sync::atomic::Ordering::{AcqRel, Acquire, Release};
+        use std::sync::atomic::Ordering::{AcqRel, Acquire, Release, SeqCst};
         let generation = self.generation.load(Acquire);
         if self.arrived.fetch_add(1, AcqRel) + 1 == self.threads {
             self.arrived.store(0, Release);
-            self.generation.fetch_add(1, Release);
+            self.generation.fetch_add(1, SeqCst);
+            self.wake_sleepers();
             return Ok(());
         }
-        let mut spins = 0u32;
-        while self.generation.load(Acquire) == generation {
-            if self.left_first.load(Acquire) != NOBODY {
+        let released = || self.generation.load(Acquire) != generation;
+        let left = || self.left_first.load(Acquire) != NOBODY;
+        for _ in 0..SPINS {
+            if released() {
+                return Ok(());
+            }
+            if left() {
                 return Err(RuntimeError::Input(PARTNER_LEFT.into()));
             }
-            if spins < 1 << 16 {
-                spins += 1;
-                std::hint::spin_loop();
-            } else {
-                std::thread::yield_now();
-            }
+            std::hint::spin_loop();
         }
-        Ok(())
+        // Sleep. The count is raised before the last check (both SeqCst), so
+        // either this thread sees the release or the releasing thread sees
+        // a sleeper and notifies under the lock, after this thread waits.
+        self.sleepers.fetch_add(1, SeqCst);
+        let mut guard = self
+            .lock
+            .lock()
+            .map_err(|_| RuntimeError::Input(PARTNER_LEFT.into()))?;
+        while self.generation.load(SeqCst) == generation && !left() {
+            guard = self
+                .wake
+                .wait(guard)
+                .map_err(|_| RuntimeError::Input(PARTNER_LEFT.into()))?;
+        }
+        drop(guard);
+        self.sleepers.fetch_sub(1, SeqCst);
+        if released() {
+            Ok(())
+        } else {
+            Err(RuntimeError::Input(PARTNER_LEFT.into()))
+        }
+    }
+
+    /// Wakes the threads asleep in [`SpinBarrier::wait`], if any.
+    fn wake_sleepers(&self) {
+        if self.sleepers.load(std::sync::atomic::Ordering::SeqCst) > 0 {
+            // holding the lock orders the notification after their check
+            let _guard = self.lock.lock();
+            self.wake.notify_all();
+        }
     }
 
     /// Records that thread `me` left early (the first one to leave keeps
-    /// the record).
+    /// the record), and wakes a partner asleep at the barrier.
     fn poison(&self, me: usize) {
-        use std::sync::atomic::Ordering::{AcqRel, Acquire};
-        let _ = self
-            .left_first
-            .compare_exchange(NOBODY, me, AcqRel, Acquire);
+        use std::sync::atomic::Ordering::SeqCst;
+        let _ = self.left_first.compare_exchange(NOBODY, me, SeqCst, SeqCst);
+        self.wake_sleepers();
     }
 
     /// The first thread that left early.
@@ -190,7 +232,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn spin_barrier_orders_rounds_and_releases_when_a_thread_leaves() {
+    fn spin_barrier_orders_rounds_sleeps_and_releases_when_a_thread_leaves() {
         let barrier = SpinBarrier::new(2);
         let log = std::sync::Mutex::new(Vec::new());
         std::thread::scope(|s| {
@@ -210,9 +252,43 @@ mod tests {
             log.chunks(2).enumerate().all(|(r, c)| c == [r, r]),
             "{log:?}"
         );
+        // a partner late by milliseconds: the other thread sleeps, and is
+        // woken by the release (a thread never woken fails the test instead
+        // of hanging it)
+        let (done, finished) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let barrier = SpinBarrier::new(2);
+            let log = std::sync::Mutex::new(Vec::new());
+            std::thread::scope(|s| {
+                for late in [false, true] {
+                    let (barrier, log) = (&barrier, &log);
+                    s.spawn(move || {
+                        for round in 0..5 {
+                            if late {
+                                std::thread::sleep(std::time::Duration::from_millis(3));
+                            }
+                            log.lock().unwrap().push(round);
+                            barrier.wait().unwrap();
+                        }
+                    });
+                }
+            });
+            let sleepers = barrier.sleepers.load(std::sync::atomic::Ordering::SeqCst);
+            let _ = done.send((log.into_inner().unwrap(), sleepers));
+        });
+        let (log, sleepers) = finished
+            .recv_timeout(std::time::Duration::from_secs(20))
+            .expect("a thread asleep at the barrier was never woken");
+        assert!(
+            log.chunks(2).enumerate().all(|(r, c)| c == [r, r]),
+            "{log:?}"
+        );
+        assert_eq!(sleepers, 0);
+        // a partner leaving while the other thread sleeps at the barrier
         let barrier = SpinBarrier::new(2);
         std::thread::scope(|s| {
             s.spawn(|| {
+                std::thread::sleep(std::time::Duration::from_millis(3));
                 let _guard = LeaveGuard(&barrier, 1, false); // leaves early
             });
             let e = barrier.wait().unwrap_err();
