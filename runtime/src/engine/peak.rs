@@ -70,10 +70,45 @@ impl Heatmap {
     /// each of the token rows `rows` `[N, C]`, as [`Heatmap::forward`] then
     /// an argmax would give; `None` when a logit is NaN (the caller then
     /// decodes the whole map, as it otherwise would).
+    ///
+    /// Like [`Heatmap::forward`], the rows split into one group per thread,
+    /// each running the branches' convolutions and its searches.
     pub(super) fn argmax(
         &self,
         rows: &[f32],
         (count, per_batch): (usize, usize),
+        maps: Option<&MapCl>,
+    ) -> Result<Option<Vec<usize>>> {
+        let c = rows.len() / count.max(1);
+        if rows.len() != count * c {
+            return Err(shape_error("heatmap head"));
+        }
+        let groups = rayon::current_num_threads().min(count).max(1);
+        let per = count.div_ceil(groups).max(1);
+        let parts = (0..count.div_ceil(per))
+            .into_par_iter()
+            .map(|g| {
+                let (first, last) = (g * per, ((g + 1) * per).min(count));
+                self.argmax_rows(
+                    &rows[first * c..last * c],
+                    (last - first, first, per_batch),
+                    maps,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        // a group that met a NaN gives up for all (the caller decodes the
+        // whole maps)
+        Ok(parts
+            .into_iter()
+            .collect::<Option<Vec<_>>>()
+            .map(|p| p.concat()))
+    }
+
+    /// [`Heatmap::argmax`] over the rows `first..first + count`.
+    fn argmax_rows(
+        &self,
+        rows: &[f32],
+        (count, first, per_batch): (usize, usize, usize),
         maps: Option<&MapCl>,
     ) -> Result<Option<Vec<usize>>> {
         let Branches {
@@ -81,7 +116,7 @@ impl Heatmap {
             hidden: m,
             h,
             w,
-        } = self.branches(rows, (count, 0, per_batch), maps)?;
+        } = self.branches(rows, (count, first, per_batch), maps)?;
         let hw = h * w;
         let cin = self.mask.1.cin;
         if hw == 0 || low.len() != count * hw || m.len() != count * hw * cin {
