@@ -79,23 +79,9 @@ impl Heatmap {
         (count, per_batch): (usize, usize),
         maps: Option<&MapCl>,
     ) -> Result<Option<Vec<usize>>> {
-        let c = rows.len() / count.max(1);
-        if rows.len() != count * c {
-            return Err(shape_error("heatmap head"));
-        }
-        let groups = rayon::current_num_threads().min(count).max(1);
-        let per = count.div_ceil(groups).max(1);
-        let parts = (0..count.div_ceil(per))
-            .into_par_iter()
-            .map(|g| {
-                let (first, last) = (g * per, ((g + 1) * per).min(count));
-                self.argmax_rows(
-                    &rows[first * c..last * c],
-                    (last - first, first, per_batch),
-                    maps,
-                )
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let parts = self.by_row_groups(rows, count, |group, (n, first)| {
+            self.argmax_rows(group, (n, first, per_batch), maps)
+        })?;
         // a group that met a NaN gives up for all (the caller decodes the
         // whole maps)
         Ok(parts
