@@ -25,7 +25,7 @@ fn main() {
     // BOTH=1: alternate the two, timing each apart
     let both = std::env::var("BOTH").is_ok();
     let values = std::env::var("VALUES").is_ok();
-    let mut spent = [0.0f64; 2];
+    let (mut spent, mut runs) = ([0.0f64; 2], [0usize; 2]);
     for i in 0..n {
         let values_only = if both { i % 2 == 1 } else { values };
         let opts = GenerateOptions {
@@ -39,15 +39,13 @@ fn main() {
             engine.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
         }
         spent[usize::from(values_only)] += t.elapsed().as_secs_f64();
+        runs[usize::from(values_only)] += 1;
     }
-    let runs = |k: usize| {
-        if both { n / 2 + (n % 2) * (1 - k) } else { n }
-    };
     for (k, label) in ["with log-probabilities", "values only"].iter().enumerate() {
-        if spent[k] > 0.0 {
+        if runs[k] > 0 {
             println!(
                 "{name}: {:.2} ms per generation, {label}",
-                spent[k] * 1e3 / runs(k).max(1) as f64
+                spent[k] * 1e3 / runs[k] as f64
             );
         }
     }

@@ -893,6 +893,29 @@ fn relu(x: &mut [f32]) {
     }
 }
 
+/// `f` over a heatmap head's token rows `rows` (`[count, C]`) split into
+/// one group per thread, in parallel, with each group's rows, their count
+/// and the index of the first; the groups' results in order.
+fn by_row_groups<R: Send>(
+    rows: &[f32],
+    count: usize,
+    f: impl Fn(&[f32], (usize, usize)) -> Result<R> + Sync,
+) -> Result<Vec<R>> {
+    let c = rows.len() / count.max(1);
+    if rows.len() != count * c {
+        return Err(shape_error("heatmap head"));
+    }
+    let groups = rayon::current_num_threads().min(count).max(1);
+    let per = count.div_ceil(groups).max(1);
+    (0..count.div_ceil(per))
+        .into_par_iter()
+        .map(|g| {
+            let (first, last) = (g * per, ((g + 1) * per).min(count));
+            f(&rows[first * c..last * c], (last - first, first))
+        })
+        .collect()
+}
+
 /// A heatmap head: token times feature map, optional correlation projection,
 /// convex upsampling.
 struct Heatmap {
@@ -1358,34 +1381,10 @@ impl Heatmap {
         per_batch: usize,
         maps: Option<&MapCl>,
     ) -> Result<Vec<f32>> {
-        let parts = self.by_row_groups(rows, count, |group, (n, first)| {
+        let parts = by_row_groups(rows, count, |group, (n, first)| {
             self.forward_rows(group, (n, first, per_batch), maps)
         })?;
         Ok(parts.concat())
-    }
-
-    /// `f` over the token rows `rows` (`[count, C]`) split into one group
-    /// per thread, in parallel, with each group's rows, their count and the
-    /// index of the first; the groups' results in order.
-    fn by_row_groups<R: Send>(
-        &self,
-        rows: &[f32],
-        count: usize,
-        f: impl Fn(&[f32], (usize, usize)) -> Result<R> + Sync,
-    ) -> Result<Vec<R>> {
-        let c = rows.len() / count.max(1);
-        if rows.len() != count * c {
-            return Err(shape_error("heatmap head"));
-        }
-        let groups = rayon::current_num_threads().min(count).max(1);
-        let per = count.div_ceil(groups).max(1);
-        (0..count.div_ceil(per))
-            .into_par_iter()
-            .map(|g| {
-                let (first, last) = (g * per, ((g + 1) * per).min(count));
-                f(&rows[first * c..last * c], (last - first, first))
-            })
-            .collect()
     }
 
     /// The input's channels and the map's height and width.

@@ -20,7 +20,10 @@
 //! log-probability is asked for ([`crate::GenerateOptions::values_only`]):
 //! the log-probability's normaliser needs every logit.
 
-use super::{Branches, ConvexUp, Heatmap, MapCl, cell_logits, lane_sum2, shape_error, taps_around};
+use super::{
+    Branches, ConvexUp, Heatmap, MapCl, by_row_groups, cell_logits, lane_sum2, shape_error,
+    taps_around,
+};
 use crate::error::Result;
 use rayon::prelude::*;
 
@@ -79,7 +82,7 @@ impl Heatmap {
         (count, per_batch): (usize, usize),
         maps: Option<&MapCl>,
     ) -> Result<Option<Vec<usize>>> {
-        let parts = self.by_row_groups(rows, count, |group, (n, first)| {
+        let parts = by_row_groups(rows, count, |group, (n, first)| {
             self.argmax_rows(group, (n, first, per_batch), maps)
         })?;
         // a group that met a NaN gives up for all (the caller decodes the
@@ -142,6 +145,14 @@ impl ConvexUp {
         order.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
         let threads = rayon::current_num_threads().max(1);
         let per_round = CELLS_PER_ROUND * threads;
+        // a round's cells are evaluated together, the blocks of sub-pixel
+        // rows split over the threads: each thread reads its part of the
+        // weights once per round
+        let blocks = self.block_count();
+        let per = blocks.div_ceil(threads.min(blocks).max(1)).max(1);
+        let parts: Vec<std::ops::Range<usize>> = (0..blocks.div_ceil(per))
+            .map(|t| t * per..((t + 1) * per).min(blocks))
+            .collect();
         let mut best: Option<Peak> = None;
         let mut next = 0;
         let mut cells = Vec::with_capacity(per_round);
@@ -160,16 +171,9 @@ impl ConvexUp {
             if cells.is_empty() {
                 break;
             }
-            // the round's cells together, the blocks of sub-pixel rows split
-            // over the threads: each thread reads its part of the weights once
-            let blocks = self.block_count();
-            let per = blocks.div_ceil(threads.min(blocks).max(1)).max(1);
-            let peaks = (0..blocks.div_ceil(per))
-                .into_par_iter()
-                .map(|t| {
-                    let which = t * per..((t + 1) * per).min(blocks);
-                    self.peak_of(&rows, &cells, low, (h, w), which)
-                })
+            let peaks = parts
+                .par_iter()
+                .map(|which| self.peak_of(&rows, &cells, low, (h, w), which.clone()))
                 .collect::<Result<Vec<_>>>()?;
             for p in peaks {
                 let Some(p) = p else { return Ok(None) };

@@ -231,42 +231,21 @@ pub(super) fn split_rows(rows: usize, widest: usize, dim: usize) -> bool {
 mod tests {
     use super::*;
 
-    #[test]
-    fn spin_barrier_orders_rounds_sleeps_and_releases_when_a_thread_leaves() {
-        let barrier = SpinBarrier::new(2);
-        let log = std::sync::Mutex::new(Vec::new());
-        std::thread::scope(|s| {
-            for _ in 0..2 {
-                let (barrier, log) = (&barrier, &log);
-                s.spawn(move || {
-                    for round in 0..200 {
-                        log.lock().unwrap().push(round);
-                        barrier.wait().unwrap();
-                    }
-                });
-            }
-        });
-        // nobody starts round r + 1 before both finished round r
-        let log = log.into_inner().unwrap();
-        assert!(
-            log.chunks(2).enumerate().all(|(r, c)| c == [r, r]),
-            "{log:?}"
-        );
-        // a partner late by milliseconds: the other thread sleeps, and is
-        // woken by the release (a thread never woken fails the test instead
-        // of hanging it)
+    /// Two threads through `rounds` rounds of one barrier, the second one
+    /// `late` before each: the log of rounds each thread started, and the
+    /// threads still counted asleep at the end. Run on a watchdog thread, so
+    /// that a thread never woken fails the test instead of hanging it.
+    fn rounds(rounds: usize, late: std::time::Duration) -> (Vec<usize>, usize) {
         let (done, finished) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             let barrier = SpinBarrier::new(2);
             let log = std::sync::Mutex::new(Vec::new());
             std::thread::scope(|s| {
-                for late in [false, true] {
+                for delay in [std::time::Duration::ZERO, late] {
                     let (barrier, log) = (&barrier, &log);
                     s.spawn(move || {
-                        for round in 0..5 {
-                            if late {
-                                std::thread::sleep(std::time::Duration::from_millis(3));
-                            }
+                        for round in 0..rounds {
+                            std::thread::sleep(delay);
                             log.lock().unwrap().push(round);
                             barrier.wait().unwrap();
                         }
@@ -276,14 +255,25 @@ mod tests {
             let sleepers = barrier.sleepers.load(std::sync::atomic::Ordering::SeqCst);
             let _ = done.send((log.into_inner().unwrap(), sleepers));
         });
-        let (log, sleepers) = finished
+        finished
             .recv_timeout(std::time::Duration::from_secs(20))
-            .expect("a thread asleep at the barrier was never woken");
-        assert!(
-            log.chunks(2).enumerate().all(|(r, c)| c == [r, r]),
-            "{log:?}"
-        );
-        assert_eq!(sleepers, 0);
+            .expect("a thread asleep at the barrier was never woken")
+    }
+
+    #[test]
+    fn spin_barrier_orders_rounds_sleeps_and_releases_when_a_thread_leaves() {
+        // partners a few microseconds apart (the barrier spins), then one
+        // late by milliseconds (the other sleeps, and the release wakes it):
+        // nobody starts round r + 1 before both finished round r
+        for (n, late) in [(200, 0), (5, 3)] {
+            let (log, sleepers) = rounds(n, std::time::Duration::from_millis(late));
+            assert_eq!(log.len(), 2 * n);
+            assert!(
+                log.chunks(2).enumerate().all(|(r, c)| c == [r, r]),
+                "{log:?}"
+            );
+            assert_eq!(sleepers, 0);
+        }
         // a partner leaving while the other thread sleeps at the barrier
         let barrier = SpinBarrier::new(2);
         std::thread::scope(|s| {
