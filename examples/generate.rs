@@ -101,15 +101,10 @@ fn main() -> Result<(), Error> {
     // 3. Guidance: the plan tokens are given (here the seeded draw's, as an
     //    operator's clicked waypoints would be); only the actions are
     //    generated, in one pass that conditions on the given plan.
-    let Some(plan_type) = policy.ir.tokens.iter().find(|t| t.name == "plan") else {
+    let (Some(plan_type), Some(action)) = (token(&policy, "plan"), token(&policy, "action")) else {
+        println!("\n(no `plan` and `action` tokens: guidance and committed actions skipped)");
         return Ok(());
     };
-    let action = policy
-        .ir
-        .tokens
-        .iter()
-        .find(|t| t.name == "action")
-        .ok_or("no action token")?;
     let (plan_positions, actions) = (
         plan.positions_of(plan_type.id),
         plan.positions_of(action.id),
@@ -135,6 +130,7 @@ fn main() -> Result<(), Error> {
         &select(&out.values, &actions),
     )?;
     println!("  the actions moved by up to {moved:.3} (model units) from the greedy plan's");
+    ensure(moved > 0.0, "the actions ignored the given plan")?;
 
     // 4. Real-time chunking: actions already sent to the robot are given, so
     //    they are kept as they were. Push-T's 16 actions are one chunk,
@@ -203,22 +199,27 @@ fn show(
         .try_to_vec()
         .map_err(|e| format!("{e:?}"))?;
     let d = policy.spec.value_width;
-    let program = &policy.ir.programs[0];
+    let program = policy.ir.programs.first().ok_or("the IR has no program")?;
     for name in ["plan", "action"] {
-        let Some(t) = policy.ir.tokens.iter().find(|t| t.name == name) else {
+        let Some(t) = token(policy, name) else {
             continue;
         };
         let positions = plan.positions_of(t.id);
-        let Some(&first) = positions.first() else {
+        let Some(segment) = positions
+            .first()
+            .and_then(|&p| program.positions.get(p))
+            .map(|p| p.segment)
+        else {
             continue;
         };
-        let steps: Vec<Vec<f32>> = positions
+        let steps = positions
             .iter()
-            .map(|&p| v[p * d..p * d + t.dim as usize].to_vec())
-            .collect();
+            .map(|&p| v.get(p * d..p * d + t.dim as usize).map(<[f32]>::to_vec))
+            .collect::<Option<Vec<_>>>()
+            .ok_or("values narrower than the spec's tokens")?;
         let (steps, units) = match sampler {
             Some(s) => (
-                s.decode_segment(&policy.ir, 0, program.positions[first].segment, steps)?,
+                s.decode_segment(&policy.ir, 0, segment, steps)?,
                 "dataset units",
             ),
             None => (steps, "model units"),
@@ -226,7 +227,10 @@ fn show(
         let shown: Vec<String> = steps
             .iter()
             .take(6)
-            .map(|s| format!("({:.1}, {:.1})", s[0], s[1]))
+            .map(|s| {
+                let parts: Vec<String> = s.iter().map(|x| format!("{x:.1}")).collect();
+                format!("({})", parts.join(", "))
+            })
             .collect();
         let more = if steps.len() > 6 { " ..." } else { "" };
         println!(
@@ -238,13 +242,15 @@ fn show(
     Ok(())
 }
 
+/// The token type called `name`.
+fn token<'a>(policy: &'a Policy, name: &str) -> Option<&'a arpc_compiler::ir::TokenIr> {
+    policy.ir.tokens.iter().find(|t| t.name == name)
+}
+
+/// The values at `positions` (dimension 1).
 fn select(values: &Tensor<3>, positions: &[usize]) -> Tensor<3> {
-    let device = values.device();
-    let idx: Vec<i64> = positions.iter().map(|&p| p as i64).collect();
-    values.clone().select(
-        1,
-        Tensor::<1, Int>::from_data(TensorData::new(idx, [positions.len()]), &device),
-    )
+    let index = arpc_runtime::model::int_tensor(positions, &values.device());
+    values.clone().select(1, index)
 }
 
 fn max_abs(a: &Tensor<3>, b: &Tensor<3>) -> Result<f32, Error> {

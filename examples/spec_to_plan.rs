@@ -98,13 +98,21 @@ fn main() -> ExitCode {
                 step.prefix.len()
             );
         }
-        // The KV cache is exact because a prefix row of any step's mask is
-        // the causal training row of that real token: check it here.
+        // One interleaved pass trains every step: each step's mask rows (its
+        // empty tokens over `prefix ++ predicts`) are the training pass's
+        // rows of the same empty tokens, `hat_star` over the real prefix and
+        // `hat_hat` over the chunk. Check it here.
+        let m = &p.train_masks;
         for step in p.steps.iter().filter(|s| s.action == "generate") {
-            for (r, &i) in step.prefix.iter().enumerate() {
-                for (c, &j) in step.prefix.iter().enumerate() {
-                    if p.train_masks.star_star.get(i, j) != (j <= i) {
-                        println!("row {r} column {c}: the real tokens are not causal");
+            for (r, &i) in step.predicts.iter().enumerate() {
+                let keys = step.prefix.iter().map(|&j| (j, m.hat_star.get(i, j)));
+                let chunk = step.predicts.iter().map(|&j| (j, m.hat_hat.get(i, j)));
+                for (c, (j, trained)) in keys.chain(chunk).enumerate() {
+                    if step.mask.get(r, c) != trained {
+                        println!(
+                            "chunk {}: position {i} over {j} differs from the training mask",
+                            step.chunk
+                        );
                         return ExitCode::FAILURE;
                     }
                 }

@@ -151,7 +151,6 @@ fn main() -> Result<(), Error> {
     // train` saves them).
     let dir = std::env::temp_dir().join(format!("arpc-train-loop-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let path = dir.join("checkpoint.safetensors");
     let saved = match &ema {
         Some(e) => Policy {
             model: e.model.clone(),
@@ -159,27 +158,59 @@ fn main() -> Result<(), Error> {
         },
         None => policy.clone(),
     };
-    checkpoint::save(&saved, &serde_json::to_value(&sampler.stats)?, &path)?;
+    let path = dir.join("checkpoint.safetensors");
+    let checked = round_trip((&saved, &device), &sampler, &path, root);
+    std::fs::remove_dir_all(&dir)?; // on every outcome
+    checked
+}
+
+/// Saves `policy` (on `device`), loads it back on the CPU, checks that the
+/// reloaded policy generates what the saved one does, and that another spec
+/// refuses it.
+fn round_trip(
+    (policy, device): (&Policy, &Device),
+    sampler: &Sampler,
+    path: &Path,
+    root: &Path,
+) -> Result<(), Error> {
+    checkpoint::save(policy, &serde_json::to_value(&sampler.stats)?, path)?;
     let cpu = Device::flex();
-    let (loaded, _) = checkpoint::load(&ir, &path, &cpu)?;
-    let Inputs {
-        values, contexts, ..
-    } = batch::inputs(&loaded, &sampler, &plan, 0, &[(0, 0)], &cpu)?;
-    let out = loaded.generate(&plan, values, &contexts, &GenerateOptions::default())?;
+    let (loaded, _) = checkpoint::load(&policy.ir, path, &cpu)?;
+    let plan = loaded.plan(0)?;
+    let generate = |p: &Policy, device: &Device| -> Result<Vec<f32>, Error> {
+        let Inputs {
+            values, contexts, ..
+        } = batch::inputs(p, sampler, &plan, 0, &[(0, 0)], device)?;
+        let out = p.generate(&plan, values, &contexts, &GenerateOptions::default())?;
+        Ok(out
+            .values
+            .into_data()
+            .try_to_vec()
+            .map_err(|e| format!("{e:?}"))?)
+    };
+    let (before, after) = (generate(policy, device)?, generate(&loaded, &cpu)?);
+    let gap = before
+        .iter()
+        .zip(&after)
+        .fold(0.0f32, |g, (a, b)| g.max((a - b).abs()));
     println!(
-        "\nsaved and reloaded {}: {} passes per generation",
-        path.display(),
-        out.passes
+        "\nsaved and reloaded {}: its generation differs from the saved policy's by {gap:.1e}",
+        path.display()
     );
+    ensure(
+        before.len() == after.len() && gap < 1e-5,
+        "the reloaded policy generates otherwise",
+    )?;
 
     // Another spec's IR is refused, with the difference named.
     let other = arpc_compiler::compile_file(&root.join("specs/pusht_state.arpseq"))?;
-    match checkpoint::load(&other, &path, &cpu) {
-        Ok(_) => return Err("the checkpoint loaded against another spec".into()),
-        Err(e) => println!("loading it for `pusht_state` is refused: {e}"),
+    match checkpoint::load(&other, path, &cpu) {
+        Ok(_) => Err("the checkpoint loaded against another spec".into()),
+        Err(e) => {
+            println!("loading it for `pusht_state` is refused: {e}");
+            Ok(())
+        }
     }
-    std::fs::remove_dir_all(&dir)?;
-    Ok(())
 }
 
 fn ensure(ok: bool, what: &str) -> Result<(), Error> {
