@@ -585,6 +585,13 @@ pub struct Stage {
     pub span: Span,
 }
 
+/// The longest `max_seq_len` the compiler accepts. The IR holds every
+/// inference step's attention mask and the three training masks, which grow
+/// with the square of the length: at 4,096 positions (one token per chunk)
+/// the IR's JSON is about 200 MB and lowering takes seconds, at 60,000 it
+/// would need tens of GB. The reference's longest sequence is 121 tokens.
+pub const MAX_SEQ_LEN: u64 = 4096;
+
 /// Transformer settings (defaults are the reference's `ModelConfig`/`LayerType`).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Model {

@@ -41,6 +41,47 @@ pub fn reexec_with_tuned_malloc() -> std::io::Result<()> {
     Ok(())
 }
 
+/// The memory the system can give this process now, in bytes: Linux's
+/// `MemAvailable` from `/proc/meminfo`; `None` elsewhere, or when it cannot
+/// be read.
+pub fn available_memory() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line
+        .trim_start_matches("MemAvailable:")
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    kb.checked_mul(1024)
+}
+
+/// Refuses, before anything is allocated, a model whose parameters `copies`
+/// times over (1 to run it; 4 to train it: the weights, their gradients and
+/// AdamW's two moments) are more than the memory available: allocating them
+/// would abort the process instead of returning an error.
+pub fn check_fits(what: &str, parameters: u128, copies: u128) -> crate::Result<()> {
+    let Some(available) = available_memory() else {
+        return Ok(());
+    };
+    let bytes = parameters.saturating_mul(4).saturating_mul(copies);
+    if bytes <= u128::from(available) {
+        return Ok(());
+    }
+    let gb = |b: u128| b as f64 / 1e9;
+    Err(crate::RuntimeError::Unsupported(format!(
+        "{what} needs at least {:.1} GB ({parameters} parameters as float32{}), more than the {:.1} GB of memory available; narrow `dim` or `mlp`, or use fewer layers",
+        gb(bytes),
+        if copies > 1 {
+            format!(", {copies} copies")
+        } else {
+            String::new()
+        },
+        gb(u128::from(available)),
+    )))
+}
+
 #[cfg(all(test, target_os = "linux", target_env = "gnu"))]
 mod tests {
     use super::*;

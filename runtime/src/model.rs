@@ -479,6 +479,7 @@ impl Block {
 impl Cct {
     /// A fresh model for `spec`, initialised as the reference does.
     pub fn new(spec: &ModelSpec, opts: &InitOptions, device: &Device) -> Result<Self> {
+        crate::allocator::check_fits("the model", spec.parameter_count(), 1)?;
         let n = spec.dim;
         let dropout = opts.dropout.unwrap_or(spec.dropout);
         let mut token_embedders = Vec::new();

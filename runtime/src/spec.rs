@@ -102,6 +102,9 @@ fn to_usize(v: u64, what: &str) -> Result<usize> {
     usize::try_from(v).map_err(|_| RuntimeError::InvalidIr(format!("{what} {v} does not fit")))
 }
 
+/// The convolution weights of a ResNet-18 trunk without its classifier.
+const RESNET18_CONV_WEIGHTS: u128 = 11_166_912;
+
 impl ModelSpec {
     /// The model's shapes from the IR.
     pub fn from_ir(ir: &Ir) -> Result<Self> {
@@ -231,6 +234,77 @@ impl ModelSpec {
             value_width,
             encoders,
         })
+    }
+
+    /// A lower bound on the parameters [`crate::Cct::new`] allocates: the
+    /// blocks' weights, the position, chunk and token tables, the heads'
+    /// main weights and the `mlp` encoders (biases, norms and the ResNet
+    /// trunk left out). Saturates instead of overflowing, so a spec of
+    /// absurd widths gives a huge count rather than a wrong small one.
+    pub fn parameter_count(&self) -> u128 {
+        let w = |v: usize| v as u128;
+        let mul = |a: u128, b: u128| a.saturating_mul(b);
+        let n = w(self.dim);
+        let nn = mul(n, n);
+        let mut total: u128 = 0;
+        for l in &self.layers {
+            // self-attention (qkv, projection) and the MLP
+            let mut block = mul(nn, 4).saturating_add(mul(mul(n, w(self.mlp)), 2));
+            if l.cross.is_some() {
+                // query, keys and values, projection; AdaLN's n -> 6n
+                block = block.saturating_add(mul(nn, 4));
+                if l.adaln {
+                    block = block.saturating_add(mul(nn, 6));
+                }
+            }
+            total = total.saturating_add(block);
+        }
+        let tables = w(self.max_seq_len)
+            .saturating_add(w(self.max_chunk))
+            .saturating_add(w(self.tokens.len()));
+        total = total.saturating_add(mul(tables, n));
+        for t in &self.tokens {
+            let rows = t
+                .table_sizes
+                .iter()
+                .fold(0u128, |a, &s| a.saturating_add(w(s)));
+            total = total.saturating_add(mul(rows.max(w(t.dim)), n));
+            if let Some(h) = &t.head {
+                let head = if h.map.is_some() {
+                    // the upsampler: 3 x 3 hidden convolution, 1 x 1 mask
+                    let hidden = u128::from(h.hidden);
+                    mul(mul(hidden, hidden), 9)
+                        .saturating_add(mul(hidden, u128::from(h.mask_channels)))
+                } else {
+                    mul(u128::from(h.in_dim), u128::from(h.out_dim))
+                };
+                total = total.saturating_add(head);
+            }
+        }
+        for e in &self.encoders {
+            let encoder = match e.kind {
+                EncoderKind::Mlp => {
+                    let input = if e.tokens == 1 {
+                        mul(w(e.in_dim), w(e.frames))
+                    } else {
+                        w(e.in_dim)
+                    };
+                    mul(input.saturating_add(w(e.dim)), w(e.dim))
+                }
+                // the trunk's convolution weights, the keypoint convolution
+                // and the two projections
+                EncoderKind::ResNet18 {
+                    keypoints,
+                    features,
+                    ..
+                } => RESNET18_CONV_WEIGHTS
+                    .saturating_add(mul(512, w(keypoints)))
+                    .saturating_add(mul(mul(2, w(keypoints)), w(features)))
+                    .saturating_add(mul(w(features), w(e.dim))),
+            };
+            total = total.saturating_add(encoder);
+        }
+        total
     }
 
     /// A token type by id.

@@ -393,6 +393,9 @@ pub fn run_on_replay(
             )));
         }
     }
+    // training keeps the weights, their gradients and AdamW's two moments
+    let spec = crate::spec::ModelSpec::from_ir(ir)?;
+    crate::allocator::check_fits("training the model", spec.parameter_count(), 4)?;
     let rb = crate::data::ReplayBuffer::open(data)?;
     let sampler = crate::batch::Sampler::new(ir, 0, &rb)?;
     let device = if device.is_autodiff() {

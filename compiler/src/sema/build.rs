@@ -167,11 +167,14 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
         return None;
     };
     let Some(model) = model else {
-        b.missing(
-            name.span,
-            "a `model` block",
-            "add `model { layers 2 dim 64 heads 4 }`",
-        );
+        // a `model` block that is there but did not read has said why
+        if !seen.iter().any(|(k, _)| *k == "model") {
+            b.missing(
+                name.span,
+                "a `model` block",
+                "add `model { layers 2 dim 64 heads 4 }`",
+            );
+        }
         return None;
     };
     let train = train.unwrap_or_else(default_train);
@@ -1776,6 +1779,28 @@ impl B<'_> {
         })
     }
 
+    /// `max_seq_len` within the compiler's limit ([`MAX_SEQ_LEN`]).
+    fn at_most_seq_len(&mut self, v: u64, span: Span) -> Option<u64> {
+        if v <= MAX_SEQ_LEN {
+            return Some(v);
+        }
+        self.err(
+            Diagnostic::new(
+                Code::InvalidValue,
+                span,
+                format!(
+                    "`max_seq_len {v}` is over the compiler's limit of {MAX_SEQ_LEN} positions"
+                ),
+            )
+            .label(format!("at most {MAX_SEQ_LEN}"))
+            .help(
+                "the IR holds the attention masks of every decoding step and of training, which \
+                 grow with the square of the length; shorten the sequence, or split it into stages",
+            ),
+        );
+        None
+    }
+
     fn model(&mut self, s: &Stmt) -> Option<Model> {
         let stmts = s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]);
         let (groups_s, plain): (Vec<&Stmt>, Vec<&Stmt>) =
@@ -1825,7 +1850,11 @@ impl B<'_> {
             None => Some(true),
         };
         let max_seq_len = match a.value("max_seq_len") {
-            Some(t) => self.v().pos(t, "`max_seq_len`").map(|v| Sp::new(v, t.span)),
+            Some(t) => self
+                .v()
+                .pos(t, "`max_seq_len`")
+                .and_then(|v| self.at_most_seq_len(v, t.span))
+                .map(|v| Sp::new(v, t.span)),
             None => Some(Sp::new(1024, s.keyword.span)),
         };
         let max_chunk = match a.value("max_chunk") {

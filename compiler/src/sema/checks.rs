@@ -796,7 +796,15 @@ impl C<'_> {
                     )
                     .label(format!("{} tokens", l.length))
                     .with(s.model.max_seq_len.span, "the limit")
-                    .help(format!("raise `max_seq_len` to at least {}", l.length)),
+                    .help(if l.length <= MAX_SEQ_LEN {
+                        format!("raise `max_seq_len` to at least {}", l.length)
+                    } else {
+                        format!(
+                            "the compiler's limit is {MAX_SEQ_LEN} positions (the masks grow \
+                             with the square of the length): shorten the sequence, or split it \
+                             into stages"
+                        )
+                    }),
                 );
             }
             // Train-only tokens must be invisible to everything that exists at inference.
