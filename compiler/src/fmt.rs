@@ -59,16 +59,13 @@ fn find_comments(text: &str) -> Vec<Comment> {
         } else if b == b'"' {
             in_str = true;
         } else if b == b'/' && bytes.get(i + 1) == Some(&b'/') {
+            // a comment ends where the grammar's NEWLINE starts: at `\n`,
+            // `\r\n` or a lone `\r`
             let end = text
                 .get(i..)
-                .and_then(|r| r.find('\n'))
+                .and_then(|r| r.find(['\n', '\r']))
                 .map(|e| i + e)
                 .unwrap_or(text.len());
-            let end = if text.get(end.saturating_sub(1)..end) == Some("\r") {
-                end - 1
-            } else {
-                end
-            };
             out.push(Comment { start: i, end });
             i = end;
             continue;
@@ -287,6 +284,21 @@ mod tests {
         let want = "// head\nspec a {\n  // after brace\n  token t: continuous[2] head gmm(1) // trailing\n\n  // before seq\n  sequence {\n    t x4 chunk 2\n    t x2\n  }\n  model {\n    layers 2\n    dim 32 heads 4\n  }\n  // dangling\n}\n";
         assert_eq!(out, want);
         assert_eq!(format_source(&out).expect("formats"), out);
+    }
+
+    #[test]
+    fn a_lone_carriage_return_ends_a_comment_as_the_grammar_does() {
+        // the grammar's NEWLINE is `\n`, `\r\n` or `\r`: the statements
+        // after a comment ended by a lone `\r` were printed twice, once as
+        // part of the comment (found by the fuzz target)
+        let src = "// note\rspec a {\r  token t: continuous[2] head gmm(1) // x\r\r  sequence { t x2 chunk 2 }\r  model { layers 2 dim 32 heads 4 }\r}\r";
+        let out = format_source(src).expect("formats");
+        let want = "// note\nspec a {\n  token t: continuous[2] head gmm(1) // x\n  sequence {\n    t x2 chunk 2\n  }\n  model {\n    layers 2 dim 32 heads 4\n  }\n}\n";
+        assert_eq!(out, want);
+        assert_eq!(format_source(&out).expect("formats"), out);
+        let fuzzed = "// Push-T, state variant: thespec t\r\r\r rel\r\r\reased AR\r\r";
+        let once = format_source(fuzzed).expect("formats");
+        assert_eq!(format_source(&once).expect("formats"), once);
     }
 
     #[test]

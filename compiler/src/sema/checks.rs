@@ -765,9 +765,44 @@ impl C<'_> {
         }
     }
 
+    /// All layouts' masks together within what one [`MAX_SEQ_LEN`]-long
+    /// sequence's take (branches and stages multiply them): reported when
+    /// they are not.
+    fn too_big(&mut self, layouts: &[Layout]) {
+        let cells = layouts.iter().fold(0u64, |a, l| {
+            a.saturating_add(l.length.saturating_mul(l.length))
+        });
+        let limit = MAX_SEQ_LEN * MAX_SEQ_LEN;
+        // (one layout past the limit is past `max_seq_len` too, reported below)
+        if cells <= limit || layouts.len() < 2 {
+            return;
+        }
+        let s = self.spec;
+        // the `sequence` keyword: the whole block may be long
+        let at = Span {
+            end: s.sequence.span.end.min(s.sequence.span.start + 8),
+            ..s.sequence.span
+        };
+        self.err(
+            Diagnostic::new(
+                Code::SequenceTooLong,
+                at,
+                format!(
+                    "the {} layouts of the branches and stages are too long together: their masks \
+                     hold {cells} cells, over the compiler's limit of {limit} (one sequence of \
+                     {MAX_SEQ_LEN})",
+                    layouts.len()
+                ),
+            )
+            .label(format!("{} layouts", layouts.len()))
+            .help("shorten the arms, or move what they share before the branch"),
+        );
+    }
+
     fn layouts(&mut self, layouts: &[Layout]) {
         let s = self.spec;
         let max = s.model.max_seq_len.value;
+        self.too_big(layouts);
         let mut reported_len = false;
         let mut reported_pairs: BTreeSet<(usize, usize)> = BTreeSet::new();
         for l in layouts {
