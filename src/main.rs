@@ -186,11 +186,16 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
         color,
     };
     let mut failed = false;
+    // an unreadable file is named and the others are still checked
+    let mut unreadable = None;
     let mut json_items: Vec<serde_json::Value> = Vec::new();
     for f in files {
         let text = match read(f) {
             Ok(t) => t,
-            Err(code) => return code,
+            Err(code) => {
+                unreadable = Some(code);
+                continue;
+            }
         };
         let checked = check_file(f, &text, &FsLoader);
         let errors = checked.diagnostics.iter().filter(|d| d.is_error()).count();
@@ -217,7 +222,9 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
             serde_json::to_string_pretty(&json_items).unwrap_or_else(|_| "[]".into())
         );
     }
-    if failed {
+    if let Some(code) = unreadable {
+        code
+    } else if failed {
         ExitCode::from(1)
     } else {
         ExitCode::SUCCESS

@@ -73,6 +73,17 @@ fn missing_file_is_exit_2() {
     let (code, _, err) = arpc(&["check", "no/such/file.arpseq"]);
     assert_eq!(code, 2);
     assert!(err.contains("cannot read"));
+    // the files after it are still checked
+    let (code, _, err) = arpc(&[
+        "check",
+        "no/such/file.arpseq",
+        "tests/ui/ARP1101_chunk_does_not_divide.arpseq",
+    ]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("cannot read") && err.contains("ARP1101"),
+        "{err}"
+    );
 }
 
 #[test]
