@@ -25,14 +25,14 @@ pub struct TrainArgs {
     #[arg(long)]
     pub out: String,
     /// Optimiser steps.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, value_parser = at_least_one::<u64>)]
     pub steps: u64,
     /// Stop after this many minutes even if `--steps` are not done (the
     /// checkpoint is written as at the end).
-    #[arg(long)]
+    #[arg(long, value_parser = positive_minutes)]
     pub minutes: Option<f64>,
     /// Samples per step (default: the spec's batch).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one::<usize>)]
     pub batch: Option<usize>,
     /// Sampling seed.
     #[arg(long, default_value_t = 0)]
@@ -74,17 +74,17 @@ pub struct EvalArgs {
     /// A checkpoint written by `arpc train`.
     pub checkpoint: String,
     /// Episodes to run.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = at_least_one::<usize>)]
     pub episodes: usize,
     /// Seed of the first episode (episode k uses seed + k), as Diffusion
     /// Policy's test seeds start at 100000.
     #[arg(long, default_value_t = 100_000)]
     pub seed: u64,
     /// Control steps per episode.
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 300, value_parser = at_least_one::<usize>)]
     pub max_steps: usize,
     /// Worker threads (default: one per core).
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one::<usize>)]
     pub threads: Option<usize>,
     /// The simulator.
     #[arg(long, value_enum, default_value = "rust")]
@@ -124,16 +124,16 @@ pub struct ScoreArgs {
     #[arg(long)]
     pub data: String,
     /// Score a window every this many steps of each episode.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = at_least_one::<usize>)]
     pub stride: usize,
     /// Only the first N episodes.
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one::<usize>)]
     pub episodes: Option<usize>,
     /// How many of the least likely episodes to list.
     #[arg(long, default_value_t = 5)]
     pub worst: usize,
     /// Windows per forward pass.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = at_least_one::<usize>)]
     pub batch: usize,
     /// Output folder for score.json (default: the checkpoint's folder).
     #[arg(long)]
@@ -155,14 +155,36 @@ pub struct DemoArgs {
     #[arg(long, default_value = "runs/demo")]
     pub out: String,
     /// Training budget in minutes.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = positive_minutes)]
     pub minutes: f64,
     /// Evaluation episodes.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = at_least_one::<usize>)]
     pub episodes: usize,
     /// Scripted episodes to generate when the demonstrations are missing.
     #[arg(long, default_value_t = 200)]
     pub scripted_episodes: u64,
+}
+
+/// A count of at least one (`--steps 0`, `--batch 0` and the like are
+/// refused where they are parsed, instead of being coerced or running
+/// nothing).
+fn at_least_one<T: std::str::FromStr + PartialOrd + From<u8>>(s: &str) -> Result<T, String> {
+    let v: T = s
+        .parse()
+        .map_err(|_| format!("`{s}` is not a whole number"))?;
+    if v < T::from(1) {
+        return Err("must be at least 1".into());
+    }
+    Ok(v)
+}
+
+/// A duration in minutes, above zero.
+fn positive_minutes(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err("must be a number of minutes above 0".into());
+    }
+    Ok(v)
 }
 
 fn fail(e: impl std::fmt::Display, code: u8) -> ExitCode {
@@ -370,7 +392,7 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
         max_steps: args.max_steps,
         threads: args.threads.unwrap_or(EvalOptions::default().threads),
         record: if args.strip_episodes.is_empty() {
-            (0..args.strip).collect()
+            (0..args.strip.min(args.episodes)).collect()
         } else {
             args.strip_episodes.clone()
         },
@@ -731,7 +753,7 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
     let (policy, stats, device) = load(&summary.checkpoint.to_string_lossy(), "flex")?;
     let eval_opts = EvalOptions {
         episodes: args.episodes,
-        record: (0..4).collect(),
+        record: (0..4.min(args.episodes)).collect(),
         sample_seed: Some(0),
         ..EvalOptions::default()
     };

@@ -381,3 +381,51 @@ fn a_killed_training_run_resumes_bit_for_bit() {
     }
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn counts_of_zero_are_refused_where_they_are_parsed() {
+    for args in [
+        &[
+            "train",
+            "specs/pusht_state_demo.arpseq",
+            "--data",
+            "x",
+            "--out",
+            "y",
+            "--batch",
+            "0",
+        ][..],
+        &[
+            "train",
+            "specs/pusht_state_demo.arpseq",
+            "--data",
+            "x",
+            "--out",
+            "y",
+            "--steps",
+            "0",
+        ],
+        &[
+            "train",
+            "specs/pusht_state_demo.arpseq",
+            "--data",
+            "x",
+            "--out",
+            "y",
+            "--minutes",
+            "0",
+        ],
+        &["eval", "ckpt", "--episodes", "0"],
+        &["eval", "ckpt", "--threads", "0"],
+        &["score", "ckpt", "--data", "x", "--stride", "0"],
+        &["demo", "--minutes", "0"],
+    ] {
+        let (code, _, err) = arpc(args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(
+            err.contains("must be at least 1") || err.contains("above 0"),
+            "{args:?}: {err}"
+        );
+    }
+    assert!(!std::path::Path::new("y").exists());
+}

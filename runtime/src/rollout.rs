@@ -568,6 +568,24 @@ pub fn evaluate(
     device: &Device,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Vec<EpisodeResult>> {
+    if opts.episodes == 0 || opts.max_steps == 0 {
+        return Err(RuntimeError::Input(format!(
+            "an evaluation needs at least one episode of at least one step, not {} of {}",
+            opts.episodes, opts.max_steps
+        )));
+    }
+    if opts.seed.checked_add(opts.episodes as u64).is_none() {
+        return Err(RuntimeError::Input(format!(
+            "the seeds {} + 0..{} pass the largest seed",
+            opts.seed, opts.episodes
+        )));
+    }
+    if let Some(k) = opts.record.iter().find(|&&k| k >= opts.episodes) {
+        return Err(RuntimeError::Input(format!(
+            "episode {k} is asked for in the strip, but the episodes evaluated are 0 to {}",
+            opts.episodes - 1
+        )));
+    }
     let needed = Sampler::needed_fields(&policy.ir, 0)?;
     if let Some(f) = needed
         .iter()

@@ -215,3 +215,56 @@ fn image_policies_run_closed_loop_on_rendered_frames() {
     assert!(err.to_string().contains("Rust simulator only"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn malformed_evaluation_requests_are_refused_by_name() {
+    let (p, sampler) = setup();
+    let device = Device::flex();
+    let base = EvalOptions {
+        episodes: 2,
+        max_steps: 4,
+        threads: 1,
+        ..EvalOptions::default()
+    };
+    let refused = |opts: EvalOptions, want: &str| {
+        let err = evaluate(&p, &sampler.stats, &opts, &device, &|_, _| {})
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains(want), "{want}: {err}");
+    };
+    refused(
+        EvalOptions {
+            episodes: 0,
+            ..base.clone()
+        },
+        "at least one episode",
+    );
+    refused(
+        EvalOptions {
+            max_steps: 0,
+            ..base.clone()
+        },
+        "at least one step",
+    );
+    refused(
+        EvalOptions {
+            record: vec![1, 7],
+            ..base.clone()
+        },
+        "episode 7 is asked for in the strip",
+    );
+    refused(
+        EvalOptions {
+            seed: u64::MAX,
+            ..base.clone()
+        },
+        "largest seed",
+    );
+    assert_eq!(
+        evaluate(&p, &sampler.stats, &base, &device, &|_, _| {})
+            .unwrap()
+            .len(),
+        2
+    );
+}
