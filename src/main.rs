@@ -97,7 +97,7 @@ enum Command {
     Masks {
         /// Spec file.
         file: String,
-        /// Only the program of this branch choice or stage (`command=reach`, `act`).
+        /// Only the programs of this branch choice or stage (`command=reach` or `reach`, `act`).
         #[arg(long)]
         branch: Option<String>,
         /// Also draw the masks as a PNG image at this path.
@@ -281,7 +281,15 @@ fn compile(
             let progs: Vec<_> = ir
                 .programs
                 .iter()
-                .filter(|p| only.is_none_or(|o| p.name == o || p.name.split(',').any(|x| x == o)))
+                .filter(|p| {
+                    // the whole name, one of its parts, or an arm's class alone
+                    only.is_none_or(|o| {
+                        p.name == o
+                            || p.name.split(',').any(|x| {
+                                x == o || x.split_once('=').is_some_and(|(_, class)| class == o)
+                            })
+                    })
+                })
                 .collect();
             if progs.is_empty() {
                 let names: Vec<&str> = ir.programs.iter().map(|p| p.name.as_str()).collect();

@@ -161,6 +161,17 @@ fn masks_png_is_written() {
     let (code, _, err) = arpc(&["masks", "specs/rlbench.arpseq", "--branch", "nope"]);
     assert_eq!(code, 2);
     assert!(err.contains("no program `nope`"), "{err}");
+    // a branch arm by its class alone, as by `selector=class`
+    let (code, by_class, err) = arpc(&["masks", "specs/nut_screw.arpseq", "--branch", "reach"]);
+    assert_eq!(code, 0, "{err}");
+    let (_, by_name, _) = arpc(&[
+        "masks",
+        "specs/nut_screw.arpseq",
+        "--branch",
+        "command=reach",
+    ]);
+    assert!(by_class.starts_with("program command=reach\n") && by_class == by_name);
+    assert!(!by_class.contains("command=adjust"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
