@@ -248,6 +248,7 @@ fn every_spec_lowers_with_invariants_and_round_trips() {
         for p in &ir.programs {
             invariants(p);
         }
+        assert_eq!(ir.validate(), Ok(()), "{}", f.display());
         let json = serde_json::to_string(&ir).unwrap_or_default();
         let back: Ir =
             serde_json::from_str(&json).unwrap_or_else(|e| unreachable!("{}: {e}", f.display()));

@@ -108,6 +108,8 @@ const RESNET18_CONV_WEIGHTS: u128 = 11_166_912;
 impl ModelSpec {
     /// The model's shapes from the IR.
     pub fn from_ir(ir: &Ir) -> Result<Self> {
+        // an IR from a checkpoint or a file may have been edited by hand
+        ir.validate().map_err(RuntimeError::InvalidIr)?;
         let m = &ir.model;
         let dim = to_usize(m.dim, "width")?;
         let heads = to_usize(m.heads, "heads")?;

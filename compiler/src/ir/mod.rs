@@ -35,6 +35,7 @@
 
 mod lower;
 pub mod render;
+mod validate;
 
 pub use lower::{LowerError, lower};
 
