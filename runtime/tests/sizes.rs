@@ -44,8 +44,22 @@ fn a_model_past_the_memory_is_refused_before_it_is_allocated() {
     // 2^20 wide: about 6.6e13 parameters, far past any machine's memory
     // (allocating them would abort the process)
     let mut ir = shipped_spec("pusht_state");
-    ir.model.dim = 1 << 20;
-    ir.model.mlp = 1 << 22;
+    let wide = 1u64 << 20;
+    ir.model.dim = wide;
+    ir.model.mlp = 4 * wide;
+    // every width that follows the model's, so that the IR is valid
+    for t in &mut ir.tokens {
+        t.embed.out_dim = wide;
+        if let Some(h) = &mut t.head {
+            h.in_dim = wide;
+        }
+    }
+    for c in &mut ir.contexts {
+        if let Some([_, w]) = &mut c.tokens {
+            *w = wide;
+        }
+    }
+    assert_eq!(ir.validate(), Ok(()));
     let device = Device::flex();
     if arpc_runtime::allocator::available_memory().is_none() {
         return; // no /proc/meminfo: nothing to compare with
