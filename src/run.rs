@@ -129,7 +129,7 @@ pub struct ScoreArgs {
     /// Only the first N episodes.
     #[arg(long, value_parser = at_least_one::<usize>)]
     pub episodes: Option<usize>,
-    /// How many of the least likely episodes to list.
+    /// How many of the least likely episodes to list (0: none).
     #[arg(long, default_value_t = 5)]
     pub worst: usize,
     /// Windows per forward pass.
@@ -612,14 +612,16 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
         ));
     }
     let mut text = format!(
-        "{} windows of {} episodes: mean log p per generated token {overall:.4}\n\nleast likely episodes:\n{:>8} {:>8} {:>16} {:>14}\n",
+        "{} windows of {} episodes: mean log p per generated token {overall:.4}\n",
         anchors.len(),
         n_eps,
-        "episode",
-        "windows",
-        "log p / window",
-        "log p / token"
     );
+    if args.worst > 0 {
+        text.push_str(&format!(
+            "\nleast likely episodes:\n{:>8} {:>8} {:>16} {:>14}\n",
+            "episode", "windows", "log p / window", "log p / token"
+        ));
+    }
     for s in order.iter().take(args.worst) {
         text.push_str(&format!(
             "{:>8} {:>8} {:>16.3} {:>14.4}\n",
