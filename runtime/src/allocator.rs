@@ -1,4 +1,5 @@
-//! Keeping training's large tensors off fresh pages.
+//! Memory: keeping training's large tensors off fresh pages, and refusing
+//! models larger than the memory.
 //!
 //! A training step allocates and frees many tensors larger than 32 MB (the
 //! heatmap heads' im2col columns and logits at batch 128). glibc's allocator
@@ -13,6 +14,9 @@
 //! starts the same program again with `GLIBC_TUNABLES` set. It is a no-op
 //! off glibc, when the variable is already set (by the user, or by the
 //! re-executed process), and when `ARPC_NO_MALLOC_TUNING` is set.
+//!
+//! [`check_fits`] refuses a model whose parameters the memory cannot hold,
+//! before burn allocates them (a failed allocation aborts the process).
 
 /// The tunables: no mmap for heap allocations, no trimming, 256 MB top pad.
 pub const TUNABLES: &str = "glibc.malloc.mmap_threshold=4294967295:glibc.malloc.trim_threshold=68719476736:glibc.malloc.top_pad=268435456";
