@@ -395,42 +395,25 @@ fn a_killed_training_run_resumes_bit_for_bit() {
 
 #[test]
 fn counts_of_zero_are_refused_where_they_are_parsed() {
-    for args in [
-        &[
-            "train",
-            "specs/pusht_state_demo.arpseq",
-            "--data",
-            "x",
-            "--out",
-            "y",
-            "--batch",
-            "0",
-        ][..],
-        &[
-            "train",
-            "specs/pusht_state_demo.arpseq",
-            "--data",
-            "x",
-            "--out",
-            "y",
-            "--steps",
-            "0",
-        ],
-        &[
-            "train",
-            "specs/pusht_state_demo.arpseq",
-            "--data",
-            "x",
-            "--out",
-            "y",
-            "--minutes",
-            "0",
-        ],
-        &["eval", "ckpt", "--episodes", "0"],
-        &["eval", "ckpt", "--threads", "0"],
-        &["score", "ckpt", "--data", "x", "--stride", "0"],
-        &["demo", "--minutes", "0"],
-    ] {
+    let train = [
+        "train",
+        "specs/pusht_state_demo.arpseq",
+        "--data",
+        "x",
+        "--out",
+        "y",
+    ];
+    let train_with = |flag: &'static str| [&train[..], &[flag, "0"]].concat();
+    let cases: Vec<Vec<&str>> = vec![
+        train_with("--batch"),
+        train_with("--steps"),
+        train_with("--minutes"),
+        vec!["eval", "ckpt", "--episodes", "0"],
+        vec!["eval", "ckpt", "--threads", "0"],
+        vec!["score", "ckpt", "--data", "x", "--stride", "0"],
+        vec!["demo", "--minutes", "0"],
+    ];
+    for args in &cases {
         let (code, _, err) = arpc(args);
         assert_eq!(code, 2, "{args:?}: {err}");
         assert!(

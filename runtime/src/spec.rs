@@ -112,12 +112,8 @@ impl ModelSpec {
         ir.validate().map_err(RuntimeError::InvalidIr)?;
         let m = &ir.model;
         let dim = to_usize(m.dim, "width")?;
+        // (validated: heads >= 1 and divides the width)
         let heads = to_usize(m.heads, "heads")?;
-        if heads == 0 || dim % heads != 0 {
-            return Err(RuntimeError::InvalidIr(format!(
-                "width {dim} is not divisible by {heads} heads"
-            )));
-        }
         let mut tokens = Vec::new();
         for t in &ir.tokens {
             tokens.push(TokenSpec {
