@@ -191,11 +191,11 @@ impl Schema {
         match t.head_word() {
             Some(w) => {
                 let keys: Vec<&str> = self.keys.iter().map(|(k, _)| *k).collect();
-                let help = did_you_mean_or(w, &keys, &format!("a {} takes", self.what));
+                let help = did_you_mean_or(w, &keys, &format!("{} takes", with_article(self.what)));
                 Diagnostic::new(
                     Code::UnknownAttribute,
                     t.span,
-                    format!("unknown attribute `{w}` for a {}", self.what),
+                    format!("unknown attribute `{w}` for {}", with_article(self.what)),
                 )
                 .label("not known here")
                 .help(help)
@@ -206,8 +206,8 @@ impl Schema {
                     Code::InvalidValue,
                     t.span,
                     format!(
-                        "expected an attribute of a {}, found {}",
-                        self.what,
+                        "expected an attribute of {}, found {}",
+                        with_article(self.what),
                         t.describe()
                     ),
                 )
@@ -218,6 +218,15 @@ impl Schema {
             }
         }
     }
+}
+
+/// `what` after its indefinite article: "a token", "an encoder".
+fn with_article(what: &str) -> String {
+    let vowel = what
+        .chars()
+        .next()
+        .is_some_and(|c| "aeiou".contains(c.to_ascii_lowercase()));
+    format!("{} {what}", if vowel { "an" } else { "a" })
 }
 
 /// Reads a call's arguments: leading single-term arguments are positional

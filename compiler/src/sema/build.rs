@@ -58,6 +58,21 @@ impl B<'_> {
         s.name.as_ref()
     }
 
+    /// A statement's missing kind (or architecture), unless its first word
+    /// (after `control`) was already reported as an unknown attribute: that
+    /// word was meant as the kind, and one diagnostic says so.
+    fn missing_kind(&mut self, s: &Stmt, span: Span, what: &str, help: &str) {
+        let first = s.terms.iter().find(|t| t.head_word() != Some("control"));
+        let reported = first.is_some_and(|t| {
+            self.diags
+                .iter()
+                .any(|d| d.code == Code::UnknownAttribute && d.primary.span == t.span)
+        });
+        if !reported {
+            self.missing(span, what, help);
+        }
+    }
+
     fn missing(&mut self, span: Span, what: &str, help: &str) {
         self.err(
             Diagnostic::new(Code::MissingAttribute, span, format!("missing {what}"))
@@ -469,7 +484,8 @@ impl B<'_> {
                 shape: self.v().shape(indexed_items(a.key), "a vector dimension")?,
             },
             None => {
-                self.missing(
+                self.missing_kind(
+                    s,
                     name.span,
                     "the observation's kind",
                     "write `rgb[WIDTH, HEIGHT]` or `vector[DIM]`",
@@ -498,7 +514,8 @@ impl B<'_> {
         )?;
         let attrs = ENCODER.read(&s.terms, self.diags);
         let Some((arch, a)) = attrs.first_of(ENCODER_ARCHS) else {
-            self.missing(
+            self.missing_kind(
+                s,
                 name.span,
                 "the encoder's architecture",
                 "write one of `resnet18`, `mlp`, `act`, `mvt`, `vit`, `embedding`",
@@ -647,7 +664,7 @@ impl B<'_> {
         let control = attrs.has("control");
         let Some((kind_word, ka)) = attrs.first_of(&["continuous", "discrete", "bins", "pixel"])
         else {
-            self.missing(name.span, "the token's kind", "write `continuous[DIM]`, `discrete[N]`, `bins[DIM] count N range LO..HI` or `pixel[W, H]`");
+            self.missing_kind(s, name.span, "the token's kind", "write `continuous[DIM]`, `discrete[N]`, `bins[DIM] count N range LO..HI` or `pixel[W, H]`");
             return None;
         };
         let items = indexed_items(ka.key);

@@ -11,12 +11,19 @@ use std::collections::BTreeSet;
 
 struct C<'a> {
     spec: &'a Spec,
+    /// Names whose declaration did not read: not reported as unknown again.
+    unread: &'a [String],
     diags: &'a mut Vec<Diagnostic>,
 }
 
-/// Runs every check.
-pub fn check(spec: &Spec, layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
-    let mut c = C { spec, diags };
+/// Runs every check. `unread` names the tokens, encoders and observations
+/// declared in statements that did not read (already reported).
+pub fn check(spec: &Spec, layouts: &[Layout], unread: &[String], diags: &mut Vec<Diagnostic>) {
+    let mut c = C {
+        spec,
+        unread,
+        diags,
+    };
     c.names();
     c.encoders();
     c.model();
@@ -101,6 +108,9 @@ impl C<'_> {
         candidates: Vec<&str>,
         fallback: &str,
     ) {
+        if self.unread.iter().any(|u| u == name) {
+            return;
+        }
         let help = if candidates.is_empty() {
             fallback.to_string()
         } else {

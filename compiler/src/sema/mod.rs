@@ -216,6 +216,29 @@ impl Expander<'_> {
 }
 
 /// Builds, checks and lints one expanded file.
+/// The tokens, encoders and observations the spec statement declares whose
+/// declaration did not read (its own diagnostics say why): a use of one of
+/// these names is not also reported as unknown.
+fn unread_names(spec_stmt: &Stmt, spec: &Spec) -> Vec<String> {
+    let Some(block) = &spec_stmt.block else {
+        return Vec::new();
+    };
+    block
+        .stmts
+        .iter()
+        .filter_map(|s| {
+            let name = s.name.as_ref()?.text.as_str();
+            let read = match s.keyword.text.as_str() {
+                "token" => spec.tokens.iter().any(|t| t.name.value == name),
+                "encoder" => spec.encoders.iter().any(|e| e.name.value == name),
+                "observe" => spec.observations.iter().any(|o| o.name.value == name),
+                _ => true,
+            };
+            (!read).then(|| name.to_string())
+        })
+        .collect()
+}
+
 fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
     let mut diags = Vec::new();
     let mut specs = Vec::new();
@@ -270,6 +293,10 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
         }
     };
     let spec = build::build(spec_stmt, &mut diags);
+    let unread = spec
+        .as_ref()
+        .map(|s| unread_names(spec_stmt, s))
+        .unwrap_or_default();
     let mut lint_diags = Vec::new();
     if let Some(spec) = &spec {
         let (layouts, truncated) = layout::expand(spec);
@@ -290,7 +317,7 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
                 .help("nest the branches that depend on each other, or split the spec"),
             );
         }
-        checks::check(spec, &layouts, &mut diags);
+        checks::check(spec, &layouts, &unread, &mut diags);
         lints::lint(spec, &layouts, &mut lint_diags);
     }
     // Lints the spec allows are dropped.
