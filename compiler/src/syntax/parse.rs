@@ -78,10 +78,30 @@ fn blank_line(work: &mut String, pos: usize) -> bool {
     let Some(line) = work.get(start..end) else {
         return false;
     };
-    let blanked: String = line
-        .chars()
-        .map(|c| if matches!(c, '{' | '}') { c } else { ' ' })
-        .collect();
+    // braces that open and close on this line go too (`when a { b x1 }`);
+    // the others are kept, so the blocks around the line still close
+    let mut chars: Vec<char> = line.chars().collect();
+    let mut open = Vec::new();
+    let mut keep = vec![false; chars.len()];
+    for (i, &c) in chars.iter().enumerate() {
+        match c {
+            '{' => {
+                open.push(i);
+                keep[i] = true;
+            }
+            '}' => match open.pop() {
+                Some(o) => keep[o] = false,
+                None => keep[i] = true,
+            },
+            _ => {}
+        }
+    }
+    for (c, k) in chars.iter_mut().zip(&keep) {
+        if !k {
+            *c = ' ';
+        }
+    }
+    let blanked: String = chars.into_iter().collect();
     if blanked == line {
         return false;
     }
@@ -131,6 +151,10 @@ fn syntax_diag(file: FileId, text: &str, err: &pest::error::Error<Rule>) -> (usi
         d = d.help("a `{` block is not closed; add the missing `}`");
     } else if rest.starts_with('"') {
         d = d.help("strings are written on one line between double quotes");
+    } else if rest.starts_with("=>") {
+        d = d.help("a branch's arm is written `when CLASS { ... }`");
+    } else if rest.starts_with('=') {
+        d = d.help("attributes are written `key value`, without `=`: `layers 4`");
     }
     (start, d)
 }
@@ -145,6 +169,13 @@ fn token_len(rest: &str) -> usize {
             .map(|(i, _)| i)
             .unwrap_or(rest.len()),
         Some((_, c)) if c == '\n' || c == '\r' => 0,
+        // other languages' arrows and comparisons, shown whole
+        _ if ["=>", "->", "==", ":="]
+            .iter()
+            .any(|op| rest.starts_with(op)) =>
+        {
+            2
+        }
         Some((_, c)) => c.len_utf8(),
     }
 }
