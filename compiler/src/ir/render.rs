@@ -118,6 +118,11 @@ impl Panel {
     }
 }
 
+/// `n` and `what`, plural unless `n` is 1: "1 token", "3 real tokens".
+fn count(n: usize, what: &str) -> String {
+    format!("{n} {what}{}", if n == 1 { "" } else { "s" })
+}
+
 /// Every mask of one program as grids: the inference step masks (prefix
 /// rows included), then the two training grids. The text and the PNG
 /// renderings both draw these.
@@ -140,10 +145,10 @@ pub fn mask_panels(p: &Program) -> Vec<Panel> {
         let cols: Vec<usize> = s.prefix.iter().chain(&s.predicts).copied().collect();
         let np = s.prefix.len();
         let title = format!(
-            "inference step {k}: generate chunk {} ({} tokens) from a prefix of {} real tokens",
+            "inference step {k}: generate chunk {} ({}) from a prefix of {}",
             s.chunk,
-            s.predicts.len(),
-            s.prefix.len()
+            count(s.predicts.len(), "token"),
+            count(s.prefix.len(), "real token")
         );
         let attend = |r: usize, k: usize| {
             if r < np {
