@@ -44,8 +44,12 @@ pub struct TrainArgs {
     #[arg(long, default_value = "flex")]
     pub backend: String,
     /// Continue from the latest training state in `--out` (bit-for-bit).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "overwrite")]
     pub resume: bool,
+    /// Replace the training run already in `--out` (without it, or
+    /// `--resume`, a folder holding a run is refused).
+    #[arg(long)]
+    pub overwrite: bool,
     /// Gradients: `engine` runs the block stack's forward and backward on
     /// the CPU engine (the default on CPU backends), `burn` all of it
     /// through burn's autodiff (the default on wgpu).
@@ -234,6 +238,7 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
         checkpoint_every: args.checkpoint_every,
         out: PathBuf::from(&args.out),
         resume: args.resume,
+        overwrite: args.overwrite,
         time_limit: args
             .minutes
             .map(|m| Duration::from_secs_f64(m.max(0.0) * 60.0)),
@@ -268,10 +273,11 @@ fn train_run(
     device: &arpc_runtime::burn::prelude::Device,
 ) -> Result<arpc_runtime::train::RunSummary, String> {
     eprintln!(
-        "training `{}` on {}: {} steps of {} samples{}",
+        "training `{}` on {}: {} step{} of {} samples{}",
         ir.spec,
         data.display(),
         opts.steps,
+        if opts.steps == 1 { "" } else { "s" },
         opts.batch,
         opts.time_limit
             .map(|t| format!(" (at most {:.1} min)", t.as_secs_f64() / 60.0))
@@ -331,8 +337,17 @@ fn load(
 > {
     let device = arpc_runtime::device::by_name(backend).map_err(|e| e.to_string())?;
     let (policy, info) =
-        arpc_runtime::checkpoint::load_self_described(Path::new(checkpoint), &device)
-            .map_err(|e| format!("{checkpoint}: {e}"))?;
+        arpc_runtime::checkpoint::load_self_described(Path::new(checkpoint), &device).map_err(
+            |e| {
+                // the path once: most of the runtime's errors name it already
+                let e = e.to_string();
+                if e.contains(checkpoint) {
+                    e
+                } else {
+                    format!("{checkpoint}: {e}")
+                }
+            },
+        )?;
     let stats: BTreeMap<String, Stats> = serde_json::from_value(info.norm_stats).map_err(|e| {
         format!("{checkpoint}: the normalisation statistics in its metadata do not parse: {e}")
     })?;
@@ -742,6 +757,8 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
         checkpoint_every: 0,
         out: train_dir.clone(),
         resume: false,
+        // the demo replaces its own previous run (README says so)
+        overwrite: true,
         time_limit: Some(Duration::from_secs_f64(args.minutes.max(0.0) * 60.0)),
         backprop: arpc_runtime::Backprop::Engine,
     };

@@ -179,6 +179,7 @@ fn masks_png_is_written() {
 #[test]
 fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let out = std::env::temp_dir().join(format!("arpc-cli-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
     let out_s = out.to_string_lossy().into_owned();
     let data = "../shared/data/pusht/pusht_cchi_v7_replay.zarr";
     let (code, stdout, err) = arpc(&[
@@ -259,7 +260,25 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let (code, _, err) = arpc(&["eval", "tests/data/tiny_state.arpseq"]);
     assert_eq!(code, 1);
     assert!(err.contains("tiny_state.arpseq"), "{err}");
+    // a second run into the same folder is refused, naming the way out
+    let (code, _, err) = arpc(&[
+        "train",
+        "tests/data/tiny_state.arpseq",
+        "--data",
+        data,
+        "--out",
+        &out_s,
+        "--steps",
+        "1",
+    ]);
+    assert_eq!(code, 1);
+    assert!(err.contains("already holds a training run"), "{err}");
+    assert!(
+        err.contains("--resume") && err.contains("--overwrite"),
+        "{err}"
+    );
     // ALOHA's transformer encoder (`act`) is not built by the runtime yet
+    // (refused before the run in the folder is replaced)
     let (code, _, err) = arpc(&[
         "train",
         "specs/aloha.arpseq",
@@ -269,6 +288,7 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         &out_s,
         "--steps",
         "1",
+        "--overwrite",
     ]);
     assert_eq!(code, 1);
     assert!(
@@ -283,9 +303,14 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         "/nonexistent",
         "--out",
         &out_s,
+        "--overwrite",
     ]);
     assert_eq!(code, 1);
     assert!(err.contains("Diffusion Policy data site"), "{err}");
+    // neither failure touched the first run
+    let kept = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert_eq!(kept, metrics);
+    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[cfg(feature = "runtime")]

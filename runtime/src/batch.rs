@@ -607,8 +607,9 @@ impl Sampler {
                 }
                 _ => {
                     return Err(RuntimeError::Unsupported(format!(
-                        "segment of `{}` has no data binding",
-                        b.token
+                        "no dataset field feeds `{}`, so training has no values for it; \
+                         bind one in the sequence (`{} xN from data.FIELD`)",
+                        b.token, b.token
                     )));
                 }
             };

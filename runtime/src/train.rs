@@ -284,6 +284,10 @@ pub struct RunOptions {
     pub out: std::path::PathBuf,
     /// Continue from the latest training state in `out`.
     pub resume: bool,
+    /// Replace a training run already in `out` (its metrics, checkpoint and
+    /// training states); without it (and without `resume`) such a folder is
+    /// refused, so that no run is lost to a mistyped `--out`.
+    pub overwrite: bool,
     /// Stop after the step that passes this wall-clock budget (the
     /// checkpoint and training state are written as at the end).
     pub time_limit: Option<std::time::Duration>,
@@ -294,6 +298,17 @@ pub struct RunOptions {
 /// A per-step seed, so a resumed run draws what the uninterrupted one drew.
 fn step_seed(seed: u64, step: u64) -> u64 {
     seed ^ step.wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+}
+
+/// What a training run writes into its folder.
+const RUN_FILES: [&str; 3] = ["metrics.jsonl", "checkpoint.safetensors", "train_state"];
+
+/// The files of an earlier training run in `out`, if any.
+fn earlier_run(out: &std::path::Path) -> Vec<&'static str> {
+    RUN_FILES
+        .into_iter()
+        .filter(|f| out.join(f).symlink_metadata().is_ok())
+        .collect()
 }
 
 fn io(what: &str, e: impl std::fmt::Display) -> RuntimeError {
@@ -370,6 +385,11 @@ pub struct RunSummary {
 /// and the normalisation statistics; metrics go to `metrics.jsonl`, one line
 /// per step. `progress` is called after every step.
 ///
+/// A folder that already holds a run (`metrics.jsonl`,
+/// `checkpoint.safetensors` or `train_state/`) is refused unless the run
+/// resumes it or `overwrite` replaces it; nothing in `out` is touched
+/// before the spec, the data and a first batch have been read.
+///
 /// With `resume`, the run continues from the latest state in `out` and
 /// matches the uninterrupted run bit for bit: every step reseeds the
 /// device (dropout) and the batch sampler from `(seed, step)`. burn's device
@@ -383,6 +403,15 @@ pub fn run_on_replay(
     mut progress: impl FnMut(u64, &StepReport, f64),
 ) -> Result<RunSummary> {
     use std::io::Write;
+    let earlier = earlier_run(&opts.out);
+    if !opts.resume && !opts.overwrite && !earlier.is_empty() {
+        return Err(RuntimeError::Input(format!(
+            "{} already holds a training run ({}); continue it with `--resume`, \
+             write this one elsewhere with another `--out`, or replace it with `--overwrite`",
+            opts.out.display(),
+            earlier.join(", ")
+        )));
+    }
     for c in &ir.contexts {
         if !crate::batch::BUILT_ENCODERS.contains(&c.arch.as_str()) {
             return Err(RuntimeError::Unsupported(format!(
@@ -413,16 +442,17 @@ pub fn run_on_replay(
             data.display()
         )));
     }
-    std::fs::create_dir_all(&opts.out)
-        .map_err(|e| RuntimeError::Io(format!("cannot create {}: {e}", opts.out.display())))?;
-    let metrics_path = opts.out.join("metrics.jsonl");
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(opts.resume)
-        .write(true)
-        .truncate(!opts.resume)
-        .open(&metrics_path)
-        .map_err(|e| RuntimeError::Io(format!("cannot write {}: {e}", metrics_path.display())))?;
+    // a first batch, so that a binding the data cannot feed fails before
+    // the folder is touched (each step draws its own batch from its seed)
+    crate::batch::training_inputs(
+        &policy,
+        &sampler,
+        &plan,
+        0,
+        &anchors[..1],
+        &device,
+        &mut crate::sample::Rng::new(0),
+    )?;
     let stats = serde_json::to_value(&sampler.stats).unwrap_or(serde_json::Value::Null);
     let mut optim = optimizer(&ir.train)?;
     let mut ema = ir
@@ -466,6 +496,27 @@ pub fn run_on_replay(
             e.updates = state["ema_updates"].as_u64().unwrap_or(first_step);
         }
     }
+    std::fs::create_dir_all(&opts.out)
+        .map_err(|e| RuntimeError::Io(format!("cannot create {}: {e}", opts.out.display())))?;
+    if !opts.resume && opts.overwrite {
+        // the replaced run's states go, so a later `--resume` cannot pick
+        // one of them up; its metrics are truncated and its checkpoint
+        // replaced below
+        let states = opts.out.join("train_state");
+        if states.exists() {
+            std::fs::remove_dir_all(&states).map_err(|e| {
+                RuntimeError::Io(format!("cannot remove {}: {e}", states.display()))
+            })?;
+        }
+    }
+    let metrics_path = opts.out.join("metrics.jsonl");
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(opts.resume)
+        .write(true)
+        .truncate(!opts.resume)
+        .open(&metrics_path)
+        .map_err(|e| RuntimeError::Io(format!("cannot write {}: {e}", metrics_path.display())))?;
     let checkpoint = opts.out.join("checkpoint.safetensors");
     let save_now = |policy: &Policy, ema: &Option<Ema>| -> Result<()> {
         let to_save = match ema {

@@ -52,6 +52,8 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
     let data = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
     let dir = std::env::temp_dir().join(format!("arpc-resume-{}", std::process::id()));
+    // a folder left by an earlier run of this pid would hold runs already
+    let _ = std::fs::remove_dir_all(&dir);
     let opts = |out: &str, steps: u64, resume: bool| RunOptions {
         steps,
         batch: 4,
@@ -59,6 +61,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         checkpoint_every: 2,
         out: dir.join(out),
         resume,
+        overwrite: false,
         time_limit: None,
         backprop: Default::default(),
     };
@@ -99,4 +102,58 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
     )
     .unwrap_err();
     assert!(err.to_string().contains("another spec"), "{err}");
+
+    // a fresh run into a folder that holds one is refused, and the folder
+    // is left as it was (in this test, not one of its own: the device RNG)
+    let before = lines("whole");
+    let err = run_on_replay(&ir, &data, &opts("whole", 2, false), &device, |_, _, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("already holds a training run") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(lines("whole"), before);
+    // replacing it with a spec the data cannot feed (a field the replay
+    // buffer lacks) fails before touching it
+    let unbound = compile(
+        "tiny.arpseq",
+        &TINY
+            .replace(
+                "field action: [2]",
+                "field action: [2]\n    field velocity: [2]",
+            )
+            .replace("from data.action", "from data.velocity"),
+    );
+    let replace = |ir, steps| {
+        let o = RunOptions {
+            overwrite: true,
+            ..opts("whole", steps, false)
+        };
+        run_on_replay(ir, &data, &o, &device, |_, _, _| {})
+    };
+    let err = replace(&unbound, 2).unwrap_err().to_string();
+    assert!(err.contains("velocity"), "{err}");
+    assert_eq!(lines("whole"), before);
+    assert!(dir.join("whole/train_state/step-00000006").exists());
+    // with --overwrite a good run replaces it, earlier states included
+    replace(&ir, 2).unwrap();
+    assert_eq!(lines("whole").lines().count(), 2);
+    let states: Vec<_> = std::fs::read_dir(dir.join("whole/train_state"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with("step-"))
+        .collect();
+    assert_eq!(states, ["step-00000002"]);
+    // a fresh run that fails on its data creates no folder
+    let err = run_on_replay(
+        &unbound,
+        &data,
+        &opts("never", 2, false),
+        &device,
+        |_, _, _| {},
+    )
+    .unwrap_err();
+    assert!(!dir.join("never").exists(), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

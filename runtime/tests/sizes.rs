@@ -81,6 +81,7 @@ fn a_model_past_the_memory_is_refused_before_it_is_allocated() {
         checkpoint_every: 0,
         out: out.clone(),
         resume: false,
+        overwrite: false,
         time_limit: None,
         backprop: arpc_runtime::Backprop::Engine,
     };
