@@ -338,10 +338,20 @@ fn compile(
 }
 
 /// Writes beside the target, then renames: a kill never leaves half a file.
+/// An existing file keeps its permissions, and a symbolic link stays one:
+/// the file it points to is replaced.
 fn write_atomic(path: &str, bytes: &[u8]) -> Result<(), ExitCode> {
-    let tmp = format!("{path}.arpc-tmp");
+    let target = std::fs::canonicalize(path).unwrap_or_else(|_| path.into());
+    let mut tmp = target.clone().into_os_string();
+    tmp.push(".arpc-tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    let permissions = std::fs::metadata(&target).map(|m| m.permissions()).ok();
     std::fs::write(&tmp, bytes)
-        .and_then(|()| std::fs::rename(&tmp, path))
+        .and_then(|()| match permissions {
+            Some(p) => std::fs::set_permissions(&tmp, p),
+            None => Ok(()),
+        })
+        .and_then(|()| std::fs::rename(&tmp, &target))
         .map_err(|e| {
             eprintln!("error: cannot write `{path}`: {e}");
             let _ = std::fs::remove_file(&tmp);

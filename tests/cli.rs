@@ -89,6 +89,7 @@ fn missing_file_is_exit_2() {
 #[test]
 fn fmt_check_and_rewrite() {
     let dir = std::env::temp_dir().join(format!("arpc-fmt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::create_dir_all(&dir);
     let f = dir.join("messy.arpseq");
     let messy = "spec a {  token t:continuous[2]   head gmm(1) // keep me\n sequence { t x4 chunk 2 }\n model { layers 2; dim 32; heads 4 } }\n";
@@ -107,6 +108,22 @@ fn fmt_check_and_rewrite() {
     assert!(formatted.contains("// keep me"));
     let (code, _, _) = arpc(&["fmt", "--check", &path]);
     assert_eq!(code, 0, "formatting must be idempotent:\n{formatted}");
+    // through a symbolic link: the link stays, the file it points to is
+    // rewritten and keeps its permissions
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let _ = std::fs::write(&f, messy);
+        std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600)).unwrap();
+        let link = dir.join("link.arpseq");
+        std::os::unix::fs::symlink("messy.arpseq", &link).unwrap();
+        let (code, _, err) = arpc(&["fmt", &link.to_string_lossy()]);
+        assert_eq!(code, 0, "{err}");
+        assert!(link.symlink_metadata().unwrap().file_type().is_symlink());
+        assert_eq!(std::fs::read_to_string(&f).unwrap(), formatted);
+        let mode = std::fs::metadata(&f).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o600);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
