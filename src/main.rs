@@ -60,7 +60,7 @@ enum Emit {
 enum Command {
     /// Check specs and print every diagnostic (exit 1 on errors).
     Check {
-        /// Spec files.
+        /// Spec files, or folders of them.
         #[arg(required = true)]
         files: Vec<String>,
         /// Output format.
@@ -75,7 +75,7 @@ enum Command {
     },
     /// Rewrite specs in the canonical layout (comments kept).
     Fmt {
-        /// Spec files.
+        /// Spec files, or folders of them.
         #[arg(required = true)]
         files: Vec<String>,
         /// Do not write; exit 1 if a file is not formatted.
@@ -175,6 +175,45 @@ fn read(path: &str) -> Result<String, ExitCode> {
     })
 }
 
+/// The files named, each folder replaced by the `.arpseq` files under it
+/// (sorted; hidden entries skipped); `true` marks a file found in a folder.
+/// A folder that cannot be listed stays as named, for `read` to report.
+fn spec_files(args: &[String]) -> Vec<(String, bool)> {
+    fn walk(dir: &std::path::Path, depth: usize, out: &mut Vec<(String, bool)>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            out.push((dir.to_string_lossy().into_owned(), false));
+            return;
+        };
+        let mut paths: Vec<std::path::PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                !p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+            })
+            .collect();
+        paths.sort();
+        for p in paths {
+            if p.is_dir() {
+                // a bound against symbolic-link cycles
+                if depth < 32 {
+                    walk(&p, depth + 1, out);
+                }
+            } else if p.extension().is_some_and(|e| e == "arpseq") {
+                out.push((p.to_string_lossy().into_owned(), true));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for a in args {
+        if std::path::Path::new(a).is_dir() {
+            walk(std::path::Path::new(a), 0, &mut out);
+        } else {
+            out.push((a.clone(), false));
+        }
+    }
+    out
+}
+
 fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) -> ExitCode {
     let color = match color {
         Color::Always => true,
@@ -189,15 +228,34 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
     // an unreadable file is named and the others are still checked
     let mut unreadable = None;
     let mut json_items: Vec<serde_json::Value> = Vec::new();
-    for f in files {
-        let text = match read(f) {
-            Ok(t) => t,
-            Err(code) => {
-                unreadable = Some(code);
-                continue;
+    let mut results = Vec::new();
+    for (f, walked) in spec_files(files) {
+        match read(&f) {
+            Ok(text) => {
+                let checked = check_file(&f, &text, &FsLoader);
+                results.push((f, walked, checked));
             }
-        };
-        let checked = check_file(f, &text, &FsLoader);
+            Err(code) => unreadable = Some(code),
+        }
+    }
+    // a file found in a folder that another file includes is checked as
+    // part of it (alone, an included fragment holds no spec)
+    let canonical = |name: &str| std::fs::canonicalize(name).ok();
+    let included: std::collections::HashSet<std::path::PathBuf> = results
+        .iter()
+        .flat_map(|(_, _, c)| {
+            c.sources
+                .files()
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| *i != c.root.0 as usize)
+                .filter_map(|(_, src)| canonical(&src.name))
+        })
+        .collect();
+    for (f, walked, checked) in &results {
+        if *walked && canonical(f).is_some_and(|p| included.contains(&p)) {
+            continue;
+        }
         let errors = checked.diagnostics.iter().filter(|d| d.is_error()).count();
         let warnings = checked.diagnostics.len() - errors;
         failed |= errors > 0 || (deny_warnings && warnings > 0);
@@ -368,10 +426,16 @@ fn terminal_width() -> usize {
 
 fn fmt(files: &[String], check_only: bool) -> ExitCode {
     let mut status = ExitCode::SUCCESS;
-    for f in files {
+    // an unreadable file is named and the others are still formatted
+    let mut unreadable = None;
+    for (f, _) in spec_files(files) {
+        let f = &f;
         let text = match read(f) {
             Ok(t) => t,
-            Err(code) => return code,
+            Err(code) => {
+                unreadable = Some(code);
+                continue;
+            }
         };
         match arpc_compiler::fmt::format_source(&text) {
             Err(diags) => {
@@ -405,7 +469,7 @@ fn fmt(files: &[String], check_only: bool) -> ExitCode {
             }
         }
     }
-    status
+    unreadable.unwrap_or(status)
 }
 
 fn explain(code: Option<&str>, list: bool) -> ExitCode {

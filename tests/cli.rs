@@ -86,6 +86,47 @@ fn missing_file_is_exit_2() {
     );
 }
 
+/// A folder stands for the `.arpseq` files under it; a fragment another of
+/// them includes is checked as part of it, not alone.
+#[test]
+fn folders_are_walked() {
+    let (code, out, err) = arpc(&["check", "specs"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.is_empty() && err.is_empty(), "{out}{err}");
+    let (code, _, err) = arpc(&["fmt", "--check", "specs"]);
+    assert_eq!(code, 0, "{err}");
+    let dir = std::env::temp_dir().join(format!("arpc-walk-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("common")).unwrap();
+    std::fs::create_dir_all(dir.join(".hidden")).unwrap();
+    let good = "spec a {\n  include \"common/tok.arpseq\"\n  sequence { t x4 chunk 2 }\n  model { layers 2 dim 32 heads 4 }\n}\n";
+    std::fs::write(dir.join("a.arpseq"), good).unwrap();
+    std::fs::write(
+        dir.join("common/tok.arpseq"),
+        "token t: continuous[2]   head gmm(1)\n",
+    )
+    .unwrap();
+    std::fs::write(dir.join("b.arpseq"), good.replace("chunk 2", "chunk 3")).unwrap();
+    std::fs::write(dir.join(".hidden/c.arpseq"), "not a spec").unwrap();
+    std::fs::write(dir.join("notes.txt"), "not a spec").unwrap();
+    let d = dir.to_string_lossy().into_owned();
+    let (code, _, err) = arpc(&["check", "--color", "never", &d]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("b.arpseq: 1 error(s)"), "{err}");
+    assert!(
+        !err.contains("a.arpseq:") && !err.contains("tok.arpseq:"),
+        "{err}"
+    );
+    assert!(!err.contains("hidden") && !err.contains("notes"), "{err}");
+    // fmt formats every file found, fragments too
+    let (code, _, err) = arpc(&["fmt", &d]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("tok.arpseq"), "{err}");
+    let tok = std::fs::read_to_string(dir.join("common/tok.arpseq")).unwrap();
+    assert_eq!(tok, "token t: continuous[2] head gmm(1)\n");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn fmt_check_and_rewrite() {
     let dir = std::env::temp_dir().join(format!("arpc-fmt-{}", std::process::id()));
