@@ -179,6 +179,7 @@ proptest! {
             let ir = arpc_compiler::ir::lower(&spec);
             prop_assert!(ir.is_ok(), "{:?}", ir.err());
             let ir = ir.unwrap_or_else(|_| unreachable!());
+            prop_assert_eq!(ir.validate(), Ok(()));
             for p in &ir.programs {
                 prop_assert!(!p.train_masks.hat_star.intersects(&p.train_masks.hat_hat));
                 for s in p.steps.iter().filter(|s| s.action == "generate") {

@@ -573,7 +573,7 @@ fn step_mask(
 /// A difference means training and inference disagree (for instance a
 /// train-only token that training shows and inference lacks). Compared
 /// word by word over whole rows.
-fn check_step(
+pub(super) fn check_step(
     positions: &[PositionIr],
     prefix: &[usize],
     predicts: &[usize],

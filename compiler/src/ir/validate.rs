@@ -6,8 +6,13 @@
 //! is given, so that a tampered file is refused with the field named instead
 //! of panicking deep inside a forward pass.
 //!
-//! The masks' contents are not re-derived: a mask of the right shape with
-//! other bits changes what the policy attends to, not whether it runs.
+//! The masks' bits are held to the Chunking Causal Transformer's shape, not
+//! re-derived (the blocked directions that clear some of them are the
+//! spec's, not the IR's): real tokens attend causally, an empty token only
+//! to real tokens of earlier chunks and to empty tokens of its own chunk,
+//! and every decoding step's rows are the training rows of its tokens, so a
+//! mask edited to let a token see what it is to predict is refused (the KV
+//! cache's exactness rests on these too).
 
 use super::{Ir, Program, SCHEMA_VERSION};
 use crate::spec::{Embed, Head, MAX_SEQ_LEN, TokenKind};
@@ -241,12 +246,71 @@ impl Ir {
                 ));
             }
         }
+        self.masks(p)?;
         in_range("the teacher-forced inputs", &p.schedule.inputs)?;
         for l in &p.schedule.losses {
             if l.token >= self.tokens.len() {
                 return Err(format!("the loss `{}` has token type {}", l.key, l.token));
             }
             in_range(&format!("the loss `{}`", l.key), &l.targets)?;
+        }
+        Ok(())
+    }
+}
+
+impl Ir {
+    /// The masks' CCT shape (the module docs); shapes and indices are
+    /// already checked.
+    fn masks(&self, p: &Program) -> Result<(), String> {
+        let tm = &p.train_masks;
+        let chunk = |i: usize| p.positions.get(i).map_or(0, |q| q.chunk);
+        for i in 0..p.positions.len() {
+            for j in 0..p.positions.len() {
+                let (ci, cj) = (chunk(i), chunk(j));
+                let broken = if tm.star_star.get(i, j) && j > i {
+                    Some("star_star lets real position")
+                } else if tm.hat_star.get(i, j) && cj >= ci {
+                    Some("hat_star lets empty position")
+                } else if tm.hat_hat.get(i, j) && cj != ci {
+                    Some("hat_hat lets empty position")
+                } else {
+                    None
+                };
+                if let Some(what) = broken {
+                    return Err(format!(
+                        "the training mask {what} {i} (chunk {ci}) see position {j} (chunk {cj})"
+                    ));
+                }
+            }
+        }
+        for (s, step) in p.steps.iter().enumerate() {
+            if let Some(&q) = step.predicts.iter().find(|&&q| chunk(q) != step.chunk) {
+                return Err(format!(
+                    "step {s} produces chunk {} but names position {q} of chunk {}",
+                    step.chunk,
+                    chunk(q)
+                ));
+            }
+            let late = |&&k: &&usize| {
+                chunk(k) >= step.chunk || p.positions.get(k).is_some_and(|x| x.train_only)
+            };
+            if let Some(&k) = step.prefix.iter().find(late) {
+                return Err(format!(
+                    "step {s}'s prefix holds position {k}, which does not exist before chunk {}",
+                    step.chunk
+                ));
+            }
+            if step.action == "generate" {
+                super::lower::check_step(
+                    &p.positions,
+                    &step.prefix,
+                    &step.predicts,
+                    &step.mask,
+                    &tm.hat_star,
+                    &tm.hat_hat,
+                )
+                .map_err(|e| format!("step {s}: {e}"))?;
+            }
         }
         Ok(())
     }
@@ -310,6 +374,31 @@ mod tests {
                 "names position 40",
             ),
             (|ir| ir.tokens[2].dim = 5, "token 2 (`a`)"),
+            (
+                |ir| ir.programs[0].train_masks.star_star.set(3, 4, true),
+                "star_star lets real position 3 (chunk 3) see position 4 (chunk 3)",
+            ),
+            (
+                |ir| ir.programs[0].train_masks.hat_star.set(4, 5, true),
+                "hat_star lets empty position 4 (chunk 3) see position 5 (chunk 3)",
+            ),
+            (
+                |ir| ir.programs[0].train_masks.hat_hat.set(4, 8, true),
+                "hat_hat lets empty position 4 (chunk 3) see position 8 (chunk 4)",
+            ),
+            // a step's row that training does not match
+            (
+                |ir| ir.programs[0].steps[3].mask.set(0, 1, false),
+                "step 3: position 3 sees position 1 in training but not at inference",
+            ),
+            (
+                |ir| ir.programs[0].steps[3].predicts[0] = 7,
+                "step 3 produces chunk 3 but names position 7 of chunk 4",
+            ),
+            (
+                |ir| ir.programs[0].steps[3].prefix[2] = 3,
+                "step 3's prefix holds position 3",
+            ),
             (
                 |ir| {
                     if let Some(h) = &mut ir.tokens[2].head {
