@@ -330,11 +330,8 @@ fn compile(
     match emit {
         Some(Emit::Layout) => print!("{}", render::layout_text(&ir)),
         Some(Emit::Cost) => print!("{}", render::cost_text(&ir)),
-        Some(Emit::Heads) => println!("{}", part(serde_json::to_string_pretty(&ir.tokens))),
-        Some(Emit::Schedule) => {
-            let s: Vec<_> = ir.programs.iter().map(|p| (&p.name, &p.schedule)).collect();
-            println!("{}", part(serde_json::to_string_pretty(&s)));
-        }
+        Some(Emit::Heads) => print!("{}", render::heads_text(&ir)),
+        Some(Emit::Schedule) => print!("{}", render::schedule_text(&ir)),
         Some(Emit::Masks) => {
             let progs: Vec<_> = ir
                 .programs

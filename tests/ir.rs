@@ -392,7 +392,7 @@ fn every_spec_follows_the_reference_mask_rules() {
 }
 
 #[test]
-fn snapshots_of_layouts_masks_and_costs() {
+fn snapshots_of_layouts_costs_heads_schedules_and_masks() {
     for f in common::files("specs", "arpseq") {
         let c = common::check_path(&common::rel(&f));
         let Some(spec) = c.spec else { unreachable!() };
@@ -404,6 +404,10 @@ fn snapshots_of_layouts_masks_and_costs() {
         let mut text = render::layout_text(&ir);
         text.push('\n');
         text.push_str(&render::cost_text(&ir));
+        text.push('\n');
+        text.push_str(&render::heads_text(&ir));
+        text.push('\n');
+        text.push_str(&render::schedule_text(&ir));
         for p in &ir.programs {
             text.push('\n');
             text.push_str(&render::masks_text(p));
@@ -429,4 +433,34 @@ fn flat_gains_most_from_interleaving() {
     let paper = (n * (n + 1.0) * (2.0 * n + 1.0) / 6.0) / (2.0 * n * n + n);
     assert!((flat - paper).abs() < 1e-9, "{flat} vs {paper}");
     assert!(flat > ratio("pusht") && flat > ratio("aloha_paper"));
+}
+
+/// The IR's texts write kinds, embeddings, heads and derivations as a spec
+/// does: each shipped spec holds what its rendering says.
+#[test]
+fn renderings_write_spec_syntax() {
+    for f in common::files("specs", "arpseq") {
+        let c = common::check_path(&common::rel(&f));
+        let text: String = c.sources.files().iter().map(|s| &*s.text).collect();
+        let Some(spec) = c.spec else { unreachable!() };
+        let Ok(ir) = lower(&spec) else { unreachable!() };
+        for t in &ir.tokens {
+            for written in [t.kind.to_string(), format!("embed {}", t.embed.kind)]
+                .into_iter()
+                .chain(t.head.as_ref().map(|h| format!("head {}", h.kind)))
+            {
+                assert!(text.contains(&written), "{}: `{written}`", f.display());
+            }
+        }
+        for p in &ir.programs {
+            for b in &p.schedule.bindings {
+                let Some(src) = &b.source else { continue };
+                let mut from = format!("from {src}");
+                for op in &b.ops {
+                    from.push_str(&format!(" |> {op}"));
+                }
+                assert!(text.contains(&from), "{}: `{from}`", f.display());
+            }
+        }
+    }
 }

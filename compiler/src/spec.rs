@@ -720,3 +720,183 @@ pub enum LossReduction {
     /// Mean of the per-type terms (ALOHA).
     Mean,
 }
+
+/// `a, b, c` of the items' `Display`.
+fn joined<T: std::fmt::Display>(items: &[T]) -> String {
+    items
+        .iter()
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// A number as a spec writes it: whole numbers without a fraction.
+fn num(v: f64) -> String {
+    if v.fract() == 0.0 && v.abs() < 1e15 {
+        format!("{}", v as i64)
+    } else {
+        format!("{v}")
+    }
+}
+
+/// As a spec writes it: `continuous[2]`, `discrete[reach, lift]`, `pixel[96, 96]`.
+impl std::fmt::Display for TokenKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TokenKind::Discrete { names: Some(n), .. } => write!(f, "discrete[{}]", n.join(", ")),
+            TokenKind::Discrete { classes, .. } => write!(f, "discrete[{classes}]"),
+            TokenKind::Bins { dim, bins, ranges } => {
+                let same = |v: &[u64]| v.windows(2).all(|w| w[0] == w[1]);
+                write!(f, "bins[{dim}] count ")?;
+                if same(bins) {
+                    write!(f, "{}", bins.first().copied().unwrap_or(0))?;
+                } else {
+                    write!(f, "[{}]", joined(bins))?;
+                }
+                let rs: Vec<String> = ranges
+                    .iter()
+                    .map(|(lo, hi)| format!("{}..{}", num(*lo), num(*hi)))
+                    .collect();
+                if rs.windows(2).all(|w| w[0] == w[1]) {
+                    write!(f, " range {}", rs.first().cloned().unwrap_or_default())
+                } else {
+                    write!(f, " range [{}]", rs.join(", "))
+                }
+            }
+            TokenKind::Continuous { dim, range } => {
+                write!(f, "continuous[{dim}]")?;
+                match range {
+                    Some((lo, hi)) => write!(f, " range {}..{}", num(*lo), num(*hi)),
+                    None => Ok(()),
+                }
+            }
+            TokenKind::Pixel { width, height } => write!(f, "pixel[{width}, {height}]"),
+        }
+    }
+}
+
+/// As a spec writes it after `embed`.
+impl std::fmt::Display for Embed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Embed::Linear => write!(f, "linear"),
+            Embed::Table => write!(f, "table"),
+            Embed::TableFrom { context } => write!(f, "table(from {context})"),
+            Embed::Sincos1d => write!(f, "sincos1d"),
+            Embed::Sincos2d => write!(f, "sincos2d"),
+            Embed::Grid { map, stride } => write!(f, "grid(map {map}, stride {stride})"),
+            Embed::Zero => write!(f, "zero"),
+            Embed::Binned { bins } => write!(f, "binned({bins})"),
+        }
+    }
+}
+
+/// As a spec writes it after `head`.
+impl std::fmt::Display for Head {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Head::Gmm {
+                components,
+                low_var_eval,
+            } => {
+                write!(f, "gmm({components}")?;
+                if *low_var_eval {
+                    write!(f, ", low_var_eval")?;
+                }
+                write!(f, ")")
+            }
+            Head::Classes => write!(f, "classes"),
+            Head::Heatmap {
+                map,
+                up,
+                sigma,
+                corr_dim,
+                hidden_mult,
+            } => {
+                let map = match map {
+                    FeatureMap::Learned {
+                        channels,
+                        height,
+                        width,
+                    } => format!("learned[{channels}, {height}, {width}]"),
+                    FeatureMap::Context { name, .. } => name.clone(),
+                };
+                write!(f, "heatmap(map {map}, up {up}, sigma {}", num(*sigma))?;
+                if *corr_dim > 0 {
+                    write!(f, ", corr {corr_dim}")?;
+                }
+                if *hidden_mult != 2.0 {
+                    write!(f, ", hidden {}", num(*hidden_mult))?;
+                }
+                write!(f, ")")
+            }
+        }
+    }
+}
+
+/// As a spec writes it after `from`: `data.action`, `obs.agent_pos`, `index`.
+impl std::fmt::Display for Source {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Source::Data(n) => write!(f, "data.{n}"),
+            Source::Obs(n) => write!(f, "obs.{n}"),
+            Source::Index => write!(f, "index"),
+        }
+    }
+}
+
+/// As a spec writes it after `|>`.
+impl std::fmt::Display for DataOp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DataOp::Window { n, start: 0 } => write!(f, "window({n})"),
+            DataOp::Window { n, start } => write!(f, "window({n}, start {start})"),
+            DataOp::History { n } => write!(f, "history({n})"),
+            DataOp::Resample { n } => write!(f, "resample({n})"),
+            DataOp::Reverse => write!(f, "reverse"),
+            DataOp::Pixels { width, height } => write!(f, "pixels({width}, {height})"),
+            DataOp::Slice { start, end } => write!(f, "slice({start}..{end})"),
+            DataOp::Select { index } => write!(f, "select({index})"),
+            DataOp::Flatten => write!(f, "flatten"),
+            DataOp::Discretise { bins, lo, hi } => {
+                write!(f, "discretise({bins}, {}..{})", num(*lo), num(*hi))
+            }
+            DataOp::Project {
+                robot,
+                arm,
+                cameras,
+            } => {
+                let mut args = Vec::new();
+                if let Some(r) = robot {
+                    args.push(format!("robot {r}"));
+                }
+                if let Some(a) = arm {
+                    args.push(format!("arm {a}"));
+                }
+                match cameras.as_slice() {
+                    [one] => args.push(format!("camera {one}")),
+                    many => args.push(format!("camera [{}]", many.join(", "))),
+                }
+                write!(f, "project({})", args.join(", "))
+            }
+            DataOp::Normalize { mode: Norm::MinMax } => write!(f, "minmax"),
+            DataOp::Normalize {
+                mode: Norm::MeanStd,
+            } => write!(f, "meanstd"),
+            DataOp::Normalize { mode: Norm::None } => write!(f, "none"),
+            DataOp::PixelCoords { width, height } => write!(f, "pixel_coords({width}, {height})"),
+            DataOp::Euler => write!(f, "euler"),
+        }
+    }
+}
+
+/// As a spec writes it after `norm`.
+impl std::fmt::Display for Norm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Norm::None => "none",
+            Norm::MinMax => "minmax",
+            Norm::MeanStd => "meanstd",
+        })
+    }
+}

@@ -1,4 +1,5 @@
-//! Text renderings of the IR for people: layouts and attention masks.
+//! Text renderings of the IR for people: layouts, attention masks, heads,
+//! schedules and costs.
 //!
 //! Grids put queries on rows and keys on columns; `|` separates chunks;
 //! `#` may attend, `.` may not. In the training grid of empty-token queries,
@@ -270,6 +271,124 @@ pub fn cost_text(ir: &Ir) -> String {
             c.mac_ratio,
             c.decoding_steps
         );
+    }
+    out
+}
+
+/// Each token type: its kind, embedding and head with their sizes, and the
+/// loss it trains with.
+pub fn heads_text(ir: &Ir) -> String {
+    let mut out = String::new();
+    for t in &ir.tokens {
+        let role = if t.control { "control " } else { "" };
+        let norm = match t.norm {
+            crate::spec::Norm::None => String::new(),
+            n => format!(" norm {n}"),
+        };
+        let _ = writeln!(out, "{} (type {}): {role}{}{norm}", t.name, t.id, t.kind);
+        let e = &t.embed;
+        let _ = write!(out, "  embed {}: {} -> {}", e.kind, e.in_dim, e.out_dim);
+        if !e.table_sizes.is_empty() {
+            let sizes: Vec<String> = e.table_sizes.iter().map(ToString::to_string).collect();
+            let _ = write!(out, " (table rows {})", sizes.join(", "));
+        }
+        let _ = writeln!(out);
+        match &t.head {
+            None => {
+                let _ = writeln!(out, "  no head (conditioning only)");
+            }
+            Some(h) => {
+                let _ = write!(out, "  head  {}: {} -> {}", h.kind, h.in_dim, h.out_dim);
+                match (&h.map, &h.image) {
+                    (Some([c, mh, mw]), Some([ih, iw])) => {
+                        let _ = write!(
+                            out,
+                            " logits ({iw} x {ih} pixels from a [{c}, {mh}, {mw}] map; upsampler hidden {}, {} weight channels)",
+                            h.hidden, h.mask_channels
+                        );
+                    }
+                    _ if !h.class_sizes.is_empty() => {
+                        let sizes: Vec<String> =
+                            h.class_sizes.iter().map(ToString::to_string).collect();
+                        let _ = write!(out, " (classes per dimension {})", sizes.join(", "));
+                    }
+                    _ => {}
+                }
+                let _ = writeln!(out, "\n  loss  {}", h.loss);
+            }
+        }
+    }
+    out
+}
+
+/// Positions as short runs: `0-21`, `2-5, 9`.
+fn runs(idx: &[usize]) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    let mut i = 0;
+    while let Some(&start) = idx.get(i) {
+        let mut end = start;
+        while idx.get(i + 1) == Some(&(end + 1)) {
+            end += 1;
+            i += 1;
+        }
+        parts.push(if end == start {
+            format!("{start}")
+        } else {
+            format!("{start}-{end}")
+        });
+        i += 1;
+    }
+    if parts.is_empty() {
+        "none".into()
+    } else {
+        parts.join(", ")
+    }
+}
+
+/// Each program's teacher forcing, loss terms and data bindings.
+pub fn schedule_text(ir: &Ir) -> String {
+    let mut out = String::new();
+    for p in &ir.programs {
+        let s = &p.schedule;
+        let _ = writeln!(
+            out,
+            "program {}: loss terms combined by {}",
+            p.name, s.reduction
+        );
+        let _ = writeln!(
+            out,
+            "  teacher-forced inputs: positions {}",
+            runs(&s.inputs)
+        );
+        for l in &s.losses {
+            let _ = writeln!(
+                out,
+                "  loss {:<28} positions {} ({}), averaged over {}{}",
+                l.key,
+                runs(&l.targets),
+                l.targets.len(),
+                l.average,
+                if l.padded {
+                    "; targets past an episode's end masked"
+                } else {
+                    ""
+                }
+            );
+        }
+        for b in &s.bindings {
+            let mut from = match &b.source {
+                Some(src) => src.to_string(),
+                None => "(no binding)".into(),
+            };
+            for op in &b.ops {
+                let _ = write!(from, " |> {op}");
+            }
+            let _ = writeln!(
+                out,
+                "  segment {:<3} {:<14} from {from}",
+                b.segment, b.token
+            );
+        }
     }
     out
 }
