@@ -240,18 +240,16 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let _ = std::fs::remove_dir_all(&out);
     let out_s = out.to_string_lossy().into_owned();
     let data = "../shared/data/pusht/pusht_cchi_v7_replay.zarr";
-    let (code, stdout, err) = arpc(&[
-        "train",
+    // `arpc train SPEC --data DATA --out OUT` and the rest
+    let train = |spec: &str, data: &str, rest: &[&str]| {
+        let head = ["train", spec, "--data", data, "--out", &out_s];
+        arpc(&[&head[..], rest].concat())
+    };
+    let (code, stdout, err) = train(
         "tests/data/tiny_state.arpseq",
-        "--data",
         data,
-        "--out",
-        &out_s,
-        "--steps",
-        "2",
-        "--batch",
-        "2",
-    ]);
+        &["--steps", "2", "--batch", "2"],
+    );
     assert_eq!(code, 0, "{err}");
     assert!(stdout.contains("trained 2 steps"), "{stdout}");
     assert!(err.contains("step      2/2"), "progress on stderr: {err}");
@@ -319,16 +317,7 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     assert_eq!(code, 1);
     assert!(err.contains("tiny_state.arpseq"), "{err}");
     // a second run into the same folder is refused, naming the way out
-    let (code, _, err) = arpc(&[
-        "train",
-        "tests/data/tiny_state.arpseq",
-        "--data",
-        data,
-        "--out",
-        &out_s,
-        "--steps",
-        "1",
-    ]);
+    let (code, _, err) = train("tests/data/tiny_state.arpseq", data, &["--steps", "1"]);
     assert_eq!(code, 1);
     assert!(err.contains("already holds a training run"), "{err}");
     assert!(
@@ -337,32 +326,18 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     );
     // ALOHA's transformer encoder (`act`) is not built by the runtime yet
     // (refused before the run in the folder is replaced)
-    let (code, _, err) = arpc(&[
-        "train",
-        "specs/aloha.arpseq",
-        "--data",
-        data,
-        "--out",
-        &out_s,
-        "--steps",
-        "1",
-        "--overwrite",
-    ]);
+    let (code, _, err) = train("specs/aloha.arpseq", data, &["--steps", "1", "--overwrite"]);
     assert_eq!(code, 1);
     assert!(
         err.contains("(act) is not built by the runtime yet"),
         "{err}"
     );
     // a missing dataset says where to get it
-    let (code, _, err) = arpc(&[
-        "train",
+    let (code, _, err) = train(
         "tests/data/tiny_state.arpseq",
-        "--data",
         "/nonexistent",
-        "--out",
-        &out_s,
-        "--overwrite",
-    ]);
+        &["--overwrite"],
+    );
     assert_eq!(code, 1);
     assert!(err.contains("Diffusion Policy data site"), "{err}");
     // neither failure touched the first run
