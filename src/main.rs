@@ -169,7 +169,7 @@ fn main() -> ExitCode {
 }
 
 fn read(path: &str) -> Result<String, ExitCode> {
-    std::fs::read_to_string(path).map_err(|e| {
+    arpc_compiler::read_spec_text(std::path::Path::new(path)).map_err(|e| {
         eprintln!("error: cannot read `{path}`: {e}");
         ExitCode::from(2)
     })

@@ -84,6 +84,19 @@ fn missing_file_is_exit_2() {
         err.contains("cannot read") && err.contains("ARP1101"),
         "{err}"
     );
+    // a file that is not text, or endless, is refused, not read to the end
+    let bin = std::env::temp_dir().join(format!("arpc-bin-{}.arpseq", std::process::id()));
+    std::fs::write(&bin, [b's', b'p', 0xff, 0xfe]).unwrap();
+    let (code, _, err) = arpc(&["check", &bin.to_string_lossy()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("not UTF-8 text (byte 2"), "{err}");
+    let _ = std::fs::remove_file(&bin);
+    #[cfg(target_os = "linux")]
+    {
+        let (code, _, err) = arpc(&["check", "/dev/zero"]);
+        assert_eq!(code, 2);
+        assert!(err.contains("more than 16 MiB"), "{err}");
+    }
 }
 
 /// A folder stands for the `.arpseq` files under it; a fragment another of

@@ -23,7 +23,9 @@ pub mod source;
 pub mod spec;
 pub mod syntax;
 
-pub use sema::{Checked, FileLoader, FsLoader, check_file, check_source};
+pub use sema::{
+    Checked, FileLoader, FsLoader, MAX_SPEC_BYTES, check_file, check_source, read_spec_text,
+};
 
 /// Reads, checks and lowers a spec file (includes resolved on disk). The
 /// error is every error diagnostic's message, or the lowering errors, one per

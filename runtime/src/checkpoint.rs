@@ -87,10 +87,22 @@ fn header(
     }
 }
 
+/// A checkpoint's bytes: a regular file only (a device or a pipe, such as
+/// `/dev/zero`, would be read until the memory runs out).
+fn file_bytes(path: &Path) -> Result<Vec<u8>> {
+    let cannot = |e: &dyn std::fmt::Display| {
+        RuntimeError::Io(format!("cannot read {}: {e}", path.display()))
+    };
+    let meta = std::fs::metadata(path).map_err(|e| cannot(&e))?;
+    if !meta.is_file() {
+        return Err(cannot(&"not a regular file"));
+    }
+    std::fs::read(path).map_err(|e| cannot(&e))
+}
+
 /// Reads a safetensors file.
 pub fn read_safetensors(path: &Path) -> Result<SafetensorsFile> {
-    let bytes = std::fs::read(path)
-        .map_err(|e| RuntimeError::Io(format!("cannot read {}: {e}", path.display())))?;
+    let bytes = file_bytes(path)?;
     let (h, start) = header(&bytes, path)?;
     let mut out = SafetensorsFile::default();
     for (name, v) in h {
@@ -276,8 +288,7 @@ pub struct CheckpointInfo {
 
 /// Reads a checkpoint's metadata (no weights).
 pub fn info(path: &Path) -> Result<CheckpointInfo> {
-    let bytes = std::fs::read(path)
-        .map_err(|e| RuntimeError::Io(format!("cannot read {}: {e}", path.display())))?;
+    let bytes = file_bytes(path)?;
     let (h, _) = header(&bytes, path)?;
     let meta = h
         .get("__metadata__")

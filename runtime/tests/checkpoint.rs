@@ -139,6 +139,17 @@ fn corrupt_and_foreign_files_are_refused() {
             .to_string()
             .contains("cannot read")
     );
+    // a folder or a device is not read (`/dev/zero` would never end)
+    let dir = path.parent().unwrap().to_path_buf();
+    let err = load(&ir, &dir, &device).unwrap_err().to_string();
+    assert!(err.contains("not a regular file"), "{err}");
+    #[cfg(target_os = "linux")]
+    {
+        let err = load(&ir, std::path::Path::new("/dev/zero"), &device)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("not a regular file"), "{err}");
+    }
     // a reference state_dict has no arpc metadata
     let fx = Fixture::all().into_iter().next().unwrap();
     let err = load(&ir, &fx.weights, &device).unwrap_err().to_string();

@@ -61,10 +61,35 @@ impl FileLoader for FsLoader {
             .unwrap_or_default();
         let full = base.join(path);
         let name = full.to_string_lossy().into_owned();
-        std::fs::read_to_string(&full)
-            .map(|t| (name, t))
-            .map_err(|e| e.to_string())
+        read_spec_text(&full).map(|t| (name, t))
     }
+}
+
+/// The most bytes a spec file may hold. Specs are text of a few kilobytes;
+/// the bound keeps an include of `/dev/zero` or of a huge file from reading
+/// until the memory runs out.
+pub const MAX_SPEC_BYTES: u64 = 16 << 20;
+
+/// A spec file's text: at most [`MAX_SPEC_BYTES`] of UTF-8, or why not.
+pub fn read_spec_text(path: &Path) -> Result<String, String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let mut bytes = Vec::new();
+    file.take(MAX_SPEC_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| e.to_string())?;
+    if bytes.len() as u64 > MAX_SPEC_BYTES {
+        return Err(format!(
+            "it holds more than {} MiB, far more than a spec",
+            MAX_SPEC_BYTES >> 20
+        ));
+    }
+    String::from_utf8(bytes).map_err(|e| {
+        format!(
+            "it is not UTF-8 text (byte {} is not)",
+            e.utf8_error().valid_up_to()
+        )
+    })
 }
 
 struct NoIncludes;
