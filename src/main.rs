@@ -488,6 +488,12 @@ fn explain(code: Option<&str>, list: bool) -> ExitCode {
             ExitCode::SUCCESS
         }
         None => {
+            // names only: a mistyped number is as near to several codes
+            let near = arpc_compiler::diagnostics::suggest(text, CODES.iter().map(|c| c.name));
+            if let Some(n) = near {
+                eprintln!("error: `{text}` is not a diagnostic code or name; did you mean `{n}`?");
+                return ExitCode::from(2);
+            }
             eprintln!(
                 "error: `{text}` is not a diagnostic code or name; `arpc explain --list` lists them"
             );

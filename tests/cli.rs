@@ -194,6 +194,13 @@ fn explain_prints_pages() {
     let (code, list, _) = arpc(&["explain", "--list"]);
     assert_eq!(code, 0);
     assert!(list.lines().count() >= 36 && out.is_empty());
+    // a mistyped name gets the nearest one
+    let (code, _, err) = arpc(&["explain", "chunk-does-not-dvide"]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("did you mean `chunk-does-not-divide`?"),
+        "{err}"
+    );
 }
 
 #[test]
