@@ -584,6 +584,9 @@ impl B<'_> {
                 "write `on OBSERVATION` or `on [A, B]`",
             ),
         }
+        // a half-written output still reads the rest of the statement, then
+        // leaves the encoder out (its uses are not reported again)
+        let mut broken = false;
         let tokens = match (attrs.value("tokens"), attrs.value("dim")) {
             (Some(t), Some(d)) => Some((self.v().pos(t, "`tokens`")?, self.v().pos(d, "`dim`")?)),
             (Some(t), None) => {
@@ -592,6 +595,7 @@ impl B<'_> {
                     "`dim` for the encoder's tokens",
                     "write `tokens N dim D`",
                 );
+                broken = true;
                 None
             }
             (None, Some(d)) => {
@@ -600,6 +604,7 @@ impl B<'_> {
                     "`tokens` for the encoder's width",
                     "write `tokens N dim D`",
                 );
+                broken = true;
                 None
             }
             (None, None) => None,
@@ -616,11 +621,15 @@ impl B<'_> {
                         )
                         .label("expected three sizes"),
                     );
+                    broken = true;
                     None
                 }
             },
             None => None,
         };
+        if broken {
+            return None;
+        }
         if tokens.is_none()
             && map.is_none()
             && attrs.value("tokens").is_none()

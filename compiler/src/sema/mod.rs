@@ -344,6 +344,16 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
         }
         checks::check(spec, &layouts, &unread, &mut diags);
         lints::lint(spec, &layouts, &mut lint_diags);
+        // what reads a name may be a declaration that did not read: no
+        // "unused" warnings then, only the errors that say why
+        if !unread.is_empty() {
+            lint_diags.retain(|d| {
+                !matches!(
+                    d.code,
+                    Code::UnusedToken | Code::UnusedObservation | Code::UnusedEncoder
+                )
+            });
+        }
     }
     // Lints the spec allows are dropped.
     if let Some(spec) = &spec {
