@@ -90,3 +90,51 @@ fn every_code_has_a_ui_test() {
         .collect();
     assert!(missing.is_empty(), "codes without a UI test: {missing:?}");
 }
+
+/// One typo, one diagnostic: every word of two shipped specs (outside
+/// comments) misspelt in turn, by a letter added at its end, gives at most
+/// one error. A misspelt declaration's uses, a misspelt key's "missing"
+/// value, a misspelt derivation's shape errors would each be a second.
+#[test]
+fn one_typo_gives_at_most_one_error() {
+    for path in ["specs/pusht.arpseq", "specs/aloha_paper.arpseq"] {
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        let mut words = Vec::new();
+        for (l0, line) in text.split_inclusive('\n').scan(0, |at, l| {
+            let start = *at;
+            *at += l.len();
+            Some((start, l))
+        }) {
+            let code = line.split("//").next().unwrap_or("");
+            // the byte after each word (a name: a letter or `_`, then more)
+            let mut in_word = false;
+            for (i, c) in code.char_indices().chain([(code.len(), ' ')]) {
+                let word_char = c.is_ascii_alphanumeric() || c == '_';
+                if in_word && !word_char {
+                    words.push(l0 + i);
+                }
+                in_word = if in_word {
+                    word_char
+                } else {
+                    word_char && !c.is_ascii_digit()
+                };
+            }
+        }
+        assert!(words.len() > 80, "{path}: {} words", words.len());
+        for end in words {
+            let mutated = format!("{}q{}", &text[..end], &text[end..]);
+            let checked = arpc_compiler::check_file(path, &mutated, &arpc_compiler::FsLoader);
+            let errors: Vec<String> = checked
+                .diagnostics
+                .iter()
+                .filter(|d| d.is_error())
+                .map(|d| d.message.clone())
+                .collect();
+            let line = text[..end].lines().count();
+            assert!(
+                errors.len() <= 1,
+                "{path}:{line}: a `q` after byte {end} gives {errors:?}"
+            );
+        }
+    }
+}

@@ -142,19 +142,32 @@ pub fn suggest<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) ->
     best.map(|(_, c)| c)
 }
 
+/// Edits between `a` and `b`: insertions, deletions, substitutions and
+/// swaps of two neighbouring characters (`feild` is one edit from `field`),
+/// the optimal-string-alignment distance.
 fn edit_distance(a: &str, b: &str) -> usize {
     let a: Vec<char> = a.chars().collect();
     let b: Vec<char> = b.chars().collect();
-    let mut prev: Vec<usize> = (0..=b.len()).collect();
-    for (i, ca) in a.iter().enumerate() {
-        let mut cur = vec![i + 1; b.len() + 1];
-        for (j, cb) in b.iter().enumerate() {
-            let sub = prev[j] + usize::from(ca != cb);
-            cur[j + 1] = sub.min(prev[j + 1] + 1).min(cur[j] + 1);
+    let w = b.len() + 1;
+    // row k of the distance matrix is kept at rows[k % 3]
+    let mut rows = vec![vec![0usize; w]; 3];
+    rows[0] = (0..w).collect();
+    for i in 1..=a.len() {
+        let (r2, r1) = (rows[(i + 1) % 3].clone(), rows[(i + 2) % 3].clone());
+        let cur = &mut rows[i % 3];
+        cur[0] = i;
+        for j in 1..w {
+            let same = a[i - 1] == b[j - 1];
+            let mut d = (r1[j - 1] + usize::from(!same))
+                .min(r1[j] + 1)
+                .min(cur[j - 1] + 1);
+            if i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1] {
+                d = d.min(r2[j - 2] + 1);
+            }
+            cur[j] = d;
         }
-        prev = cur;
     }
-    prev[b.len()]
+    rows[a.len() % 3][b.len()]
 }
 
 #[cfg(test)]
@@ -166,5 +179,12 @@ mod tests {
         assert_eq!(suggest("chunck", ["chunk", "execute"]), Some("chunk"));
         assert_eq!(suggest("pln", ["plan", "pos"]), Some("plan"));
         assert_eq!(suggest("zzzzzz", ["plan", "pos"]), None);
+        // a swap of neighbours is one edit
+        assert_eq!(suggest("feild", ["field"]), Some("field"));
+        assert_eq!(suggest("haed", ["head", "embed"]), Some("head"));
+        assert_eq!(edit_distance("ab", "ba"), 1);
+        assert_eq!(edit_distance("kitten", "sitting"), 3);
+        assert_eq!(edit_distance("", "abc"), 3);
+        assert_eq!(edit_distance("abc", ""), 3);
     }
 }

@@ -92,6 +92,15 @@ impl Schema {
             let found = word.and_then(|w| self.lookup(w));
             let Some((key, arity)) = found else {
                 diags.push(self.unknown(t));
+                // A misspelt key near one of the schema's, which the item
+                // lacks, is read as that key (quietly: its diagnostic is
+                // given), so that the item's other checks see what was meant
+                // and one typo gives one diagnostic.
+                if let Some((attr, key, used)) = self.recover(t, terms.get(i), &out, terms) {
+                    i += used;
+                    out.items.push((key, attr));
+                    continue;
+                }
                 // A misspelt key usually has its value after it: skip that too,
                 // so one typo gives one diagnostic.
                 if t.as_ident().is_some()
@@ -181,6 +190,70 @@ impl Schema {
             out.items.push((key, attr));
         }
         out
+    }
+
+    /// The attribute an unknown term `t` (then `next`) stands for, read as
+    /// the nearest key when the item does not give that key elsewhere, with
+    /// how many terms after `t` it takes; `None` when nothing fits.
+    fn recover<'a>(
+        &self,
+        t: &'a Term,
+        next: Option<&'a Term>,
+        out: &Attrs<'a>,
+        terms: &'a [Term],
+    ) -> Option<(Attr<'a>, &'static str, usize)> {
+        let word = t.head_word()?;
+        let near = crate::diagnostics::suggest(word, self.keys.iter().map(|(k, _)| *k))?;
+        let (key, arity) = self.lookup(near)?;
+        // given elsewhere in the item (the value `next` may repeat the key's
+        // word, as `ema ema(...)` does)
+        let elsewhere = terms.iter().any(|x| {
+            x.head_word() == Some(key)
+                && !next.is_some_and(|n| std::ptr::eq(n, x) && arity == Arity::One)
+        });
+        if out.has(key) || elsewhere {
+            return None;
+        }
+        let whole = matches!(t.kind, TermKind::Call { .. } | TermKind::Indexed { .. });
+        match arity {
+            Arity::Whole => Some((
+                Attr {
+                    key: t,
+                    value: Some(t),
+                },
+                key,
+                0,
+            )),
+            Arity::Flag if !whole => Some((
+                Attr {
+                    key: t,
+                    value: None,
+                },
+                key,
+                0,
+            )),
+            Arity::One if !whole => {
+                // a value, or a call that is no key of its own (`ema ema(...)`)
+                let value_like = |v: &&Term| {
+                    !self.is_key(v)
+                        || v.as_number().is_some()
+                        || (matches!(v.kind, TermKind::Call { .. } | TermKind::Indexed { .. })
+                            && v.head_word()
+                                .and_then(|w| self.lookup(w))
+                                .is_some_and(|(_, a)| a != Arity::Whole))
+                };
+                let v = next.filter(value_like)?;
+                Some((
+                    Attr {
+                        key: t,
+                        value: Some(v),
+                    },
+                    key,
+                    1,
+                ))
+            }
+            _ => None,
+        }
     }
 
     fn is_key(&self, t: &Term) -> bool {

@@ -6,7 +6,7 @@ use crate::source::Span;
 use crate::spec::*;
 use crate::syntax::ast::{Ident, Stmt, Term, TermKind};
 
-const SPEC_KEYWORDS: &[&str] = &[
+pub(super) const SPEC_KEYWORDS: &[&str] = &[
     "dataset", "observe", "encoder", "token", "sequence", "model", "train", "allow",
 ];
 /// Words with a meaning in `sequence`, which cannot name tokens.
@@ -115,8 +115,33 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
     let mut model: Option<Model> = None;
     let mut train: Option<Train> = None;
     let mut allow = Vec::new();
-    let mut seen: Vec<(&str, Span)> = Vec::new();
+    let mut seen: Vec<(&'static str, Span)> = Vec::new();
     for s in &block.stmts {
+        // a misspelt statement keyword near one of the spec's is reported,
+        // then its statement read as that keyword's, so that its
+        // declaration is not lost and its uses are not reported too
+        let near = (!SPEC_KEYWORDS.contains(&s.keyword.text.as_str()))
+            .then(|| crate::diagnostics::suggest(&s.keyword.text, SPEC_KEYWORDS.iter().copied()))
+            .flatten();
+        let recovered;
+        let s = match near {
+            Some(k) => {
+                b.err(
+                    Diagnostic::new(
+                        Code::UnknownKeyword,
+                        s.keyword.span,
+                        format!("unknown statement `{}` in a spec", s.keyword.text),
+                    )
+                    .label("not a spec statement")
+                    .help(format!("did you mean `{k}`?")),
+                );
+                let mut c = s.clone();
+                c.keyword.text = k.to_string();
+                recovered = c;
+                &recovered
+            }
+            None => s,
+        };
         let kw = s.keyword.text.as_str();
         if matches!(kw, "dataset" | "sequence" | "model" | "train") {
             if let Some((_, prev)) = seen.iter().find(|(k, _)| *k == kw) {
@@ -132,7 +157,9 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
                 );
                 continue;
             }
-            seen.push((kw, s.keyword.span));
+            if let Some(k) = SPEC_KEYWORDS.iter().find(|k| **k == kw) {
+                seen.push((k, s.keyword.span));
+            }
         }
         match kw {
             "dataset" => dataset = b.dataset(s),
@@ -274,6 +301,20 @@ const ENCODER: Schema = Schema {
 };
 const ENCODER_ARCHS: &[&str] = &["resnet18", "mlp", "act", "mvt", "vit", "embedding"];
 
+/// The settings each encoder architecture reads, `(key, what it is)`: the
+/// runtime's for the encoders it builds (`resnet18`: robomimic's crop,
+/// spatial-softmax keypoints and feature width), the reference
+/// configurations' for the others. Anything else is refused: a misspelt
+/// setting would otherwise fall back to its default without a word.
+const ENCODER_SETTINGS: &[(&str, &[&str])] = &[
+    ("resnet18", &["crop", "spatial_softmax", "features"]),
+    ("mlp", &[]),
+    ("act", &["backbone", "layers", "heads", "ff"]),
+    ("mvt", &["views", "patch", "zoom", "sample", "pooled"]),
+    ("vit", &["layers", "patch", "global"]),
+    ("embedding", &[]),
+];
+
 const TOKEN: Schema = Schema {
     what: "token",
     keys: &[
@@ -405,7 +446,11 @@ impl B<'_> {
                     .label("not a dataset statement")
                     .help(help),
                 );
-                continue;
+                // `feild x: [2]` is still read as the field it declares, so
+                // its uses are not reported too
+                if crate::diagnostics::suggest(&f.keyword.text, ["field"]).is_none() {
+                    continue;
+                }
             }
             let Some(fname) = self.need_name(f, "field action: [2]") else {
                 continue;
@@ -523,8 +568,46 @@ impl B<'_> {
             return None;
         };
         let mut settings = Vec::new();
+        let known: &[&str] = ENCODER_SETTINGS
+            .iter()
+            .find(|(a, _)| *a == arch)
+            .map_or(&[], |(_, k)| k);
+        let mut given: Vec<(&str, Span)> = Vec::new();
         if let TermKind::Call { args, .. } = &a.key.kind {
             for arg in args {
+                if let Some(k) = arg.first().and_then(|k| k.as_ident().map(|w| (w, k.span))) {
+                    if !known.contains(&k.0) {
+                        let help = if known.is_empty() {
+                            format!("`{arch}` takes no settings; write `{arch}` alone")
+                        } else {
+                            did_you_mean_or(k.0, known, &format!("`{arch}` reads"))
+                        };
+                        self.err(
+                            Diagnostic::new(
+                                Code::UnknownAttribute,
+                                k.1,
+                                format!("unknown setting `{}` for a `{arch}` encoder", k.0),
+                            )
+                            .label("not read by this encoder")
+                            .help(help),
+                        );
+                        continue;
+                    }
+                    if let Some((_, prev)) = given.iter().find(|(g, _)| *g == k.0) {
+                        self.err(
+                            Diagnostic::new(
+                                Code::DuplicateAttribute,
+                                k.1,
+                                format!("`{}` is given twice", k.0),
+                            )
+                            .label("given again here")
+                            .with(*prev, "first given here")
+                            .help(format!("keep one `{}`", k.0)),
+                        );
+                        continue;
+                    }
+                    given.push(k);
+                }
                 match arg.as_slice() {
                     [k] if k.as_ident().is_some() => settings.push((
                         k.as_ident().unwrap_or_default().to_string(),
@@ -1154,7 +1237,7 @@ impl B<'_> {
             TermKind::Path(parts) => match parts.as_slice() {
                 [ns, field] if ns.text == "data" => Source::Data(field.text.clone()),
                 [ns, field] if ns.text == "obs" => Source::Obs(field.text.clone()),
-                [ns, ..] => {
+                [ns, rest @ ..] => {
                     let help = did_you_mean(&ns.text, ["data", "obs"])
                         .unwrap_or_else(|| "write `data.FIELD` or `obs.NAME`".into());
                     self.err(
@@ -1166,7 +1249,13 @@ impl B<'_> {
                         .label("unknown source")
                         .help(help),
                     );
-                    return None;
+                    // `dta.action` is read as `data.action` (after its
+                    // diagnostic), so no "has no data binding" follows
+                    match (crate::diagnostics::suggest(&ns.text, ["data", "obs"]), rest) {
+                        (Some("data"), [field]) => Source::Data(field.text.clone()),
+                        (Some("obs"), [field]) => Source::Obs(field.text.clone()),
+                        _ => return None,
+                    }
                 }
                 [] => return None,
             },
@@ -1200,6 +1289,12 @@ impl B<'_> {
     }
 
     fn data_op(&mut self, t: &Term) -> Option<DataOp> {
+        self.data_op_as(t, None)
+    }
+
+    /// A derivation, read as `over` instead of its own name when given (a
+    /// misspelt derivation read as the nearest one, after its diagnostic).
+    fn data_op_as(&mut self, t: &Term, over: Option<&'static str>) -> Option<DataOp> {
         /// Every derivation with how it is written (for "is written" help).
         const OPS: &[(&str, &str)] = &[
             ("window", "window(N) or window(N, start S)"),
@@ -1237,6 +1332,7 @@ impl B<'_> {
                 return None;
             }
         };
+        let name = over.unwrap_or(name);
         let single = |a: &[Vec<Term>]| -> Option<Vec<Term>> {
             a.iter()
                 .map(|x| {
@@ -1387,19 +1483,27 @@ impl B<'_> {
                         )
                         .label("wrong arguments"),
                     ),
-                    None => self.err(
-                        Diagnostic::new(
-                            Code::UnknownName,
-                            t.span,
-                            format!("unknown derivation `{name}`"),
-                        )
-                        .label("not a derivation")
-                        .help(did_you_mean_or(
-                            name,
-                            &names,
-                            "derivations are",
-                        )),
-                    ),
+                    None => {
+                        self.err(
+                            Diagnostic::new(
+                                Code::UnknownName,
+                                t.span,
+                                format!("unknown derivation `{name}`"),
+                            )
+                            .label("not a derivation")
+                            .help(did_you_mean_or(
+                                name,
+                                &names,
+                                "derivations are",
+                            )),
+                        );
+                        // read as the nearest derivation, so that the
+                        // binding's shape checks see what was meant
+                        let near = crate::diagnostics::suggest(name, names.iter().copied());
+                        if let Some(k) = near.and_then(|n| OPS.iter().find(|(o, _)| *o == n)) {
+                            return self.data_op_as(t, Some(k.0));
+                        }
+                    }
                 }
                 None
             }
@@ -1438,8 +1542,36 @@ impl B<'_> {
     }
 
     fn seq_items(&mut self, stmts: &[Stmt], blocked: &mut Vec<Blocked>, top: bool) -> Vec<SeqItem> {
+        /// The sequence's statements that take a block (a segment takes none).
+        const BLOCK_KEYWORDS: [&str; 4] = ["chunk", "branch", "stage", "repeat"];
         let mut out = Vec::new();
         for s in stmts {
+            // `repaet 5 { ... }`: a misspelt block statement is reported, then
+            // read as meant (a segment would take no block)
+            let near = s
+                .block
+                .as_ref()
+                .filter(|_| !BLOCK_KEYWORDS.contains(&s.keyword.text.as_str()))
+                .and_then(|_| crate::diagnostics::suggest(&s.keyword.text, BLOCK_KEYWORDS));
+            let recovered;
+            let s = match near {
+                Some(k) => {
+                    self.err(
+                        Diagnostic::new(
+                            Code::UnknownKeyword,
+                            s.keyword.span,
+                            format!("unknown sequence statement `{}`", s.keyword.text),
+                        )
+                        .label("not a sequence statement")
+                        .help(format!("did you mean `{k}`?")),
+                    );
+                    let mut c = s.clone();
+                    c.keyword.text = k.to_string();
+                    recovered = c;
+                    &recovered
+                }
+                None => s,
+            };
             match s.keyword.text.as_str() {
                 "block" => {
                     self.no_block(s);
@@ -1741,6 +1873,21 @@ impl B<'_> {
         let (count, rest) = match s.terms.split_first() {
             Some((t, rest)) => match &t.kind {
                 TermKind::Repeat(n) => (Sp::new(*n, t.span), rest),
+                // a count written almost right (`x16q`, `16`) is reported and
+                // read as meant, so the segment's other checks see its size
+                _ if miswritten_count(t).is_some() => {
+                    let n = miswritten_count(t).unwrap_or(1);
+                    self.err(
+                        Diagnostic::new(
+                            Code::InvalidValue,
+                            t.span,
+                            "a segment's count is written `xCOUNT`",
+                        )
+                        .label("not a count")
+                        .help(format!("write `x{n}`")),
+                    );
+                    (Sp::new(n, t.span), rest)
+                }
                 _ => (Sp::new(1, s.keyword.span), s.terms.as_slice()),
             },
             None => (Sp::new(1, s.keyword.span), &[][..]),
@@ -2184,6 +2331,25 @@ impl B<'_> {
             eps,
             encoder_wd,
         })
+    }
+}
+
+/// The count a segment's first term means when it is not written `xN`:
+/// `x16q` (a typo after the count) or a bare `16`.
+fn miswritten_count(t: &Term) -> Option<u64> {
+    match &t.kind {
+        TermKind::Ident(w) => {
+            let digits: String = w
+                .strip_prefix('x')?
+                .chars()
+                .take_while(char::is_ascii_digit)
+                .collect();
+            digits.parse().ok().filter(|n| *n > 0)
+        }
+        TermKind::Number { value, .. } if *value >= 1.0 && value.fract() == 0.0 => {
+            Some(*value as u64)
+        }
+        _ => None,
     }
 }
 

@@ -9,6 +9,9 @@ use crate::source::Span;
 use crate::spec::*;
 use std::collections::BTreeSet;
 
+/// In the unread names: every name (a lost `include` may have declared any).
+pub const UNREAD_ALL: &str = "*";
+
 struct C<'a> {
     spec: &'a Spec,
     /// Names whose declaration did not read: not reported as unknown again.
@@ -108,7 +111,7 @@ impl C<'_> {
         candidates: Vec<&str>,
         fallback: &str,
     ) {
-        if self.unread.iter().any(|u| u == name) {
+        if self.unread.iter().any(|u| u == name || u == UNREAD_ALL) {
             return;
         }
         let help = if candidates.is_empty() {
@@ -974,6 +977,7 @@ impl C<'_> {
             if matches!(b.source.value, Source::Index) {
                 flow.count = Some(total);
                 flow.classes = Some(total);
+                flow.class_names = None;
             }
             let kind = &tok.kind.value;
             let dim = kind.dim();
@@ -1005,6 +1009,20 @@ impl C<'_> {
                         "gives {} classes, `{}` has {classes}",
                         flow.classes.unwrap_or(0),
                         tok.name.value
+                    ))
+                }
+                (
+                    TokenKind::Discrete {
+                        names: Some(names), ..
+                    },
+                    _,
+                ) if flow.class_names.as_ref().is_some_and(|f| f != names) => {
+                    // the data's class index would mean another class
+                    problems.push(format!(
+                        "names its classes [{}], `{}` has [{}] (a class index must mean the same class)",
+                        flow.class_names.as_deref().unwrap_or_default().join(", "),
+                        tok.name.value,
+                        names.join(", ")
                     ))
                 }
                 (TokenKind::Discrete { .. }, _) if flow.classes.is_none() && !flow.discrete => {
@@ -1052,6 +1070,9 @@ impl C<'_> {
         let mut flow = match &b.source.value {
             Source::Data(f) => {
                 let Some(ds) = &s.dataset else {
+                    if self.unread.iter().any(|u| u == UNREAD_ALL) {
+                        return None;
+                    }
                     self.err(
                         Diagnostic::new(
                             Code::UnknownName,
@@ -1080,6 +1101,7 @@ impl C<'_> {
                     pixel: None,
                     discrete: field.classes.is_some(),
                     classes: field.classes.as_ref().map(|c| c.len() as u64),
+                    class_names: field.classes.clone(),
                 }
             }
             Source::Index => Flow {
@@ -1088,6 +1110,7 @@ impl C<'_> {
                 pixel: None,
                 discrete: true,
                 classes: None,
+                class_names: None,
             },
             Source::Obs(o) => {
                 let Some(obs) = s.observations.iter().find(|x| &x.name.value == o) else {
@@ -1108,6 +1131,7 @@ impl C<'_> {
                     pixel: None,
                     discrete: false,
                     classes: None,
+                    class_names: None,
                 }
             }
         };
@@ -1183,6 +1207,7 @@ impl C<'_> {
                     }
                     flow.discrete = true;
                     flow.classes = Some(*bins);
+                    flow.class_names = None;
                 }
                 DataOp::Project { robot, cameras, .. } => {
                     if robot.is_none()
@@ -1256,6 +1281,8 @@ struct Flow {
     pixel: Option<(u64, u64)>,
     discrete: bool,
     classes: Option<u64>,
+    /// The class names of a categorical field, in index order.
+    class_names: Option<Vec<String>>,
 }
 
 /// The "cannot apply" message when a derivation needs values of shape `want`.

@@ -240,20 +240,40 @@ impl Expander<'_> {
     }
 }
 
-/// Builds, checks and lints one expanded file.
 /// The tokens, encoders and observations the spec statement declares whose
 /// declaration did not read (its own diagnostics say why): a use of one of
-/// these names is not also reported as unknown.
+/// these names is not also reported as unknown. [`checks::UNREAD_ALL`]
+/// stands for every name when a statement that was meant as an `include`
+/// (a misspelt keyword near it) brought in nothing.
 fn unread_names(spec_stmt: &Stmt, spec: &Spec) -> Vec<String> {
     let Some(block) = &spec_stmt.block else {
         return Vec::new();
     };
+    // the keyword each statement was read as (a misspelt one as the nearest)
+    let keyword = |s: &Stmt| -> String {
+        let kw = s.keyword.text.as_str();
+        if build::SPEC_KEYWORDS.contains(&kw) || kw == "include" {
+            return kw.to_string();
+        }
+        let near = crate::diagnostics::suggest(
+            kw,
+            build::SPEC_KEYWORDS.iter().copied().chain(["include"]),
+        );
+        near.unwrap_or(kw).to_string()
+    };
+    if block
+        .stmts
+        .iter()
+        .any(|s| s.keyword.text != "include" && keyword(s) == "include")
+    {
+        return vec![checks::UNREAD_ALL.to_string()];
+    }
     block
         .stmts
         .iter()
         .filter_map(|s| {
             let name = s.name.as_ref()?.text.as_str();
-            let read = match s.keyword.text.as_str() {
+            let read = match keyword(s).as_str() {
                 "token" => spec.tokens.iter().any(|t| t.name.value == name),
                 "encoder" => spec.encoders.iter().any(|e| e.name.value == name),
                 "observe" => spec.observations.iter().any(|o| o.name.value == name),
@@ -264,12 +284,42 @@ fn unread_names(spec_stmt: &Stmt, spec: &Spec) -> Vec<String> {
         .collect()
 }
 
+/// Builds, checks and lints one expanded file.
 fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
     let mut diags = Vec::new();
     let mut specs = Vec::new();
+    // `spce name { ... }`: reported, then read as the spec it was meant as
+    let recovered: Vec<Stmt> = stmts
+        .iter()
+        .filter(|s| {
+            s.keyword.text != "spec"
+                && s.block.is_some()
+                && crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some()
+        })
+        .map(|s| {
+            let mut c = s.clone();
+            c.keyword.text = "spec".into();
+            c
+        })
+        .collect();
+    let mut recovered = recovered.iter();
     for s in stmts {
         if s.keyword.text == "spec" {
             specs.push(s);
+        } else if s.block.is_some()
+            && crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some()
+            && let Some(r) = recovered.next()
+        {
+            diags.push(
+                Diagnostic::new(
+                    Code::UnknownKeyword,
+                    s.keyword.span,
+                    format!("unknown statement `{}`", s.keyword.text),
+                )
+                .label("not a statement of a file")
+                .help("did you mean `spec`?"),
+            );
+            specs.push(r);
         } else {
             let help = if crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some() {
                 "did you mean `spec`?".to_string()
@@ -344,9 +394,10 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
         }
         checks::check(spec, &layouts, &unread, &mut diags);
         lints::lint(spec, &layouts, &mut lint_diags);
-        // what reads a name may be a declaration that did not read: no
-        // "unused" warnings then, only the errors that say why
-        if !unread.is_empty() {
+        // with errors, what reads a name may be a declaration that did not
+        // read or a misspelt use of it: no "unused" warnings then, only the
+        // errors that say why
+        if !unread.is_empty() || diags.iter().any(Diagnostic::is_error) {
             lint_diags.retain(|d| {
                 !matches!(
                     d.code,
