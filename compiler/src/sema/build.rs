@@ -1234,6 +1234,21 @@ impl B<'_> {
         };
         let source = match &first.kind {
             TermKind::Ident(w) if w == "index" => Source::Index,
+            // `indx` is reported, then read as `index`
+            TermKind::Ident(w) if crate::diagnostics::suggest(w, ["index"]).is_some() => {
+                self.err(
+                    Diagnostic::new(
+                        Code::InvalidValue,
+                        first.span,
+                        format!(
+                            "a binding starts at `data.FIELD`, `obs.NAME` or `index`, not `{w}`"
+                        ),
+                    )
+                    .label("expected a source")
+                    .help("did you mean `index`?"),
+                );
+                Source::Index
+            }
             TermKind::Path(parts) => match parts.as_slice() {
                 [ns, field] if ns.text == "data" => Source::Data(field.text.clone()),
                 [ns, field] if ns.text == "obs" => Source::Obs(field.text.clone()),
@@ -1692,7 +1707,10 @@ impl B<'_> {
                                 .label("expected `when`")
                                 .help(help),
                             );
-                            continue;
+                            // `whne reach { ... }` is still read as the arm
+                            if crate::diagnostics::suggest(&arm.keyword.text, ["when"]).is_none() {
+                                continue;
+                            }
                         }
                         let class = match arm.terms.as_slice() {
                             [t] => match &t.kind {
@@ -1976,8 +1994,29 @@ impl B<'_> {
 
     fn model(&mut self, s: &Stmt) -> Option<Model> {
         let stmts = s.block.as_ref().map(|b| b.stmts.as_slice()).unwrap_or(&[]);
-        let (groups_s, plain): (Vec<&Stmt>, Vec<&Stmt>) =
-            stmts.iter().partition(|x| x.keyword.text == "group");
+        // a misspelt `group NAME: ...` (a model setting takes no name) is
+        // reported and read as the group it declares, so its layers and its
+        // name stay known
+        let is_group = |x: &Stmt| {
+            x.keyword.text == "group"
+                || (x.name.is_some()
+                    && crate::diagnostics::suggest(&x.keyword.text, ["group"]).is_some())
+        };
+        for x in stmts
+            .iter()
+            .filter(|x| is_group(x) && x.keyword.text != "group")
+        {
+            self.err(
+                Diagnostic::new(
+                    Code::UnknownKeyword,
+                    x.keyword.span,
+                    format!("unknown statement `{}` in a model block", x.keyword.text),
+                )
+                .label("not a model statement")
+                .help("did you mean `group`?"),
+            );
+        }
+        let (groups_s, plain): (Vec<&Stmt>, Vec<&Stmt>) = stmts.iter().partition(|x| is_group(x));
         let plain: Vec<Stmt> = plain.into_iter().cloned().collect();
         for p in &plain {
             if let Some(n) = &p.name {

@@ -137,6 +137,7 @@ pub fn check_file(name: &str, text: &str, loader: &dyn FileLoader) -> Checked {
         )
     });
     diagnostics.dedup();
+    merge_repeated_unknowns(&mut diagnostics);
     if diagnostics.iter().any(Diagnostic::is_error) {
         spec = None;
     }
@@ -282,6 +283,26 @@ fn unread_names(spec_stmt: &Stmt, spec: &Spec) -> Vec<String> {
             (!read).then(|| name.to_string())
         })
         .collect()
+}
+
+/// The same unknown name used in several places (`unknown encoder
+/// `vision`` after the encoder's name was misspelt) is one diagnostic: the
+/// first use, with the others as labels on it.
+fn merge_repeated_unknowns(diagnostics: &mut Vec<Diagnostic>) {
+    let mut out: Vec<Diagnostic> = Vec::with_capacity(diagnostics.len());
+    for d in diagnostics.drain(..) {
+        let first = out
+            .iter_mut()
+            .find(|o| o.code == Code::UnknownName && o.code == d.code && o.message == d.message);
+        match first {
+            Some(o) => o.secondary.push(crate::diagnostics::Label {
+                span: d.primary.span,
+                text: "used here too".into(),
+            }),
+            None => out.push(d),
+        }
+    }
+    *diagnostics = out;
 }
 
 /// Builds, checks and lints one expanded file.
