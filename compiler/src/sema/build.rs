@@ -126,17 +126,8 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
         let recovered;
         let s = match near {
             Some(k) => {
-                b.err(
-                    Diagnostic::new(
-                        Code::UnknownKeyword,
-                        s.keyword.span,
-                        format!("unknown statement `{}` in a spec", s.keyword.text),
-                    )
-                    .label("not a spec statement")
-                    .help(format!("did you mean `{k}`?")),
-                );
-                let mut c = s.clone();
-                c.keyword.text = k.to_string();
+                let (d, c) = read_as(s, k, "spec");
+                b.err(d);
                 recovered = c;
                 &recovered
             }
@@ -1571,17 +1562,8 @@ impl B<'_> {
             let recovered;
             let s = match near {
                 Some(k) => {
-                    self.err(
-                        Diagnostic::new(
-                            Code::UnknownKeyword,
-                            s.keyword.span,
-                            format!("unknown sequence statement `{}`", s.keyword.text),
-                        )
-                        .label("not a sequence statement")
-                        .help(format!("did you mean `{k}`?")),
-                    );
-                    let mut c = s.clone();
-                    c.keyword.text = k.to_string();
+                    let (d, c) = read_as(s, k, "sequence");
+                    self.err(d);
                     recovered = c;
                     &recovered
                 }
@@ -2371,6 +2353,22 @@ impl B<'_> {
             encoder_wd,
         })
     }
+}
+
+/// A misspelt statement keyword in a `place` (`spec`, `sequence`, `file`):
+/// its diagnostic, and the statement with the keyword `meant` instead, to
+/// read as meant.
+pub(super) fn read_as(s: &Stmt, meant: &str, place: &str) -> (Diagnostic, Stmt) {
+    let d = Diagnostic::new(
+        Code::UnknownKeyword,
+        s.keyword.span,
+        format!("unknown statement `{}` in a {place}", s.keyword.text),
+    )
+    .label(format!("not a {place} statement"))
+    .help(format!("did you mean `{meant}`?"));
+    let mut c = s.clone();
+    c.keyword.text = meant.to_string();
+    (d, c)
 }
 
 /// The count a segment's first term means when it is not written `xN`:

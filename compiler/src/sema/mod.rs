@@ -310,36 +310,27 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
     let mut diags = Vec::new();
     let mut specs = Vec::new();
     // `spce name { ... }`: reported, then read as the spec it was meant as
-    let recovered: Vec<Stmt> = stmts
+    let misspelt = |s: &Stmt| {
+        s.keyword.text != "spec"
+            && s.block.is_some()
+            && crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some()
+    };
+    let (recovered, misspelt_diags): (Vec<Stmt>, Vec<Diagnostic>) = stmts
         .iter()
-        .filter(|s| {
-            s.keyword.text != "spec"
-                && s.block.is_some()
-                && crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some()
-        })
+        .filter(|s| misspelt(s))
         .map(|s| {
-            let mut c = s.clone();
-            c.keyword.text = "spec".into();
-            c
+            let (d, c) = build::read_as(s, "spec", "file");
+            (c, d)
         })
-        .collect();
+        .unzip();
+    diags.extend(misspelt_diags);
     let mut recovered = recovered.iter();
     for s in stmts {
         if s.keyword.text == "spec" {
             specs.push(s);
-        } else if s.block.is_some()
-            && crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some()
+        } else if misspelt(s)
             && let Some(r) = recovered.next()
         {
-            diags.push(
-                Diagnostic::new(
-                    Code::UnknownKeyword,
-                    s.keyword.span,
-                    format!("unknown statement `{}`", s.keyword.text),
-                )
-                .label("not a statement of a file")
-                .help("did you mean `spec`?"),
-            );
             specs.push(r);
         } else {
             let help = if crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some() {
