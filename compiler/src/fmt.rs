@@ -191,8 +191,15 @@ impl Fmt<'_> {
                             .iter()
                             .any(|c| c.start > bstart && c.start < close);
                     if has_body {
-                        let line = with_comments(format!("{head} {{"), &inner, self);
-                        self.line(depth, &line);
+                        // a comment inside the header (a statement written
+                        // over several lines) goes on its own line before
+                        // it: after the `{` it would be read, the next time,
+                        // as the block's first comment
+                        for c in &inner {
+                            let t = self.comment_text(*c).to_string();
+                            self.line(depth, &t);
+                        }
+                        self.line(depth, &format!("{head} {{"));
                         self.stmts(&b.stmts, bstart + 1, close, depth + 1);
                         let trail: Vec<Comment> = self.trailing(bend).into_iter().collect();
                         let line = with_comments("}".to_string(), &trail, self);
@@ -299,6 +306,16 @@ mod tests {
         let fuzzed = "// Push-T, state variant: thespec t\r\r\r rel\r\r\reased AR\r\r";
         let once = format_source(fuzzed).expect("formats");
         assert_eq!(format_source(&once).expect("formats"), once);
+    }
+
+    #[test]
+    fn a_comment_inside_a_header_with_a_block_is_formatted_once() {
+        // found by the fuzz target: the comment went after the `{`, then
+        // into the block the second time
+        let src = "spec t {\n  a b  // c\n |> d { e x1\n  }\n}\n";
+        let once = format_source(src).unwrap_or_default();
+        assert_eq!(once, "spec t {\n  // c\n  a b |> d {\n    e x1\n  }\n}\n");
+        assert_eq!(format_source(&once).ok(), Some(once));
     }
 
     #[test]
