@@ -21,6 +21,7 @@ use std::path::Path;
 
 #[test]
 fn pusht_state_policy_learns_from_the_real_demonstrations() {
+    let _rng = device_rng();
     let mut ir = shrink(&shipped_spec("pusht_state"), 32);
     ir.train.warmup = 0;
     if let arpc_compiler::spec::Optimizer::Adamw { lr, .. } = &mut ir.train.optimizer {
@@ -87,6 +88,7 @@ fn pusht_state_policy_learns_from_the_real_demonstrations() {
 /// steps on one batch lower the loss and move the encoder's weights.
 #[test]
 fn pusht_image_policy_trains_through_the_resnet_encoder() {
+    let _rng = device_rng();
     use arpc_runtime::batch::training_inputs;
     let mut ir = small_image_spec();
     ir.train.warmup = 0;

@@ -84,6 +84,7 @@ fn batch(p: &Policy, device: &Device) -> Tensor<3> {
 
 #[test]
 fn global_clipping_scales_every_gradient_by_one_factor() {
+    let _rng = device_rng();
     let device = Device::flex().autodiff();
     let ir = spec("constant", "");
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
@@ -121,6 +122,7 @@ fn global_clipping_scales_every_gradient_by_one_factor() {
 
 #[test]
 fn training_steps_lower_the_loss() {
+    let _rng = device_rng();
     let device = Device::flex().autodiff();
     device.seed(0);
     let ir = spec("constant", "clip 1");
@@ -182,6 +184,7 @@ fn training_steps_lower_the_loss() {
 
 #[test]
 fn ema_follows_the_weights_with_the_diffusion_policy_decay() {
+    let _rng = device_rng();
     use arpc_runtime::train::Ema;
     let device = Device::flex();
     let ir = spec("constant", "");

@@ -541,3 +541,15 @@ pub fn rendered_replay_buffer(dir: &std::path::Path, episodes: u64, steps: usize
     .unwrap();
     path
 }
+
+/// burn's device RNG is process-wide and a binary's tests run in parallel
+/// threads: a test that seeds it and then draws from it (initial weights,
+/// random batches) and needs those draws holds this lock, so that another
+/// test's draws cannot land between its seed and its own (that made
+/// `training_steps_lower_the_loss` start from other data and once fail in
+/// CI).
+pub fn device_rng() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
