@@ -124,12 +124,7 @@ fn one_typo_gives_at_most_one_error() {
         for end in words {
             let mutated = format!("{}q{}", &text[..end], &text[end..]);
             let checked = arpc_compiler::check_file(path, &mutated, &arpc_compiler::FsLoader);
-            let errors: Vec<String> = checked
-                .diagnostics
-                .iter()
-                .filter(|d| d.is_error())
-                .map(|d| d.message.clone())
-                .collect();
+            let errors = checked.error_messages();
             let line = text[..end].lines().count();
             assert!(
                 errors.len() <= 1,

@@ -31,16 +31,10 @@ pub use sema::{
 /// error is every error diagnostic's message, or the lowering errors, one per
 /// line; `arpc check` renders them properly.
 pub fn compile_file(path: &std::path::Path) -> Result<ir::Ir, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let text = read_spec_text(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let checked = check_file(&path.to_string_lossy(), &text, &FsLoader);
+    let errors = checked.error_messages();
     let Some(spec) = checked.spec else {
-        let errors: Vec<String> = checked
-            .diagnostics
-            .iter()
-            .filter(|d| d.is_error())
-            .map(|d| d.message.clone())
-            .collect();
         return Err(format!(
             "{} does not check: {}",
             path.display(),

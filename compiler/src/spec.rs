@@ -722,7 +722,7 @@ pub enum LossReduction {
 }
 
 /// `a, b, c` of the items' `Display`.
-fn joined<T: std::fmt::Display>(items: &[T]) -> String {
+pub(crate) fn joined<T: std::fmt::Display>(items: &[T]) -> String {
     items
         .iter()
         .map(ToString::to_string)

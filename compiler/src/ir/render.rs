@@ -6,6 +6,7 @@
 //! `*` is a real (star) key and `#` an empty (hat) key: one softmax spans both.
 
 use super::{Ir, Program};
+use crate::spec::joined;
 use std::fmt::Write;
 
 fn label(p: &Program, i: usize) -> String {
@@ -289,8 +290,7 @@ pub fn heads_text(ir: &Ir) -> String {
         let e = &t.embed;
         let _ = write!(out, "  embed {}: {} -> {}", e.kind, e.in_dim, e.out_dim);
         if !e.table_sizes.is_empty() {
-            let sizes: Vec<String> = e.table_sizes.iter().map(ToString::to_string).collect();
-            let _ = write!(out, " (table rows {})", sizes.join(", "));
+            let _ = write!(out, " (table rows {})", joined(&e.table_sizes));
         }
         let _ = writeln!(out);
         match &t.head {
@@ -308,9 +308,7 @@ pub fn heads_text(ir: &Ir) -> String {
                         );
                     }
                     _ if !h.class_sizes.is_empty() => {
-                        let sizes: Vec<String> =
-                            h.class_sizes.iter().map(ToString::to_string).collect();
-                        let _ = write!(out, " (classes per dimension {})", sizes.join(", "));
+                        let _ = write!(out, " (classes per dimension {})", joined(&h.class_sizes));
                     }
                     _ => {}
                 }

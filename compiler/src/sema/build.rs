@@ -6,7 +6,7 @@ use crate::source::Span;
 use crate::spec::*;
 use crate::syntax::ast::{Ident, Stmt, Term, TermKind};
 
-pub(super) const SPEC_KEYWORDS: &[&str] = &[
+const SPEC_KEYWORDS: &[&str] = &[
     "dataset", "observe", "encoder", "token", "sequence", "model", "train", "allow",
 ];
 /// Words with a meaning in `sequence`, which cannot name tokens.
@@ -73,6 +73,24 @@ impl B<'_> {
         }
     }
 
+    /// `s` as written, or, when its keyword is misspelt for `meant`,
+    /// reported and read as `meant`'s statement ([`read_as`]).
+    fn read_as_meant<'s>(
+        &mut self,
+        s: &'s Stmt,
+        meant: Option<&str>,
+        place: &str,
+    ) -> std::borrow::Cow<'s, Stmt> {
+        match meant {
+            Some(k) => {
+                let (d, c) = read_as(s, k, place);
+                self.err(d);
+                std::borrow::Cow::Owned(c)
+            }
+            None => std::borrow::Cow::Borrowed(s),
+        }
+    }
+
     fn missing(&mut self, span: Span, what: &str, help: &str) {
         self.err(
             Diagnostic::new(Code::MissingAttribute, span, format!("missing {what}"))
@@ -120,19 +138,7 @@ pub fn build(stmt: &Stmt, diags: &mut Vec<Diagnostic>) -> Option<Spec> {
         // a misspelt statement keyword near one of the spec's is reported,
         // then its statement read as that keyword's, so that its
         // declaration is not lost and its uses are not reported too
-        let near = (!SPEC_KEYWORDS.contains(&s.keyword.text.as_str()))
-            .then(|| crate::diagnostics::suggest(&s.keyword.text, SPEC_KEYWORDS.iter().copied()))
-            .flatten();
-        let recovered;
-        let s = match near {
-            Some(k) => {
-                let (d, c) = read_as(s, k, "spec");
-                b.err(d);
-                recovered = c;
-                &recovered
-            }
-            None => s,
-        };
+        let s = &*b.read_as_meant(s, meant_keyword(&s.keyword.text), "spec");
         let kw = s.keyword.text.as_str();
         if matches!(kw, "dataset" | "sequence" | "model" | "train") {
             if let Some((_, prev)) = seen.iter().find(|(k, _)| *k == kw) {
@@ -1559,16 +1565,7 @@ impl B<'_> {
                 .as_ref()
                 .filter(|_| !BLOCK_KEYWORDS.contains(&s.keyword.text.as_str()))
                 .and_then(|_| crate::diagnostics::suggest(&s.keyword.text, BLOCK_KEYWORDS));
-            let recovered;
-            let s = match near {
-                Some(k) => {
-                    let (d, c) = read_as(s, k, "sequence");
-                    self.err(d);
-                    recovered = c;
-                    &recovered
-                }
-                None => s,
-            };
+            let s = &*self.read_as_meant(s, near, "sequence");
             match s.keyword.text.as_str() {
                 "block" => {
                     self.no_block(s);
@@ -1875,8 +1872,7 @@ impl B<'_> {
                 TermKind::Repeat(n) => (Sp::new(*n, t.span), rest),
                 // a count written almost right (`x16q`, `16`) is reported and
                 // read as meant, so the segment's other checks see its size
-                _ if miswritten_count(t).is_some() => {
-                    let n = miswritten_count(t).unwrap_or(1);
+                _ if let Some(n) = miswritten_count(t) => {
                     self.err(
                         Diagnostic::new(
                             Code::InvalidValue,
@@ -2353,6 +2349,16 @@ impl B<'_> {
             encoder_wd,
         })
     }
+}
+
+/// The spec keyword a misspelt statement keyword is read as (the nearest
+/// one), or `None` for a keyword the spec knows or nothing near. `build`
+/// reads the statement so, and `sema::unread_names` judges it so.
+pub(super) fn meant_keyword(kw: &str) -> Option<&'static str> {
+    if SPEC_KEYWORDS.contains(&kw) {
+        return None;
+    }
+    crate::diagnostics::suggest(kw, SPEC_KEYWORDS.iter().copied())
 }
 
 /// A misspelt statement keyword in a `place` (`spec`, `sequence`, `file`):

@@ -41,6 +41,16 @@ impl Checked {
     pub fn has_errors(&self) -> bool {
         self.diagnostics.iter().any(Diagnostic::is_error)
     }
+
+    /// The messages of the error diagnostics, in order (for tools and
+    /// tests; `arpc check` renders the diagnostics whole).
+    pub fn error_messages(&self) -> Vec<String> {
+        self.diagnostics
+            .iter()
+            .filter(|d| d.is_error())
+            .map(|d| d.message.clone())
+            .collect()
+    }
 }
 
 /// Reads included files. Tests and fuzzers use an in-memory loader.
@@ -250,23 +260,20 @@ fn unread_names(spec_stmt: &Stmt, spec: &Spec) -> Vec<String> {
     let Some(block) = &spec_stmt.block else {
         return Vec::new();
     };
-    // the keyword each statement was read as (a misspelt one as the nearest)
+    // the keyword each statement was read as (a misspelt one as the
+    // nearest, as `build` reads it)
     let keyword = |s: &Stmt| -> String {
         let kw = s.keyword.text.as_str();
-        if build::SPEC_KEYWORDS.contains(&kw) || kw == "include" {
-            return kw.to_string();
-        }
-        let near = crate::diagnostics::suggest(
-            kw,
-            build::SPEC_KEYWORDS.iter().copied().chain(["include"]),
-        );
-        near.unwrap_or(kw).to_string()
+        build::meant_keyword(kw).unwrap_or(kw).to_string()
     };
-    if block
-        .stmts
-        .iter()
-        .any(|s| s.keyword.text != "include" && keyword(s) == "include")
-    {
+    // a misspelt `include` (which cannot be read as meant) brought in nothing
+    let lost_include = |s: &Stmt| {
+        let kw = s.keyword.text.as_str();
+        kw != "include"
+            && build::meant_keyword(kw).is_none()
+            && crate::diagnostics::suggest(kw, ["include"]).is_some()
+    };
+    if block.stmts.iter().any(lost_include) {
         return vec![checks::UNREAD_ALL.to_string()];
     }
     block
@@ -407,9 +414,9 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
         checks::check(spec, &layouts, &unread, &mut diags);
         lints::lint(spec, &layouts, &mut lint_diags);
         // with errors, what reads a name may be a declaration that did not
-        // read or a misspelt use of it: no "unused" warnings then, only the
-        // errors that say why
-        if !unread.is_empty() || diags.iter().any(Diagnostic::is_error) {
+        // read (each reported as an error) or a misspelt use of it: no
+        // "unused" warnings then, only the errors that say why
+        if diags.iter().any(Diagnostic::is_error) {
             lint_diags.retain(|d| {
                 !matches!(
                     d.code,
