@@ -91,13 +91,21 @@ fn every_code_has_a_ui_test() {
     assert!(missing.is_empty(), "codes without a UI test: {missing:?}");
 }
 
-/// One typo, one diagnostic: every word of two shipped specs (outside
+/// One typo, one diagnostic: every word of every shipped spec (outside
 /// comments) misspelt in turn, by a letter added at its end, gives at most
 /// one error. A misspelt declaration's uses, a misspelt key's "missing"
-/// value, a misspelt derivation's shape errors would each be a second.
+/// value, a misspelt derivation's shape errors, a misspelt class's branch
+/// arm would each be a second.
 #[test]
 fn one_typo_gives_at_most_one_error() {
-    for path in ["specs/pusht.arpseq", "specs/aloha_paper.arpseq"] {
+    let mut specs: Vec<std::path::PathBuf> = std::fs::read_dir("specs")
+        .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).collect())
+        .unwrap_or_default();
+    specs.retain(|p| p.extension().is_some_and(|x| x == "arpseq"));
+    specs.sort();
+    assert!(specs.len() >= 8, "{specs:?}");
+    for path in &specs {
+        let path = path.to_str().unwrap_or_default();
         let text = std::fs::read_to_string(path).unwrap_or_default();
         let mut words = Vec::new();
         for (l0, line) in text.split_inclusive('\n').scan(0, |at, l| {

@@ -91,6 +91,23 @@ impl B<'_> {
         }
     }
 
+    /// A count written almost right (`x16q`, a bare `16`) where `what`
+    /// (`a segment's count`) is written `xCOUNT`: reported, and the count
+    /// it means returned, to read it as meant.
+    fn miswritten_count(&mut self, t: &Term, what: &str) -> Option<u64> {
+        let n = miswritten_count(t)?;
+        self.err(
+            Diagnostic::new(
+                Code::InvalidValue,
+                t.span,
+                format!("{what} is written `xCOUNT`"),
+            )
+            .label("not a count")
+            .help(format!("write `x{n}`")),
+        );
+        Some(n)
+    }
+
     fn missing(&mut self, span: Span, what: &str, help: &str) {
         self.err(
             Diagnostic::new(Code::MissingAttribute, span, format!("missing {what}"))
@@ -455,7 +472,22 @@ impl B<'_> {
             let (shape, classes) = match f.terms.as_slice() {
                 [t] => match &t.kind {
                     TermKind::List(items) => (self.v().shape(items, "a field dimension"), None),
-                    TermKind::Indexed { name, items } if name.text == "classes" => {
+                    TermKind::Indexed { name, items }
+                        if crate::diagnostics::suggest(&name.text, ["classes"]).is_some() =>
+                    {
+                        // `classs[a, b]` is read as the classes it lists,
+                        // so the field's uses are not reported too
+                        if name.text != "classes" {
+                            self.err(
+                                Diagnostic::new(
+                                    Code::InvalidValue,
+                                    name.span,
+                                    format!("`{}` is not a field type", name.text),
+                                )
+                                .label("expected `classes[...]`")
+                                .help("did you mean `classes`?"),
+                            );
+                        }
                         let mut names = Vec::new();
                         for it in items {
                             if let Some(n) = self.v().ident(it, "a class name") {
@@ -1559,12 +1591,18 @@ impl B<'_> {
         let mut out = Vec::new();
         for s in stmts {
             // `repaet 5 { ... }`: a misspelt block statement is reported, then
-            // read as meant (a segment would take no block)
-            let near = s
-                .block
-                .as_ref()
-                .filter(|_| !BLOCK_KEYWORDS.contains(&s.keyword.text.as_str()))
-                .and_then(|_| crate::diagnostics::suggest(&s.keyword.text, BLOCK_KEYWORDS));
+            // read as meant (a segment would take no block); so is a
+            // misspelt `block` line (a segment holds no `->`)
+            let kw = s.keyword.text.as_str();
+            let near = if s.block.is_some() {
+                (!BLOCK_KEYWORDS.contains(&kw))
+                    .then(|| crate::diagnostics::suggest(kw, BLOCK_KEYWORDS))
+                    .flatten()
+            } else if kw != "block" && s.terms.iter().any(|t| matches!(t.kind, TermKind::Arrow)) {
+                crate::diagnostics::suggest(kw, ["block"])
+            } else {
+                None
+            };
             let s = &*self.read_as_meant(s, near, "sequence");
             match s.keyword.text.as_str() {
                 "block" => {
@@ -1867,22 +1905,29 @@ impl B<'_> {
                 .label("unexpected `:`"),
             );
         }
+        let mut bare_x = false;
         let (count, rest) = match s.terms.split_first() {
             Some((t, rest)) => match &t.kind {
                 TermKind::Repeat(n) => (Sp::new(*n, t.span), rest),
                 // a count written almost right (`x16q`, `16`) is reported and
                 // read as meant, so the segment's other checks see its size
-                _ if let Some(n) = miswritten_count(t) => {
+                _ if let Some(n) = self.miswritten_count(t, "a segment's count") => {
+                    (Sp::new(n, t.span), rest)
+                }
+                // `x` without its number: reported, and read below as the
+                // segment's chunk size (the count a chunk of that size fits)
+                TermKind::Ident(w) if w == "x" => {
                     self.err(
                         Diagnostic::new(
                             Code::InvalidValue,
                             t.span,
                             "a segment's count is written `xCOUNT`",
                         )
-                        .label("not a count")
-                        .help(format!("write `x{n}`")),
+                        .label("no count after `x`")
+                        .help("write the number of tokens, as `x16`"),
                     );
-                    (Sp::new(n, t.span), rest)
+                    bare_x = true;
+                    (Sp::new(1, t.span), rest)
                 }
                 _ => (Sp::new(1, s.keyword.span), s.terms.as_slice()),
             },
@@ -1917,6 +1962,11 @@ impl B<'_> {
                 Sp::new(self.v().pos(t, "the chunk size")?, t.span)
             }
             None => Sp::new(if in_chunk { count.value } else { 1 }, s.keyword.span),
+        };
+        let count = if bare_x && !in_chunk {
+            Sp::new(chunk.value, count.span)
+        } else {
+            count
         };
         let execute = match a.value("execute") {
             Some(t) => {
@@ -2119,6 +2169,33 @@ impl B<'_> {
                             },
                             rest,
                         )) => (*n, rest),
+                        // `x4q`, `4`: reported and read as meant, so the
+                        // group's uses are not reported too
+                        Some((t, rest))
+                            if let Some(n) = self.miswritten_count(t, "a group's layer count") =>
+                        {
+                            (n, rest)
+                        }
+                        // `x` without its number: reported, and read as one
+                        // layer, so the group's uses are not reported too
+                        Some((
+                            t @ Term {
+                                kind: TermKind::Ident(w),
+                                ..
+                            },
+                            rest,
+                        )) if w == "x" => {
+                            self.err(
+                                Diagnostic::new(
+                                    Code::InvalidValue,
+                                    t.span,
+                                    "a group's layer count is written `xCOUNT`",
+                                )
+                                .label("no count after `x`")
+                                .help("write the number of layers, as `x4`"),
+                            );
+                            (1, rest)
+                        }
                         _ => {
                             self.missing(
                                 gname.span,

@@ -4,7 +4,7 @@
 
 use super::build::duplicate;
 use super::layout::Layout;
-use crate::diagnostics::{Code, Diagnostic, backticked, did_you_mean_or};
+use crate::diagnostics::{Code, Diagnostic, backticked, did_you_mean_or, suggest};
 use crate::source::Span;
 use crate::spec::*;
 use std::collections::BTreeSet;
@@ -507,11 +507,21 @@ impl C<'_> {
         self.items(&s.sequence.items, &mut seen);
         let in_seq: BTreeSet<&str> = super::layout::segments(s)
             .iter()
-            .map(|x| x.token.value.as_str())
+            .flat_map(|x| [x.token.value.as_str(), token_as_meant(s, &x.token.value)])
             .collect();
         for b in &s.sequence.blocked {
+            // a segment's unknown token close to a blocked name (`rot_` for
+            // `rot_y`) is reported where it is written, and not again here
+            let misspelt: Vec<&str> = super::layout::segments(s)
+                .iter()
+                .map(|x| x.token.value.as_str())
+                .filter(|t| s.token(t).is_none())
+                .collect();
             for n in b.from.iter().chain(&b.to) {
-                if !in_seq.contains(n.value.as_str()) {
+                let meant = misspelt
+                    .iter()
+                    .any(|m| suggest(m, [n.value.as_str()]).is_some());
+                if !in_seq.contains(n.value.as_str()) && !meant {
                     let declared = s.token(&n.value).is_some();
                     let in_seq: Vec<&str> = in_seq.iter().copied().collect();
                     let help = did_you_mean_or(&n.value, &in_seq, "the sequence holds");
@@ -542,6 +552,7 @@ impl C<'_> {
                 SeqItem::Segment(seg) => {
                     self.segment(seg, false);
                     seen.insert(seg.token.value.clone());
+                    seen.insert(token_as_meant(self.spec, &seg.token.value).to_string());
                 }
                 SeqItem::Chunk(c) => {
                     let mut kinds = BTreeSet::new();
@@ -551,6 +562,7 @@ impl C<'_> {
                             kinds.insert(t.control);
                         }
                         seen.insert(seg.token.value.clone());
+                        seen.insert(token_as_meant(self.spec, &seg.token.value).to_string());
                     }
                     if kinds.len() > 1 {
                         self.err(
@@ -582,6 +594,26 @@ impl C<'_> {
                 SeqItem::Repeat(r) => self.items(&r.items, seen),
             }
         }
+    }
+
+    /// The class names the data gives token `token`, per binding that
+    /// names them (a categorical field's), inferred without reporting: the
+    /// bindings' own check reports their problems.
+    fn data_class_names(&self, token: &str) -> Vec<Vec<String>> {
+        let s = self.spec;
+        let mut scratch = Vec::new();
+        let mut quiet = C {
+            spec: s,
+            unread: self.unread,
+            diags: &mut scratch,
+        };
+        super::layout::segments(s)
+            .into_iter()
+            .filter(|seg| seg.token.value == token)
+            .filter_map(|seg| s.binding_of(seg))
+            .filter_map(|b| quiet.infer(b))
+            .filter_map(|flow| flow.class_names)
+            .collect()
     }
 
     fn max_chunk(&mut self, size: u64, span: Span) {
@@ -727,9 +759,24 @@ impl C<'_> {
                 )),
             );
         }
+        // an arm's misspelt class is reported where it is written and read
+        // as the class it names, which is then not also "not covered"
+        let mut meant: Vec<&str> = Vec::new();
+        let data_names = self.data_class_names(&b.selector.value);
         for arm in &b.arms {
             if !classes.contains(&arm.class.value) {
                 let names: Vec<&str> = classes.iter().map(String::as_str).collect();
+                if let Some(c) = suggest(&arm.class.value, names.iter().copied()) {
+                    meant.push(c);
+                }
+                // a class the data names, where the token's declaration names
+                // another: the binding's class check reports the declaration
+                if data_names
+                    .iter()
+                    .any(|n| n != &classes && n.contains(&arm.class.value))
+                {
+                    continue;
+                }
                 let help = did_you_mean_or(
                     &arm.class.value,
                     &names,
@@ -753,6 +800,7 @@ impl C<'_> {
             .iter()
             .filter(|c| !b.arms.iter().any(|a| &a.class.value == *c))
             .map(String::as_str)
+            .filter(|c| !meant.contains(c))
             .collect();
         if !missing.is_empty() {
             self.err(
@@ -1272,6 +1320,18 @@ impl C<'_> {
             }
         }
     }
+}
+
+/// The token a segment's name stands for: the name itself, or, for an
+/// unknown name, the declared token its "did you mean" names. The unknown
+/// name is reported once, where it is written; what follows the segment (a
+/// branch on the token, a blocked direction naming it) reads it as meant,
+/// so that one typo gives one diagnostic.
+fn token_as_meant<'n>(spec: &'n Spec, name: &'n str) -> &'n str {
+    if spec.token(name).is_some() {
+        return name;
+    }
+    suggest(name, spec.tokens.iter().map(|t| t.name.value.as_str())).unwrap_or(name)
 }
 
 #[derive(Debug)]
