@@ -693,6 +693,56 @@ mod tests {
         assert_eq!(zero_depth, vec![0.0; 6]);
     }
 
+    /// A row's product through one kernel call is the same, to the bit,
+    /// whatever rows the call holds besides it: the first `m` rows alone
+    /// give exactly the first `m` rows of the call over all 150, at the
+    /// heatmap heads' shapes (a block of the convex weights: depth 128 for
+    /// Push-T, 256 for ALOHA, `9 s` columns of a wider strided operand).
+    /// The greedy pixel search (`engine/peak.rs`) evaluates a few cells
+    /// per product where the whole heatmap evaluates them all, and returns
+    /// the whole heatmap's argmax only because of this.
+    #[test]
+    fn a_rows_product_does_not_depend_on_the_other_rows() {
+        for (k, cols, stride) in [
+            (128, 9 * 64, 9 * 64 * 2),
+            (256, 9 * 96, 9 * 96),
+            (64, 45, 50),
+        ] {
+            let rows = 150;
+            let a: Vec<f32> = (0..rows * k).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * stride).map(|i| (i as f32 * 0.11).cos()).collect();
+            let rhs = Mat {
+                data: &b,
+                rows: k,
+                cols,
+                rs: stride,
+                cs: 1,
+            };
+            let mut all = vec![0.0; rows * cols];
+            assert!(kernel(&mut all, cols, Mat::rows(&a, rows, k), rhs, false));
+            for (first, m) in [
+                (0, 1),
+                (0, 2),
+                (0, 3),
+                (5, 5),
+                (0, 8),
+                (17, 13),
+                (40, 32),
+                (0, 149),
+            ] {
+                let lhs = Mat::rows(&a[first * k..], m, k);
+                let mut part = vec![0.0; m * cols];
+                assert!(kernel(&mut part, cols, lhs, rhs, false));
+                let want = &all[first * cols..(first + m) * cols];
+                let same = part
+                    .iter()
+                    .zip(want)
+                    .all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(same, "rows {first}..{} of {k} x {cols}", first + m);
+            }
+        }
+    }
+
     /// Each chunk holds what its fill wrote, in order, then zeros; a fill
     /// that writes past its chunk stops at its end.
     #[test]
