@@ -355,10 +355,17 @@ pub fn ir_difference(expected: &Ir, found: &Ir) -> Option<String> {
         ));
     }
     for (a, b) in expected.tokens.iter().zip(&found.tokens) {
+        if a.name != b.name {
+            return Some(format!(
+                "token `{}` of the spec is `{}` in the checkpoint",
+                a.name, b.name
+            ));
+        }
         if a != b {
             return Some(format!(
-                "token `{}` differs (checkpoint: `{}`)",
-                a.name, b.name
+                "token `{}` differs{}",
+                a.name,
+                field_difference(a, b)
             ));
         }
     }
@@ -366,9 +373,45 @@ pub fn ir_difference(expected: &Ir, found: &Ir) -> Option<String> {
         return Some("the sequence layout differs".into());
     }
     if expected.model != found.model {
-        return Some("the model settings differ".into());
+        return Some(format!(
+            "the model settings differ{}",
+            field_difference(&expected.model, &found.model)
+        ));
     }
-    Some("the training settings differ".into())
+    Some(format!(
+        "the training settings differ{}",
+        field_difference(&expected.train, &found.train)
+    ))
+}
+
+/// `: `KEY` is A in the spec, B in the checkpoint` for the first field
+/// where two IR parts differ (compact JSON, long values cut), or nothing
+/// when no single field tells.
+fn field_difference<T: serde::Serialize>(spec: &T, checkpoint: &T) -> String {
+    let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) =
+        (serde_json::to_value(spec), serde_json::to_value(checkpoint))
+    else {
+        return String::new();
+    };
+    let short = |v: Option<&serde_json::Value>| {
+        let t = v.map_or_else(|| "absent".to_string(), serde_json::Value::to_string);
+        if t.chars().count() > 60 {
+            format!("{}...", t.chars().take(57).collect::<String>())
+        } else {
+            t
+        }
+    };
+    a.keys()
+        .chain(b.keys().filter(|k| !a.contains_key(*k)))
+        .find(|k| a.get(*k) != b.get(*k))
+        .map(|k| {
+            format!(
+                ": `{k}` is {} in the spec, {} in the checkpoint",
+                short(a.get(k)),
+                short(b.get(k))
+            )
+        })
+        .unwrap_or_default()
 }
 
 /// Loads a checkpoint written by [`save`] for the spec lowered to `ir`.

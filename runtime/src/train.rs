@@ -349,6 +349,7 @@ fn save_state(
         "step_done": step_done,
         "ema_updates": ema.as_ref().map(|e| e.updates),
         "spec_hash": policy.ir.spec_hash,
+        "spec": policy.ir.spec,
     });
     std::fs::write(dir.join("state.json"), state.to_string()).map_err(|e| io("state.json", e))?;
     let tmp = root.join("latest.tmp");
@@ -471,10 +472,25 @@ pub fn run_on_replay(
         )
         .map_err(|e| io("state.json", e))?;
         if state["spec_hash"].as_str() != Some(ir.spec_hash.as_str()) {
+            // the run's checkpoint holds its IR: name the first difference
+            // (past the spec's name, which the message names)
+            let why = crate::checkpoint::info(&opts.out.join("checkpoint.safetensors"))
+                .ok()
+                .filter(|c| c.ir.spec == ir.spec)
+                .and_then(|c| crate::checkpoint::ir_difference(ir, &c.ir))
+                .map(|w| format!(": {w}"))
+                .unwrap_or_default();
+            let written = match state["spec"].as_str() {
+                Some(name) if name == ir.spec => format!("another version of spec `{name}`"),
+                Some(name) => format!("spec `{name}`"),
+                None => "another spec".into(),
+            };
             return Err(RuntimeError::Checkpoint(format!(
-                "{} was written by another spec (hash {}, this spec is {})",
+                "{} was written by {written} (hash {}), not by this spec `{}` (hash {}){why}; \
+                 resume with the spec that wrote it, or replace the run with `--overwrite`",
                 dir.display(),
-                state["spec_hash"],
+                state["spec_hash"].as_str().unwrap_or("none"),
+                ir.spec,
                 ir.spec_hash
             )));
         }

@@ -98,6 +98,21 @@ fn another_spec_is_refused_with_the_difference() {
         err.contains("width 16 in the checkpoint, 32 in the spec"),
         "{err}"
     );
+    // a setting that no shape shows: the field and both values
+    let edit = |from: &str, to: &str| {
+        let mut ir = tiny(16, 2);
+        let text = serde_json::to_string(&ir).unwrap().replace(from, to);
+        ir = serde_json::from_str(&text).unwrap();
+        ir.spec_hash = "0".into();
+        ir
+    };
+    let err = load(&edit("\"seed\":0", "\"seed\":7"), &path, &device)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("the training settings differ: `seed` is 7 in the spec, 0 in the checkpoint"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -101,7 +101,14 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         |_, _, _| {},
     )
     .unwrap_err();
-    assert!(err.to_string().contains("another spec"), "{err}");
+    let err = err.to_string();
+    // it names the run's spec and what differs (the seed: the training settings)
+    assert!(
+        err.contains("another version of spec `tiny`")
+            && err.contains("the training settings differ")
+            && err.contains("--overwrite"),
+        "{err}"
+    );
 
     // a fresh run into a folder that holds one is refused, and the folder
     // is left as it was (in this test, not one of its own: the device RNG)
