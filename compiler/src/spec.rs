@@ -531,6 +531,10 @@ pub struct Segment {
     pub train_only: bool,
     /// Where the values come from (overrides the token type's).
     pub from: Option<Binding>,
+    /// The count was not written (a bare `x`, already reported) and is
+    /// read as the chunk size: the checks that compare it say nothing.
+    #[serde(skip)]
+    pub count_guessed: bool,
     /// The whole segment statement.
     #[serde(skip)]
     pub span: Span,

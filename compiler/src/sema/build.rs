@@ -1994,6 +1994,7 @@ impl B<'_> {
             execute,
             train_only: a.has("train_only"),
             from,
+            count_guessed: bare_x,
             span: s.span,
         })
     }

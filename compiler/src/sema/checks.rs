@@ -647,7 +647,7 @@ impl C<'_> {
         let n = seg.count.value;
         let c = seg.chunk.value;
         if !in_mixed {
-            if !n.is_multiple_of(c) {
+            if !n.is_multiple_of(c) && !seg.count_guessed {
                 let divisors: Vec<String> = (1..=n.min(64))
                     .filter(|d| n.is_multiple_of(*d))
                     .map(|d| d.to_string())
@@ -687,7 +687,7 @@ impl C<'_> {
                     })
                     .help("put `execute` on the segment of actions the policy generates"),
                 );
-            } else if b > n {
+            } else if b > n && !seg.count_guessed {
                 self.err(
                     Diagnostic::new(
                         Code::ExecuteTooLarge,
@@ -1023,6 +1023,10 @@ impl C<'_> {
                 continue;
             };
             if matches!(b.source.value, Source::Index) {
+                if seg.count_guessed {
+                    // an index's classes are the count, which was not written
+                    continue;
+                }
                 flow.count = Some(total);
                 flow.classes = Some(total);
                 flow.class_names = None;
@@ -1085,7 +1089,7 @@ impl C<'_> {
                 _ => {}
             }
             match flow.count {
-                Some(c) if c != total => problems.push(format!("gives {c} tokens, the segment holds {total}")),
+                Some(c) if c != total && !seg.count_guessed => problems.push(format!("gives {c} tokens, the segment holds {total}")),
                 None if total > 1 => problems.push(format!(
                     "gives one token per step, the segment holds {total}; take `window({total})` or `history({total})` first"
                 )),
