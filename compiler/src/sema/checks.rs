@@ -36,6 +36,7 @@ pub fn check(spec: &Spec, layouts: &[Layout], unread: &[String], diags: &mut Vec
     c.sequence();
     c.layouts(layouts);
     c.bindings();
+    c.cameras();
 }
 
 impl C<'_> {
@@ -592,6 +593,53 @@ impl C<'_> {
                     self.items(&st.items, &mut inner);
                 }
                 SeqItem::Repeat(r) => self.items(&r.items, seen),
+            }
+        }
+    }
+
+    /// The cameras projections name. Where some of them are the spec's
+    /// RGB observations (a real robot's camera streams, `cam1`), a name
+    /// that is none is a typo: reported as an unknown observation. A spec whose cameras are all named apart from its
+    /// observations (RLBench's `top` view inside one `views` field) is left
+    /// as written.
+    fn cameras(&mut self) {
+        let s = self.spec;
+        let rgb: Vec<&str> = s
+            .observations
+            .iter()
+            .filter(|o| matches!(o.kind, ObsKind::Rgb { .. }))
+            .map(|o| o.name.value.as_str())
+            .collect();
+        let bindings = super::layout::segments(s)
+            .into_iter()
+            .filter_map(|seg| seg.from.as_ref())
+            .chain(s.tokens.iter().filter_map(|t| t.from.as_ref()))
+            .chain(s.observations.iter().filter_map(|o| o.from.as_ref()));
+        let mut projections: Vec<(Span, &[String])> = Vec::new();
+        for b in bindings {
+            for op in &b.ops {
+                if let DataOp::Project { cameras, .. } = &op.value
+                    && !projections.iter().any(|(at, _)| *at == op.span)
+                {
+                    projections.push((op.span, cameras));
+                }
+            }
+        }
+        let observed = projections
+            .iter()
+            .any(|(_, cams)| cams.iter().any(|c| rgb.contains(&c.as_str())));
+        if !observed {
+            return;
+        }
+        for (span, cams) in projections {
+            // (as an unknown observation: a misspelt observation's other
+            // uses, its encoder's inputs, merge with this one)
+            for c in cams.iter().filter(|c| !rgb.contains(&c.as_str())) {
+                self.unknown_observation(
+                    c,
+                    span,
+                    "a projection's cameras are the spec's rgb observations",
+                );
             }
         }
     }
