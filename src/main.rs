@@ -348,8 +348,18 @@ fn compile(
                 .collect();
             if progs.is_empty() {
                 let names: Vec<&str> = ir.programs.iter().map(|p| p.name.as_str()).collect();
+                // the nearest program name, part of one, or arm class
+                let parts = names.iter().flat_map(|n| {
+                    std::iter::once(*n).chain(n.split(',')).chain(
+                        n.split(',')
+                            .filter_map(|x| x.split_once('=').map(|(_, class)| class)),
+                    )
+                });
+                let near = arpc_compiler::diagnostics::did_you_mean(only.unwrap_or(""), parts)
+                    .map(|d| format!(" ({d})"))
+                    .unwrap_or_default();
                 eprintln!(
-                    "error: no program `{}`; the spec has {}",
+                    "error: no program `{}`{near}; the spec has {}",
                     only.unwrap_or(""),
                     names.join(", ")
                 );

@@ -239,6 +239,14 @@ fn masks_png_is_written() {
     let (code, _, err) = arpc(&["masks", "specs/rlbench.arpseq", "--branch", "nope"]);
     assert_eq!(code, 2);
     assert!(err.contains("no program `nope`"), "{err}");
+    let (code, _, err) = arpc(&[
+        "masks",
+        "specs/nut_screw.arpseq",
+        "--branch",
+        "command=rech",
+    ]);
+    assert_eq!(code, 2);
+    assert!(err.contains("(did you mean `command=reach`?)"), "{err}");
     // a branch arm by its class alone, as by `selector=class`
     let (code, by_class, err) = arpc(&["masks", "specs/nut_screw.arpseq", "--branch", "reach"]);
     assert_eq!(code, 0, "{err}");
