@@ -1154,8 +1154,16 @@ impl C<'_> {
                     tok.kind.span,
                     format!("`{}` is {}", tok.name.value, describe_kind(kind)),
                 );
+                let renamed = first.starts_with("names its classes");
                 d = d.help(if problems.len() > 1 {
                     format!("also: it {}", problems[1..].join("; it "))
+                } else if renamed {
+                    // the field's names are the data's: the token follows them
+                    format!(
+                        "declare `{}` with the field's classes in its order: `discrete[{}]`",
+                        tok.name.value,
+                        flow.class_names.as_deref().unwrap_or_default().join(", ")
+                    )
                 } else {
                     "derive the values so that each token gets the shape its type declares"
                         .to_string()
