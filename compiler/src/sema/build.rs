@@ -108,6 +108,25 @@ impl B<'_> {
         Some(n)
     }
 
+    /// Whether `t` is a bare `x`, `what` (`a segment's count`) without its
+    /// number: reported, with the number of `unit` (`tokens, as `x16``) to
+    /// write after it.
+    fn bare_x(&mut self, t: &Term, what: &str, unit: &str) -> bool {
+        if !matches!(&t.kind, TermKind::Ident(w) if w == "x") {
+            return false;
+        }
+        self.err(
+            Diagnostic::new(
+                Code::InvalidValue,
+                t.span,
+                format!("{what} is written `xCOUNT`"),
+            )
+            .label("no count after `x`")
+            .help(format!("write the number of {unit}")),
+        );
+        true
+    }
+
     fn missing(&mut self, span: Span, what: &str, help: &str) {
         self.err(
             Diagnostic::new(Code::MissingAttribute, span, format!("missing {what}"))
@@ -1916,16 +1935,7 @@ impl B<'_> {
                 }
                 // `x` without its number: reported, and read below as the
                 // segment's chunk size (the count a chunk of that size fits)
-                TermKind::Ident(w) if w == "x" => {
-                    self.err(
-                        Diagnostic::new(
-                            Code::InvalidValue,
-                            t.span,
-                            "a segment's count is written `xCOUNT`",
-                        )
-                        .label("no count after `x`")
-                        .help("write the number of tokens, as `x16`"),
-                    );
+                _ if self.bare_x(t, "a segment's count", "tokens, as `x16`") => {
                     bare_x = true;
                     (Sp::new(1, t.span), rest)
                 }
@@ -2179,22 +2189,9 @@ impl B<'_> {
                         }
                         // `x` without its number: reported, and read as one
                         // layer, so the group's uses are not reported too
-                        Some((
-                            t @ Term {
-                                kind: TermKind::Ident(w),
-                                ..
-                            },
-                            rest,
-                        )) if w == "x" => {
-                            self.err(
-                                Diagnostic::new(
-                                    Code::InvalidValue,
-                                    t.span,
-                                    "a group's layer count is written `xCOUNT`",
-                                )
-                                .label("no count after `x`")
-                                .help("write the number of layers, as `x4`"),
-                            );
+                        Some((t, rest))
+                            if self.bare_x(t, "a group's layer count", "layers, as `x4`") =>
+                        {
                             (1, rest)
                         }
                         _ => {

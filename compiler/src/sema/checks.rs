@@ -510,14 +510,14 @@ impl C<'_> {
             .iter()
             .flat_map(|x| [x.token.value.as_str(), token_as_meant(s, &x.token.value)])
             .collect();
+        // a segment's unknown token close to a blocked name (`rot_` for
+        // `rot_y`) is reported where it is written, and not again here
+        let misspelt: Vec<&str> = super::layout::segments(s)
+            .iter()
+            .map(|x| x.token.value.as_str())
+            .filter(|t| s.token(t).is_none())
+            .collect();
         for b in &s.sequence.blocked {
-            // a segment's unknown token close to a blocked name (`rot_` for
-            // `rot_y`) is reported where it is written, and not again here
-            let misspelt: Vec<&str> = super::layout::segments(s)
-                .iter()
-                .map(|x| x.token.value.as_str())
-                .filter(|t| s.token(t).is_none())
-                .collect();
             for n in b.from.iter().chain(&b.to) {
                 let meant = misspelt
                     .iter()
@@ -599,9 +599,9 @@ impl C<'_> {
 
     /// The cameras projections name. Where some of them are the spec's
     /// RGB observations (a real robot's camera streams, `cam1`), a name
-    /// that is none is a typo: reported as an unknown observation. A spec whose cameras are all named apart from its
-    /// observations (RLBench's `top` view inside one `views` field) is left
-    /// as written.
+    /// that is none is a typo: reported as an unknown observation. A spec
+    /// whose cameras are all named apart from its observations (RLBench's
+    /// `top` view inside one `views` field) is left as written.
     fn cameras(&mut self) {
         let s = self.spec;
         let rgb: Vec<&str> = s
@@ -1083,6 +1083,8 @@ impl C<'_> {
             let dim = kind.dim();
             let per_token_ok = flow.shape == vec![dim] || (dim == 1 && flow.shape.is_empty());
             let mut problems: Vec<String> = Vec::new();
+            // whether the problem is the class names (its own help)
+            let mut renamed = false;
             if !per_token_ok {
                 problems.push(format!(
                     "gives {} per token, `{}` holds {}",
@@ -1118,6 +1120,7 @@ impl C<'_> {
                     _,
                 ) if flow.class_names.as_ref().is_some_and(|f| f != names) => {
                     // the data's class index would mean another class
+                    renamed = true;
                     problems.push(format!(
                         "names its classes [{}], `{}` has [{}] (a class index must mean the same class)",
                         flow.class_names.as_deref().unwrap_or_default().join(", "),
@@ -1154,7 +1157,6 @@ impl C<'_> {
                     tok.kind.span,
                     format!("`{}` is {}", tok.name.value, describe_kind(kind)),
                 );
-                let renamed = first.starts_with("names its classes");
                 d = d.help(if problems.len() > 1 {
                     format!("also: it {}", problems[1..].join("; it "))
                 } else if renamed {
