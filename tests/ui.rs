@@ -92,10 +92,12 @@ fn every_code_has_a_ui_test() {
 }
 
 /// One typo, one diagnostic: every word of every shipped spec (outside
-/// comments) misspelt in turn, by a letter added at its end, gives at most
-/// one error. A misspelt declaration's uses, a misspelt key's "missing"
-/// value, a misspelt derivation's shape errors, a misspelt class's branch
-/// arm would each be a second.
+/// comments) misspelt in turn, by a letter added at its end and by its last
+/// letter dropped, gives at most one error. A misspelt declaration's uses, a
+/// misspelt key's "missing" value, a misspelt derivation's shape errors, a
+/// misspelt class's branch arm would each be a second. (A count that loses
+/// a digit, `x16` to `x1`, is another valid count, whose true consequences
+/// may be several: counts are only lengthened.)
 #[test]
 fn one_typo_gives_at_most_one_error() {
     let mut specs: Vec<std::path::PathBuf> = std::fs::read_dir("specs")
@@ -114,30 +116,43 @@ fn one_typo_gives_at_most_one_error() {
             Some((start, l))
         }) {
             let code = line.split("//").next().unwrap_or("");
-            // the byte after each word (a name: a letter or `_`, then more)
-            let mut in_word = false;
+            // each word's bytes (a name: a letter or `_`, then more)
+            let mut start = None;
             for (i, c) in code.char_indices().chain([(code.len(), ' ')]) {
                 let word_char = c.is_ascii_alphanumeric() || c == '_';
-                if in_word && !word_char {
-                    words.push(l0 + i);
+                match start {
+                    Some(s) if !word_char => {
+                        words.push((l0 + s, l0 + i));
+                        start = None;
+                    }
+                    None if word_char && !c.is_ascii_digit() => start = Some(i),
+                    _ => {}
                 }
-                in_word = if in_word {
-                    word_char
-                } else {
-                    word_char && !c.is_ascii_digit()
-                };
             }
         }
         assert!(words.len() > 80, "{path}: {} words", words.len());
-        for end in words {
-            let mutated = format!("{}q{}", &text[..end], &text[end..]);
-            let checked = arpc_compiler::check_file(path, &mutated, &arpc_compiler::FsLoader);
-            let errors = checked.error_messages();
-            let line = text[..end].lines().count();
-            assert!(
-                errors.len() <= 1,
-                "{path}:{line}: a `q` after byte {end} gives {errors:?}"
-            );
+        for (begin, end) in words {
+            let word = &text[begin..end];
+            let count = word.len() > 1 && word[1..].bytes().all(|b| b.is_ascii_digit());
+            let added = format!("{}q{}", &text[..end], &text[end..]);
+            let dropped = format!("{}{}", &text[..end - 1], &text[end..]);
+            let typos = [
+                ("a `q` added to", Some(added)),
+                (
+                    "the last letter dropped from",
+                    (!count && word.len() > 1).then_some(dropped),
+                ),
+            ];
+            for (what, mutated) in typos {
+                let Some(mutated) = mutated else { continue };
+                let checked = arpc_compiler::check_file(path, &mutated, &arpc_compiler::FsLoader);
+                let errors = checked.error_messages();
+                let line = text[..end].lines().count();
+                assert!(
+                    errors.len() <= 1,
+                    "{path}:{line}: {what} `{word}` gives {errors:?}"
+                );
+            }
         }
     }
 }
