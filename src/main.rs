@@ -314,6 +314,16 @@ fn lowered(file: &str) -> Result<arpc_compiler::ir::Ir, ExitCode> {
     })
 }
 
+/// What `--branch` matches a program by: its whole name
+/// (`command=reach,grip=open`), one of its parts (`command=reach`), or an
+/// arm's class alone (`reach`).
+fn selectors(program: &str) -> impl Iterator<Item = &str> {
+    let parts = program.split(',');
+    std::iter::once(program)
+        .chain(parts.clone())
+        .chain(parts.filter_map(|x| x.split_once('=').map(|(_, class)| class)))
+}
+
 fn compile(
     file: &str,
     output: Option<&str>,
@@ -336,25 +346,11 @@ fn compile(
             let progs: Vec<_> = ir
                 .programs
                 .iter()
-                .filter(|p| {
-                    // the whole name, one of its parts, or an arm's class alone
-                    only.is_none_or(|o| {
-                        p.name == o
-                            || p.name.split(',').any(|x| {
-                                x == o || x.split_once('=').is_some_and(|(_, class)| class == o)
-                            })
-                    })
-                })
+                .filter(|p| only.is_none_or(|o| selectors(&p.name).any(|x| x == o)))
                 .collect();
             if progs.is_empty() {
                 let names: Vec<&str> = ir.programs.iter().map(|p| p.name.as_str()).collect();
-                // the nearest program name, part of one, or arm class
-                let parts = names.iter().flat_map(|n| {
-                    std::iter::once(*n).chain(n.split(',')).chain(
-                        n.split(',')
-                            .filter_map(|x| x.split_once('=').map(|(_, class)| class)),
-                    )
-                });
+                let parts = names.iter().flat_map(|n| selectors(n));
                 let near = arpc_compiler::diagnostics::did_you_mean(only.unwrap_or(""), parts)
                     .map(|d| format!(" ({d})"))
                     .unwrap_or_default();

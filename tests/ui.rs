@@ -134,17 +134,15 @@ fn one_typo_gives_at_most_one_error() {
         for (begin, end) in words {
             let word = &text[begin..end];
             let count = word.len() > 1 && word[1..].bytes().all(|b| b.is_ascii_digit());
-            let added = format!("{}q{}", &text[..end], &text[end..]);
-            let dropped = format!("{}{}", &text[..end - 1], &text[end..]);
-            let typos = [
-                ("a `q` added to", Some(added)),
-                (
-                    "the last letter dropped from",
-                    (!count && word.len() > 1).then_some(dropped),
-                ),
-            ];
+            let mut typos = vec![(
+                "a `q` added to",
+                format!("{}q{}", &text[..end], &text[end..]),
+            )];
+            if !count && word.len() > 1 {
+                let dropped = format!("{}{}", &text[..end - 1], &text[end..]);
+                typos.push(("the last letter dropped from", dropped));
+            }
             for (what, mutated) in typos {
-                let Some(mutated) = mutated else { continue };
                 let checked = arpc_compiler::check_file(path, &mutated, &arpc_compiler::FsLoader);
                 let errors = checked.error_messages();
                 let line = text[..end].lines().count();

@@ -149,12 +149,9 @@ fn edit_distance(a: &str, b: &str) -> usize {
     let a: Vec<char> = a.chars().collect();
     let b: Vec<char> = b.chars().collect();
     let w = b.len() + 1;
-    // row k of the distance matrix is kept at rows[k % 3]
-    let mut rows = vec![vec![0usize; w]; 3];
-    rows[0] = (0..w).collect();
+    // the last two rows of the distance matrix and the current one
+    let (mut r2, mut r1, mut cur) = (vec![0usize; w], (0..w).collect::<Vec<_>>(), vec![0usize; w]);
     for i in 1..=a.len() {
-        let (r2, r1) = (rows[(i + 1) % 3].clone(), rows[(i + 2) % 3].clone());
-        let cur = &mut rows[i % 3];
         cur[0] = i;
         for j in 1..w {
             let same = a[i - 1] == b[j - 1];
@@ -166,8 +163,10 @@ fn edit_distance(a: &str, b: &str) -> usize {
             }
             cur[j] = d;
         }
+        std::mem::swap(&mut r2, &mut r1);
+        std::mem::swap(&mut r1, &mut cur);
     }
-    rows[a.len() % 3][b.len()]
+    r1[b.len()]
 }
 
 #[cfg(test)]

@@ -91,40 +91,31 @@ impl B<'_> {
         }
     }
 
-    /// A count written almost right (`x16q`, a bare `16`) where `what`
-    /// (`a segment's count`) is written `xCOUNT`: reported, and the count
-    /// it means returned, to read it as meant.
-    fn miswritten_count(&mut self, t: &Term, what: &str) -> Option<u64> {
-        let n = miswritten_count(t)?;
+    /// A count written almost right where `what` (`a segment's count`) is
+    /// written `xCOUNT`: `x16q` or a bare `16` (`Some(Some(16))`), or a bare
+    /// `x` (`Some(None)`, with the number of `unit`, `tokens, as `x16``, to
+    /// write after it). Reported, to be read as meant; `None` for a term
+    /// that is no count at all.
+    fn miswritten_count(&mut self, t: &Term, what: &str, unit: &str) -> Option<Option<u64>> {
+        let n = match miswritten_count(t) {
+            Some(n) => Some(n),
+            None if matches!(&t.kind, TermKind::Ident(w) if w == "x") => None,
+            None => return None,
+        };
+        let (label, help) = match n {
+            Some(n) => ("not a count", format!("write `x{n}`")),
+            None => ("no count after `x`", format!("write the number of {unit}")),
+        };
         self.err(
             Diagnostic::new(
                 Code::InvalidValue,
                 t.span,
                 format!("{what} is written `xCOUNT`"),
             )
-            .label("not a count")
-            .help(format!("write `x{n}`")),
+            .label(label)
+            .help(help),
         );
         Some(n)
-    }
-
-    /// Whether `t` is a bare `x`, `what` (`a segment's count`) without its
-    /// number: reported, with the number of `unit` (`tokens, as `x16``) to
-    /// write after it.
-    fn bare_x(&mut self, t: &Term, what: &str, unit: &str) -> bool {
-        if !matches!(&t.kind, TermKind::Ident(w) if w == "x") {
-            return false;
-        }
-        self.err(
-            Diagnostic::new(
-                Code::InvalidValue,
-                t.span,
-                format!("{what} is written `xCOUNT`"),
-            )
-            .label("no count after `x`")
-            .help(format!("write the number of {unit}")),
-        );
-        true
     }
 
     fn missing(&mut self, span: Span, what: &str, help: &str) {
@@ -1929,15 +1920,14 @@ impl B<'_> {
             Some((t, rest)) => match &t.kind {
                 TermKind::Repeat(n) => (Sp::new(*n, t.span), rest),
                 // a count written almost right (`x16q`, `16`) is reported and
-                // read as meant, so the segment's other checks see its size
-                _ if let Some(n) = self.miswritten_count(t, "a segment's count") => {
-                    (Sp::new(n, t.span), rest)
-                }
-                // `x` without its number: reported, and read below as the
-                // segment's chunk size (the count a chunk of that size fits)
-                _ if self.bare_x(t, "a segment's count", "tokens, as `x16`") => {
-                    bare_x = true;
-                    (Sp::new(1, t.span), rest)
+                // read as meant, so the segment's other checks see its size;
+                // a bare `x` is read below as the segment's chunk size (the
+                // count a chunk of that size fits)
+                _ if let Some(n) =
+                    self.miswritten_count(t, "a segment's count", "tokens, as `x16`") =>
+                {
+                    bare_x = n.is_none();
+                    (Sp::new(n.unwrap_or(1), t.span), rest)
                 }
                 _ => (Sp::new(1, s.keyword.span), s.terms.as_slice()),
             },
@@ -2180,19 +2170,17 @@ impl B<'_> {
                             },
                             rest,
                         )) => (*n, rest),
-                        // `x4q`, `4`: reported and read as meant, so the
-                        // group's uses are not reported too
+                        // `x4q`, `4`, a bare `x` (one layer): reported and
+                        // read as meant, so the group's uses are not
+                        // reported too
                         Some((t, rest))
-                            if let Some(n) = self.miswritten_count(t, "a group's layer count") =>
+                            if let Some(n) = self.miswritten_count(
+                                t,
+                                "a group's layer count",
+                                "layers, as `x4`",
+                            ) =>
                         {
-                            (n, rest)
-                        }
-                        // `x` without its number: reported, and read as one
-                        // layer, so the group's uses are not reported too
-                        Some((t, rest))
-                            if self.bare_x(t, "a group's layer count", "layers, as `x4`") =>
-                        {
-                            (1, rest)
+                            (n.unwrap_or(1), rest)
                         }
                         _ => {
                             self.missing(

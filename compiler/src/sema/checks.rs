@@ -508,7 +508,7 @@ impl C<'_> {
         self.items(&s.sequence.items, &mut seen);
         let in_seq: BTreeSet<&str> = super::layout::segments(s)
             .iter()
-            .flat_map(|x| [x.token.value.as_str(), token_as_meant(s, &x.token.value)])
+            .map(|x| x.token.value.as_str())
             .collect();
         // a segment's unknown token close to a blocked name (`rot_` for
         // `rot_y`) is reported where it is written, and not again here
@@ -552,8 +552,7 @@ impl C<'_> {
             match it {
                 SeqItem::Segment(seg) => {
                     self.segment(seg, false);
-                    seen.insert(seg.token.value.clone());
-                    seen.insert(token_as_meant(self.spec, &seg.token.value).to_string());
+                    see(seen, self.spec, &seg.token.value);
                 }
                 SeqItem::Chunk(c) => {
                     let mut kinds = BTreeSet::new();
@@ -562,8 +561,7 @@ impl C<'_> {
                         if let Some(t) = self.spec.token(&seg.token.value) {
                             kinds.insert(t.control);
                         }
-                        seen.insert(seg.token.value.clone());
-                        seen.insert(token_as_meant(self.spec, &seg.token.value).to_string());
+                        see(seen, self.spec, &seg.token.value);
                     }
                     if kinds.len() > 1 {
                         self.err(
@@ -1384,16 +1382,18 @@ impl C<'_> {
     }
 }
 
-/// The token a segment's name stands for: the name itself, or, for an
-/// unknown name, the declared token its "did you mean" names. The unknown
-/// name is reported once, where it is written; what follows the segment (a
-/// branch on the token, a blocked direction naming it) reads it as meant,
-/// so that one typo gives one diagnostic.
-fn token_as_meant<'n>(spec: &'n Spec, name: &'n str) -> &'n str {
-    if spec.token(name).is_some() {
-        return name;
+/// Marks a segment's token as generated before what follows it: as
+/// written, and, for an unknown name, also as the declared token its "did
+/// you mean" names. The unknown name is reported once, where it is
+/// written; a branch on the token after it reads it as meant, so that one
+/// typo gives one diagnostic.
+fn see(seen: &mut BTreeSet<String>, spec: &Spec, name: &str) {
+    seen.insert(name.to_string());
+    if spec.token(name).is_none()
+        && let Some(meant) = suggest(name, spec.tokens.iter().map(|t| t.name.value.as_str()))
+    {
+        seen.insert(meant.to_string());
     }
-    suggest(name, spec.tokens.iter().map(|t| t.name.value.as_str())).unwrap_or(name)
 }
 
 #[derive(Debug)]

@@ -262,10 +262,10 @@ fn unread_names(spec_stmt: &Stmt, spec: &Spec) -> Vec<String> {
     };
     // the keyword each statement was read as (a misspelt one as the
     // nearest, as `build` reads it)
-    let keyword = |s: &Stmt| -> String {
+    fn keyword(s: &Stmt) -> &str {
         let kw = s.keyword.text.as_str();
-        build::meant_keyword(kw).unwrap_or(kw).to_string()
-    };
+        build::meant_keyword(kw).unwrap_or(kw)
+    }
     // a misspelt `include` (which cannot be read as meant) brought in nothing
     let lost_include = |s: &Stmt| {
         let kw = s.keyword.text.as_str();
@@ -281,7 +281,7 @@ fn unread_names(spec_stmt: &Stmt, spec: &Spec) -> Vec<String> {
         .iter()
         .filter_map(|s| {
             let name = s.name.as_ref()?.text.as_str();
-            let read = match keyword(s).as_str() {
+            let read = match keyword(s) {
                 "token" => spec.tokens.iter().any(|t| t.name.value == name),
                 "encoder" => spec.encoders.iter().any(|e| e.name.value == name),
                 "observe" => spec.observations.iter().any(|o| o.name.value == name),
@@ -322,23 +322,21 @@ fn analyse(stmts: &[Stmt], root: FileId) -> (Option<Spec>, Vec<Diagnostic>) {
             && s.block.is_some()
             && crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some()
     };
-    let (recovered, misspelt_diags): (Vec<Stmt>, Vec<Diagnostic>) = stmts
+    let read: Vec<std::borrow::Cow<'_, Stmt>> = stmts
         .iter()
-        .filter(|s| misspelt(s))
         .map(|s| {
-            let (d, c) = build::read_as(s, "spec", "file");
-            (c, d)
+            if misspelt(s) {
+                let (d, c) = build::read_as(s, "spec", "file");
+                diags.push(d);
+                std::borrow::Cow::Owned(c)
+            } else {
+                std::borrow::Cow::Borrowed(s)
+            }
         })
-        .unzip();
-    diags.extend(misspelt_diags);
-    let mut recovered = recovered.iter();
-    for s in stmts {
+        .collect();
+    for s in read.iter().map(|s| &**s) {
         if s.keyword.text == "spec" {
             specs.push(s);
-        } else if misspelt(s)
-            && let Some(r) = recovered.next()
-        {
-            specs.push(r);
         } else {
             let help = if crate::diagnostics::suggest(&s.keyword.text, ["spec"]).is_some() {
                 "did you mean `spec`?".to_string()
