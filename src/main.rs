@@ -177,7 +177,8 @@ fn read(path: &str) -> Result<String, ExitCode> {
 
 /// The files named, each folder replaced by the `.arpseq` files under it
 /// (sorted; hidden entries skipped); `true` marks a file found in a folder.
-/// A folder that cannot be listed stays as named, for `read` to report.
+/// A folder that cannot be listed stays as named, for `read` to report;
+/// one that holds no spec is warned about.
 fn spec_files(args: &[String]) -> Vec<(String, bool)> {
     fn walk(dir: &std::path::Path, depth: usize, out: &mut Vec<(String, bool)>) {
         let Ok(entries) = std::fs::read_dir(dir) else {
@@ -206,7 +207,13 @@ fn spec_files(args: &[String]) -> Vec<(String, bool)> {
     let mut out = Vec::new();
     for a in args {
         if std::path::Path::new(a).is_dir() {
+            let before = out.len();
             walk(std::path::Path::new(a), 0, &mut out);
+            if out.len() == before {
+                // a folder named by mistake (or a wrong one) is not a pass
+                // that checked nothing in silence
+                eprintln!("warning: no `.arpseq` files under `{a}`");
+            }
         } else {
             out.push((a.clone(), false));
         }

@@ -123,6 +123,15 @@ fn folders_are_walked() {
     std::fs::write(dir.join(".hidden/c.arpseq"), "not a spec").unwrap();
     std::fs::write(dir.join("notes.txt"), "not a spec").unwrap();
     let d = dir.to_string_lossy().into_owned();
+    // a folder without specs is said so, not passed in silence
+    std::fs::create_dir_all(dir.join("empty/.hidden")).unwrap();
+    std::fs::write(dir.join("empty/.hidden/c.arpseq"), "not a spec").unwrap();
+    let empty = dir.join("empty").to_string_lossy().into_owned();
+    for cmd in ["check", "fmt"] {
+        let (code, _, err) = arpc(&[cmd, &empty]);
+        assert_eq!(code, 0, "{err}");
+        assert!(err.contains("no `.arpseq` files under"), "{err}");
+    }
     let (code, _, err) = arpc(&["check", "--color", "never", &d]);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("b.arpseq: 1 error(s)"), "{err}");
