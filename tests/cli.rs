@@ -369,6 +369,19 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         err.contains("(act) is not built by the runtime yet"),
         "{err}"
     );
+    // a batch whose activations the memory cannot hold is refused before
+    // the step (the kernel would kill it), naming the batch that fits
+    let (code, _, err) = train(
+        "tests/data/tiny_state.arpseq",
+        data,
+        &["--batch", "1000000000000", "--overwrite"],
+    );
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("a training step at batch 1000000000000 needs at least")
+            && err.contains("use a smaller `--batch`"),
+        "{err}"
+    );
     // a missing dataset says where to get it
     let (code, _, err) = train(
         "tests/data/tiny_state.arpseq",
@@ -377,7 +390,7 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     );
     assert_eq!(code, 1);
     assert!(err.contains("Diffusion Policy data site"), "{err}");
-    // neither failure touched the first run
+    // no failure touched the first run
     let kept = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     assert_eq!(kept, metrics);
     let _ = std::fs::remove_dir_all(&out);

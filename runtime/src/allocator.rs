@@ -16,7 +16,9 @@
 //! re-executed process), and when `ARPC_NO_MALLOC_TUNING` is set.
 //!
 //! [`check_fits`] refuses a model whose parameters the memory cannot hold,
-//! before burn allocates them (a failed allocation aborts the process).
+//! before burn allocates them (a failed allocation aborts the process), and
+//! [`check_batch_fits`] a training batch whose activations it cannot hold
+//! (the kernel would kill the step).
 
 /// The tunables: no mmap for heap allocations, no trimming, 256 MB top pad.
 pub const TUNABLES: &str = "glibc.malloc.mmap_threshold=4294967295:glibc.malloc.trim_threshold=68719476736:glibc.malloc.top_pad=268435456";
@@ -84,6 +86,74 @@ pub fn check_fits(what: &str, parameters: u128, copies: u128) -> crate::Result<(
         },
         gb(u128::from(available)),
     )))
+}
+
+/// Refuses, before the first step, a training batch whose activations
+/// (`per_sample` floats a sample, a lower bound such as
+/// [`crate::spec::ModelSpec::activation_floats_per_sample`]) beside the four
+/// copies of the model's parameters are more than the memory available: the
+/// step would otherwise be killed by the kernel mid-way, with no message.
+pub fn check_batch_fits(parameters: u128, per_sample: u128, batch: usize) -> crate::Result<()> {
+    match available_memory() {
+        Some(available) => batch_fits(parameters, per_sample, batch, available),
+        None => Ok(()),
+    }
+}
+
+fn batch_fits(
+    parameters: u128,
+    per_sample: u128,
+    batch: usize,
+    available: u64,
+) -> crate::Result<()> {
+    let fixed = parameters.saturating_mul(16);
+    let sample = per_sample.saturating_mul(4).max(1);
+    let bytes = sample.saturating_mul(batch as u128).saturating_add(fixed);
+    let available = u128::from(available);
+    if bytes <= available {
+        return Ok(());
+    }
+    let gb = |b: u128| b as f64 / 1e9;
+    let most = available.saturating_sub(fixed) / sample;
+    let advice = if most == 0 {
+        "even one sample does not fit; narrow `dim` or `mlp`, or use fewer layers".to_string()
+    } else {
+        format!("use a smaller `--batch` (this estimate leaves room for at most {most})")
+    };
+    Err(crate::RuntimeError::Unsupported(format!(
+        "a training step at batch {batch} needs at least {:.1} GB ({:.2} MB of activations a sample, \
+         and the parameters with their gradients and AdamW's moments), more than the {:.1} GB of \
+         memory available; {advice}",
+        gb(bytes),
+        sample as f64 / 1e6,
+        gb(available),
+    )))
+}
+
+#[cfg(test)]
+mod fit_tests {
+    use super::batch_fits;
+
+    #[test]
+    fn a_batch_beyond_the_memory_is_refused_with_the_batch_that_fits() {
+        // 1 MB of parameters (4 MB with gradients and moments), 1 MB a sample
+        let (params, per_sample) = (250_000, 250_000);
+        assert!(batch_fits(params, per_sample, 96, 100_000_000).is_ok());
+        let err = batch_fits(params, per_sample, 97, 100_000_000)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("at batch 97") && err.contains("leaves room for at most 96"),
+            "{err}"
+        );
+        assert!(err.contains("1.00 MB of activations a sample"), "{err}");
+        let err = batch_fits(params, per_sample, 1, 4_500_000)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("even one sample does not fit"), "{err}");
+        // absurd sizes saturate instead of overflowing
+        assert!(batch_fits(u128::MAX, u128::MAX, usize::MAX, u64::MAX).is_err());
+    }
 }
 
 #[cfg(all(test, target_os = "linux", target_env = "gnu"))]

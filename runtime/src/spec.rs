@@ -234,6 +234,37 @@ impl ModelSpec {
         })
     }
 
+    /// A lower bound on the floats one training sample keeps for the block
+    /// stack's backward pass (the CPU engine's tape) over an interleaved
+    /// stream of `rows` rows. Per block and row: the self-attention's
+    /// normalised input, queries, keys, values, output and projection, the
+    /// MLP's normalised input, output and hidden layer before and after its
+    /// GELU (ten widths and two `mlp` widths), a row of attention
+    /// probabilities per head; with cross-attention its normalised input,
+    /// queries and output (four widths), with AdaLN its input before and
+    /// after SiLU and the six modulations (eight widths). The context's keys,
+    /// the heads, the encoders and burn's autodiff keep more. Saturates.
+    pub fn activation_floats_per_sample(&self, rows: usize) -> u128 {
+        let w = |v: usize| v as u128;
+        let (n, rows) = (w(self.dim), w(rows));
+        let mut total: u128 = 0;
+        for l in &self.layers {
+            let mut widths: u128 = 10;
+            if l.cross.is_some() {
+                widths += 4;
+                if l.adaln {
+                    widths += 8;
+                }
+            }
+            let per_row = n
+                .saturating_mul(widths)
+                .saturating_add(w(self.mlp).saturating_mul(2))
+                .saturating_add(w(self.heads).saturating_mul(rows));
+            total = total.saturating_add(per_row.saturating_mul(rows));
+        }
+        total
+    }
+
     /// A lower bound on the parameters [`crate::Cct::new`] allocates: the
     /// blocks' weights, the position, chunk and token tables, the heads'
     /// main weights and the `mlp` encoders (biases, norms and the ResNet

@@ -436,6 +436,12 @@ pub fn run_on_replay(
     device.seed(ir.train.seed);
     let mut policy = Policy::new(ir, &crate::model::InitOptions::default(), &device)?;
     let plan = policy.plan(0)?;
+    let rows = plan.live_real().len() + plan.length;
+    crate::allocator::check_batch_fits(
+        spec.parameter_count(),
+        spec.activation_floats_per_sample(rows),
+        opts.batch,
+    )?;
     let anchors = sampler.anchors(16, 1, 7);
     if anchors.is_empty() {
         return Err(RuntimeError::Input(format!(

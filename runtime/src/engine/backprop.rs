@@ -750,6 +750,54 @@ pub(crate) struct Forward {
     rows: usize,
 }
 
+#[cfg(test)]
+impl Forward {
+    /// The floats the forward kept for the backward pass.
+    fn kept_floats(&self) -> usize {
+        let normed = |n: &Option<Normed>| n.as_ref().map_or(0, |n| n.xhat.len() + n.rstd.len());
+        let tapes: usize = self
+            .tapes
+            .iter()
+            .map(|t| {
+                [
+                    &t.c_h,
+                    &t.c_q,
+                    &t.c_kv,
+                    &t.c_p,
+                    &t.c_pmask,
+                    &t.c_o,
+                    &t.c_amask,
+                    &t.silu_in,
+                    &t.silu_out,
+                    &t.m,
+                    &t.h1,
+                    &t.qkv,
+                    &t.p,
+                    &t.pmask,
+                    &t.o,
+                    &t.sa_mask,
+                    &t.sa,
+                    &t.h2,
+                    &t.u,
+                    &t.g_mask,
+                    &t.g,
+                    &t.f_mask,
+                    &t.f,
+                ]
+                .iter()
+                .map(|v| v.len())
+                .sum::<usize>()
+                    + normed(&t.c_norm)
+                    + normed(&t.a_norm)
+                    + normed(&t.n1)
+                    + normed(&t.n2)
+                    + normed(&t.after)
+            })
+            .sum();
+        tapes + normed(&self.final_norm)
+    }
+}
+
 /// The gradients of a stack's inputs.
 pub(crate) struct InputGrads {
     /// `dL/dx`, `[B S, n]`.
@@ -1474,6 +1522,74 @@ pub(crate) fn loss_gradients(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// [`ModelSpec::activation_floats_per_sample`], which `arpc train` uses
+    /// to refuse a batch the memory cannot hold, is a lower bound on what
+    /// the forward really keeps: with and without cross-attention and AdaLN.
+    #[test]
+    fn the_activation_estimate_is_a_lower_bound_on_the_tape() {
+        for (model, cross) in [
+            ("layers 3 dim 32 heads 4 mlp 64 dropout 0", false),
+            (
+                "layers 2 dim 32 heads 2 mlp 128 dropout 0\n    cross vision adaln",
+                true,
+            ),
+            (
+                "layers 2 dim 16 heads 2 mlp 64 dropout 0\n    cross vision",
+                true,
+            ),
+        ] {
+            let text = format!(
+                "spec s {{\n  observe o: vector[3] frames 1\n  encoder vision: mlp on o tokens 1 dim {n}\n  \
+                 token a: continuous[2] head gmm(1)\n  sequence {{ a x6 chunk 2 }}\n  model {{\n    {model}\n  }}\n}}\n",
+                n = if model.contains("dim 16") { 16 } else { 32 }
+            );
+            let checked = arpc_compiler::check_source("s.arpseq", &text);
+            let ir = checked
+                .spec
+                .as_ref()
+                .and_then(|s| arpc_compiler::ir::lower(s).ok())
+                .unwrap_or_else(|| panic!("{:?}\n{text}", checked.diagnostics));
+            let device = Device::flex();
+            let policy =
+                crate::Policy::new(&ir, &crate::model::InitOptions::default(), &device).unwrap();
+            let plan = policy.plan(0).unwrap();
+            let live = plan.live_real();
+            let rows = live.len() + plan.length;
+            let blocked = plan.train_blocked_live(&live);
+            let ctx_of = |l: usize| policy.spec.layers[l].cross.as_ref().map(|_| 0);
+            let per_layer: Vec<Option<usize>> = plan.layers.iter().map(|&l| ctx_of(l)).collect();
+            let trainer =
+                StackTrainer::new(&policy.model, &policy.spec, &plan.layers, &per_layer).unwrap();
+            let (b, n) = (3, policy.spec.dim);
+            let x: Vec<f32> = (0..b * rows * n).map(|i| (i % 7) as f32 * 0.1).collect();
+            let contexts = if cross {
+                vec![Context {
+                    data: vec![0.5; b * n],
+                    tokens: 1,
+                }]
+            } else {
+                Vec::new()
+            };
+            let shape = StreamShape {
+                batch: b,
+                rows,
+                blocked: &blocked,
+            };
+            let fwd = trainer.forward(x, &shape, &contexts, None).unwrap();
+            let estimate = policy.spec.activation_floats_per_sample(rows) * b as u128;
+            let kept = fwd.kept_floats() as u128;
+            assert!(
+                estimate <= kept,
+                "{model}: estimate {estimate}, kept {kept}"
+            );
+            // and close to it: the estimate leaves out little of the stack's tape
+            assert!(
+                estimate * 10 >= kept * 8,
+                "{model}: estimate {estimate}, kept {kept}"
+            );
+        }
+    }
 
     #[test]
     fn dropout_masks_drop_at_the_rate_and_repeat_by_seed() {
