@@ -436,8 +436,13 @@ fn evaluate_and_write(
     out: &Path,
 ) -> Result<EvalSummary, String> {
     eprintln!(
-        "evaluating `{}`: {} episodes from seed {} on {} thread(s)",
-        policy.ir.spec, opts.episodes, opts.seed, opts.threads
+        "evaluating `{}`: {} episode{} from seed {} on {} thread{}",
+        policy.ir.spec,
+        opts.episodes,
+        if opts.episodes == 1 { "" } else { "s" },
+        opts.seed,
+        opts.threads,
+        if opts.threads == 1 { "" } else { "s" },
     );
     let pb = bar(
         opts.episodes as u64,
