@@ -9,19 +9,21 @@ use super::{Ir, Program};
 use crate::spec::joined;
 use std::fmt::Write;
 
+/// The width of the token names in a program's grid labels.
+fn label_width(p: &Program) -> usize {
+    name_width(p.positions.iter().map(|x| x.name.as_str()), 14)
+}
+
 fn label(p: &Program, i: usize) -> String {
+    let w = label_width(p);
     match p.positions.get(i) {
-        Some(pos) => {
-            let mut n = pos.name.clone();
-            n.truncate(14);
-            format!("{i:>3} {n:<14} c{:<3}", pos.chunk)
-        }
+        Some(pos) => format!("{i:>3} {:<w$} c{:<3}", pos.name, pos.chunk),
         None => format!("{i:>3}"),
     }
 }
 
 fn header(p: &Program, cols: &[usize], out: &mut String) {
-    let pad = " ".repeat(24);
+    let pad = " ".repeat(label_width(p) + 10);
     let mut line = String::new();
     let mut prev = None;
     for &c in cols {
@@ -202,9 +204,16 @@ pub fn mask_panels(p: &Program) -> Vec<Panel> {
     out
 }
 
+/// The width of a column of names: the longest of them, at least `least`
+/// (so that the columns after it stay aligned whatever the names).
+fn name_width<'a>(names: impl Iterator<Item = &'a str>, least: usize) -> usize {
+    names.map(|n| n.chars().count()).fold(least, usize::max)
+}
+
 /// The layout of every program, one line per position.
 pub fn layout_text(ir: &Ir) -> String {
     let mut out = String::new();
+    let w = name_width(ir.tokens.iter().map(|t| t.name.as_str()), 14);
     for p in &ir.programs {
         let _ = writeln!(
             out,
@@ -213,7 +222,7 @@ pub fn layout_text(ir: &Ir) -> String {
             p.positions.len(),
             p.cost.chunks
         );
-        let _ = writeln!(out, "  pos token          chunk idx  segment  role");
+        let _ = writeln!(out, "  pos {:<w$} chunk idx  segment  role", "token");
         for pos in &p.positions {
             let role = match (pos.control, pos.train_only, pos.executed) {
                 (true, _, _) => "control",
@@ -223,7 +232,7 @@ pub fn layout_text(ir: &Ir) -> String {
             };
             let _ = writeln!(
                 out,
-                "  {:>3} {:<14} {:>5} {:>3}  {:>3}.{:<4} {role}",
+                "  {:>3} {:<w$} {:>5} {:>3}  {:>3}.{:<4} {role}",
                 pos.index,
                 pos.name,
                 pos.chunk,
@@ -252,15 +261,17 @@ pub fn masks_text(p: &Program) -> String {
 /// The cost table of every program.
 pub fn cost_text(ir: &Ir) -> String {
     let mut out = String::new();
+    let w = name_width(ir.programs.iter().map(|p| p.name.as_str()), 20);
     let _ = writeln!(
         out,
-        "program              length chunks  naive-attn  interleaved  ratio   naive-MACs   inter-MACs  ratio  decode-steps"
+        "{:<w$} length chunks  naive-attn  interleaved  ratio   naive-MACs   inter-MACs  ratio  decode-steps",
+        "program"
     );
     for p in &ir.programs {
         let c = &p.cost;
         let _ = writeln!(
             out,
-            "{:<20} {:>6} {:>6} {:>11} {:>12} {:>6.2} {:>12} {:>12} {:>6.2} {:>6}",
+            "{:<w$} {:>6} {:>6} {:>11} {:>12} {:>6.2} {:>12} {:>12} {:>6.2} {:>6}",
             p.name,
             c.length,
             c.chunks,
@@ -346,6 +357,13 @@ fn runs(idx: &[usize]) -> String {
 /// Each program's teacher forcing, loss terms and data bindings.
 pub fn schedule_text(ir: &Ir) -> String {
     let mut out = String::new();
+    let tw = name_width(ir.tokens.iter().map(|t| t.name.as_str()), 14);
+    let kw = name_width(
+        ir.programs
+            .iter()
+            .flat_map(|p| p.schedule.losses.iter().map(|l| l.key.as_str())),
+        28,
+    );
     for p in &ir.programs {
         let s = &p.schedule;
         let _ = writeln!(
@@ -361,7 +379,7 @@ pub fn schedule_text(ir: &Ir) -> String {
         for l in &s.losses {
             let _ = writeln!(
                 out,
-                "  loss {:<28} positions {} ({}), averaged over {}{}",
+                "  loss {:<kw$} positions {} ({}), averaged over {}{}",
                 l.key,
                 runs(&l.targets),
                 l.targets.len(),
@@ -383,7 +401,7 @@ pub fn schedule_text(ir: &Ir) -> String {
             }
             let _ = writeln!(
                 out,
-                "  segment {:<3} {:<14} from {from}",
+                "  segment {:<3} {:<tw$} from {from}",
                 b.segment, b.token
             );
         }
