@@ -31,12 +31,13 @@ pub struct TrainArgs {
     /// checkpoint is written as at the end).
     #[arg(long, value_parser = positive_minutes)]
     pub minutes: Option<f64>,
-    /// Samples per step (default: the spec's batch).
+    /// Samples per step (default: the spec's batch; with `--resume`, the
+    /// run's).
     #[arg(long, value_parser = at_least_one::<usize>)]
     pub batch: Option<usize>,
-    /// Sampling seed.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// Sampling seed (default: 0; with `--resume`, the run's).
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Also write a checkpoint every N steps.
     #[arg(long, default_value_t = 0)]
     pub checkpoint_every: u64,
@@ -231,10 +232,21 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
         Ok(d) => d,
         Err(e) => return fail(e, 2),
     };
+    // a resume goes on with the run's batch and seed unless they are given
+    // (and refused if they are given otherwise)
+    let resumed = if args.resume {
+        arpc_runtime::train::resumed_settings(Path::new(&args.out))
+    } else {
+        None
+    };
     let opts = arpc_runtime::train::RunOptions {
         steps: args.steps,
-        batch: args.batch.unwrap_or(ir.train.batch as usize).max(1),
-        seed: args.seed,
+        batch: args
+            .batch
+            .or(resumed.map(|r| r.0))
+            .unwrap_or(ir.train.batch as usize)
+            .max(1),
+        seed: args.seed.or(resumed.map(|r| r.1)).unwrap_or(0),
         checkpoint_every: args.checkpoint_every,
         out: PathBuf::from(&args.out),
         resume: args.resume,

@@ -480,7 +480,10 @@ fn a_killed_training_run_resumes_bit_for_bit() {
     let at = std::fs::read_to_string(&latest).unwrap();
     let done: u64 = at.trim().trim_start_matches("step-").parse().unwrap();
     assert!(done < 8, "the kill came before the end (state {at})");
+    // resumed without `--batch`: the run's batch (4), not the spec's
     let mut resume = args(&killed);
+    let at_batch = resume.iter().position(|a| a == "--batch").unwrap();
+    resume.drain(at_batch..at_batch + 2);
     resume.push("--resume".into());
     let (code, _, err) = arpc(&resume.iter().map(String::as_str).collect::<Vec<_>>());
     assert_eq!(code, 0, "{err}");

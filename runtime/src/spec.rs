@@ -236,10 +236,11 @@ impl ModelSpec {
 
     /// A lower bound on the floats one training sample keeps for the block
     /// stack's backward pass (the CPU engine's tape) over an interleaved
-    /// stream of `rows` rows. Per block and row: the self-attention's
-    /// normalised input, queries, keys, values, output and projection, the
-    /// MLP's normalised input, output and hidden layer before and after its
-    /// GELU (ten widths and two `mlp` widths), a row of attention
+    /// stream of `rows` rows. Per block and row: the normalised rows and the
+    /// affine output of the LayerNorms before the self-attention and the MLP
+    /// (four widths), the queries, keys and values, the attention's output
+    /// and its projection (five), the MLP's output (one) and its hidden layer
+    /// before and after the GELU (two `mlp` widths), a row of attention
     /// probabilities per head; with cross-attention its normalised input,
     /// queries and output (four widths), with AdaLN its input before and
     /// after SiLU and the six modulations (eight widths). The context's keys,

@@ -315,6 +315,86 @@ fn io(what: &str, e: impl std::fmt::Display) -> RuntimeError {
     RuntimeError::Io(format!("{what}: {e}"))
 }
 
+/// What a resumed run must share with the run it continues to repeat it:
+/// the batch, the sampling seed and the data's normalisation statistics
+/// (recorded in each training state, with the data's path for messages).
+struct RunRecord {
+    batch: usize,
+    seed: u64,
+    data: String,
+    stats: serde_json::Value,
+}
+
+/// The latest training state in `out` (`out/train_state/<latest>`) and its
+/// `state.json`.
+fn latest_state(out: &std::path::Path) -> Result<(std::path::PathBuf, serde_json::Value)> {
+    let root = out.join("train_state");
+    let name = std::fs::read_to_string(root.join("latest"))
+        .map_err(|e| RuntimeError::Io(format!("nothing to resume in {}: {e}", out.display())))?;
+    let dir = root.join(name.trim());
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("state.json")).map_err(|e| io("state.json", e))?,
+    )
+    .map_err(|e| io("state.json", e))?;
+    Ok((dir, state))
+}
+
+/// The batch and sampling seed of the run in `out` (from its latest
+/// training state), for a `--resume` that does not give them; `None` for a
+/// folder without a run, or a state written before they were recorded.
+pub fn resumed_settings(out: &std::path::Path) -> Option<(usize, u64)> {
+    let (_, state) = latest_state(out).ok()?;
+    let batch = usize::try_from(state["batch"].as_u64()?).ok()?;
+    Some((batch, state["seed"].as_u64()?))
+}
+
+/// Refuses to resume a run with another batch, seed or data than the run
+/// was trained with: the resumed run would not repeat the uninterrupted one,
+/// and other data would renormalise what the model has learnt.
+fn check_same_run(out: &std::path::Path, state: &serde_json::Value, run: &RunRecord) -> Result<()> {
+    let differs = |what: &str, flag: &str, was: u64, now: u64| {
+        RuntimeError::Input(format!(
+            "the run in {} was trained with {what} {was}; this resume asks for {now}: resume with \
+             `{flag} {was}` (or leave `{flag}` out), so that the run goes on as it would have uninterrupted",
+            out.display()
+        ))
+    };
+    if let Some(was) = state["batch"].as_u64()
+        && was != run.batch as u64
+    {
+        return Err(differs("batch", "--batch", was, run.batch as u64));
+    }
+    if let Some(was) = state["seed"].as_u64()
+        && was != run.seed
+    {
+        return Err(differs("sampling seed", "--seed", was, run.seed));
+    }
+    if let Some(was) = state.get("stats").filter(|v| !v.is_null())
+        && *was != run.stats
+    {
+        let key = match (was.as_object(), run.stats.as_object()) {
+            (Some(a), Some(b)) => a
+                .iter()
+                .find(|(k, v)| b.get(*k) != Some(*v))
+                .map(|(k, _)| k.clone())
+                .or_else(|| b.keys().find(|k| !a.contains_key(*k)).cloned()),
+            _ => None,
+        };
+        let key = key.map(|k| format!(" (`{k}` first)")).unwrap_or_default();
+        let trained_on = state["data"]
+            .as_str()
+            .map(|d| format!(" ({d})"))
+            .unwrap_or_default();
+        return Err(RuntimeError::Input(format!(
+            "the run in {} was trained on data whose normalisation statistics differ from those of \
+             {}{key}; resume on the data it was trained on{trained_on}, or start a new run with `--overwrite`",
+            out.display(),
+            run.data
+        )));
+    }
+    Ok(())
+}
+
 /// Writes the full training state (weights with their parameter ids, the
 /// optimiser and EMA) for the steps done so far into
 /// `out/train_state/step-N/`, then points `out/train_state/latest` at it
@@ -326,6 +406,7 @@ fn save_state(
     policy: &Policy,
     optim: &ModuleOptimizer,
     ema: &Option<Ema>,
+    run: &RunRecord,
 ) -> Result<()> {
     let root = out.join("train_state");
     let name = format!("step-{step_done:08}");
@@ -350,6 +431,10 @@ fn save_state(
         "ema_updates": ema.as_ref().map(|e| e.updates),
         "spec_hash": policy.ir.spec_hash,
         "spec": policy.ir.spec,
+        "batch": run.batch,
+        "seed": run.seed,
+        "data": run.data,
+        "stats": run.stats,
     });
     std::fs::write(dir.join("state.json"), state.to_string()).map_err(|e| io("state.json", e))?;
     let tmp = root.join("latest.tmp");
@@ -467,16 +552,18 @@ pub fn run_on_replay(
         .ema
         .map(|(power, max)| Ema::new(&policy.model, power, max));
     let mut first_step = 0;
+    let run = RunRecord {
+        batch: opts.batch,
+        seed: opts.seed,
+        // absolute, so that the message names it from wherever the resume runs
+        data: std::fs::canonicalize(data)
+            .unwrap_or_else(|_| data.to_path_buf())
+            .display()
+            .to_string(),
+        stats: stats.clone(),
+    };
     if opts.resume {
-        let root = opts.out.join("train_state");
-        let name = std::fs::read_to_string(root.join("latest")).map_err(|e| {
-            RuntimeError::Io(format!("nothing to resume in {}: {e}", opts.out.display()))
-        })?;
-        let dir = root.join(name.trim());
-        let state: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(dir.join("state.json")).map_err(|e| io("state.json", e))?,
-        )
-        .map_err(|e| io("state.json", e))?;
+        let (dir, state) = latest_state(&opts.out)?;
         if state["spec_hash"].as_str() != Some(ir.spec_hash.as_str()) {
             // the run's checkpoint holds its IR: name the first difference
             // (past the spec's name, which the message names)
@@ -500,6 +587,7 @@ pub fn run_on_replay(
                 ir.spec_hash
             )));
         }
+        check_same_run(&opts.out, &state, &run)?;
         first_step = state["step_done"].as_u64().unwrap_or(0);
         policy.model = policy
             .model
@@ -596,13 +684,13 @@ pub fn run_on_replay(
         progress(step, &report, rate);
         if opts.checkpoint_every > 0 && (step + 1) % opts.checkpoint_every == 0 {
             save_now(&policy, &ema)?;
-            save_state(&opts.out, step + 1, &policy, &optim, &ema)?;
+            save_state(&opts.out, step + 1, &policy, &optim, &ema, &run)?;
         }
         last = Some(report);
         steps_done = step + 1;
     }
     save_now(&policy, &ema)?;
-    save_state(&opts.out, steps_done, &policy, &optim, &ema)?;
+    save_state(&opts.out, steps_done, &policy, &optim, &ema, &run)?;
     Ok(RunSummary {
         last,
         samples_per_s: ((steps_done - first_step) as f64 * opts.batch as f64)

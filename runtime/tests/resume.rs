@@ -109,6 +109,50 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
             && err.contains("--overwrite"),
         "{err}"
     );
+    // the run's batch and seed are recorded, for a resume that leaves them out
+    assert_eq!(
+        arpc_runtime::train::resumed_settings(&dir.join("split")),
+        Some((4, 9))
+    );
+    // resuming with another batch, seed or data is refused, naming the run's
+    let refused = |o: RunOptions, data: &Path| {
+        run_on_replay(&ir, data, &o, &device, |_, _, _| {})
+            .unwrap_err()
+            .to_string()
+    };
+    let err = refused(
+        RunOptions {
+            batch: 8,
+            ..opts("split", 8, true)
+        },
+        &data,
+    );
+    assert!(
+        err.contains("trained with batch 4; this resume asks for 8") && err.contains("--batch 4"),
+        "{err}"
+    );
+    let err = refused(
+        RunOptions {
+            seed: 1,
+            ..opts("split", 8, true)
+        },
+        &data,
+    );
+    assert!(
+        err.contains("sampling seed 9; this resume asks for 1") && err.contains("--seed 9"),
+        "{err}"
+    );
+    let other_data = rendered_replay_buffer(&dir.join("rendered"), 2, 40);
+    let err = refused(opts("split", 8, true), &other_data);
+    assert!(
+        err.contains("normalisation statistics differ from those of")
+            && err.contains("rendered.zarr")
+            && err.contains("pusht_cchi_v7_replay.zarr"),
+        "{err}"
+    );
+    // none of them touched the run
+    assert_eq!(lines("split"), wb);
+    assert!(!dir.join("split/train_state/step-00000008").exists());
 
     // a fresh run into a folder that holds one is refused, and the folder
     // is left as it was (in this test, not one of its own: the device RNG)
