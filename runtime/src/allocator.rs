@@ -47,9 +47,11 @@ pub fn reexec_with_tuned_malloc() -> std::io::Result<()> {
     Ok(())
 }
 
-/// The memory the system can give this process now, in bytes: Linux's
-/// `MemAvailable` from `/proc/meminfo`; `None` elsewhere, or when it cannot
-/// be read.
+/// The memory this process can have now, in bytes: Linux's `MemAvailable`
+/// from `/proc/meminfo`, plus what the process's own allocator holds free
+/// ([`free_heap`]: with [`TUNABLES`] the heap keeps a finished step's
+/// memory, which the system then counts as used); `None` off Linux, or when
+/// it cannot be read.
 pub fn available_memory() -> Option<u64> {
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;
@@ -60,7 +62,27 @@ pub fn available_memory() -> Option<u64> {
         .trim()
         .parse()
         .ok()?;
-    kb.checked_mul(1024)
+    Some(kb.checked_mul(1024)?.saturating_add(free_heap()))
+}
+
+/// The bytes glibc's allocator holds free in this process's arenas
+/// (`mallinfo2().fordblks`): freed memory it has not given back to the
+/// system, which the process's next allocations reuse. 0 off glibc.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[allow(unsafe_code, reason = "one call to glibc's mallinfo2, argued below")]
+pub fn free_heap() -> u64 {
+    // SAFETY: mallinfo2 takes no arguments, has no preconditions and only
+    // reads the allocator's statistics under its own locks (glibc >= 2.33;
+    // Debian 12 ships 2.36); it returns a plain struct by value.
+    let info = unsafe { libc::mallinfo2() };
+    u64::try_from(info.fordblks).unwrap_or(u64::MAX)
+}
+
+/// The bytes glibc's allocator holds free in this process's arenas; 0 off
+/// glibc.
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+pub fn free_heap() -> u64 {
+    0
 }
 
 /// Refuses, before anything is allocated, a model whose parameters `copies`
@@ -192,6 +214,51 @@ mod tests {
         }
         let out = cmd.output().map(|o| o.stdout).unwrap_or_default();
         String::from_utf8_lossy(&out).into_owned()
+    }
+
+    /// Not a check of its own: the process [`freed_heap_counts_as_available`]
+    /// starts, under the tunables. It frees 64 touched buffers of 16 MB
+    /// (tests run on threads, whose arenas hand larger blocks straight back to
+    /// the system), which the tuned heap keeps, and prints the free heap.
+    #[test]
+    fn free_heap_probe() {
+        if std::env::var_os("ARPC_HEAP_PROBE").is_none() {
+            return;
+        }
+        let bufs: Vec<Vec<u8>> = (0..64).map(|_| vec![1; 16 << 20]).collect();
+        let touched = bufs.iter().map(|b| u64::from(b[4096])).sum::<u64>();
+        drop(bufs);
+        #[allow(clippy::print_stdout, reason = "the probe reports to its parent")]
+        {
+            println!("probe: free_heap={} touched={touched}", free_heap());
+        }
+    }
+
+    /// Memory freed into the tuned heap (kept from the system, so not in
+    /// `MemAvailable`) still counts as available: the memory checks do not
+    /// refuse a model in a process that has trained before.
+    #[test]
+    fn freed_heap_counts_as_available() {
+        let exe = std::env::current_exe().unwrap_or_default();
+        let out = Command::new(exe)
+            .args([
+                "--exact",
+                "allocator::tests::free_heap_probe",
+                "--nocapture",
+            ])
+            .env("ARPC_HEAP_PROBE", "1")
+            .env("GLIBC_TUNABLES", TUNABLES)
+            .output()
+            .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+            .unwrap_or_default();
+        let free: u64 = out
+            .split("free_heap=")
+            .nth(1)
+            .and_then(|r| r.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0);
+        // most of the freed 1 GB is held free (each arena's heaps keep some)
+        assert!(free >= 1 << 29, "the freed memory is held free: {out}");
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! A safe, checked matrix product over `f32` slices, on the `gemm` crate
 //! (the kernels burn-flex itself runs).
 //!
-//! This module is the runtime's only `unsafe` code. The safety argument is
+//! This module holds the runtime's `unsafe` code but for one statistics call
+//! (`allocator::free_heap`). The safety argument is
 //! local: [`matmul`] checks that every index each operand's shape and strides
 //! can reach lies inside its slice, and that the destination's strides map
 //! distinct elements to distinct places (so the kernel's writes, which may be
