@@ -363,21 +363,33 @@ impl Sampler {
             stats: BTreeMap::new(),
         };
         // statistics of each field after the per-step ops that precede a
-        // normalisation, and of each normalised token's source
+        // normalisation, and of the source of each token normalised at the
+        // token (`norm` on a token whose chain does not normalise), as
+        // `sample` reads them; no others (a pixel token's chain would
+        // otherwise store the statistics of raw values turned to pixels)
         for b in &p.schedule.bindings {
             let (field, mut ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
             let Some(field) = field else { continue };
+            let token_norm = ir
+                .tokens
+                .iter()
+                .find(|t| t.name == b.token)
+                .map_or(Norm::None, |t| t.norm);
             // token-level normalisation uses the per-step ops of the whole chain
             ops.retain(|o| is_per_step(o) || matches!(o, DataOp::Normalize { .. }));
             let mut prefix = Vec::new();
+            let mut normalised = false;
             for op in &ops {
                 if let DataOp::Normalize { .. } = op {
                     s.stats_for(&field, &prefix)?;
+                    normalised = true;
                 } else {
                     prefix.push(op.clone());
                 }
             }
-            s.stats_for(&field, &prefix)?;
+            if !normalised && token_norm != Norm::None {
+                s.stats_for(&field, &prefix)?;
+            }
         }
         for c in ir.contexts.iter().filter(|c| c.arch == "mlp") {
             for o in &c.inputs {

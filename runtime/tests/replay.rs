@@ -217,6 +217,13 @@ fn pusht_samples_follow_the_spec_bindings() {
     let plan = arpc_runtime::ProgramPlan::from_ir(&ir, 0).unwrap();
     let rb = ReplayBuffer::open(&pusht()).unwrap();
     let s = Sampler::new(&ir, 0, &rb).unwrap();
+    // the statistics kept (and written into checkpoints) are those the
+    // bindings read: the actions' and the agent position's, not the raw
+    // actions turned to pixels that the plan's chain never normalises
+    let keys: Vec<&str> = s.stats.keys().map(String::as_str).collect();
+    assert_eq!(keys.len(), 2, "{keys:?}");
+    assert!(keys.contains(&"action"), "{keys:?}");
+    assert!(keys.iter().all(|k| !k.contains("pixels")), "{keys:?}");
     let anchors = s.anchors(16, 1, 7);
     assert_eq!(
         anchors.len(),
