@@ -254,6 +254,7 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
         time_limit: args
             .minutes
             .map(|m| Duration::from_secs_f64(m.max(0.0) * 60.0)),
+        interrupt: Some(interrupt_flag()),
         backprop: match (args.backprop, args.backend.as_str()) {
             (Some(BackpropChoice::Burn), _) | (None, "wgpu") => arpc_runtime::Backprop::Burn,
             _ => arpc_runtime::Backprop::Engine,
@@ -270,10 +271,35 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
                     .unwrap_or_else(|| "-".into()),
                 s.checkpoint.display()
             );
+            if s.interrupted {
+                eprintln!(
+                    "interrupted after step {}: the checkpoint and the training state are written; \
+                     continue with `arpc train {} --data {} --out {} --steps {} --resume`",
+                    s.steps_done, args.spec, args.data, args.out, args.steps
+                );
+                return ExitCode::from(130);
+            }
             ExitCode::SUCCESS
         }
         Err(e) => fail(e, 1),
     }
+}
+
+/// A flag that Ctrl-C (SIGINT) or SIGTERM raises, so that training stops
+/// after its current step and writes its checkpoint and state instead of
+/// losing the steps since the last one; a second signal ends the process at
+/// once (exit 130). Without the handlers (they could not be installed) the
+/// signals end the process as before.
+fn interrupt_flag() -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [SIGINT, SIGTERM] {
+        // the conditional shutdown first: it sees the flag before this
+        // signal raises it, so only a second signal ends the process
+        let _ = signal_hook::flag::register_conditional_shutdown(sig, 130, flag.clone())
+            .and_then(|_| signal_hook::flag::register(sig, flag.clone()));
+    }
+    flag
 }
 
 /// A training run with a progress bar (a status line every 10 % when
@@ -777,6 +803,7 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
         // the demo replaces its own previous run (README says so)
         overwrite: true,
         time_limit: Some(Duration::from_secs_f64(args.minutes.max(0.0) * 60.0)),
+        interrupt: None,
         backprop: arpc_runtime::Backprop::Engine,
     };
     let summary = train_run(&ir, &data, &opts, &device)?;

@@ -504,6 +504,61 @@ fn a_killed_training_run_resumes_bit_for_bit() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
+/// Ctrl-C (here SIGINT from `kill`) stops training after its step and writes
+/// the checkpoint and the state to resume from, instead of losing the run
+/// since its last checkpoint (none, without `--checkpoint-every`).
+#[cfg(all(feature = "runtime", unix))]
+#[test]
+fn an_interrupted_training_run_saves_what_it_did() {
+    let out = std::env::temp_dir().join(format!("arpc-cli-int-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let child = Command::new(env!("CARGO_BIN_EXE_arpc"))
+        .args([
+            "train",
+            "tests/data/tiny_state.arpseq",
+            "--data",
+            "../shared/data/pusht/pusht_cchi_v7_replay.zarr",
+            "--out",
+            &out.to_string_lossy(),
+            "--steps",
+            "1000000",
+            "--batch",
+            "2",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // wait for a few steps, then interrupt
+    let metrics = out.join("metrics.jsonl");
+    let steps = || {
+        std::fs::read_to_string(&metrics)
+            .map(|m| m.lines().count())
+            .unwrap_or(0)
+    };
+    let t0 = std::time::Instant::now();
+    while steps() < 3 && t0.elapsed() < std::time::Duration::from_secs(120) {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let sent = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let done = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&done.stderr);
+    assert_eq!(done.status.code(), Some(130), "{err}");
+    assert!(
+        err.contains("interrupted after step") && err.contains("--resume"),
+        "{err}"
+    );
+    // the state is that of the last step done, and the checkpoint is written
+    let latest = std::fs::read_to_string(out.join("train_state/latest")).unwrap();
+    assert_eq!(latest.trim(), format!("step-{:08}", steps()), "{err}");
+    assert!(out.join("checkpoint.safetensors").exists());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 #[test]
 fn counts_of_zero_are_refused_where_they_are_parsed() {
     let train = [

@@ -291,6 +291,10 @@ pub struct RunOptions {
     /// Stop after the step that passes this wall-clock budget (the
     /// checkpoint and training state are written as at the end).
     pub time_limit: Option<std::time::Duration>,
+    /// Stop after the step during which this flag is raised (`arpc train`
+    /// raises it on Ctrl-C or SIGTERM); the checkpoint and training state
+    /// are written as at the end, and [`RunSummary::interrupted`] is set.
+    pub interrupt: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
     /// How the gradients are computed (the CPU engine by default).
     pub backprop: crate::policy::Backprop,
 }
@@ -462,6 +466,8 @@ pub struct RunSummary {
     pub checkpoint: std::path::PathBuf,
     /// Steps done (fewer than asked when the time limit stopped the run).
     pub steps_done: u64,
+    /// Whether [`RunOptions::interrupt`] stopped the run.
+    pub interrupted: bool,
 }
 
 /// Trains program 0 of `ir` on the replay buffer at `data` (Diffusion
@@ -642,8 +648,18 @@ pub fn run_on_replay(
     let start = std::time::Instant::now();
     let mut last = None;
     let mut steps_done = first_step;
+    let raised = || {
+        opts.interrupt
+            .as_ref()
+            .is_some_and(|f| f.load(std::sync::atomic::Ordering::SeqCst))
+    };
+    let mut interrupted = false;
     for step in first_step..opts.steps {
         if opts.time_limit.is_some_and(|t| start.elapsed() >= t) {
+            break;
+        }
+        if raised() {
+            interrupted = true;
             break;
         }
         device.seed(step_seed(ir.train.seed, step));
@@ -697,5 +713,6 @@ pub fn run_on_replay(
             / start.elapsed().as_secs_f64().max(1e-9),
         checkpoint,
         steps_done,
+        interrupted,
     })
 }

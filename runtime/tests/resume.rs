@@ -63,6 +63,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         resume,
         overwrite: false,
         time_limit: None,
+        interrupt: None,
         backprop: Default::default(),
     };
     let device = Device::flex();

@@ -83,6 +83,7 @@ fn a_model_past_the_memory_is_refused_before_it_is_allocated() {
         resume: false,
         overwrite: false,
         time_limit: None,
+        interrupt: None,
         backprop: arpc_runtime::Backprop::Engine,
     };
     let Err(err) = arpc_runtime::train::run_on_replay(
