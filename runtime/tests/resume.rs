@@ -121,28 +121,27 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
             .unwrap_err()
             .to_string()
     };
-    let err = refused(
-        RunOptions {
-            batch: 8,
-            ..opts("split", 8, true)
-        },
-        &data,
-    );
-    assert!(
-        err.contains("trained with batch 4; this resume asks for 8") && err.contains("--batch 4"),
-        "{err}"
-    );
-    let err = refused(
-        RunOptions {
-            seed: 1,
-            ..opts("split", 8, true)
-        },
-        &data,
-    );
-    assert!(
-        err.contains("sampling seed 9; this resume asks for 1") && err.contains("--seed 9"),
-        "{err}"
-    );
+    let other_batch = RunOptions {
+        batch: 8,
+        ..opts("split", 8, true)
+    };
+    let other_seed = RunOptions {
+        seed: 1,
+        ..opts("split", 8, true)
+    };
+    for (o, want) in [
+        (
+            other_batch,
+            ["with batch 4; this resume asks for 8", "`--batch 4`"],
+        ),
+        (
+            other_seed,
+            ["sampling seed 9; this resume asks for 1", "`--seed 9`"],
+        ),
+    ] {
+        let err = refused(o, &data);
+        assert!(want.iter().all(|w| err.contains(w)), "{err}");
+    }
     let other_data = rendered_replay_buffer(&dir.join("rendered"), 2, 40);
     let err = refused(opts("split", 8, true), &other_data);
     assert!(
