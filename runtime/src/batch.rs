@@ -16,7 +16,7 @@
 use crate::data::{Field, ReplayBuffer, Stats};
 use crate::error::{Result, RuntimeError};
 use crate::spec::ProgramPlan;
-use arpc_compiler::ir::{Ir, Program};
+use arpc_compiler::ir::{BindingIr, Ir, Program, TokenIr};
 use arpc_compiler::spec::{DataOp, Norm, Source};
 use std::collections::BTreeMap;
 use std::ops::Range;
@@ -280,11 +280,7 @@ impl Sampler {
             .iter()
             .find(|b| b.segment == segment)
             .ok_or_else(|| RuntimeError::Input(format!("segment {segment} has no binding")))?;
-        let token = ir
-            .tokens
-            .iter()
-            .find(|t| t.name == b.token)
-            .ok_or_else(|| RuntimeError::InvalidIr(format!("unknown token `{}`", b.token)))?;
+        let token = Self::bound_token(ir, b)?;
         let (field, ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
         let field = field.unwrap_or_default();
         // the statistics key in force at each op, as `sample` computes them
@@ -370,11 +366,7 @@ impl Sampler {
         for b in &p.schedule.bindings {
             let (field, mut ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
             let Some(field) = field else { continue };
-            let token_norm = ir
-                .tokens
-                .iter()
-                .find(|t| t.name == b.token)
-                .map_or(Norm::None, |t| t.norm);
+            let token_norm = Self::bound_token(ir, b)?.norm;
             // token-level normalisation uses the per-step ops of the whole chain
             ops.retain(|o| is_per_step(o) || matches!(o, DataOp::Normalize { .. }));
             let mut prefix = Vec::new();
@@ -449,6 +441,13 @@ impl Sampler {
         })?;
         normalise(&mut stream, st, Norm::MinMax);
         Ok(stream.steps.concat())
+    }
+
+    /// The token a binding feeds.
+    fn bound_token<'a>(ir: &'a Ir, b: &BindingIr) -> Result<&'a TokenIr> {
+        ir.tokens.iter().find(|t| t.name == b.token).ok_or_else(|| {
+            RuntimeError::InvalidIr(format!("binding of unknown token `{}`", b.token))
+        })
     }
 
     /// A binding's field and its full op chain (an observation's own chain
@@ -588,13 +587,7 @@ impl Sampler {
                 .filter(|x| x.segment == b.segment)
                 .map(|x| x.index)
                 .collect();
-            let token = ir
-                .tokens
-                .iter()
-                .find(|t| t.name == b.token)
-                .ok_or_else(|| {
-                    RuntimeError::InvalidIr(format!("binding of unknown token `{}`", b.token))
-                })?;
+            let token = Self::bound_token(ir, b)?;
             let (field, ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
             let mut stream = match (&b.source, &field) {
                 (Some(Source::Index), _) => Stream {

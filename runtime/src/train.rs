@@ -329,14 +329,37 @@ struct RunRecord {
     stats: serde_json::Value,
 }
 
+/// A training state's `state.json`. Every field may be missing from a
+/// state an earlier version wrote; such a state resumes without the checks
+/// the field serves.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct StateFile {
+    #[serde(default)]
+    step_done: u64,
+    #[serde(default)]
+    ema_updates: Option<u64>,
+    #[serde(default)]
+    spec_hash: Option<String>,
+    #[serde(default)]
+    spec: Option<String>,
+    #[serde(default)]
+    batch: Option<usize>,
+    #[serde(default)]
+    seed: Option<u64>,
+    #[serde(default)]
+    data: Option<String>,
+    #[serde(default)]
+    stats: Option<serde_json::Value>,
+}
+
 /// The latest training state in `out` (`out/train_state/<latest>`) and its
 /// `state.json`.
-fn latest_state(out: &std::path::Path) -> Result<(std::path::PathBuf, serde_json::Value)> {
+fn latest_state(out: &std::path::Path) -> Result<(std::path::PathBuf, StateFile)> {
     let root = out.join("train_state");
     let name = std::fs::read_to_string(root.join("latest"))
         .map_err(|e| RuntimeError::Io(format!("nothing to resume in {}: {e}", out.display())))?;
     let dir = root.join(name.trim());
-    let state: serde_json::Value = serde_json::from_str(
+    let state = serde_json::from_str(
         &std::fs::read_to_string(dir.join("state.json")).map_err(|e| io("state.json", e))?,
     )
     .map_err(|e| io("state.json", e))?;
@@ -348,14 +371,13 @@ fn latest_state(out: &std::path::Path) -> Result<(std::path::PathBuf, serde_json
 /// folder without a run, or a state written before they were recorded.
 pub fn resumed_settings(out: &std::path::Path) -> Option<(usize, u64)> {
     let (_, state) = latest_state(out).ok()?;
-    let batch = usize::try_from(state["batch"].as_u64()?).ok()?;
-    Some((batch, state["seed"].as_u64()?))
+    Some((state.batch?, state.seed?))
 }
 
 /// Refuses to resume a run with another batch, seed or data than the run
 /// was trained with: the resumed run would not repeat the uninterrupted one,
 /// and other data would renormalise what the model has learnt.
-fn check_same_run(out: &std::path::Path, state: &serde_json::Value, run: &RunRecord) -> Result<()> {
+fn check_same_run(out: &std::path::Path, state: &StateFile, run: &RunRecord) -> Result<()> {
     let differs = |what: &str, flag: &str, was: u64, now: u64| {
         RuntimeError::Input(format!(
             "the run in {} was trained with {what} {was}; this resume asks for {now}: resume with \
@@ -363,17 +385,17 @@ fn check_same_run(out: &std::path::Path, state: &serde_json::Value, run: &RunRec
             out.display()
         ))
     };
-    if let Some(was) = state["batch"].as_u64()
-        && was != run.batch as u64
+    if let Some(was) = state.batch
+        && was != run.batch
     {
-        return Err(differs("batch", "--batch", was, run.batch as u64));
+        return Err(differs("batch", "--batch", was as u64, run.batch as u64));
     }
-    if let Some(was) = state["seed"].as_u64()
+    if let Some(was) = state.seed
         && was != run.seed
     {
         return Err(differs("sampling seed", "--seed", was, run.seed));
     }
-    if let Some(was) = state.get("stats").filter(|v| !v.is_null())
+    if let Some(was) = &state.stats
         && *was != run.stats
     {
         let key = match (was.as_object(), run.stats.as_object()) {
@@ -385,8 +407,9 @@ fn check_same_run(out: &std::path::Path, state: &serde_json::Value, run: &RunRec
             _ => None,
         };
         let key = key.map(|k| format!(" (`{k}` first)")).unwrap_or_default();
-        let trained_on = state["data"]
-            .as_str()
+        let trained_on = state
+            .data
+            .as_ref()
             .map(|d| format!(" ({d})"))
             .unwrap_or_default();
         return Err(RuntimeError::Input(format!(
@@ -430,17 +453,18 @@ fn save_state(
             .save_file(dir.join("ema.bpk"))
             .map_err(|e| io("EMA state", format!("{e:?}")))?;
     }
-    let state = serde_json::json!({
-        "step_done": step_done,
-        "ema_updates": ema.as_ref().map(|e| e.updates),
-        "spec_hash": policy.ir.spec_hash,
-        "spec": policy.ir.spec,
-        "batch": run.batch,
-        "seed": run.seed,
-        "data": run.data,
-        "stats": run.stats,
-    });
-    std::fs::write(dir.join("state.json"), state.to_string()).map_err(|e| io("state.json", e))?;
+    let state = StateFile {
+        step_done,
+        ema_updates: ema.as_ref().map(|e| e.updates),
+        spec_hash: Some(policy.ir.spec_hash.clone()),
+        spec: Some(policy.ir.spec.clone()),
+        batch: Some(run.batch),
+        seed: Some(run.seed),
+        data: Some(run.data.clone()),
+        stats: Some(run.stats.clone()),
+    };
+    let text = serde_json::to_string(&state).map_err(|e| io("state.json", e))?;
+    std::fs::write(dir.join("state.json"), text).map_err(|e| io("state.json", e))?;
     let tmp = root.join("latest.tmp");
     std::fs::write(&tmp, &name).map_err(|e| io("latest", e))?;
     std::fs::rename(&tmp, root.join("latest")).map_err(|e| io("latest", e))?;
@@ -570,7 +594,7 @@ pub fn run_on_replay(
     };
     if opts.resume {
         let (dir, state) = latest_state(&opts.out)?;
-        if state["spec_hash"].as_str() != Some(ir.spec_hash.as_str()) {
+        if state.spec_hash.as_deref() != Some(ir.spec_hash.as_str()) {
             // the run's checkpoint holds its IR: name the first difference
             // (past the spec's name, which the message names)
             let why = crate::checkpoint::info(&opts.out.join("checkpoint.safetensors"))
@@ -579,7 +603,7 @@ pub fn run_on_replay(
                 .and_then(|c| crate::checkpoint::ir_difference(ir, &c.ir))
                 .map(|w| format!(": {w}"))
                 .unwrap_or_default();
-            let written = match state["spec"].as_str() {
+            let written = match state.spec.as_deref() {
                 Some(name) if name == ir.spec => format!("another version of spec `{name}`"),
                 Some(name) => format!("spec `{name}`"),
                 None => "another spec".into(),
@@ -588,13 +612,13 @@ pub fn run_on_replay(
                 "{} was written by {written} (hash {}), not by this spec `{}` (hash {}){why}; \
                  resume with the spec that wrote it, or replace the run with `--overwrite`",
                 dir.display(),
-                state["spec_hash"].as_str().unwrap_or("none"),
+                state.spec_hash.as_deref().unwrap_or("none"),
                 ir.spec,
                 ir.spec_hash
             )));
         }
         check_same_run(&opts.out, &state, &run)?;
-        first_step = state["step_done"].as_u64().unwrap_or(0);
+        first_step = state.step_done;
         policy.model = policy
             .model
             .clone()
@@ -609,7 +633,7 @@ pub fn run_on_replay(
                 .clone()
                 .try_load_file(dir.join("ema.bpk"))
                 .map_err(|err| RuntimeError::Checkpoint(format!("{}: {err:?}", dir.display())))?;
-            e.updates = state["ema_updates"].as_u64().unwrap_or(first_step);
+            e.updates = state.ema_updates.unwrap_or(first_step);
         }
     }
     std::fs::create_dir_all(&opts.out)

@@ -9,21 +9,17 @@ use super::{Ir, Program};
 use crate::spec::joined;
 use std::fmt::Write;
 
-/// The width of the token names in a program's grid labels.
-fn label_width(p: &Program) -> usize {
-    name_width(p.positions.iter().map(|x| x.name.as_str()), 14)
-}
-
-fn label(p: &Program, i: usize) -> String {
-    let w = label_width(p);
+/// A grid row's label: position, token name (padded to `w`), chunk.
+fn label(p: &Program, i: usize, w: usize) -> String {
     match p.positions.get(i) {
         Some(pos) => format!("{i:>3} {:<w$} c{:<3}", pos.name, pos.chunk),
         None => format!("{i:>3}"),
     }
 }
 
-fn header(p: &Program, cols: &[usize], out: &mut String) {
-    let pad = " ".repeat(label_width(p) + 10);
+/// The key chunk ids over a grid whose labels pad names to `w`.
+fn header(p: &Program, cols: &[usize], w: usize, out: &mut String) {
+    let pad = " ".repeat(w + 10);
     let mut line = String::new();
     let mut prev = None;
     for &c in cols {
@@ -39,7 +35,9 @@ fn header(p: &Program, cols: &[usize], out: &mut String) {
 }
 
 fn grid(p: &Program, panel: &Panel, out: &mut String) {
-    header(p, &panel.cols, out);
+    // the names' width, once per grid
+    let w = name_width(p.positions.iter().map(|x| x.name.as_str()), 14);
+    header(p, &panel.cols, w, out);
     for (r, &q) in panel.rows.iter().enumerate() {
         let mut line = String::new();
         let mut prev = None;
@@ -51,7 +49,7 @@ fn grid(p: &Program, panel: &Panel, out: &mut String) {
             prev = ch;
             line.push(panel.cell(r, k).glyph());
         }
-        let _ = writeln!(out, "{} {line}", label(p, q));
+        let _ = writeln!(out, "{} {line}", label(p, q, w));
     }
 }
 

@@ -506,13 +506,11 @@ impl C<'_> {
         }
         let mut seen = BTreeSet::new();
         self.items(&s.sequence.items, &mut seen);
-        let in_seq: BTreeSet<&str> = super::layout::segments(s)
-            .iter()
-            .map(|x| x.token.value.as_str())
-            .collect();
+        let segments = super::layout::segments(s);
+        let in_seq: BTreeSet<&str> = segments.iter().map(|x| x.token.value.as_str()).collect();
         // a segment's unknown token close to a blocked name (`rot_` for
         // `rot_y`) is reported where it is written, and not again here
-        let misspelt: Vec<&str> = super::layout::segments(s)
+        let misspelt: Vec<&str> = segments
             .iter()
             .map(|x| x.token.value.as_str())
             .filter(|t| s.token(t).is_none())
