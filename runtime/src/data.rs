@@ -4,7 +4,8 @@
 //!
 //! Opening checks the layout (episode ends strictly increasing, every field
 //! as long as the episodes); reading checks the values (no NaN or infinity)
-//! and reports a truncated or corrupt chunk by array. Every error names the
+//! and reports a truncated, corrupt or missing chunk by array (zarr would
+//! read a missing one as fill values: rows of zeros). Every error names the
 //! array and, where there is one, the row.
 
 use crate::error::{Result, RuntimeError};
@@ -14,6 +15,7 @@ use std::sync::Arc;
 use zarrs::array::Array;
 use zarrs::array::ArraySubset;
 use zarrs::filesystem::FilesystemStore;
+use zarrs::storage::ReadableStorageTraits;
 
 /// A field's name and shape (`shape[0]` = rows).
 #[derive(Clone, Debug, PartialEq)]
@@ -193,6 +195,7 @@ impl ReplayBuffer {
             .chain(info.shape.iter().skip(1).map(|&s| 0..s as u64))
             .collect();
         let subset = ArraySubset::new_with_ranges(&ranges);
+        self.check_chunks_present(&a, &array_name, &subset)?;
         let data: Vec<f32> = a.retrieve_array_subset::<Vec<f32>>(&subset).map_err(|e| {
             err(
                 &self.path,
@@ -218,6 +221,54 @@ impl ReplayBuffer {
             ));
         }
         Ok(Field { shape, data })
+    }
+
+    /// Refuses a read that covers a chunk the store lacks. Zarr reads a
+    /// missing chunk as the array's fill value, so an interrupted copy or
+    /// download of a replay buffer would otherwise train on rows of zeros
+    /// without a word. Diffusion Policy writes every chunk of its buffers.
+    fn check_chunks_present(
+        &self,
+        a: &Array<FilesystemStore>,
+        array_name: &str,
+        subset: &ArraySubset,
+    ) -> Result<()> {
+        let chunks = a.chunks_in_array_subset(subset).map_err(|e| {
+            err(
+                &self.path,
+                array_name,
+                format!("cannot map rows to chunks: {e}"),
+            )
+        })?;
+        let Some(chunks) = chunks else {
+            return Ok(());
+        };
+        for indices in &chunks.indices() {
+            let key = a.chunk_key(&indices);
+            let present = self
+                .store
+                .size_key(&key)
+                .map_err(|e| err(&self.path, array_name, format!("cannot read `{key}`: {e}")))?
+                .is_some();
+            if !present {
+                let rows = a
+                    .chunk_subset(&indices)
+                    .ok()
+                    .and_then(|c| c.to_ranges().first().cloned())
+                    .map(|r| format!(" (rows {}..{})", r.start, r.end))
+                    .unwrap_or_default();
+                return Err(err(
+                    &self.path,
+                    array_name,
+                    format!(
+                        "chunk `{key}`{rows} is missing from the store; zarr would read it as the \
+                         fill value, so arpc refuses it: the copy or download of the buffer is \
+                         incomplete"
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 }
 

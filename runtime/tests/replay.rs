@@ -128,6 +128,24 @@ fn a_truncated_chunk_is_named() {
     );
 }
 
+#[test]
+fn a_missing_chunk_is_refused_not_read_as_zeros() {
+    let (_scratch, p) = small_copy("chunk");
+    std::fs::remove_file(p.join("data/state/1.0")).unwrap();
+    let rb = ReplayBuffer::open(&p).unwrap();
+    // rows before the missing chunk still read
+    assert_eq!(rb.read_rows("state", 0..161).unwrap().shape, vec![161, 5]);
+    for e in [
+        rb.read("state").unwrap_err().to_string(),
+        rb.read_rows("state", 200..201).unwrap_err().to_string(),
+    ] {
+        assert!(
+            e.contains("`data/state/1.0` (rows 161..322) is missing") && e.contains("incomplete"),
+            "{e}"
+        );
+    }
+}
+
 fn rewrite<T: zarrs::array::ElementOwned + Clone>(
     p: &Path,
     array: &str,
