@@ -263,8 +263,9 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
     match train_run(ir, Path::new(&args.data), &opts, &device) {
         Ok(s) => {
             println!(
-                "trained {} steps at {:.1} samples/s; final loss {}; checkpoint {}",
+                "trained {} step{} at {:.1} samples/s; final loss {}; checkpoint {}",
                 s.steps_done,
+                if s.steps_done == 1 { "" } else { "s" },
                 s.samples_per_s,
                 s.last
                     .map(|r| format!("{:.4}", r.loss))
@@ -808,8 +809,9 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
     };
     let summary = train_run(&ir, &data, &opts, &device)?;
     eprintln!(
-        "trained {} steps ({:.1} samples/s); checkpoint {}",
+        "trained {} step{} ({:.1} samples/s); checkpoint {}",
         summary.steps_done,
+        if summary.steps_done == 1 { "" } else { "s" },
         summary.samples_per_s,
         summary.checkpoint.display()
     );

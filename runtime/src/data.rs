@@ -3,7 +3,9 @@
 //! and `meta/episode_ends` (the exclusive end row of each episode).
 //!
 //! Opening checks the layout (episode ends strictly increasing, every field
-//! as long as the episodes); reading checks the values (no NaN or infinity)
+//! as long as the episodes; an array that does not open is an error when it
+//! is read); reading converts any number type to float32, checks the values
+//! (no NaN or infinity)
 //! and reports a truncated, corrupt or missing chunk by array (zarr would
 //! read a missing one as fill values: rows of zeros). Every error names the
 //! array and, where there is one, the row.
@@ -57,6 +59,10 @@ pub struct ReplayBuffer {
     pub episode_ends: Vec<usize>,
     /// The `data/` arrays.
     pub fields: Vec<FieldInfo>,
+    /// `data/` arrays that do not open (an element type zarrs does not
+    /// decode, broken metadata), with why: an error only when read, so a
+    /// store keeps working for the fields a spec reads.
+    unreadable: Vec<(String, String)>,
 }
 
 fn err(path: &Path, array: &str, what: impl std::fmt::Display) -> RuntimeError {
@@ -118,9 +124,15 @@ impl ReplayBuffer {
             })
             .collect();
         names.sort();
+        let mut unreadable = Vec::new();
         for name in names {
-            let a = Array::open(store.clone(), &format!("/data/{name}"))
-                .map_err(|e| err(path, &format!("data/{name}"), format!("cannot open: {e}")))?;
+            let a = match Array::open(store.clone(), &format!("/data/{name}")) {
+                Ok(a) => a,
+                Err(e) => {
+                    unreadable.push((name, format!("cannot open: {e}")));
+                    continue;
+                }
+            };
             let shape: Vec<usize> = a.shape().iter().map(|&s| to_usize(s)).collect();
             if shape.first() != Some(&rows) {
                 return Err(err(
@@ -139,6 +151,7 @@ impl ReplayBuffer {
             store,
             episode_ends,
             fields,
+            unreadable,
         })
     }
 
@@ -162,6 +175,9 @@ impl ReplayBuffer {
 
     /// A field's info.
     pub fn field(&self, name: &str) -> Result<&FieldInfo> {
+        if let Some((_, why)) = self.unreadable.iter().find(|(n, _)| n == name) {
+            return Err(err(&self.path, &format!("data/{name}"), why));
+        }
         self.fields.iter().find(|f| f.name == name).ok_or_else(|| {
             let have: Vec<&str> = self.fields.iter().map(|f| f.name.as_str()).collect();
             err(
@@ -196,11 +212,19 @@ impl ReplayBuffer {
             .collect();
         let subset = ArraySubset::new_with_ranges(&ranges);
         self.check_chunks_present(&a, &array_name, &subset)?;
-        let data: Vec<f32> = a.retrieve_array_subset::<Vec<f32>>(&subset).map_err(|e| {
+        let data = retrieve_as_f32(&a, &subset).map_err(|e| {
             err(
                 &self.path,
                 &array_name,
-                format!("cannot read rows {range:?} (truncated or corrupt chunk?): {e}"),
+                match e {
+                    ReadError::DataType(t) => format!(
+                        "holds {t}, not a number type arpc reads (float32/64, signed or \
+                         unsigned integers, bool)"
+                    ),
+                    ReadError::Array(e) => {
+                        format!("cannot read rows {range:?} (truncated or corrupt chunk?): {e}")
+                    }
+                },
             )
         })?;
         let mut shape = info.shape.clone();
@@ -269,6 +293,60 @@ impl ReplayBuffer {
             }
         }
         Ok(())
+    }
+}
+
+/// Why [`retrieve_as_f32`] failed.
+enum ReadError {
+    /// The array's element type is not a number.
+    DataType(String),
+    /// Decoding failed.
+    Array(zarrs::array::ArrayError),
+}
+
+/// Reads `subset` in the array's own element type and widens or narrows it
+/// to float32, as the runtime computes in float32. Diffusion Policy's own
+/// buffers are float32 (Push-T); other recorders store images as uint8,
+/// timestamps and poses as float64, indices as int64.
+fn retrieve_as_f32(
+    a: &Array<FilesystemStore>,
+    subset: &ArraySubset,
+) -> std::result::Result<Vec<f32>, ReadError> {
+    fn widen<T: zarrs::array::ElementOwned>(
+        a: &Array<FilesystemStore>,
+        subset: &ArraySubset,
+        f: impl Fn(T) -> f32,
+    ) -> std::result::Result<Vec<f32>, ReadError> {
+        let v: Vec<T> = a
+            .retrieve_array_subset::<Vec<T>>(subset)
+            .map_err(ReadError::Array)?;
+        Ok(v.into_iter().map(f).collect())
+    }
+    use zarrs::plugin::{ExtensionName, ZarrVersion};
+    let name = a
+        .data_type()
+        .name(ZarrVersion::V3)
+        .map_or_else(|| a.data_type().to_string(), |n| n.into_owned());
+    #[allow(
+        clippy::cast_possible_truncation,
+        clippy::cast_precision_loss,
+        reason = "values are read into the float32 the runtime computes in"
+    )]
+    match name.as_str() {
+        "float32" => a
+            .retrieve_array_subset::<Vec<f32>>(subset)
+            .map_err(ReadError::Array),
+        "float64" => widen(a, subset, |v: f64| v as f32),
+        "uint8" => widen(a, subset, |v: u8| f32::from(v)),
+        "uint16" => widen(a, subset, |v: u16| f32::from(v)),
+        "uint32" => widen(a, subset, |v: u32| v as f32),
+        "uint64" => widen(a, subset, |v: u64| v as f32),
+        "int8" => widen(a, subset, |v: i8| f32::from(v)),
+        "int16" => widen(a, subset, |v: i16| f32::from(v)),
+        "int32" => widen(a, subset, |v: i32| v as f32),
+        "int64" => widen(a, subset, |v: i64| v as f32),
+        "bool" => widen(a, subset, |v: bool| f32::from(u8::from(v))),
+        _ => Err(ReadError::DataType(name)),
     }
 }
 

@@ -322,3 +322,71 @@ fn written_replay_buffers_read_back() {
     assert!(err.to_string().contains("`state` has 5 rows"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Writes one uncompressed zarr v2 array of one chunk.
+fn raw_array(store: &Path, name: &str, dtype: &str, shape: &[usize], bytes: &[u8]) {
+    let dir = store.join(name);
+    std::fs::create_dir_all(&dir).unwrap();
+    let meta = serde_json::json!({
+        "zarr_format": 2, "shape": shape, "chunks": shape, "dtype": dtype,
+        "compressor": null, "filters": null, "order": "C",
+        // complex numbers take a [real, imaginary] fill value
+        "fill_value": if dtype.contains('c') { serde_json::json!([0.0, 0.0]) } else { 0.into() },
+    });
+    std::fs::write(dir.join(".zarray"), meta.to_string()).unwrap();
+    let key = vec!["0"; shape.len()].join(".");
+    std::fs::write(dir.join(key), bytes).unwrap();
+}
+
+#[test]
+fn other_number_types_are_read_as_float32() {
+    let dir = std::env::temp_dir().join(format!("arpc-dtypes-{}.zarr", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let _scratch = Scratch(dir.clone());
+    for g in ["", "data", "meta"] {
+        std::fs::create_dir_all(dir.join(g)).unwrap();
+        std::fs::write(dir.join(g).join(".zgroup"), r#"{"zarr_format": 2}"#).unwrap();
+    }
+    let ends: Vec<u8> = [1i64, 3].iter().flat_map(|v| v.to_le_bytes()).collect();
+    raw_array(&dir, "meta/episode_ends", "<i8", &[2], &ends);
+    let pose: Vec<u8> = [0.25f64, -1.5, 3.0e6, 7.0, 8.0, 9.0]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    raw_array(&dir, "data/pose", "<f8", &[3, 2], &pose);
+    raw_array(
+        &dir,
+        "data/img",
+        "|u1",
+        &[3, 2],
+        &[0, 1, 127, 128, 254, 255],
+    );
+    let ticks: Vec<u8> = [-3i16, 0, 300]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    raw_array(&dir, "data/ticks", "<i2", &[3], &ticks);
+    raw_array(&dir, "data/label", "|S2", &[3], b"aabbcc");
+    raw_array(&dir, "data/phase", "<c8", &[3], &[0; 24]);
+    let rb = ReplayBuffer::open(&dir).unwrap();
+    assert_eq!(
+        rb.read("pose").unwrap().data,
+        vec![0.25, -1.5, 3.0e6, 7.0, 8.0, 9.0]
+    );
+    assert_eq!(
+        rb.read("img").unwrap().data,
+        vec![0.0, 1.0, 127.0, 128.0, 254.0, 255.0]
+    );
+    assert_eq!(rb.read_rows("ticks", 1..3).unwrap().data, vec![0.0, 300.0]);
+    // what is not a number is refused when read, not when the store opens
+    let e = rb.read("phase").unwrap_err().to_string();
+    assert!(
+        e.contains("data/phase") && e.contains("holds complex64, not a number type"),
+        "{e}"
+    );
+    let e = rb.read("label").unwrap_err().to_string();
+    assert!(
+        e.contains("data/label") && e.contains("cannot open") && e.contains("|S2"),
+        "{e}"
+    );
+}
