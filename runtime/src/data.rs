@@ -89,9 +89,16 @@ impl ReplayBuffer {
         );
         let ends_arr = Array::open(store.clone(), "/meta/episode_ends")
             .map_err(|e| err(path, "meta/episode_ends", format!("cannot open: {e}")))?;
-        let ends: Vec<i64> = ends_arr
-            .retrieve_array_subset::<Vec<i64>>(&ends_arr.subset_all())
-            .map_err(|e| err(path, "meta/episode_ends", format!("cannot read: {e}")))?;
+        let ends = retrieve_ends(&ends_arr).map_err(|e| {
+            err(
+                path,
+                "meta/episode_ends",
+                match e {
+                    ReadError::DataType(t) => format!("holds {t}, not integers"),
+                    ReadError::Array(e) => format!("cannot read: {e}"),
+                },
+            )
+        })?;
         if ends.is_empty() {
             return Err(err(path, "meta/episode_ends", "no episodes"));
         }
@@ -322,11 +329,7 @@ fn retrieve_as_f32(
             .map_err(ReadError::Array)?;
         Ok(v.into_iter().map(f).collect())
     }
-    use zarrs::plugin::{ExtensionName, ZarrVersion};
-    let name = a
-        .data_type()
-        .name(ZarrVersion::V3)
-        .map_or_else(|| a.data_type().to_string(), |n| n.into_owned());
+    let name = data_type_name(a);
     #[allow(
         clippy::cast_possible_truncation,
         clippy::cast_precision_loss,
@@ -348,6 +351,36 @@ fn retrieve_as_f32(
         "bool" => widen(a, subset, |v: bool| f32::from(u8::from(v))),
         _ => Err(ReadError::DataType(name)),
     }
+}
+
+/// Episode ends in any integer type (Diffusion Policy writes int64).
+fn retrieve_ends(a: &Array<FilesystemStore>) -> std::result::Result<Vec<i64>, ReadError> {
+    fn widen<T: zarrs::array::ElementOwned>(
+        a: &Array<FilesystemStore>,
+        f: impl Fn(T) -> i64,
+    ) -> std::result::Result<Vec<i64>, ReadError> {
+        let v: Vec<T> = a
+            .retrieve_array_subset::<Vec<T>>(&a.subset_all())
+            .map_err(ReadError::Array)?;
+        Ok(v.into_iter().map(f).collect())
+    }
+    match data_type_name(a).as_str() {
+        "int64" => widen(a, |v: i64| v),
+        "int32" => widen(a, |v: i32| i64::from(v)),
+        "int16" => widen(a, |v: i16| i64::from(v)),
+        "uint64" => widen(a, |v: u64| i64::try_from(v).unwrap_or(i64::MAX)),
+        "uint32" => widen(a, |v: u32| i64::from(v)),
+        "uint16" => widen(a, |v: u16| i64::from(v)),
+        name => Err(ReadError::DataType(name.to_string())),
+    }
+}
+
+/// An array's element type by its Zarr v3 name (`float32`, `uint8`, ...).
+fn data_type_name(a: &Array<FilesystemStore>) -> String {
+    use zarrs::plugin::{ExtensionName, ZarrVersion};
+    a.data_type()
+        .name(ZarrVersion::V3)
+        .map_or_else(|| a.data_type().to_string(), |n| n.into_owned())
 }
 
 /// One training window: `horizon` consecutive steps of one episode, starting

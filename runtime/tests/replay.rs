@@ -347,8 +347,9 @@ fn other_number_types_are_read_as_float32() {
         std::fs::create_dir_all(dir.join(g)).unwrap();
         std::fs::write(dir.join(g).join(".zgroup"), r#"{"zarr_format": 2}"#).unwrap();
     }
-    let ends: Vec<u8> = [1i64, 3].iter().flat_map(|v| v.to_le_bytes()).collect();
-    raw_array(&dir, "meta/episode_ends", "<i8", &[2], &ends);
+    // episode ends as int32 (Diffusion Policy writes int64)
+    let ends: Vec<u8> = [1i32, 3].iter().flat_map(|v| v.to_le_bytes()).collect();
+    raw_array(&dir, "meta/episode_ends", "<i4", &[2], &ends);
     let pose: Vec<u8> = [0.25f64, -1.5, 3.0e6, 7.0, 8.0, 9.0]
         .iter()
         .flat_map(|v| v.to_le_bytes())
@@ -369,6 +370,7 @@ fn other_number_types_are_read_as_float32() {
     raw_array(&dir, "data/label", "|S2", &[3], b"aabbcc");
     raw_array(&dir, "data/phase", "<c8", &[3], &[0; 24]);
     let rb = ReplayBuffer::open(&dir).unwrap();
+    assert_eq!(rb.episode_ends, vec![1, 3]);
     assert_eq!(
         rb.read("pose").unwrap().data,
         vec![0.25, -1.5, 3.0e6, 7.0, 8.0, 9.0]
