@@ -191,6 +191,35 @@ impl Sampler {
         Ok(names)
     }
 
+    /// Refuses a field whose per-step shape is not the one the spec's
+    /// `dataset` block declares (the bindings and encoders are sized from
+    /// the declaration): a store from another robot or recorder.
+    fn check_declared_shape(ir: &Ir, name: &str, f: &Field, from: &str) -> Result<()> {
+        let Some(declared) = ir
+            .dataset
+            .as_ref()
+            .and_then(|d| d.fields.iter().find(|x| x.name == name))
+        else {
+            return Ok(());
+        };
+        let step: Vec<u64> = f.shape.iter().skip(1).map(|&s| s as u64).collect();
+        if step == declared.shape {
+            return Ok(());
+        }
+        let shape = |s: &[u64]| {
+            let v: Vec<String> = s.iter().map(u64::to_string).collect();
+            format!("[{}]", v.join(", "))
+        };
+        Err(RuntimeError::Input(format!(
+            "{from}: `data/{name}` is {} a step, but the spec `{}` declares `field {name}: {}`: \
+             is this data from another robot or recorder? (declare the field as stored, and \
+             size the tokens and observations that read it)",
+            shape(&step),
+            ir.spec,
+            shape(&declared.shape)
+        )))
+    }
+
     /// How many of the latest steps a sample anchored at the current step
     /// reads (the current one included): the deepest `history`, observation
     /// frames or window start before it. A live episode needs only these.
@@ -242,6 +271,7 @@ impl Sampler {
             let f = fields.get(&name).ok_or_else(|| {
                 RuntimeError::Input(format!("the live episode has no field `{name}`"))
             })?;
+            Self::check_declared_shape(ir, &name, f, "the live episode")?;
             let r = f.shape.first().copied().unwrap_or(0);
             if r == 0 || rows.is_some_and(|x| x != r) {
                 return Err(RuntimeError::Input(format!(
@@ -351,6 +381,7 @@ impl Sampler {
         let mut fields = BTreeMap::new();
         for name in Self::needed_fields(ir, program)? {
             let f = buffer.read(&name)?;
+            Self::check_declared_shape(ir, &name, &f, &format!("{}", buffer.path().display()))?;
             fields.insert(name, f);
         }
         let mut s = Sampler {
@@ -812,11 +843,28 @@ fn inputs_with(
                 .extend(sampler.observation(ir, &e.observation, ep, cur)?);
         }
     }
+    if vals.len() != b * l * d || wts.len() != b * l {
+        return Err(RuntimeError::Input(format!(
+            "the bindings gave {} values for {b} samples of {l} tokens x {d}: a dataset field is \
+             not as wide as the tokens that read it",
+            vals.len()
+        )));
+    }
     let values = Tensor::<3>::from_data(TensorData::new(vals, [b, l, d]), device);
     let weights = Tensor::<2>::from_data(TensorData::new(wts, [b, l]), device);
     let mut obs_t = std::collections::HashMap::new();
     for e in &policy.spec.encoders {
         let mut v = obs.remove(&e.observation).unwrap_or_default();
+        if v.len() != b * e.frames * e.in_dim {
+            return Err(RuntimeError::Input(format!(
+                "the observation `{}` gave {} values a sample; its encoder reads {} frames of {}: \
+                 the dataset field it reads is not the size the spec declares",
+                e.observation,
+                v.len() / b.max(1),
+                e.frames,
+                e.in_dim
+            )));
+        }
         if let (
             Some(rng),
             crate::spec::EncoderKind::ResNet18 {

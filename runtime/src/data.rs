@@ -162,6 +162,11 @@ impl ReplayBuffer {
         })
     }
 
+    /// Where the store is.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     /// Total rows.
     pub fn rows(&self) -> usize {
         self.episode_ends.last().copied().unwrap_or(0)

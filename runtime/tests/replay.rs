@@ -392,3 +392,29 @@ fn other_number_types_are_read_as_float32() {
         "{e}"
     );
 }
+
+#[test]
+fn a_field_of_another_width_than_declared_is_refused() {
+    use arpc_runtime::batch::Sampler;
+    let (_scratch, p) = small_copy("width");
+    // a 3-d state where the spec declares `field state: [5]`
+    std::fs::remove_dir_all(p.join("data/state")).unwrap();
+    raw_array(
+        &p,
+        "data/state",
+        "<f4",
+        &[25650, 3],
+        &vec![0; 25650 * 3 * 4],
+    );
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../specs/pusht_state_demo.arpseq");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let checked =
+        arpc_compiler::check_file(&path.to_string_lossy(), &text, &arpc_compiler::FsLoader);
+    let ir = arpc_compiler::ir::lower(&checked.spec.unwrap()).unwrap();
+    let rb = ReplayBuffer::open(&p).unwrap();
+    let e = Sampler::new(&ir, 0, &rb).err().unwrap().to_string();
+    assert!(
+        e.contains("`data/state` is [3] a step") && e.contains("declares `field state: [5]`"),
+        "{e}"
+    );
+}
