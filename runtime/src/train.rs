@@ -557,11 +557,16 @@ pub fn run_on_replay(
         spec.activation_floats_per_sample(rows),
         opts.batch,
     )?;
-    let anchors = sampler.anchors(16, 1, 7);
+    let (horizon, pad_before, pad_after) = (16, 1, 7);
+    let anchors = sampler.anchors(horizon, pad_before, pad_after);
     if anchors.is_empty() {
+        let longest = rb.episodes().iter().map(|e| e.len()).max().unwrap_or(0);
         return Err(RuntimeError::Input(format!(
-            "{} has no training windows",
-            data.display()
+            "{} has no training windows: a window spans {horizon} steps, padded by at most \
+             {pad_before} before an episode's start and {pad_after} after its end (Diffusion \
+             Policy's sampler), so an episode needs at least {} steps; the longest here has {longest}",
+            data.display(),
+            horizon - pad_before - pad_after
         )));
     }
     // a first batch, so that a binding the data cannot feed fails before

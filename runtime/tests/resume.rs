@@ -206,5 +206,27 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
     )
     .unwrap_err();
     assert!(!dir.join("never").exists(), "{err}");
+    // data whose episodes are all shorter than a window is refused with the
+    // length a window needs, and creates no folder either
+    let short = dir.join("short.zarr");
+    let field = |w: usize| arpc_runtime::data::Field {
+        shape: vec![9, w],
+        data: (0..9 * w).map(|v| v as f32).collect(),
+    };
+    arpc_runtime::data::write_replay_buffer(
+        &short,
+        &[("state", &field(5)), ("action", &field(2))],
+        &[2, 9],
+    )
+    .unwrap();
+    let err = run_on_replay(&ir, &short, &opts("short", 2, false), &device, |_, _, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no training windows")
+            && err.contains("needs at least 8 steps; the longest here has 7"),
+        "{err}"
+    );
+    assert!(!dir.join("short").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
