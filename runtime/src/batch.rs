@@ -341,6 +341,7 @@ impl Sampler {
                         ))
                     })?;
                     for step in &mut steps {
+                        check_width(st, step.len(), &key)?;
                         for (j, v) in step.iter_mut().enumerate() {
                             *v = match mode {
                                 Norm::MinMax => st.unminmax(j, *v),
@@ -467,10 +468,11 @@ impl Sampler {
         {
             return Ok(stream.steps.concat());
         }
-        let st = self.stats.get(&Self::key(&field, &prefix)).ok_or_else(|| {
+        let key = Self::key(&field, &prefix);
+        let st = self.stats.get(&key).ok_or_else(|| {
             RuntimeError::Input(format!("no statistics for the observation `{name}`"))
         })?;
-        normalise(&mut stream, st, Norm::MinMax);
+        normalise(&mut stream, st, Norm::MinMax, &key)?;
         Ok(stream.steps.concat())
     }
 
@@ -655,11 +657,14 @@ impl Sampler {
                 match op {
                     DataOp::Window { .. } | DataOp::History { .. } => {}
                     DataOp::Normalize { mode } => {
-                        let st = self
-                            .stats
-                            .get(&Self::key(field.as_deref().unwrap_or(""), &prefix))
-                            .ok_or_else(|| RuntimeError::Input("missing statistics".into()))?;
-                        normalise(&mut stream, st, *mode);
+                        let key = Self::key(field.as_deref().unwrap_or(""), &prefix);
+                        let st = self.stats.get(&key).ok_or_else(|| {
+                            RuntimeError::Input(format!(
+                                "no normalisation statistics `{key}` for `{}`",
+                                b.token
+                            ))
+                        })?;
+                        normalise(&mut stream, st, *mode, &key)?;
                         normalised = true;
                     }
                     DataOp::Reverse => {
@@ -675,13 +680,14 @@ impl Sampler {
                 }
             }
             if !normalised && token.norm != Norm::None {
-                let st = self
-                    .stats
-                    .get(&Self::key(field.as_deref().unwrap_or(""), &prefix))
-                    .ok_or_else(|| {
-                        RuntimeError::Input(format!("no statistics for `{}`", b.token))
-                    })?;
-                normalise(&mut stream, st, token.norm);
+                let key = Self::key(field.as_deref().unwrap_or(""), &prefix);
+                let st = self.stats.get(&key).ok_or_else(|| {
+                    RuntimeError::Input(format!(
+                        "no normalisation statistics `{key}` for `{}`",
+                        b.token
+                    ))
+                })?;
+                normalise(&mut stream, st, token.norm, &key)?;
             }
             if stream.steps.len() != positions.len() {
                 return Err(RuntimeError::Input(format!(
@@ -709,8 +715,31 @@ impl Sampler {
     }
 }
 
-fn normalise(s: &mut Stream, st: &Stats, mode: Norm) {
+/// Refuses statistics of another width than the values they normalise
+/// (a checkpoint's statistics edited, or written for another dataset).
+fn check_width(st: &Stats, width: usize, key: &str) -> Result<()> {
+    if [&st.min, &st.max, &st.mean, &st.std]
+        .iter()
+        .all(|v| v.len() == width)
+    {
+        return Ok(());
+    }
+    Err(RuntimeError::Input(format!(
+        "the normalisation statistics `{key}` have {} / {} / {} / {} values (min / max / mean / \
+         std), the values they normalise {width}: statistics of another dataset, or edited",
+        st.min.len(),
+        st.max.len(),
+        st.mean.len(),
+        st.std.len()
+    )))
+}
+
+fn normalise(s: &mut Stream, st: &Stats, mode: Norm, key: &str) -> Result<()> {
+    if mode == Norm::None {
+        return Ok(());
+    }
     for step in &mut s.steps {
+        check_width(st, step.len(), key)?;
         for (j, v) in step.iter_mut().enumerate() {
             *v = match mode {
                 Norm::MinMax => st.minmax(j, *v),
@@ -719,6 +748,7 @@ fn normalise(s: &mut Stream, st: &Stats, mode: Norm) {
             };
         }
     }
+    Ok(())
 }
 
 /// Linear interpolation of the valid steps to `n` points (`align_corners`).
@@ -893,6 +923,70 @@ fn inputs_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn statistics_of_another_width_are_refused_not_wrapped() {
+        let st = Stats {
+            min: vec![0.0],
+            max: vec![2.0],
+            mean: vec![1.0],
+            std: vec![1.0],
+        };
+        let mut s = Stream {
+            steps: vec![vec![1.0, 2.0]],
+            valid: vec![true],
+            shape: vec![2],
+        };
+        let e = normalise(&mut s, &st, Norm::MinMax, "action")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`action` have 1 / 1 / 1 / 1") && e.contains("normalise 2"),
+            "{e}"
+        );
+        assert_eq!(s.steps, vec![vec![1.0, 2.0]], "nothing normalised");
+        // of the right width they apply, and no normalisation needs none
+        let mut one = Stream {
+            steps: vec![vec![2.0]],
+            valid: vec![true],
+            shape: vec![1],
+        };
+        normalise(&mut one, &st, Norm::MinMax, "action").unwrap();
+        assert_eq!(one.steps, vec![vec![1.0]]);
+        normalise(&mut s, &st, Norm::None, "action").unwrap();
+    }
+
+    #[test]
+    fn checked_statistics_name_what_is_wrong() {
+        let good = Stats {
+            min: vec![0.0, 1.0],
+            max: vec![2.0, 1.0],
+            mean: vec![1.0, 1.0],
+            std: vec![0.5, 0.0],
+        };
+        good.check().unwrap();
+        let cases: [(fn(&mut Stats), &str); 5] = [
+            (|s| s.max.truncate(1), "have 2, 1, 2 and 2 values"),
+            (|s| s.mean[1] = f32::NAN, "mean holds NaN in dimension 1"),
+            (|s| s.min[0] = 3.0, "min 3 is above max 2 in dimension 0"),
+            (|s| s.std[0] = -1.0, "std -1 is negative in dimension 0"),
+            (
+                |s| {
+                    s.min.clear();
+                    s.max.clear();
+                    s.mean.clear();
+                    s.std.clear();
+                },
+                "have 0, 0, 0 and 0 values",
+            ),
+        ];
+        for (edit, want) in cases {
+            let mut s = good.clone();
+            edit(&mut s);
+            let e = s.check().unwrap_err();
+            assert!(e.contains(want), "{e}");
+        }
+    }
 
     #[test]
     fn random_crops_show_a_window_of_the_original_in_the_centre() {

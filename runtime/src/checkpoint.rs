@@ -314,7 +314,12 @@ pub fn info(path: &Path) -> Result<CheckpointInfo> {
     let ir: Ir = serde_json::from_str(get(META_IR)?).map_err(|e| {
         RuntimeError::Checkpoint(format!("{}: its IR does not parse: {e}", path.display()))
     })?;
-    let norm_stats = serde_json::from_str(get(META_NORM)?).unwrap_or(serde_json::Value::Null);
+    let norm_stats = serde_json::from_str(get(META_NORM)?).map_err(|e| {
+        RuntimeError::Checkpoint(format!(
+            "{}: the normalisation statistics in its metadata do not parse: {e}",
+            path.display()
+        ))
+    })?;
     Ok(CheckpointInfo {
         ir,
         spec_hash: get(META_SPEC_HASH)?.to_string(),

@@ -498,6 +498,44 @@ impl Stats {
         }
     }
 
+    /// Checks statistics read from elsewhere (a checkpoint's metadata): the
+    /// four lists as long as each other and not empty, every value finite,
+    /// `min <= max` and `std >= 0` in every dimension.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let n = self.min.len();
+        if n == 0 || self.max.len() != n || self.mean.len() != n || self.std.len() != n {
+            return Err(format!(
+                "min, max, mean and std have {}, {}, {} and {} values",
+                n,
+                self.max.len(),
+                self.mean.len(),
+                self.std.len()
+            ));
+        }
+        for (name, v) in [
+            ("min", &self.min),
+            ("max", &self.max),
+            ("mean", &self.mean),
+            ("std", &self.std),
+        ] {
+            if let Some(j) = v.iter().position(|x| !x.is_finite()) {
+                return Err(format!("{name} holds {} in dimension {j}", v[j]));
+            }
+        }
+        for j in 0..n {
+            if self.min[j] > self.max[j] {
+                return Err(format!(
+                    "min {} is above max {} in dimension {j}",
+                    self.min[j], self.max[j]
+                ));
+            }
+            if self.std[j] < 0.0 {
+                return Err(format!("std {} is negative in dimension {j}", self.std[j]));
+            }
+        }
+        Ok(())
+    }
+
     /// `[-1, 1]` scaling from the range: `(v - min) · 2 / (max - min) - 1`.
     pub fn minmax(&self, j: usize, v: f32) -> f32 {
         let (lo, hi) = (self.min[j % self.min.len()], self.max[j % self.max.len()]);
