@@ -965,7 +965,8 @@ mod tests {
             std: vec![0.5, 0.0],
         };
         good.check().unwrap();
-        let cases: [(fn(&mut Stats), &str); 5] = [
+        type Edit = fn(&mut Stats);
+        let cases: [(Edit, &str); 5] = [
             (|s| s.max.truncate(1), "have 2, 1, 2 and 2 values"),
             (|s| s.mean[1] = f32::NAN, "mean holds NaN in dimension 1"),
             (|s| s.min[0] = 3.0, "min 3 is above max 2 in dimension 0"),
