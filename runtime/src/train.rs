@@ -359,11 +359,20 @@ fn latest_state(out: &std::path::Path) -> Result<(std::path::PathBuf, StateFile)
     let name = std::fs::read_to_string(root.join("latest"))
         .map_err(|e| RuntimeError::Io(format!("nothing to resume in {}: {e}", out.display())))?;
     let dir = root.join(name.trim());
-    let state = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("state.json")).map_err(|e| io("state.json", e))?,
-    )
-    .map_err(|e| io("state.json", e))?;
+    let file = dir.join("state.json");
+    let state =
+        serde_json::from_str(&std::fs::read_to_string(&file).map_err(|e| damaged(&file, e))?)
+            .map_err(|e| damaged(&file, e))?;
     Ok((dir, state))
+}
+
+/// A training state that cannot be read back: the file and what to do.
+fn damaged(file: &std::path::Path, e: impl std::fmt::Display) -> RuntimeError {
+    RuntimeError::Checkpoint(format!(
+        "cannot resume from {}: {e}; the training state is damaged (an interrupted copy?): \
+         restore it, or start the run again with `--overwrite`",
+        file.display()
+    ))
 }
 
 /// The batch and sampling seed of the run in `out` (from its latest
@@ -628,16 +637,16 @@ pub fn run_on_replay(
             .model
             .clone()
             .try_load_file(dir.join("model.bpk"))
-            .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e:?}", dir.display())))?;
+            .map_err(|e| damaged(&dir.join("model.bpk"), e))?;
         optim = optim
             .load(dir.join("optim.bpk"))
-            .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e:?}", dir.display())))?;
+            .map_err(|e| damaged(&dir.join("optim.bpk"), e))?;
         if let Some(e) = &mut ema {
             e.model = e
                 .model
                 .clone()
                 .try_load_file(dir.join("ema.bpk"))
-                .map_err(|err| RuntimeError::Checkpoint(format!("{}: {err:?}", dir.display())))?;
+                .map_err(|err| damaged(&dir.join("ema.bpk"), err))?;
             e.updates = state.ema_updates.unwrap_or(first_step);
         }
     }

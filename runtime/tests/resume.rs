@@ -150,6 +150,16 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
             && err.contains("pusht_cchi_v7_replay.zarr"),
         "{err}"
     );
+    // a damaged state (a truncated weights file) is refused naming the file
+    let state = dir.join("split/train_state/step-00000006");
+    let weights = std::fs::read(state.join("model.bpk")).unwrap();
+    std::fs::write(state.join("model.bpk"), &weights[..weights.len() / 2]).unwrap();
+    let err = refused(opts("split", 8, true), &data);
+    assert!(
+        err.contains("step-00000006/model.bpk") && err.contains("damaged"),
+        "{err}"
+    );
+    std::fs::write(state.join("model.bpk"), &weights).unwrap();
     // none of them touched the run
     assert_eq!(lines("split"), wb);
     assert!(!dir.join("split/train_state/step-00000008").exists());
