@@ -481,14 +481,16 @@ fn evaluate_and_write(
     device: &arpc_runtime::burn::prelude::Device,
     out: &Path,
 ) -> Result<EvalSummary, String> {
+    // as many threads as run: never more than the episodes
+    let threads = opts.threads.clamp(1, opts.episodes.max(1));
     eprintln!(
         "evaluating `{}`: {} episode{} from seed {} on {} thread{}",
         policy.ir.spec,
         opts.episodes,
         if opts.episodes == 1 { "" } else { "s" },
         opts.seed,
-        opts.threads,
-        if opts.threads == 1 { "" } else { "s" },
+        threads,
+        if threads == 1 { "" } else { "s" },
     );
     let pb = bar(
         opts.episodes as u64,

@@ -349,6 +349,24 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let score: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("score.json")).unwrap()).unwrap();
     assert_eq!(score["least_likely"].as_array().unwrap().len(), 2);
+    // a Python without gym-pusht is named, with how it ended
+    let (code, _, err) = arpc(&[
+        "eval",
+        &ckpt,
+        "--episodes",
+        "1",
+        "--env",
+        "gym-pusht",
+        "--python",
+        "false",
+    ]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("`false` did not start gym-pusht")
+            && err.contains("exit status: 1")
+            && err.contains("pip install gym-pusht"),
+        "{err}"
+    );
     // a file that is not a checkpoint is refused by name
     let (code, _, err) = arpc(&["eval", "tests/data/tiny_state.arpseq"]);
     assert_eq!(code, 1);

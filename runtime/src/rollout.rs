@@ -203,9 +203,30 @@ impl GymEnv {
             stdout,
             obs: [0.0; 5],
         };
-        let hello = env.read()?;
+        let not_started = |env: &mut Self, why: String| {
+            // a process that ended says how (given two seconds to end)
+            let mut status = String::new();
+            for _ in 0..100 {
+                if let Ok(Some(s)) = env.child.try_wait() {
+                    status = format!(", {s}");
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            gym_err(format!(
+                "`{python}` did not start gym-pusht ({why}{status}): it must be a Python with \
+                 gym-pusht installed (`pip install gym-pusht`; `bash .ci/setup` installs it)"
+            ))
+        };
+        let hello = match env.read() {
+            Ok(h) => h,
+            Err(e) => {
+                let why = e.to_string().replace("gym-pusht subprocess: ", "");
+                return Err(not_started(&mut env, why));
+            }
+        };
         if hello.get("ready").is_none() {
-            return Err(gym_err(hello["error"].as_str().unwrap_or("did not start")));
+            return Err(not_started(&mut env, format!("it answered {hello}")));
         }
         Ok(env)
     }
