@@ -72,6 +72,11 @@ enum Command {
         /// Treat warnings as errors.
         #[arg(long)]
         deny_warnings: bool,
+        /// Also check each spec's `dataset` block against this replay
+        /// buffer (its zarr metadata: fields, per-step shapes, element types,
+        /// codecs), before any training.
+        #[arg(long, value_name = "STORE")]
+        data: Option<String>,
     },
     /// Rewrite specs in the canonical layout (comments kept).
     Fmt {
@@ -141,7 +146,8 @@ fn main() -> ExitCode {
             format,
             color,
             deny_warnings,
-        } => check(&files, format, color, deny_warnings),
+            data,
+        } => check(&files, format, color, deny_warnings, data.as_deref()),
         Command::Fmt { files, check } => fmt(&files, check),
         Command::Explain { code, list } => explain(code.as_deref(), list),
         Command::Compile { file, output, emit } => {
@@ -221,7 +227,13 @@ fn spec_files(args: &[String]) -> Vec<(String, bool)> {
     out
 }
 
-fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) -> ExitCode {
+fn check(
+    files: &[String],
+    format: Format,
+    color: Color,
+    deny_warnings: bool,
+    data: Option<&str>,
+) -> ExitCode {
     let color = match color {
         Color::Always => true,
         Color::Never => false,
@@ -239,7 +251,12 @@ fn check(files: &[String], format: Format, color: Color, deny_warnings: bool) ->
     for (f, walked) in spec_files(files) {
         match read(&f) {
             Ok(text) => {
-                let checked = check_file(&f, &text, &FsLoader);
+                let mut checked = check_file(&f, &text, &FsLoader);
+                if let (Some(store), Some(spec)) = (data, &checked.spec) {
+                    let found =
+                        arpc_compiler::dataset::check_store(spec, std::path::Path::new(store));
+                    checked.diagnostics.extend(found);
+                }
                 results.push((f, walked, checked));
             }
             Err(code) => unreadable = Some(code),

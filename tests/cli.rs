@@ -607,3 +607,39 @@ fn counts_of_zero_are_refused_where_they_are_parsed() {
     }
     assert!(!std::path::Path::new("y").exists());
 }
+
+#[test]
+fn check_data_compares_the_declared_dataset_with_a_store() {
+    // the shipped Push-T specs agree with the real demonstrations
+    let real = "../shared/data/pusht/pusht_cchi_v7_replay.zarr";
+    let (code, out, err) = arpc(&[
+        "check",
+        "specs/pusht.arpseq",
+        "specs/pusht_state.arpseq",
+        "--data",
+        real,
+    ]);
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(out.is_empty() && err.is_empty(), "{out}{err}");
+    // a store of other shapes and codecs is reported field by field, and
+    // the spec alone still checks clean
+    let (code, _, err) = arpc(&[
+        "check",
+        "tests/ui/ARP1123_dataset_mismatch.arpseq",
+        "--data",
+        "tests/data/store.zarr",
+    ]);
+    assert_eq!(code, 1, "{err}");
+    assert_eq!(err.matches("ARP1123(dataset-mismatch)").count(), 5, "{err}");
+    assert!(
+        err.contains("is declared [2] a step, but `data/action`"),
+        "{err}"
+    );
+    assert!(err.contains("5 error(s)"), "{err}");
+    let (code, _, err) = arpc(&["check", "tests/ui/ARP1123_dataset_mismatch.arpseq"]);
+    assert_eq!(code, 0, "{err}");
+    // a spec of another dataset format cannot be checked against a store
+    let (code, _, err) = arpc(&["check", "specs/aloha.arpseq", "--data", real]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("only `zarr_replay` datasets"), "{err}");
+}

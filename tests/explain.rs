@@ -30,6 +30,20 @@ fn blocks(page: &str) -> Vec<String> {
     out
 }
 
+/// `arpc check` of an example; the page of `dataset-mismatch` checks its
+/// examples against the store its text names (`--data`), as that page says.
+fn diagnose(code: Code, text: &str) -> arpc_compiler::Checked {
+    let mut c = check_file("example.arpseq", text, &Missing);
+    if code == Code::DatasetMismatch
+        && let Some(spec) = &c.spec
+    {
+        let store = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/store.zarr");
+        c.diagnostics
+            .extend(arpc_compiler::dataset::check_store(spec, &store));
+    }
+    c
+}
+
 #[test]
 fn pages_prove_their_codes() {
     let mut problems = Vec::new();
@@ -61,7 +75,7 @@ fn pages_prove_their_codes() {
             ));
             continue;
         };
-        let c = check_file("example.arpseq", bad, &Missing);
+        let c = diagnose(*code, bad);
         if !c.diagnostics.iter().any(|d| d.code == *code) {
             problems.push(format!(
                 "{}: bad example does not emit it; got {:?}",
@@ -72,7 +86,7 @@ fn pages_prove_their_codes() {
                     .collect::<Vec<_>>()
             ));
         }
-        let c = check_file("example.arpseq", fix, &Missing);
+        let c = diagnose(*code, fix);
         let bad_fix: Vec<_> = c
             .diagnostics
             .iter()

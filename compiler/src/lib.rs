@@ -15,6 +15,7 @@
 //! assert!(checked.spec.is_some());
 //! ```
 
+pub mod dataset;
 pub mod diagnostics;
 pub mod fmt;
 pub mod ir;

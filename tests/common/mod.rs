@@ -28,7 +28,17 @@ pub fn check_path(rel: &Path) -> Checked {
     let text = std::fs::read_to_string(root().join(rel)).unwrap_or_default();
     // Includes resolve against the real location; names stay relative.
     let shown = rel.to_string_lossy().replace('\\', "/");
-    check_file(&shown, &text, &RootLoader)
+    let mut checked = check_file(&shown, &text, &RootLoader);
+    // `// check --data STORE` on a line of its own: also checked against
+    // that store (relative to the root), as `arpc check --data` does
+    let store = text
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("// check --data "));
+    if let (Some(store), Some(spec)) = (store, &checked.spec) {
+        let found = arpc_compiler::dataset::check_store(spec, Path::new(store.trim()));
+        checked.diagnostics.extend(found);
+    }
+    checked
 }
 
 struct RootLoader;

@@ -129,6 +129,7 @@ codes! {
     NothingGenerated = "ARP1120", "nothing-generated", Semantic, "the sequence has no token that the model predicts";
     TooManyPaths = "ARP1121", "too-many-paths", Semantic, "branches and stages expand to more sequence layouts than the checker follows";
     HeatmapMapWidth = "ARP1122", "heatmap-map-width", Semantic, "a heatmap head's feature map is not as wide as the model";
+    DatasetMismatch = "ARP1123", "dataset-mismatch", Semantic, "the dataset a spec declares does not match the store it is checked against (`arpc check --data`)";
     UnusedToken = "ARP2001", "unused-token", Lint, "a token type is declared but no sequence uses it";
     UnusedObservation = "ARP2002", "unused-observation", Lint, "an observation is declared but nothing reads it";
     UnknownLint = "ARP2003", "unknown-lint", Lint, "`allow` names a lint that does not exist";
