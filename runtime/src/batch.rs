@@ -213,7 +213,8 @@ impl Sampler {
         Err(RuntimeError::Input(format!(
             "{from}: `data/{name}` is {} a step, but the spec `{}` declares `field {name}: {}`: \
              is this data from another robot or recorder? (declare the field as stored, and \
-             size the tokens and observations that read it)",
+             size the tokens and observations that read it; `arpc check SPEC --data STORE` lists \
+             every difference)",
             shape(&step),
             ir.spec,
             shape(&declared.shape)
