@@ -477,6 +477,23 @@ impl Sampler {
         Ok(stream.steps.concat())
     }
 
+    /// Normalises a binding's stream with the statistics of `field` after
+    /// the per-step ops `prefix` (the key `sample` stored them under).
+    fn normalise_by(
+        &self,
+        stream: &mut Stream,
+        field: Option<&str>,
+        prefix: &[DataOp],
+        mode: Norm,
+        token: &str,
+    ) -> Result<()> {
+        let key = Self::key(field.unwrap_or(""), prefix);
+        let st = self.stats.get(&key).ok_or_else(|| {
+            RuntimeError::Input(format!("no normalisation statistics `{key}` for `{token}`"))
+        })?;
+        normalise(stream, st, mode, &key)
+    }
+
     /// The token a binding feeds.
     fn bound_token<'a>(ir: &'a Ir, b: &BindingIr) -> Result<&'a TokenIr> {
         ir.tokens.iter().find(|t| t.name == b.token).ok_or_else(|| {
@@ -658,14 +675,7 @@ impl Sampler {
                 match op {
                     DataOp::Window { .. } | DataOp::History { .. } => {}
                     DataOp::Normalize { mode } => {
-                        let key = Self::key(field.as_deref().unwrap_or(""), &prefix);
-                        let st = self.stats.get(&key).ok_or_else(|| {
-                            RuntimeError::Input(format!(
-                                "no normalisation statistics `{key}` for `{}`",
-                                b.token
-                            ))
-                        })?;
-                        normalise(&mut stream, st, *mode, &key)?;
+                        self.normalise_by(&mut stream, field.as_deref(), &prefix, *mode, &b.token)?;
                         normalised = true;
                     }
                     DataOp::Reverse => {
@@ -681,14 +691,7 @@ impl Sampler {
                 }
             }
             if !normalised && token.norm != Norm::None {
-                let key = Self::key(field.as_deref().unwrap_or(""), &prefix);
-                let st = self.stats.get(&key).ok_or_else(|| {
-                    RuntimeError::Input(format!(
-                        "no normalisation statistics `{key}` for `{}`",
-                        b.token
-                    ))
-                })?;
-                normalise(&mut stream, st, token.norm, &key)?;
+                self.normalise_by(&mut stream, field.as_deref(), &prefix, token.norm, &b.token)?;
             }
             if stream.steps.len() != positions.len() {
                 return Err(RuntimeError::Input(format!(
