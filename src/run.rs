@@ -400,6 +400,18 @@ fn load(
     Ok((policy, stats, device))
 }
 
+/// Creates an output folder (before the work whose results go there), or
+/// says why it cannot be one.
+fn make_out_dir(out: &Path) -> Result<(), String> {
+    if out.exists() && !out.is_dir() {
+        return Err(format!(
+            "{} is a file; the output (`--out`) is a folder",
+            out.display()
+        ));
+    }
+    std::fs::create_dir_all(out).map_err(|e| format!("cannot create {}: {e}", out.display()))
+}
+
 fn out_dir(out: Option<&str>, checkpoint: &str) -> PathBuf {
     match out {
         Some(o) => PathBuf::from(o),
@@ -481,6 +493,8 @@ fn evaluate_and_write(
     device: &arpc_runtime::burn::prelude::Device,
     out: &Path,
 ) -> Result<EvalSummary, String> {
+    // the folder first, so that a bad `--out` costs no evaluation
+    make_out_dir(out)?;
     // as many threads as run: never more than the episodes
     let threads = opts.threads.clamp(1, opts.episodes.max(1));
     eprintln!(
@@ -503,7 +517,6 @@ fn evaluate_and_write(
     .map_err(|e| e.to_string())?;
     pb.finish_and_clear();
     let summary = EvalSummary::of(&results, opts, started.elapsed().as_secs_f64());
-    std::fs::create_dir_all(out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
     let json = serde_json::json!({ "summary": summary, "episodes": results });
     let path = out.join("eval.json");
     write_json(&path, &json)?;
@@ -602,6 +615,8 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
                 .map(move |t| (e, t))
         })
         .collect();
+    let out = out_dir(args.out.as_deref(), &args.checkpoint);
+    make_out_dir(&out)?;
     eprintln!(
         "scoring {} windows of {} episodes under `{}`",
         anchors.len(),
@@ -659,8 +674,6 @@ fn score_run(args: &ScoreArgs) -> Result<String, String> {
     order.sort_by(|a, b| a.log_p_per_token.total_cmp(&b.log_p_per_token));
     let total_tokens: f64 = per_ep.iter().map(|x| x.2).sum();
     let overall = per_ep.iter().map(|x| x.0).sum::<f64>() / total_tokens.max(1.0);
-    let out = out_dir(args.out.as_deref(), &args.checkpoint);
-    std::fs::create_dir_all(&out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
     let json = serde_json::json!({
         "spec": policy.ir.spec, "data": args.data, "stride": args.stride,
         "windows": anchors.len(), "log_p_per_token": overall,
@@ -773,7 +786,7 @@ pub fn demo(args: &DemoArgs) -> ExitCode {
 fn demo_run(args: &DemoArgs) -> Result<(), String> {
     let ir = demo_ir()?;
     let out = PathBuf::from(&args.out);
-    std::fs::create_dir_all(&out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
+    make_out_dir(&out)?;
     let mut data = PathBuf::from(&args.data);
     if !data.is_dir() {
         eprintln!(

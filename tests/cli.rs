@@ -349,6 +349,28 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let score: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("score.json")).unwrap()).unwrap();
     assert_eq!(score["least_likely"].as_array().unwrap().len(), 2);
+    // an output that is a file is refused before the work
+    let file = out.join("metrics.jsonl").to_string_lossy().into_owned();
+    for args in [
+        vec!["eval", &ckpt, "--episodes", "1", "--out", &file],
+        vec!["score", &ckpt, "--data", data, "--out", &file],
+        vec![
+            "train",
+            "tests/data/tiny_state.arpseq",
+            "--data",
+            data,
+            "--out",
+            &file,
+        ],
+    ] {
+        let (code, _, err) = arpc(&args);
+        assert_eq!(code, 1, "{args:?}: {err}");
+        assert!(err.contains("metrics.jsonl is a file"), "{args:?}: {err}");
+        assert!(
+            !err.contains("evaluating") && !err.contains("scoring"),
+            "{err}"
+        );
+    }
     // a Python without gym-pusht is named, with how it ended
     let (code, _, err) = arpc(&[
         "eval",

@@ -528,6 +528,12 @@ pub fn run_on_replay(
     mut progress: impl FnMut(u64, &StepReport, f64),
 ) -> Result<RunSummary> {
     use std::io::Write;
+    if opts.out.exists() && !opts.out.is_dir() {
+        return Err(RuntimeError::Input(format!(
+            "{} is a file; a run's output (`--out`) is a folder",
+            opts.out.display()
+        )));
+    }
     let earlier = earlier_run(&opts.out);
     if !opts.resume && !opts.overwrite && !earlier.is_empty() {
         return Err(RuntimeError::Input(format!(
