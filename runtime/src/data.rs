@@ -4,11 +4,10 @@
 //!
 //! Opening checks the layout (episode ends strictly increasing, every field
 //! as long as the episodes; an array that does not open is an error when it
-//! is read); reading converts any number type to float32, checks the values
-//! (no NaN or infinity)
-//! and reports a truncated, corrupt or missing chunk by array (zarr would
-//! read a missing one as fill values: rows of zeros). Every error names the
-//! array and, where there is one, the row.
+//! is read). Reading converts any number type to float32, checks the values
+//! (no NaN or infinity) and reports a truncated, corrupt or missing chunk by
+//! array (zarr would read a missing one as fill values: rows of zeros).
+//! Every error names the array and, where there is one, the row.
 
 use crate::error::{Result, RuntimeError};
 use std::ops::Range;
