@@ -652,12 +652,15 @@ fn check_data_compares_the_declared_dataset_with_a_store() {
         "tests/data/store.zarr",
     ]);
     assert_eq!(code, 1, "{err}");
-    assert_eq!(err.matches("ARP1123(dataset-mismatch)").count(), 5, "{err}");
+    assert_eq!(err.matches("ARP1123(dataset-mismatch)").count(), 6, "{err}");
     assert!(
         err.contains("is declared [2] a step, but `data/action`"),
         "{err}"
     );
-    assert!(err.contains("5 error(s)"), "{err}");
+    assert!(
+        err.contains("6 error(s)") && err.contains("lacks 1 of its 2 chunks"),
+        "{err}"
+    );
     let (code, _, err) = arpc(&["check", "tests/ui/ARP1123_dataset_mismatch.arpseq"]);
     assert_eq!(code, 0, "{err}");
     // a spec of another dataset format cannot be checked against a store

@@ -1,8 +1,9 @@
 //! Checking a spec's `dataset` block against a store on disk (`arpc check
 //! SPEC --data STORE`), before any training: every declared field is in the
 //! store, with the declared per-step shape, as numbers in a layout the
-//! runtime decodes. Only the zarr metadata (`.zarray` JSON) is read, never a
-//! chunk, so the compiler stays free of zarr and its codecs.
+//! runtime decodes, every chunk file there. Only the zarr metadata (`.zarray`
+//! JSON) and the chunk files' names are read, never a chunk's contents, so
+//! the compiler stays free of zarr and its codecs.
 //!
 //! What the runtime decodes, and so what passes here: zarr v2 directory
 //! stores (Diffusion Policy's replay buffers), chunks uncompressed or
@@ -160,6 +161,23 @@ pub fn check_store(spec: &Spec, store: &Path) -> Vec<Diagnostic> {
                 .help("arpc decodes chunks that are uncompressed or blosc-compressed, without filters"),
             );
         }
+        if let Some((missing, total, first)) = missing_chunks(&store.join(&array), &a) {
+            out.push(
+                Diagnostic::new(
+                    Code::DatasetMismatch,
+                    field.name.span,
+                    format!(
+                        "`{array}` in `{shown}` lacks {missing} of its {total} chunks (`{first}` \
+                         first)"
+                    ),
+                )
+                .label("declared here")
+                .help(
+                    "zarr would read them as the fill value (rows of zeros), and arpc refuses \
+                     them: the copy or download of the store is incomplete",
+                ),
+            );
+        }
         match (a.shape.first(), rows) {
             (Some(&r), Some((first, other))) if r != first => out.push(
                 Diagnostic::new(
@@ -202,6 +220,8 @@ struct ArrayMeta {
     /// How the dtype is written (a string, or a structured type's JSON).
     dtype_text: String,
     codec_problem: Option<String>,
+    /// Chunks per dimension, and the separator of their keys.
+    chunk_grid: Option<(Vec<u64>, String)>,
 }
 
 fn read_array(store: &Path, array: &str) -> Result<ArrayMeta, String> {
@@ -258,12 +278,62 @@ fn read_array(store: &Path, array: &str) -> Result<ArrayMeta, String> {
         }
         _ => None,
     };
+    let chunk_grid = v
+        .get("chunks")
+        .and_then(serde_json::Value::as_array)
+        .and_then(|c| {
+            c.iter()
+                .map(serde_json::Value::as_u64)
+                .collect::<Option<Vec<_>>>()
+        })
+        .filter(|c| c.len() == shape.len() && c.iter().all(|&n| n > 0))
+        .map(|c| {
+            let grid = shape.iter().zip(&c).map(|(s, n)| s.div_ceil(*n)).collect();
+            let sep = v
+                .get("dimension_separator")
+                .and_then(serde_json::Value::as_str)
+                .unwrap_or(".")
+                .to_string();
+            (grid, sep)
+        });
     Ok(ArrayMeta {
         shape,
         dtype,
         dtype_text,
         codec_problem,
+        chunk_grid,
     })
+}
+
+/// How many of an array's chunk files are missing, of how many, and the
+/// first missing key; `None` when every chunk is there (or the grid is too large to list:
+/// over a million chunks).
+fn missing_chunks(dir: &Path, a: &ArrayMeta) -> Option<(u64, u64, String)> {
+    let (grid, sep) = a.chunk_grid.as_ref()?;
+    let total = grid.iter().try_fold(1u64, |acc, &n| acc.checked_mul(n))?;
+    if total == 0 || total > 1_000_000 {
+        return None;
+    }
+    let mut missing = 0;
+    let mut first = None;
+    let mut idx = vec![0u64; grid.len()];
+    for _ in 0..total {
+        let key: Vec<String> = idx.iter().map(u64::to_string).collect();
+        let key = key.join(sep);
+        if !dir.join(&key).exists() {
+            missing += 1;
+            first.get_or_insert(key);
+        }
+        // the next index, last dimension fastest
+        for d in (0..idx.len()).rev() {
+            idx[d] += 1;
+            if idx[d] < grid[d] {
+                break;
+            }
+            idx[d] = 0;
+        }
+    }
+    first.map(|f| (missing, total, f))
 }
 
 /// The kind (`f`, `i`, `u`, `b`) and byte size of a number dtype the
