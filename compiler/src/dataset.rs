@@ -240,15 +240,7 @@ fn read_array(store: &Path, array: &str) -> Result<ArrayMeta, String> {
     if v.get("zarr_format").and_then(serde_json::Value::as_u64) != Some(2) {
         return Err("has metadata that is not zarr v2 (`zarr_format`)".into());
     }
-    let shape = v
-        .get("shape")
-        .and_then(serde_json::Value::as_array)
-        .and_then(|s| {
-            s.iter()
-                .map(serde_json::Value::as_u64)
-                .collect::<Option<Vec<_>>>()
-        })
-        .ok_or_else(|| "has no shape in its `.zarray`".to_string())?;
+    let shape = u64_list(&v, "shape").ok_or_else(|| "has no shape in its `.zarray`".to_string())?;
     let dtype_v = v.get("dtype").cloned().unwrap_or(serde_json::Value::Null);
     let dtype = dtype_v.as_str().unwrap_or("").to_string();
     let dtype_text = dtype_v
@@ -278,14 +270,7 @@ fn read_array(store: &Path, array: &str) -> Result<ArrayMeta, String> {
         }
         _ => None,
     };
-    let chunk_grid = v
-        .get("chunks")
-        .and_then(serde_json::Value::as_array)
-        .and_then(|c| {
-            c.iter()
-                .map(serde_json::Value::as_u64)
-                .collect::<Option<Vec<_>>>()
-        })
+    let chunk_grid = u64_list(&v, "chunks")
         .filter(|c| c.len() == shape.len() && c.iter().all(|&n| n > 0))
         .map(|c| {
             let grid = shape.iter().zip(&c).map(|(s, n)| s.div_ceil(*n)).collect();
@@ -303,6 +288,15 @@ fn read_array(store: &Path, array: &str) -> Result<ArrayMeta, String> {
         codec_problem,
         chunk_grid,
     })
+}
+
+/// A `.zarray` key's list of whole numbers (`shape`, `chunks`).
+fn u64_list(v: &serde_json::Value, key: &str) -> Option<Vec<u64>> {
+    v.get(key)?
+        .as_array()?
+        .iter()
+        .map(serde_json::Value::as_u64)
+        .collect()
 }
 
 /// How many of an array's chunk files are missing, of how many, and the
