@@ -73,8 +73,9 @@ enum Command {
         #[arg(long)]
         deny_warnings: bool,
         /// Also check each spec's `dataset` block against this replay
-        /// buffer (its zarr metadata: fields, per-step shapes, element types,
-        /// codecs), before any training.
+        /// buffer (its zarr metadata and chunk files: fields, per-step
+        /// shapes, row counts, element types, codecs, missing chunks),
+        /// before any training.
         #[arg(long, value_name = "STORE")]
         data: Option<String>,
     },
