@@ -36,7 +36,7 @@ fn main() -> Result<(), Error> {
                 arpc_runtime::checkpoint::load_self_described(Path::new(&path), &device)
                     .map_err(|e| format!("{path}: {e}"))?;
             println!("policy: `{}` from {path}", policy.ir.spec);
-            (policy, Some(serde_json::from_value(info.norm_stats)?))
+            (policy, Some(info.stats()?))
         }
         None => {
             let ir = arpc_compiler::compile_file(&root.join("specs/pusht_state.arpseq"))?;

@@ -387,16 +387,7 @@ fn load(
                 }
             },
         )?;
-    let stats: BTreeMap<String, Stats> = serde_json::from_value(info.norm_stats).map_err(|e| {
-        format!("{checkpoint}: the normalisation statistics in its metadata do not parse: {e}")
-    })?;
-    for (key, s) in &stats {
-        s.check().map_err(|e| {
-            format!(
-                "{checkpoint}: the normalisation statistics `{key}` in its metadata are broken: {e}"
-            )
-        })?;
-    }
+    let stats = info.stats().map_err(|e| format!("{checkpoint}: {e}"))?;
     Ok((policy, stats, device))
 }
 

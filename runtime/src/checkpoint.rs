@@ -286,6 +286,28 @@ pub struct CheckpointInfo {
     pub norm_stats: serde_json::Value,
 }
 
+impl CheckpointInfo {
+    /// The normalisation statistics by key, parsed and checked
+    /// ([`crate::data::Stats::check`]): what rollouts and scoring normalise
+    /// with.
+    pub fn stats(&self) -> Result<std::collections::BTreeMap<String, crate::data::Stats>> {
+        let stats: std::collections::BTreeMap<String, crate::data::Stats> =
+            serde_json::from_value(self.norm_stats.clone()).map_err(|e| {
+                RuntimeError::Checkpoint(format!(
+                    "the normalisation statistics in its metadata do not parse: {e}"
+                ))
+            })?;
+        for (key, s) in &stats {
+            s.check().map_err(|e| {
+                RuntimeError::Checkpoint(format!(
+                    "the normalisation statistics `{key}` in its metadata are broken: {e}"
+                ))
+            })?;
+        }
+        Ok(stats)
+    }
+}
+
 /// Reads a checkpoint's metadata (no weights).
 pub fn info(path: &Path) -> Result<CheckpointInfo> {
     let bytes = file_bytes(path)?;

@@ -218,12 +218,9 @@ impl GymEnv {
                  gym-pusht installed (`pip install gym-pusht`; `bash .ci/setup` installs it)"
             ))
         };
-        let hello = match env.read() {
+        let hello = match env.read_line() {
             Ok(h) => h,
-            Err(e) => {
-                let why = e.to_string().replace("gym-pusht subprocess: ", "");
-                return Err(not_started(&mut env, why));
-            }
+            Err(why) => return Err(not_started(&mut env, why)),
         };
         if hello.get("ready").is_none() {
             return Err(not_started(&mut env, format!("it answered {hello}")));
@@ -232,14 +229,22 @@ impl GymEnv {
     }
 
     fn read(&mut self) -> Result<serde_json::Value> {
+        self.read_line().map_err(gym_err)
+    }
+
+    /// The process's next message, or why there is none (an error it
+    /// reported, an ended process, a line that is not JSON).
+    fn read_line(&mut self) -> std::result::Result<serde_json::Value, String> {
         let mut line = String::new();
-        self.stdout.read_line(&mut line).map_err(gym_err)?;
+        self.stdout
+            .read_line(&mut line)
+            .map_err(|e| e.to_string())?;
         if line.is_empty() {
-            return Err(gym_err("the process ended"));
+            return Err("the process ended".into());
         }
-        let v: serde_json::Value = serde_json::from_str(&line).map_err(gym_err)?;
+        let v: serde_json::Value = serde_json::from_str(&line).map_err(|e| e.to_string())?;
         if let Some(e) = v.get("error") {
-            return Err(gym_err(e));
+            return Err(e.to_string());
         }
         Ok(v)
     }

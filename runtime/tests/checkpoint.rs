@@ -60,9 +60,21 @@ fn save_and_load_round_trip_with_metadata() {
         !path.with_extension("safetensors.tmp").exists(),
         "temporary file left behind"
     );
-    let (q, info) = load(&ir, &path, &device).unwrap();
+    let (q, mut info) = load(&ir, &path, &device).unwrap();
     assert_eq!(info.norm_stats, stats);
     assert_eq!(info.spec_hash, ir.spec_hash);
+    // statistics without mean and std do not parse; whole ones are checked
+    let e = info.stats().unwrap_err().to_string();
+    assert!(e.contains("do not parse") && e.contains("mean"), "{e}");
+    info.norm_stats = serde_json::json!({"action": {
+        "min": [-1.0, -2.0], "max": [1.0, 2.0], "mean": [0.0, 0.0], "std": [1.0, 1.0]}});
+    assert_eq!(info.stats().unwrap()["action"].max, vec![1.0, 2.0]);
+    info.norm_stats["action"]["max"] = serde_json::json!([1.0]);
+    let e = info.stats().unwrap_err().to_string();
+    assert!(
+        e.contains("`action`") && e.contains("have 2, 1, 2 and 2 values"),
+        "{e}"
+    );
     let plan = p.plan(0).unwrap();
     let v = Tensor::<3>::random(
         [2, plan.length, 2],

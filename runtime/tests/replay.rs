@@ -227,10 +227,7 @@ fn windows_pad_episode_edges_as_diffusion_policy_samples_them() {
 fn pusht_samples_follow_the_spec_bindings() {
     use arpc_runtime::batch::Sampler;
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../specs/pusht.arpseq");
-    let text = std::fs::read_to_string(&path).unwrap();
-    let checked =
-        arpc_compiler::check_file(&path.to_string_lossy(), &text, &arpc_compiler::FsLoader);
-    let ir = arpc_compiler::ir::lower(&checked.spec.unwrap()).unwrap();
+    let ir = arpc_compiler::compile_file(&path).unwrap();
     assert_eq!(ir.observations.len(), 2);
     let plan = arpc_runtime::ProgramPlan::from_ir(&ir, 0).unwrap();
     let rb = ReplayBuffer::open(&pusht()).unwrap();
@@ -407,10 +404,7 @@ fn a_field_of_another_width_than_declared_is_refused() {
         &vec![0; 25650 * 3 * 4],
     );
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../specs/pusht_state_demo.arpseq");
-    let text = std::fs::read_to_string(&path).unwrap();
-    let checked =
-        arpc_compiler::check_file(&path.to_string_lossy(), &text, &arpc_compiler::FsLoader);
-    let ir = arpc_compiler::ir::lower(&checked.spec.unwrap()).unwrap();
+    let ir = arpc_compiler::compile_file(&path).unwrap();
     let rb = ReplayBuffer::open(&p).unwrap();
     let e = Sampler::new(&ir, 0, &rb).err().unwrap().to_string();
     assert!(
