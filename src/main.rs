@@ -120,6 +120,10 @@ enum Command {
     /// Score demonstrations: the likelihood of their windows under a checkpoint.
     #[cfg(feature = "runtime")]
     Score(run::ScoreArgs),
+    /// Serve a checkpoint: observations in, decoded actions out, one JSON line each way
+    /// (stdin and stdout, or TCP with `--listen`), for a robot's control loop.
+    #[cfg(feature = "runtime")]
+    Serve(run::ServeArgs),
     /// The main job: train the state-variant Push-T policy for a few minutes, then evaluate it.
     #[cfg(feature = "runtime")]
     Demo(run::DemoArgs),
@@ -165,6 +169,8 @@ fn main() -> ExitCode {
         Command::Score(args) => run::score(&args),
         #[cfg(feature = "runtime")]
         Command::Demo(args) => run::demo(&args),
+        #[cfg(feature = "runtime")]
+        Command::Serve(args) => run::serve(&args),
         Command::Masks { file, branch, png } => compile(
             &file,
             None,

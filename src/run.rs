@@ -1,4 +1,4 @@
-//! The runtime commands: `arpc train`, `arpc eval`, `arpc score`, `arpc demo`.
+//! The runtime commands: `arpc train`, `arpc eval`, `arpc score`, `arpc serve`, `arpc demo`.
 
 use crate::canvas::Canvas;
 use arpc_runtime::batch::{Sampler, inputs};
@@ -146,6 +146,22 @@ pub struct ScoreArgs {
     /// Print JSON on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+#[derive(clap::Args)]
+pub struct ServeArgs {
+    /// A checkpoint written by `arpc train`.
+    pub checkpoint: String,
+    /// Listen for TCP connections at this address (e.g. 127.0.0.1:7878),
+    /// one client at a time, instead of reading stdin and writing stdout.
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// Seed of the draws of requests that give neither `seed` nor `greedy`
+    /// (mixed with each request's number; the answer says the seed used).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     #[arg(long, default_value = "flex")]
     pub backend: String,
 }
@@ -846,4 +862,106 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
         s.mean_max_coverage
     );
     Ok(())
+}
+
+/// The longest request line `arpc serve` reads (an image policy's request of
+/// two 96 x 96 frames is about 0.4 MB of JSON).
+const MAX_REQUEST: u64 = 64 << 20;
+
+/// `arpc serve`.
+pub fn serve(args: &ServeArgs) -> ExitCode {
+    match serve_run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => fail(e, 1),
+    }
+}
+
+fn serve_run(args: &ServeArgs) -> Result<(), String> {
+    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    let mut server = arpc_runtime::serve::Server::new(&policy, &stats, device, args.seed)
+        .map_err(|e| format!("{}: {e}", args.checkpoint))?;
+    let Some(addr) = &args.listen else {
+        eprintln!(
+            "serving `{}` on stdin and stdout: one JSON request a line, one answer a line",
+            policy.ir.spec
+        );
+        let stdin = std::io::stdin();
+        let stdout = std::io::stdout();
+        return converse(&mut server, &mut stdin.lock(), &mut stdout.lock())
+            .map_err(|e| format!("stdin or stdout: {e}"));
+    };
+    let listener =
+        std::net::TcpListener::bind(addr).map_err(|e| format!("cannot listen at {addr}: {e}"))?;
+    let local = listener
+        .local_addr()
+        .map_or_else(|_| addr.clone(), |a| a.to_string());
+    eprintln!(
+        "serving `{}` at {local}: one client at a time, one JSON request a line",
+        policy.ir.spec
+    );
+    for stream in listener.incoming() {
+        let stream = match stream {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("a connection failed: {e}");
+                continue;
+            }
+        };
+        let peer = stream
+            .peer_addr()
+            .map_or_else(|_| "a client".to_string(), |a| a.to_string());
+        eprintln!("{peer} connected");
+        let _ = stream.set_nodelay(true);
+        let mut reader = match stream.try_clone() {
+            Ok(s) => std::io::BufReader::new(s),
+            Err(e) => {
+                eprintln!("{peer}: {e}");
+                continue;
+            }
+        };
+        let mut writer = stream;
+        match converse(&mut server, &mut reader, &mut writer) {
+            Ok(()) => eprintln!("{peer} left"),
+            Err(e) => eprintln!("{peer}: {e}"),
+        }
+    }
+    Ok(())
+}
+
+/// The hello line, then an answer line for every request line until the
+/// end of the input (blank lines skipped; a line over [`MAX_REQUEST`] bytes
+/// is answered with an error and skipped).
+fn converse(
+    server: &mut arpc_runtime::serve::Server<'_>,
+    input: &mut dyn std::io::BufRead,
+    output: &mut dyn std::io::Write,
+) -> std::io::Result<()> {
+    use std::io::{BufRead, Read};
+    let send = |v: serde_json::Value, output: &mut dyn std::io::Write| -> std::io::Result<()> {
+        writeln!(output, "{v}")?;
+        output.flush()
+    };
+    server.restart();
+    send(server.hello(), output)?;
+    let mut line = Vec::new();
+    loop {
+        line.clear();
+        let n = Read::take(&mut *input, MAX_REQUEST + 1).read_until(b'\n', &mut line)?;
+        if n == 0 {
+            return Ok(());
+        }
+        if line.last() != Some(&b'\n') && n as u64 > MAX_REQUEST {
+            // skip the rest of the line
+            let mut rest = Vec::new();
+            input.read_until(b'\n', &mut rest)?;
+            let e = format!("a request line is at most {MAX_REQUEST} bytes");
+            send(serde_json::json!({"id": null, "error": e}), output)?;
+            continue;
+        }
+        let text = String::from_utf8_lossy(&line);
+        if text.trim().is_empty() {
+            continue;
+        }
+        send(server.answer(&text), output)?;
+    }
 }

@@ -330,6 +330,8 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(v["episodes"], 1);
     assert!(v["success_rate"].as_f64().is_some() && v["mean_max_coverage"].as_f64().is_some());
+    // the policy served: JSON lines on stdin and stdout, then over TCP
+    serving::serve_answers_requests(&ckpt);
     // likelihood of demonstration windows, least likely episodes listed
     let (code, stdout, err) = arpc(&[
         "score",
@@ -667,4 +669,96 @@ fn check_data_compares_the_declared_dataset_with_a_store() {
     let (code, _, err) = arpc(&["check", "specs/aloha.arpseq", "--data", real]);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("only `zarr_replay` datasets"), "{err}");
+}
+
+/// A helper of the training test, which has a checkpoint to serve (in a
+/// `cfg(test)` module, so that it may unwrap as tests do).
+#[cfg(test)]
+#[cfg(feature = "runtime")]
+mod serving {
+    use super::*;
+
+    /// `arpc serve CKPT`: a hello line, then an answer a request line, errors
+    /// included, on stdin and stdout and over TCP (`--listen`).
+    pub fn serve_answers_requests(ckpt: &str) {
+        use std::io::{BufRead, BufReader, Write};
+        let request = r#"{"id": 1, "fields": {"state": [[222, 97, 222, 200, 0.5]], "action": [[222, 97]]}, "greedy": true}"#;
+        let exchange =
+            |input: &mut dyn Write, output: &mut dyn BufRead| -> Vec<serde_json::Value> {
+                let mut got = Vec::new();
+                let mut line = String::new();
+                for text in ["", request, "not json", ""] {
+                    if !text.is_empty() {
+                        writeln!(input, "{text}").unwrap();
+                        input.flush().unwrap();
+                    }
+                    if got.is_empty() || !text.is_empty() {
+                        line.clear();
+                        output.read_line(&mut line).unwrap();
+                        got.push(serde_json::from_str(&line).unwrap());
+                    }
+                }
+                got
+            };
+        let check = |got: &[serde_json::Value]| {
+            assert_eq!(got.len(), 3, "{got:?}");
+            assert_eq!(got[0]["spec"], "tiny_state", "{}", got[0]);
+            assert_eq!(got[1]["id"], 1, "{}", got[1]);
+            assert!(
+                !got[1]["execute"].as_array().unwrap().is_empty(),
+                "{}",
+                got[1]
+            );
+            assert!(
+                got[2]["error"]
+                    .as_str()
+                    .unwrap()
+                    .contains("request 2 is not JSON"),
+                "{}",
+                got[2]
+            );
+        };
+        let mut child = Command::new(env!("CARGO_BIN_EXE_arpc"))
+            .args(["serve", ckpt])
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut stdin = child.stdin.take().unwrap();
+        let mut stdout = BufReader::new(child.stdout.take().unwrap());
+        check(&exchange(&mut stdin, &mut stdout));
+        drop(stdin); // the end of the input ends the server
+        assert!(child.wait().unwrap().success());
+
+        let mut child = Command::new(env!("CARGO_BIN_EXE_arpc"))
+            .args(["serve", ckpt, "--listen", "127.0.0.1:0"])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut stderr = BufReader::new(child.stderr.take().unwrap());
+        let mut line = String::new();
+        stderr.read_line(&mut line).unwrap();
+        // "serving `tiny_state` at 127.0.0.1:PORT: one client at a time, ..."
+        let addr = line
+            .split(" at ")
+            .nth(1)
+            .and_then(|r| r.split(": ").next())
+            .unwrap_or_default()
+            .to_string();
+        // two clients one after the other
+        for _ in 0..2 {
+            let stream = std::net::TcpStream::connect(&addr)
+                .unwrap_or_else(|e| panic!("{addr}: {e} ({line})"));
+            let mut reader = BufReader::new(stream.try_clone().unwrap());
+            let mut writer = stream;
+            check(&exchange(&mut writer, &mut reader));
+        }
+        let _ = child.kill();
+        let _ = child.wait();
+        // a checkpoint that does not load is refused before the server starts
+        let (code, _, err) = arpc(&["serve", "tests/data/tiny_state.arpseq"]);
+        assert_eq!(code, 1);
+        assert!(err.contains("tiny_state.arpseq"), "{err}");
+    }
 }

@@ -23,6 +23,7 @@ pub mod model;
 pub mod policy;
 pub mod rollout;
 pub mod sample;
+pub mod serve;
 pub mod spec;
 pub mod synthetic;
 pub mod train;

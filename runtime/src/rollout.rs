@@ -13,11 +13,11 @@
 //! against gym-pusht) or gym-pusht itself through a Python subprocess
 //! ([`EnvKind::Gym`]), so one checkpoint can be evaluated in both.
 
-use crate::batch::{Sampler, inputs};
+use crate::batch::Sampler;
 use crate::data::{Field, Stats};
-use crate::engine::CpuEngine;
 use crate::error::{Result, RuntimeError};
-use crate::policy::{GenerateOptions, Policy};
+use crate::policy::Policy;
+use crate::serve::LivePolicy;
 use arpc_sim::PushT;
 use arpc_sim::render::{self, Image};
 use burn::prelude::*;
@@ -395,98 +395,33 @@ struct Decision {
     plan: Vec<[f64; 2]>,
 }
 
-/// The policy half of the loop, shared by every episode of a thread.
+/// The policy half of the loop, shared by every episode of a thread: the
+/// same policy call as `arpc serve` answers ([`LivePolicy`]).
 struct Controller<'a> {
-    policy: &'a Policy,
-    stats: &'a BTreeMap<String, Stats>,
-    plan: crate::spec::ProgramPlan,
-    device: Device,
+    live: LivePolicy<'a>,
     /// Steps a sample reads back from the current one.
     lookback: usize,
     /// The spec reads `img`: render every step.
     wants_images: bool,
-    /// The generated segments, each with its positions `(index, executed)`.
-    segments: Vec<(usize, Vec<(usize, bool)>)>,
-    /// The policy's weights for generation on the CPU (the same numbers as
-    /// burn's generation, several times faster at batch 1).
-    engine: CpuEngine,
 }
 
 impl<'a> Controller<'a> {
-    fn new(
-        policy: &'a Policy,
-        stats: &'a BTreeMap<String, Stats>,
-        plan: crate::spec::ProgramPlan,
-        device: Device,
-    ) -> Result<Self> {
-        let ir = &policy.ir;
-        let program = ir
-            .programs
-            .first()
-            .ok_or_else(|| RuntimeError::InvalidIr("the IR has no program".into()))?;
-        let mut segments: Vec<(usize, Vec<(usize, bool)>)> = Vec::new();
-        for p in program.positions.iter().filter(|p| p.generated) {
-            if segments.last().is_none_or(|(s, _)| *s != p.segment) {
-                let pos = program
-                    .positions
-                    .iter()
-                    .filter(|x| x.segment == p.segment)
-                    .map(|x| (x.index, x.executed))
-                    .collect();
-                segments.push((p.segment, pos));
-            }
-        }
+    fn new(policy: &'a Policy, stats: &'a BTreeMap<String, Stats>, device: Device) -> Result<Self> {
+        let live = LivePolicy::new(policy, stats, device)?;
         Ok(Self {
-            policy,
-            stats,
-            plan,
-            device,
-            lookback: Sampler::lookback(ir, 0)?,
-            wants_images: Sampler::needed_fields(ir, 0)?.iter().any(|n| n == "img"),
-            segments,
-            engine: CpuEngine::new(policy)?,
+            lookback: live.lookback(),
+            wants_images: live.needed_fields().iter().any(|n| n == "img"),
+            live,
         })
     }
 
+    /// The executed positions and the plan, as points of the arena.
     fn decide(&self, history: &History, gen_seed: Option<u64>) -> Result<Decision> {
-        let ir = &self.policy.ir;
-        let fields = history.fields();
-        let current = fields.get("state").map_or(0, |f| f.shape[0]) - 1;
-        let sampler = Sampler::live(ir, 0, fields, self.stats.clone())?;
-        let inp = inputs(
-            self.policy,
-            &sampler,
-            &self.plan,
-            0,
-            &[(0, current)],
-            &self.device,
-        )?;
-        let out = self.engine.generate(
-            self.policy,
-            &self.plan,
-            inp.values,
-            &inp.contexts,
-            &GenerateOptions {
-                seed: gen_seed,
-                values_only: true,
-                ..Default::default()
-            },
-        )?;
-        let d = self.policy.spec.value_width;
-        let vals = out
-            .values
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+        let decided = self.live.decide(history.fields(), gen_seed)?;
         let mut actions = Vec::new();
         let mut plan = Vec::new();
-        for (seg, pos) in &self.segments {
-            let steps: Vec<Vec<f32>> = pos
-                .iter()
-                .map(|&(i, _)| vals[i * d..(i + 1) * d].to_vec())
-                .collect();
-            let decoded = sampler.decode_segment(ir, 0, *seg, steps)?;
-            for (&(_, executed), v) in pos.iter().zip(&decoded) {
+        for s in &decided.segments {
+            for (v, &executed) in s.values.iter().zip(&s.executed) {
                 if v.len() < 2 {
                     continue;
                 }
@@ -621,7 +556,7 @@ pub fn evaluate(
             "the Push-T simulator provides `state`, `action` and `img`; the spec also reads `{f}`"
         )));
     }
-    let ctl = Controller::new(policy, stats, policy.plan(0)?, device.clone())?;
+    let ctl = Controller::new(policy, stats, device.clone())?;
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Result<EpisodeResult>>>> =

@@ -268,3 +268,128 @@ fn malformed_evaluation_requests_are_refused_by_name() {
         2
     );
 }
+
+/// `arpc serve`'s server, asked at each re-plan of an episode with the
+/// observations the evaluation sees, answers what the evaluation executes:
+/// stepping the simulator with its answers retraces the evaluated episode
+/// bit for bit. Malformed requests are answered with errors naming the
+/// problem, and the server goes on.
+#[test]
+fn the_server_answers_as_the_evaluation_decides() {
+    use arpc_runtime::serve::Server;
+    let (p, sampler) = setup();
+    let device = Device::flex();
+    let opts = EvalOptions {
+        episodes: 1,
+        seed: 100_000,
+        max_steps: 16,
+        threads: 1,
+        record: vec![],
+        sample_seed: None,
+        env: EnvKind::Rust,
+    };
+    let evaluated = evaluate(&p, &sampler.stats, &opts, &device, &|_, _| {}).unwrap();
+    let mut server = Server::new(&p, &sampler.stats, device, 0).unwrap();
+    let hello = server.hello();
+    assert_eq!(hello["spec"], p.ir.spec.as_str());
+    assert_eq!(hello["fields"]["state"]["shape"], serde_json::json!([5]));
+    assert_eq!(hello["fields"]["action"]["steps"], 2);
+    assert_eq!(hello["tokens"]["action"]["executed"], 8);
+    let mut sim = arpc_sim::PushT::reset(100_000).unwrap();
+    let mut states = vec![sim.observation()];
+    let mut actions: Vec<[f64; 2]> = Vec::new();
+    let row = |v: &[f64]| serde_json::json!(v.iter().map(|&x| x as f32).collect::<Vec<_>>());
+    while actions.len() < 16 {
+        // the latest two steps; at the current step the last action sent
+        let t = states.len();
+        let from = t.saturating_sub(2);
+        let state: Vec<_> = states[from..].iter().map(|s| row(s)).collect();
+        let action: Vec<_> = (from..t)
+            .map(|k| {
+                let a = actions.get(k).or(actions.last()).copied();
+                row(&a.unwrap_or([states[k][0], states[k][1]]))
+            })
+            .collect();
+        let request = serde_json::json!({
+            "id": format!("replan {}", actions.len() / 8),
+            "fields": {"state": state, "action": action},
+            "greedy": true,
+        });
+        let answer = server.answer(&request.to_string());
+        assert_eq!(answer["id"], request["id"], "{answer}");
+        let execute = answer["execute"].as_array().unwrap();
+        assert_eq!(execute.len(), 8, "{answer}");
+        assert_eq!(answer["tokens"]["plan"].as_array().unwrap().len(), 4);
+        for a in execute {
+            // the shortest digits of each f32, read back as that f32
+            let xy: Vec<f64> = a
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| f64::from(x.to_string().parse::<f32>().unwrap()))
+                .collect();
+            let a = [xy[0], xy[1]];
+            states.push(sim.step(a).unwrap().observation);
+            actions.push(a);
+        }
+    }
+    assert_eq!(
+        states, evaluated[0].trajectory,
+        "the served episode retraces the evaluated one"
+    );
+
+    // malformed requests, each named, and the server still answers after them
+    let state = "[[222.0, 97.0, 222.0, 200.0, 0.5]]";
+    for (request, want) in [
+        ("{\"fields\": ".to_string(), "request 3 is not JSON"),
+        ("[1, 2]".to_string(), "a request is a JSON object"),
+        ("{\"feilds\": {}}".to_string(), "unknown key `feilds`"),
+        ("{\"id\": 9}".to_string(), "no `fields`"),
+        (
+            format!("{{\"fields\": {{\"state\": {state}}}}}"),
+            "no field `action` (the spec reads `state` and `action`; the request has `state`)",
+        ),
+        (
+            "{\"fields\": {\"state\": [[1, 2, 3, 4]], \"action\": [[1, 2]]}}".to_string(),
+            "`state` has steps of shape [4], but the spec declares `field state: [5]`",
+        ),
+        (
+            format!("{{\"fields\": {{\"state\": {state}, \"action\": [[1, 2], [3, 4]]}}}}"),
+            "`action` has 2 steps and `state` 1 step",
+        ),
+        (
+            format!("{{\"fields\": {{\"state\": {state}, \"action\": [[1, \"x\"]]}}}}"),
+            "field `action`: \"x\" at [0][1] is not a number",
+        ),
+        (
+            format!("{{\"fields\": {{\"state\": {state}, \"action\": []}}}}"),
+            "field `action` has no steps",
+        ),
+        (
+            format!("{{\"fields\": {{\"state\": {state}, \"action\": [[1, 2]]}}, \"seed\": 1.5}}"),
+            "`seed` is an integer",
+        ),
+        (
+            format!(
+                "{{\"fields\": {{\"state\": {state}, \"action\": [[1, 2]]}}, \"seed\": 1, \"greedy\": true}}"
+            ),
+            "not both",
+        ),
+    ] {
+        let answer = server.answer(&request);
+        let e = answer["error"].as_str().unwrap_or_default();
+        assert!(e.contains(want), "{request}: {answer}");
+        assert!(answer.get("execute").is_none());
+    }
+    let answer = server.answer(&format!(
+        "{{\"id\": [1], \"fields\": {{\"state\": {state}, \"action\": [[222, 97]]}}, \"seed\": 4}}"
+    ));
+    assert_eq!(answer["id"], serde_json::json!([1]));
+    assert_eq!(answer["seed"], 4);
+    assert_eq!(answer["execute"].as_array().unwrap().len(), 8, "{answer}");
+    // without a seed or `greedy`, the server draws one and says which
+    let answer = server.answer(&format!(
+        "{{\"fields\": {{\"state\": {state}, \"action\": [[222, 97]]}}}}"
+    ));
+    assert!(answer["seed"].as_u64().is_some(), "{answer}");
+}

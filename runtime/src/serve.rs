@@ -1,0 +1,571 @@
+//! The policy as a service: a robot's (or a simulator's) latest observations
+//! in, the decoded actions out, one JSON object a line each way.
+//!
+//! [`LivePolicy`] is one policy call on live observations, shared with the
+//! closed-loop evaluation ([`crate::rollout`]): the observations, under the
+//! dataset's field names, become a one-episode live sampler, so inputs are
+//! derived exactly as in training (the same bindings, the checkpoint's
+//! normalisation statistics); the CPU engine generates the program; every
+//! generated segment is decoded back to its token's units.
+//!
+//! [`Server`] answers requests with it. A request is one JSON object:
+//!
+//! ```json
+//! {"id": 7, "fields": {"state": [[222.0, 97.0, 222.0, 200.0, 0.5], [224.5, 99.0, 222.0, 200.0, 0.5]],
+//!                      "action": [[222.0, 97.0], [224.5, 99.0]]},
+//!  "seed": 3}
+//! ```
+//!
+//! `fields` holds the latest steps of every field the spec reads (the current
+//! step last; [`Server::hello`] says which, with their shapes and how many
+//! steps matter; fewer steps, at an episode's start, are padded as in
+//! training), with the dataset's meaning: for Diffusion Policy's Push-T
+//! store, `state` is the agent's x, y and the block's x, y, angle, `action`
+//! the target sent at that step (at the current step, the last one sent, or
+//! the agent's position before any), as `arpc eval` fills them; `seed` samples with that seed, `"greedy": true` decodes the
+//! most likely values instead, and with neither the server draws a seed of
+//! its own and says which. The answer:
+//!
+//! ```json
+//! {"id": 7, "execute": [[231.2, 104.9], ...], "tokens": {"plan": [[...], ...], "action": [[...], ...]},
+//!  "seed": 3, "ms": 5.1}
+//! ```
+//!
+//! `execute` is the values of the positions the spec marks `execute`, in
+//! order (what the robot runs before it asks again), `tokens` every
+//! generated value by token name. A request that cannot be answered (not
+//! JSON, an unknown key, a missing field, a step of the wrong size, a value
+//! that is not a finite number) gets `{"id": .., "error": ".."}` naming the
+//! problem, and the server goes on with the next one.
+
+use crate::batch::{Sampler, inputs};
+use crate::data::{Field, Stats};
+use crate::engine::CpuEngine;
+use crate::error::{Result, RuntimeError};
+use crate::policy::{GenerateOptions, Policy};
+use burn::prelude::*;
+use serde_json::{Map, Value, json};
+use std::collections::BTreeMap;
+
+/// One generated segment, decoded to its token's units.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecodedSegment {
+    /// The token's name.
+    pub token: String,
+    /// Each position's values, in order.
+    pub values: Vec<Vec<f32>>,
+    /// Whether each position is executed.
+    pub executed: Vec<bool>,
+}
+
+/// What one policy call decided.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decision {
+    /// Every generated segment, in sequence order.
+    pub segments: Vec<DecodedSegment>,
+}
+
+impl Decision {
+    /// The executed positions' values, in order.
+    pub fn executed(&self) -> Vec<&[f32]> {
+        self.segments
+            .iter()
+            .flat_map(|s| {
+                s.values
+                    .iter()
+                    .zip(&s.executed)
+                    .filter(|(_, e)| **e)
+                    .map(|(v, _)| v.as_slice())
+            })
+            .collect()
+    }
+}
+
+/// A generated segment's index and its positions `(index, executed)`.
+type Segment = (usize, String, Vec<(usize, bool)>);
+
+/// A policy ready to decide from live observations: its first program's
+/// plan, the checkpoint's normalisation statistics and the CPU engine.
+pub struct LivePolicy<'a> {
+    policy: &'a Policy,
+    stats: &'a BTreeMap<String, Stats>,
+    plan: crate::spec::ProgramPlan,
+    device: Device,
+    lookback: usize,
+    needed: Vec<String>,
+    segments: Vec<Segment>,
+    /// The policy's weights for generation on the CPU (the same numbers as
+    /// burn's generation, several times faster at batch 1).
+    engine: CpuEngine,
+}
+
+impl<'a> LivePolicy<'a> {
+    /// The policy's first program, ready for [`LivePolicy::decide`].
+    pub fn new(
+        policy: &'a Policy,
+        stats: &'a BTreeMap<String, Stats>,
+        device: Device,
+    ) -> Result<Self> {
+        let ir = &policy.ir;
+        let program = ir
+            .programs
+            .first()
+            .ok_or_else(|| RuntimeError::InvalidIr("the IR has no program".into()))?;
+        let mut segments: Vec<Segment> = Vec::new();
+        for p in program.positions.iter().filter(|p| p.generated) {
+            if segments.last().is_none_or(|(s, _, _)| *s != p.segment) {
+                let pos = program
+                    .positions
+                    .iter()
+                    .filter(|x| x.segment == p.segment)
+                    .map(|x| (x.index, x.executed))
+                    .collect();
+                segments.push((p.segment, p.name.clone(), pos));
+            }
+        }
+        Ok(Self {
+            policy,
+            stats,
+            plan: policy.plan(0)?,
+            device,
+            lookback: Sampler::lookback(ir, 0)?,
+            needed: Sampler::needed_fields(ir, 0)?,
+            segments,
+            engine: CpuEngine::new(policy)?,
+        })
+    }
+
+    /// Steps back from the current one (itself included) that a decision
+    /// reads: the most a caller needs to keep.
+    pub fn lookback(&self) -> usize {
+        self.lookback
+    }
+
+    /// The dataset fields a decision reads.
+    pub fn needed_fields(&self) -> &[String] {
+        &self.needed
+    }
+
+    /// Generates the program from `fields` (the steps seen so far, the
+    /// current one last, under the dataset's field names; every field the
+    /// same number of steps) and decodes every generated segment: sampled
+    /// with `seed`, or the most likely values without one.
+    pub fn decide(&self, fields: BTreeMap<String, Field>, seed: Option<u64>) -> Result<Decision> {
+        let ir = &self.policy.ir;
+        let current = self
+            .needed
+            .first()
+            .and_then(|n| fields.get(n))
+            .and_then(|f| f.shape.first())
+            .map_or(0, |&r| r.saturating_sub(1));
+        let sampler = Sampler::live(ir, 0, fields, self.stats.clone())?;
+        let inp = inputs(
+            self.policy,
+            &sampler,
+            &self.plan,
+            0,
+            &[(0, current)],
+            &self.device,
+        )?;
+        let out = self.engine.generate(
+            self.policy,
+            &self.plan,
+            inp.values,
+            &inp.contexts,
+            &GenerateOptions {
+                seed,
+                values_only: true,
+                ..Default::default()
+            },
+        )?;
+        let d = self.policy.spec.value_width;
+        let vals = out
+            .values
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+        let mut segments = Vec::with_capacity(self.segments.len());
+        for (seg, token, pos) in &self.segments {
+            let steps: Vec<Vec<f32>> = pos
+                .iter()
+                .map(|&(i, _)| {
+                    vals.get(i * d..(i + 1) * d)
+                        .map(<[f32]>::to_vec)
+                        .ok_or_else(|| {
+                            RuntimeError::InvalidIr(format!("position {i} is past the sequence"))
+                        })
+                })
+                .collect::<Result<_>>()?;
+            let values = sampler.decode_segment(ir, 0, *seg, steps)?;
+            segments.push(DecodedSegment {
+                token: token.clone(),
+                values,
+                executed: pos.iter().map(|&(_, e)| e).collect(),
+            });
+        }
+        Ok(Decision { segments })
+    }
+}
+
+/// The keys a request may hold.
+const REQUEST_KEYS: [&str; 4] = ["id", "fields", "seed", "greedy"];
+
+/// Answers requests with a [`LivePolicy`] (see the module docs for the
+/// protocol).
+pub struct Server<'a> {
+    live: LivePolicy<'a>,
+    seed: u64,
+    answered: u64,
+}
+
+impl<'a> Server<'a> {
+    /// A server of `policy`; requests without a seed or `greedy` are
+    /// sampled with seeds drawn from `seed` and the request's number (from
+    /// 1, in the order they are answered since [`Server::restart`]).
+    pub fn new(
+        policy: &'a Policy,
+        stats: &'a BTreeMap<String, Stats>,
+        device: Device,
+        seed: u64,
+    ) -> Result<Self> {
+        Ok(Self {
+            live: LivePolicy::new(policy, stats, device)?,
+            seed,
+            answered: 0,
+        })
+    }
+
+    /// The first line a client reads: the spec, what a request must hold
+    /// (each field's per-step shape and how many of the latest steps are
+    /// read) and what an answer holds.
+    pub fn hello(&self) -> Value {
+        let ir = &self.live.policy.ir;
+        let declared = |name: &str| {
+            ir.dataset
+                .as_ref()
+                .and_then(|d| d.fields.iter().find(|f| f.name == name))
+                .map(|f| f.shape.clone())
+        };
+        let fields: Map<String, Value> = self
+            .live
+            .needed
+            .iter()
+            .map(|n| {
+                (
+                    n.clone(),
+                    json!({"shape": declared(n), "steps": self.live.lookback}),
+                )
+            })
+            .collect();
+        let mut tokens = Map::new();
+        for (_, token, pos) in &self.live.segments {
+            let entry = tokens
+                .entry(token.clone())
+                .or_insert_with(|| json!({"positions": 0, "executed": 0}));
+            let add = |v: &mut Value, key: &str, n: usize| {
+                v[key] = json!(v[key].as_u64().unwrap_or(0) + n as u64);
+            };
+            add(entry, "positions", pos.len());
+            add(entry, "executed", pos.iter().filter(|p| p.1).count());
+        }
+        json!({
+            "arpc": env!("CARGO_PKG_VERSION"),
+            "spec": ir.spec,
+            "spec_hash": ir.spec_hash,
+            "fields": fields,
+            "tokens": tokens,
+            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"seed\": N or \"greedy\": true}",
+        })
+    }
+
+    /// Starts a new conversation (a client connected): requests are
+    /// numbered from 1 again, and so are the draws of the seeds of those
+    /// that give none.
+    pub fn restart(&mut self) {
+        self.answered = 0;
+    }
+
+    /// The answer to one request line: the decision, or an error naming what
+    /// is wrong with the request. Never fails otherwise.
+    pub fn answer(&mut self, line: &str) -> Value {
+        self.answered += 1;
+        let number = self.answered;
+        let request: Value = match serde_json::from_str(line) {
+            Ok(v) => v,
+            Err(e) => {
+                return json!({"id": null, "error": format!("request {number} is not JSON: {e}")});
+            }
+        };
+        let id = request.get("id").cloned().unwrap_or(Value::Null);
+        let mut answer = Map::new();
+        answer.insert("id".into(), id);
+        match self.decide(&request, number) {
+            Ok(v) => answer.extend(v),
+            Err(e) => {
+                answer.insert("error".into(), json!(format!("request {number}: {e}")));
+            }
+        }
+        Value::Object(answer)
+    }
+
+    fn decide(
+        &self,
+        request: &Value,
+        number: u64,
+    ) -> std::result::Result<Map<String, Value>, String> {
+        let obj = request
+            .as_object()
+            .ok_or("a request is a JSON object, {\"fields\": {..}}")?;
+        if let Some(k) = obj.keys().find(|k| !REQUEST_KEYS.contains(&k.as_str())) {
+            return Err(format!(
+                "unknown key `{k}` (a request holds {})",
+                keys_list(&REQUEST_KEYS)
+            ));
+        }
+        let greedy = match obj.get("greedy") {
+            None => false,
+            Some(Value::Bool(b)) => *b,
+            Some(v) => return Err(format!("`greedy` is true or false, not {v}")),
+        };
+        let seed = match obj.get("seed") {
+            None => None,
+            Some(v) => Some(
+                v.as_u64()
+                    .ok_or_else(|| format!("`seed` is an integer from 0 to 2^64 - 1, not {v}"))?,
+            ),
+        };
+        if greedy && seed.is_some() {
+            return Err(
+                "`greedy` decodes the most likely values without sampling: give `seed` or `greedy`, not both"
+                    .into(),
+            );
+        }
+        let seed = match (greedy, seed) {
+            (true, _) => None,
+            (false, Some(s)) => Some(s),
+            (false, None) => Some(self.seed ^ number.wrapping_mul(0x9E37_79B9_7F4A_7C15)),
+        };
+        let given = obj
+            .get("fields")
+            .ok_or("no `fields`: a request holds the latest steps of each field the spec reads")?
+            .as_object()
+            .ok_or("`fields` is an object of field name to steps")?;
+        let fields = self.fields(given)?;
+        let start = std::time::Instant::now();
+        let decision = self.live.decide(fields, seed).map_err(|e| e.to_string())?;
+        let ms = start.elapsed().as_secs_f64() * 1e3;
+        let mut tokens = Map::new();
+        for s in &decision.segments {
+            let entry = tokens.entry(s.token.clone()).or_insert_with(|| json!([]));
+            if let Value::Array(a) = entry {
+                a.extend(s.values.iter().map(|v| shortest(v)));
+            }
+        }
+        let execute: Vec<Value> = decision.executed().into_iter().map(shortest).collect();
+        let mut answer = Map::new();
+        answer.insert("execute".into(), Value::Array(execute));
+        answer.insert("tokens".into(), Value::Object(tokens));
+        answer.insert("seed".into(), json!(seed));
+        answer.insert("ms".into(), json!((ms * 1000.0).round() / 1000.0));
+        Ok(answer)
+    }
+
+    /// The request's fields as the live sampler reads them: every field the
+    /// spec reads, each a list of steps of its declared shape, all with the
+    /// same number of steps (the latest [`LivePolicy::lookback`] kept).
+    fn fields(
+        &self,
+        given: &Map<String, Value>,
+    ) -> std::result::Result<BTreeMap<String, Field>, String> {
+        let ir = &self.live.policy.ir;
+        let needed = &self.live.needed;
+        let mut out = BTreeMap::new();
+        let mut steps: Option<(usize, &str)> = None;
+        for name in needed {
+            let v = given.get(name).ok_or_else(|| {
+                let have: Vec<&str> = given.keys().map(String::as_str).collect();
+                format!(
+                    "no field `{name}` (the spec reads {}; the request has {})",
+                    keys_list(needed),
+                    if have.is_empty() {
+                        "none".to_string()
+                    } else {
+                        keys_list(&have)
+                    }
+                )
+            })?;
+            let (shape, data) = nested(v).map_err(|e| format!("field `{name}`: {e}"))?;
+            let Some((&n, step)) = shape.split_first() else {
+                return Err(format!("field `{name}` is a list of steps, not one number"));
+            };
+            if n == 0 {
+                return Err(format!("field `{name}` has no steps"));
+            }
+            if let Some(declared) = ir
+                .dataset
+                .as_ref()
+                .and_then(|d| d.fields.iter().find(|f| &f.name == name))
+            {
+                let step64: Vec<u64> = step.iter().map(|&s| s as u64).collect();
+                if step64 != declared.shape {
+                    return Err(format!(
+                        "field `{name}` has steps of shape {step:?}, but the spec declares `field {name}: {:?}`",
+                        declared.shape
+                    ));
+                }
+            }
+            if let Some((m, first)) = steps
+                && m != n
+            {
+                let steps = |k: usize| format!("{k} step{}", if k == 1 { "" } else { "s" });
+                return Err(format!(
+                    "field `{name}` has {} and `{first}` {}: every field holds the same steps",
+                    steps(n),
+                    steps(m)
+                ));
+            }
+            steps = Some((n, name));
+            // the latest steps a decision reads
+            let keep = n.min(self.live.lookback.max(1));
+            let per: usize = step.iter().product();
+            let mut shape = shape.clone();
+            shape[0] = keep;
+            out.insert(
+                name.clone(),
+                Field {
+                    shape,
+                    data: data[(n - keep) * per..].to_vec(),
+                },
+            );
+        }
+        Ok(out)
+    }
+}
+
+/// Values as JSON numbers written with the digits their `f32` needs
+/// (`218.43756`, not the `f64` widening's `218.43756103515625`).
+fn shortest(v: &[f32]) -> Value {
+    Value::Array(
+        v.iter()
+            .map(|&x| {
+                let short: f64 = x.to_string().parse().unwrap_or(f64::from(x));
+                json!(short)
+            })
+            .collect(),
+    )
+}
+
+/// `a`, `b` and `c`, each in backticks.
+fn keys_list<S: AsRef<str>>(keys: &[S]) -> String {
+    let k: Vec<String> = keys.iter().map(|k| format!("`{}`", k.as_ref())).collect();
+    match k.split_last() {
+        None => String::new(),
+        Some((last, [])) => last.clone(),
+        Some((last, rest)) => format!("{} and {last}", rest.join(", ")),
+    }
+}
+
+/// A nested JSON list of numbers as its shape and row-major values; an
+/// error for a ragged list, a value that is not a number, or a number that
+/// is not finite as a 32-bit float.
+fn nested(v: &Value) -> std::result::Result<(Vec<usize>, Vec<f32>), String> {
+    fn walk(
+        v: &Value,
+        depth: usize,
+        shape: &mut Vec<usize>,
+        data: &mut Vec<f32>,
+        at: &mut Vec<usize>,
+    ) -> std::result::Result<(), String> {
+        let place = || {
+            if at.is_empty() {
+                String::new()
+            } else {
+                let idx: Vec<String> = at.iter().map(usize::to_string).collect();
+                format!(" at [{}]", idx.join("]["))
+            }
+        };
+        match v {
+            Value::Array(items) => {
+                match shape.get(depth) {
+                    Some(&n) if n != items.len() => {
+                        return Err(format!(
+                            "a ragged list{}: {} entries where the first has {n}",
+                            place(),
+                            items.len()
+                        ));
+                    }
+                    None if depth == shape.len() && data.is_empty() => shape.push(items.len()),
+                    None => {
+                        return Err(format!("a list{} where the first holds a number", place()));
+                    }
+                    _ => {}
+                }
+                for (i, item) in items.iter().enumerate() {
+                    at.push(i);
+                    walk(item, depth + 1, shape, data, at)?;
+                    at.pop();
+                }
+                Ok(())
+            }
+            Value::Number(n) => {
+                if depth != shape.len() {
+                    return Err(format!("a number{} where the first holds a list", place()));
+                }
+                let x = n.as_f64().unwrap_or(f64::NAN) as f32;
+                if !x.is_finite() {
+                    return Err(format!("{n}{} is not a finite 32-bit number", place()));
+                }
+                data.push(x);
+                Ok(())
+            }
+            other => Err(format!("{other}{} is not a number", place())),
+        }
+    }
+    let (mut shape, mut data, mut at) = (Vec::new(), Vec::new(), Vec::new());
+    walk(v, 0, &mut shape, &mut data, &mut at)?;
+    Ok((shape, data))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nested_lists_read_as_shapes_and_refuse_what_is_not_a_grid() {
+        let v: Value = serde_json::from_str("[[1, 2, 3], [4, 5, 6]]").unwrap_or_default();
+        assert_eq!(
+            nested(&v),
+            Ok((vec![2, 3], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]))
+        );
+        for (text, want) in [
+            (
+                "[[1, 2], [3]]",
+                "a ragged list at [1]: 1 entries where the first has 2",
+            ),
+            (
+                "[[1, 2], [3, [4]]]",
+                "a list at [1][1] where the first holds a number",
+            ),
+            (
+                "[[[1]], [2]]",
+                "a number at [1][0] where the first holds a list",
+            ),
+            ("[[1, \"a\"]]", "\"a\" at [0][1] is not a number"),
+            ("[[1e39]]", "1e+39 at [0][0] is not a finite 32-bit number"),
+            ("[[1, null]]", "null at [0][1] is not a number"),
+        ] {
+            let v: Value = serde_json::from_str(text).unwrap_or_default();
+            assert_eq!(nested(&v).err().as_deref(), Some(want), "{text}");
+        }
+        // empty lists keep their shape (the caller refuses no steps)
+        let v: Value = serde_json::from_str("[]").unwrap_or_default();
+        assert_eq!(nested(&v), Ok((vec![0], vec![])));
+    }
+
+    #[test]
+    fn key_lists_read_as_english() {
+        assert_eq!(keys_list(&["a"]), "`a`");
+        assert_eq!(keys_list(&["a", "b"]), "`a` and `b`");
+        assert_eq!(keys_list(&["a", "b", "c"]), "`a`, `b` and `c`");
+    }
+}
