@@ -81,7 +81,8 @@ impl Decision {
     }
 }
 
-/// A generated segment's index and its positions `(index, executed)`.
+/// A generated segment: its index, its token's name and its positions
+/// `(index, executed)`.
 type Segment = (usize, String, Vec<(usize, bool)>);
 
 /// A policy ready to decide from live observations: its first program's
@@ -288,7 +289,7 @@ impl<'a> Server<'a> {
     /// The answer to one request line: the decision, or an error naming what
     /// is wrong with the request. Never fails otherwise.
     pub fn answer(&mut self, line: &str) -> Value {
-        self.answered += 1;
+        self.answered = self.answered.saturating_add(1);
         let number = self.answered;
         let request: Value = match serde_json::from_str(line) {
             Ok(v) => v,
