@@ -213,6 +213,44 @@ fn image_policies_run_closed_loop_on_rendered_frames() {
     };
     let err = evaluate(&p, &sampler.stats, &gym, &device, &|_, _| {}).unwrap_err();
     assert!(err.to_string().contains("Rust simulator only"), "{err}");
+    // served: the frame as nested lists [step][row][column][channel]
+    let mut server = arpc_runtime::serve::Server::new(&p, &sampler.stats, device, 0).unwrap();
+    assert_eq!(
+        server.hello()["fields"]["img"]["shape"],
+        serde_json::json!([96, 96, 3])
+    );
+    let sim = arpc_sim::PushT::reset(100_000).unwrap();
+    let frame = arpc_sim::render::observation(&sim);
+    let rows: Vec<Vec<&[u8]>> = frame
+        .data
+        .chunks(96 * 3)
+        .map(|r| r.chunks(3).collect())
+        .collect();
+    let o = sim.observation();
+    let request = |img: serde_json::Value| {
+        serde_json::json!({
+            "fields": {"img": [img], "state": [o], "action": [[o[0], o[1]]]},
+            "greedy": true,
+        })
+        .to_string()
+    };
+    let answer = server.answer(&request(serde_json::json!(rows)));
+    assert_eq!(
+        answer["execute"].as_array().map(Vec::len),
+        Some(8),
+        "{answer}"
+    );
+    assert_eq!(answer["tokens"]["plan"].as_array().map(Vec::len), Some(4));
+    // a frame of another camera is named, not resized
+    let small: Vec<Vec<[u8; 3]>> = vec![vec![[0; 3]; 32]; 32];
+    let answer = server.answer(&request(serde_json::json!(small)));
+    let e = answer["error"].as_str().unwrap_or_default();
+    assert!(
+        e.contains(
+            "`img` has steps of shape [32, 32, 3], but the spec declares `field img: [96, 96, 3]`"
+        ),
+        "{answer}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
