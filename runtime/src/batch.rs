@@ -289,18 +289,17 @@ impl Sampler {
         })
     }
 
-    /// Undoes a segment's normalisation and invertible derivations on
-    /// generated values (`[steps][values]`, as [`Sampler::sample`] lays them
-    /// out): the token's `norm`, `minmax` / `meanstd`, `pixels` and
-    /// `reverse`. Window, history and resample only choose steps and are left
-    /// as they are; other per-step operations cannot be inverted.
-    pub fn decode_segment(
-        &self,
+    /// A segment's token and the derivations between its field and its
+    /// values that [`Sampler::decode_segment`] undoes and
+    /// [`Sampler::encode_segment`] redoes, in the order they apply, each with
+    /// the statistics key in force at it (as `sample` computes them): the
+    /// binding's chain, then the token's own `norm` when the chain does not
+    /// normalise.
+    fn invertible_chain(
         ir: &Ir,
         program: usize,
         segment: usize,
-        mut steps: Vec<Vec<f32>>,
-    ) -> Result<Vec<Vec<f32>>> {
+    ) -> Result<(String, Vec<(DataOp, String)>)> {
         let p = ir
             .programs
             .get(program)
@@ -314,12 +313,11 @@ impl Sampler {
         let token = Self::bound_token(ir, b)?;
         let (field, ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
         let field = field.unwrap_or_default();
-        // the statistics key in force at each op, as `sample` computes them
         let mut prefix: Vec<DataOp> = Vec::new();
-        let mut undo: Vec<(DataOp, String)> = Vec::new();
+        let mut chain: Vec<(DataOp, String)> = Vec::new();
         let mut normalised = false;
         for op in &ops {
-            undo.push((op.clone(), Self::key(&field, &prefix)));
+            chain.push((op.clone(), Self::key(&field, &prefix)));
             if matches!(op, DataOp::Normalize { .. }) {
                 normalised = true;
             } else if is_per_step(op) {
@@ -327,20 +325,54 @@ impl Sampler {
             }
         }
         if !normalised && token.norm != Norm::None {
-            undo.push((
+            chain.push((
                 DataOp::Normalize { mode: token.norm },
                 Self::key(&field, &prefix),
             ));
         }
-        for (op, key) in undo.into_iter().rev() {
+        Ok((b.token.clone(), chain))
+    }
+
+    /// Whether a segment's positions run against time (its chain reverses
+    /// the steps an odd number of times): values given in decoded order then
+    /// fill its positions from the last.
+    pub fn reversed(ir: &Ir, program: usize, segment: usize) -> Result<bool> {
+        let (_, chain) = Self::invertible_chain(ir, program, segment)?;
+        Ok(chain
+            .iter()
+            .filter(|(op, _)| matches!(op, DataOp::Reverse))
+            .count()
+            % 2
+            == 1)
+    }
+
+    /// The statistics `key`, or the error naming the token they decode or
+    /// encode.
+    fn stats_named(&self, key: &str, token: &str) -> Result<&Stats> {
+        self.stats.get(key).ok_or_else(|| {
+            RuntimeError::Input(format!(
+                "no statistics `{key}` to decode or encode `{token}`"
+            ))
+        })
+    }
+
+    /// Undoes a segment's normalisation and invertible derivations on
+    /// generated values (`[steps][values]`, as [`Sampler::sample`] lays them
+    /// out): the token's `norm`, `minmax` / `meanstd`, `pixels` and
+    /// `reverse`. Window, history and resample only choose steps and are left
+    /// as they are; other per-step operations cannot be inverted.
+    pub fn decode_segment(
+        &self,
+        ir: &Ir,
+        program: usize,
+        segment: usize,
+        mut steps: Vec<Vec<f32>>,
+    ) -> Result<Vec<Vec<f32>>> {
+        let (token, chain) = Self::invertible_chain(ir, program, segment)?;
+        for (op, key) in chain.into_iter().rev() {
             match op {
                 DataOp::Normalize { mode } => {
-                    let st = self.stats.get(&key).ok_or_else(|| {
-                        RuntimeError::Input(format!(
-                            "no statistics `{key}` to decode `{}`",
-                            b.token
-                        ))
-                    })?;
+                    let st = self.stats_named(&key, &token)?;
                     for step in &mut steps {
                         check_width(st, step.len(), &key)?;
                         for (j, v) in step.iter_mut().enumerate() {
@@ -364,8 +396,53 @@ impl Sampler {
                 DataOp::Window { .. } | DataOp::History { .. } | DataOp::Resample { .. } => {}
                 other => {
                     return Err(RuntimeError::Unsupported(format!(
-                        "cannot decode `{}`: `{other:?}` has no inverse",
-                        b.token
+                        "cannot decode `{token}`: `{other:?}` has no inverse"
+                    )));
+                }
+            }
+        }
+        Ok(steps)
+    }
+
+    /// The inverse of [`Sampler::decode_segment`]: values in the token's
+    /// units (what decoding gives, or what a person or a controller
+    /// commits), `[steps][values]` in decoded order, to the segment's
+    /// model values in the order of its positions (a human's waypoints, or
+    /// the committed actions of the previous chunk, as given tokens).
+    /// `pixels` rounds to the pixel grid, as the training data does.
+    pub fn encode_segment(
+        &self,
+        ir: &Ir,
+        program: usize,
+        segment: usize,
+        mut steps: Vec<Vec<f32>>,
+    ) -> Result<Vec<Vec<f32>>> {
+        let (token, chain) = Self::invertible_chain(ir, program, segment)?;
+        for (op, key) in chain {
+            match &op {
+                DataOp::Normalize { mode } => {
+                    let st = self.stats_named(&key, &token)?;
+                    for step in &mut steps {
+                        check_width(st, step.len(), &key)?;
+                        for (j, v) in step.iter_mut().enumerate() {
+                            *v = match mode {
+                                Norm::MinMax => st.minmax(j, *v),
+                                Norm::MeanStd => st.meanstd(j, *v),
+                                Norm::None => *v,
+                            };
+                        }
+                    }
+                }
+                DataOp::Pixels { .. } => {
+                    for step in &mut steps {
+                        *step = per_step(&op, step, &[step.len()])?.0;
+                    }
+                }
+                DataOp::Reverse => steps.reverse(),
+                DataOp::Window { .. } | DataOp::History { .. } | DataOp::Resample { .. } => {}
+                other => {
+                    return Err(RuntimeError::Unsupported(format!(
+                        "cannot encode `{token}`: `{other:?}` has no inverse"
                     )));
                 }
             }

@@ -22,9 +22,21 @@
 //! training), with the dataset's meaning: for Diffusion Policy's Push-T
 //! store, `state` is the agent's x, y and the block's x, y, angle, `action`
 //! the target sent at that step (at the current step, the last one sent, or
-//! the agent's position before any), as `arpc eval` fills them; `seed` samples with that seed, `"greedy": true` decodes the
-//! most likely values instead, and with neither the server draws a seed of
-//! its own and says which. The answer:
+//! the agent's position before any), as `arpc eval` fills them.
+//!
+//! `given` (optional) holds values of generated tokens, in their units and
+//! in time order, that the policy takes as decided: a person's waypoints
+//! (`"given": {"plan": [[200, 150], ...]}`), or the actions already committed
+//! from the last chunk while this one was computed (real-time chunking). The
+//! token's first values are given (all of them for a token the sequence
+//! reverses, as Push-T's plan); every later chunk is generated conditioned
+//! on them, while the other positions of a partly given chunk are drawn as
+//! without them (a chunk's positions are drawn together) and the given
+//! values replace their draws ([`LivePolicy::decide_given`]).
+//!
+//! `seed` samples with that seed, `"greedy": true` decodes the most likely
+//! values instead, and with neither the server draws a seed of its own and
+//! says which. The answer:
 //!
 //! ```json
 //! {"id": 7, "execute": [[231.2, 104.9], ...], "tokens": {"plan": [[...], ...], "action": [[...], ...]},
@@ -35,7 +47,8 @@
 //! order (what the robot runs before it asks again), `tokens` every
 //! generated value by token name. A request that cannot be answered (not
 //! JSON, an unknown key, a missing field, a step of the wrong size, a value
-//! that is not a finite number) gets `{"id": .., "error": ".."}` naming the
+//! that is not a finite number, a given token the sequence does not
+//! generate or of the wrong size) gets `{"id": .., "error": ".."}` naming the
 //! problem, and the server goes on with the next one.
 
 use crate::batch::{Sampler, inputs};
@@ -152,6 +165,24 @@ impl<'a> LivePolicy<'a> {
     /// same number of steps) and decodes every generated segment: sampled
     /// with `seed`, or the most likely values without one.
     pub fn decide(&self, fields: BTreeMap<String, Field>, seed: Option<u64>) -> Result<Decision> {
+        self.decide_given(fields, seed, &BTreeMap::new())
+    }
+
+    /// [`LivePolicy::decide`] with some tokens' values given, by token
+    /// name, in the token's units and in decoded (time) order: a human's
+    /// waypoints, or the actions already committed from the last chunk
+    /// (real-time chunking). The first values of the token's segment are
+    /// given (all of them when the segment runs against time); a later
+    /// chunk sees the given values exactly as it would have seen its own
+    /// (the policy's own plan given back yields its own actions, bit for
+    /// bit), and a partly given chunk keeps the given values in place of its
+    /// draws, its other positions drawn as without them.
+    pub fn decide_given(
+        &self,
+        fields: BTreeMap<String, Field>,
+        seed: Option<u64>,
+        given: &BTreeMap<String, Vec<Vec<f32>>>,
+    ) -> Result<Decision> {
         let ir = &self.policy.ir;
         let current = self
             .needed
@@ -168,18 +199,38 @@ impl<'a> LivePolicy<'a> {
             &[(0, current)],
             &self.device,
         )?;
+        let d = self.policy.spec.value_width;
+        let mut prompt = inp.values;
+        let mut given_at = Vec::new();
+        if !given.is_empty() {
+            let [b, l, w] = prompt.dims();
+            let mut vals = prompt
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+            for (token, values) in given {
+                for (pos, v) in self.place_given(&sampler, token, values)? {
+                    let slot = vals.get_mut(pos * d..pos * d + v.len()).ok_or_else(|| {
+                        RuntimeError::InvalidIr(format!("position {pos} is past the sequence"))
+                    })?;
+                    slot.copy_from_slice(&v);
+                    given_at.push(pos);
+                }
+            }
+            prompt = Tensor::from_data(TensorData::new(vals, [b, l, w]), &self.device);
+        }
         let out = self.engine.generate(
             self.policy,
             &self.plan,
-            inp.values,
+            prompt,
             &inp.contexts,
             &GenerateOptions {
                 seed,
                 values_only: true,
+                given: given_at,
                 ..Default::default()
             },
         )?;
-        let d = self.policy.spec.value_width;
         let vals = out
             .values
             .into_data()
@@ -206,10 +257,65 @@ impl<'a> LivePolicy<'a> {
         }
         Ok(Decision { segments })
     }
+
+    /// A token's given values (decoded order) encoded, each with the
+    /// sequence position it fills.
+    fn place_given(
+        &self,
+        sampler: &Sampler,
+        token: &str,
+        values: &[Vec<f32>],
+    ) -> Result<Vec<(usize, Vec<f32>)>> {
+        let ir = &self.policy.ir;
+        let generated: Vec<&Segment> = self.segments.iter().filter(|s| s.1 == token).collect();
+        let names = || {
+            let mut n: Vec<&str> = self.segments.iter().map(|s| s.1.as_str()).collect();
+            n.dedup();
+            n.join("`, `")
+        };
+        let [(seg, _, pos)] = generated.as_slice() else {
+            return Err(RuntimeError::Input(if generated.is_empty() {
+                format!(
+                    "`{token}` is not generated (the sequence generates `{}`)",
+                    names()
+                )
+            } else {
+                format!(
+                    "`{token}` is generated in {} segments: only a token of one segment can be given",
+                    generated.len()
+                )
+            }));
+        };
+        let dim = ir
+            .tokens
+            .iter()
+            .find(|t| t.name == token)
+            .map_or(0, |t| t.dim as usize);
+        let (k, n) = (values.len(), pos.len());
+        if k == 0 || k > n {
+            return Err(RuntimeError::Input(format!(
+                "{k} values of `{token}` are given; the sequence generates {n}"
+            )));
+        }
+        if let Some(v) = values.iter().find(|v| v.len() != dim) {
+            return Err(RuntimeError::Input(format!(
+                "a given `{token}` has {} values; the token has {dim}",
+                v.len()
+            )));
+        }
+        let reversed = Sampler::reversed(ir, 0, *seg)?;
+        if reversed && k < n {
+            return Err(RuntimeError::Input(format!(
+                "`{token}` runs against time in the sequence: give all {n} of its values, not {k}"
+            )));
+        }
+        let encoded = sampler.encode_segment(ir, 0, *seg, values.to_vec())?;
+        Ok(pos.iter().map(|&(p, _)| p).zip(encoded).collect())
+    }
 }
 
 /// The keys a request may hold.
-const REQUEST_KEYS: [&str; 4] = ["id", "fields", "seed", "greedy"];
+const REQUEST_KEYS: [&str; 5] = ["id", "fields", "given", "seed", "greedy"];
 
 /// Answers requests with a [`LivePolicy`] (see the module docs for the
 /// protocol).
@@ -275,7 +381,7 @@ impl<'a> Server<'a> {
             "spec_hash": ir.spec_hash,
             "fields": fields,
             "tokens": tokens,
-            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"seed\": N or \"greedy\": true}",
+            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"given\": {TOKEN: [value, ...]}, \"seed\": N or \"greedy\": true}",
         })
     }
 
@@ -352,8 +458,31 @@ impl<'a> Server<'a> {
             .as_object()
             .ok_or("`fields` is an object of field name to steps")?;
         let fields = self.fields(given)?;
+        let mut committed = BTreeMap::new();
+        if let Some(g) = obj.get("given") {
+            let g = g
+                .as_object()
+                .ok_or("`given` is an object of token name to its values, [[..], ..]")?;
+            for (token, v) in g {
+                let (shape, data) = nested(v).map_err(|e| format!("given `{token}`: {e}"))?;
+                let [k, dim] = shape[..] else {
+                    return Err(format!(
+                        "given `{token}` is a list of values, each a list of numbers ([[..], ..])"
+                    ));
+                };
+                let values = data
+                    .chunks(dim.max(1))
+                    .take(k)
+                    .map(<[f32]>::to_vec)
+                    .collect();
+                committed.insert(token.clone(), values);
+            }
+        }
         let start = std::time::Instant::now();
-        let decision = self.live.decide(fields, seed).map_err(|e| e.to_string())?;
+        let decision = self
+            .live
+            .decide_given(fields, seed, &committed)
+            .map_err(|e| e.to_string())?;
         let ms = start.elapsed().as_secs_f64() * 1e3;
         let mut tokens = Map::new();
         for s in &decision.segments {

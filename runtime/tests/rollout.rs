@@ -85,6 +85,24 @@ fn decoding_inverts_the_bindings() {
         "first waypoint {:?} near the first action {first:?}",
         plan_xy[0]
     );
+    // encoding is decoding's inverse: the plan's pixels exactly, the
+    // normalised actions to float rounding
+    let plan_seg = seg_of("plan");
+    assert_eq!(
+        sampler.encode_segment(ir, 0, plan_seg, plan_xy).unwrap(),
+        steps(plan_seg)
+    );
+    let act_seg = seg_of("action");
+    let again = sampler.encode_segment(ir, 0, act_seg, actions).unwrap();
+    for (a, b) in again.iter().zip(steps(act_seg)) {
+        assert!(
+            (a[0] - b[0]).abs() < 1e-5 && (a[1] - b[1]).abs() < 1e-5,
+            "{a:?} {b:?}"
+        );
+    }
+    assert!(
+        Sampler::reversed(ir, 0, plan_seg).unwrap() && !Sampler::reversed(ir, 0, act_seg).unwrap()
+    );
 }
 
 #[test]
@@ -317,6 +335,9 @@ fn the_server_answers_as_the_evaluation_decides() {
     use arpc_runtime::serve::Server;
     let (p, sampler) = setup();
     let device = Device::flex();
+    // every block live (the reference's init zeroes the AdaLN gates, and
+    // identity blocks would decide the same whatever they are given)
+    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
     let opts = EvalOptions {
         episodes: 1,
         seed: 100_000,
@@ -430,4 +451,93 @@ fn the_server_answers_as_the_evaluation_decides() {
         "{{\"fields\": {{\"state\": {state}, \"action\": [[222, 97]]}}}}"
     ));
     assert!(answer["seed"].as_u64().is_some(), "{answer}");
+
+    // given tokens: the policy's own plan given back yields its own actions,
+    // bit for bit (the action chunk conditions on the plan values it sees,
+    // generated or given); another plan steers them elsewhere
+    let mut ask = |given: serde_json::Value| {
+        let fields = format!("{{\"state\": {state}, \"action\": [[222, 97]]}}");
+        server.answer(&format!(
+            "{{\"fields\": {fields}, \"greedy\": true, \"given\": {given}}}"
+        ))
+    };
+    let own = ask(serde_json::json!({}));
+    let plan = own["tokens"]["plan"].clone();
+    let steered = ask(serde_json::json!({ "plan": plan }));
+    assert_eq!(steered["tokens"], own["tokens"], "{steered}");
+    let elsewhere =
+        ask(serde_json::json!({"plan": [[400, 400], [420, 420], [440, 440], [460, 460]]}));
+    // (waypoints come back on the plan's 96 x 96 grid: within half a cell,
+    // under 3 of the arena's 512 units)
+    for (k, p) in elsewhere["tokens"]["plan"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .enumerate()
+    {
+        let want = 400.0 + 20.0 * k as f64;
+        for x in p.as_array().unwrap() {
+            assert!((x.as_f64().unwrap() - want).abs() < 3.0, "{elsewhere}");
+        }
+    }
+    assert_ne!(elsewhere["tokens"]["action"], own["tokens"]["action"]);
+    // committed actions (real-time chunking): the first values given, the
+    // rest of their chunk generated as before
+    let committed = serde_json::json!([[300, 310], [301, 311]]);
+    let rtc = ask(serde_json::json!({ "action": committed }));
+    let (a, b) = (
+        rtc["tokens"]["action"].as_array().unwrap(),
+        own["tokens"]["action"].as_array().unwrap(),
+    );
+    assert_eq!(a.len(), 16);
+    for (k, want) in [[300.0, 310.0], [301.0, 311.0]].iter().enumerate() {
+        let got: Vec<f64> = a[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert!(
+            (got[0] - want[0]).abs() < 1e-3 && (got[1] - want[1]).abs() < 1e-3,
+            "{got:?}"
+        );
+    }
+    assert_eq!(
+        a[2..],
+        b[2..],
+        "the chunk's other actions do not see the given ones"
+    );
+    // (Push-T's window starts a step back: the first executed action is
+    // the token's second value)
+    assert_eq!(rtc["execute"][0], a[1]);
+    for (given, want) in [
+        (
+            serde_json::json!({"pos": [[1, 2]]}),
+            "`pos` is not generated (the sequence generates `plan`, `action`)",
+        ),
+        (
+            serde_json::json!({"plan": [[1, 2]]}),
+            "`plan` runs against time in the sequence: give all 4 of its values, not 1",
+        ),
+        (
+            serde_json::json!({"action": [[1, 2, 3]]}),
+            "a given `action` has 3 values; the token has 2",
+        ),
+        (
+            serde_json::json!({"action": vec![[1, 2]; 17]}),
+            "17 values of `action` are given; the sequence generates 16",
+        ),
+        (
+            serde_json::json!({"action": [1, 2]}),
+            "given `action` is a list of values, each a list of numbers",
+        ),
+        (
+            serde_json::json!([1]),
+            "`given` is an object of token name to its values",
+        ),
+    ] {
+        let answer = ask(given.clone());
+        let e = answer["error"].as_str().unwrap_or_default();
+        assert!(e.contains(want), "{given}: {answer}");
+    }
 }
