@@ -45,7 +45,23 @@
 //!
 //! `execute` is the values of the positions the spec marks `execute`, in
 //! order (what the robot runs before it asks again), `tokens` every
-//! generated value by token name. A request that cannot be answered (not
+//! generated value by token name.
+//!
+//! `score` (instead of `given`, `seed` and `greedy`) asks how likely the
+//! policy finds a whole sequence after these observations: every generated
+//! token's values, as an answer's `tokens` holds them (the policy's own
+//! chunk, or one proposed by a planner or a person), to gate a chunk on
+//! before the robot runs it. The answer holds `log_p`, the sequence's
+//! `+log p` (in nats; for continuous values a density of the normalised
+//! values the model sees, so larger is more likely and a value can be
+//! positive), and `tokens`, each position's
+//! log-probability in the values' order ([`LivePolicy::score`]):
+//!
+//! ```json
+//! {"id": 8, "log_p": -3.2, "tokens": {"plan": [-0.8, ...], "action": [...]}, "ms": 2.0}
+//! ```
+//!
+//! A request that cannot be answered (not
 //! JSON, an unknown key, a missing field, a step of the wrong size, a value
 //! that is not a finite number, a given token the sequence does not
 //! generate or of the wrong size) gets `{"id": .., "error": ".."}` naming the
@@ -184,46 +200,13 @@ impl<'a> LivePolicy<'a> {
         given: &BTreeMap<String, Vec<Vec<f32>>>,
     ) -> Result<Decision> {
         let ir = &self.policy.ir;
-        let current = self
-            .needed
-            .first()
-            .and_then(|n| fields.get(n))
-            .and_then(|f| f.shape.first())
-            .map_or(0, |&r| r.saturating_sub(1));
-        let sampler = Sampler::live(ir, 0, fields, self.stats.clone())?;
-        let inp = inputs(
-            self.policy,
-            &sampler,
-            &self.plan,
-            0,
-            &[(0, current)],
-            &self.device,
-        )?;
         let d = self.policy.spec.value_width;
-        let mut prompt = inp.values;
-        let mut given_at = Vec::new();
-        if !given.is_empty() {
-            let [b, l, w] = prompt.dims();
-            let mut vals = prompt
-                .into_data()
-                .try_to_vec::<f32>()
-                .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
-            for (token, values) in given {
-                for (pos, v) in self.place_given(&sampler, token, values)? {
-                    let slot = vals.get_mut(pos * d..pos * d + v.len()).ok_or_else(|| {
-                        RuntimeError::InvalidIr(format!("position {pos} is past the sequence"))
-                    })?;
-                    slot.copy_from_slice(&v);
-                    given_at.push(pos);
-                }
-            }
-            prompt = Tensor::from_data(TensorData::new(vals, [b, l, w]), &self.device);
-        }
+        let (sampler, prompt, given_at, contexts) = self.prepare(fields, given)?;
         let out = self.engine.generate(
             self.policy,
             &self.plan,
             prompt,
-            &inp.contexts,
+            &contexts,
             &GenerateOptions {
                 seed,
                 values_only: true,
@@ -256,6 +239,112 @@ impl<'a> LivePolicy<'a> {
             });
         }
         Ok(Decision { segments })
+    }
+
+    /// `+log p` of a whole sequence under the policy, after the observations
+    /// `fields` (as [`LivePolicy::decide`] reads them): `values` holds every
+    /// generated token's values, by name, in its units and time order (what
+    /// a decision gives, or a trajectory proposed elsewhere). Returns each
+    /// generated segment's token and its positions' log-probabilities: a
+    /// likelihood to gate a chunk on before the robot runs it. The
+    /// log-probabilities are in the values' order; their sum is the
+    /// sequence's, as [`Policy::log_likelihood`] gives it.
+    pub fn score(
+        &self,
+        fields: BTreeMap<String, Field>,
+        values: &BTreeMap<String, Vec<Vec<f32>>>,
+    ) -> Result<Vec<(String, Vec<f32>)>> {
+        let mut generated: BTreeMap<&str, usize> = BTreeMap::new();
+        for (_, token, pos) in &self.segments {
+            *generated.entry(token.as_str()).or_default() += pos.len();
+        }
+        for (token, &n) in &generated {
+            let k = values.get(*token).map_or(0, Vec::len);
+            if k != n {
+                return Err(RuntimeError::Input(format!(
+                    "scoring needs every generated value: {k} `{token}` values are given, the \
+                     sequence generates {n}"
+                )));
+            }
+        }
+        if let Some(token) = values.keys().find(|t| !generated.contains_key(t.as_str())) {
+            return Err(RuntimeError::Input(format!(
+                "`{token}` is not generated (the sequence generates `{}`)",
+                generated.keys().copied().collect::<Vec<_>>().join("`, `")
+            )));
+        }
+        let (_, sequence, _, contexts) = self.prepare(fields, values)?;
+        let lp = self
+            .policy
+            .log_likelihood(&self.plan, sequence, &contexts)?
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+        self.segments
+            .iter()
+            .map(|(seg, token, pos)| {
+                let mut per = pos
+                    .iter()
+                    .map(|&(i, _)| {
+                        lp.get(i).copied().ok_or_else(|| {
+                            RuntimeError::InvalidIr(format!("position {i} is past the sequence"))
+                        })
+                    })
+                    .collect::<Result<Vec<f32>>>()?;
+                // In the values' (time) order, as a decision decodes them.
+                if Sampler::reversed(&self.policy.ir, 0, *seg)? {
+                    per.reverse();
+                }
+                Ok((token.clone(), per))
+            })
+            .collect()
+    }
+
+    /// The live sampler over `fields`, the program's values derived from it
+    /// with the `given` tokens' values written at their positions, those
+    /// positions, and the encoders' contexts.
+    fn prepare(
+        &self,
+        fields: BTreeMap<String, Field>,
+        given: &BTreeMap<String, Vec<Vec<f32>>>,
+    ) -> Result<(Sampler, Tensor<3>, Vec<usize>, crate::model::Contexts)> {
+        let ir = &self.policy.ir;
+        let current = self
+            .needed
+            .first()
+            .and_then(|n| fields.get(n))
+            .and_then(|f| f.shape.first())
+            .map_or(0, |&r| r.saturating_sub(1));
+        let sampler = Sampler::live(ir, 0, fields, self.stats.clone())?;
+        let inp = inputs(
+            self.policy,
+            &sampler,
+            &self.plan,
+            0,
+            &[(0, current)],
+            &self.device,
+        )?;
+        let mut prompt = inp.values;
+        let mut at = Vec::new();
+        if !given.is_empty() {
+            let d = self.policy.spec.value_width;
+            let [b, l, w] = prompt.dims();
+            let mut vals = prompt
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+            for (token, values) in given {
+                for (pos, v) in self.place_given(&sampler, token, values)? {
+                    let slot = vals.get_mut(pos * d..pos * d + v.len()).ok_or_else(|| {
+                        RuntimeError::InvalidIr(format!("position {pos} is past the sequence"))
+                    })?;
+                    slot.copy_from_slice(&v);
+                    at.push(pos);
+                }
+            }
+            prompt = Tensor::from_data(TensorData::new(vals, [b, l, w]), &self.device);
+        }
+        Ok((sampler, prompt, at, inp.contexts))
     }
 
     /// A token's given values (decoded order) encoded, each with the
@@ -315,7 +404,7 @@ impl<'a> LivePolicy<'a> {
 }
 
 /// The keys a request may hold.
-const REQUEST_KEYS: [&str; 5] = ["id", "fields", "given", "seed", "greedy"];
+const REQUEST_KEYS: [&str; 6] = ["id", "fields", "given", "seed", "greedy", "score"];
 
 /// Answers requests with a [`LivePolicy`] (see the module docs for the
 /// protocol).
@@ -381,7 +470,7 @@ impl<'a> Server<'a> {
             "spec_hash": ir.spec_hash,
             "fields": fields,
             "tokens": tokens,
-            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"given\": {TOKEN: [value, ...]}, \"seed\": N or \"greedy\": true}",
+            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"given\": {TOKEN: [value, ...]}, \"seed\": N or \"greedy\": true}; or {\"id\": any, \"fields\": {..}, \"score\": {TOKEN: [value, ...]}} for the log-likelihood of those values",
         })
     }
 
@@ -458,26 +547,42 @@ impl<'a> Server<'a> {
             .as_object()
             .ok_or("`fields` is an object of field name to steps")?;
         let fields = self.fields(given)?;
-        let mut committed = BTreeMap::new();
-        if let Some(g) = obj.get("given") {
-            let g = g
-                .as_object()
-                .ok_or("`given` is an object of token name to its values, [[..], ..]")?;
-            for (token, v) in g {
-                let (shape, data) = nested(v).map_err(|e| format!("given `{token}`: {e}"))?;
-                let [k, dim] = shape[..] else {
-                    return Err(format!(
-                        "given `{token}` is a list of values, each a list of numbers ([[..], ..])"
-                    ));
-                };
-                let values = data
-                    .chunks(dim.max(1))
-                    .take(k)
-                    .map(<[f32]>::to_vec)
-                    .collect();
-                committed.insert(token.clone(), values);
+        if let Some(v) = obj.get("score") {
+            if let Some(k) = ["given", "seed", "greedy"]
+                .iter()
+                .find(|k| obj.contains_key(**k))
+            {
+                return Err(format!(
+                    "`score` asks for the likelihood of the values it holds, which draws nothing: \
+                     `{k}` does not go with it"
+                ));
             }
+            let values = token_values(v, "score")?;
+            let start = std::time::Instant::now();
+            let scored = self
+                .live
+                .score(fields, &values)
+                .map_err(|e| e.to_string())?;
+            let ms = start.elapsed().as_secs_f64() * 1e3;
+            let mut tokens = Map::new();
+            let mut total = 0.0f64;
+            for (token, lp) in &scored {
+                total += lp.iter().map(|&x| f64::from(x)).sum::<f64>();
+                let entry = tokens.entry(token.clone()).or_insert_with(|| json!([]));
+                if let (Value::Array(a), Value::Array(b)) = (entry, shortest(lp)) {
+                    a.extend(b);
+                }
+            }
+            let mut answer = Map::new();
+            answer.insert("log_p".into(), json!(total));
+            answer.insert("tokens".into(), Value::Object(tokens));
+            answer.insert("ms".into(), json!((ms * 1000.0).round() / 1000.0));
+            return Ok(answer);
         }
+        let committed = match obj.get("given") {
+            Some(v) => token_values(v, "given")?,
+            None => BTreeMap::new(),
+        };
         let start = std::time::Instant::now();
         let decision = self
             .live
@@ -570,6 +675,33 @@ impl<'a> Server<'a> {
         }
         Ok(out)
     }
+}
+
+/// A request's `{TOKEN: [[..], ..]}` (under `key`, `given` or `score`) as
+/// each token's values.
+fn token_values(
+    v: &Value,
+    key: &str,
+) -> std::result::Result<BTreeMap<String, Vec<Vec<f32>>>, String> {
+    let g = v
+        .as_object()
+        .ok_or_else(|| format!("`{key}` is an object of token name to its values, [[..], ..]"))?;
+    let mut out = BTreeMap::new();
+    for (token, v) in g {
+        let (shape, data) = nested(v).map_err(|e| format!("{key} `{token}`: {e}"))?;
+        let [k, dim] = shape[..] else {
+            return Err(format!(
+                "{key} `{token}` is a list of values, each a list of numbers ([[..], ..])"
+            ));
+        };
+        let values = data
+            .chunks(dim.max(1))
+            .take(k)
+            .map(<[f32]>::to_vec)
+            .collect();
+        out.insert(token.clone(), values);
+    }
+    Ok(out)
 }
 
 /// Values as JSON numbers written with the digits their `f32` needs

@@ -540,4 +540,110 @@ fn the_server_answers_as_the_evaluation_decides() {
         let e = answer["error"].as_str().unwrap_or_default();
         assert!(e.contains(want), "{given}: {answer}");
     }
+
+    // scoring: the policy's own greedy chunk against the same chunk moved
+    let mut score = |tokens: &serde_json::Value, extra: &str| {
+        let fields = format!("{{\"state\": {state}, \"action\": [[222, 97]]}}");
+        server.answer(&format!(
+            "{{\"fields\": {fields}, \"score\": {tokens}{extra}}}"
+        ))
+    };
+    let per = |a: &serde_json::Value, token: &str| -> Vec<f64> {
+        a["tokens"][token]
+            .as_array()
+            .unwrap_or_else(|| panic!("{a}"))
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    let mine = score(&own["tokens"], "");
+    let (plan_lp, action_lp) = (per(&mine, "plan"), per(&mine, "action"));
+    assert_eq!((plan_lp.len(), action_lp.len()), (4, 16), "{mine}");
+    let total: f64 = plan_lp.iter().chain(&action_lp).sum();
+    let log_p = mine["log_p"].as_f64().unwrap();
+    assert!(
+        (log_p - total).abs() < 1e-3 * total.abs().max(1.0),
+        "{mine}"
+    );
+    let shift = |v: &serde_json::Value, from: usize, to: usize| {
+        let mut v = v.clone();
+        for p in &mut v.as_array_mut().unwrap()[from..to] {
+            for x in p.as_array_mut().unwrap() {
+                *x = serde_json::json!(x.as_f64().unwrap() + 50.0);
+            }
+        }
+        v
+    };
+    let mut moved = own["tokens"].clone();
+    moved["action"] = shift(&own["tokens"]["action"], 0, 16);
+    let moved = score(&moved, "");
+    assert!(
+        moved["log_p"].as_f64().unwrap() < log_p,
+        "the greedy chunk is more likely than it moved by 50: {mine} vs {moved}"
+    );
+    assert_eq!(per(&moved, "plan"), plan_lp, "actions come after the plan");
+    // the last action moved: only its own log p changes (a chunk's
+    // positions are drawn together, from what came before the chunk)
+    let mut last = own["tokens"].clone();
+    last["action"] = shift(&own["tokens"]["action"], 15, 16);
+    let last = per(&score(&last, ""), "action");
+    assert_eq!(last[..15], action_lp[..15]);
+    assert_ne!(last[15], action_lp[15]);
+    // the plan runs against time: the sequence holds its waypoints last
+    // first, and each log p is reported at its waypoint, so moving the
+    // first waypoint changes the first log p (and the actions', which see
+    // the plan) and no other waypoint's (a chunk's positions are drawn
+    // together)
+    let mut first = own["tokens"].clone();
+    first["plan"] = shift(&own["tokens"]["plan"], 0, 1);
+    let first = score(&first, "");
+    let (fp, fa) = (per(&first, "plan"), per(&first, "action"));
+    assert_eq!(fp[1..], plan_lp[1..], "{first}");
+    assert_ne!(fp[0], plan_lp[0]);
+    assert_ne!(fa, action_lp);
+    for (tokens, extra, want) in [
+        (
+            serde_json::json!({"plan": own["tokens"]["plan"]}),
+            "",
+            "scoring needs every generated value: 0 `action` values are given, the sequence generates 16",
+        ),
+        (
+            serde_json::json!({"plan": own["tokens"]["plan"], "action": own["tokens"]["action"].as_array().unwrap()[..15]}),
+            "",
+            "15 `action` values are given, the sequence generates 16",
+        ),
+        (
+            {
+                let mut t = own["tokens"].clone();
+                t["pos"] = serde_json::json!([[1, 2]]);
+                t
+            },
+            "",
+            "`pos` is not generated",
+        ),
+        (
+            serde_json::json!({"plan": own["tokens"]["plan"], "action": vec![[1, 2, 3]; 16]}),
+            "",
+            "a given `action` has 3 values; the token has 2",
+        ),
+        (
+            own["tokens"].clone(),
+            ", \"seed\": 2",
+            "`seed` does not go with it",
+        ),
+        (
+            own["tokens"].clone(),
+            ", \"given\": {}",
+            "`given` does not go with it",
+        ),
+        (
+            serde_json::json!([1]),
+            "",
+            "`score` is an object of token name to its values",
+        ),
+    ] {
+        let answer = score(&tokens, extra);
+        let e = answer["error"].as_str().unwrap_or_default();
+        assert!(e.contains(want), "{tokens}{extra}: {answer}");
+    }
 }
