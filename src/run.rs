@@ -156,6 +156,8 @@ pub struct ServeArgs {
     pub checkpoint: String,
     /// Listen for TCP connections at this address (e.g. 127.0.0.1:7878),
     /// one client at a time, instead of reading stdin and writing stdout.
+    /// There is no authentication: listen on the robot's own machine or a
+    /// trusted network.
     #[arg(long)]
     pub listen: Option<String>,
     /// Seed of the draws of requests that give neither `seed` nor `greedy`
@@ -951,9 +953,19 @@ fn converse(
             return Ok(());
         }
         if line.last() != Some(&b'\n') && n as u64 > MAX_REQUEST {
-            // skip the rest of the line
-            let mut rest = Vec::new();
-            input.read_until(b'\n', &mut rest)?;
+            // skip the rest of the line, a buffer at a time (never holding it)
+            loop {
+                let buf = input.fill_buf()?;
+                if buf.is_empty() {
+                    break;
+                }
+                if let Some(i) = buf.iter().position(|&b| b == b'\n') {
+                    input.consume(i + 1);
+                    break;
+                }
+                let n = buf.len();
+                input.consume(n);
+            }
             let e = format!("a request line is at most {MAX_REQUEST} bytes");
             send(serde_json::json!({"id": null, "error": e}), output)?;
             continue;

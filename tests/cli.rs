@@ -728,6 +728,22 @@ mod serving {
         let mut stdin = child.stdin.take().unwrap();
         let mut stdout = BufReader::new(child.stdout.take().unwrap());
         check(&exchange(&mut stdin, &mut stdout));
+        // a line over 64 MiB is refused unread (and skipped without being
+        // held), and the next request is answered
+        let long = vec![b'x'; (64 << 20) + 1000];
+        stdin.write_all(&long).unwrap();
+        writeln!(stdin, "\n{request}").unwrap();
+        stdin.flush().unwrap();
+        let mut line = String::new();
+        stdout.read_line(&mut line).unwrap();
+        assert!(
+            line.contains("a request line is at most 67108864 bytes"),
+            "{line}"
+        );
+        line.clear();
+        stdout.read_line(&mut line).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        assert_eq!(v["id"], 1, "{line}");
         drop(stdin); // the end of the input ends the server
         assert!(child.wait().unwrap().success());
 
