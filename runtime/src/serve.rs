@@ -267,12 +267,7 @@ impl<'a> LivePolicy<'a> {
                 )));
             }
         }
-        if let Some(token) = values.keys().find(|t| !generated.contains_key(t.as_str())) {
-            return Err(RuntimeError::Input(format!(
-                "`{token}` is not generated (the sequence generates `{}`)",
-                generated.keys().copied().collect::<Vec<_>>().join("`, `")
-            )));
-        }
+        // (a token the sequence does not generate is named by `place_given`)
         let (_, sequence, _, contexts) = self.prepare(fields, values)?;
         let lp = self
             .policy
@@ -548,36 +543,7 @@ impl<'a> Server<'a> {
             .ok_or("`fields` is an object of field name to steps")?;
         let fields = self.fields(given)?;
         if let Some(v) = obj.get("score") {
-            if let Some(k) = ["given", "seed", "greedy"]
-                .iter()
-                .find(|k| obj.contains_key(**k))
-            {
-                return Err(format!(
-                    "`score` asks for the likelihood of the values it holds, which draws nothing: \
-                     `{k}` does not go with it"
-                ));
-            }
-            let values = token_values(v, "score")?;
-            let start = std::time::Instant::now();
-            let scored = self
-                .live
-                .score(fields, &values)
-                .map_err(|e| e.to_string())?;
-            let ms = start.elapsed().as_secs_f64() * 1e3;
-            let mut tokens = Map::new();
-            let mut total = 0.0f64;
-            for (token, lp) in &scored {
-                total += lp.iter().map(|&x| f64::from(x)).sum::<f64>();
-                let entry = tokens.entry(token.clone()).or_insert_with(|| json!([]));
-                if let (Value::Array(a), Value::Array(b)) = (entry, shortest(lp)) {
-                    a.extend(b);
-                }
-            }
-            let mut answer = Map::new();
-            answer.insert("log_p".into(), json!(total));
-            answer.insert("tokens".into(), Value::Object(tokens));
-            answer.insert("ms".into(), json!((ms * 1000.0).round() / 1000.0));
-            return Ok(answer);
+            return self.score(obj, fields, v);
         }
         let committed = match obj.get("given") {
             Some(v) => token_values(v, "given")?,
@@ -588,20 +554,58 @@ impl<'a> Server<'a> {
             .live
             .decide_given(fields, seed, &committed)
             .map_err(|e| e.to_string())?;
-        let ms = start.elapsed().as_secs_f64() * 1e3;
-        let mut tokens = Map::new();
-        for s in &decision.segments {
-            let entry = tokens.entry(s.token.clone()).or_insert_with(|| json!([]));
-            if let Value::Array(a) = entry {
-                a.extend(s.values.iter().map(|v| shortest(v)));
-            }
-        }
+        let ms = millis(start);
+        let tokens = by_token(decision.segments.iter().map(|s| {
+            let values = s.values.iter().map(|v| shortest(v)).collect();
+            (s.token.as_str(), values)
+        }));
         let execute: Vec<Value> = decision.executed().into_iter().map(shortest).collect();
         let mut answer = Map::new();
         answer.insert("execute".into(), Value::Array(execute));
-        answer.insert("tokens".into(), Value::Object(tokens));
+        answer.insert("tokens".into(), tokens);
         answer.insert("seed".into(), json!(seed));
-        answer.insert("ms".into(), json!((ms * 1000.0).round() / 1000.0));
+        answer.insert("ms".into(), ms);
+        Ok(answer)
+    }
+
+    /// The answer to a `score` request (`v`, the values scored; `obj`, the
+    /// whole request; `fields`, its observations).
+    fn score(
+        &self,
+        obj: &Map<String, Value>,
+        fields: BTreeMap<String, Field>,
+        v: &Value,
+    ) -> std::result::Result<Map<String, Value>, String> {
+        if let Some(k) = ["given", "seed", "greedy"]
+            .iter()
+            .find(|k| obj.contains_key(**k))
+        {
+            return Err(format!(
+                "`score` asks for the likelihood of the values it holds, which draws nothing: \
+                 `{k}` does not go with it"
+            ));
+        }
+        let values = token_values(v, "score")?;
+        let start = std::time::Instant::now();
+        let scored = self
+            .live
+            .score(fields, &values)
+            .map_err(|e| e.to_string())?;
+        let ms = millis(start);
+        let total: f64 = scored
+            .iter()
+            .flat_map(|(_, lp)| lp)
+            .map(|&x| f64::from(x))
+            .sum();
+        let tokens = by_token(
+            scored
+                .iter()
+                .map(|(token, lp)| (token.as_str(), shortest_each(lp))),
+        );
+        let mut answer = Map::new();
+        answer.insert("log_p".into(), json!(total));
+        answer.insert("tokens".into(), tokens);
+        answer.insert("ms".into(), ms);
         Ok(answer)
     }
 
@@ -704,17 +708,37 @@ fn token_values(
     Ok(out)
 }
 
+/// Each token's entries, the entries of its segments one after the other,
+/// as an object of token name to list.
+fn by_token<'t>(segments: impl IntoIterator<Item = (&'t str, Vec<Value>)>) -> Value {
+    let mut tokens: Map<String, Value> = Map::new();
+    for (token, entries) in segments {
+        if let Value::Array(a) = tokens.entry(token).or_insert_with(|| json!([])) {
+            a.extend(entries);
+        }
+    }
+    Value::Object(tokens)
+}
+
+/// Milliseconds since `start`, to the microsecond.
+fn millis(start: std::time::Instant) -> Value {
+    json!((start.elapsed().as_secs_f64() * 1e6).round() / 1000.0)
+}
+
 /// Values as JSON numbers written with the digits their `f32` needs
 /// (`218.43756`, not the `f64` widening's `218.43756103515625`).
 fn shortest(v: &[f32]) -> Value {
-    Value::Array(
-        v.iter()
-            .map(|&x| {
-                let short: f64 = x.to_string().parse().unwrap_or(f64::from(x));
-                json!(short)
-            })
-            .collect(),
-    )
+    Value::Array(shortest_each(v))
+}
+
+/// Each of `v` as [`shortest`] writes it.
+fn shortest_each(v: &[f32]) -> Vec<Value> {
+    v.iter()
+        .map(|&x| {
+            let short: f64 = x.to_string().parse().unwrap_or(f64::from(x));
+            json!(short)
+        })
+        .collect()
 }
 
 /// `a`, `b` and `c`, each in backticks.
