@@ -4,6 +4,7 @@ use crate::canvas::Canvas;
 use arpc_runtime::batch::{Sampler, inputs};
 use arpc_runtime::data::{ReplayBuffer, Stats};
 use arpc_runtime::rollout::{self, EnvKind, EvalOptions, EvalSummary};
+use arpc_runtime::train::Progress;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
@@ -56,6 +57,21 @@ pub struct TrainArgs {
     /// through burn's autodiff (the default on wgpu).
     #[arg(long, value_enum)]
     pub backprop: Option<BackpropChoice>,
+    /// Evaluate closed loop in the Push-T simulator every N steps and after
+    /// the last (0: never), as Diffusion Policy's `rollout_every`: the
+    /// figures go to `evals.jsonl` and `eval.png`, and the weights of the
+    /// best mean score so far to `best.safetensors`.
+    #[arg(long, default_value_t = 0)]
+    pub eval_every: u64,
+    /// Episodes of each evaluation during training, the same seeded
+    /// episodes every time (default: 50; with `--resume`, the run's).
+    #[arg(long, value_parser = at_least_one::<usize>, requires = "eval_every")]
+    pub eval_episodes: Option<usize>,
+    /// Seed of the first episode of each evaluation during training
+    /// (default: 100000, as Diffusion Policy's test seeds; with `--resume`,
+    /// the run's).
+    #[arg(long, requires = "eval_every")]
+    pub eval_seed: Option<u64>,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -252,10 +268,13 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
     };
     // a resume goes on with the run's batch and seed unless they are given
     // (and refused if they are given otherwise)
-    let resumed = if args.resume {
-        arpc_runtime::train::resumed_settings(Path::new(&args.out))
+    let (resumed, resumed_eval) = if args.resume {
+        (
+            arpc_runtime::train::resumed_settings(Path::new(&args.out)),
+            arpc_runtime::train::resumed_eval_settings(Path::new(&args.out)),
+        )
     } else {
-        None
+        (None, None)
     };
     let opts = arpc_runtime::train::RunOptions {
         steps: args.steps,
@@ -277,6 +296,20 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
             (Some(BackpropChoice::Burn), _) | (None, "wgpu") => arpc_runtime::Backprop::Burn,
             _ => arpc_runtime::Backprop::Engine,
         },
+        eval: (args.eval_every > 0).then(|| arpc_runtime::train::TrainEval {
+            every: args.eval_every,
+            options: EvalOptions {
+                episodes: args
+                    .eval_episodes
+                    .or(resumed_eval.map(|r| r.0))
+                    .unwrap_or(EvalOptions::default().episodes),
+                seed: args
+                    .eval_seed
+                    .or(resumed_eval.map(|r| r.1))
+                    .unwrap_or(EvalOptions::default().seed),
+                ..EvalOptions::default()
+            },
+        }),
     };
     match train_run(ir, Path::new(&args.data), &opts, &device) {
         Ok(s) => {
@@ -290,6 +323,12 @@ pub fn train(args: &TrainArgs, ir: &arpc_compiler::ir::Ir) -> ExitCode {
                     .unwrap_or_else(|| "-".into()),
                 s.checkpoint.display()
             );
+            if let Some((steps, score)) = s.best {
+                println!(
+                    "best mean score {score:.3}, after step {steps}: {}",
+                    s.checkpoint.with_file_name("best.safetensors").display()
+                );
+            }
             if s.interrupted {
                 eprintln!(
                     "interrupted after step {}: the checkpoint and the training state are written; \
@@ -348,24 +387,56 @@ fn train_run(
     let every = (opts.steps / 10).max(1);
     let started = Instant::now();
     let last_line = std::cell::Cell::new(started);
-    let result = arpc_runtime::train::run_on_replay(ir, data, opts, device, |step, r, rate| {
-        let msg = format!(
-            "loss {:>8.4}  lr {:.2e}  {rate:>6.1} samples/s",
-            r.loss, r.lr
-        );
-        pb.set_position(step + 1);
-        pb.set_message(msg.clone());
-        let due = (step + 1) % every == 0
-            || step == 0
-            || last_line.get().elapsed() >= Duration::from_secs(20);
-        if !tty && due {
-            last_line.set(Instant::now());
-            eprintln!(
-                "  step {:>6}/{}  {msg}  {:.0} s",
-                step + 1,
-                opts.steps,
-                started.elapsed().as_secs_f64()
+    let result = arpc_runtime::train::run_on_replay(ir, data, opts, device, |p| match p {
+        Progress::Step {
+            step,
+            report: r,
+            samples_per_s: rate,
+        } => {
+            let msg = format!(
+                "loss {:>8.4}  lr {:.2e}  {rate:>6.1} samples/s",
+                r.loss, r.lr
             );
+            pb.set_position(step + 1);
+            pb.set_message(msg.clone());
+            let due = (step + 1) % every == 0
+                || step == 0
+                || last_line.get().elapsed() >= Duration::from_secs(20);
+            if !tty && due {
+                last_line.set(Instant::now());
+                eprintln!(
+                    "  step {:>6}/{}  {msg}  {:.0} s",
+                    step + 1,
+                    opts.steps,
+                    started.elapsed().as_secs_f64()
+                );
+            }
+        }
+        Progress::Evaluating { steps, episodes } => {
+            // the clock keeps moving while the episodes run
+            pb.enable_steady_tick(Duration::from_secs(1));
+            pb.set_message(format!("evaluating {episodes} episodes after step {steps}"));
+        }
+        Progress::Evaluated(e) => {
+            pb.disable_steady_tick();
+            let line = format!(
+                "  eval after step {:>6}: success {:>5.1}%  mean max coverage {:.3}  mean score {:.3}  ({:.0} s){}",
+                e.steps,
+                e.summary.success_rate * 100.0,
+                e.summary.mean_max_coverage,
+                e.summary.mean_max_reward,
+                e.summary.wall_s,
+                if e.best {
+                    "  best so far: best.safetensors"
+                } else {
+                    ""
+                }
+            );
+            if tty {
+                pb.println(line);
+            } else {
+                eprintln!("{line}");
+            }
         }
     });
     pb.finish_and_clear();
@@ -377,6 +448,16 @@ fn train_run(
         let path = opts.out.join("loss.png");
         write_file(&path, &png?)?;
         eprintln!("loss curve: {}", path.display());
+    }
+    if opts.eval.is_some() {
+        let evals = std::fs::read_to_string(opts.out.join("evals.jsonl")).unwrap_or_default();
+        let points = crate::plot::read_evals(&evals);
+        let title = format!("{}: closed-loop evaluation", ir.spec);
+        if let Some(png) = crate::plot::eval_curve(&points, &title) {
+            let path = opts.out.join("eval.png");
+            write_file(&path, &png?)?;
+            eprintln!("evaluation curve: {}", path.display());
+        }
     }
     Ok(summary)
 }
@@ -837,6 +918,7 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
         time_limit: Some(Duration::from_secs_f64(args.minutes.max(0.0) * 60.0)),
         interrupt: None,
         backprop: arpc_runtime::Backprop::Engine,
+        eval: None,
     };
     let summary = train_run(&ir, &data, &opts, &device)?;
     eprintln!(

@@ -435,6 +435,43 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     // no failure touched the first run
     let kept = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     assert_eq!(kept, metrics);
+    // evaluated along the way: the figures after each step, their curve and
+    // the best weights, named at the end
+    let evaluated = out.join("evaluated").to_string_lossy().into_owned();
+    let (code, stdout, err) = arpc(&[
+        "train",
+        "tests/data/tiny_state.arpseq",
+        "--data",
+        data,
+        "--out",
+        &evaluated,
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--eval-every",
+        "1",
+        "--eval-episodes",
+        "2",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("eval after step      2: success"), "{err}");
+    assert!(
+        stdout.contains("best mean score") && stdout.contains("best.safetensors"),
+        "{stdout}"
+    );
+    let evaluated = std::path::Path::new(&evaluated);
+    let evals = std::fs::read_to_string(evaluated.join("evals.jsonl")).unwrap();
+    assert_eq!(evals.lines().count(), 2, "{evals}");
+    assert!(evaluated.join("eval.png").exists() && evaluated.join("best.safetensors").exists());
+    // evaluation settings without evaluations are a usage error
+    let (code, _, err) = train(
+        "tests/data/tiny_state.arpseq",
+        data,
+        &["--eval-episodes", "2", "--overwrite"],
+    );
+    assert_eq!(code, 2);
+    assert!(err.contains("--eval-every"), "{err}");
     let _ = std::fs::remove_dir_all(&out);
 }
 

@@ -69,6 +69,32 @@ impl Default for EvalOptions {
     }
 }
 
+impl EvalOptions {
+    /// Refuses settings no evaluation can run: no episode, no step, seeds
+    /// past `u64::MAX`, a recorded episode past the last.
+    pub fn check(&self) -> Result<()> {
+        if self.episodes == 0 || self.max_steps == 0 {
+            return Err(RuntimeError::Input(format!(
+                "an evaluation needs at least one episode of at least one step, not {} of {}",
+                self.episodes, self.max_steps
+            )));
+        }
+        if self.seed.checked_add(self.episodes as u64).is_none() {
+            return Err(RuntimeError::Input(format!(
+                "the seeds {} + 0..{} pass the largest seed",
+                self.seed, self.episodes
+            )));
+        }
+        if let Some(k) = self.record.iter().find(|&&k| k >= self.episodes) {
+            return Err(RuntimeError::Input(format!(
+                "episode {k} is asked for in the strip, but the episodes evaluated are 0 to {}",
+                self.episodes - 1
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// One recorded re-plan.
 #[derive(Clone, Debug)]
 pub struct Frame {
@@ -519,6 +545,24 @@ fn run_episode(
     Ok(result)
 }
 
+/// Refuses a spec the Push-T simulator cannot feed: one whose program 0
+/// reads a dataset field other than the simulator's `state`, `action` and
+/// `img`. [`evaluate`] checks it; `arpc train --eval-every` checks it
+/// before its first step.
+pub fn check_simulated(ir: &arpc_compiler::ir::Ir) -> Result<()> {
+    let needed = Sampler::needed_fields(ir, 0)?;
+    if let Some(f) = needed
+        .iter()
+        .find(|f| !["state", "action", "img"].contains(&f.as_str()))
+    {
+        return Err(RuntimeError::Unsupported(format!(
+            "the Push-T simulator provides `state`, `action` and `img`; the spec `{}` also reads `{f}`",
+            ir.spec
+        )));
+    }
+    Ok(())
+}
+
 /// Runs `opts.episodes` seeded episodes with `policy` in the loop, on
 /// `opts.threads` threads, calling `progress(done, total)` as episodes end.
 /// Results come back in seed order.
@@ -529,33 +573,23 @@ pub fn evaluate(
     device: &Device,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Vec<EpisodeResult>> {
-    if opts.episodes == 0 || opts.max_steps == 0 {
-        return Err(RuntimeError::Input(format!(
-            "an evaluation needs at least one episode of at least one step, not {} of {}",
-            opts.episodes, opts.max_steps
-        )));
-    }
-    if opts.seed.checked_add(opts.episodes as u64).is_none() {
-        return Err(RuntimeError::Input(format!(
-            "the seeds {} + 0..{} pass the largest seed",
-            opts.seed, opts.episodes
-        )));
-    }
-    if let Some(k) = opts.record.iter().find(|&&k| k >= opts.episodes) {
-        return Err(RuntimeError::Input(format!(
-            "episode {k} is asked for in the strip, but the episodes evaluated are 0 to {}",
-            opts.episodes - 1
-        )));
-    }
-    let needed = Sampler::needed_fields(&policy.ir, 0)?;
-    if let Some(f) = needed
-        .iter()
-        .find(|f| !["state", "action", "img"].contains(&f.as_str()))
-    {
-        return Err(RuntimeError::Unsupported(format!(
-            "the Push-T simulator provides `state`, `action` and `img`; the spec also reads `{f}`"
-        )));
-    }
+    evaluate_until(policy, stats, opts, device, progress, None)?
+        .ok_or_else(|| RuntimeError::Io("the evaluation was stopped".into()))
+}
+
+/// [`evaluate`], which starts no further episode once `stop` is raised
+/// (`arpc train` raises it on Ctrl-C) and then gives `None`: the episodes
+/// under way end first, and an evaluation cut short is no figure.
+pub fn evaluate_until(
+    policy: &Policy,
+    stats: &BTreeMap<String, Stats>,
+    opts: &EvalOptions,
+    device: &Device,
+    progress: &(dyn Fn(usize, usize) + Sync),
+    stop: Option<&std::sync::atomic::AtomicBool>,
+) -> Result<Option<Vec<EpisodeResult>>> {
+    opts.check()?;
+    check_simulated(&policy.ir)?;
     let ctl = Controller::new(policy, stats, device.clone())?;
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
@@ -568,6 +602,9 @@ pub fn evaluate(
             scope.spawn(move || {
                 let mut gym: Option<GymEnv> = None;
                 loop {
+                    if stop.is_some_and(|f| f.load(Ordering::SeqCst)) {
+                        break;
+                    }
                     let k = next.fetch_add(1, Ordering::SeqCst);
                     if k >= opts.episodes {
                         break;
@@ -600,10 +637,14 @@ pub fn evaluate(
     let all = results
         .into_inner()
         .map_err(|_| RuntimeError::Io("an evaluation thread panicked".into()))?;
+    if stop.is_some_and(|f| f.load(Ordering::SeqCst)) && all.iter().any(Option::is_none) {
+        return Ok(None);
+    }
     all.into_iter()
         .enumerate()
         .map(|(k, r)| {
             r.unwrap_or_else(|| Err(RuntimeError::Io(format!("episode {k} did not run"))))
         })
-        .collect()
+        .collect::<Result<Vec<_>>>()
+        .map(Some)
 }

@@ -297,6 +297,105 @@ pub struct RunOptions {
     pub interrupt: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
     /// How the gradients are computed (the CPU engine by default).
     pub backprop: crate::policy::Backprop,
+    /// Closed-loop evaluation in the Push-T simulator during the run
+    /// (`arpc train --eval-every`); `None`: none.
+    pub eval: Option<TrainEval>,
+}
+
+/// Closed-loop evaluation during training, as Diffusion Policy's
+/// `rollout_every`: the weights a checkpoint would hold (the EMA's when the
+/// spec keeps one) run `options`' seeded episodes after every `every`
+/// steps and after the last step; each evaluation is a line of
+/// `evals.jsonl`, and `best.safetensors` holds the weights of the highest
+/// mean score so far (Diffusion Policy's `test/mean_score`; the earlier of
+/// equal scores), so that `arpc eval best.safetensors` with the same
+/// episodes and seeds gives the same figures.
+#[derive(Clone, Debug)]
+pub struct TrainEval {
+    /// Steps between evaluations (at least 1).
+    pub every: u64,
+    /// The episodes, their seeds and the sampling, as `arpc eval` takes
+    /// them; `record` is ignored (no frames are kept).
+    pub options: crate::rollout::EvalOptions,
+}
+
+/// One evaluation during training (a line of `evals.jsonl`).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Evaluation {
+    /// Optimiser steps done before it.
+    pub steps: u64,
+    /// Its figures.
+    #[serde(flatten)]
+    pub summary: crate::rollout::EvalSummary,
+    /// Whether its mean score is the best of the run so far (its weights
+    /// are then in `best.safetensors`).
+    pub best: bool,
+}
+
+/// What a training run reports as it goes.
+#[derive(Debug)]
+pub enum Progress<'a> {
+    /// Step `step` (from 0) is done.
+    Step {
+        step: u64,
+        report: &'a StepReport,
+        /// Samples per second since the run (or its resume) started.
+        samples_per_s: f64,
+    },
+    /// An evaluation of `episodes` episodes starts after `steps` steps.
+    Evaluating { steps: u64, episodes: usize },
+    /// An evaluation is done.
+    Evaluated(&'a Evaluation),
+}
+
+/// The best evaluation of a run so far: steps done before it, its mean score.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+struct Best {
+    steps: u64,
+    score: f64,
+}
+
+/// A run's evaluations as its training state keeps them, so that a resumed
+/// run evaluates the same episodes and goes on comparing against its best.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+struct EvalRecord {
+    episodes: usize,
+    seed: u64,
+    max_steps: usize,
+    sample_seed: Option<u64>,
+    env: String,
+    /// Steps done before the latest finished evaluation (0: none yet).
+    last: u64,
+    best: Option<Best>,
+}
+
+impl EvalRecord {
+    fn new(o: &crate::rollout::EvalOptions) -> Self {
+        Self {
+            episodes: o.episodes,
+            seed: o.seed,
+            max_steps: o.max_steps,
+            sample_seed: o.sample_seed,
+            env: match &o.env {
+                crate::rollout::EnvKind::Rust => "rust".into(),
+                crate::rollout::EnvKind::Gym { .. } => "gym-pusht".into(),
+            },
+            last: 0,
+            best: None,
+        }
+    }
+
+    /// The episodes, in words, for messages.
+    fn episodes_text(&self) -> String {
+        let sampling = match self.sample_seed {
+            Some(s) => format!("sampled with seed {s}"),
+            None => "greedy".into(),
+        };
+        format!(
+            "{} episodes of at most {} steps from seed {} in the {} simulator, {sampling}",
+            self.episodes, self.max_steps, self.seed, self.env
+        )
+    }
 }
 
 /// A per-step seed, so a resumed run draws what the uninterrupted one drew.
@@ -305,7 +404,13 @@ fn step_seed(seed: u64, step: u64) -> u64 {
 }
 
 /// What a training run writes into its folder.
-const RUN_FILES: [&str; 3] = ["metrics.jsonl", "checkpoint.safetensors", "train_state"];
+const RUN_FILES: [&str; 5] = [
+    "metrics.jsonl",
+    "checkpoint.safetensors",
+    "train_state",
+    "evals.jsonl",
+    "best.safetensors",
+];
 
 /// The files of an earlier training run in `out`, if any.
 fn earlier_run(out: &std::path::Path) -> Vec<&'static str> {
@@ -350,6 +455,8 @@ struct StateFile {
     data: Option<String>,
     #[serde(default)]
     stats: Option<serde_json::Value>,
+    #[serde(default)]
+    eval: Option<EvalRecord>,
 }
 
 /// The latest training state in `out` (`out/train_state/<latest>`) and its
@@ -381,6 +488,14 @@ fn damaged(file: &std::path::Path, e: impl std::fmt::Display) -> RuntimeError {
 pub fn resumed_settings(out: &std::path::Path) -> Option<(usize, u64)> {
     let (_, state) = latest_state(out).ok()?;
     Some((state.batch?, state.seed?))
+}
+
+/// The episodes and first seed the run in `out` was evaluated on during
+/// training, for a `--resume` that does not give them; `None` for a run
+/// without evaluations.
+pub fn resumed_eval_settings(out: &std::path::Path) -> Option<(usize, u64)> {
+    let (_, state) = latest_state(out).ok()?;
+    state.eval.map(|e| (e.episodes, e.seed))
 }
 
 /// Refuses to resume a run with another batch, seed or data than the run
@@ -443,6 +558,7 @@ fn save_state(
     optim: &ModuleOptimizer,
     ema: &Option<Ema>,
     run: &RunRecord,
+    eval: Option<&EvalRecord>,
 ) -> Result<()> {
     let root = out.join("train_state");
     let name = format!("step-{step_done:08}");
@@ -471,6 +587,7 @@ fn save_state(
         seed: Some(run.seed),
         data: Some(run.data.clone()),
         stats: Some(run.stats.clone()),
+        eval: eval.cloned(),
     };
     let text = serde_json::to_string(&state).map_err(|e| io("state.json", e))?;
     std::fs::write(dir.join("state.json"), text).map_err(|e| io("state.json", e))?;
@@ -488,6 +605,171 @@ fn save_state(
     Ok(())
 }
 
+/// A run's log (`metrics.jsonl`, `evals.jsonl`), appended to when the run
+/// resumes and started afresh otherwise.
+fn log_file(path: &std::path::Path, append: bool) -> Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(append)
+        .write(true)
+        .truncate(!append)
+        .open(path)
+        .map_err(|e| RuntimeError::Io(format!("cannot write {}: {e}", path.display())))
+}
+
+/// Keeps the lines of the JSON-lines log at `path` whose `key` is below
+/// `limit` (a line that does not parse, as one cut by a kill, goes too);
+/// rewritten beside it and renamed over it, so a kill leaves either log
+/// whole. A log that is not there is left so.
+fn keep_lines_before(path: &std::path::Path, key: &str, limit: u64) -> Result<()> {
+    use std::io::{BufRead, Write};
+    let Ok(file) = std::fs::File::open(path) else {
+        return Ok(());
+    };
+    let fail =
+        |e: std::io::Error| RuntimeError::Io(format!("cannot rewrite {}: {e}", path.display()));
+    let tmp = path.with_extension("jsonl.tmp");
+    let mut kept = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(fail)?);
+    let mut dropped = false;
+    for line in std::io::BufReader::new(file).lines() {
+        let line = line.map_err(fail)?;
+        let keep = serde_json::from_str::<serde_json::Value>(&line)
+            .ok()
+            .and_then(|v| v[key].as_u64())
+            .is_some_and(|k| k < limit);
+        if keep {
+            writeln!(kept, "{line}").map_err(fail)?;
+        } else {
+            dropped = true;
+        }
+    }
+    kept.flush().map_err(fail)?;
+    drop(kept);
+    if dropped {
+        std::fs::rename(&tmp, path).map_err(fail)?;
+    } else {
+        std::fs::remove_file(&tmp).map_err(fail)?;
+    }
+    Ok(())
+}
+
+/// The weights a checkpoint holds (the EMA's when the spec keeps one), off
+/// the autodiff device: what an evaluation runs.
+fn checkpoint_weights(policy: &Policy, ema: &Option<Ema>) -> Policy {
+    Policy {
+        ir: policy.ir.clone(),
+        spec: policy.spec.clone(),
+        model: match ema {
+            Some(e) => e.model.clone(),
+            None => policy.model.valid(),
+        },
+    }
+}
+
+/// Refuses evaluation settings before a run touches its folder: the
+/// settings themselves, a spec the simulator cannot feed, and anything the
+/// first control step finds (one step of one episode, with the initial
+/// weights: a spec that executes no positions, a Python without gym-pusht).
+fn check_eval(
+    te: &TrainEval,
+    policy: &Policy,
+    stats: &std::collections::BTreeMap<String, crate::data::Stats>,
+    device: &Device,
+) -> Result<()> {
+    if te.every == 0 {
+        return Err(RuntimeError::Input(
+            "evaluations every 0 steps: evaluate every 1 or more steps".into(),
+        ));
+    }
+    te.options.check()?;
+    crate::rollout::check_simulated(&policy.ir)?;
+    let probe = crate::rollout::EvalOptions {
+        episodes: 1,
+        max_steps: 1,
+        threads: 1,
+        record: Vec::new(),
+        ..te.options.clone()
+    };
+    let p = checkpoint_weights(policy, &None);
+    crate::rollout::evaluate(&p, stats, &probe, &device.clone().inner(), &|_, _| {})?;
+    Ok(())
+}
+
+/// Evaluations during a run: where they go and the best so far.
+struct Evaluator<'a> {
+    te: &'a TrainEval,
+    stats: &'a std::collections::BTreeMap<String, crate::data::Stats>,
+    stats_json: &'a serde_json::Value,
+    out: &'a std::path::Path,
+    log: std::fs::File,
+    log_path: &'a std::path::Path,
+    rec: EvalRecord,
+    stop: Option<&'a std::sync::atomic::AtomicBool>,
+    /// The training device without autodiff.
+    device: Device,
+}
+
+impl Evaluator<'_> {
+    /// Evaluates the checkpoint's weights after `steps` steps: logs the
+    /// figures, and writes `best.safetensors` when they are the best yet.
+    /// `false` when the run's stop flag cut the evaluation short (nothing is
+    /// logged then).
+    fn run(
+        &mut self,
+        policy: &Policy,
+        ema: &Option<Ema>,
+        steps: u64,
+        progress: &mut impl FnMut(Progress<'_>),
+    ) -> Result<bool> {
+        use std::io::Write;
+        let opts = crate::rollout::EvalOptions {
+            record: Vec::new(),
+            ..self.te.options.clone()
+        };
+        progress(Progress::Evaluating {
+            steps,
+            episodes: opts.episodes,
+        });
+        let weights = checkpoint_weights(policy, ema);
+        let started = std::time::Instant::now();
+        let Some(results) = crate::rollout::evaluate_until(
+            &weights,
+            self.stats,
+            &opts,
+            &self.device,
+            &|_, _| {},
+            self.stop,
+        )?
+        else {
+            return Ok(false);
+        };
+        let summary =
+            crate::rollout::EvalSummary::of(&results, &opts, started.elapsed().as_secs_f64());
+        let score = summary.mean_max_reward;
+        let best = self.rec.best.is_none_or(|b| score > b.score);
+        if best {
+            let path = self.out.join("best.safetensors");
+            crate::checkpoint::save(&weights, self.stats_json, &path)?;
+            self.rec.best = Some(Best { steps, score });
+        }
+        self.rec.last = steps;
+        let evaluation = Evaluation {
+            steps,
+            summary,
+            best,
+        };
+        let line = serde_json::to_string(&evaluation)
+            .map_err(|e| RuntimeError::Io(format!("evaluation: {e}")))?;
+        writeln!(self.log, "{line}")
+            .and_then(|()| self.log.flush())
+            .map_err(|e| {
+                RuntimeError::Io(format!("cannot write {}: {e}", self.log_path.display()))
+            })?;
+        progress(Progress::Evaluated(&evaluation));
+        Ok(true)
+    }
+}
+
 /// What a run produced.
 #[derive(Clone, Debug)]
 pub struct RunSummary {
@@ -501,6 +783,9 @@ pub struct RunSummary {
     pub steps_done: u64,
     /// Whether [`RunOptions::interrupt`] stopped the run.
     pub interrupted: bool,
+    /// The best evaluation of the run (resumed runs included): steps done
+    /// before it and its mean score; `None` without evaluations.
+    pub best: Option<(u64, f64)>,
 }
 
 /// Trains program 0 of `ir` on the replay buffer at `data` (Diffusion
@@ -508,24 +793,31 @@ pub struct RunSummary {
 /// after), with the spec's optimiser, schedule, clipping and EMA.
 /// Checkpoints (the EMA weights when the spec keeps an EMA) carry the IR
 /// and the normalisation statistics; metrics go to `metrics.jsonl`, one line
-/// per step. `progress` is called after every step.
+/// per step. With [`RunOptions::eval`] the run also evaluates itself closed
+/// loop ([`TrainEval`]: `evals.jsonl`, `best.safetensors`). `progress`
+/// hears of every step and evaluation.
 ///
 /// A folder that already holds a run (`metrics.jsonl`,
-/// `checkpoint.safetensors` or `train_state/`) is refused unless the run
-/// resumes it or `overwrite` replaces it; nothing in `out` is touched
-/// before the spec, the data and a first batch have been read.
+/// `checkpoint.safetensors`, `train_state/`, `evals.jsonl` or
+/// `best.safetensors`) is refused unless the run resumes it or `overwrite` replaces it; nothing in `out`
+/// is touched before the spec, the data, a first batch (and with `eval` a
+/// first control step) have been read.
 ///
 /// With `resume`, the run continues from the latest state in `out` and
 /// matches the uninterrupted run bit for bit: every step reseeds the
-/// device (dropout) and the batch sampler from `(seed, step)`. burn's device
-/// RNG is process-wide, so that holds while no other training runs in the
-/// same process.
+/// device (dropout) and the batch sampler from `(seed, step)`, and the
+/// best evaluation so far is part of the state. The lines a killed run
+/// logged after that state are dropped from its logs, as the resumed run
+/// logs those steps again. burn's device RNG is process-wide, so that
+/// holds while no other training runs in the same process. Evaluations
+/// draw nothing from it: a run evaluated along the way trains the same
+/// weights as one that is not.
 pub fn run_on_replay(
     ir: &arpc_compiler::ir::Ir,
     data: &std::path::Path,
     opts: &RunOptions,
     device: &Device,
-    mut progress: impl FnMut(u64, &StepReport, f64),
+    mut progress: impl FnMut(Progress<'_>),
 ) -> Result<RunSummary> {
     use std::io::Write;
     if opts.out.exists() && !opts.out.is_dir() {
@@ -595,6 +887,9 @@ pub fn run_on_replay(
         &device,
         &mut crate::sample::Rng::new(0),
     )?;
+    if let Some(te) = &opts.eval {
+        check_eval(te, &policy, &sampler.stats, &device)?;
+    }
     let stats = serde_json::to_value(&sampler.stats).unwrap_or(serde_json::Value::Null);
     let mut optim = optimizer(&ir.train)?;
     let mut ema = ir
@@ -602,6 +897,7 @@ pub fn run_on_replay(
         .ema
         .map(|(power, max)| Ema::new(&policy.model, power, max));
     let mut first_step = 0;
+    let mut eval_record: Option<EvalRecord> = None;
     let run = RunRecord {
         batch: opts.batch,
         seed: opts.seed,
@@ -639,6 +935,22 @@ pub fn run_on_replay(
         }
         check_same_run(&opts.out, &state, &run)?;
         first_step = state.step_done;
+        if let (Some(te), Some(was)) = (&opts.eval, &state.eval) {
+            let now = EvalRecord::new(&te.options);
+            if now.episodes_text() != was.episodes_text() {
+                return Err(RuntimeError::Input(format!(
+                    "the run in {} was evaluated on {}; this resume asks for {}: resume with the \
+                     run's (`--eval-episodes {} --eval-seed {}`, or leave them out), so that its \
+                     best evaluation stays comparable",
+                    opts.out.display(),
+                    was.episodes_text(),
+                    now.episodes_text(),
+                    was.episodes,
+                    was.seed
+                )));
+            }
+        }
+        eval_record = state.eval;
         policy.model = policy
             .model
             .clone()
@@ -668,15 +980,39 @@ pub fn run_on_replay(
                 RuntimeError::Io(format!("cannot remove {}: {e}", states.display()))
             })?;
         }
+        // nor may the replaced run's best weights pass for this run's
+        let best = opts.out.join("best.safetensors");
+        if best.exists() {
+            std::fs::remove_file(&best)
+                .map_err(|e| RuntimeError::Io(format!("cannot remove {}: {e}", best.display())))?;
+        }
     }
     let metrics_path = opts.out.join("metrics.jsonl");
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(opts.resume)
-        .write(true)
-        .truncate(!opts.resume)
-        .open(&metrics_path)
-        .map_err(|e| RuntimeError::Io(format!("cannot write {}: {e}", metrics_path.display())))?;
+    let evals_path = opts.out.join("evals.jsonl");
+    if opts.resume {
+        // a run killed after its last saved state logged steps (and
+        // evaluations) that the resumed run does again: their lines go, so
+        // that each step is logged once
+        keep_lines_before(&metrics_path, "step", first_step)?;
+        keep_lines_before(&evals_path, "steps", first_step + 1)?;
+    }
+    let mut metrics = log_file(&metrics_path, opts.resume)?;
+    let mut evaluator = match &opts.eval {
+        Some(te) => Some(Evaluator {
+            te,
+            stats: &sampler.stats,
+            stats_json: &stats,
+            out: &opts.out,
+            log: log_file(&evals_path, opts.resume)?,
+            log_path: &evals_path,
+            rec: eval_record
+                .clone()
+                .unwrap_or_else(|| EvalRecord::new(&te.options)),
+            stop: opts.interrupt.as_deref(),
+            device: device.clone().inner(),
+        }),
+        None => None,
+    };
     let checkpoint = opts.out.join("checkpoint.safetensors");
     let save_now = |policy: &Policy, ema: &Option<Ema>| -> Result<()> {
         let to_save = match ema {
@@ -698,7 +1034,20 @@ pub fn run_on_replay(
             .is_some_and(|f| f.load(std::sync::atomic::Ordering::SeqCst))
     };
     let mut interrupted = false;
+    // a resumed run whose evaluation at its first step was due and not
+    // finished (Ctrl-C came during it) evaluates before it goes on
+    if let Some(ev) = &mut evaluator
+        && first_step > 0
+        && first_step % ev.te.every == 0
+        && ev.rec.last != first_step
+        && !ev.run(&policy, &ema, first_step, &mut progress)?
+    {
+        interrupted = true;
+    }
     for step in first_step..opts.steps {
+        if interrupted {
+            break;
+        }
         if opts.time_limit.is_some_and(|t| start.elapsed() >= t) {
             break;
         }
@@ -741,16 +1090,47 @@ pub fn run_on_replay(
             .map_err(|e| {
                 RuntimeError::Io(format!("cannot write {}: {e}", metrics_path.display()))
             })?;
-        progress(step, &report, rate);
-        if opts.checkpoint_every > 0 && (step + 1) % opts.checkpoint_every == 0 {
-            save_now(&policy, &ema)?;
-            save_state(&opts.out, step + 1, &policy, &optim, &ema, &run)?;
-        }
+        progress(Progress::Step {
+            step,
+            report: &report,
+            samples_per_s: rate,
+        });
         last = Some(report);
         steps_done = step + 1;
+        if let Some(ev) = &mut evaluator
+            && steps_done % ev.te.every == 0
+            && !ev.run(&policy, &ema, steps_done, &mut progress)?
+        {
+            interrupted = true;
+            break;
+        }
+        if opts.checkpoint_every > 0 && steps_done % opts.checkpoint_every == 0 {
+            save_now(&policy, &ema)?;
+            let rec = evaluator.as_ref().map(|e| &e.rec).or(eval_record.as_ref());
+            save_state(&opts.out, steps_done, &policy, &optim, &ema, &run, rec)?;
+        }
+    }
+    // the last weights are evaluated too, unless the run was stopped or
+    // they just were
+    if let Some(ev) = &mut evaluator
+        && !interrupted
+        && steps_done > first_step
+        && steps_done % ev.te.every != 0
+        && !ev.run(&policy, &ema, steps_done, &mut progress)?
+    {
+        interrupted = true;
     }
     save_now(&policy, &ema)?;
-    save_state(&opts.out, steps_done, &policy, &optim, &ema, &run)?;
+    let rec = evaluator.map(|e| e.rec).or(eval_record);
+    save_state(
+        &opts.out,
+        steps_done,
+        &policy,
+        &optim,
+        &ema,
+        &run,
+        rec.as_ref(),
+    )?;
     Ok(RunSummary {
         last,
         samples_per_s: ((steps_done - first_step) as f64 * opts.batch as f64)
@@ -758,5 +1138,6 @@ pub fn run_on_replay(
         checkpoint,
         steps_done,
         interrupted,
+        best: rec.and_then(|r| r.best).map(|b| (b.steps, b.score)),
     })
 }

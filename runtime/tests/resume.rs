@@ -44,8 +44,12 @@ const TINY: &str = "spec tiny {
   }
 }";
 
+/// The tests of this binary train one at a time (the device RNG).
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     use arpc_runtime::checkpoint::read_safetensors;
     use arpc_runtime::train::{RunOptions, run_on_replay};
     let ir = compile("tiny.arpseq", TINY);
@@ -65,6 +69,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         time_limit: None,
         interrupt: None,
         backprop: Default::default(),
+        eval: None,
     };
     let device = Device::flex();
     // a spent time budget stops the run before its first step, still writing a checkpoint
@@ -72,13 +77,13 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         time_limit: Some(std::time::Duration::ZERO),
         ..opts("budget", 6, false)
     };
-    let s = run_on_replay(&ir, &data, &stopped, &device, |_, _, _| {}).unwrap();
+    let s = run_on_replay(&ir, &data, &stopped, &device, |_| {}).unwrap();
     assert_eq!(s.steps_done, 0);
     assert!(s.checkpoint.exists());
-    run_on_replay(&ir, &data, &opts("whole", 6, false), &device, |_, _, _| {}).unwrap();
+    run_on_replay(&ir, &data, &opts("whole", 6, false), &device, |_| {}).unwrap();
     // "killed" after 4 steps (the state of step 4 is on disk), then resumed to 6
-    run_on_replay(&ir, &data, &opts("split", 4, false), &device, |_, _, _| {}).unwrap();
-    run_on_replay(&ir, &data, &opts("split", 6, true), &device, |_, _, _| {}).unwrap();
+    run_on_replay(&ir, &data, &opts("split", 4, false), &device, |_| {}).unwrap();
+    run_on_replay(&ir, &data, &opts("split", 6, true), &device, |_| {}).unwrap();
     let a = read_safetensors(&dir.join("whole/checkpoint.safetensors")).unwrap();
     let b = read_safetensors(&dir.join("split/checkpoint.safetensors")).unwrap();
     assert!(!a.tensors.is_empty());
@@ -94,14 +99,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
     }
     // resuming with another spec is refused
     let other = compile("tiny.arpseq", &TINY.replace("seed 3", "seed 4"));
-    let err = run_on_replay(
-        &other,
-        &data,
-        &opts("split", 8, true),
-        &device,
-        |_, _, _| {},
-    )
-    .unwrap_err();
+    let err = run_on_replay(&other, &data, &opts("split", 8, true), &device, |_| {}).unwrap_err();
     let err = err.to_string();
     // it names the run's spec and what differs (the seed: the training settings)
     assert!(
@@ -117,7 +115,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
     );
     // resuming with another batch, seed or data is refused, naming the run's
     let refused = |o: RunOptions, data: &Path| {
-        run_on_replay(&ir, data, &o, &device, |_, _, _| {})
+        run_on_replay(&ir, data, &o, &device, |_| {})
             .unwrap_err()
             .to_string()
     };
@@ -167,7 +165,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
     // a fresh run into a folder that holds one is refused, and the folder
     // is left as it was (in this test, not one of its own: the device RNG)
     let before = lines("whole");
-    let err = run_on_replay(&ir, &data, &opts("whole", 2, false), &device, |_, _, _| {})
+    let err = run_on_replay(&ir, &data, &opts("whole", 2, false), &device, |_| {})
         .unwrap_err()
         .to_string();
     assert!(
@@ -191,7 +189,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
             overwrite: true,
             ..opts("whole", steps, false)
         };
-        run_on_replay(ir, &data, &o, &device, |_, _, _| {})
+        run_on_replay(ir, &data, &o, &device, |_| {})
     };
     let err = replace(&unbound, 2).unwrap_err().to_string();
     assert!(err.contains("velocity"), "{err}");
@@ -207,14 +205,8 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         .collect();
     assert_eq!(states, ["step-00000002"]);
     // a fresh run that fails on its data creates no folder
-    let err = run_on_replay(
-        &unbound,
-        &data,
-        &opts("never", 2, false),
-        &device,
-        |_, _, _| {},
-    )
-    .unwrap_err();
+    let err =
+        run_on_replay(&unbound, &data, &opts("never", 2, false), &device, |_| {}).unwrap_err();
     assert!(!dir.join("never").exists(), "{err}");
     // data whose episodes are all shorter than a window is refused with the
     // length a window needs, and creates no folder either
@@ -229,7 +221,7 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         &[2, 9],
     )
     .unwrap();
-    let err = run_on_replay(&ir, &short, &opts("short", 2, false), &device, |_, _, _| {})
+    let err = run_on_replay(&ir, &short, &opts("short", 2, false), &device, |_| {})
         .unwrap_err()
         .to_string();
     assert!(
@@ -238,5 +230,233 @@ fn resumed_training_equals_uninterrupted_training_bit_for_bit() {
         "{err}"
     );
     assert!(!dir.join("short").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `arpc train --eval-every`: evaluations along the way change no weight,
+/// log each evaluation once (resumed and killed runs too), keep the best
+/// weights where `evaluate` finds the figures logged for them, and a
+/// Ctrl-C during an evaluation leaves it for the resumed run to do.
+#[test]
+fn evaluations_during_training_keep_the_best_and_resume() {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    use arpc_runtime::checkpoint::{load_self_described, read_safetensors};
+    use arpc_runtime::rollout::{EvalOptions, evaluate};
+    use arpc_runtime::train::{Progress, RunOptions, TrainEval, run_on_replay};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let executed = TINY.replace("chunk 8 from", "chunk 8 execute 1..8 from");
+    let ir = compile("tiny.arpseq", &executed);
+    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
+    let dir = std::env::temp_dir().join(format!("arpc-train-eval-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let episodes = EvalOptions {
+        episodes: 3,
+        max_steps: 40,
+        threads: 2,
+        ..EvalOptions::default()
+    };
+    let opts = |out: &str, steps: u64, every: u64| RunOptions {
+        steps,
+        batch: 4,
+        seed: 9,
+        checkpoint_every: 2,
+        out: dir.join(out),
+        resume: false,
+        overwrite: false,
+        time_limit: None,
+        interrupt: None,
+        backprop: Default::default(),
+        eval: (every > 0).then(|| TrainEval {
+            every,
+            options: episodes.clone(),
+        }),
+    };
+    let device = Device::flex();
+    let read_evals = |out: &str| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(dir.join(out).join("evals.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                // the figures, not the timings
+                v.as_object_mut().unwrap().remove("wall_s");
+                v.as_object_mut().unwrap().remove("replans_per_s");
+                v
+            })
+            .collect()
+    };
+    let tensors = |path: std::path::PathBuf| read_safetensors(&path).unwrap().tensors;
+
+    run_on_replay(&ir, &data, &opts("plain", 6, 0), &device, |_| {}).unwrap();
+    let mut heard = Vec::new();
+    let s = run_on_replay(&ir, &data, &opts("whole", 6, 2), &device, |p| match p {
+        Progress::Evaluating { steps, episodes } => heard.push(format!("{steps}:{episodes}")),
+        Progress::Evaluated(e) => heard.push(format!("{}:{}", e.steps, e.best)),
+        Progress::Step { .. } => {}
+    })
+    .unwrap();
+    assert_eq!(heard.len(), 6, "{heard:?}");
+    assert_eq!(&heard[..2], ["2:3", "2:true"]);
+    // evaluating changes no weight
+    assert_eq!(
+        tensors(dir.join("plain/checkpoint.safetensors")),
+        tensors(dir.join("whole/checkpoint.safetensors"))
+    );
+    let whole = read_evals("whole");
+    let steps: Vec<u64> = whole.iter().map(|v| v["steps"].as_u64().unwrap()).collect();
+    assert_eq!(steps, [2, 4, 6]);
+    // an evaluation is the best when it beats every earlier one
+    let score = |v: &serde_json::Value| v["mean_max_reward"].as_f64().unwrap();
+    let mut top = f64::NEG_INFINITY;
+    let mut best = None;
+    for v in &whole {
+        assert_eq!(v["best"].as_bool().unwrap(), score(v) > top, "{v}");
+        if score(v) > top {
+            top = score(v);
+            best = Some(v.clone());
+        }
+    }
+    let best = best.unwrap();
+    assert_eq!(
+        s.best,
+        Some((best["steps"].as_u64().unwrap(), score(&best)))
+    );
+    // the best weights, loaded as `arpc eval` loads them, give the logged figures
+    let (policy, info) = load_self_described(&dir.join("whole/best.safetensors"), &device).unwrap();
+    let results = evaluate(
+        &policy,
+        &info.stats().unwrap(),
+        &episodes,
+        &device,
+        &|_, _| {},
+    )
+    .unwrap();
+    let again = arpc_runtime::rollout::EvalSummary::of(&results, &episodes, 1.0);
+    assert_eq!(again.mean_max_reward, score(&best));
+    assert_eq!(
+        again.mean_max_coverage,
+        best["mean_max_coverage"].as_f64().unwrap()
+    );
+    assert_eq!(again.success_rate, best["success_rate"].as_f64().unwrap());
+    // the last step is evaluated when the schedule does not end on it
+    run_on_replay(&ir, &data, &opts("odd", 6, 4), &device, |_| {}).unwrap();
+    let odd: Vec<u64> = read_evals("odd")
+        .iter()
+        .map(|v| v["steps"].as_u64().unwrap())
+        .collect();
+    assert_eq!(odd, [4, 6]);
+
+    // killed after step 5 with its last state at 4: what it logged past the
+    // state goes, and the resumed run logs it again, once
+    run_on_replay(&ir, &data, &opts("killed", 4, 2), &device, |_| {}).unwrap();
+    let append = |file: &str, text: &str| {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(dir.join("killed").join(file))
+            .unwrap();
+        f.write_all(text.as_bytes()).unwrap();
+    };
+    append(
+        "metrics.jsonl",
+        "{\"step\":4,\"loss\":1.0}\n{\"step\":5,\"lo",
+    );
+    append(
+        "evals.jsonl",
+        "{\"steps\":6,\"mean_max_reward\":1.0,\"best\":true}\n",
+    );
+    let resume = |out: &str, steps: u64| RunOptions {
+        resume: true,
+        ..opts(out, steps, 2)
+    };
+    run_on_replay(&ir, &data, &resume("killed", 6), &device, |_| {}).unwrap();
+    assert_eq!(read_evals("killed"), whole);
+    let metrics = |out: &str| std::fs::read_to_string(dir.join(out).join("metrics.jsonl")).unwrap();
+    let logged: Vec<u64> = metrics("killed")
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(logged, [0, 1, 2, 3, 4, 5]);
+    assert_eq!(
+        tensors(dir.join("killed/best.safetensors")),
+        tensors(dir.join("whole/best.safetensors"))
+    );
+
+    // Ctrl-C during the evaluation after step 4: the run stops with its
+    // state at 4 and that evaluation not logged; the resumed run does it
+    let flag = Arc::new(AtomicBool::new(false));
+    let interrupted = RunOptions {
+        interrupt: Some(flag.clone()),
+        ..opts("ctrl-c", 6, 2)
+    };
+    let s = run_on_replay(&ir, &data, &interrupted, &device, |p| {
+        if let Progress::Evaluating { steps: 4, .. } = p {
+            flag.store(true, Ordering::SeqCst);
+        }
+    })
+    .unwrap();
+    assert!(s.interrupted);
+    assert_eq!(s.steps_done, 4);
+    assert_eq!(read_evals("ctrl-c").len(), 1);
+    run_on_replay(&ir, &data, &resume("ctrl-c", 6), &device, |_| {}).unwrap();
+    assert_eq!(read_evals("ctrl-c"), whole);
+
+    // a resume that evaluates other episodes is refused, naming the run's
+    let other = RunOptions {
+        eval: Some(TrainEval {
+            every: 2,
+            options: EvalOptions {
+                episodes: 5,
+                ..episodes.clone()
+            },
+        }),
+        ..resume("whole", 8)
+    };
+    let err = run_on_replay(&ir, &data, &other, &device, |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("was evaluated on 3 episodes") && err.contains("`--eval-episodes 3"),
+        "{err}"
+    );
+    assert_eq!(read_evals("whole"), whole);
+    // --overwrite removes the replaced run's best weights
+    let replaced = RunOptions {
+        overwrite: true,
+        ..opts("whole", 2, 0)
+    };
+    run_on_replay(&ir, &data, &replaced, &device, |_| {}).unwrap();
+    assert!(!dir.join("whole/best.safetensors").exists());
+    // what no evaluation can run is refused before a folder is made: no
+    // step between evaluations, a spec that executes nothing
+    let never = RunOptions {
+        eval: Some(TrainEval {
+            every: 0,
+            options: episodes.clone(),
+        }),
+        ..opts("never", 2, 0)
+    };
+    let err = run_on_replay(&ir, &data, &never, &device, |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("every 0 steps"), "{err}");
+    let nothing_executed = compile("tiny.arpseq", TINY);
+    let err = run_on_replay(
+        &nothing_executed,
+        &data,
+        &opts("never", 2, 2),
+        &device,
+        |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("executes no 2-d positions"), "{err}");
+    assert!(!dir.join("never").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -85,13 +85,14 @@ fn a_model_past_the_memory_is_refused_before_it_is_allocated() {
         time_limit: None,
         interrupt: None,
         backprop: arpc_runtime::Backprop::Engine,
+        eval: None,
     };
     let Err(err) = arpc_runtime::train::run_on_replay(
         &ir,
         std::path::Path::new("no-such-replay.zarr"),
         &opts,
         &device,
-        |_, _, _| {},
+        |_| {},
     ) else {
         panic!("training a model of 2^20 width started");
     };
