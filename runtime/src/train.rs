@@ -339,7 +339,8 @@ pub enum Progress<'a> {
     Step {
         step: u64,
         report: &'a StepReport,
-        /// Samples per second since the run (or its resume) started.
+        /// Samples per second since the run (or its resume) started, the
+        /// time of evaluations left out.
         samples_per_s: f64,
     },
     /// An evaluation of `episodes` episodes starts after `steps` steps.
@@ -707,6 +708,8 @@ struct Evaluator<'a> {
     stop: Option<&'a std::sync::atomic::AtomicBool>,
     /// The training device without autodiff.
     device: Device,
+    /// Seconds the evaluations took.
+    spent_s: f64,
 }
 
 impl Evaluator<'_> {
@@ -743,8 +746,9 @@ impl Evaluator<'_> {
         else {
             return Ok(false);
         };
-        let summary =
-            crate::rollout::EvalSummary::of(&results, &opts, started.elapsed().as_secs_f64());
+        let wall_s = started.elapsed().as_secs_f64();
+        self.spent_s += wall_s;
+        let summary = crate::rollout::EvalSummary::of(&results, &opts, wall_s);
         let score = summary.mean_max_reward;
         let best = self.rec.best.is_none_or(|b| score > b.score);
         if best {
@@ -770,12 +774,18 @@ impl Evaluator<'_> {
     }
 }
 
+/// Seconds since the run started spent training, not evaluating: what its
+/// throughput is measured over.
+fn training_s(start: std::time::Instant, evaluator: &Option<Evaluator<'_>>) -> f64 {
+    start.elapsed().as_secs_f64() - evaluator.as_ref().map_or(0.0, |e| e.spent_s)
+}
+
 /// What a run produced.
 #[derive(Clone, Debug)]
 pub struct RunSummary {
     /// The last step's report.
     pub last: Option<StepReport>,
-    /// Samples per second over the run.
+    /// Samples per second over the run (evaluations left out).
     pub samples_per_s: f64,
     /// The checkpoint written.
     pub checkpoint: std::path::PathBuf,
@@ -987,6 +997,7 @@ pub fn run_on_replay(
                 .map_err(|e| RuntimeError::Io(format!("cannot remove {}: {e}", best.display())))?;
         }
     }
+    let start = std::time::Instant::now();
     let metrics_path = opts.out.join("metrics.jsonl");
     let evals_path = opts.out.join("evals.jsonl");
     if opts.resume {
@@ -1010,6 +1021,7 @@ pub fn run_on_replay(
                 .unwrap_or_else(|| EvalRecord::new(&te.options)),
             stop: opts.interrupt.as_deref(),
             device: device.clone().inner(),
+            spent_s: 0.0,
         }),
         None => None,
     };
@@ -1025,7 +1037,6 @@ pub fn run_on_replay(
         };
         crate::checkpoint::save(&to_save, &stats, &checkpoint)
     };
-    let start = std::time::Instant::now();
     let mut last = None;
     let mut steps_done = first_step;
     let raised = || {
@@ -1080,7 +1091,7 @@ pub fn run_on_replay(
             e.update(&policy.model);
         }
         let rate = ((step + 1 - first_step) as f64 * opts.batch as f64)
-            / start.elapsed().as_secs_f64().max(1e-9);
+            / training_s(start, &evaluator).max(1e-9);
         let line = serde_json::json!({
             "step": step, "loss": report.loss, "terms": report.terms, "grad_norm": report.grad_norm,
             "lr": report.lr, "samples_per_s": rate,
@@ -1121,6 +1132,7 @@ pub fn run_on_replay(
         interrupted = true;
     }
     save_now(&policy, &ema)?;
+    let training_time = training_s(start, &evaluator);
     let rec = evaluator.map(|e| e.rec).or(eval_record);
     save_state(
         &opts.out,
@@ -1134,7 +1146,7 @@ pub fn run_on_replay(
     Ok(RunSummary {
         last,
         samples_per_s: ((steps_done - first_step) as f64 * opts.batch as f64)
-            / start.elapsed().as_secs_f64().max(1e-9),
+            / training_time.max(1e-9),
         checkpoint,
         steps_done,
         interrupted,
