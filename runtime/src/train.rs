@@ -1027,15 +1027,7 @@ pub fn run_on_replay(
     };
     let checkpoint = opts.out.join("checkpoint.safetensors");
     let save_now = |policy: &Policy, ema: &Option<Ema>| -> Result<()> {
-        let to_save = match ema {
-            Some(e) => Policy {
-                ir: policy.ir.clone(),
-                spec: policy.spec.clone(),
-                model: e.model.clone(),
-            },
-            None => policy.clone(),
-        };
-        crate::checkpoint::save(&to_save, &stats, &checkpoint)
+        crate::checkpoint::save(&checkpoint_weights(policy, ema), &stats, &checkpoint)
     };
     let mut last = None;
     let mut steps_done = first_step;
