@@ -20,6 +20,8 @@ mod masks_png;
 mod plot;
 #[cfg(feature = "runtime")]
 mod run;
+#[cfg(feature = "runtime")]
+mod video;
 use std::io::IsTerminal;
 use std::process::ExitCode;
 

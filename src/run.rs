@@ -133,6 +133,11 @@ pub struct EvalArgs {
     /// Print the JSON summary on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Also write `episode-SEED.gif` for each episode drawn in the strip:
+    /// the scene after every control step at the control rate (10 Hz), with
+    /// the plan being executed drawn on it (Rust simulator).
+    #[arg(long)]
+    pub video: bool,
     #[arg(long, default_value = "flex")]
     pub backend: String,
 }
@@ -548,6 +553,18 @@ fn table(s: &EvalSummary) -> String {
 }
 
 fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
+    if args.video && matches!(args.env, EnvChoice::GymPusht) {
+        return Err(
+            "`--video` draws the Rust simulator's scenes; evaluate with `--env rust`".into(),
+        );
+    }
+    if args.video && args.strip == 0 && args.strip_episodes.is_empty() {
+        return Err(
+            "`--video` films the episodes the strip draws, and `--strip 0` draws none: \
+             give `--strip N` or `--strip-episodes K,..`"
+                .into(),
+        );
+    }
     let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
     let opts = EvalOptions {
         episodes: args.episodes,
@@ -559,6 +576,7 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
         } else {
             args.strip_episodes.clone()
         },
+        video: args.video,
         sample_seed: (!args.greedy).then_some(args.sample_seed),
         env: match args.env {
             EnvChoice::Rust => EnvKind::Rust,
@@ -617,6 +635,19 @@ fn evaluate_and_write(
         eprintln!(
             "episode strip (a row per recorded episode; red: the executed actions, orange: the other generated values, waypoints included): {}",
             path.display()
+        );
+    }
+    let mut videos = Vec::new();
+    for r in results.iter().filter(|r| !r.video.is_empty()) {
+        let path = out.join(format!("episode-{}.gif", r.seed));
+        write_file(&path, &crate::video::episode_gif(r)?)?;
+        videos.push(path.display().to_string());
+    }
+    if !videos.is_empty() {
+        eprintln!(
+            "episode video{} (10 Hz, as the episode ran): {}",
+            if videos.len() == 1 { "" } else { "s" },
+            videos.join(", ")
         );
     }
     Ok(summary)
@@ -932,6 +963,7 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
     let eval_opts = EvalOptions {
         episodes: args.episodes,
         record: (0..4.min(args.episodes)).collect(),
+        video: true,
         sample_seed: Some(0),
         ..EvalOptions::default()
     };

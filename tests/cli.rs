@@ -316,6 +316,43 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         "{stdout}"
     );
     assert!(out.join("eval.json").exists() && out.join("strip.png").exists());
+    // a video of the strip's episode: the start and each of the 16 steps,
+    // one control period (10 Hz) each, the last held
+    let (code, _, err) = arpc(&[
+        "eval",
+        &ckpt,
+        "--episodes",
+        "2",
+        "--max-steps",
+        "16",
+        "--strip",
+        "1",
+        "--video",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        err.contains("episode-100000.gif") && !err.contains("episode-100001"),
+        "{err}"
+    );
+    let gif = std::fs::File::open(out.join("episode-100000.gif")).unwrap();
+    let mut frames = gif::DecodeOptions::new().read_info(gif).unwrap();
+    let mut delays = Vec::new();
+    while let Some(f) = frames.read_next_frame().unwrap() {
+        delays.push(f.delay);
+    }
+    assert_eq!(delays.len(), 17);
+    assert!(
+        delays[..16].iter().all(|&d| d == 10) && delays[16] == 150,
+        "{delays:?}"
+    );
+    for (flags, want) in [
+        (["--strip", "0"], "`--strip 0` draws none"),
+        (["--env", "gym-pusht"], "evaluate with `--env rust`"),
+    ] {
+        let (code, _, err) = arpc(&[&["eval", &ckpt, "--video"], &flags[..]].concat());
+        assert_eq!(code, 1);
+        assert!(err.contains(want), "{err}");
+    }
     let (code, stdout, err) = arpc(&[
         "eval",
         &ckpt,
@@ -502,6 +539,9 @@ fn demo_runs_end_to_end_on_scripted_data_without_the_demonstrations() {
     assert!(err.contains("scripted"), "{err}");
     assert!(out.join("scripted_pusht.zarr").is_dir());
     assert!(out.join("train/checkpoint.safetensors").exists());
+    for seed in [100_000, 100_001] {
+        assert!(out.join(format!("episode-{seed}.gif")).exists(), "{err}");
+    }
     assert!(
         stdout.contains("success") && stdout.contains("mean max coverage"),
         "{stdout}"

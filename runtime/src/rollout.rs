@@ -48,6 +48,9 @@ pub struct EvalOptions {
     pub threads: usize,
     /// Keep frames of these episodes (indices from 0; Rust simulator only).
     pub record: Vec<usize>,
+    /// Keep a frame of the recorded episodes after every control step too
+    /// ([`EpisodeResult::video`]), not only at each re-plan.
+    pub video: bool,
     /// Sample with this seed (mixed with the episode's seed and re-plan
     /// index), as the reference does at inference; `None` decodes greedily.
     pub sample_seed: Option<u64>,
@@ -63,6 +66,7 @@ impl Default for EvalOptions {
             max_steps: arpc_sim::pusht::MAX_EPISODE_STEPS,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             record: Vec::new(),
+            video: false,
             sample_seed: Some(0),
             env: EnvKind::Rust,
         }
@@ -95,11 +99,13 @@ impl EvalOptions {
     }
 }
 
-/// One recorded re-plan.
+/// One recorded moment of an episode.
 #[derive(Clone, Debug)]
 pub struct Frame {
     /// Control steps taken before it.
     pub step: usize,
+    /// The goal's coverage by the block then.
+    pub coverage: f64,
     /// The scene (192 x 192) with the latest plan drawn on it.
     pub image: Image,
 }
@@ -120,8 +126,13 @@ pub struct EpisodeResult {
     /// Observations after every step (agent x, y, block x, y, angle).
     #[serde(skip)]
     pub trajectory: Vec<[f64; 5]>,
+    /// A frame at each re-plan, for recorded episodes.
     #[serde(skip)]
     pub frames: Vec<Frame>,
+    /// A frame at the start and after every control step, for recorded
+    /// episodes with [`EvalOptions::video`].
+    #[serde(skip)]
+    pub video: Vec<Frame>,
 }
 
 /// Aggregates over the episodes.
@@ -478,6 +489,7 @@ fn frame(sim: &PushT, decision: &Decision, step: usize) -> Frame {
     }
     Frame {
         step,
+        coverage: sim.coverage(),
         image: img.resize_linear(192, 192),
     }
 }
@@ -511,6 +523,7 @@ fn run_episode(
         replans: 0,
         trajectory: Vec::new(),
         frames: Vec::new(),
+        video: Vec::new(),
     };
     while result.steps < opts.max_steps && !result.success {
         let gen_seed = opts
@@ -519,10 +532,20 @@ fn run_episode(
         let decision = ctl.decide(&history, gen_seed)?;
         result.replans += 1;
         if record && let Some(sim) = env.sim() {
-            result.frames.push(frame(sim, &decision, result.steps));
+            let f = frame(sim, &decision, result.steps);
+            if opts.video && result.steps == 0 {
+                result.video.push(f.clone());
+            }
+            result.frames.push(f);
         }
         for &a in &decision.actions {
             let o = env.step(a)?;
+            if record
+                && opts.video
+                && let Some(sim) = env.sim()
+            {
+                result.video.push(frame(sim, &decision, result.steps + 1));
+            }
             history.actions.push(a);
             history.states.push(o.obs);
             if ctl.wants_images

@@ -115,6 +115,7 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         max_steps: 24,
         threads: 1,
         record: vec![0, 1],
+        video: true,
         sample_seed: Some(5),
         env: EnvKind::Rust,
     };
@@ -136,6 +137,27 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         (a[0].frames[0].image.width, a[0].frames[0].image.height),
         (192, 192)
     );
+    // the video: the start and every step after it, with the coverage the
+    // episode's figures are made of
+    let video = &a[0].video;
+    assert_eq!(video.len(), 25);
+    assert!(video.iter().enumerate().all(|(k, f)| f.step == k));
+    let best = video[1..].iter().map(|f| f.coverage).fold(0.0, f64::max);
+    assert_eq!(best, a[0].max_coverage);
+    assert_ne!(video[1].image.data, video[24].image.data, "the scene moves");
+    assert!(a[2].video.is_empty(), "episode 2 is not recorded");
+    let stills = evaluate(
+        &p,
+        &sampler.stats,
+        &EvalOptions {
+            video: false,
+            ..opts.clone()
+        },
+        &device,
+        &|_, _| {},
+    )
+    .unwrap();
+    assert!(stills[0].video.is_empty() && stills[0].frames.len() == 3);
 
     let two = evaluate(
         &p,
@@ -344,6 +366,7 @@ fn the_server_answers_as_the_evaluation_decides() {
         max_steps: 16,
         threads: 1,
         record: vec![],
+        video: false,
         sample_seed: None,
         env: EnvKind::Rust,
     };
