@@ -126,6 +126,10 @@ enum Command {
     /// (stdin and stdout, or TCP with `--listen`), for a robot's control loop.
     #[cfg(feature = "runtime")]
     Serve(run::ServeArgs),
+    /// Describe a checkpoint: its spec, model, what it reads and generates, its normalisation
+    /// statistics and how it was trained.
+    #[cfg(feature = "runtime")]
+    Info(run::InfoArgs),
     /// The main job: train the state-variant Push-T policy for a few minutes, then evaluate it.
     #[cfg(feature = "runtime")]
     Demo(run::DemoArgs),
@@ -173,6 +177,8 @@ fn main() -> ExitCode {
         Command::Demo(args) => run::demo(&args),
         #[cfg(feature = "runtime")]
         Command::Serve(args) => run::serve(&args),
+        #[cfg(feature = "runtime")]
+        Command::Info(args) => run::info(&args),
         Command::Masks { file, branch, png } => compile(
             &file,
             None,

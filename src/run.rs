@@ -1,4 +1,4 @@
-//! The runtime commands: `arpc train`, `arpc eval`, `arpc score`, `arpc serve`, `arpc demo`.
+//! The runtime commands: `arpc train`, `arpc eval`, `arpc score`, `arpc info`, `arpc serve`, `arpc demo`.
 
 use crate::canvas::Canvas;
 use arpc_runtime::batch::{Sampler, inputs};
@@ -185,6 +185,17 @@ pub struct ServeArgs {
     /// (mixed with each request's number; the answer says the seed used).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+#[derive(clap::Args)]
+pub struct InfoArgs {
+    /// A checkpoint written by `arpc train`.
+    pub checkpoint: String,
+    /// Print JSON instead of the summary.
+    #[arg(long)]
+    pub json: bool,
     #[arg(long, default_value = "flex")]
     pub backend: String,
 }
@@ -978,6 +989,228 @@ fn demo_run(args: &DemoArgs) -> Result<(), String> {
         s.mean_max_coverage
     );
     Ok(())
+}
+
+/// `arpc info`.
+pub fn info(args: &InfoArgs) -> ExitCode {
+    match info_run(args) {
+        Ok(text) => {
+            print!("{text}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(e, 1),
+    }
+}
+
+/// A checkpoint described: its spec, model, what it reads and generates
+/// (as `arpc serve`'s hello line), its normalisation statistics and how it
+/// was trained. The weights are loaded, so a damaged file is named here.
+fn info_run(args: &InfoArgs) -> Result<String, String> {
+    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    let made = arpc_runtime::checkpoint::info(Path::new(&args.checkpoint))
+        .map_err(|e| e.to_string())?
+        .provenance;
+    let hello = arpc_runtime::serve::Server::new(&policy, &stats, device, 0)
+        .map_err(|e| format!("{}: {e}", args.checkpoint))?
+        .hello();
+    let ir = &policy.ir;
+    let m = &ir.model;
+    let parameters = arpc_runtime::burn::module::Module::num_params(&policy.model);
+    let json = serde_json::json!({
+        "checkpoint": args.checkpoint,
+        "spec": ir.spec,
+        "spec_hash": ir.spec_hash,
+        "model": {
+            "layers": m.layers.len(), "dim": m.dim, "heads": m.heads, "mlp": m.mlp,
+            "parameters": parameters,
+            "encoders": ir.contexts.iter().map(|c| serde_json::json!({"name": c.name, "arch": c.arch})).collect::<Vec<_>>(),
+        },
+        "fields": hello["fields"],
+        "tokens": hello["tokens"],
+        "statistics": stats,
+        "provenance": made,
+    });
+    if args.json {
+        return serde_json::to_string_pretty(&json)
+            .map(|t| t + "\n")
+            .map_err(|e| e.to_string());
+    }
+    let mut out = format!("{}\n", args.checkpoint);
+    let mut row = |key: &str, value: String| {
+        out.push_str(&format!("  {key:<11} {value}\n"));
+    };
+    row("spec", format!("`{}` (hash {})", ir.spec, ir.spec_hash));
+    let encoders: Vec<String> = ir
+        .contexts
+        .iter()
+        .map(|c| format!("encoder `{}` ({})", c.name, c.arch))
+        .collect();
+    row(
+        "model",
+        format!(
+            "{} layers, {} wide, {} heads, MLP {}; {}{}{} parameters",
+            m.layers.len(),
+            m.dim,
+            m.heads,
+            m.mlp,
+            encoders.join(", "),
+            if encoders.is_empty() { "" } else { "; " },
+            thousands(parameters as u64)
+        ),
+    );
+    match &made {
+        Some(p) => {
+            row(
+                "weights",
+                format!(
+                    "{}after {} step{} of batch {} (sampling seed {})",
+                    if p.ema { "the EMA, " } else { "" },
+                    p.steps,
+                    if p.steps == 1 { "" } else { "s" },
+                    p.batch,
+                    p.seed
+                ),
+            );
+            row("trained on", p.data.clone());
+            if let Some(e) = &p.evaluation {
+                row(
+                    "evaluated",
+                    format!(
+                        "the run's best: mean score {:.3}, success {:.1}%, mean max coverage {:.3} ({} episodes from seed {})",
+                        e.mean_max_reward,
+                        e.success_rate * 100.0,
+                        e.mean_max_coverage,
+                        e.episodes,
+                        e.seed
+                    ),
+                );
+            }
+        }
+        None => row(
+            "weights",
+            "not recorded (written by an earlier arpc or by hand)".into(),
+        ),
+    }
+    let shape = |v: &serde_json::Value| -> String {
+        let dims: Vec<String> = v
+            .as_array()
+            .map(|a| a.iter().map(|d| d.to_string()).collect())
+            .unwrap_or_default();
+        format!("[{}]", dims.join(", "))
+    };
+    let mut steps = 0;
+    let fields: Vec<String> = hello["fields"]
+        .as_object()
+        .map(|o| {
+            o.iter()
+                .map(|(name, f)| {
+                    steps = f["steps"].as_u64().unwrap_or(0);
+                    format!("{name} {}", shape(&f["shape"]))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    row(
+        "reads",
+        format!(
+            "{}, the latest {steps} step{}",
+            fields.join(", "),
+            if steps == 1 { "" } else { "s" }
+        ),
+    );
+    let tokens: Vec<String> = hello["tokens"]
+        .as_object()
+        .map(|o| {
+            o.iter()
+                .map(|(name, t)| {
+                    let (n, x) = (
+                        t["positions"].as_u64().unwrap_or(0),
+                        t["executed"].as_u64().unwrap_or(0),
+                    );
+                    let executed = if x > 0 {
+                        format!(", {x} executed")
+                    } else {
+                        String::new()
+                    };
+                    format!(
+                        "{name} ({n} position{}{executed})",
+                        if n == 1 { "" } else { "s" }
+                    )
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    row("generates", tokens.join(", "));
+    let values = |v: &[f32]| -> String {
+        let shown: Vec<String> = v.iter().take(5).map(|&x| short(x)).collect();
+        let more = if v.len() > 5 {
+            format!(", .. ({} values)", v.len())
+        } else {
+            String::new()
+        };
+        format!("[{}{more}]", shown.join(", "))
+    };
+    for (k, (key, s)) in stats.iter().enumerate() {
+        row(
+            if k == 0 { "statistics" } else { "" },
+            format!(
+                "{}: min {} max {}",
+                stats_key(key),
+                values(&s.min),
+                values(&s.max)
+            ),
+        );
+        row(
+            "",
+            format!("  mean {} std {}", values(&s.mean), values(&s.std)),
+        );
+    }
+    Ok(out)
+}
+
+/// A float in at most four decimals, without trailing zeros.
+fn short(x: f32) -> String {
+    let t = format!("{x:.4}");
+    let t = t.trim_end_matches('0').trim_end_matches('.');
+    if t == "-0" { "0".into() } else { t.to_string() }
+}
+
+/// A statistics key as the spec writes it: `state|[{"op":"slice",..}]` (a
+/// field and the derivations before normalisation) as `state |> slice(..)`.
+fn stats_key(key: &str) -> String {
+    let Some((field, ops)) = key.split_once('|') else {
+        return key.to_string();
+    };
+    let Ok(serde_json::Value::Array(ops)) = serde_json::from_str::<serde_json::Value>(ops) else {
+        return key.to_string();
+    };
+    let mut out = field.to_string();
+    for op in ops {
+        let Some(o) = op.as_object() else {
+            return key.to_string();
+        };
+        let name = o.get("op").and_then(|v| v.as_str()).unwrap_or("?");
+        let args: Vec<String> = o
+            .iter()
+            .filter(|(k, _)| k.as_str() != "op")
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect();
+        out.push_str(&format!(" |> {name}({})", args.join(", ")));
+    }
+    out
+}
+
+/// `1234567` as `1,234,567`.
+fn thousands(n: u64) -> String {
+    let digits = n.to_string();
+    let mut out = String::new();
+    for (k, c) in digits.chars().enumerate() {
+        if k > 0 && (digits.len() - k).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
 }
 
 /// The longest request line `arpc serve` reads (an image policy's request of

@@ -295,6 +295,31 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     assert_eq!(metrics.lines().count(), 2);
     assert!(metrics.contains("\"loss\""));
     assert!(out.join("loss.png").exists(), "the loss curve");
+    // the checkpoint describes itself: spec, model, inputs, outputs,
+    // statistics and how it was trained
+    let ckpt_path = out.join("checkpoint.safetensors");
+    let (code, stdout, err) = arpc(&["info", &ckpt_path.to_string_lossy()]);
+    assert_eq!(code, 0, "{err}");
+    for want in [
+        "`tiny_state`",
+        "after 2 steps of batch 2 (sampling seed 0)",
+        "pusht_cchi_v7_replay.zarr",
+        "reads       state [5], action [2]",
+        "action (16 positions, 8 executed)",
+        "statistics  action: min [12, 25] max [511, 511]",
+    ] {
+        assert!(stdout.contains(want), "{want}: {stdout}");
+    }
+    assert!(!stdout.contains("evaluated"), "{stdout}");
+    let (code, stdout, err) = arpc(&["info", &ckpt_path.to_string_lossy(), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(v["provenance"]["steps"], 2);
+    assert_eq!(v["fields"]["state"]["shape"], serde_json::json!([5]));
+    assert!(v["model"]["parameters"].as_u64().unwrap() > 0);
+    let (code, _, err) = arpc(&["info", "tests/data/tiny_state.arpseq"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("tiny_state.arpseq"), "{err}");
     // closed-loop evaluation of that checkpoint, table and JSON
     let ckpt = out
         .join("checkpoint.safetensors")
@@ -501,6 +526,18 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let evals = std::fs::read_to_string(evaluated.join("evals.jsonl")).unwrap();
     assert_eq!(evals.lines().count(), 2, "{evals}");
     assert!(evaluated.join("eval.png").exists() && evaluated.join("best.safetensors").exists());
+    // the best weights say which evaluation made them the best
+    let best = evaluated
+        .join("best.safetensors")
+        .to_string_lossy()
+        .into_owned();
+    let (code, stdout, err) = arpc(&["info", &best]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("the run's best: mean score")
+            && stdout.contains("(2 episodes from seed 100000)"),
+        "{stdout}"
+    );
     // evaluation settings without evaluations are a usage error
     let (code, _, err) = train(
         "tests/data/tiny_state.arpseq",

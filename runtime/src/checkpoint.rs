@@ -25,6 +25,41 @@ pub const META_SPEC_HASH: &str = "arpc.spec_hash";
 pub const META_NORM: &str = "arpc.norm_stats";
 /// Metadata key of the format version.
 pub const META_FORMAT: &str = "arpc.format";
+/// Metadata key of how the weights came to be ([`Provenance`], JSON); a
+/// checkpoint without it (or with one that does not parse) still loads.
+pub const META_PROVENANCE: &str = "arpc.provenance";
+
+/// How a checkpoint's weights came to be, as `arpc train` records it (`arpc
+/// info` shows it): informational, never checked on loading.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Provenance {
+    /// Optimiser steps the weights had when saved.
+    pub steps: u64,
+    /// Samples per step.
+    pub batch: usize,
+    /// The run's sampling seed.
+    pub seed: u64,
+    /// The replay buffer trained on (its absolute path then).
+    pub data: String,
+    /// Whether the weights are the EMA of the trained ones.
+    pub ema: bool,
+    /// For the best weights of an evaluated run (`best.safetensors`): the
+    /// evaluation that made them the best.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub evaluation: Option<Evaluated>,
+}
+
+/// An evaluation's figures, as [`Provenance`] keeps them.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Evaluated {
+    /// Episodes, from seed `seed`.
+    pub episodes: usize,
+    pub seed: u64,
+    pub success_rate: f64,
+    pub mean_max_coverage: f64,
+    /// Diffusion Policy's `test/mean_score`.
+    pub mean_max_reward: f64,
+}
 /// This format's version.
 pub const FORMAT: &str = "1";
 
@@ -254,6 +289,16 @@ pub fn load_reference(model: Cct, path: &Path) -> Result<Cct> {
 /// in the metadata. The file is written beside the target and renamed, so a
 /// kill never leaves a half-written checkpoint.
 pub fn save(policy: &Policy, norm_stats: &serde_json::Value, path: &Path) -> Result<()> {
+    save_with_provenance(policy, norm_stats, None, path)
+}
+
+/// [`save`], with how the weights came to be in the metadata too.
+pub fn save_with_provenance(
+    policy: &Policy,
+    norm_stats: &serde_json::Value,
+    provenance: Option<&Provenance>,
+    path: &Path,
+) -> Result<()> {
     let ir = serde_json::to_string(&policy.ir)
         .map_err(|e| RuntimeError::Checkpoint(format!("IR: {e}")))?;
     let tmp = path.with_extension("safetensors.tmp");
@@ -262,6 +307,11 @@ pub fn save(policy: &Policy, norm_stats: &serde_json::Value, path: &Path) -> Res
         .metadata(META_SPEC_HASH, policy.ir.spec_hash.clone())
         .metadata(META_IR, ir)
         .metadata(META_NORM, norm_stats.to_string());
+    if let Some(p) = provenance {
+        let text = serde_json::to_string(p)
+            .map_err(|e| RuntimeError::Checkpoint(format!("provenance: {e}")))?;
+        store = store.metadata(META_PROVENANCE, text);
+    }
     policy
         .model
         .save_into(&mut store)
@@ -284,6 +334,8 @@ pub struct CheckpointInfo {
     pub spec_hash: String,
     /// Normalisation statistics.
     pub norm_stats: serde_json::Value,
+    /// How the weights came to be, when the writer said.
+    pub provenance: Option<Provenance>,
 }
 
 impl CheckpointInfo {
@@ -342,10 +394,14 @@ pub fn info(path: &Path) -> Result<CheckpointInfo> {
             path.display()
         ))
     })?;
+    let provenance = get(META_PROVENANCE)
+        .ok()
+        .and_then(|t| serde_json::from_str(t).ok());
     Ok(CheckpointInfo {
         ir,
         spec_hash: get(META_SPEC_HASH)?.to_string(),
         norm_stats,
+        provenance,
     })
 }
 

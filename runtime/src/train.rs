@@ -460,6 +460,20 @@ struct StateFile {
     eval: Option<EvalRecord>,
 }
 
+impl RunRecord {
+    /// What a checkpoint of this run after `steps` steps records of itself.
+    fn provenance(&self, steps: u64, ema: bool) -> crate::checkpoint::Provenance {
+        crate::checkpoint::Provenance {
+            steps,
+            batch: self.batch,
+            seed: self.seed,
+            data: self.data.clone(),
+            ema,
+            evaluation: None,
+        }
+    }
+}
+
 /// The latest training state in `out` (`out/train_state/<latest>`) and its
 /// `state.json`.
 fn latest_state(out: &std::path::Path) -> Result<(std::path::PathBuf, StateFile)> {
@@ -704,6 +718,7 @@ struct Evaluator<'a> {
     out: &'a std::path::Path,
     log: std::fs::File,
     log_path: &'a std::path::Path,
+    run: &'a RunRecord,
     rec: EvalRecord,
     stop: Option<&'a std::sync::atomic::AtomicBool>,
     /// The training device without autodiff.
@@ -753,7 +768,17 @@ impl Evaluator<'_> {
         let best = self.rec.best.is_none_or(|b| score > b.score);
         if best {
             let path = self.out.join("best.safetensors");
-            crate::checkpoint::save(&weights, self.stats_json, &path)?;
+            let made = crate::checkpoint::Provenance {
+                evaluation: Some(crate::checkpoint::Evaluated {
+                    episodes: summary.episodes,
+                    seed: summary.seed,
+                    success_rate: summary.success_rate,
+                    mean_max_coverage: summary.mean_max_coverage,
+                    mean_max_reward: summary.mean_max_reward,
+                }),
+                ..self.run.provenance(steps, ema.is_some())
+            };
+            crate::checkpoint::save_with_provenance(&weights, self.stats_json, Some(&made), &path)?;
             self.rec.best = Some(Best { steps, score });
         }
         self.rec.last = steps;
@@ -1016,6 +1041,7 @@ pub fn run_on_replay(
             out: &opts.out,
             log: log_file(&evals_path, opts.resume)?,
             log_path: &evals_path,
+            run: &run,
             rec: eval_record
                 .clone()
                 .unwrap_or_else(|| EvalRecord::new(&te.options)),
@@ -1026,8 +1052,14 @@ pub fn run_on_replay(
         None => None,
     };
     let checkpoint = opts.out.join("checkpoint.safetensors");
-    let save_now = |policy: &Policy, ema: &Option<Ema>| -> Result<()> {
-        crate::checkpoint::save(&checkpoint_weights(policy, ema), &stats, &checkpoint)
+    let save_now = |policy: &Policy, ema: &Option<Ema>, steps: u64| -> Result<()> {
+        let made = run.provenance(steps, ema.is_some());
+        crate::checkpoint::save_with_provenance(
+            &checkpoint_weights(policy, ema),
+            &stats,
+            Some(&made),
+            &checkpoint,
+        )
     };
     let mut last = None;
     let mut steps_done = first_step;
@@ -1108,7 +1140,7 @@ pub fn run_on_replay(
             break;
         }
         if opts.checkpoint_every > 0 && steps_done % opts.checkpoint_every == 0 {
-            save_now(&policy, &ema)?;
+            save_now(&policy, &ema, steps_done)?;
             let rec = evaluator.as_ref().map(|e| &e.rec).or(eval_record.as_ref());
             save_state(&opts.out, steps_done, &policy, &optim, &ema, &run, rec)?;
         }
@@ -1123,7 +1155,7 @@ pub fn run_on_replay(
     {
         interrupted = true;
     }
-    save_now(&policy, &ema)?;
+    save_now(&policy, &ema, steps_done)?;
     let training_time = training_s(start, &evaluator);
     let rec = evaluator.map(|e| e.rec).or(eval_record);
     save_state(

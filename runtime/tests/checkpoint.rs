@@ -88,6 +88,24 @@ fn save_and_load_round_trip_with_metadata() {
     // self-described loading uses the IR in the file
     let (r, _) = checkpoint::load_self_described(&path, &device).unwrap();
     assert_eq!(r.ir, ir);
+    // how the weights came to be: absent unless written, then read back
+    assert_eq!(info.provenance, None);
+    let made = checkpoint::Provenance {
+        steps: 7,
+        batch: 4,
+        seed: 2,
+        data: "/data/pusht.zarr".into(),
+        ema: true,
+        evaluation: Some(checkpoint::Evaluated {
+            episodes: 3,
+            seed: 100_000,
+            success_rate: 1.0 / 3.0,
+            mean_max_coverage: 0.5,
+            mean_max_reward: 0.625,
+        }),
+    };
+    checkpoint::save_with_provenance(&p, &stats, Some(&made), &path).unwrap();
+    assert_eq!(checkpoint::info(&path).unwrap().provenance, Some(made));
 }
 
 #[test]
