@@ -29,7 +29,9 @@
 //! (`"given": {"plan": [[200, 150], ...]}`), or the actions already committed
 //! from the last chunk while this one was computed (real-time chunking). The
 //! token's first values are given (all of them for a token the sequence
-//! reverses, as Push-T's plan); every later chunk is generated conditioned
+//! reverses, as Push-T's plan; for a token of several segments, the
+//! segments one after the other, as the answer's `tokens` lists them);
+//! every later chunk is generated conditioned
 //! on them, while the other positions of a partly given chunk are drawn as
 //! without them (a chunk's positions are drawn together) and the given
 //! values replace their draws ([`LivePolicy::decide_given`]).
@@ -357,25 +359,19 @@ impl<'a> LivePolicy<'a> {
             n.dedup();
             n.join("`, `")
         };
-        let [(seg, _, pos)] = generated.as_slice() else {
-            return Err(RuntimeError::Input(if generated.is_empty() {
-                format!(
-                    "`{token}` is not generated (the sequence generates `{}`)",
-                    names()
-                )
-            } else {
-                format!(
-                    "`{token}` is generated in {} segments: only a token of one segment can be given",
-                    generated.len()
-                )
-            }));
-        };
+        if generated.is_empty() {
+            return Err(RuntimeError::Input(format!(
+                "`{token}` is not generated (the sequence generates `{}`)",
+                names()
+            )));
+        }
         let dim = ir
             .tokens
             .iter()
             .find(|t| t.name == token)
             .map_or(0, |t| t.dim as usize);
-        let (k, n) = (values.len(), pos.len());
+        let k = values.len();
+        let n: usize = generated.iter().map(|s| s.2.len()).sum();
         if k == 0 || k > n {
             return Err(RuntimeError::Input(format!(
                 "{k} values of `{token}` are given; the sequence generates {n}"
@@ -387,14 +383,25 @@ impl<'a> LivePolicy<'a> {
                 v.len()
             )));
         }
-        let reversed = Sampler::reversed(ir, 0, *seg)?;
-        if reversed && k < n {
-            return Err(RuntimeError::Input(format!(
-                "`{token}` runs against time in the sequence: give all {n} of its values, not {k}"
-            )));
+        // the values fill the token's segments one after the other, as an
+        // answer's `tokens` lists them
+        let mut placed = Vec::with_capacity(k);
+        let mut rest = values;
+        for (seg, _, pos) in generated {
+            if rest.is_empty() {
+                break;
+            }
+            let take = rest.len().min(pos.len());
+            if take < pos.len() && Sampler::reversed(ir, 0, *seg)? {
+                return Err(RuntimeError::Input(format!(
+                    "`{token}` runs against time in the sequence: give all {n} of its values, not {k}"
+                )));
+            }
+            let encoded = sampler.encode_segment(ir, 0, *seg, rest[..take].to_vec())?;
+            placed.extend(pos.iter().map(|&(p, _)| p).zip(encoded));
+            rest = &rest[take..];
         }
-        let encoded = sampler.encode_segment(ir, 0, *seg, values.to_vec())?;
-        Ok(pos.iter().map(|&(p, _)| p).zip(encoded).collect())
+        Ok(placed)
     }
 }
 

@@ -670,3 +670,108 @@ fn the_server_answers_as_the_evaluation_decides() {
         assert!(e.contains(want), "{tokens}{extra}: {answer}");
     }
 }
+
+/// A token the sequence generates in two segments is given and scored
+/// across them: the values fill the segments one after the other, as an
+/// answer lists them.
+#[test]
+fn a_token_of_two_segments_is_given_and_scored_across_them() {
+    use arpc_runtime::serve::Server;
+    let ir = compile(
+        "two.arpseq",
+        "spec two {
+  dataset pusht: zarr_replay path \"pusht.zarr\" {
+    field state: [5]
+    field action: [2]
+  }
+  observe agent_pos: vector[2] frames 2 from data.state |> slice(0..2)
+  observe state: vector[5] frames 2 from data.state
+  encoder vision: mlp on state tokens 2 dim 16
+  token pos: control continuous[2] norm minmax embed linear
+  token action: continuous[2] norm minmax embed linear head gmm(2)
+  sequence {
+    pos x2 chunk 1 from obs.agent_pos
+    action x8 chunk 8 execute 1..8 from data.action |> window(8, start -1)
+    action x4 chunk 4 from data.action |> window(4, start 7)
+  }
+  model { layers 2 dim 16 heads 2 mlp 32 dropout 0 cross vision adaln }
+}",
+    );
+    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
+    let sampler = Sampler::new(&ir, 0, &ReplayBuffer::open(&data).unwrap()).unwrap();
+    let device = Device::flex();
+    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
+    let mut server = Server::new(&p, &sampler.stats, device, 0).unwrap();
+    assert_eq!(server.hello()["tokens"]["action"]["positions"], 12);
+    let fields = serde_json::json!({
+        "state": [[222, 97, 222, 200, 0.5], [222, 97, 222, 200, 0.5]],
+        "action": [[222, 97], [222, 97]],
+    });
+    let ask = |server: &mut Server, extra: serde_json::Value| {
+        let mut request = serde_json::json!({"fields": fields});
+        request
+            .as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        server.answer(&request.to_string())
+    };
+    let own = ask(&mut server, serde_json::json!({"greedy": true}));
+    let values = |a: &serde_json::Value| -> Vec<[f64; 2]> {
+        a["tokens"]["action"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| [v[0].as_f64().unwrap(), v[1].as_f64().unwrap()])
+            .collect()
+    };
+    assert_eq!(values(&own).len(), 12, "{own}");
+    // ten given: the first segment's eight and two of the second's
+    let given: Vec<[f64; 2]> = (0..10).map(|k| [100.0 + 20.0 * k as f64, 300.0]).collect();
+    let steered = ask(
+        &mut server,
+        serde_json::json!({"greedy": true, "given": {"action": given}}),
+    );
+    let got = values(&steered);
+    assert_eq!(got.len(), 12, "{steered}");
+    for (g, w) in got.iter().zip(&given) {
+        assert!(
+            (g[0] - w[0]).abs() < 1e-3 && (g[1] - w[1]).abs() < 1e-3,
+            "{steered}"
+        );
+    }
+    assert_eq!(steered["execute"].as_array().unwrap().len(), 7);
+    // too many values are named against the two segments' twelve
+    let many = ask(
+        &mut server,
+        serde_json::json!({"greedy": true, "given": {"action": vec![[1.0, 2.0]; 13]}}),
+    );
+    let e = many["error"].as_str().unwrap_or_default();
+    assert!(
+        e.contains("13 values of `action` are given; the sequence generates 12"),
+        "{many}"
+    );
+    // scoring reads the twelve values across both segments
+    let scored = ask(&mut server, serde_json::json!({"score": own["tokens"]}));
+    let lp: Vec<f64> = scored["tokens"]["action"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(lp.len(), 12, "{scored}");
+    let total = scored["log_p"].as_f64().unwrap();
+    assert!((lp.iter().sum::<f64>() - total).abs() < 1e-3 * total.abs().max(1.0));
+    // moving the last value (the second segment's) changes its log p
+    let mut moved = own["tokens"].clone();
+    moved["action"][11] = serde_json::json!([400.0, 400.0]);
+    let rescored = ask(&mut server, serde_json::json!({"score": moved}));
+    let lp2: Vec<f64> = rescored["tokens"]["action"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(&lp2[..11], &lp[..11], "{rescored}");
+    assert_ne!(lp2[11], lp[11]);
+}
