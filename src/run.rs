@@ -29,7 +29,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 1000, value_parser = at_least_one::<u64>)]
     pub steps: u64,
     /// Stop after this many minutes even if `--steps` are not done (the
-    /// checkpoint is written as at the end).
+    /// checkpoint is written as at the end; evaluations count).
     #[arg(long, value_parser = positive_minutes)]
     pub minutes: Option<f64>,
     /// Samples per step (default: the spec's batch; with `--resume`, the
@@ -59,8 +59,9 @@ pub struct TrainArgs {
     pub backprop: Option<BackpropChoice>,
     /// Evaluate closed loop in the Push-T simulator every N steps and after
     /// the last (0: never), as Diffusion Policy's `rollout_every`: the
-    /// figures go to `evals.jsonl` and `eval.png`, and the weights of the
-    /// best mean score so far to `best.safetensors`.
+    /// figures go to `evals.jsonl` and `eval.png` (both curves are redrawn
+    /// after each evaluation), and the weights of the best mean score so far
+    /// to `best.safetensors`.
     #[arg(long, default_value_t = 0)]
     pub eval_every: u64,
     /// Episodes of each evaluation during training, the same seeded
@@ -453,17 +454,34 @@ fn train_run(
             } else {
                 eprintln!("{line}");
             }
+            // the curves so far, to look at while the run goes on (a curve
+            // that cannot be written now is written, or named, at the end)
+            let _ = curves(ir, opts);
         }
     });
     pb.finish_and_clear();
     let summary = result.map_err(|e| e.to_string())?;
+    for path in curves(ir, opts)? {
+        eprintln!("{}", path);
+    }
+    Ok(summary)
+}
+
+/// Draws the run's curves from its logs: `loss.png`, and `eval.png` when it
+/// evaluates; what each is, with its path, for the ones drawn (a log too
+/// short for a curve draws none).
+fn curves(
+    ir: &arpc_compiler::ir::Ir,
+    opts: &arpc_runtime::train::RunOptions,
+) -> Result<Vec<String>, String> {
+    let mut drawn = Vec::new();
     let metrics = std::fs::read_to_string(opts.out.join("metrics.jsonl")).unwrap_or_default();
     let points = crate::plot::read_metrics(&metrics);
     let title = format!("{}: training loss", ir.spec);
     if let Some(png) = crate::plot::loss_curve(&points, &title) {
         let path = opts.out.join("loss.png");
         write_file(&path, &png?)?;
-        eprintln!("loss curve: {}", path.display());
+        drawn.push(format!("loss curve: {}", path.display()));
     }
     if opts.eval.is_some() {
         let evals = std::fs::read_to_string(opts.out.join("evals.jsonl")).unwrap_or_default();
@@ -472,10 +490,10 @@ fn train_run(
         if let Some(png) = crate::plot::eval_curve(&points, &title) {
             let path = opts.out.join("eval.png");
             write_file(&path, &png?)?;
-            eprintln!("evaluation curve: {}", path.display());
+            drawn.push(format!("evaluation curve: {}", path.display()));
         }
     }
-    Ok(summary)
+    Ok(drawn)
 }
 
 fn load(
