@@ -130,6 +130,9 @@ enum Command {
     /// statistics and how it was trained.
     #[cfg(feature = "runtime")]
     Info(run::InfoArgs),
+    /// Summarise a replay buffer: its episodes, and every field's per-step shape and statistics.
+    #[cfg(feature = "runtime")]
+    Data(run::DataArgs),
     /// The main job: train the state-variant Push-T policy for a few minutes, then evaluate it.
     #[cfg(feature = "runtime")]
     Demo(run::DemoArgs),
@@ -179,6 +182,8 @@ fn main() -> ExitCode {
         Command::Serve(args) => run::serve(&args),
         #[cfg(feature = "runtime")]
         Command::Info(args) => run::info(&args),
+        #[cfg(feature = "runtime")]
+        Command::Data(args) => run::data(&args),
         Command::Masks { file, branch, png } => compile(
             &file,
             None,

@@ -1,4 +1,5 @@
-//! The runtime commands: `arpc train`, `arpc eval`, `arpc score`, `arpc info`, `arpc serve`, `arpc demo`.
+//! The runtime commands: `arpc train`, `arpc eval`, `arpc score`, `arpc info`, `arpc data`,
+//! `arpc serve`, `arpc demo`.
 
 use crate::canvas::Canvas;
 use arpc_runtime::batch::{Sampler, inputs};
@@ -199,6 +200,18 @@ pub struct InfoArgs {
     pub json: bool,
     #[arg(long, default_value = "flex")]
     pub backend: String,
+}
+
+#[derive(clap::Args)]
+pub struct DataArgs {
+    /// A replay buffer (a zarr directory store).
+    pub store: String,
+    /// Only these fields (comma-separated; default: all of them).
+    #[arg(long, value_delimiter = ',')]
+    pub fields: Vec<String>,
+    /// Print JSON instead of the summary.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(clap::Args)]
@@ -1216,6 +1229,170 @@ fn stats_key(key: &str) -> String {
         out.push_str(&format!(" |> {name}({})", args.join(", ")));
     }
     out
+}
+
+/// `arpc data`.
+pub fn data(args: &DataArgs) -> ExitCode {
+    match data_run(args) {
+        Ok(text) => {
+            print!("{text}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(e, 1),
+    }
+}
+
+/// Fields with more values a step than this are summarised over all their
+/// values (an image's pixels), not dimension by dimension.
+const PER_DIMENSION: usize = 16;
+
+/// What a replay buffer holds: its episodes and, for every field, its
+/// per-step shape and statistics (every row read, so a NaN or a missing
+/// chunk is named), with dimensions that never change pointed out.
+fn data_run(args: &DataArgs) -> Result<String, String> {
+    let rb = ReplayBuffer::open(Path::new(&args.store)).map_err(|e| e.to_string())?;
+    for name in &args.fields {
+        rb.field(name).map_err(|e| e.to_string())?;
+    }
+    let chosen: Vec<&arpc_runtime::data::FieldInfo> = rb
+        .fields
+        .iter()
+        .filter(|f| args.fields.is_empty() || args.fields.contains(&f.name))
+        .collect();
+    let lengths: Vec<usize> = rb.episodes().iter().map(|e| e.len()).collect();
+    let mut sorted = lengths.clone();
+    sorted.sort_unstable();
+    let rows = rb.rows();
+    let total: u64 = chosen
+        .iter()
+        .map(|f| (rows * f.shape.iter().skip(1).product::<usize>()) as u64)
+        .sum();
+    let pb = bar(
+        total,
+        "{elapsed_precise} [{bar:30}] {percent}% read  {msg}  eta {eta}",
+    );
+    let mut fields = Vec::new();
+    for f in chosen {
+        pb.set_message(f.name.clone());
+        let per_step: usize = f.shape.iter().skip(1).product();
+        let mut acc = arpc_runtime::data::StatsAccumulator::new(per_step);
+        // about 16 MB of float32 at a time
+        let block = ((4 << 20) / per_step.max(1)).max(1);
+        let mut start = 0;
+        while start < rows {
+            let end = (start + block).min(rows);
+            let part = rb
+                .read_rows(&f.name, start..end)
+                .map_err(|e| e.to_string())?;
+            acc.add(&part);
+            pb.inc(((end - start) * per_step) as u64);
+            start = end;
+        }
+        let per_dimension = per_step <= PER_DIMENSION;
+        let stats = if per_dimension {
+            acc.stats()
+        } else {
+            acc.overall()
+        };
+        let constant: Vec<usize> = if per_dimension {
+            (0..per_step)
+                .filter(|&j| stats.max[j] - stats.min[j] < arpc_runtime::data::RANGE_EPS)
+                .collect()
+        } else {
+            Vec::new()
+        };
+        fields.push((f, per_step, per_dimension, stats, constant));
+    }
+    pb.finish_and_clear();
+    let json = serde_json::json!({
+        "store": args.store,
+        "episodes": lengths.len(),
+        "steps": rows,
+        "episode_length": {
+            "min": sorted.first(), "median": sorted.get(sorted.len() / 2), "max": sorted.last(),
+        },
+        "fields": fields.iter().map(|(f, per_step, per_dimension, stats, constant)| {
+            (f.name.clone(), serde_json::json!({
+                "shape": &f.shape[1..],
+                "values_per_step": per_step,
+                "statistics": if *per_dimension { "per dimension" } else { "over all values" },
+                "min": stats.min, "max": stats.max, "mean": stats.mean, "std": stats.std,
+                "constant_dimensions": constant,
+            }))
+        }).collect::<serde_json::Map<_, _>>(),
+        "unreadable": rb.unreadable().iter().map(|(n, why)| serde_json::json!({"field": n, "why": why})).collect::<Vec<_>>(),
+    });
+    if args.json {
+        return serde_json::to_string_pretty(&json)
+            .map(|t| t + "\n")
+            .map_err(|e| e.to_string());
+    }
+    let mut out = format!("{}\n", args.store);
+    let mut row = |key: &str, value: String| {
+        out.push_str(&format!("  {key:<11} {value}\n"));
+    };
+    row(
+        "episodes",
+        format!(
+            "{}, {} steps; {} to {} steps long (median {})",
+            lengths.len(),
+            rows,
+            sorted.first().copied().unwrap_or(0),
+            sorted.last().copied().unwrap_or(0),
+            sorted.get(sorted.len() / 2).copied().unwrap_or(0)
+        ),
+    );
+    let values = |v: &[f32]| -> String {
+        let shown: Vec<String> = v.iter().map(|&x| short(x)).collect();
+        format!("[{}]", shown.join(", "))
+    };
+    for (f, per_step, per_dimension, stats, constant) in &fields {
+        let shape: Vec<String> = f.shape[1..].iter().map(|d| d.to_string()).collect();
+        if *per_dimension {
+            row(
+                &f.name,
+                format!(
+                    "[{}] a step: min {} max {}",
+                    shape.join(", "),
+                    values(&stats.min),
+                    values(&stats.max)
+                ),
+            );
+            row(
+                "",
+                format!("  mean {} std {}", values(&stats.mean), values(&stats.std)),
+            );
+        } else {
+            row(
+                &f.name,
+                format!(
+                    "[{}] a step ({per_step} values), over all of them: min {} max {} mean {} std {}",
+                    shape.join(", "),
+                    short(stats.min[0]),
+                    short(stats.max[0]),
+                    short(stats.mean[0]),
+                    short(stats.std[0])
+                ),
+            );
+        }
+        if !constant.is_empty() {
+            let dims: Vec<String> = constant.iter().map(|j| j.to_string()).collect();
+            row(
+                "",
+                format!(
+                    "  never changes in dimension{} {} (`norm minmax` only shifts it there)",
+                    if constant.len() == 1 { "" } else { "s" },
+                    dims.join(", ")
+                ),
+            );
+        }
+    }
+    for (name, why) in rb.unreadable() {
+        if args.fields.is_empty() || args.fields.contains(name) {
+            row(name, format!("unreadable: {why}"));
+        }
+    }
+    Ok(out)
 }
 
 /// `1234567` as `1,234,567`.

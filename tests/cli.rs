@@ -892,3 +892,60 @@ mod serving {
         assert!(err.contains("tiny_state.arpseq"), "{err}");
     }
 }
+
+/// `arpc data`: what a replay buffer holds, read whole, with dimensions that
+/// never change pointed out and bad values named.
+#[cfg(feature = "runtime")]
+#[test]
+fn data_summarises_a_replay_buffer() {
+    let real = "../shared/data/pusht/pusht_cchi_v7_replay.zarr";
+    // (the images are left out: a debug build reads them for minutes)
+    let (code, out, err) = arpc(&["data", real, "--fields", "action,keypoint"]);
+    assert_eq!(code, 0, "{err}");
+    for want in [
+        "episodes    206, 25650 steps; 49 to 246 steps long",
+        "action      [2] a step: min [12, 25] max [511, 511]",
+        "keypoint    [9, 2] a step (18 values), over all of them: min",
+    ] {
+        assert!(out.contains(want), "{want}: {out}");
+    }
+    assert!(!out.contains("img") && !out.contains("state"), "{out}");
+    let (code, _, err) = arpc(&["data", real, "--fields", "actions"]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("`data/actions`: missing (the store has"),
+        "{err}"
+    );
+    let dir = std::env::temp_dir().join(format!("arpc-cli-data-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    // the second dimension never changes; one episode of 3 steps, one of 2
+    let field = |values: Vec<f32>| arpc_runtime::data::Field {
+        shape: vec![5, 2],
+        data: values,
+    };
+    let steady = field(vec![1.0, 7.0, 2.0, 7.0, 3.0, 7.0, 4.0, 7.0, 5.0, 7.0]);
+    let store = dir.join("steady.zarr");
+    arpc_runtime::data::write_replay_buffer(&store, &[("action", &steady)], &[3, 5]).unwrap();
+    let (code, out, err) = arpc(&["data", &store.to_string_lossy(), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["episodes"], 2);
+    assert_eq!(v["episode_length"]["min"], 2);
+    assert_eq!(v["fields"]["action"]["mean"], serde_json::json!([3.0, 7.0]));
+    assert_eq!(
+        v["fields"]["action"]["constant_dimensions"],
+        serde_json::json!([1])
+    );
+    let (_, out, _) = arpc(&["data", &store.to_string_lossy()]);
+    assert!(out.contains("never changes in dimension 1"), "{out}");
+    // a NaN is named with its array and row
+    let mut bad = steady.clone();
+    bad.data[6] = f32::NAN;
+    let store = dir.join("nan.zarr");
+    arpc_runtime::data::write_replay_buffer(&store, &[("action", &bad)], &[3, 5]).unwrap();
+    let (code, _, err) = arpc(&["data", &store.to_string_lossy()]);
+    assert_eq!(code, 1);
+    assert!(err.contains("data/action") && err.contains("NaN"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -166,6 +166,12 @@ impl ReplayBuffer {
         &self.path
     }
 
+    /// The `data/` arrays that do not open, with why (reading one is an
+    /// error naming it).
+    pub fn unreadable(&self) -> &[(String, String)] {
+        &self.unreadable
+    }
+
     /// Total rows.
     pub fn rows(&self) -> usize {
         self.episode_ends.last().copied().unwrap_or(0)
@@ -461,6 +467,77 @@ pub struct Stats {
     pub std: Vec<f32>,
 }
 
+/// [`Stats`] gathered a block of rows at a time (a field too large to hold
+/// whole, as images): the same sums in the same order as over the whole
+/// field, so the same statistics.
+#[derive(Clone, Debug)]
+pub struct StatsAccumulator {
+    min: Vec<f32>,
+    max: Vec<f32>,
+    sum: Vec<f64>,
+    sq: Vec<f64>,
+    rows: usize,
+}
+
+impl StatsAccumulator {
+    /// An empty accumulator of `n` values a row.
+    pub fn new(n: usize) -> Self {
+        let n = n.max(1);
+        Self {
+            min: vec![f32::INFINITY; n],
+            max: vec![f32::NEG_INFINITY; n],
+            sum: vec![0.0; n],
+            sq: vec![0.0; n],
+            rows: 0,
+        }
+    }
+
+    /// Adds every row of `block` (of the accumulator's row length).
+    pub fn add(&mut self, block: &Field) {
+        let n = block.row_len().max(1);
+        for r in 0..block.data.len() / n {
+            for (j, &v) in block.row(r).iter().enumerate().take(self.sum.len()) {
+                self.min[j] = self.min[j].min(v);
+                self.max[j] = self.max[j].max(v);
+                self.sum[j] += f64::from(v);
+                self.sq[j] += f64::from(v) * f64::from(v);
+            }
+            self.rows += 1;
+        }
+    }
+
+    /// The statistics of the rows added (population deviation).
+    pub fn stats(&self) -> Stats {
+        let cnt = self.rows.max(1) as f64;
+        let mean: Vec<f64> = self.sum.iter().map(|s| s / cnt).collect();
+        let std = self
+            .sq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| ((q / cnt - m * m).max(0.0)).sqrt() as f32)
+            .collect();
+        Stats {
+            min: self.min.clone(),
+            max: self.max.clone(),
+            mean: mean.into_iter().map(|m| m as f32).collect(),
+            std,
+        }
+    }
+
+    /// The statistics of every value added, all dimensions together.
+    pub fn overall(&self) -> Stats {
+        let cnt = (self.rows.max(1) * self.sum.len()) as f64;
+        let mean = self.sum.iter().sum::<f64>() / cnt;
+        let var = (self.sq.iter().sum::<f64>() / cnt - mean * mean).max(0.0);
+        Stats {
+            min: vec![self.min.iter().copied().fold(f32::INFINITY, f32::min)],
+            max: vec![self.max.iter().copied().fold(f32::NEG_INFINITY, f32::max)],
+            mean: vec![mean as f32],
+            std: vec![var.sqrt() as f32],
+        }
+    }
+}
+
 /// Dimensions whose range (or deviation) is below this are only shifted, as
 /// Diffusion Policy's `LinearNormalizer` does.
 pub const RANGE_EPS: f32 = 1e-4;
@@ -468,33 +545,9 @@ pub const RANGE_EPS: f32 = 1e-4;
 impl Stats {
     /// Statistics over every row of `field`.
     pub fn of(field: &Field) -> Stats {
-        let n = field.row_len().max(1);
-        let rows = field.data.len() / n;
-        let mut min = vec![f32::INFINITY; n];
-        let mut max = vec![f32::NEG_INFINITY; n];
-        let mut sum = vec![0f64; n];
-        let mut sq = vec![0f64; n];
-        for r in 0..rows {
-            for (j, &v) in field.row(r).iter().enumerate() {
-                min[j] = min[j].min(v);
-                max[j] = max[j].max(v);
-                sum[j] += f64::from(v);
-                sq[j] += f64::from(v) * f64::from(v);
-            }
-        }
-        let cnt = rows.max(1) as f64;
-        let mean: Vec<f64> = sum.iter().map(|s| s / cnt).collect();
-        let std = sq
-            .iter()
-            .zip(&mean)
-            .map(|(q, m)| ((q / cnt - m * m).max(0.0)).sqrt() as f32)
-            .collect();
-        Stats {
-            min,
-            max,
-            mean: mean.into_iter().map(|m| m as f32).collect(),
-            std,
-        }
+        let mut acc = StatsAccumulator::new(field.row_len());
+        acc.add(field);
+        acc.stats()
     }
 
     /// Checks statistics read from elsewhere (a checkpoint's metadata): the
