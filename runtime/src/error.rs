@@ -31,5 +31,18 @@ impl fmt::Display for RuntimeError {
 
 impl std::error::Error for RuntimeError {}
 
+impl RuntimeError {
+    /// The same error with `note` after its message (what was done about it).
+    pub fn noting(self, note: &str) -> Self {
+        match self {
+            RuntimeError::Unsupported(m) => RuntimeError::Unsupported(format!("{m}; {note}")),
+            RuntimeError::InvalidIr(m) => RuntimeError::InvalidIr(format!("{m}; {note}")),
+            RuntimeError::Input(m) => RuntimeError::Input(format!("{m}; {note}")),
+            RuntimeError::Checkpoint(m) => RuntimeError::Checkpoint(format!("{m}; {note}")),
+            RuntimeError::Io(m) => RuntimeError::Io(format!("{m}; {note}")),
+        }
+    }
+}
+
 /// The runtime's result type.
 pub type Result<T> = std::result::Result<T, RuntimeError>;

@@ -1069,13 +1069,31 @@ pub fn run_on_replay(
             .is_some_and(|f| f.load(std::sync::atomic::Ordering::SeqCst))
     };
     let mut interrupted = false;
+    // An evaluation that fails (a simulator that died, a full disk) ends
+    // the run, but not before the steps done are saved to resume from.
+    macro_rules! evaluate {
+        ($ev:expr, $steps:expr) => {
+            match $ev.run(&policy, &ema, $steps, &mut progress) {
+                Ok(done) => done,
+                Err(e) => {
+                    save_now(&policy, &ema, steps_done)?;
+                    save_state(&opts.out, steps_done, &policy, &optim, &ema, &run, Some(&$ev.rec))?;
+                    return Err(e.noting(&format!(
+                        "the evaluation after step {} failed, and the checkpoint and the training \
+                         state after step {steps_done} are written: `--resume` goes on from them",
+                        $steps
+                    )));
+                }
+            }
+        };
+    }
     // a resumed run whose evaluation at its first step was due and not
     // finished (Ctrl-C came during it) evaluates before it goes on
     if let Some(ev) = &mut evaluator
         && first_step > 0
         && first_step % ev.te.every == 0
         && ev.rec.last != first_step
-        && !ev.run(&policy, &ema, first_step, &mut progress)?
+        && !evaluate!(ev, first_step)
     {
         interrupted = true;
     }
@@ -1134,7 +1152,7 @@ pub fn run_on_replay(
         steps_done = step + 1;
         if let Some(ev) = &mut evaluator
             && steps_done % ev.te.every == 0
-            && !ev.run(&policy, &ema, steps_done, &mut progress)?
+            && !evaluate!(ev, steps_done)
         {
             interrupted = true;
             break;
@@ -1151,7 +1169,7 @@ pub fn run_on_replay(
         && !interrupted
         && steps_done > first_step
         && steps_done % ev.te.every != 0
-        && !ev.run(&policy, &ema, steps_done, &mut progress)?
+        && !evaluate!(ev, steps_done)
     {
         interrupted = true;
     }

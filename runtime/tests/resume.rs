@@ -407,6 +407,25 @@ fn evaluations_during_training_keep_the_best_and_resume() {
     run_on_replay(&ir, &data, &resume("ctrl-c", 6), &device, |_| {}).unwrap();
     assert_eq!(read_evals("ctrl-c"), whole);
 
+    // an evaluation that fails (here its best weights cannot be written)
+    // ends the run with the steps done saved; the resume evaluates first
+    let blocked = dir.join("failed/best.safetensors.tmp");
+    std::fs::create_dir_all(&blocked).unwrap();
+    let err = run_on_replay(&ir, &data, &opts("failed", 6, 2), &device, |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("the evaluation after step 2 failed")
+            && err.contains("training state after step 2 are written"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.join("failed/train_state/latest")).unwrap(),
+        "step-00000002"
+    );
+    std::fs::remove_dir(&blocked).unwrap();
+    run_on_replay(&ir, &data, &resume("failed", 6), &device, |_| {}).unwrap();
+    assert_eq!(read_evals("failed"), whole);
     // a resume that evaluates other episodes is refused, naming the run's
     let other = RunOptions {
         eval: Some(TrainEval {
