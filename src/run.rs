@@ -1062,14 +1062,10 @@ fn info_run(args: &InfoArgs) -> Result<String, String> {
         "provenance": made,
     });
     if args.json {
-        return serde_json::to_string_pretty(&json)
-            .map(|t| t + "\n")
-            .map_err(|e| e.to_string());
+        return pretty(&json);
     }
-    let mut out = format!("{}\n", args.checkpoint);
-    let mut row = |key: &str, value: String| {
-        out.push_str(&format!("  {key:<11} {value}\n"));
-    };
+    let mut lines = Rows::new(&args.checkpoint);
+    let mut row = |key: &str, value: String| lines.row(key, value);
     row("spec", format!("`{}` (hash {})", ir.spec, ir.spec_hash));
     let encoders: Vec<String> = ir
         .contexts
@@ -1196,7 +1192,28 @@ fn info_run(args: &InfoArgs) -> Result<String, String> {
             format!("  mean {} std {}", values(&s.mean), values(&s.std)),
         );
     }
-    Ok(out)
+    Ok(lines.0)
+}
+
+/// Pretty JSON and a newline, as `--json` prints it.
+fn pretty(json: &serde_json::Value) -> Result<String, String> {
+    serde_json::to_string_pretty(json)
+        .map(|t| t + "\n")
+        .map_err(|e| e.to_string())
+}
+
+/// A summary as `arpc info` and `arpc data` print it: a title line, then
+/// a `key  value` line each.
+struct Rows(String);
+
+impl Rows {
+    fn new(title: &str) -> Self {
+        Rows(format!("{title}\n"))
+    }
+
+    fn row(&mut self, key: &str, value: String) {
+        self.0.push_str(&format!("  {key:<11} {value}\n"));
+    }
 }
 
 /// A float in at most four decimals, without trailing zeros.
@@ -1323,14 +1340,10 @@ fn data_run(args: &DataArgs) -> Result<String, String> {
         "unreadable": rb.unreadable().iter().map(|(n, why)| serde_json::json!({"field": n, "why": why})).collect::<Vec<_>>(),
     });
     if args.json {
-        return serde_json::to_string_pretty(&json)
-            .map(|t| t + "\n")
-            .map_err(|e| e.to_string());
+        return pretty(&json);
     }
-    let mut out = format!("{}\n", args.store);
-    let mut row = |key: &str, value: String| {
-        out.push_str(&format!("  {key:<11} {value}\n"));
-    };
+    let mut lines = Rows::new(&args.store);
+    let mut row = |key: &str, value: String| lines.row(key, value);
     row(
         "episodes",
         format!(
@@ -1392,7 +1405,7 @@ fn data_run(args: &DataArgs) -> Result<String, String> {
             row(name, format!("unreadable: {why}"));
         }
     }
-    Ok(out)
+    Ok(lines.0)
 }
 
 /// `1234567` as `1,234,567`.

@@ -752,13 +752,16 @@ fn a_token_of_two_segments_is_given_and_scored_across_them() {
         "{many}"
     );
     // scoring reads the twelve values across both segments
+    let log_ps = |a: &serde_json::Value| -> Vec<f64> {
+        a["tokens"]["action"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
     let scored = ask(&mut server, serde_json::json!({"score": own["tokens"]}));
-    let lp: Vec<f64> = scored["tokens"]["action"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
+    let lp = log_ps(&scored);
     assert_eq!(lp.len(), 12, "{scored}");
     let total = scored["log_p"].as_f64().unwrap();
     assert!((lp.iter().sum::<f64>() - total).abs() < 1e-3 * total.abs().max(1.0));
@@ -766,12 +769,7 @@ fn a_token_of_two_segments_is_given_and_scored_across_them() {
     let mut moved = own["tokens"].clone();
     moved["action"][11] = serde_json::json!([400.0, 400.0]);
     let rescored = ask(&mut server, serde_json::json!({"score": moved}));
-    let lp2: Vec<f64> = rescored["tokens"]["action"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
+    let lp2 = log_ps(&rescored);
     assert_eq!(&lp2[..11], &lp[..11], "{rescored}");
     assert_ne!(lp2[11], lp[11]);
 }
