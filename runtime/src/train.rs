@@ -1015,11 +1015,15 @@ pub fn run_on_replay(
                 RuntimeError::Io(format!("cannot remove {}: {e}", states.display()))
             })?;
         }
-        // nor may the replaced run's best weights pass for this run's
-        let best = opts.out.join("best.safetensors");
-        if best.exists() {
-            std::fs::remove_file(&best)
-                .map_err(|e| RuntimeError::Io(format!("cannot remove {}: {e}", best.display())))?;
+        // nor may the replaced run's evaluations and best weights pass for
+        // this run's (`eval.png` is drawn by `arpc train` from them)
+        for name in ["best.safetensors", "evals.jsonl", "eval.png"] {
+            let file = opts.out.join(name);
+            if file.exists() {
+                std::fs::remove_file(&file).map_err(|e| {
+                    RuntimeError::Io(format!("cannot remove {}: {e}", file.display()))
+                })?;
+            }
         }
     }
     let start = std::time::Instant::now();

@@ -445,13 +445,17 @@ fn evaluations_during_training_keep_the_best_and_resume() {
         "{err}"
     );
     assert_eq!(read_evals("whole"), whole);
-    // --overwrite removes the replaced run's best weights
+    // --overwrite removes the replaced run's best weights and evaluations
     let replaced = RunOptions {
         overwrite: true,
         ..opts("whole", 2, 0)
     };
     run_on_replay(&ir, &data, &replaced, &device, |_| {}).unwrap();
     assert!(!dir.join("whole/best.safetensors").exists());
+    assert!(
+        !dir.join("whole/evals.jsonl").exists(),
+        "the replaced run's evaluations"
+    );
     // what no evaluation can run is refused before a folder is made: no
     // step between evaluations, a spec that executes nothing
     let never = RunOptions {
