@@ -135,6 +135,16 @@ pub struct EvalArgs {
     /// Print the JSON summary on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Control steps the policy takes to decide, as on a robot: while it
+    /// computes a re-plan, the robot runs the next D actions of the last
+    /// chunk, and the new chunk is conditioned on them (real-time chunking;
+    /// at most the executed count s and H - s, `d <= s <= H - d`).
+    #[arg(long, default_value_t = 0)]
+    pub delay: usize,
+    /// With `--delay`, splice in each new chunk generated without the
+    /// committed actions (naive asynchronous execution), to compare.
+    #[arg(long, requires = "delay")]
+    pub naive_splice: bool,
     /// Also write `episode-SEED.gif` for each episode drawn in the strip:
     /// the scene after every control step at the control rate (10 Hz), with
     /// the plan being executed drawn on it (Rust simulator).
@@ -575,23 +585,37 @@ pub fn eval(args: &EvalArgs) -> ExitCode {
 }
 
 fn table(s: &EvalSummary) -> String {
-    format!(
-        "{:<10} {:>8} {:>9} {:>18} {:>11} {:>10} {:>8}\n{:<10} {:>8} {:>8.1}% {:>18.3} {:>11.3} {:>10.1} {:>7.1}s\n",
-        "env",
-        "episodes",
-        "success",
-        "mean max coverage",
-        "mean score",
-        "mean steps",
-        "wall",
-        s.env,
-        s.episodes,
-        s.success_rate * 100.0,
-        s.mean_max_coverage,
-        s.mean_max_reward,
-        s.mean_steps,
-        s.wall_s
-    )
+    let delay = match s.conditioned {
+        Some(c) => format!(
+            "delay of {} control step{}, each chunk {}\n",
+            s.delay,
+            if s.delay == 1 { "" } else { "s" },
+            if c {
+                "conditioned on the committed actions"
+            } else {
+                "spliced in without them"
+            }
+        ),
+        None => String::new(),
+    };
+    delay
+        + &format!(
+            "{:<10} {:>8} {:>9} {:>18} {:>11} {:>10} {:>8}\n{:<10} {:>8} {:>8.1}% {:>18.3} {:>11.3} {:>10.1} {:>7.1}s\n",
+            "env",
+            "episodes",
+            "success",
+            "mean max coverage",
+            "mean score",
+            "mean steps",
+            "wall",
+            s.env,
+            s.episodes,
+            s.success_rate * 100.0,
+            s.mean_max_coverage,
+            s.mean_max_reward,
+            s.mean_steps,
+            s.wall_s
+        )
 }
 
 fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
@@ -608,6 +632,17 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
         );
     }
     let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    if args.delay > 0
+        && !args.naive_splice
+        && !rollout::conditioning_reaches(&policy.ir, args.delay).map_err(|e| e.to_string())?
+    {
+        eprintln!(
+            "note: `{}`'s executed actions after the {} committed ones are drawn in their chunk, \
+             which sees earlier chunks only, so conditioning on them changes no executed action \
+             (`--naive-splice` runs the same episodes); smaller action chunks let it",
+            policy.ir.spec, args.delay
+        );
+    }
     let opts = EvalOptions {
         episodes: args.episodes,
         seed: args.seed,
@@ -619,6 +654,8 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
             args.strip_episodes.clone()
         },
         video: args.video,
+        delay: args.delay,
+        condition_on_committed: !args.naive_splice,
         sample_seed: (!args.greedy).then_some(args.sample_seed),
         env: match args.env {
             EnvChoice::Rust => EnvKind::Rust,

@@ -370,6 +370,38 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         delays[..16].iter().all(|&d| d == 10) && delays[16] == 150,
         "{delays:?}"
     );
+    // with inference latency: the table says so, and that in this spec's
+    // one action chunk the committed actions condition nothing else
+    let (code, stdout, err) = arpc(&[
+        "eval",
+        &ckpt,
+        "--episodes",
+        "1",
+        "--max-steps",
+        "16",
+        "--strip",
+        "0",
+        "--delay",
+        "3",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout
+            .contains("delay of 3 control steps, each chunk conditioned on the committed actions"),
+        "{stdout}"
+    );
+    assert!(
+        err.contains("conditioning on them changes no executed action"),
+        "{err}"
+    );
+    let (code, _, err) = arpc(&["eval", &ckpt, "--delay", "8"]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("d <= s <= H - d") && err.contains("at most 7"),
+        "{err}"
+    );
+    let (code, _, err) = arpc(&["eval", &ckpt, "--naive-splice"]);
+    assert_eq!(code, 2, "{err}");
     for (flags, want) in [
         (["--strip", "0"], "`--strip 0` draws none"),
         (["--env", "gym-pusht"], "evaluate with `--env rust`"),

@@ -51,6 +51,19 @@ pub struct EvalOptions {
     /// Keep a frame of the recorded episodes after every control step too
     /// ([`EpisodeResult::video`]), not only at each re-plan.
     pub video: bool,
+    /// Control steps the policy takes to decide, as on a robot: while it
+    /// computes the chunk of a re-plan, the robot runs the next `delay`
+    /// actions of the last chunk (committed), so that each chunk after the
+    /// first starts with those and goes on with its own. 0: the robot waits
+    /// for the policy, as in the reference's evaluation. At most the
+    /// executed count `s` and at most `H - s` (`H` the executed token's
+    /// positions from its first executed one): real-time chunking's
+    /// `d <= s <= H - d`.
+    pub delay: usize,
+    /// With a delay, condition each chunk on the committed actions (given
+    /// as the token's first values, real-time chunking); `false` splices a
+    /// chunk generated without them (naive asynchronous execution).
+    pub condition_on_committed: bool,
     /// Sample with this seed (mixed with the episode's seed and re-plan
     /// index), as the reference does at inference; `None` decodes greedily.
     pub sample_seed: Option<u64>,
@@ -67,6 +80,8 @@ impl Default for EvalOptions {
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             record: Vec::new(),
             video: false,
+            delay: 0,
+            condition_on_committed: true,
             sample_seed: Some(0),
             env: EnvKind::Rust,
         }
@@ -149,6 +164,10 @@ pub struct EvalSummary {
     pub wall_s: f64,
     /// Policy calls per second, over all threads.
     pub replans_per_s: f64,
+    /// [`EvalOptions::delay`].
+    pub delay: usize,
+    /// [`EvalOptions::condition_on_committed`], when there is a delay.
+    pub conditioned: Option<bool>,
 }
 
 impl EvalSummary {
@@ -168,6 +187,8 @@ impl EvalSummary {
             },
             wall_s,
             replans_per_s: replans as f64 / wall_s.max(1e-9),
+            delay: opts.delay,
+            conditioned: (opts.delay > 0).then_some(opts.condition_on_committed),
         }
     }
 }
@@ -430,6 +451,99 @@ struct Decision {
     actions: Vec<[f64; 2]>,
     /// Every other generated 2-d value (the plan), in arena pixels.
     plan: Vec<[f64; 2]>,
+    /// Every value of the executed token, in time order (the committed
+    /// actions of the next re-plan are taken from them).
+    executed_token: Vec<Vec<f32>>,
+}
+
+/// Where a spec's executed positions lie, for delayed execution: the token
+/// that holds them, the index of the first in its (one, forward) segment,
+/// how many are executed and how many positions the segment has.
+#[derive(Clone, Debug)]
+struct Executed {
+    token: String,
+    first: usize,
+    count: usize,
+    positions: usize,
+    /// The chunk of each of the segment's positions.
+    chunks: Vec<u32>,
+}
+
+impl Executed {
+    fn of(ir: &arpc_compiler::ir::Ir) -> Result<Self> {
+        let program = ir
+            .programs
+            .first()
+            .ok_or_else(|| RuntimeError::InvalidIr("the IR has no program".into()))?;
+        let executed: Vec<_> = program.positions.iter().filter(|p| p.executed).collect();
+        let first = executed.first().ok_or_else(|| {
+            RuntimeError::Unsupported(
+                "the spec executes no 2-d positions (mark the Push-T actions `execute`)".into(),
+            )
+        })?;
+        let segment: Vec<_> = program
+            .positions
+            .iter()
+            .filter(|p| p.segment == first.segment)
+            .collect();
+        let one_token = program
+            .positions
+            .iter()
+            .filter(|p| p.generated && p.name == first.name)
+            .all(|p| p.segment == first.segment);
+        let dim = ir
+            .tokens
+            .iter()
+            .find(|t| t.name == first.name)
+            .map_or(0, |t| t.dim);
+        if executed.iter().any(|p| p.segment != first.segment)
+            || !one_token
+            || dim < 2
+            || Sampler::reversed(ir, 0, first.segment)?
+        {
+            return Err(RuntimeError::Unsupported(format!(
+                "a delay needs the executed positions in one forward segment of a 2-d token \
+                 generated there only; `{}` is not",
+                first.name
+            )));
+        }
+        Ok(Self {
+            token: first.name.clone(),
+            first: segment.iter().position(|p| p.executed).unwrap_or(0),
+            count: executed.len(),
+            positions: segment.len(),
+            chunks: segment.iter().map(|p| p.chunk).collect(),
+        })
+    }
+
+    /// Whether conditioning on `delay` committed actions can change an
+    /// executed action after them: only one in a later chunk than every
+    /// given position (a chunk's positions are drawn together, each seeing
+    /// only earlier chunks).
+    fn conditioning_reaches(&self, delay: usize) -> bool {
+        let given = self.first + delay;
+        let last_given = self.chunks.iter().take(given).max().copied();
+        self.chunks
+            .iter()
+            .skip(given)
+            .take(self.first + self.count - given.min(self.first + self.count))
+            .any(|&c| last_given.is_none_or(|g| c > g))
+    }
+
+    /// Refuses a delay past real-time chunking's `d <= s <= H - d`.
+    fn check(&self, delay: usize) -> Result<()> {
+        let ahead = self.positions - self.first;
+        if delay > self.count || self.count + delay > ahead {
+            return Err(RuntimeError::Input(format!(
+                "a delay of {delay} steps needs d <= s <= H - d: the spec executes s = {} of \
+                 `{}`'s H = {ahead} positions from its first executed one, so the delay is at most {}",
+                self.count,
+                self.token,
+                self.count.min(ahead - self.count)
+            )));
+        }
+        Ok(())
+    }
 }
 
 /// The policy half of the loop, shared by every episode of a thread: the
@@ -440,6 +554,8 @@ struct Controller<'a> {
     lookback: usize,
     /// The spec reads `img`: render every step.
     wants_images: bool,
+    /// Where the executed positions lie, for a delayed evaluation.
+    executed: Option<Executed>,
 }
 
 impl<'a> Controller<'a> {
@@ -449,15 +565,27 @@ impl<'a> Controller<'a> {
             lookback: live.lookback(),
             wants_images: live.needed_fields().iter().any(|n| n == "img"),
             live,
+            executed: None,
         })
     }
 
-    /// The executed positions and the plan, as points of the arena.
-    fn decide(&self, history: &History, gen_seed: Option<u64>) -> Result<Decision> {
-        let decided = self.live.decide(history.fields(), gen_seed)?;
+    /// The executed positions and the plan, as points of the arena, with
+    /// some tokens' values given (the committed actions of a delayed
+    /// re-plan).
+    fn decide_given(
+        &self,
+        history: &History,
+        gen_seed: Option<u64>,
+        given: &BTreeMap<String, Vec<Vec<f32>>>,
+    ) -> Result<Decision> {
+        let decided = self.live.decide_given(history.fields(), gen_seed, given)?;
         let mut actions = Vec::new();
         let mut plan = Vec::new();
+        let mut executed_token = Vec::new();
         for s in &decided.segments {
+            if s.executed.iter().any(|&e| e) {
+                executed_token.clone_from(&s.values);
+            }
             for (v, &executed) in s.values.iter().zip(&s.executed) {
                 if v.len() < 2 {
                     continue;
@@ -475,7 +603,11 @@ impl<'a> Controller<'a> {
                 "the spec executes no 2-d positions (mark the Push-T actions `execute`)".into(),
             ));
         }
-        Ok(Decision { actions, plan })
+        Ok(Decision {
+            actions,
+            plan,
+            executed_token,
+        })
     }
 }
 
@@ -492,6 +624,15 @@ fn frame(sim: &PushT, decision: &Decision, step: usize) -> Frame {
         coverage: sim.coverage(),
         image: img.resize_linear(192, 192),
     }
+}
+
+/// With a delay, what the last chunk commits the next re-plan to.
+struct Committed {
+    /// The executed token's first values the next chunk is given (those
+    /// already run included).
+    given: Vec<Vec<f32>>,
+    /// The actions the robot runs while the policy computes.
+    actions: Vec<[f64; 2]>,
 }
 
 fn run_episode(
@@ -525,12 +666,45 @@ fn run_episode(
         frames: Vec::new(),
         video: Vec::new(),
     };
+    let mut committed: Option<Committed> = None;
     while result.steps < opts.max_steps && !result.success {
         let gen_seed = opts
             .sample_seed
             .map(|s| s ^ seed.wrapping_mul(0x9E37_79B9) ^ result.replans as u64);
-        let decision = ctl.decide(&history, gen_seed)?;
+        let mut given = BTreeMap::new();
+        if let (Some(c), Some(ex)) = (&committed, &ctl.executed)
+            && opts.condition_on_committed
+        {
+            given.insert(ex.token.clone(), c.given.clone());
+        }
+        let decision = ctl.decide_given(&history, gen_seed, &given)?;
         result.replans += 1;
+        // the committed actions first (run during the policy's call), then
+        // the chunk's own from where they end
+        let actions: Vec<[f64; 2]> = match committed.take() {
+            Some(c) => c
+                .actions
+                .iter()
+                .chain(decision.actions.iter().skip(c.actions.len()))
+                .copied()
+                .collect(),
+            None => decision.actions.clone(),
+        };
+        if let Some(ex) = &ctl.executed {
+            // the next re-plan comes `count` steps on: its first positions
+            // are this chunk's from there, the committed ones among them
+            let (d, v) = (opts.delay, &decision.executed_token);
+            let (at, run) = (ex.count, ex.count + ex.first);
+            let values = v.get(at..run + d).map(<[Vec<f32>]>::to_vec);
+            let first = v.get(run..run + d).map(|r| {
+                r.iter()
+                    .filter_map(|x| Some([f64::from(*x.first()?), f64::from(*x.get(1)?)]))
+                    .collect::<Vec<_>>()
+            });
+            committed = values
+                .zip(first)
+                .map(|(given, actions)| Committed { given, actions });
+        }
         if record && let Some(sim) = env.sim() {
             let f = frame(sim, &decision, result.steps);
             if opts.video && result.steps == 0 {
@@ -538,7 +712,7 @@ fn run_episode(
             }
             result.frames.push(f);
         }
-        for &a in &decision.actions {
+        for &a in &actions {
             let o = env.step(a)?;
             if record
                 && opts.video
@@ -586,6 +760,19 @@ pub fn check_simulated(ir: &arpc_compiler::ir::Ir) -> Result<()> {
     Ok(())
 }
 
+/// Whether, with `delay` control steps of latency
+/// ([`EvalOptions::delay`]), conditioning each chunk on the committed
+/// actions can change an executed action after them. It cannot when they
+/// and the rest of the executed actions are one chunk, as in the shipped
+/// Push-T specs (`action x16 chunk 16`): a chunk's positions are drawn
+/// together, each seeing earlier chunks only, so the given values replace
+/// their own draws and nothing else.
+pub fn conditioning_reaches(ir: &arpc_compiler::ir::Ir, delay: usize) -> Result<bool> {
+    let ex = Executed::of(ir)?;
+    ex.check(delay)?;
+    Ok(ex.conditioning_reaches(delay))
+}
+
 /// Runs `opts.episodes` seeded episodes with `policy` in the loop, on
 /// `opts.threads` threads, calling `progress(done, total)` as episodes end.
 /// Results come back in seed order.
@@ -613,7 +800,12 @@ pub fn evaluate_until(
 ) -> Result<Option<Vec<EpisodeResult>>> {
     opts.check()?;
     check_simulated(&policy.ir)?;
-    let ctl = Controller::new(policy, stats, device.clone())?;
+    let mut ctl = Controller::new(policy, stats, device.clone())?;
+    if opts.delay > 0 {
+        let ex = Executed::of(&policy.ir)?;
+        ex.check(opts.delay)?;
+        ctl.executed = Some(ex);
+    }
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Result<EpisodeResult>>>> =

@@ -116,6 +116,8 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         threads: 1,
         record: vec![0, 1],
         video: true,
+        delay: 0,
+        condition_on_committed: true,
         sample_seed: Some(5),
         env: EnvKind::Rust,
     };
@@ -367,6 +369,8 @@ fn the_server_answers_as_the_evaluation_decides() {
         threads: 1,
         record: vec![],
         video: false,
+        delay: 0,
+        condition_on_committed: true,
         sample_seed: None,
         env: EnvKind::Rust,
     };
@@ -772,4 +776,80 @@ fn a_token_of_two_segments_is_given_and_scored_across_them() {
     let lp2 = log_ps(&rescored);
     assert_eq!(&lp2[..11], &lp[..11], "{rescored}");
     assert_ne!(lp2[11], lp[11]);
+}
+
+/// `EvalOptions::delay`: while the policy computes a re-plan the robot runs
+/// the next actions of the last chunk, then the new chunk's own. With the
+/// actions in chunks of 4, conditioning on the committed ones changes the
+/// later chunks' actions; in the shipped 16-action chunk it changes none.
+#[test]
+fn a_delayed_policy_runs_the_committed_actions_first() {
+    use arpc_runtime::rollout::conditioning_reaches;
+    let dir = std::env::temp_dir().join(format!("arpc-delay-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("common")).unwrap();
+    for f in std::fs::read_dir(specs_dir().join("common")).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, dir.join("common").join(f.file_name().unwrap())).unwrap();
+    }
+    let text = std::fs::read_to_string(specs_dir().join("pusht_state.arpseq")).unwrap();
+    assert!(text.contains("action x16 chunk 16 execute 1..9"));
+    let path = dir.join("pusht_state_chunk4.arpseq");
+    std::fs::write(
+        &path,
+        text.replace("action x16 chunk 16", "action x16 chunk 4"),
+    )
+    .unwrap();
+    let chunked = shrink(&arpc_compiler::compile_file(&path).unwrap(), 16);
+    let _ = std::fs::remove_dir_all(&dir);
+    let (whole, sampler) = setup();
+    let device = Device::flex();
+    let chunked = Policy::new(&chunked, &InitOptions::PROBE, &device).unwrap();
+    let whole = Policy::new(&whole.ir, &InitOptions::PROBE, &device).unwrap();
+    let run = |p: &Policy, delay: usize, conditioned: bool| {
+        let opts = EvalOptions {
+            episodes: 1,
+            max_steps: 24,
+            threads: 1,
+            sample_seed: None,
+            delay,
+            condition_on_committed: conditioned,
+            ..EvalOptions::default()
+        };
+        let r = evaluate(p, &sampler.stats, &opts, &device, &|_, _| {}).unwrap();
+        r[0].trajectory.clone()
+    };
+    let (waits, given, naive) = (
+        run(&chunked, 0, true),
+        run(&chunked, 3, true),
+        run(&chunked, 3, false),
+    );
+    assert_eq!(waits.len(), 25);
+    // the first chunk is decided with nothing committed: the same 8 steps
+    assert_eq!(waits[..=8], given[..=8]);
+    assert_eq!(given[..=8], naive[..=8]);
+    // then the three committed actions of the first chunk, in both delayed
+    // runs, where the waiting robot runs the second chunk's own
+    assert_eq!(given[..=11], naive[..=11]);
+    assert_ne!(waits[9], given[9]);
+    // then the second chunk's own, which only the conditioned run decided
+    // seeing the committed actions
+    assert_ne!(given[12..], naive[12..]);
+    assert!(conditioning_reaches(&chunked.ir, 3).unwrap());
+    // in one 16-action chunk the committed actions change nothing else
+    assert!(!conditioning_reaches(&whole.ir, 3).unwrap());
+    assert_eq!(run(&whole, 3, true), run(&whole, 3, false));
+    // d <= s <= H - d: 8 executed of 15 ahead leaves at most 7
+    let too_long = EvalOptions {
+        episodes: 1,
+        delay: 8,
+        ..EvalOptions::default()
+    };
+    let err = evaluate(&chunked, &sampler.stats, &too_long, &device, &|_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("needs d <= s <= H - d") && err.contains("the delay is at most 7"),
+        "{err}"
+    );
 }
