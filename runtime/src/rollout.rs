@@ -8,6 +8,10 @@
 //! are decoded back to pixels of the 512 x 512 arena and stepped through the
 //! environment one by one (receding horizon), then it re-plans. An episode
 //! ends at success (coverage > 0.95) or after `max_steps` control steps.
+//! With a delay ([`EvalOptions::delay`]), as on a robot whose policy takes
+//! control steps to answer, each re-plan's first actions are those the last
+//! chunk committed to, run while the policy computes, and the new chunk is
+//! given them (real-time chunking) or spliced in without them.
 //!
 //! The environment is the Rust simulator ([`arpc_sim::PushT`], bit-exact
 //! against gym-pusht) or gym-pusht itself through a Python subprocess
