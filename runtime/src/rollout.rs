@@ -764,6 +764,17 @@ pub fn check_simulated(ir: &arpc_compiler::ir::Ir) -> Result<()> {
     Ok(())
 }
 
+/// The longest delay ([`EvalOptions::delay`]) real-time chunking's
+/// `d <= s <= H - d` allows the spec: how many actions of a chunk a robot
+/// may commit to while the next is computed. `None` for a spec whose
+/// executed positions a delay cannot split (none, several segments, a
+/// reversed or 1-d token).
+pub fn max_delay(ir: &arpc_compiler::ir::Ir) -> Option<usize> {
+    let ex = Executed::of(ir).ok()?;
+    let ahead = ex.positions - ex.first;
+    Some(ex.count.min(ahead.saturating_sub(ex.count)))
+}
+
 /// Whether, with `delay` control steps of latency
 /// ([`EvalOptions::delay`]), conditioning each chunk on the committed
 /// actions can change an executed action after them. It cannot when they

@@ -472,6 +472,10 @@ impl<'a> Server<'a> {
             "spec_hash": ir.spec_hash,
             "fields": fields,
             "tokens": tokens,
+            // the most control steps of latency the chunks allow: actions of
+            // the last chunk a robot runs while the next is computed (real-time
+            // chunking's d <= s <= H - d)
+            "max_delay": crate::rollout::max_delay(ir),
             "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"given\": {TOKEN: [value, ...]}, \"seed\": N or \"greedy\": true}; or {\"id\": any, \"fields\": {..}, \"score\": {TOKEN: [value, ...]}} for the log-likelihood of those values",
         })
     }

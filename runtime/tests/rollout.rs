@@ -381,6 +381,8 @@ fn the_server_answers_as_the_evaluation_decides() {
     assert_eq!(hello["fields"]["state"]["shape"], serde_json::json!([5]));
     assert_eq!(hello["fields"]["action"]["steps"], 2);
     assert_eq!(hello["tokens"]["action"]["executed"], 8);
+    // 8 executed of the 15 actions ahead: at most 7 steps of latency
+    assert_eq!(hello["max_delay"], 7);
     let mut sim = arpc_sim::PushT::reset(100_000).unwrap();
     let mut states = vec![sim.observation()];
     let mut actions: Vec<[f64; 2]> = Vec::new();
