@@ -135,6 +135,35 @@ fn file_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| cannot(&e))
 }
 
+/// The first bytes of a safetensors file: its header length and its header
+/// (what [`header`] reads), without reading the tensors after them. A
+/// length past the file is read as far as the file goes, so [`header`]
+/// names the header truncated.
+fn header_bytes(path: &Path) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let cannot = |e: &dyn std::fmt::Display| {
+        RuntimeError::Io(format!("cannot read {}: {e}", path.display()))
+    };
+    let meta = std::fs::metadata(path).map_err(|e| cannot(&e))?;
+    if !meta.is_file() {
+        return Err(cannot(&"not a regular file"));
+    }
+    let mut file = std::fs::File::open(path).map_err(|e| cannot(&e))?;
+    let mut bytes = Vec::new();
+    (&mut file)
+        .take(8)
+        .read_to_end(&mut bytes)
+        .map_err(|e| cannot(&e))?;
+    if let Ok(len) = <[u8; 8]>::try_from(bytes.as_slice()) {
+        // never more than the file holds, whatever a corrupt length says
+        let n = u64::from_le_bytes(len).min(meta.len());
+        file.take(n)
+            .read_to_end(&mut bytes)
+            .map_err(|e| cannot(&e))?;
+    }
+    Ok(bytes)
+}
+
 /// Reads a safetensors file.
 pub fn read_safetensors(path: &Path) -> Result<SafetensorsFile> {
     let bytes = file_bytes(path)?;
@@ -362,7 +391,7 @@ impl CheckpointInfo {
 
 /// Reads a checkpoint's metadata (no weights).
 pub fn info(path: &Path) -> Result<CheckpointInfo> {
-    let bytes = file_bytes(path)?;
+    let bytes = header_bytes(path)?;
     let (h, _) = header(&bytes, path)?;
     let meta = h
         .get("__metadata__")
