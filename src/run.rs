@@ -530,6 +530,23 @@ fn load(
     ),
     String,
 > {
+    let (policy, stats, _, device) = load_described(checkpoint, backend)?;
+    Ok((policy, stats, device))
+}
+
+/// [`load`], with what the checkpoint says about itself (its provenance).
+fn load_described(
+    checkpoint: &str,
+    backend: &str,
+) -> Result<
+    (
+        arpc_runtime::Policy,
+        BTreeMap<String, Stats>,
+        arpc_runtime::checkpoint::CheckpointInfo,
+        arpc_runtime::burn::prelude::Device,
+    ),
+    String,
+> {
     let device = arpc_runtime::device::by_name(backend).map_err(|e| e.to_string())?;
     let (policy, info) =
         arpc_runtime::checkpoint::load_self_described(Path::new(checkpoint), &device).map_err(
@@ -544,7 +561,7 @@ fn load(
             },
         )?;
     let stats = info.stats().map_err(|e| format!("{checkpoint}: {e}"))?;
-    Ok((policy, stats, device))
+    Ok((policy, stats, info, device))
 }
 
 /// Creates an output folder (before the work whose results go there), or
@@ -1074,10 +1091,9 @@ pub fn info(args: &InfoArgs) -> ExitCode {
 /// (as `arpc serve`'s hello line), its normalisation statistics and how it
 /// was trained. The weights are loaded, so a damaged file is named here.
 fn info_run(args: &InfoArgs) -> Result<String, String> {
-    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
-    let made = arpc_runtime::checkpoint::info(Path::new(&args.checkpoint))
-        .map_err(|e| e.to_string())?
-        .provenance;
+    // the file read once: its weights and what it says of itself
+    let (policy, stats, info, device) = load_described(&args.checkpoint, &args.backend)?;
+    let made = info.provenance;
     let hello = arpc_runtime::serve::Server::new(&policy, &stats, device, 0)
         .map_err(|e| format!("{}: {e}", args.checkpoint))?
         .hello();

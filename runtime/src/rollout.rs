@@ -39,6 +39,16 @@ pub enum EnvKind {
     Gym { python: String },
 }
 
+impl EnvKind {
+    /// The simulator's name, as summaries record it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            EnvKind::Rust => "rust",
+            EnvKind::Gym { .. } => "gym-pusht",
+        }
+    }
+}
+
 /// Settings of an evaluation.
 #[derive(Clone, Debug)]
 pub struct EvalOptions {
@@ -185,10 +195,7 @@ impl EvalSummary {
             mean_max_reward: results.iter().map(|r| r.max_reward).sum::<f64>() / n,
             mean_steps: results.iter().map(|r| r.steps as f64).sum::<f64>() / n,
             seed: opts.seed,
-            env: match &opts.env {
-                EnvKind::Rust => "rust".into(),
-                EnvKind::Gym { .. } => "gym-pusht".into(),
-            },
+            env: opts.env.name().into(),
             wall_s,
             replans_per_s: replans as f64 / wall_s.max(1e-9),
             delay: opts.delay,
@@ -527,23 +534,29 @@ impl Executed {
     fn conditioning_reaches(&self, delay: usize) -> bool {
         let given = self.first + delay;
         let last_given = self.chunks.iter().take(given).max().copied();
-        self.chunks
-            .iter()
-            .skip(given)
-            .take(self.first + self.count - given.min(self.first + self.count))
-            .any(|&c| last_given.is_none_or(|g| c > g))
+        let after = self
+            .chunks
+            .get(given..self.first + self.count)
+            .unwrap_or(&[]);
+        after.iter().any(|&c| last_given.is_none_or(|g| c > g))
     }
 
-    /// Refuses a delay past real-time chunking's `d <= s <= H - d`.
-    fn check(&self, delay: usize) -> Result<()> {
+    /// The longest delay real-time chunking's `d <= s <= H - d` allows.
+    fn max_delay(&self) -> usize {
         let ahead = self.positions - self.first;
-        if delay > self.count || self.count + delay > ahead {
+        self.count.min(ahead.saturating_sub(self.count))
+    }
+
+    /// Refuses a delay past [`Executed::max_delay`].
+    fn check(&self, delay: usize) -> Result<()> {
+        if delay > self.max_delay() {
             return Err(RuntimeError::Input(format!(
                 "a delay of {delay} steps needs d <= s <= H - d: the spec executes s = {} of \
-                 `{}`'s H = {ahead} positions from its first executed one, so the delay is at most {}",
+                 `{}`'s H = {} positions from its first executed one, so the delay is at most {}",
                 self.count,
                 self.token,
-                self.count.min(ahead - self.count)
+                self.positions - self.first,
+                self.max_delay()
             )));
         }
         Ok(())
@@ -699,15 +712,15 @@ fn run_episode(
             // are this chunk's from there, the committed ones among them
             let (d, v) = (opts.delay, &decision.executed_token);
             let (at, run) = (ex.count, ex.count + ex.first);
-            let values = v.get(at..run + d).map(<[Vec<f32>]>::to_vec);
-            let first = v.get(run..run + d).map(|r| {
-                r.iter()
+            committed = v.get(at..run + d).map(|given| Committed {
+                // those the robot runs: the given values from the first executed position
+                actions: given
+                    .iter()
+                    .skip(ex.first)
                     .filter_map(|x| Some([f64::from(*x.first()?), f64::from(*x.get(1)?)]))
-                    .collect::<Vec<_>>()
+                    .collect(),
+                given: given.to_vec(),
             });
-            committed = values
-                .zip(first)
-                .map(|(given, actions)| Committed { given, actions });
         }
         if record && let Some(sim) = env.sim() {
             let f = frame(sim, &decision, result.steps);
@@ -770,9 +783,7 @@ pub fn check_simulated(ir: &arpc_compiler::ir::Ir) -> Result<()> {
 /// executed positions a delay cannot split (none, several segments, a
 /// reversed or 1-d token).
 pub fn max_delay(ir: &arpc_compiler::ir::Ir) -> Option<usize> {
-    let ex = Executed::of(ir).ok()?;
-    let ahead = ex.positions - ex.first;
-    Some(ex.count.min(ahead.saturating_sub(ex.count)))
+    Executed::of(ir).ok().map(|ex| ex.max_delay())
 }
 
 /// Whether, with `delay` control steps of latency

@@ -377,13 +377,25 @@ impl EvalRecord {
             seed: o.seed,
             max_steps: o.max_steps,
             sample_seed: o.sample_seed,
-            env: match &o.env {
-                crate::rollout::EnvKind::Rust => "rust".into(),
-                crate::rollout::EnvKind::Gym { .. } => "gym-pusht".into(),
-            },
+            env: o.env.name().into(),
             last: 0,
             best: None,
         }
+    }
+
+    /// Whether both evaluate the same episodes the same way (the best of
+    /// one compares with the other's).
+    fn same_episodes(&self, other: &Self) -> bool {
+        let key = |r: &Self| {
+            (
+                r.episodes,
+                r.seed,
+                r.max_steps,
+                r.sample_seed,
+                r.env.clone(),
+            )
+        };
+        key(self) == key(other)
     }
 
     /// The episodes, in words, for messages.
@@ -972,7 +984,7 @@ pub fn run_on_replay(
         first_step = state.step_done;
         if let (Some(te), Some(was)) = (&opts.eval, &state.eval) {
             let now = EvalRecord::new(&te.options);
-            if now.episodes_text() != was.episodes_text() {
+            if !now.same_episodes(was) {
                 return Err(RuntimeError::Input(format!(
                     "the run in {} was evaluated on {}; this resume asks for {}: resume with the \
                      run's (`--eval-episodes {} --eval-seed {}`, or leave them out), so that its \
