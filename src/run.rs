@@ -145,6 +145,14 @@ pub struct EvalArgs {
     /// committed actions (naive asynchronous execution), to compare.
     #[arg(long, requires = "delay")]
     pub naive_splice: bool,
+    /// ACT's temporal ensembling: re-plan at every control step and run,
+    /// for each step, the mean of every chunk's prediction for it, weighted
+    /// exp(-M i) from the oldest prediction (i = 0) to the newest. ACT's M
+    /// is 0.01 (the value without a number); a larger M leans on older
+    /// predictions, a negative one on newer.
+    #[arg(long, value_name = "M", num_args = 0..=1, default_missing_value = "0.01",
+          allow_negative_numbers = true, conflicts_with = "delay")]
+    pub temporal_ensemble: Option<f64>,
     /// Also write `episode-SEED.gif` for each episode drawn in the strip:
     /// the scene after every control step at the control rate (10 Hz), with
     /// the plan being executed drawn on it (Rust simulator).
@@ -615,7 +623,20 @@ fn table(s: &EvalSummary) -> String {
         ),
         None => String::new(),
     };
+    let ensemble = match s.temporal_ensemble {
+        Some(m) => format!(
+            "temporal ensembling (ACT): a re-plan every control step, each step's action the mean of \
+             every chunk's prediction for it, weighted {} from the oldest (i = 0)\n",
+            if m < 0.0 {
+                format!("exp({} i)", -m)
+            } else {
+                format!("exp(-{m} i)")
+            }
+        ),
+        None => String::new(),
+    };
     delay
+        + &ensemble
         + &format!(
             "{:<10} {:>8} {:>9} {:>18} {:>11} {:>10} {:>8}\n{:<10} {:>8} {:>8.1}% {:>18.3} {:>11.3} {:>10.1} {:>7.1}s\n",
             "env",
@@ -673,6 +694,7 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
         video: args.video,
         delay: args.delay,
         condition_on_committed: !args.naive_splice,
+        temporal_ensemble: args.temporal_ensemble,
         sample_seed: (!args.greedy).then_some(args.sample_seed),
         env: match args.env {
             EnvChoice::Rust => EnvKind::Rust,

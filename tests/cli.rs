@@ -402,6 +402,44 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     );
     let (code, _, err) = arpc(&["eval", &ckpt, "--naive-splice"]);
     assert_eq!(code, 2, "{err}");
+    // ACT's temporal ensembling: ACT's coefficient without a number, a
+    // re-plan every step (16 here); not with a delay
+    let (code, stdout, err) = arpc(&[
+        "eval",
+        &ckpt,
+        "--episodes",
+        "1",
+        "--max-steps",
+        "16",
+        "--strip",
+        "0",
+        "--temporal-ensemble",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("temporal ensembling (ACT)") && stdout.contains("exp(-0.01 i)"),
+        "{stdout}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(json["summary"]["temporal_ensemble"], 0.01);
+    assert_eq!(json["episodes"][0]["replans"], 16);
+    let (code, stdout, err) = arpc(&[
+        "eval",
+        &ckpt,
+        "--episodes",
+        "1",
+        "--max-steps",
+        "4",
+        "--strip",
+        "0",
+        "--temporal-ensemble",
+        "-0.5",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("weighted exp(0.5 i)"), "{stdout}");
+    let (code, _, err) = arpc(&["eval", &ckpt, "--temporal-ensemble", "--delay", "3"]);
+    assert_eq!(code, 2, "{err}");
     for (flags, want) in [
         (["--strip", "0"], "`--strip 0` draws none"),
         (["--env", "gym-pusht"], "evaluate with `--env rust`"),

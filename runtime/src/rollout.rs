@@ -11,7 +11,10 @@
 //! With a delay ([`EvalOptions::delay`]), as on a robot whose policy takes
 //! control steps to answer, each re-plan's first actions are those the last
 //! chunk committed to, run while the policy computes, and the new chunk is
-//! given them (real-time chunking) or spliced in without them.
+//! given them (real-time chunking) or spliced in without them. With ACT's
+//! temporal ensembling ([`EvalOptions::temporal_ensemble`]) it re-plans at
+//! every step instead, and each step runs the weighted mean of every
+//! chunk's prediction for it.
 //!
 //! The environment is the Rust simulator ([`arpc_sim::PushT`], bit-exact
 //! against gym-pusht) or gym-pusht itself through a Python subprocess
@@ -78,6 +81,14 @@ pub struct EvalOptions {
     /// as the token's first values, real-time chunking); `false` splices a
     /// chunk generated without them (naive asynchronous execution).
     pub condition_on_committed: bool,
+    /// ACT's temporal ensembling with this coefficient `m`: re-plan at
+    /// every control step and run, for each step, the weighted mean of every
+    /// chunk's prediction for it, with weights `exp(-m i)` over those
+    /// predictions from the oldest (`i = 0`) to the newest
+    /// ([`temporal_ensemble`]). ACT's `m` is 0.01; a larger one leans on
+    /// the older predictions, a negative one on the newer. `None`: execute
+    /// the spec's `execute` positions of each chunk (receding horizon).
+    pub temporal_ensemble: Option<f64>,
     /// Sample with this seed (mixed with the episode's seed and re-plan
     /// index), as the reference does at inference; `None` decodes greedily.
     pub sample_seed: Option<u64>,
@@ -96,6 +107,7 @@ impl Default for EvalOptions {
             video: false,
             delay: 0,
             condition_on_committed: true,
+            temporal_ensemble: None,
             sample_seed: Some(0),
             env: EnvKind::Rust,
         }
@@ -117,6 +129,20 @@ impl EvalOptions {
                 "the seeds {} + 0..{} pass the largest seed",
                 self.seed, self.episodes
             )));
+        }
+        if let Some(m) = self.temporal_ensemble {
+            if !m.is_finite() {
+                return Err(RuntimeError::Input(format!(
+                    "temporal ensembling's coefficient must be a finite number, not {m}"
+                )));
+            }
+            if self.delay > 0 {
+                return Err(RuntimeError::Input(
+                    "temporal ensembling re-plans at every step and waits for the policy; \
+                     it cannot run with a delay"
+                        .into(),
+                ));
+            }
         }
         if let Some(k) = self.record.iter().find(|&&k| k >= self.episodes) {
             return Err(RuntimeError::Input(format!(
@@ -182,6 +208,8 @@ pub struct EvalSummary {
     pub delay: usize,
     /// [`EvalOptions::condition_on_committed`], when there is a delay.
     pub conditioned: Option<bool>,
+    /// [`EvalOptions::temporal_ensemble`].
+    pub temporal_ensemble: Option<f64>,
 }
 
 impl EvalSummary {
@@ -200,6 +228,7 @@ impl EvalSummary {
             replans_per_s: replans as f64 / wall_s.max(1e-9),
             delay: opts.delay,
             conditioned: (opts.delay > 0).then_some(opts.condition_on_committed),
+            temporal_ensemble: opts.temporal_ensemble,
         }
     }
 }
@@ -513,8 +542,8 @@ impl Executed {
             || Sampler::reversed(ir, 0, first.segment)?
         {
             return Err(RuntimeError::Unsupported(format!(
-                "a delay needs the executed positions in one forward segment of a 2-d token \
-                 generated there only; `{}` is not",
+                "a delay or temporal ensembling needs the executed positions in one forward \
+                 segment of a 2-d token generated there only; `{}` is not",
                 first.name
             )));
         }
@@ -684,6 +713,9 @@ fn run_episode(
         video: Vec::new(),
     };
     let mut committed: Option<Committed> = None;
+    // with temporal ensembling, each chunk's predictions from the step it
+    // was decided at (its first executed position's), oldest first
+    let mut ensemble: std::collections::VecDeque<(usize, Vec<[f64; 2]>)> = Default::default();
     while result.steps < opts.max_steps && !result.success {
         let gen_seed = opts
             .sample_seed
@@ -698,27 +730,38 @@ fn run_episode(
         result.replans += 1;
         // the committed actions first (run during the policy's call), then
         // the chunk's own from where they end
-        let actions: Vec<[f64; 2]> = match committed.take() {
-            Some(c) => c
+        let actions: Vec<[f64; 2]> = match (committed.take(), opts.temporal_ensemble) {
+            (_, Some(m)) => {
+                let (now, first) = (result.steps, ctl.executed.as_ref().map_or(0, |e| e.first));
+                let ahead = decision.executed_token.iter().skip(first);
+                ensemble.push_back((now, ahead.filter_map(|v| xy(v)).collect()));
+                ensemble.retain(|(from, p)| from + p.len() > now);
+                let predictions: Vec<[f64; 2]> = ensemble
+                    .iter()
+                    .filter_map(|(from, p)| p.get(now - from).copied())
+                    .collect();
+                vec![temporal_ensemble(&predictions, m).ok_or_else(|| {
+                    RuntimeError::Unsupported("the chunk predicts no action for its step".into())
+                })?]
+            }
+            (Some(c), None) => c
                 .actions
                 .iter()
                 .chain(decision.actions.iter().skip(c.actions.len()))
                 .copied()
                 .collect(),
-            None => decision.actions.clone(),
+            (None, None) => decision.actions.clone(),
         };
-        if let Some(ex) = &ctl.executed {
+        if let Some(ex) = &ctl.executed
+            && opts.delay > 0
+        {
             // the next re-plan comes `count` steps on: its first positions
             // are this chunk's from there, the committed ones among them
             let (d, v) = (opts.delay, &decision.executed_token);
             let (at, run) = (ex.count, ex.count + ex.first);
             committed = v.get(at..run + d).map(|given| Committed {
                 // those the robot runs: the given values from the first executed position
-                actions: given
-                    .iter()
-                    .skip(ex.first)
-                    .filter_map(|x| Some([f64::from(*x.first()?), f64::from(*x.get(1)?)]))
-                    .collect(),
+                actions: given.iter().skip(ex.first).filter_map(|v| xy(v)).collect(),
                 given: given.to_vec(),
             });
         }
@@ -757,6 +800,34 @@ fn run_episode(
     }
     result.trajectory = history.states;
     Ok(result)
+}
+
+/// A 2-d token's value as a point (its first two values).
+fn xy(v: &[f32]) -> Option<[f64; 2]> {
+    Some([f64::from(*v.first()?), f64::from(*v.get(1)?)])
+}
+
+/// ACT's temporal ensembling of the predictions for one control step, from
+/// the chunk decided longest ago (first) to the newest: their mean with
+/// weights `exp(-m i)`, `i = 0` for the oldest, as ACT's `temporal_agg`
+/// (`k = 0.01`) and LeRobot's `temporal_ensemble_coeff` weigh them. A
+/// positive `m` leans on the older predictions; a negative one on the
+/// newer. The weights are taken relative to the largest, so a large `|m|`
+/// neither overflows nor loses the one prediction it leaves. `None` when
+/// there is no prediction.
+pub fn temporal_ensemble(predictions: &[[f64; 2]], m: f64) -> Option<[f64; 2]> {
+    let top = if m >= 0.0 {
+        0.0
+    } else {
+        -m * predictions.len().saturating_sub(1) as f64
+    };
+    let (mut sum, mut total) = ([0.0; 2], 0.0);
+    for (i, p) in predictions.iter().enumerate() {
+        let w = (-m * i as f64 - top).exp();
+        sum = [sum[0] + w * p[0], sum[1] + w * p[1]];
+        total += w;
+    }
+    (total > 0.0).then(|| [sum[0] / total, sum[1] / total])
 }
 
 /// Refuses a spec the Push-T simulator cannot feed: one whose program 0
@@ -827,7 +898,7 @@ pub fn evaluate_until(
     opts.check()?;
     check_simulated(&policy.ir)?;
     let mut ctl = Controller::new(policy, stats, device.clone())?;
-    if opts.delay > 0 {
+    if opts.delay > 0 || opts.temporal_ensemble.is_some() {
         let ex = Executed::of(&policy.ir)?;
         ex.check(opts.delay)?;
         ctl.executed = Some(ex);
@@ -888,4 +959,26 @@ pub fn evaluate_until(
         })
         .collect::<Result<Vec<_>>>()
         .map(Some)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::temporal_ensemble;
+
+    #[test]
+    fn ensemble_weights_fall_from_the_oldest_prediction() {
+        let p = [[4.0, 8.0], [2.0, 0.0], [1.0, 4.0]];
+        assert_eq!(temporal_ensemble(&p, 0.0), Some([7.0 / 3.0, 4.0]));
+        // weights 1, 1/2, 1/4 from the oldest
+        let m = std::f64::consts::LN_2;
+        let [x, y] = temporal_ensemble(&p, m).unwrap();
+        assert!((x - 21.0 / 7.0).abs() < 1e-12 && (y - 36.0 / 7.0).abs() < 1e-12);
+        // and from the newest with a negative coefficient
+        let [x, y] = temporal_ensemble(&p, -m).unwrap();
+        assert!((x - 12.0 / 7.0).abs() < 1e-12 && (y - 24.0 / 7.0).abs() < 1e-12);
+        // a large coefficient either way leaves one prediction, exactly
+        assert_eq!(temporal_ensemble(&p, 800.0), Some(p[0]));
+        assert_eq!(temporal_ensemble(&p, -800.0), Some(p[2]));
+        assert_eq!(temporal_ensemble(&[], 0.01), None);
+    }
 }

@@ -118,6 +118,7 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         video: true,
         delay: 0,
         condition_on_committed: true,
+        temporal_ensemble: None,
         sample_seed: Some(5),
         env: EnvKind::Rust,
     };
@@ -371,6 +372,7 @@ fn the_server_answers_as_the_evaluation_decides() {
         video: false,
         delay: 0,
         condition_on_committed: true,
+        temporal_ensemble: None,
         sample_seed: None,
         env: EnvKind::Rust,
     };
@@ -854,4 +856,85 @@ fn a_delayed_policy_runs_the_committed_actions_first() {
         err.contains("needs d <= s <= H - d") && err.contains("the delay is at most 7"),
         "{err}"
     );
+}
+
+/// The IR with the executed positions of its action segment set to
+/// `range` (indices in the segment).
+fn executing(ir: &arpc_compiler::ir::Ir, range: std::ops::Range<usize>) -> arpc_compiler::ir::Ir {
+    let mut ir = ir.clone();
+    let positions = &mut ir.programs[0].positions;
+    let segment = positions.iter().find(|p| p.executed).unwrap().segment;
+    for (k, p) in positions
+        .iter_mut()
+        .filter(|p| p.segment == segment)
+        .enumerate()
+    {
+        p.executed = range.contains(&k);
+    }
+    ir
+}
+
+/// `EvalOptions::temporal_ensemble` (ACT's temporal aggregation): a re-plan
+/// every step, each step running the weighted mean of every chunk's
+/// prediction for it, oldest first. Its two limits are executions it must
+/// equal: leaning all on the newest prediction is re-planning every step
+/// and running the chunk's first action; leaning all on the oldest runs the
+/// first chunk's 15 actions open loop. A wrong order of the weights (the
+/// bug LeRobot and RoboVerse shipped) swaps them.
+#[test]
+fn temporal_ensembling_weighs_every_chunks_prediction_oldest_first() {
+    let (p, sampler) = setup();
+    let device = Device::flex();
+    let shipped = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    // the same weights, other positions executed
+    let policy = |ir: arpc_compiler::ir::Ir| Policy {
+        ir,
+        ..shipped.clone()
+    };
+    let run = |p: &Policy, ensemble: Option<f64>| {
+        let opts = EvalOptions {
+            episodes: 1,
+            max_steps: 20,
+            threads: 1,
+            sample_seed: None,
+            temporal_ensemble: ensemble,
+            ..EvalOptions::default()
+        };
+        let r = evaluate(p, &sampler.stats, &opts, &device, &|_, _| {}).unwrap();
+        (r[0].trajectory.clone(), r[0].replans)
+    };
+    let (newest, replans) = run(&shipped, Some(-800.0));
+    assert_eq!((newest.len(), replans), (21, 20), "a re-plan each step");
+    let (each_step, _) = run(&policy(executing(&p.ir, 1..2)), None);
+    assert_eq!(newest, each_step);
+    let (oldest, _) = run(&shipped, Some(800.0));
+    let (open_loop, replans) = run(&policy(executing(&p.ir, 1..16)), None);
+    assert_eq!(replans, 2);
+    assert_eq!(oldest[..=15], open_loop[..=15]);
+    assert_ne!(oldest[..=15], newest[..=15]);
+    // ACT's coefficient lies between the two, and is neither
+    let (act, _) = run(&shipped, Some(0.01));
+    assert!(act != newest && act != oldest);
+    for (bad, want) in [
+        (
+            EvalOptions {
+                temporal_ensemble: Some(0.01),
+                delay: 3,
+                ..EvalOptions::default()
+            },
+            "cannot run with a delay",
+        ),
+        (
+            EvalOptions {
+                temporal_ensemble: Some(f64::NAN),
+                ..EvalOptions::default()
+            },
+            "must be a finite number",
+        ),
+    ] {
+        let err = evaluate(&shipped, &sampler.stats, &bad, &device, &|_, _| {})
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(want), "{err}");
+    }
 }
