@@ -94,8 +94,12 @@ pub enum EnvChoice {
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
-    /// A checkpoint written by `arpc train`.
-    pub checkpoint: String,
+    /// Checkpoints written by `arpc train`. Several (the training seeds of
+    /// one experiment, or checkpoints of one run) run the same episodes,
+    /// each writing its results beside itself (or in a folder of its own in
+    /// `--out`), then their mean and standard deviation are printed.
+    #[arg(required = true, value_name = "CHECKPOINT")]
+    pub checkpoints: Vec<String>,
     /// Episodes to run.
     #[arg(long, default_value_t = 50, value_parser = at_least_one::<usize>)]
     pub episodes: usize,
@@ -115,7 +119,9 @@ pub struct EvalArgs {
     /// Python interpreter for `--env gym-pusht`.
     #[arg(long, default_value = "python3")]
     pub python: String,
-    /// Output folder for eval.json and strip.png (default: the checkpoint's folder).
+    /// Output folder for eval.json and strip.png (default: the checkpoint's
+    /// folder); with several checkpoints, a folder in it for each
+    /// (`<its folder's name>-<its name>`) and `evals.json`, the table's.
     #[arg(long)]
     pub out: Option<String>,
     /// Draw the first N episodes in strip.png (0: none).
@@ -596,12 +602,18 @@ fn out_dir(out: Option<&str>, checkpoint: &str) -> PathBuf {
 
 /// `arpc eval`.
 pub fn eval(args: &EvalArgs) -> ExitCode {
-    match eval_run(args) {
-        Ok(s) => {
-            if args.json {
-                println!("{}", serde_json::to_string_pretty(&s).unwrap_or_default());
-            } else {
-                print!("{}", table(&s));
+    match eval_all(args) {
+        Ok(all) => {
+            match (&all[..], args.json) {
+                ([(_, s)], true) => {
+                    println!("{}", serde_json::to_string_pretty(s).unwrap_or_default())
+                }
+                ([(_, s)], false) => print!("{}", table(s)),
+                (_, true) => println!(
+                    "{}",
+                    serde_json::to_string_pretty(&spread_json(&all)).unwrap_or_default()
+                ),
+                (_, false) => print!("{}", spread_table(&all)),
             }
             ExitCode::SUCCESS
         }
@@ -609,7 +621,164 @@ pub fn eval(args: &EvalArgs) -> ExitCode {
     }
 }
 
+/// The output folder of each checkpoint of `arpc eval`: with one, `--out`
+/// or the checkpoint's folder; with several, a folder each in `--out`
+/// (named by the checkpoint's folder and file, numbered where those
+/// repeat), or each checkpoint's own folder, refused where two share one.
+fn eval_out_dirs(checkpoints: &[String], out: Option<&str>) -> Result<Vec<PathBuf>, String> {
+    if let [one] = checkpoints {
+        return Ok(vec![out_dir(out, one)]);
+    }
+    let Some(out) = out else {
+        let dirs: Vec<PathBuf> = checkpoints.iter().map(|c| out_dir(None, c)).collect();
+        for (i, d) in dirs.iter().enumerate() {
+            if let Some(j) = dirs[..i].iter().position(|e| e == d) {
+                return Err(format!(
+                    "{} and {} would both write their results in {}: give `--out DIR`, and \
+                     each checkpoint gets a folder of its own in it",
+                    checkpoints[j],
+                    checkpoints[i],
+                    d.display()
+                ));
+            }
+        }
+        return Ok(dirs);
+    };
+    let names: Vec<String> = checkpoints
+        .iter()
+        .map(|c| {
+            let path = Path::new(c);
+            let stem = path
+                .file_stem()
+                .map_or_else(|| "checkpoint".into(), |s| s.to_string_lossy().into_owned());
+            match path.parent().and_then(Path::file_name) {
+                Some(folder) => format!("{}-{stem}", folder.to_string_lossy()),
+                None => stem,
+            }
+        })
+        .collect();
+    Ok(names
+        .iter()
+        .enumerate()
+        .map(|(i, n)| {
+            if names.iter().filter(|m| *m == n).count() > 1 {
+                Path::new(out).join(format!("{}-{n}", i + 1))
+            } else {
+                Path::new(out).join(n)
+            }
+        })
+        .collect())
+}
+
+/// The mean and sample standard deviation (`n - 1`; 0 for one value).
+fn mean_std(values: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = values.clone().count().max(1) as f64;
+    let mean = values.clone().sum::<f64>() / n;
+    let var = values.map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    (mean, var.sqrt())
+}
+
+/// The figures of several checkpoints' evaluations that are averaged.
+fn spread_figures(all: &[(String, EvalSummary)]) -> [(&'static str, (f64, f64)); 4] {
+    let of = |f: fn(&EvalSummary) -> f64| mean_std(all.iter().map(move |(_, s)| f(s)));
+    [
+        ("success_rate", of(|s| s.success_rate)),
+        ("mean_max_coverage", of(|s| s.mean_max_coverage)),
+        ("mean_max_reward", of(|s| s.mean_max_reward)),
+        ("mean_steps", of(|s| s.mean_steps)),
+    ]
+}
+
+/// `arpc eval --json` of several checkpoints: each one's summary, and the
+/// mean and standard deviation of their figures.
+fn spread_json(all: &[(String, EvalSummary)]) -> serde_json::Value {
+    let figures = spread_figures(all);
+    serde_json::json!({
+        "checkpoints": all
+            .iter()
+            .map(|(c, s)| serde_json::json!({ "checkpoint": c, "summary": s }))
+            .collect::<Vec<_>>(),
+        "mean": figures.iter().map(|(k, (m, _))| (k.to_string(), serde_json::json!(m)))
+            .collect::<serde_json::Map<_, _>>(),
+        "std": figures.iter().map(|(k, (_, d))| (k.to_string(), serde_json::json!(d)))
+            .collect::<serde_json::Map<_, _>>(),
+    })
+}
+
+/// The table of several checkpoints: a row each, then their mean and
+/// standard deviation.
+fn spread_table(all: &[(String, EvalSummary)]) -> String {
+    let Some((_, first)) = all.first() else {
+        return String::new();
+    };
+    let width = all
+        .iter()
+        .map(|(c, _)| c.chars().count())
+        .max()
+        .unwrap_or(0)
+        .max("mean ± std".len());
+    let mut t = modes(first);
+    t += &format!(
+        "{} episodes each from seed {} ({})\n{:<width$} {:>14} {:>18} {:>14} {:>12} {:>8}\n",
+        first.episodes,
+        first.seed,
+        first.env,
+        "checkpoint",
+        "success",
+        "mean max coverage",
+        "mean score",
+        "mean steps",
+        "wall",
+    );
+    for (c, s) in all {
+        t += &format!(
+            "{c:<width$} {:>13.1}% {:>18.3} {:>14.3} {:>12.1} {:>7.1}s\n",
+            s.success_rate * 100.0,
+            s.mean_max_coverage,
+            s.mean_max_reward,
+            s.mean_steps,
+            s.wall_s
+        );
+    }
+    let [(_, success), (_, coverage), (_, score), (_, steps)] = spread_figures(all);
+    t += &format!(
+        "{:<width$} {:>14} {:>18} {:>14} {:>12}\n",
+        "mean ± std",
+        format!("{:.1} ± {:.1}%", success.0 * 100.0, success.1 * 100.0),
+        format!("{:.3} ± {:.3}", coverage.0, coverage.1),
+        format!("{:.3} ± {:.3}", score.0, score.1),
+        format!("{:.1} ± {:.1}", steps.0, steps.1),
+    );
+    t + &format!(
+        "(standard deviations over the {} checkpoints, n - 1)\n",
+        all.len()
+    )
+}
+
 fn table(s: &EvalSummary) -> String {
+    modes(s)
+        + &format!(
+            "{:<10} {:>8} {:>9} {:>18} {:>11} {:>10} {:>8}\n{:<10} {:>8} {:>8.1}% {:>18.3} {:>11.3} {:>10.1} {:>7.1}s\n",
+            "env",
+            "episodes",
+            "success",
+            "mean max coverage",
+            "mean score",
+            "mean steps",
+            "wall",
+            s.env,
+            s.episodes,
+            s.success_rate * 100.0,
+            s.mean_max_coverage,
+            s.mean_max_reward,
+            s.mean_steps,
+            s.wall_s
+        )
+}
+
+/// The lines that say how an evaluation ran, when not plainly: its delay
+/// or temporal ensembling.
+fn modes(s: &EvalSummary) -> String {
     let delay = match s.conditioned {
         Some(c) => format!(
             "delay of {} control step{}, each chunk {}\n",
@@ -635,28 +804,10 @@ fn table(s: &EvalSummary) -> String {
         ),
         None => String::new(),
     };
-    delay
-        + &ensemble
-        + &format!(
-            "{:<10} {:>8} {:>9} {:>18} {:>11} {:>10} {:>8}\n{:<10} {:>8} {:>8.1}% {:>18.3} {:>11.3} {:>10.1} {:>7.1}s\n",
-            "env",
-            "episodes",
-            "success",
-            "mean max coverage",
-            "mean score",
-            "mean steps",
-            "wall",
-            s.env,
-            s.episodes,
-            s.success_rate * 100.0,
-            s.mean_max_coverage,
-            s.mean_max_reward,
-            s.mean_steps,
-            s.wall_s
-        )
+    delay + &ensemble
 }
 
-fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
+fn eval_all(args: &EvalArgs) -> Result<Vec<(String, EvalSummary)>, String> {
     if args.video && matches!(args.env, EnvChoice::GymPusht) {
         return Err(
             "`--video` draws the Rust simulator's scenes; evaluate with `--env rust`".into(),
@@ -669,18 +820,13 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
                 .into(),
         );
     }
-    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
-    if args.delay > 0
-        && !args.naive_splice
-        && !rollout::conditioning_reaches(&policy.ir, args.delay).map_err(|e| e.to_string())?
-    {
-        eprintln!(
-            "note: `{}`'s executed actions after the {} committed ones are drawn in their chunk, \
-             which sees earlier chunks only, so conditioning on them changes no executed action \
-             (`--naive-splice` runs the same episodes); smaller action chunks let it",
-            policy.ir.spec, args.delay
-        );
-    }
+    let outs = eval_out_dirs(&args.checkpoints, args.out.as_deref())?;
+    // every checkpoint loads before the first is evaluated
+    let loaded = args
+        .checkpoints
+        .iter()
+        .map(|c| load(c, &args.backend))
+        .collect::<Result<Vec<_>, _>>()?;
     let opts = EvalOptions {
         episodes: args.episodes,
         seed: args.seed,
@@ -703,13 +849,44 @@ fn eval_run(args: &EvalArgs) -> Result<EvalSummary, String> {
             },
         },
     };
-    evaluate_and_write(
-        &policy,
-        &stats,
-        &opts,
-        &device,
-        &out_dir(args.out.as_deref(), &args.checkpoint),
-    )
+    let several = args.checkpoints.len() > 1;
+    if several && let Some(out) = &args.out {
+        make_out_dir(Path::new(out))?;
+    }
+    let mut noted = std::collections::BTreeSet::new();
+    let mut all = Vec::new();
+    for (k, ((c, (policy, stats, device)), out)) in
+        args.checkpoints.iter().zip(loaded).zip(&outs).enumerate()
+    {
+        if args.delay > 0
+            && !args.naive_splice
+            && noted.insert(policy.ir.spec.clone())
+            && !rollout::conditioning_reaches(&policy.ir, args.delay)
+                .map_err(|e| format!("{c}: {e}"))?
+        {
+            eprintln!(
+                "note: `{}`'s executed actions after the {} committed ones are drawn in their chunk, \
+                 which sees earlier chunks only, so conditioning on them changes no executed action \
+                 (`--naive-splice` runs the same episodes); smaller action chunks let it",
+                policy.ir.spec, args.delay
+            );
+        }
+        if several {
+            eprintln!("[{}/{}] {c}", k + 1, args.checkpoints.len());
+        }
+        let s = evaluate_and_write(&policy, &stats, &opts, &device, out)
+            .map_err(|e| if several { format!("{c}: {e}") } else { e })?;
+        all.push((c.clone(), s));
+    }
+    if several && let Some(out) = &args.out {
+        let path = Path::new(out).join("evals.json");
+        write_json(&path, &spread_json(&all))?;
+        eprintln!(
+            "every checkpoint's summary, their mean and spread: {}",
+            path.display()
+        );
+    }
+    Ok(all)
 }
 
 fn evaluate_and_write(

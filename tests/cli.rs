@@ -462,6 +462,45 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(v["episodes"], 1);
     assert!(v["success_rate"].as_f64().is_some() && v["mean_max_coverage"].as_f64().is_some());
+    // several checkpoints (here one twice, as two training seeds would be):
+    // the same episodes each, a folder each in `--out`, their mean and spread
+    let (code, _, err) = arpc(&["eval", &ckpt, &ckpt, "--episodes", "1"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("would both write their results in"), "{err}");
+    let several = out.join("several");
+    let several_s = several.to_string_lossy().into_owned();
+    let (code, stdout, err) = arpc(&[
+        "eval",
+        &ckpt,
+        &ckpt,
+        "--episodes",
+        "2",
+        "--max-steps",
+        "8",
+        "--out",
+        &several_s,
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("mean ± std") && stdout.contains("over the 2 checkpoints"),
+        "{stdout}"
+    );
+    let name = format!("{}-checkpoint", out.file_name().unwrap().to_string_lossy());
+    for k in ["1", "2"] {
+        let dir = several.join(format!("{k}-{name}"));
+        assert!(dir.join("eval.json").exists(), "{}", dir.display());
+    }
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(several.join("evals.json")).unwrap())
+            .unwrap();
+    assert_eq!(v["checkpoints"].as_array().unwrap().len(), 2);
+    assert_eq!(v["checkpoints"][1]["checkpoint"], ckpt.as_str());
+    // the same weights on the same episodes: no spread
+    assert_eq!(v["std"]["mean_max_coverage"], 0.0);
+    assert_eq!(
+        v["mean"]["mean_max_coverage"],
+        v["checkpoints"][0]["summary"]["mean_max_coverage"]
+    );
     // the policy served: JSON lines on stdin and stdout, then over TCP
     serving::serve_answers_requests(&ckpt);
     // likelihood of demonstration windows, least likely episodes listed
