@@ -236,6 +236,18 @@ pub struct DataArgs {
     /// Print JSON instead of the summary.
     #[arg(long)]
     pub json: bool,
+    /// Instead of the summary, film these episodes (indices from 0,
+    /// comma-separated) as `episode-K.gif` in `--out`: each recorded step at
+    /// 10 Hz, the Push-T scene of its `state` (agent x, y, block x, y,
+    /// angle) with its `action` (the target) drawn in red, beside the
+    /// store's own `img` of the step when it has one, and the goal's
+    /// coverage; the summary line gives each episode's final and best
+    /// coverage.
+    #[arg(long, value_delimiter = ',', value_name = "EPISODES", conflicts_with_all = ["json", "fields"])]
+    pub video: Vec<usize>,
+    /// Output folder of `--video`.
+    #[arg(long, default_value = ".", requires = "video")]
+    pub out: String,
 }
 
 #[derive(clap::Args)]
@@ -1502,13 +1514,130 @@ fn stats_key(key: &str) -> String {
 
 /// `arpc data`.
 pub fn data(args: &DataArgs) -> ExitCode {
-    match data_run(args) {
+    let run = if args.video.is_empty() {
+        data_run(args)
+    } else {
+        data_video(args)
+    };
+    match run {
         Ok(text) => {
             print!("{text}");
             ExitCode::SUCCESS
         }
         Err(e) => fail(e, 1),
     }
+}
+
+/// A store field's per-step shape, if it has the field.
+fn step_shape(rb: &ReplayBuffer, name: &str) -> Option<Vec<usize>> {
+    rb.field(name)
+        .ok()
+        .map(|f| f.shape.iter().skip(1).copied().collect())
+}
+
+/// `arpc data --video`: the chosen episodes of a Push-T replay buffer as
+/// GIFs, and a line each with its length and coverage.
+fn data_video(args: &DataArgs) -> Result<String, String> {
+    use arpc_sim::render::{self, Image};
+    let rb = ReplayBuffer::open(Path::new(&args.store)).map_err(|e| e.to_string())?;
+    if step_shape(&rb, "state").as_deref() != Some(&[5]) {
+        return Err(format!(
+            "`--video` draws Push-T scenes from a `state` field of 5 values a step (agent x, y, \
+             block x, y, angle); {} has {}",
+            args.store,
+            step_shape(&rb, "state")
+                .map_or("none".into(), |s| format!("one of shape {s:?} a step"))
+        ));
+    }
+    let with_action = step_shape(&rb, "action").as_deref() == Some(&[2]);
+    let img = step_shape(&rb, "img").filter(|s| s.len() == 3 && s[2] == 3 && s[0] > 0);
+    let episodes = rb.episodes();
+    if let Some(&k) = args.video.iter().find(|&&k| k >= episodes.len()) {
+        return Err(format!(
+            "episode {k} is asked for, but {} holds episodes 0 to {}",
+            args.store,
+            episodes.len().saturating_sub(1)
+        ));
+    }
+    let out = Path::new(&args.out);
+    make_out_dir(out)?;
+    const SIDE: usize = 192;
+    let mut text = String::new();
+    for &k in &args.video {
+        let rows = episodes[k].clone();
+        let read = |name: &str| {
+            rb.read_rows(name, rows.clone())
+                .map_err(|e| format!("episode {k}: {e}"))
+        };
+        let states = read("state")?;
+        let actions = with_action.then(|| read("action")).transpose()?;
+        let images = img.as_ref().map(|_| read("img")).transpose()?;
+        let (mut scenes, mut coverage) = (Vec::new(), Vec::new());
+        for t in 0..rows.len() {
+            let s = states.row(t);
+            let state = [0, 1, 2, 3, 4].map(|j| f64::from(s[j]));
+            let env = arpc_sim::PushT::at_observation(state)
+                .map_err(|e| format!("episode {k}, step {t}: {e}"))?;
+            let mut canvas = render::canvas(&env);
+            if let Some(a) = &actions {
+                let a = a.row(t);
+                canvas.fill_circle([f64::from(a[0]), f64::from(a[1])], 8.0, [200, 30, 30]);
+            }
+            let drawn = canvas.resize_linear(SIDE, SIDE);
+            let scene = match (&images, &img) {
+                (Some(images), Some(shape)) => {
+                    // the store's frame beside, scaled to the same height
+                    let (h, w) = (shape[0], shape[1]);
+                    let sw = w * SIDE / h;
+                    let mut both = Image::new(2 * SIDE.max(sw) + 4, SIDE, [255, 255, 255]);
+                    for y in 0..SIDE {
+                        for x in 0..SIDE {
+                            both.put(x as i64, y as i64, drawn.get(x, y));
+                        }
+                        for x in 0..sw {
+                            let (sy, sx) = (y * h / SIDE, x * w / sw.max(1));
+                            let px = &images.row(t)[(sy * w + sx) * 3..][..3];
+                            let c = [0, 1, 2].map(|i| px[i].clamp(0.0, 255.0) as u8);
+                            both.put((SIDE + 4 + x) as i64, y as i64, c);
+                        }
+                    }
+                    both
+                }
+                _ => drawn,
+            };
+            coverage.push(env.coverage());
+            scenes.push(scene);
+        }
+        let n = rows.len();
+        let label = if images.is_some() {
+            "  drawn | the store's img"
+        } else {
+            ""
+        };
+        let frames: Vec<crate::video::VideoFrame<'_>> = scenes
+            .iter()
+            .zip(&coverage)
+            .enumerate()
+            .map(|(t, (scene, c))| crate::video::VideoFrame {
+                lines: [
+                    format!("episode {k} step {}/{n}", t + 1),
+                    format!("coverage {c:.2}{label}"),
+                ],
+                scene,
+            })
+            .collect();
+        let path = out.join(format!("episode-{k}.gif"));
+        write_file(&path, &crate::video::gif(&frames, &format!("episode {k}"))?)?;
+        let best = coverage.iter().copied().fold(0.0, f64::max);
+        text += &format!(
+            "episode {k}: {n} steps (rows {}..{}), coverage {:.3} at the end, {best:.3} at best: {}\n",
+            rows.start,
+            rows.end,
+            coverage.last().copied().unwrap_or(0.0),
+            path.display()
+        );
+    }
+    Ok(text)
 }
 
 /// Fields with more values a step than this are summarised over all their

@@ -1048,6 +1048,28 @@ fn data_summarises_a_replay_buffer() {
     );
     let (_, out, _) = arpc(&["data", &store.to_string_lossy()]);
     assert!(out.contains("never changes in dimension 1"), "{out}");
+    // an episode filmed: a frame a recorded step; a store without Push-T
+    // states, or an episode past the last, refused
+    let films = dir.join("films").to_string_lossy().into_owned();
+    let (code, out, err) = arpc(&["data", real, "--video", "0", "--out", &films]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains("episode 0: 161 steps (rows 0..161), coverage"),
+        "{out}"
+    );
+    let gif = std::fs::File::open(dir.join("films").join("episode-0.gif")).unwrap();
+    let mut frames = gif::DecodeOptions::new().read_info(gif).unwrap();
+    let mut n = 0;
+    while frames.read_next_frame().unwrap().is_some() {
+        n += 1;
+    }
+    assert_eq!(n, 161);
+    let (code, _, err) = arpc(&["data", real, "--video", "206", "--out", &films]);
+    assert_eq!(code, 1);
+    assert!(err.contains("holds episodes 0 to 205"), "{err}");
+    let (code, _, err) = arpc(&["data", &store.to_string_lossy(), "--video", "0"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("has none"), "{err}");
     // a NaN is named with its array and row
     let mut bad = steady.clone();
     bad.data[6] = f32::NAN;

@@ -938,3 +938,47 @@ fn temporal_ensembling_weighs_every_chunks_prediction_oldest_first() {
         assert!(err.contains(want), "{err}");
     }
 }
+
+/// `PushT::at_observation` (what `arpc data --video` draws) puts a
+/// recorded `state` where the demonstrations' own camera saw it: the
+/// simulator's 96 x 96 render of each recorded state of an episode is the
+/// store's `img` of that step, up to anti-aliasing at the edges; the block
+/// moved by 5 px, or placed by `reset_to_state` (its legacy offset), is not.
+#[test]
+fn recorded_states_are_drawn_as_the_store_recorded_them() {
+    use arpc_sim::PushT;
+    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
+    let rb = ReplayBuffer::open(&data).unwrap();
+    let rows = rb.episodes()[0].clone();
+    let states = rb.read_rows("state", rows.clone()).unwrap();
+    let images = rb.read_rows("img", rows.clone()).unwrap();
+    let state = |t: usize| {
+        let s = states.row(t);
+        [0, 1, 2, 3, 4].map(|j| f64::from(s[j]))
+    };
+    // mean absolute difference of the render from the store's frame, 0..255
+    let diff = |env: PushT, t: usize| {
+        let drawn = arpc_sim::render::observation(&env);
+        drawn
+            .data
+            .iter()
+            .zip(images.row(t))
+            .map(|(&a, &b)| (f64::from(a) - f64::from(b)).abs())
+            .sum::<f64>()
+            / drawn.data.len() as f64
+    };
+    let worst = (0..rows.len())
+        .step_by(20)
+        .map(|t| diff(PushT::at_observation(state(t)).unwrap(), t))
+        .fold(0.0, f64::max);
+    assert!(worst < 0.5, "mean absolute difference {worst}");
+    let mut moved = state(0);
+    moved[2] += 5.0;
+    let moved = diff(PushT::at_observation(moved).unwrap(), 0);
+    let legacy = diff(PushT::reset_to_state(state(0)).unwrap(), 0);
+    assert!(
+        moved > 3.0 * worst && legacy > 3.0 * worst,
+        "moved {moved}, legacy {legacy}, worst {worst}"
+    );
+}

@@ -231,6 +231,23 @@ impl PushT {
         Ok(env)
     }
 
+    /// The scene of a recorded `state` observation (agent x, y, block
+    /// origin x, y, angle), as [`PushT::observation`] reads it: the block
+    /// turned first and then moved, so that its origin lands on the
+    /// recorded one (without [`PushT::reset_to_state`]'s legacy offset), and
+    /// no physics step. For drawing a replay buffer's episodes and their
+    /// coverage; at rest, as the observation holds no velocity.
+    pub fn at_observation(state: [f64; 5]) -> Result<Self, PushTError> {
+        check_finite("an observation value", &state)?;
+        let mut env = Self::setup()?;
+        env.space
+            .set_position(env.agent, Vect::new(state[0], state[1]))?;
+        env.space.set_angle(env.block, state[4])?;
+        env.space
+            .set_position(env.block, Vect::new(state[2], state[3]))?;
+        Ok(env)
+    }
+
     /// One control step: 10 substeps of PD control toward `action` (a target
     /// position in pixels), then coverage and reward.
     pub fn step(&mut self, action: [f64; 2]) -> Result<StepResult, PushTError> {
@@ -341,6 +358,25 @@ mod tests {
             "{obs:?}"
         );
         assert!((obs[4] - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_recorded_observation_is_drawn_where_it_was() {
+        for state in [
+            [0.0, 10.0, 20.0, 30.0, 1.0],
+            [222.0, 97.0, 222.0, 200.0, 0.5],
+            [400.0, 380.0, 300.0, 150.0, 5.9],
+        ] {
+            let obs = PushT::at_observation(state).unwrap().observation();
+            for (a, b) in obs.iter().zip(state) {
+                assert!((a - b).abs() < 1e-9, "{obs:?} for {state:?}");
+            }
+        }
+        // the goal's pose itself: covered
+        let [x, y, th] = GOAL_POSE;
+        let env = PushT::at_observation([100.0, 100.0, x, y, th]).unwrap();
+        assert!(env.coverage() > 0.999, "coverage {}", env.coverage());
+        assert!(PushT::at_observation([0.0, f64::NAN, 0.0, 0.0, 0.0]).is_err());
     }
 
     #[test]
