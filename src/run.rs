@@ -1535,6 +1535,49 @@ fn step_shape(rb: &ReplayBuffer, name: &str) -> Option<Vec<usize>> {
         .map(|f| f.shape.iter().skip(1).copied().collect())
 }
 
+/// How a Push-T store's demonstrations end: the goal's coverage at each
+/// episode's last recorded state (Diffusion Policy records a step's
+/// observation before its action, so the state the last action led to is
+/// not in the store).
+struct EndCoverage {
+    min: f64,
+    median: f64,
+    max: f64,
+    successes: usize,
+    /// The five lowest, `(episode, coverage)`, lowest first.
+    lowest: Vec<(usize, f64)>,
+}
+
+fn pusht_coverage(rb: &ReplayBuffer) -> Result<EndCoverage, String> {
+    let episodes = rb.episodes();
+    let mut ends = Vec::with_capacity(episodes.len());
+    for (k, e) in episodes.iter().enumerate() {
+        let Some(last) = e.end.checked_sub(1).filter(|&l| l >= e.start) else {
+            continue;
+        };
+        let s = rb
+            .read_rows("state", last..last + 1)
+            .map_err(|e| e.to_string())?;
+        let state = [0, 1, 2, 3, 4].map(|j| f64::from(s.data.get(j).copied().unwrap_or(0.0)));
+        let env = arpc_sim::PushT::at_observation(state)
+            .map_err(|e| format!("episode {k}, row {last}: {e}"))?;
+        ends.push((k, env.coverage()));
+    }
+    let mut sorted: Vec<(usize, f64)> = ends.clone();
+    sorted.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let at = |i: usize| sorted.get(i).map_or(0.0, |p| p.1);
+    Ok(EndCoverage {
+        min: at(0),
+        median: at(sorted.len() / 2),
+        max: at(sorted.len().saturating_sub(1)),
+        successes: ends
+            .iter()
+            .filter(|(_, c)| *c > arpc_sim::pusht::SUCCESS_THRESHOLD)
+            .count(),
+        lowest: sorted.iter().take(5).copied().collect(),
+    })
+}
+
 /// `arpc data --video`: the chosen episodes of a Push-T replay buffer as
 /// GIFs, and a line each with its length and coverage.
 fn data_video(args: &DataArgs) -> Result<String, String> {
@@ -1702,7 +1745,21 @@ fn data_run(args: &DataArgs) -> Result<String, String> {
         fields.push((f, per_step, per_dimension, stats, constant));
     }
     pb.finish_and_clear();
+    let wants_state = args.fields.is_empty() || args.fields.iter().any(|f| f == "state");
+    let scenes = if wants_state && step_shape(&rb, "state").as_deref() == Some(&[5]) {
+        Some(pusht_coverage(&rb)?)
+    } else {
+        None
+    };
+    let pusht_json = scenes.as_ref().map(|c| {
+        serde_json::json!({
+            "last_state_coverage": { "min": c.min, "median": c.median, "max": c.max },
+            "above_success_threshold": c.successes,
+            "lowest": c.lowest.iter().map(|(k, v)| serde_json::json!({"episode": k, "last_state_coverage": v})).collect::<Vec<_>>(),
+        })
+    });
     let json = serde_json::json!({
+        "pusht": pusht_json,
         "store": args.store,
         "episodes": lengths.len(),
         "steps": rows,
@@ -1780,6 +1837,34 @@ fn data_run(args: &DataArgs) -> Result<String, String> {
                 ),
             );
         }
+    }
+    if let Some(c) = &scenes {
+        row(
+            "push-t",
+            format!(
+                "`state` drawn as Push-T scenes: the goal's coverage at each episode's last \
+                 recorded state {:.3} to {:.3} (median {:.3}), {} of {} above {} (a step's \
+                 observation is recorded before its action, so the last action's is not)",
+                c.min,
+                c.max,
+                c.median,
+                c.successes,
+                lengths.len(),
+                arpc_sim::pusht::SUCCESS_THRESHOLD
+            ),
+        );
+        let lowest: Vec<String> = c
+            .lowest
+            .iter()
+            .map(|(k, v)| format!("{k} ({v:.3})"))
+            .collect();
+        row(
+            "",
+            format!(
+                "  lowest: episodes {} (`--video K` films one)",
+                lowest.join(", ")
+            ),
+        );
     }
     for (name, why) in rb.unreadable() {
         if args.fields.is_empty() || args.fields.contains(name) {

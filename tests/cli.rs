@@ -1019,6 +1019,14 @@ fn data_summarises_a_replay_buffer() {
         assert!(out.contains(want), "{want}: {out}");
     }
     assert!(!out.contains("img") && !out.contains("state"), "{out}");
+    // the states drawn as scenes: how the demonstrations end
+    let (code, out, err) = arpc(&["data", real, "--fields", "state"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains("last recorded state 0.772 to 0.901 (median 0.850), 0 of 206 above 0.95")
+            && out.contains("lowest: episodes 153 (0.772)"),
+        "{out}"
+    );
     let (code, _, err) = arpc(&["data", real, "--fields", "actions"]);
     assert_eq!(code, 1);
     assert!(
