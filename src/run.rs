@@ -159,6 +159,12 @@ pub struct EvalArgs {
     #[arg(long, value_name = "M", num_args = 0..=1, default_missing_value = "0.01",
           allow_negative_numbers = true, conflicts_with = "delay")]
     pub temporal_ensemble: Option<f64>,
+    /// Draw N sequences at each re-plan (one batch) and run the one the
+    /// policy itself finds most likely, by its own log-likelihood of the
+    /// generated values (likelihood reranking; N times the generation).
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = at_least_one::<usize>,
+          conflicts_with = "greedy")]
+    pub best_of: usize,
     /// Also write `episode-SEED.gif` for each episode drawn in the strip:
     /// the scene after every control step at the control rate (10 Hz), with
     /// the plan being executed drawn on it (Rust simulator).
@@ -816,7 +822,15 @@ fn modes(s: &EvalSummary) -> String {
         ),
         None => String::new(),
     };
-    delay + &ensemble
+    let best = if s.best_of > 1 {
+        format!(
+            "best of {} draws at each re-plan: the one the policy finds most likely (its own log p)\n",
+            s.best_of
+        )
+    } else {
+        String::new()
+    };
+    delay + &ensemble + &best
 }
 
 fn eval_all(args: &EvalArgs) -> Result<Vec<(String, EvalSummary)>, String> {
@@ -853,6 +867,7 @@ fn eval_all(args: &EvalArgs) -> Result<Vec<(String, EvalSummary)>, String> {
         delay: args.delay,
         condition_on_committed: !args.naive_splice,
         temporal_ensemble: args.temporal_ensemble,
+        best_of: args.best_of,
         sample_seed: (!args.greedy).then_some(args.sample_seed),
         env: match args.env {
             EnvChoice::Rust => EnvKind::Rust,

@@ -440,6 +440,26 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     assert!(stdout.contains("weighted exp(0.5 i)"), "{stdout}");
     let (code, _, err) = arpc(&["eval", &ckpt, "--temporal-ensemble", "--delay", "3"]);
     assert_eq!(code, 2, "{err}");
+    // likelihood reranking of sampled draws; greedy decoding has none
+    let (code, stdout, err) = arpc(&[
+        "eval",
+        &ckpt,
+        "--episodes",
+        "1",
+        "--max-steps",
+        "8",
+        "--strip",
+        "0",
+        "--best-of",
+        "3",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("best of 3 draws at each re-plan"),
+        "{stdout}"
+    );
+    let (code, _, err) = arpc(&["eval", &ckpt, "--best-of", "3", "--greedy"]);
+    assert_eq!(code, 2, "{err}");
     for (flags, want) in [
         (["--strip", "0"], "`--strip 0` draws none"),
         (["--env", "gym-pusht"], "evaluate with `--env rust`"),

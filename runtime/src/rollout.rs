@@ -89,6 +89,11 @@ pub struct EvalOptions {
     /// the older predictions, a negative one on the newer. `None`: execute
     /// the spec's `execute` positions of each chunk (receding horizon).
     pub temporal_ensemble: Option<f64>,
+    /// Draw this many sequences at each re-plan and run the one the policy
+    /// itself finds most likely (the highest `+log p` of its generated
+    /// values, [`LivePolicy::decide_best_of`]): likelihood reranking. 1
+    /// runs the one draw; more need sampling.
+    pub best_of: usize,
     /// Sample with this seed (mixed with the episode's seed and re-plan
     /// index), as the reference does at inference; `None` decodes greedily.
     pub sample_seed: Option<u64>,
@@ -108,6 +113,7 @@ impl Default for EvalOptions {
             delay: 0,
             condition_on_committed: true,
             temporal_ensemble: None,
+            best_of: 1,
             sample_seed: Some(0),
             env: EnvKind::Rust,
         }
@@ -143,6 +149,20 @@ impl EvalOptions {
                         .into(),
                 ));
             }
+        }
+        if self.best_of == 0 || self.best_of as u64 > crate::serve::MAX_BEST_OF {
+            return Err(RuntimeError::Input(format!(
+                "best of {} draws: from 1 to {}",
+                self.best_of,
+                crate::serve::MAX_BEST_OF
+            )));
+        }
+        if self.best_of > 1 && self.sample_seed.is_none() {
+            return Err(RuntimeError::Input(
+                "the best of several draws ranks sampled draws; greedy decoding draws only the \
+                 most likely values"
+                    .into(),
+            ));
         }
         if let Some(k) = self.record.iter().find(|&&k| k >= self.episodes) {
             return Err(RuntimeError::Input(format!(
@@ -210,6 +230,8 @@ pub struct EvalSummary {
     pub conditioned: Option<bool>,
     /// [`EvalOptions::temporal_ensemble`].
     pub temporal_ensemble: Option<f64>,
+    /// [`EvalOptions::best_of`].
+    pub best_of: usize,
 }
 
 impl EvalSummary {
@@ -229,6 +251,7 @@ impl EvalSummary {
             delay: opts.delay,
             conditioned: (opts.delay > 0).then_some(opts.condition_on_committed),
             temporal_ensemble: opts.temporal_ensemble,
+            best_of: opts.best_of,
         }
     }
 }
@@ -602,6 +625,8 @@ struct Controller<'a> {
     wants_images: bool,
     /// Where the executed positions lie, for a delayed evaluation.
     executed: Option<Executed>,
+    /// [`EvalOptions::best_of`].
+    best_of: usize,
 }
 
 impl<'a> Controller<'a> {
@@ -612,6 +637,7 @@ impl<'a> Controller<'a> {
             wants_images: live.needed_fields().iter().any(|n| n == "img"),
             live,
             executed: None,
+            best_of: 1,
         })
     }
 
@@ -624,7 +650,14 @@ impl<'a> Controller<'a> {
         gen_seed: Option<u64>,
         given: &BTreeMap<String, Vec<Vec<f32>>>,
     ) -> Result<Decision> {
-        let decided = self.live.decide_given(history.fields(), gen_seed, given)?;
+        let decided = match gen_seed {
+            Some(seed) if self.best_of > 1 => {
+                self.live
+                    .decide_best_of(history.fields(), seed, given, self.best_of)?
+                    .0
+            }
+            _ => self.live.decide_given(history.fields(), gen_seed, given)?,
+        };
         let mut actions = Vec::new();
         let mut plan = Vec::new();
         let mut executed_token = Vec::new();
@@ -898,6 +931,7 @@ pub fn evaluate_until(
     opts.check()?;
     check_simulated(&policy.ir)?;
     let mut ctl = Controller::new(policy, stats, device.clone())?;
+    ctl.best_of = opts.best_of;
     if opts.delay > 0 || opts.temporal_ensemble.is_some() {
         let ex = Executed::of(&policy.ir)?;
         ex.check(opts.delay)?;

@@ -49,7 +49,13 @@
 //! order (what the robot runs before it asks again), `tokens` every
 //! generated value by token name.
 //!
-//! `score` (instead of `given`, `seed` and `greedy`) asks how likely the
+//! `"best_of": n` (1 to [`MAX_BEST_OF`]) draws `n` sequences at once with
+//! the seed and answers the one the policy itself finds most likely, its
+//! `log_p` (the generated values' `+log p`, as `score` gives it), `chosen`
+//! (its index) and `draws_log_p`, every draw's: likelihood reranking, at
+//! about `n` times a draw's cost.
+//!
+//! `score` (instead of `given`, `seed`, `greedy` and `best_of`) asks how likely the
 //! policy finds a whole sequence after these observations: every generated
 //! token's values, as an answer's `tokens` holds them (the policy's own
 //! chunk, or one proposed by a planner or a person), to gate a chunk on
@@ -201,9 +207,66 @@ impl<'a> LivePolicy<'a> {
         seed: Option<u64>,
         given: &BTreeMap<String, Vec<Vec<f32>>>,
     ) -> Result<Decision> {
+        let (mut draws, _) = self.draw(fields, seed, given, 1, false)?;
+        draws
+            .pop()
+            .ok_or_else(|| RuntimeError::InvalidIr("a generation drew nothing".into()))
+    }
+
+    /// [`LivePolicy::decide_given`] drawn `n` times with `seed` (one batch
+    /// of `n`), keeping the draw the policy itself finds most likely: the
+    /// highest `+log p` of its generated values (given values count 0;
+    /// the earliest of equal ones). Likelihood reranking, best-of-N
+    /// sampling with the model as its own judge. Returns that decision,
+    /// its index and every draw's `+log p`.
+    pub fn decide_best_of(
+        &self,
+        fields: BTreeMap<String, Field>,
+        seed: u64,
+        given: &BTreeMap<String, Vec<Vec<f32>>>,
+        n: usize,
+    ) -> Result<(Decision, usize, Vec<f32>)> {
+        if n == 0 {
+            return Err(RuntimeError::Input(
+                "best of 0 draws: draw at least one".into(),
+            ));
+        }
+        let (draws, log_p) = self.draw(fields, Some(seed), given, n, true)?;
+        let log_p = log_p.unwrap_or_default();
+        let best = log_p
+            .iter()
+            .enumerate()
+            .fold(None, |best: Option<(usize, f32)>, (k, &v)| match best {
+                Some((_, b)) if b >= v || v.is_nan() => best,
+                _ => Some((k, v)),
+            })
+            .map_or(0, |(k, _)| k);
+        let decision = draws
+            .into_iter()
+            .nth(best)
+            .ok_or_else(|| RuntimeError::InvalidIr("a generation drew nothing".into()))?;
+        Ok((decision, best, log_p))
+    }
+
+    /// `n` draws of the program after `fields` (one batch), decoded, and
+    /// with `scored` each draw's `+log p` of its generated values.
+    fn draw(
+        &self,
+        fields: BTreeMap<String, Field>,
+        seed: Option<u64>,
+        given: &BTreeMap<String, Vec<Vec<f32>>>,
+        n: usize,
+        scored: bool,
+    ) -> Result<(Vec<Decision>, Option<Vec<f32>>)> {
         let ir = &self.policy.ir;
         let d = self.policy.spec.value_width;
-        let (sampler, prompt, given_at, contexts) = self.prepare(fields, given)?;
+        let (sampler, mut prompt, given_at, mut contexts) = self.prepare(fields, given)?;
+        if n > 1 {
+            let rows =
+                Tensor::<1, Int>::from_data(TensorData::new(vec![0i64; n], [n]), &self.device);
+            prompt = prompt.select(0, rows.clone());
+            contexts = contexts.select_batch(&rows);
+        }
         let out = self.engine.generate(
             self.policy,
             &self.plan,
@@ -211,7 +274,7 @@ impl<'a> LivePolicy<'a> {
             &contexts,
             &GenerateOptions {
                 seed,
-                values_only: true,
+                values_only: !scored,
                 given: given_at,
                 ..Default::default()
             },
@@ -221,26 +284,44 @@ impl<'a> LivePolicy<'a> {
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
-        let mut segments = Vec::with_capacity(self.segments.len());
-        for (seg, token, pos) in &self.segments {
-            let steps: Vec<Vec<f32>> = pos
-                .iter()
-                .map(|&(i, _)| {
-                    vals.get(i * d..(i + 1) * d)
-                        .map(<[f32]>::to_vec)
-                        .ok_or_else(|| {
-                            RuntimeError::InvalidIr(format!("position {i} is past the sequence"))
-                        })
-                })
-                .collect::<Result<_>>()?;
-            let values = sampler.decode_segment(ir, 0, *seg, steps)?;
-            segments.push(DecodedSegment {
-                token: token.clone(),
-                values,
-                executed: pos.iter().map(|&(_, e)| e).collect(),
-            });
+        let log_p = match out.log_probs {
+            Some(lp) if scored => {
+                let lp = lp
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+                let l = lp.len() / n.max(1);
+                Some(lp.chunks(l.max(1)).map(|row| row.iter().sum()).collect())
+            }
+            _ => None,
+        };
+        let l = vals.len() / n.max(1);
+        let mut draws = Vec::with_capacity(n);
+        for row in vals.chunks(l.max(1)).take(n) {
+            let mut segments = Vec::with_capacity(self.segments.len());
+            for (seg, token, pos) in &self.segments {
+                let steps: Vec<Vec<f32>> = pos
+                    .iter()
+                    .map(|&(i, _)| {
+                        row.get(i * d..(i + 1) * d)
+                            .map(<[f32]>::to_vec)
+                            .ok_or_else(|| {
+                                RuntimeError::InvalidIr(format!(
+                                    "position {i} is past the sequence"
+                                ))
+                            })
+                    })
+                    .collect::<Result<_>>()?;
+                let values = sampler.decode_segment(ir, 0, *seg, steps)?;
+                segments.push(DecodedSegment {
+                    token: token.clone(),
+                    values,
+                    executed: pos.iter().map(|&(_, e)| e).collect(),
+                });
+            }
+            draws.push(Decision { segments });
         }
-        Ok(Decision { segments })
+        Ok((draws, log_p))
     }
 
     /// `+log p` of a whole sequence under the policy, after the observations
@@ -405,8 +486,14 @@ impl<'a> LivePolicy<'a> {
     }
 }
 
+/// The most draws a `best_of` request may ask for (one batch of them is
+/// generated at once).
+pub const MAX_BEST_OF: u64 = 256;
+
 /// The keys a request may hold.
-const REQUEST_KEYS: [&str; 6] = ["id", "fields", "given", "seed", "greedy", "score"];
+const REQUEST_KEYS: [&str; 7] = [
+    "id", "fields", "given", "seed", "greedy", "score", "best_of",
+];
 
 /// Answers requests with a [`LivePolicy`] (see the module docs for the
 /// protocol).
@@ -560,11 +647,39 @@ impl<'a> Server<'a> {
             Some(v) => token_values(v, "given")?,
             None => BTreeMap::new(),
         };
+        let best_of = match obj.get("best_of") {
+            None => None,
+            Some(v) => match v.as_u64() {
+                Some(n @ 1..=MAX_BEST_OF) => Some(n as usize),
+                _ => {
+                    return Err(format!(
+                        "`best_of` is a count of draws from 1 to {MAX_BEST_OF}, not {v}"
+                    ));
+                }
+            },
+        };
         let start = std::time::Instant::now();
-        let decision = self
-            .live
-            .decide_given(fields, seed, &committed)
-            .map_err(|e| e.to_string())?;
+        let mut reranked = None;
+        let decision = match (best_of, seed) {
+            (Some(_), None) => {
+                return Err(
+                    "`best_of` ranks sampled draws; `greedy` draws only the most likely values"
+                        .into(),
+                );
+            }
+            (Some(n), Some(seed)) => {
+                let (d, chosen, log_p) = self
+                    .live
+                    .decide_best_of(fields, seed, &committed, n)
+                    .map_err(|e| e.to_string())?;
+                reranked = Some((chosen, log_p));
+                d
+            }
+            (None, _) => self
+                .live
+                .decide_given(fields, seed, &committed)
+                .map_err(|e| e.to_string())?,
+        };
         let ms = millis(start);
         let tokens = by_token(decision.segments.iter().map(|s| {
             let values = s.values.iter().map(|v| shortest(v)).collect();
@@ -575,6 +690,11 @@ impl<'a> Server<'a> {
         answer.insert("execute".into(), Value::Array(execute));
         answer.insert("tokens".into(), tokens);
         answer.insert("seed".into(), json!(seed));
+        if let Some((chosen, log_p)) = reranked {
+            answer.insert("log_p".into(), json!(log_p.get(chosen)));
+            answer.insert("chosen".into(), json!(chosen));
+            answer.insert("draws_log_p".into(), json!(log_p));
+        }
         answer.insert("ms".into(), ms);
         Ok(answer)
     }
@@ -587,7 +707,7 @@ impl<'a> Server<'a> {
         fields: BTreeMap<String, Field>,
         v: &Value,
     ) -> std::result::Result<Map<String, Value>, String> {
-        if let Some(k) = ["given", "seed", "greedy"]
+        if let Some(k) = ["given", "seed", "greedy", "best_of"]
             .iter()
             .find(|k| obj.contains_key(**k))
         {

@@ -119,6 +119,7 @@ fn evaluation_is_deterministic_and_matches_gym_pusht() {
         delay: 0,
         condition_on_committed: true,
         temporal_ensemble: None,
+        best_of: 1,
         sample_seed: Some(5),
         env: EnvKind::Rust,
     };
@@ -373,6 +374,7 @@ fn the_server_answers_as_the_evaluation_decides() {
         delay: 0,
         condition_on_committed: true,
         temporal_ensemble: None,
+        best_of: 1,
         sample_seed: None,
         env: EnvKind::Rust,
     };
@@ -981,4 +983,106 @@ fn recorded_states_are_drawn_as_the_store_recorded_them() {
         moved > 3.0 * worst && legacy > 3.0 * worst,
         "moved {moved}, legacy {legacy}, worst {worst}"
     );
+}
+
+/// A `best_of` request: `n` draws at once, the one the policy finds most
+/// likely answered, with every draw's `+log p`; that log p is the one a
+/// `score` request gives the answered values, and one draw is the plain
+/// seeded answer.
+#[test]
+fn best_of_answers_the_draw_the_policy_finds_most_likely() {
+    use arpc_runtime::serve::Server;
+    let (p, sampler) = setup();
+    let device = Device::flex();
+    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let mut server = Server::new(&p, &sampler.stats, device, 0).unwrap();
+    let ask = |server: &mut Server, extra: serde_json::Value| {
+        let mut request = serde_json::json!({"fields": {
+            "state": [[222, 97, 222, 200, 0.5], [224, 99, 222, 200, 0.5]],
+            "action": [[222, 97], [224, 99]],
+        }});
+        request
+            .as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        server.answer(&request.to_string())
+    };
+    let best = ask(&mut server, serde_json::json!({"seed": 3, "best_of": 6}));
+    let draws: Vec<f64> = best["draws_log_p"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{best}"))
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(draws.len(), 6);
+    let top = draws.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    assert_eq!(best["log_p"].as_f64(), Some(top));
+    let chosen = best["chosen"].as_u64().unwrap() as usize;
+    assert_eq!(draws[chosen], top);
+    assert!(
+        draws.iter().any(|&d| d != top),
+        "six draws, one likelihood: {draws:?}"
+    );
+    // the answered values are the chosen draw's: scored, its log p
+    let scored = ask(&mut server, serde_json::json!({"score": best["tokens"]}));
+    let lp = scored["log_p"].as_f64().unwrap();
+    assert!(
+        (lp - top).abs() < 1e-3 * top.abs().max(1.0),
+        "{lp} vs {top}"
+    );
+    // one draw is the plain seeded answer, with its log p
+    let one = ask(&mut server, serde_json::json!({"seed": 3, "best_of": 1}));
+    let plain = ask(&mut server, serde_json::json!({"seed": 3}));
+    assert_eq!(one["tokens"], plain["tokens"]);
+    assert_eq!(one["draws_log_p"].as_array().map(Vec::len), Some(1));
+    for (extra, want) in [
+        (serde_json::json!({"best_of": 0}), "from 1 to 256"),
+        (
+            serde_json::json!({"best_of": 2, "greedy": true}),
+            "ranks sampled draws",
+        ),
+        (
+            serde_json::json!({"best_of": 2, "score": best["tokens"]}),
+            "`best_of` does not go with it",
+        ),
+    ] {
+        let a = ask(&mut server, extra);
+        assert!(
+            a["error"].as_str().unwrap_or_default().contains(want),
+            "{a}"
+        );
+    }
+}
+
+/// `EvalOptions::best_of`: each re-plan runs the most likely of its draws;
+/// one draw is the plain evaluation, and greedy decoding has none to rank.
+#[test]
+fn an_evaluation_runs_the_most_likely_of_its_draws() {
+    let (p, sampler) = setup();
+    let device = Device::flex();
+    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let run = |best_of: usize, sample_seed: Option<u64>| {
+        let opts = EvalOptions {
+            episodes: 1,
+            max_steps: 16,
+            threads: 1,
+            best_of,
+            sample_seed,
+            ..EvalOptions::default()
+        };
+        evaluate(&p, &sampler.stats, &opts, &device, &|_, _| {}).map(|r| {
+            (
+                r[0].trajectory.clone(),
+                EvalSummary::of(&r, &opts, 1.0).best_of,
+            )
+        })
+    };
+    let (plain, _) = run(1, Some(4)).unwrap();
+    let (best, recorded) = run(4, Some(4)).unwrap();
+    assert_eq!((plain.len(), best.len(), recorded), (17, 17, 4));
+    assert_ne!(plain, best);
+    let err = run(4, None).unwrap_err().to_string();
+    assert!(err.contains("ranks sampled draws"), "{err}");
+    let err = run(0, Some(4)).unwrap_err().to_string();
+    assert!(err.contains("best of 0 draws"), "{err}");
 }
