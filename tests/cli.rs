@@ -370,20 +370,28 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         delays[..16].iter().all(|&d| d == 10) && delays[16] == 150,
         "{delays:?}"
     );
+    // one short episode, no strip, with these flags
+    let eval_one = |steps: &str, flags: &[&str]| {
+        arpc(
+            &[
+                &[
+                    "eval",
+                    &ckpt,
+                    "--episodes",
+                    "1",
+                    "--max-steps",
+                    steps,
+                    "--strip",
+                    "0",
+                ],
+                flags,
+            ]
+            .concat(),
+        )
+    };
     // with inference latency: the table says so, and that in this spec's
     // one action chunk the committed actions condition nothing else
-    let (code, stdout, err) = arpc(&[
-        "eval",
-        &ckpt,
-        "--episodes",
-        "1",
-        "--max-steps",
-        "16",
-        "--strip",
-        "0",
-        "--delay",
-        "3",
-    ]);
+    let (code, stdout, err) = eval_one("16", &["--delay", "3"]);
     assert_eq!(code, 0, "{err}");
     assert!(
         stdout
@@ -404,17 +412,7 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     assert_eq!(code, 2, "{err}");
     // ACT's temporal ensembling: ACT's coefficient without a number, a
     // re-plan every step (16 here); not with a delay
-    let (code, stdout, err) = arpc(&[
-        "eval",
-        &ckpt,
-        "--episodes",
-        "1",
-        "--max-steps",
-        "16",
-        "--strip",
-        "0",
-        "--temporal-ensemble",
-    ]);
+    let (code, stdout, err) = eval_one("16", &["--temporal-ensemble"]);
     assert_eq!(code, 0, "{err}");
     assert!(
         stdout.contains("temporal ensembling (ACT)") && stdout.contains("exp(-0.01 i)"),
@@ -424,35 +422,13 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
     assert_eq!(json["summary"]["temporal_ensemble"], 0.01);
     assert_eq!(json["episodes"][0]["replans"], 16);
-    let (code, stdout, err) = arpc(&[
-        "eval",
-        &ckpt,
-        "--episodes",
-        "1",
-        "--max-steps",
-        "4",
-        "--strip",
-        "0",
-        "--temporal-ensemble",
-        "-0.5",
-    ]);
+    let (code, stdout, err) = eval_one("4", &["--temporal-ensemble", "-0.5"]);
     assert_eq!(code, 0, "{err}");
     assert!(stdout.contains("weighted exp(0.5 i)"), "{stdout}");
     let (code, _, err) = arpc(&["eval", &ckpt, "--temporal-ensemble", "--delay", "3"]);
     assert_eq!(code, 2, "{err}");
     // likelihood reranking of sampled draws; greedy decoding has none
-    let (code, stdout, err) = arpc(&[
-        "eval",
-        &ckpt,
-        "--episodes",
-        "1",
-        "--max-steps",
-        "8",
-        "--strip",
-        "0",
-        "--best-of",
-        "3",
-    ]);
+    let (code, stdout, err) = eval_one("8", &["--best-of", "3"]);
     assert_eq!(code, 0, "{err}");
     assert!(
         stdout.contains("best of 3 draws at each re-plan"),
