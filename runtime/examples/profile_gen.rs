@@ -21,6 +21,7 @@ fn main() {
     // BURN=1 profiles burn's path instead of the CPU engine's
     let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
     let burn = std::env::var("BURN").is_ok();
+    // SEED=s: sample with that seed (greedy without it);
     // VALUES=1: values only (greedy heatmap heads search for their pixel);
     // BOTH=1: alternate the two, timing each apart
     let both = std::env::var("BOTH").is_ok();
@@ -29,6 +30,7 @@ fn main() {
     for i in 0..n {
         let values_only = if both { i % 2 == 1 } else { values };
         let opts = GenerateOptions {
+            seed: std::env::var("SEED").ok().and_then(|s| s.parse().ok()),
             values_only,
             ..GenerateOptions::default()
         };
