@@ -133,6 +133,10 @@ enum Command {
     /// Summarise a replay buffer: its episodes, and every field's per-step shape and statistics.
     #[cfg(feature = "runtime")]
     Data(run::DataArgs),
+    /// Time a checkpoint's decisions on this machine, as `arpc serve` answers them, and with
+    /// `--rate` that latency in control steps against what the spec's chunks allow.
+    #[cfg(feature = "runtime")]
+    Latency(run::LatencyArgs),
     /// The main job: train the state-variant Push-T policy for a few minutes, then evaluate it.
     #[cfg(feature = "runtime")]
     Demo(run::DemoArgs),
@@ -184,6 +188,8 @@ fn main() -> ExitCode {
         Command::Info(args) => run::info(&args),
         #[cfg(feature = "runtime")]
         Command::Data(args) => run::data(&args),
+        #[cfg(feature = "runtime")]
+        Command::Latency(args) => run::latency(&args),
         Command::Masks { file, branch, png } => compile(
             &file,
             None,

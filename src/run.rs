@@ -233,6 +233,37 @@ pub struct InfoArgs {
 }
 
 #[derive(clap::Args)]
+pub struct LatencyArgs {
+    /// A checkpoint written by `arpc train`.
+    pub checkpoint: String,
+    /// The robot's control rate in Hz (Push-T 10, ALOHA 50): the latency
+    /// in control steps, against what the spec's chunks allow.
+    #[arg(long, value_parser = positive_rate)]
+    pub rate: Option<f64>,
+    /// Decisions to time, after one warm-up.
+    #[arg(long, default_value_t = 50, value_parser = at_least_one::<usize>)]
+    pub runs: usize,
+    /// Decode greedily instead of sampling (the reference samples Push-T).
+    #[arg(long)]
+    pub greedy: bool,
+    /// Print JSON instead of the summary.
+    #[arg(long)]
+    pub json: bool,
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+/// A control rate: a positive, finite number of Hz.
+fn positive_rate(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!(
+            "a control rate is a positive number of Hz, not `{s}`"
+        )),
+    }
+}
+
+#[derive(clap::Args)]
 pub struct DataArgs {
     /// A replay buffer (a zarr directory store).
     pub store: String,
@@ -1492,6 +1523,191 @@ impl Rows {
 
     fn row(&mut self, key: &str, value: String) {
         self.0.push_str(&format!("  {key:<11} {value}\n"));
+    }
+}
+
+/// `arpc latency`.
+pub fn latency(args: &LatencyArgs) -> ExitCode {
+    match latency_run(args) {
+        Ok(text) => {
+            print!("{text}");
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(e, 1),
+    }
+}
+
+/// How long one decision of a checkpoint takes on this machine, as `arpc
+/// serve` answers it (a request line in, its answer out: the encoders, the
+/// generation, the decoding), on an observation of the statistics' means;
+/// with a control rate, that latency in control steps against the robot
+/// that waits and against real-time chunking's `d <= s <= H - d`.
+fn latency_run(args: &LatencyArgs) -> Result<String, String> {
+    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    let mut server = arpc_runtime::serve::Server::new(&policy, &stats, device, 0)
+        .map_err(|e| format!("{}: {e}", args.checkpoint))?;
+    let hello = server.hello();
+    let ir = &policy.ir;
+    // a typical observation: each field's mean where the checkpoint keeps
+    // its statistics, zeros elsewhere, every step the same
+    let mut fields = serde_json::Map::new();
+    for (name, f) in hello["fields"].as_object().into_iter().flatten() {
+        let shape: Vec<usize> = f["shape"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|d| d.as_u64().map(|d| d as usize))
+            .collect();
+        let n: usize = shape.iter().product();
+        let steps = f["steps"].as_u64().unwrap_or(1).max(1) as usize;
+        let values: Vec<f32> = match stats.get(name) {
+            Some(st) if st.mean.len() == n => st.mean.clone(),
+            _ => vec![0.0; n],
+        };
+        let step = nest(&values, &shape);
+        fields.insert(name.clone(), serde_json::json!(vec![step; steps]));
+    }
+    let mut request = serde_json::json!({ "fields": fields });
+    if args.greedy {
+        request["greedy"] = serde_json::json!(true);
+    }
+    let line = request.to_string();
+    let answer = server.answer(&line);
+    if let Some(e) = answer.get("error") {
+        return Err(format!(
+            "{}: {}",
+            args.checkpoint,
+            e.as_str().unwrap_or_default()
+        ));
+    }
+    let mut times = Vec::with_capacity(args.runs);
+    let pb = bar(
+        args.runs as u64,
+        "{elapsed_precise} [{bar:30}] {pos}/{len} decisions",
+    );
+    for _ in 0..args.runs {
+        let t = Instant::now();
+        let a = server.answer(&line);
+        times.push(t.elapsed().as_secs_f64());
+        if let Some(e) = a.get("error") {
+            return Err(format!(
+                "{}: {}",
+                args.checkpoint,
+                e.as_str().unwrap_or_default()
+            ));
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    times.sort_by(f64::total_cmp);
+    let at = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize];
+    let (median, p90, slowest) = (at(0.5), at(0.9), at(1.0));
+    let passes = ir.programs.first().map_or(0, |p| p.cost.decoding_steps);
+    let executed: u64 = hello["tokens"]
+        .as_object()
+        .into_iter()
+        .flatten()
+        .filter_map(|(_, t)| t["executed"].as_u64())
+        .sum();
+    let max_delay = arpc_runtime::rollout::max_delay(ir);
+    let budget = args.rate.map(|rate| {
+        // the control steps a decision spans, at its 90th percentile
+        let d = (p90 * rate).ceil().max(1.0) as u64;
+        (rate, d)
+    });
+    let threads = arpc_runtime::engine::threads();
+    let json = serde_json::json!({
+        "checkpoint": args.checkpoint,
+        "spec": ir.spec,
+        "decisions": args.runs,
+        "sampled": !args.greedy,
+        "threads": threads,
+        "passes": passes,
+        "median_ms": median * 1e3,
+        "p90_ms": p90 * 1e3,
+        "slowest_ms": slowest * 1e3,
+        "executed": executed,
+        "max_delay": max_delay,
+        "rate_hz": budget.map(|b| b.0),
+        "delay_steps": budget.map(|b| b.1),
+    });
+    if args.json {
+        return pretty(&json);
+    }
+    let mut rows = Rows::new(&format!(
+        "`{}`: one decision as `arpc serve` answers it, on {} thread{}",
+        ir.spec,
+        threads,
+        if threads == 1 { "" } else { "s" }
+    ));
+    rows.row(
+        "decision",
+        format!(
+            "median {:.2} ms, 90th percentile {:.2} ms, slowest {:.2} ms ({} {} decisions, {passes} \
+             generation pass{})",
+            median * 1e3,
+            p90 * 1e3,
+            slowest * 1e3,
+            args.runs,
+            if args.greedy { "greedy" } else { "sampled" },
+            if passes == 1 { "" } else { "es" }
+        ),
+    );
+    if let Some((rate, d)) = budget {
+        rows.row(
+            &format!("at {rate} Hz"),
+            format!(
+                "{:.1} ms a control step: a decision spans d = {d} step{} (its 90th percentile)",
+                1e3 / rate,
+                if d == 1 { "" } else { "s" }
+            ),
+        );
+        let run = executed.max(1) as f64 / rate;
+        rows.row(
+            "waiting",
+            format!(
+                "a robot that waits for each decision stops {:.1} ms after every {executed} \
+                 executed action{} ({:.1}% of the time)",
+                p90 * 1e3,
+                if executed == 1 { "" } else { "s" },
+                100.0 * p90 / (run + p90)
+            ),
+        );
+        rows.row(
+            "committing",
+            match max_delay {
+                Some(m) if d <= m as u64 => format!(
+                    "real-time chunking fits: it runs {d} committed action{} of the last chunk while \
+                     the next is computed (d <= max_delay {m}); `arpc eval --delay {d}` evaluates it",
+                    if d == 1 { "" } else { "s" }
+                ),
+                Some(m) => format!(
+                    "too slow for real-time chunking: d = {d} > max_delay {m} (d <= s <= H - d); \
+                     a faster machine, or more actions executed a chunk, would fit"
+                ),
+                None => "the spec's executed positions cannot be committed to (real-time \
+                         chunking needs them in one forward segment of a 2-d token)"
+                    .into(),
+            },
+        );
+    }
+    Ok(rows.0)
+}
+
+/// Row-major `values` nested as `shape` (a JSON array of arrays).
+fn nest(values: &[f32], shape: &[usize]) -> serde_json::Value {
+    match shape {
+        [] | [_] => serde_json::json!(values),
+        [n, rest @ ..] => {
+            let per = values.len() / (*n).max(1);
+            serde_json::Value::Array(
+                values
+                    .chunks(per.max(1))
+                    .take(*n)
+                    .map(|c| nest(c, rest))
+                    .collect(),
+            )
+        }
     }
 }
 

@@ -497,6 +497,33 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         v["mean"]["mean_max_coverage"],
         v["checkpoints"][0]["summary"]["mean_max_coverage"]
     );
+    // a decision's latency on this machine, in control steps: at 1 Hz any
+    // decision fits in one step; at 10 MHz none fits real-time chunking
+    let (code, stdout, err) = arpc(&["latency", &ckpt, "--runs", "3", "--rate", "1"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("3 sampled decisions, 2 generation passes")
+            && stdout.contains("a decision spans d = 1 step")
+            && stdout.contains("real-time chunking fits")
+            && stdout.contains("`arpc eval --delay 1` evaluates it"),
+        "{stdout}"
+    );
+    let (code, stdout, err) = arpc(&["latency", &ckpt, "--runs", "3", "--rate", "1e7"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("too slow for real-time chunking"),
+        "{stdout}"
+    );
+    let (code, stdout, err) = arpc(&["latency", &ckpt, "--runs", "2", "--json", "--greedy"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(
+        (v["decisions"].as_u64(), v["sampled"].as_bool()),
+        (Some(2), Some(false))
+    );
+    assert!(v["median_ms"].as_f64().unwrap() > 0.0 && v["delay_steps"].is_null());
+    let (code, _, err) = arpc(&["latency", &ckpt, "--rate", "-3"]);
+    assert_eq!(code, 2, "{err}");
     // the policy served: JSON lines on stdin and stdout, then over TCP
     serving::serve_answers_requests(&ckpt);
     // likelihood of demonstration windows, least likely episodes listed

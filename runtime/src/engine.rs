@@ -183,6 +183,12 @@ fn fresh(what: &str, lhs: Mat<'_>, rhs: Mat<'_>) -> Result<Vec<f32>> {
     gemm::product(lhs, rhs).ok_or_else(|| shape_error(what))
 }
 
+/// The threads the engine splits its work over (rayon's pool:
+/// `RAYON_NUM_THREADS`, or one per core).
+pub fn threads() -> usize {
+    rayon::current_num_threads()
+}
+
 /// The row-major `[m, n]` product of row-major `a` `[m, k]` and `b` `[k, n]`
 /// through the engine's matrix products (the `gemm` kernels, split over
 /// rayon's threads as every product in a training step is): what the

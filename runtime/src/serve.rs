@@ -563,7 +563,7 @@ impl<'a> Server<'a> {
             // the last chunk a robot runs while the next is computed (real-time
             // chunking's d <= s <= H - d)
             "max_delay": crate::rollout::max_delay(ir),
-            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"given\": {TOKEN: [value, ...]}, \"seed\": N or \"greedy\": true}; or {\"id\": any, \"fields\": {..}, \"score\": {TOKEN: [value, ...]}} for the log-likelihood of those values",
+            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"given\": {TOKEN: [value, ...]}, \"seed\": N or \"greedy\": true, \"best_of\": N}; or {\"id\": any, \"fields\": {..}, \"score\": {TOKEN: [value, ...]}} for the log-likelihood of those values",
         })
     }
 
