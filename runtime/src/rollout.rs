@@ -623,7 +623,8 @@ struct Controller<'a> {
     lookback: usize,
     /// The spec reads `img`: render every step.
     wants_images: bool,
-    /// Where the executed positions lie, for a delayed evaluation.
+    /// Where the executed positions lie, for a delayed or ensembled
+    /// evaluation.
     executed: Option<Executed>,
     /// [`EvalOptions::best_of`].
     best_of: usize,
