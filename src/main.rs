@@ -133,8 +133,9 @@ enum Command {
     /// Summarise a replay buffer: its episodes, and every field's per-step shape and statistics.
     #[cfg(feature = "runtime")]
     Data(run::DataArgs),
-    /// Time a checkpoint's decisions on this machine, as `arpc serve` answers them, and with
-    /// `--rate` that latency in control steps against what the spec's chunks allow.
+    /// Time a checkpoint's decisions on this machine, as `arpc serve` answers them (or a spec's
+    /// generation, before training), and with `--rate` that latency in control steps against
+    /// what the spec's chunks allow.
     #[cfg(feature = "runtime")]
     Latency(run::LatencyArgs),
     /// The main job: train the state-variant Push-T policy for a few minutes, then evaluate it.
@@ -189,7 +190,16 @@ fn main() -> ExitCode {
         #[cfg(feature = "runtime")]
         Command::Data(args) => run::data(&args),
         #[cfg(feature = "runtime")]
-        Command::Latency(args) => run::latency(&args),
+        Command::Latency(args) => {
+            if args.target.ends_with(".arpseq") {
+                match lowered(&args.target) {
+                    Ok(ir) => run::latency(&args, Some(ir)),
+                    Err(code) => code,
+                }
+            } else {
+                run::latency(&args, None)
+            }
+        }
         Command::Masks { file, branch, png } => compile(
             &file,
             None,

@@ -234,8 +234,10 @@ pub struct InfoArgs {
 
 #[derive(clap::Args)]
 pub struct LatencyArgs {
-    /// A checkpoint written by `arpc train`.
-    pub checkpoint: String,
+    /// A checkpoint written by `arpc train`; or a spec (`.arpseq`), whose
+    /// generation alone is timed before any training, with random weights
+    /// and inputs (its encoders and the decoding not counted).
+    pub target: String,
     /// The robot's control rate in Hz (Push-T 10, ALOHA 50): the latency
     /// in control steps, against what the spec's chunks allow.
     #[arg(long, value_parser = positive_rate)]
@@ -1526,9 +1528,13 @@ impl Rows {
     }
 }
 
-/// `arpc latency`.
-pub fn latency(args: &LatencyArgs) -> ExitCode {
-    match latency_run(args) {
+/// `arpc latency`, of a checkpoint or (`spec`, lowered) of a spec.
+pub fn latency(args: &LatencyArgs, spec: Option<arpc_compiler::ir::Ir>) -> ExitCode {
+    let timed = match spec {
+        Some(ir) => time_generation(args, ir),
+        None => time_decisions(args),
+    };
+    match timed.and_then(|t| latency_report(args, t)) {
         Ok(text) => {
             print!("{text}");
             ExitCode::SUCCESS
@@ -1537,17 +1543,45 @@ pub fn latency(args: &LatencyArgs) -> ExitCode {
     }
 }
 
-/// How long one decision of a checkpoint takes on this machine, as `arpc
-/// serve` answers it (a request line in, its answer out: the encoders, the
-/// generation, the decoding), on an observation of the statistics' means;
-/// with a control rate, that latency in control steps against the robot
-/// that waits and against real-time chunking's `d <= s <= H - d`.
-fn latency_run(args: &LatencyArgs) -> Result<String, String> {
-    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+/// What `arpc latency` timed: the spec, what a run covered, and the runs'
+/// seconds.
+struct Timed {
+    ir: arpc_compiler::ir::Ir,
+    /// Whole decisions as `arpc serve` answers them, or generation alone.
+    decisions: bool,
+    times: Vec<f64>,
+}
+
+/// `runs` timed calls of `f` after one warm-up, with a progress bar.
+fn time_runs(
+    runs: usize,
+    what: &str,
+    mut f: impl FnMut() -> Result<(), String>,
+) -> Result<Vec<f64>, String> {
+    f()?;
+    let pb = bar(
+        runs as u64,
+        &format!("{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {what}"),
+    );
+    let mut times = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64());
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    Ok(times)
+}
+
+/// One decision of a checkpoint timed as `arpc serve` answers it (a
+/// request line in, its answer out: the encoders, the generation, the
+/// decoding), on an observation of the statistics' means.
+fn time_decisions(args: &LatencyArgs) -> Result<Timed, String> {
+    let (policy, stats, device) = load(&args.target, &args.backend)?;
     let mut server = arpc_runtime::serve::Server::new(&policy, &stats, device, 0)
-        .map_err(|e| format!("{}: {e}", args.checkpoint))?;
+        .map_err(|e| format!("{}: {e}", args.target))?;
     let hello = server.hello();
-    let ir = &policy.ir;
     // a typical observation: each field's mean where the checkpoint keeps
     // its statistics, zeros elsewhere, every step the same
     let mut fields = serde_json::Map::new();
@@ -1572,43 +1606,70 @@ fn latency_run(args: &LatencyArgs) -> Result<String, String> {
         request["greedy"] = serde_json::json!(true);
     }
     let line = request.to_string();
-    let answer = server.answer(&line);
-    if let Some(e) = answer.get("error") {
-        return Err(format!(
-            "{}: {}",
-            args.checkpoint,
-            e.as_str().unwrap_or_default()
-        ));
-    }
-    let mut times = Vec::with_capacity(args.runs);
-    let pb = bar(
-        args.runs as u64,
-        "{elapsed_precise} [{bar:30}] {pos}/{len} decisions",
-    );
-    for _ in 0..args.runs {
-        let t = Instant::now();
-        let a = server.answer(&line);
-        times.push(t.elapsed().as_secs_f64());
-        if let Some(e) = a.get("error") {
-            return Err(format!(
+    let times = time_runs(args.runs, "decisions", || {
+        match server.answer(&line).get("error") {
+            Some(e) => Err(format!(
                 "{}: {}",
-                args.checkpoint,
+                args.target,
                 e.as_str().unwrap_or_default()
-            ));
+            )),
+            None => Ok(()),
         }
-        pb.inc(1);
-    }
-    pb.finish_and_clear();
+    })?;
+    Ok(Timed {
+        ir: policy.ir.clone(),
+        decisions: true,
+        times,
+    })
+}
+
+/// A spec's generation timed before training: random weights (every block
+/// live) and random inputs and contexts of its shapes, at batch 1, on the
+/// CPU engine, values only, as a served decision generates.
+fn time_generation(args: &LatencyArgs, ir: arpc_compiler::ir::Ir) -> Result<Timed, String> {
+    use arpc_runtime::{CpuEngine, GenerateOptions, InitOptions, Policy};
+    let device = arpc_runtime::device::by_name(&args.backend).map_err(|e| e.to_string())?;
+    let policy = Policy::new(&ir, &InitOptions::PROBE, &device).map_err(|e| e.to_string())?;
+    let engine = CpuEngine::new(&policy).map_err(|e| e.to_string())?;
+    let plan = policy.plan(0).map_err(|e| e.to_string())?;
+    let mut rng = arpc_runtime::sample::Rng::new(1);
+    let values = arpc_runtime::synthetic::random_values(&policy, &plan, 1, &mut rng, &device);
+    let contexts = arpc_runtime::synthetic::random_contexts(&policy, 1, &device);
+    let opts = GenerateOptions {
+        seed: (!args.greedy).then_some(1),
+        values_only: true,
+        ..GenerateOptions::default()
+    };
+    let times = time_runs(args.runs, "generations", || {
+        engine
+            .generate(&policy, &plan, values.clone(), &contexts, &opts)
+            .map(|_| ())
+            .map_err(|e| format!("{}: {e}", args.target))
+    })?;
+    Ok(Timed {
+        ir,
+        decisions: false,
+        times,
+    })
+}
+
+/// The figures of [`Timed`], and with a control rate that latency in
+/// control steps against the robot that waits and against real-time
+/// chunking's `d <= s <= H - d`.
+fn latency_report(args: &LatencyArgs, timed: Timed) -> Result<String, String> {
+    let Timed {
+        ir,
+        decisions,
+        mut times,
+    } = timed;
+    let ir = &ir;
     times.sort_by(f64::total_cmp);
     let at = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize];
     let (median, p90, slowest) = (at(0.5), at(0.9), at(1.0));
     let passes = ir.programs.first().map_or(0, |p| p.cost.decoding_steps);
-    let executed: u64 = hello["tokens"]
-        .as_object()
-        .into_iter()
-        .flatten()
-        .filter_map(|(_, t)| t["executed"].as_u64())
-        .sum();
+    let executed = ir.programs.first().map_or(0, |p| {
+        p.positions.iter().filter(|x| x.executed).count() as u64
+    });
     let max_delay = arpc_runtime::rollout::max_delay(ir);
     let budget = args.rate.map(|rate| {
         // the control steps a decision spans, at its 90th percentile
@@ -1617,9 +1678,10 @@ fn latency_run(args: &LatencyArgs) -> Result<String, String> {
     });
     let threads = arpc_runtime::engine::threads();
     let json = serde_json::json!({
-        "checkpoint": args.checkpoint,
+        "target": args.target,
         "spec": ir.spec,
-        "decisions": args.runs,
+        "timed": if decisions { "decisions" } else { "generation" },
+        "runs": args.runs,
         "sampled": !args.greedy,
         "threads": threads,
         "passes": passes,
@@ -1635,15 +1697,21 @@ fn latency_run(args: &LatencyArgs) -> Result<String, String> {
         return pretty(&json);
     }
     let mut rows = Rows::new(&format!(
-        "`{}`: one decision as `arpc serve` answers it, on {} thread{}",
+        "`{}`: {}, on {} thread{}",
         ir.spec,
+        if decisions {
+            "one decision as `arpc serve` answers it"
+        } else {
+            "its generation alone, before training (random weights and inputs; its encoders and \
+             the decoding not counted)"
+        },
         threads,
         if threads == 1 { "" } else { "s" }
     ));
     rows.row(
-        "decision",
+        if decisions { "decision" } else { "generation" },
         format!(
-            "median {:.2} ms, 90th percentile {:.2} ms, slowest {:.2} ms ({} {} decisions, {passes} \
+            "median {:.2} ms, 90th percentile {:.2} ms, slowest {:.2} ms ({} {} runs, {passes} \
              generation pass{})",
             median * 1e3,
             p90 * 1e3,
@@ -1657,7 +1725,7 @@ fn latency_run(args: &LatencyArgs) -> Result<String, String> {
         rows.row(
             &format!("at {rate} Hz"),
             format!(
-                "{:.1} ms a control step: a decision spans d = {d} step{} (its 90th percentile)",
+                "{:.1} ms a control step: a decision spans d = {d} step{} (at the 90th percentile)",
                 1e3 / rate,
                 if d == 1 { "" } else { "s" }
             ),
@@ -1681,10 +1749,19 @@ fn latency_run(args: &LatencyArgs) -> Result<String, String> {
                      the next is computed (d <= max_delay {m}); `arpc eval --delay {d}` evaluates it",
                     if d == 1 { "" } else { "s" }
                 ),
-                Some(m) => format!(
-                    "too slow for real-time chunking: d = {d} > max_delay {m} (d <= s <= H - d); \
-                     a faster machine, or more actions executed a chunk, would fit"
-                ),
+                Some(m) => match arpc_runtime::rollout::horizon(ir) {
+                    Some(h) if 2 * d <= h as u64 => format!(
+                        "too slow for real-time chunking as the spec executes: d = {d} > max_delay \
+                         {m} (d <= s <= H - d with s = {executed}, H = {h}); executing {d} to {} \
+                         actions a chunk would fit",
+                        h as u64 - d
+                    ),
+                    h => format!(
+                        "too slow for real-time chunking: d = {d} > H / 2 for a chunk of H = {} \
+                         actions (d <= s <= H - d); a faster machine or a longer chunk would fit",
+                        h.unwrap_or(0)
+                    ),
+                },
                 None => "the spec's executed positions cannot be committed to (real-time \
                          chunking needs them in one forward segment of a 2-d token)"
                     .into(),

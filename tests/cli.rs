@@ -497,12 +497,13 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         v["mean"]["mean_max_coverage"],
         v["checkpoints"][0]["summary"]["mean_max_coverage"]
     );
-    // a decision's latency on this machine, in control steps: at 1 Hz any
-    // decision fits in one step; at 10 MHz none fits real-time chunking
-    let (code, stdout, err) = arpc(&["latency", &ckpt, "--runs", "3", "--rate", "1"]);
+    // a decision's latency on this machine, in control steps: at 0.1 Hz
+    // any decision (of a debug build) fits in one step; at 10 MHz none fits
+    // real-time chunking
+    let (code, stdout, err) = arpc(&["latency", &ckpt, "--runs", "3", "--rate", "0.1"]);
     assert_eq!(code, 0, "{err}");
     assert!(
-        stdout.contains("3 sampled decisions, 2 generation passes")
+        stdout.contains("3 sampled runs, 2 generation passes")
             && stdout.contains("a decision spans d = 1 step")
             && stdout.contains("real-time chunking fits")
             && stdout.contains("`arpc eval --delay 1` evaluates it"),
@@ -518,12 +519,30 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(
-        (v["decisions"].as_u64(), v["sampled"].as_bool()),
-        (Some(2), Some(false))
+        (
+            v["runs"].as_u64(),
+            v["sampled"].as_bool(),
+            v["timed"].as_str()
+        ),
+        (Some(2), Some(false), Some("decisions"))
     );
     assert!(v["median_ms"].as_f64().unwrap() > 0.0 && v["delay_steps"].is_null());
     let (code, _, err) = arpc(&["latency", &ckpt, "--rate", "-3"]);
     assert_eq!(code, 2, "{err}");
+    // a spec before training: its generation alone
+    let (code, stdout, err) = arpc(&[
+        "latency",
+        "tests/data/tiny_state.arpseq",
+        "--runs",
+        "2",
+        "--rate",
+        "10",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("its generation alone, before training") && stdout.contains("at 10 Hz"),
+        "{stdout}"
+    );
     // the policy served: JSON lines on stdin and stdout, then over TCP
     serving::serve_answers_requests(&ckpt);
     // likelihood of demonstration windows, least likely episodes listed

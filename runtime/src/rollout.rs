@@ -891,6 +891,13 @@ pub fn max_delay(ir: &arpc_compiler::ir::Ir) -> Option<usize> {
     Executed::of(ir).ok().map(|ex| ex.max_delay())
 }
 
+/// The positions of the spec's executed token from its first executed one
+/// to the end of its segment (`H` of real-time chunking's `d <= s <= H -
+/// d`), where [`max_delay`] has a bound.
+pub fn horizon(ir: &arpc_compiler::ir::Ir) -> Option<usize> {
+    Executed::of(ir).ok().map(|ex| ex.positions - ex.first)
+}
+
 /// Whether, with `delay` control steps of latency
 /// ([`EvalOptions::delay`]), conditioning each chunk on the committed
 /// actions can change an executed action after them. It cannot when they
