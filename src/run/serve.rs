@@ -1,0 +1,134 @@
+//! `arpc serve`: the JSON-lines policy server on stdin and stdout or TCP.
+
+use super::*;
+use std::process::ExitCode;
+
+#[derive(clap::Args)]
+pub struct ServeArgs {
+    /// A checkpoint written by `arpc train`.
+    pub checkpoint: String,
+    /// Listen for TCP connections at this address (e.g. 127.0.0.1:7878),
+    /// one client at a time, instead of reading stdin and writing stdout.
+    /// There is no authentication: listen on the robot's own machine or a
+    /// trusted network.
+    #[arg(long)]
+    pub listen: Option<String>,
+    /// Seed of the draws of requests that give neither `seed` nor `greedy`
+    /// (mixed with each request's number; the answer says the seed used).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+/// The longest request line `arpc serve` reads (an image policy's request of
+/// two 96 x 96 frames is about 0.4 MB of JSON).
+pub(super) const MAX_REQUEST: u64 = 64 << 20;
+
+/// `arpc serve`.
+pub fn serve(args: &ServeArgs) -> ExitCode {
+    match serve_run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => fail(e, 1),
+    }
+}
+
+pub(super) fn serve_run(args: &ServeArgs) -> Result<(), String> {
+    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    let mut server = arpc_runtime::serve::Server::new(&policy, &stats, device, args.seed)
+        .map_err(|e| format!("{}: {e}", args.checkpoint))?;
+    let Some(addr) = &args.listen else {
+        eprintln!(
+            "serving `{}` on stdin and stdout: one JSON request a line, one answer a line",
+            policy.ir.spec
+        );
+        let stdin = std::io::stdin();
+        let stdout = std::io::stdout();
+        return converse(&mut server, &mut stdin.lock(), &mut stdout.lock())
+            .map_err(|e| format!("stdin or stdout: {e}"));
+    };
+    let listener =
+        std::net::TcpListener::bind(addr).map_err(|e| format!("cannot listen at {addr}: {e}"))?;
+    let local = listener
+        .local_addr()
+        .map_or_else(|_| addr.clone(), |a| a.to_string());
+    eprintln!(
+        "serving `{}` at {local}: one client at a time, one JSON request a line",
+        policy.ir.spec
+    );
+    for stream in listener.incoming() {
+        let stream = match stream {
+            Ok(s) => s,
+            Err(e) => {
+                eprintln!("a connection failed: {e}");
+                continue;
+            }
+        };
+        let peer = stream
+            .peer_addr()
+            .map_or_else(|_| "a client".to_string(), |a| a.to_string());
+        eprintln!("{peer} connected");
+        let _ = stream.set_nodelay(true);
+        let mut reader = match stream.try_clone() {
+            Ok(s) => std::io::BufReader::new(s),
+            Err(e) => {
+                eprintln!("{peer}: {e}");
+                continue;
+            }
+        };
+        let mut writer = stream;
+        match converse(&mut server, &mut reader, &mut writer) {
+            Ok(()) => eprintln!("{peer} left"),
+            Err(e) => eprintln!("{peer}: {e}"),
+        }
+    }
+    Ok(())
+}
+
+/// The hello line, then an answer line for every request line until the
+/// end of the input (blank lines skipped; a line over [`MAX_REQUEST`] bytes
+/// is answered with an error and skipped).
+pub(super) fn converse(
+    server: &mut arpc_runtime::serve::Server<'_>,
+    input: &mut dyn std::io::BufRead,
+    output: &mut dyn std::io::Write,
+) -> std::io::Result<()> {
+    use std::io::{BufRead, Read};
+    let send = |v: serde_json::Value, output: &mut dyn std::io::Write| -> std::io::Result<()> {
+        writeln!(output, "{v}")?;
+        output.flush()
+    };
+    server.restart();
+    send(server.hello(), output)?;
+    let mut line = Vec::new();
+    loop {
+        line.clear();
+        let n = Read::take(&mut *input, MAX_REQUEST + 1).read_until(b'\n', &mut line)?;
+        if n == 0 {
+            return Ok(());
+        }
+        if line.last() != Some(&b'\n') && n as u64 > MAX_REQUEST {
+            // skip the rest of the line, a buffer at a time (never holding it)
+            loop {
+                let buf = input.fill_buf()?;
+                if buf.is_empty() {
+                    break;
+                }
+                if let Some(i) = buf.iter().position(|&b| b == b'\n') {
+                    input.consume(i + 1);
+                    break;
+                }
+                let n = buf.len();
+                input.consume(n);
+            }
+            let e = format!("a request line is at most {MAX_REQUEST} bytes");
+            send(serde_json::json!({"id": null, "error": e}), output)?;
+            continue;
+        }
+        let text = String::from_utf8_lossy(&line);
+        if text.trim().is_empty() {
+            continue;
+        }
+        send(server.answer(&text), output)?;
+    }
+}
