@@ -427,6 +427,11 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
     assert!(stdout.contains("weighted exp(0.5 i)"), "{stdout}");
     let (code, _, err) = arpc(&["eval", &ckpt, "--temporal-ensemble", "--delay", "3"]);
     assert_eq!(code, 2, "{err}");
+    // a checkpoint after the flag is read as its coefficient: the error says
+    // what to write
+    let (code, _, err) = arpc(&["eval", "--temporal-ensemble", &ckpt]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("write `--temporal-ensemble 0.01 "), "{err}");
     // likelihood reranking of sampled draws; greedy decoding has none
     let (code, stdout, err) = eval_one("8", &["--best-of", "3"]);
     assert_eq!(code, 0, "{err}");

@@ -17,6 +17,17 @@ pub enum EnvChoice {
     GymPusht,
 }
 
+/// `--temporal-ensemble`'s coefficient, or what to write instead of a
+/// checkpoint's path taken for it.
+fn ensemble_coefficient(s: &str) -> Result<f64, String> {
+    s.parse::<f64>().map_err(|_| {
+        format!(
+            "the coefficient M is a number (ACT's is 0.01, taken without one); to give the \
+             checkpoints after the flag, write `--temporal-ensemble 0.01 {s}`"
+        )
+    })
+}
+
 #[derive(clap::Args)]
 pub struct EvalArgs {
     /// Checkpoints written by `arpc train`. Several (the training seeds of
@@ -82,7 +93,8 @@ pub struct EvalArgs {
     /// is 0.01 (the value without a number); a larger M leans on older
     /// predictions, a negative one on newer.
     #[arg(long, value_name = "M", num_args = 0..=1, default_missing_value = "0.01",
-          allow_negative_numbers = true, conflicts_with = "delay")]
+          allow_negative_numbers = true, conflicts_with = "delay",
+          value_parser = ensemble_coefficient)]
     pub temporal_ensemble: Option<f64>,
     /// Draw N sequences at each re-plan (one batch) and run the one the
     /// policy itself finds most likely, by its own log-likelihood of the
