@@ -135,13 +135,14 @@ pub(super) fn data_video(args: &DataArgs) -> Result<String, String> {
         let (mut scenes, mut coverage) = (Vec::new(), Vec::new());
         for t in 0..rows.len() {
             let s = states.row(t);
-            let state = [0, 1, 2, 3, 4].map(|j| f64::from(s[j]));
+            let state = [0, 1, 2, 3, 4].map(|j| f64::from(s.get(j).copied().unwrap_or(f32::NAN)));
             let env = arpc_sim::PushT::at_observation(state)
                 .map_err(|e| format!("episode {k}, step {t}: {e}"))?;
             let mut canvas = render::canvas(&env);
-            if let Some(a) = &actions {
-                let a = a.row(t);
-                canvas.fill_circle([f64::from(a[0]), f64::from(a[1])], 8.0, [200, 30, 30]);
+            if let Some(a) = &actions
+                && let [x, y] = a.row(t)
+            {
+                canvas.fill_circle([f64::from(*x), f64::from(*y)], 8.0, [200, 30, 30]);
             }
             let drawn = canvas.resize_linear(SIDE, SIDE);
             let scene = match (&images, &img) {
@@ -156,9 +157,11 @@ pub(super) fn data_video(args: &DataArgs) -> Result<String, String> {
                         }
                         for x in 0..sw {
                             let (sy, sx) = (y * h / SIDE, x * w / sw.max(1));
-                            let px = &images.row(t)[(sy * w + sx) * 3..][..3];
-                            let c = [0, 1, 2].map(|i| px[i].clamp(0.0, 255.0) as u8);
-                            both.put((SIDE + 4 + x) as i64, y as i64, c);
+                            let o = (sy * w + sx) * 3;
+                            if let Some(px) = images.row(t).get(o..o + 3) {
+                                let c = [0, 1, 2].map(|i| px[i].clamp(0.0, 255.0) as u8);
+                                both.put((SIDE + 4 + x) as i64, y as i64, c);
+                            }
                         }
                     }
                     both
