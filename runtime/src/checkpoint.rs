@@ -125,14 +125,23 @@ fn header(
 /// A checkpoint's bytes: a regular file only (a device or a pipe, such as
 /// `/dev/zero`, would be read until the memory runs out).
 fn file_bytes(path: &Path) -> Result<Vec<u8>> {
-    let cannot = |e: &dyn std::fmt::Display| {
-        RuntimeError::Io(format!("cannot read {}: {e}", path.display()))
-    };
-    let meta = std::fs::metadata(path).map_err(|e| cannot(&e))?;
+    regular_file(path)?;
+    std::fs::read(path).map_err(|e| cannot_read(path, &e))
+}
+
+/// The error of a checkpoint that cannot be read.
+fn cannot_read(path: &Path, e: &dyn std::fmt::Display) -> RuntimeError {
+    RuntimeError::Io(format!("cannot read {}: {e}", path.display()))
+}
+
+/// A regular file's metadata; anything else (a folder, a device, a pipe)
+/// refused before it is read.
+fn regular_file(path: &Path) -> Result<std::fs::Metadata> {
+    let meta = std::fs::metadata(path).map_err(|e| cannot_read(path, &e))?;
     if !meta.is_file() {
-        return Err(cannot(&"not a regular file"));
+        return Err(cannot_read(path, &"not a regular file"));
     }
-    std::fs::read(path).map_err(|e| cannot(&e))
+    Ok(meta)
 }
 
 /// The first bytes of a safetensors file: its header length and its header
@@ -141,13 +150,8 @@ fn file_bytes(path: &Path) -> Result<Vec<u8>> {
 /// names the header truncated.
 fn header_bytes(path: &Path) -> Result<Vec<u8>> {
     use std::io::Read;
-    let cannot = |e: &dyn std::fmt::Display| {
-        RuntimeError::Io(format!("cannot read {}: {e}", path.display()))
-    };
-    let meta = std::fs::metadata(path).map_err(|e| cannot(&e))?;
-    if !meta.is_file() {
-        return Err(cannot(&"not a regular file"));
-    }
+    let cannot = |e: &dyn std::fmt::Display| cannot_read(path, e);
+    let meta = regular_file(path)?;
     let mut file = std::fs::File::open(path).map_err(|e| cannot(&e))?;
     let mut bytes = Vec::new();
     (&mut file)

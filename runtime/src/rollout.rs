@@ -626,8 +626,6 @@ struct Controller<'a> {
     /// Where the executed positions lie, for a delayed or ensembled
     /// evaluation.
     executed: Option<Executed>,
-    /// [`EvalOptions::best_of`].
-    best_of: usize,
 }
 
 impl<'a> Controller<'a> {
@@ -638,23 +636,23 @@ impl<'a> Controller<'a> {
             wants_images: live.needed_fields().iter().any(|n| n == "img"),
             live,
             executed: None,
-            best_of: 1,
         })
     }
 
     /// The executed positions and the plan, as points of the arena, with
     /// some tokens' values given (the committed actions of a delayed
-    /// re-plan).
+    /// re-plan), the most likely of `best_of` draws when sampling.
     fn decide_given(
         &self,
         history: &History,
         gen_seed: Option<u64>,
         given: &BTreeMap<String, Vec<Vec<f32>>>,
+        best_of: usize,
     ) -> Result<Decision> {
         let decided = match gen_seed {
-            Some(seed) if self.best_of > 1 => {
+            Some(seed) if best_of > 1 => {
                 self.live
-                    .decide_best_of(history.fields(), seed, given, self.best_of)?
+                    .decide_best_of(history.fields(), seed, given, best_of)?
                     .0
             }
             _ => self.live.decide_given(history.fields(), gen_seed, given)?,
@@ -760,7 +758,7 @@ fn run_episode(
         {
             given.insert(ex.token.clone(), c.given.clone());
         }
-        let decision = ctl.decide_given(&history, gen_seed, &given)?;
+        let decision = ctl.decide_given(&history, gen_seed, &given, opts.best_of)?;
         result.replans += 1;
         // the committed actions first (run during the policy's call), then
         // the chunk's own from where they end
@@ -939,7 +937,6 @@ pub fn evaluate_until(
     opts.check()?;
     check_simulated(&policy.ir)?;
     let mut ctl = Controller::new(policy, stats, device.clone())?;
-    ctl.best_of = opts.best_of;
     if opts.delay > 0 || opts.temporal_ensemble.is_some() {
         let ex = Executed::of(&policy.ir)?;
         ex.check(opts.delay)?;

@@ -232,7 +232,9 @@ impl<'a> LivePolicy<'a> {
             ));
         }
         let (draws, log_p) = self.draw(fields, Some(seed), given, n, true)?;
-        let log_p = log_p.unwrap_or_default();
+        let log_p = log_p.ok_or_else(|| {
+            RuntimeError::InvalidIr("a scored generation gave no log-probabilities".into())
+        })?;
         let best = log_p
             .iter()
             .enumerate()

@@ -66,32 +66,30 @@ pub(super) struct EndCoverage {
 }
 
 pub(super) fn pusht_coverage(rb: &ReplayBuffer) -> Result<EndCoverage, String> {
-    let episodes = rb.episodes();
-    let mut ends = Vec::with_capacity(episodes.len());
-    for (k, e) in episodes.iter().enumerate() {
+    // the whole field at once (5 values a step), not a read per episode
+    let states = rb.read("state").map_err(|e| e.to_string())?;
+    let mut ends = Vec::new();
+    for (k, e) in rb.episodes().iter().enumerate() {
         let Some(last) = e.end.checked_sub(1).filter(|&l| l >= e.start) else {
             continue;
         };
-        let s = rb
-            .read_rows("state", last..last + 1)
-            .map_err(|e| e.to_string())?;
-        let state = [0, 1, 2, 3, 4].map(|j| f64::from(s.data.get(j).copied().unwrap_or(0.0)));
+        let s = states.row(last);
+        let state = [0, 1, 2, 3, 4].map(|j| f64::from(s.get(j).copied().unwrap_or(f32::NAN)));
         let env = arpc_sim::PushT::at_observation(state)
             .map_err(|e| format!("episode {k}, row {last}: {e}"))?;
         ends.push((k, env.coverage()));
     }
-    let mut sorted: Vec<(usize, f64)> = ends.clone();
-    sorted.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let at = |i: usize| sorted.get(i).map_or(0.0, |p| p.1);
+    ends.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let at = |i: usize| ends.get(i).map_or(0.0, |p| p.1);
     Ok(EndCoverage {
         min: at(0),
-        median: at(sorted.len() / 2),
-        max: at(sorted.len().saturating_sub(1)),
+        median: at(ends.len() / 2),
+        max: at(ends.len().saturating_sub(1)),
         successes: ends
             .iter()
             .filter(|(_, c)| *c > arpc_sim::pusht::SUCCESS_THRESHOLD)
             .count(),
-        lowest: sorted.iter().take(5).copied().collect(),
+        lowest: ends.iter().take(5).copied().collect(),
     })
 }
 
