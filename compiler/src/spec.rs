@@ -104,6 +104,13 @@ pub struct Field {
     pub shape: Vec<u64>,
     /// Class names, for categorical fields.
     pub classes: Option<Vec<String>>,
+    /// `limits lo..hi` (or one range per value): the box every value of the
+    /// field lies in, in its own units (an environment's action space, a
+    /// robot's joint limits). Generation draws the tokens fed from the field
+    /// inside it. Left out of the serialised spec when absent, so that specs
+    /// without limits keep their hash.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub limits: Option<Sp<Vec<(f64, f64)>>>,
 }
 
 /// A named input the policy observes.

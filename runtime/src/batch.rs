@@ -45,6 +45,9 @@ pub struct Sampler {
     pub stats: BTreeMap<String, Stats>,
 }
 
+/// Derivations, each with the statistics key in force at it.
+type Chain = Vec<(DataOp, String)>;
+
 fn unsupported(what: &str) -> RuntimeError {
     RuntimeError::Unsupported(format!(
         "the data derivation `{what}` is not implemented by the runtime yet"
@@ -295,11 +298,16 @@ impl Sampler {
     /// the statistics key in force at it (as `sample` computes them): the
     /// binding's chain, then the token's own `norm` when the chain does not
     /// normalise.
-    fn invertible_chain(
+    fn invertible_chain(ir: &Ir, program: usize, segment: usize) -> Result<(String, Chain)> {
+        Self::chain_of(ir, program, segment).map(|(token, _, chain)| (token, chain))
+    }
+
+    /// [`Sampler::invertible_chain`] with the field it starts from.
+    fn chain_of(
         ir: &Ir,
         program: usize,
         segment: usize,
-    ) -> Result<(String, Vec<(DataOp, String)>)> {
+    ) -> Result<(String, Option<String>, Chain)> {
         let p = ir
             .programs
             .get(program)
@@ -311,8 +319,8 @@ impl Sampler {
             .find(|b| b.segment == segment)
             .ok_or_else(|| RuntimeError::Input(format!("segment {segment} has no binding")))?;
         let token = Self::bound_token(ir, b)?;
-        let (field, ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
-        let field = field.unwrap_or_default();
+        let (source, ops) = Self::resolve(ir, b.source.as_ref(), &b.ops)?;
+        let field = source.clone().unwrap_or_default();
         let mut prefix: Vec<DataOp> = Vec::new();
         let mut chain: Vec<(DataOp, String)> = Vec::new();
         let mut normalised = false;
@@ -330,7 +338,80 @@ impl Sampler {
                 Self::key(&field, &prefix),
             ));
         }
-        Ok((b.token.clone(), chain))
+        Ok((b.token.clone(), source, chain))
+    }
+
+    /// The box a generated segment's model values are drawn in
+    /// (constrained decoding, [`crate::limits`]): its field's declared
+    /// `limits` carried through the derivations between the field and the
+    /// values, one `(lo, hi)` per value of the token. Steps chosen or
+    /// interpolated (window, history, resample, reverse) keep the box;
+    /// `slice` keeps its values' ranges; normalisation and `pixels` map each
+    /// range's ends with `stats`. `None` when the field declares no limits,
+    /// or when a derivation cannot carry a box (a projection, a
+    /// quantisation, a selection from a multi-dimensional step).
+    pub fn segment_limits(
+        ir: &Ir,
+        program: usize,
+        segment: usize,
+        stats: &BTreeMap<String, Stats>,
+    ) -> Result<Option<Vec<(f64, f64)>>> {
+        let (token, field, chain) = Self::chain_of(ir, program, segment)?;
+        let declared = field
+            .as_ref()
+            .and_then(|f| ir.dataset.as_ref()?.fields.iter().find(|x| &x.name == f));
+        let Some((declared, mut bx)) = declared.and_then(|f| f.limits.clone().map(|l| (f, l)))
+        else {
+            return Ok(None);
+        };
+        for (op, key) in chain {
+            match op {
+                DataOp::Window { .. }
+                | DataOp::History { .. }
+                | DataOp::Resample { .. }
+                | DataOp::Reverse => {}
+                DataOp::Slice { start, end } if declared.shape.len() <= 1 => {
+                    match bx.get(start as usize..end as usize) {
+                        Some(kept) => bx = kept.to_vec(),
+                        None => return Ok(None),
+                    }
+                }
+                DataOp::Normalize { mode } => {
+                    let st = stats.get(&key).ok_or_else(|| {
+                        RuntimeError::Input(format!(
+                            "no statistics `{key}` to carry the limits of `{}` to `{token}`",
+                            declared.name
+                        ))
+                    })?;
+                    check_width(st, bx.len(), &key)?;
+                    for (j, r) in bx.iter_mut().enumerate() {
+                        let f = |v: f64| match mode {
+                            Norm::MinMax => f64::from(st.minmax(j, v as f32)),
+                            Norm::MeanStd => f64::from(st.meanstd(j, v as f32)),
+                            Norm::None => v,
+                        };
+                        let (a, b) = (f(r.0), f(r.1));
+                        *r = (a.min(b), a.max(b));
+                    }
+                }
+                DataOp::Pixels { width, height } => {
+                    for (j, r) in bx.iter_mut().enumerate() {
+                        let half = if j % 2 == 0 { width } else { height } as f64 / 2.0;
+                        *r = (r.0 * half + half, r.1 * half + half);
+                    }
+                }
+                _ => return Ok(None),
+            }
+        }
+        let dim = ir
+            .tokens
+            .iter()
+            .find(|t| t.name == token)
+            .map_or(0, |t| t.dim as usize);
+        if bx.len() != dim {
+            return Ok(None);
+        }
+        Ok(Some(bx))
     }
 
     /// Whether a segment's positions run against time (its chain reverses
@@ -450,6 +531,59 @@ impl Sampler {
         Ok(steps)
     }
 
+    /// Refuses demonstrations that leave their field's declared `limits`:
+    /// the policy could never draw what it is trained on. Names the first
+    /// value outside (episode, step, value) and how many are.
+    fn check_limits(
+        ir: &Ir,
+        name: &str,
+        f: &Field,
+        episodes: &[Range<usize>],
+        at: &str,
+    ) -> Result<()> {
+        let Some(limits) = ir
+            .dataset
+            .as_ref()
+            .and_then(|d| d.fields.iter().find(|x| x.name == name))
+            .and_then(|x| x.limits.as_ref())
+        else {
+            return Ok(());
+        };
+        let n = f.row_len().max(1);
+        if limits.len() != n {
+            return Err(RuntimeError::InvalidIr(format!(
+                "`data.{name}` declares {} limits for steps of {n} values",
+                limits.len()
+            )));
+        }
+        let out = |i: usize, v: f32| {
+            let (lo, hi) = limits[i % n];
+            !(lo..=hi).contains(&f64::from(v))
+        };
+        let Some(first) = f.data.iter().enumerate().position(|(i, &v)| out(i, v)) else {
+            return Ok(());
+        };
+        let count = f
+            .data
+            .iter()
+            .enumerate()
+            .filter(|&(i, &v)| out(i, v))
+            .count();
+        let (row, k) = (first / n, first % n);
+        let (ep, step) = episodes
+            .iter()
+            .enumerate()
+            .find(|(_, r)| r.contains(&row))
+            .map_or((0, row), |(e, r)| (e, row - r.start));
+        let (lo, hi) = limits[k];
+        Err(RuntimeError::Input(format!(
+            "`data.{name}` in {at} leaves the limits the spec declares: value {k} of episode \
+             {ep}'s step {step} is {}, outside {lo}..{hi} ({count} values outside in all). Widen \
+             the limits, or correct the demonstrations",
+            f.data[first]
+        )))
+    }
+
     /// Loads every field the program's bindings (and the observations they
     /// read) need, and computes their normalisation statistics.
     pub fn new(ir: &Ir, program: usize, buffer: &ReplayBuffer) -> Result<Self> {
@@ -460,7 +594,9 @@ impl Sampler {
         let mut fields = BTreeMap::new();
         for name in Self::needed_fields(ir, program)? {
             let f = buffer.read(&name)?;
-            Self::check_declared_shape(ir, &name, &f, &format!("{}", buffer.path().display()))?;
+            let at = format!("{}", buffer.path().display());
+            Self::check_declared_shape(ir, &name, &f, &at)?;
+            Self::check_limits(ir, &name, &f, &buffer.episodes(), &at)?;
             fields.insert(name, f);
         }
         let mut s = Sampler {

@@ -5,6 +5,7 @@
 //! signs between heads; arpc does not).
 
 use crate::error::{Result, RuntimeError};
+use crate::limits::{self, Bounds};
 use crate::model::{Mlp, linear};
 use crate::sample::Rng;
 use crate::spec::TokenSpec;
@@ -897,12 +898,17 @@ fn gaussian_factors((x, y): (f64, f64), h: usize, w: usize, s2: f64) -> (Vec<f64
 /// Picks values from a head's raw output: the mean / mode (greedy) or a
 /// seeded draw. Returns `[N, dim]` values in the token's units (class
 /// indices, decoded bin values, pixels `(x, y)`).
+///
+/// `bounds` holds, per row, the box its values are drawn in
+/// ([`crate::limits`]); rows past its end, or `None`, are unbounded.
 pub fn decode(
     kind: &HeadKind,
     t: &TokenSpec,
     raw: Tensor<2>,
     rng: Option<&mut Rng>,
+    bounds: &[Option<&Bounds>],
 ) -> Result<Vec<Vec<f32>>> {
+    let bound = |i: usize| bounds.get(i).copied().flatten();
     let [n, out] = raw.dims();
     let raw_v = raw
         .clone()
@@ -916,6 +922,15 @@ pub fn decode(
             let (k, d) = (*k, *d);
             for i in 0..n {
                 let r = &raw_v[i * out..(i + 1) * out];
+                if let Some(b) = bound(i) {
+                    rows.push(limits::gmm_value(
+                        r,
+                        (k, d, *low_var_eval),
+                        b,
+                        rng.as_deref_mut(),
+                    )?);
+                    continue;
+                }
                 let (logits, mu, rv): (&[f32], &[f32], &[f32]) = if k == 1 {
                     (&[], &r[0..d], &r[d..2 * d])
                 } else {
@@ -955,13 +970,20 @@ pub fn decode(
         }
         HeadKind::Classes { sizes } => {
             let probs = probs_of_dims(&raw_v, n, out, sizes);
-            for row in &probs {
+            for (i, row) in probs.iter().enumerate() {
                 let mut v = Vec::with_capacity(sizes.len());
+                let mut off = 0;
                 for (j, p) in row.iter().enumerate() {
-                    let code = match rng.as_deref_mut() {
-                        None => argmax(p),
-                        Some(g) => g.categorical(p),
+                    let code = match (bound(i), rng.as_deref_mut()) {
+                        (Some(b), g) => {
+                            let logits = &raw_v[i * out + off..i * out + off + p.len()];
+                            let ok = code_allowed(t, j, p.len(), b)?;
+                            limits::masked_choice(logits, &ok, g)?
+                        }
+                        (None, None) => argmax(p),
+                        (None, Some(g)) => g.categorical(p),
                     };
+                    off += p.len();
                     v.push(decode_code(t, j, code));
                 }
                 rows.push(v);
@@ -971,15 +993,108 @@ pub fn decode(
             // one transfer of the logits; probabilities only when sampling
             for i in 0..n {
                 let logits = &raw_v[i * out..(i + 1) * out];
-                let idx = match rng.as_deref_mut() {
-                    None => argmax(logits),
-                    Some(g) => g.categorical(&softmax_row(logits)),
+                let idx = match (bound(i), rng.as_deref_mut()) {
+                    (Some(b), g) => limits::masked_choice(logits, &pixel_allowed(*w, out, b)?, g)?,
+                    (None, None) => argmax(logits),
+                    (None, Some(g)) => g.categorical(&softmax_row(logits)),
                 };
                 rows.push(pixel_of(idx, *w));
             }
         }
     }
     Ok(rows)
+}
+
+/// Which codes of dimension `j` (of `n`) decode to a value inside its
+/// range of `b`.
+fn code_allowed(t: &TokenSpec, j: usize, n: usize, b: &Bounds) -> Result<Vec<bool>> {
+    let range = b.get(j).copied().ok_or_else(|| {
+        RuntimeError::InvalidIr(format!(
+            "limits for {} values on `{}`, which has {}",
+            b.len(),
+            t.name,
+            t.dim
+        ))
+    })?;
+    Ok(limits::allowed(
+        n,
+        |code| vec![f64::from(decode_code(t, j, code))],
+        &[range],
+    ))
+}
+
+/// Which of a `w`-wide map's `n` pixels lie inside `b` (`x` then `y`).
+fn pixel_allowed(w: usize, n: usize, b: &Bounds) -> Result<Vec<bool>> {
+    if b.len() != 2 {
+        return Err(RuntimeError::InvalidIr(format!(
+            "limits for {} values on a pixel",
+            b.len()
+        )));
+    }
+    Ok(limits::allowed(
+        n,
+        |i| pixel_of(i, w).into_iter().map(f64::from).collect(),
+        b,
+    ))
+}
+
+/// [`log_prob`] with each row's `bounds` (see [`decode`]): rows with a box
+/// get the `+log p` of the distribution truncated to it
+/// ([`crate::limits`]), `-inf` outside it; the others are unchanged.
+pub fn log_prob_within(
+    kind: &HeadKind,
+    t: &TokenSpec,
+    raw: Tensor<2>,
+    target: Tensor<2>,
+    bounds: &[Option<&Bounds>],
+) -> Result<Tensor<1>> {
+    let plain = log_prob(kind, raw.clone(), target.clone());
+    if bounds.iter().all(Option::is_none) {
+        return Ok(plain);
+    }
+    let device = raw.device();
+    let [n, out] = raw.dims();
+    let width = target.dims()[1];
+    let host = |x: Tensor<2>| {
+        x.into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| RuntimeError::Input(format!("{e:?}")))
+    };
+    let (raw_v, tg) = (host(raw)?, host(target)?);
+    let mut lp = plain
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
+    for (i, b) in bounds.iter().enumerate().take(n) {
+        let Some(b) = b else { continue };
+        let r = &raw_v[i * out..(i + 1) * out];
+        let x = &tg[i * width..(i + 1) * width];
+        lp[i] = match kind {
+            HeadKind::Gmm { k, d, .. } => limits::gmm_log_prob(r, *k, *d, x, b)?,
+            HeadKind::Classes { sizes } => {
+                let mut total = 0.0;
+                let mut off = 0;
+                for (j, &v) in sizes.iter().enumerate() {
+                    let code = x
+                        .get(j)
+                        .map_or(0, |c| (c.round().max(0.0) as usize).min(v - 1));
+                    let ok = code_allowed(t, j, v, b)?;
+                    total += limits::masked_log_prob(&r[off..off + v], &ok, code);
+                    off += v;
+                }
+                total
+            }
+            HeadKind::Heatmap { h, w, .. } => {
+                let px = |c: usize, size: usize| {
+                    x.get(c)
+                        .map_or(0, |v| (v.round().max(0.0) as usize).min(size - 1))
+                };
+                let idx = px(1, *h) * w + px(0, *w);
+                limits::masked_log_prob(r, &pixel_allowed(*w, out, b)?, idx)
+            }
+        } as f32;
+    }
+    Ok(Tensor::from_data(TensorData::new(lp, [n]), &device))
 }
 
 /// A pixel's index in a map `w` wide as its value `(x, y)` (the reference's

@@ -19,6 +19,7 @@ pub mod device;
 pub mod engine;
 pub mod error;
 pub mod heads;
+pub mod limits;
 pub mod model;
 pub mod policy;
 pub mod rollout;

@@ -82,6 +82,39 @@ pub struct GenerateOptions {
     /// the log-probability's normaliser needs every logit. Seeded draws are
     /// the same either way.
     pub values_only: bool,
+    /// Constrained decoding: per sequence position, the box its values are
+    /// drawn in, in model units (empty, or `None` at a position: unbounded).
+    /// A live policy fills it from the fields' declared limits
+    /// ([`crate::batch::Sampler::segment_limits`]); see [`crate::limits`].
+    pub limits: Vec<Option<Vec<(f64, f64)>>>,
+}
+
+impl GenerateOptions {
+    /// The boxes of `rows` drawn `b` times (batch-major, as a head's rows
+    /// are laid out): empty when none is bounded.
+    pub(crate) fn bounds_of(&self, run: &[usize], b: usize) -> Vec<Option<&[(f64, f64)]>> {
+        bounds_of(&self.limits, run, b)
+    }
+}
+
+/// [`GenerateOptions::bounds_of`] for any per-position limits.
+pub(crate) fn bounds_of<'a>(
+    limits: &'a [Option<Vec<(f64, f64)>>],
+    run: &[usize],
+    b: usize,
+) -> Vec<Option<&'a [(f64, f64)]>> {
+    if run
+        .iter()
+        .all(|&p| limits.get(p).is_none_or(Option::is_none))
+    {
+        return Vec::new();
+    }
+    (0..b)
+        .flat_map(|_| {
+            run.iter()
+                .map(|&p| limits.get(p).and_then(|l| l.as_deref()))
+        })
+        .collect()
 }
 
 /// A generated sequence.
@@ -598,6 +631,20 @@ impl Policy {
         values: Tensor<3>,
         contexts: &Contexts,
     ) -> Result<Tensor<2>> {
+        self.log_likelihood_within(plan, values, contexts, &[])
+    }
+
+    /// [`Policy::log_likelihood`] under constrained decoding: each position
+    /// with a box in `limits` (as [`GenerateOptions::limits`]) scored under
+    /// its head's distribution truncated to it, as generation with those
+    /// limits draws and reports it; `-inf` for a value outside.
+    pub fn log_likelihood_within(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        contexts: &Contexts,
+        limits: &[Option<Vec<(f64, f64)>>],
+    ) -> Result<Tensor<2>> {
         let device = values.device();
         let [b, l, _] = values.dims();
         let pass = self.train_pass(plan, values.clone(), contexts, false)?;
@@ -621,7 +668,8 @@ impl Policy {
                 .select(1, idx.clone())
                 .narrow(2, 0, ts.dim)
                 .reshape([b * pos.len(), ts.dim]);
-            let lp = heads::log_prob(&kind, raw, tg).reshape([b, pos.len()]);
+            let bounds = bounds_of(limits, &pos, b);
+            let lp = heads::log_prob_within(&kind, ts, raw, tg, &bounds)?.reshape([b, pos.len()]);
             out = out.select_assign(1, idx, lp, IndexingUpdateOp::Add);
         }
         Ok(out)
@@ -761,18 +809,30 @@ impl Policy {
                 let ts = self.spec.token(t)?;
                 let kind = HeadKind::of(ts)?;
                 let h = out.clone().narrow(1, k, e - k);
-                // a greedy pixel without the whole heatmap, when the runner can
+                let mut bounds = opts.bounds_of(&run, b);
+                // a given value is kept as it is, scored 0
+                for (i, slot) in bounds.iter_mut().enumerate() {
+                    if given(&run[i % run.len()]) {
+                        *slot = None;
+                    }
+                }
+                // a greedy pixel without the whole heatmap, when the runner
+                // can (and no box restricts it)
                 let peaks = match kind {
-                    HeadKind::Heatmap { w, .. } if opts.values_only && rng.is_none() => runner
-                        .heatmap_argmax(self, t, h.clone(), contexts)?
-                        .map(|idx| heads::pixels_of(&idx, w)),
+                    HeadKind::Heatmap { w, .. }
+                        if opts.values_only && rng.is_none() && bounds.is_empty() =>
+                    {
+                        runner
+                            .heatmap_argmax(self, t, h.clone(), contexts)?
+                            .map(|idx| heads::pixels_of(&idx, w))
+                    }
                     _ => None,
                 };
                 let (raw, drawn) = match peaks {
                     Some(drawn) => (None, drawn),
                     None => {
                         let raw = runner.head(self, t, h, contexts)?;
-                        let drawn = heads::decode(&kind, ts, raw.clone(), rng.as_mut())?;
+                        let drawn = heads::decode(&kind, ts, raw.clone(), rng.as_mut(), &bounds)?;
                         (Some(raw), drawn)
                     }
                 };
@@ -811,7 +871,8 @@ impl Policy {
                 );
                 if let (Some(raw), Some(lps)) = (raw, log_probs.as_mut()) {
                     let tg = new.narrow(2, 0, ts.dim).reshape([b * run.len(), ts.dim]);
-                    let lp = heads::log_prob(&kind, raw, tg).reshape([b, run.len()]);
+                    let lp = heads::log_prob_within(&kind, ts, raw, tg, &bounds)?
+                        .reshape([b, run.len()]);
                     let keep: Vec<f32> = (0..b)
                         .flat_map(|_| run.iter().map(|p| if given(p) { 0.0 } else { 1.0 }))
                         .collect();

@@ -69,6 +69,15 @@
 //! {"id": 8, "log_p": -3.2, "tokens": {"plan": [-0.8, ...], "action": [...]}, "ms": 2.0}
 //! ```
 //!
+//! A spec's fields may declare `limits` (the hello line gives them under
+//! `fields`, and marks the tokens drawn inside them `"bounded": true`):
+//! every answer's values then lie inside them, drawn from the policy's
+//! distribution truncated to the box ([`crate::limits`]), and `log_p` is
+//! that distribution's. A scored value outside its limits, which the policy
+//! never draws, has `log p = -inf`: JSON's `null`, in its token's list and
+//! as the total, and the answer names those positions,
+//! `"outside_limits": {TOKEN: [index, ...]}`.
+//!
 //! A request that cannot be answered (not
 //! JSON, an unknown key, a missing field, a step of the wrong size, a value
 //! that is not a finite number, a given token the sequence does not
@@ -135,6 +144,9 @@ pub struct LivePolicy<'a> {
     /// The policy's weights for generation on the CPU (the same numbers as
     /// burn's generation, several times faster at batch 1).
     engine: CpuEngine,
+    /// Per position, the box constrained decoding draws it in (from the
+    /// fields' declared limits, in model units).
+    limits: Vec<Option<Vec<(f64, f64)>>>,
 }
 
 impl<'a> LivePolicy<'a> {
@@ -161,10 +173,22 @@ impl<'a> LivePolicy<'a> {
                 segments.push((p.segment, p.name.clone(), pos));
             }
         }
+        let plan = policy.plan(0)?;
+        let mut limits = vec![None; plan.length];
+        for (seg, _, pos) in &segments {
+            if let Some(bx) = Sampler::segment_limits(ir, 0, *seg, stats)? {
+                for &(i, _) in pos {
+                    if let Some(slot) = limits.get_mut(i) {
+                        *slot = Some(bx.clone());
+                    }
+                }
+            }
+        }
         Ok(Self {
             policy,
             stats,
-            plan: policy.plan(0)?,
+            limits,
+            plan,
             device,
             lookback: Sampler::lookback(ir, 0)?,
             needed: Sampler::needed_fields(ir, 0)?,
@@ -278,6 +302,7 @@ impl<'a> LivePolicy<'a> {
                 seed,
                 values_only: !scored,
                 given: given_at,
+                limits: self.limits.clone(),
                 ..Default::default()
             },
         )?;
@@ -356,7 +381,7 @@ impl<'a> LivePolicy<'a> {
         let (_, sequence, _, contexts) = self.prepare(fields, values)?;
         let lp = self
             .policy
-            .log_likelihood(&self.plan, sequence, &contexts)?
+            .log_likelihood_within(&self.plan, sequence, &contexts, &self.limits)?
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
@@ -531,17 +556,19 @@ impl<'a> Server<'a> {
             ir.dataset
                 .as_ref()
                 .and_then(|d| d.fields.iter().find(|f| f.name == name))
-                .map(|f| f.shape.clone())
         };
         let fields: Map<String, Value> = self
             .live
             .needed
             .iter()
             .map(|n| {
-                (
-                    n.clone(),
-                    json!({"shape": declared(n), "steps": self.live.lookback}),
-                )
+                let f = declared(n);
+                let mut entry =
+                    json!({"shape": f.map(|f| f.shape.clone()), "steps": self.live.lookback});
+                if let Some(l) = f.and_then(|f| f.limits.as_ref()) {
+                    entry["limits"] = json!(l.iter().map(|&(lo, hi)| [lo, hi]).collect::<Vec<_>>());
+                }
+                (n.clone(), entry)
             })
             .collect();
         let mut tokens = Map::new();
@@ -554,6 +581,13 @@ impl<'a> Server<'a> {
             };
             add(entry, "positions", pos.len());
             add(entry, "executed", pos.iter().filter(|p| p.1).count());
+            // drawn inside its field's limits (constrained decoding)
+            if pos
+                .iter()
+                .any(|&(i, _)| self.live.limits.get(i).is_some_and(Option::is_some))
+            {
+                entry["bounded"] = json!(true);
+            }
         }
         json!({
             "arpc": env!("CARGO_PKG_VERSION"),
@@ -738,6 +772,20 @@ impl<'a> Server<'a> {
         let mut answer = Map::new();
         answer.insert("log_p".into(), json!(total));
         answer.insert("tokens".into(), tokens);
+        // values outside their fields' limits, which the policy never draws:
+        // their log p is -inf (null in JSON), so is the total
+        let outside: Map<String, Value> = scored
+            .iter()
+            .filter_map(|(token, lp)| {
+                let at: Vec<usize> = (0..lp.len())
+                    .filter(|&i| lp[i] == f32::NEG_INFINITY)
+                    .collect();
+                (!at.is_empty()).then(|| (token.clone(), json!(at)))
+            })
+            .collect();
+        if !outside.is_empty() {
+            answer.insert("outside_limits".into(), Value::Object(outside));
+        }
         answer.insert("ms".into(), ms);
         Ok(answer)
     }

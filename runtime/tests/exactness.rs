@@ -279,6 +279,7 @@ fn cpu_engine_generation_equals_burn() {
                     no_cache,
                     given,
                     values_only,
+                    limits: Vec::new(),
                 };
                 let label = format!("{name}/{}", plan.name);
                 pool.install(|| {
@@ -295,6 +296,132 @@ fn cpu_engine_generation_equals_burn() {
 /// eval --threads`): their split passes share rayon's pool (every worker
 /// takes its broadcast jobs in one order, so two passes never wait on each
 /// other's halves) and give what one thread alone gives.
+/// Boxes that bind on a small random policy, per generated position, in
+/// model units: part of a GMM value's line around its means, the middle of
+/// a bin range, a pixel window off the centre. `None` for discrete classes.
+fn binding_limits(p: &Policy, plan: &ProgramPlan) -> Vec<Option<Vec<(f64, f64)>>> {
+    use arpc_compiler::spec::TokenKind;
+    (0..plan.length)
+        .map(|i| {
+            if !plan.generated[i] {
+                return None;
+            }
+            let ts = p.spec.token(plan.types[i]).unwrap();
+            let part = |(lo, hi): (f64, f64)| (lo + 0.3 * (hi - lo), lo + 0.65 * (hi - lo));
+            match (HeadKind::of(ts).unwrap(), &ts.kind) {
+                (HeadKind::Gmm { d, .. }, _) => Some(vec![(-0.2, 0.35); d]),
+                (HeadKind::Heatmap { h, w, .. }, _) => Some(vec![
+                    part((0.0, w as f64 - 1.0)),
+                    part((0.0, h as f64 - 1.0)),
+                ]),
+                (HeadKind::Classes { .. }, TokenKind::Bins { ranges, .. }) => {
+                    Some(ranges.iter().map(|&r| part(r)).collect())
+                }
+                (HeadKind::Classes { .. }, TokenKind::Continuous { range, .. }) => {
+                    Some(vec![part(range.unwrap_or((-1.0, 1.0))); ts.dim])
+                }
+                _ => None,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn constrained_generation_stays_inside_its_limits_and_scores_itself() {
+    let _rng = shared_rng();
+    let device = device();
+    let mut bound_somewhere = 0;
+    for (name, p) in small_policies() {
+        let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+        for prog in 0..p.ir.programs.len() {
+            let plan = p.plan(prog).unwrap();
+            let label = format!("{name}/{}", plan.name);
+            let limits = binding_limits(&p, &plan);
+            let mut rng = Rng::new(9);
+            let values = random_values(&p, &plan, 2, &mut rng, &device);
+            let ctx = random_contexts(&p, 2, &device);
+            let prompt = prompt_of(&plan, &values);
+            let d = p.spec.value_width;
+            for seed in [None, Some(3)] {
+                let opts = GenerateOptions {
+                    seed,
+                    limits: limits.clone(),
+                    ..GenerateOptions::default()
+                };
+                let free = p
+                    .generate(
+                        &plan,
+                        prompt.clone(),
+                        &ctx,
+                        &GenerateOptions {
+                            seed,
+                            ..GenerateOptions::default()
+                        },
+                    )
+                    .unwrap();
+                let got = p.generate(&plan, prompt.clone(), &ctx, &opts).unwrap();
+                let (fv, gv) = (data(free.values), data(got.values.clone()));
+                let outside = |v: &[f32], row: usize, pos: usize| {
+                    limits[pos].as_ref().is_some_and(|bx| {
+                        bx.iter().enumerate().any(|(j, &(lo, hi))| {
+                            let x = f64::from(v[(row * plan.length + pos) * d + j]);
+                            x < lo - 1e-5 || x > hi + 1e-5
+                        })
+                    })
+                };
+                for row in 0..2 {
+                    for pos in 0..plan.length {
+                        assert!(
+                            !outside(&gv, row, pos),
+                            "{label}: position {pos} drawn outside its limits ({seed:?})"
+                        );
+                        bound_somewhere += usize::from(outside(&fv, row, pos));
+                    }
+                }
+                // the engine draws the same inside the box. (Greedy pixels
+                // are compared for lying inside only: a random small map's
+                // plateaus tie inside a box to rounding, and the two
+                // implementations round apart.)
+                if seed.is_some() {
+                    assert_engine_matches_burn(&label, &p, &engine, &plan, &prompt, &ctx, &opts);
+                } else {
+                    let e = data(
+                        engine
+                            .generate(&p, &plan, prompt.clone(), &ctx, &opts)
+                            .unwrap()
+                            .values,
+                    );
+                    for row in 0..2 {
+                        for pos in 0..plan.length {
+                            assert!(
+                                !outside(&e, row, pos),
+                                "{label}: the engine drew position {pos} outside"
+                            );
+                        }
+                    }
+                }
+                // scoring under the same limits gives the draws' log-probs
+                let ll = data_n(
+                    p.log_likelihood_within(&plan, got.values.clone(), &ctx, &limits)
+                        .unwrap(),
+                );
+                let lp = data_n(got.log_probs.unwrap());
+                for (i, (x, y)) in ll.iter().zip(&lp).enumerate() {
+                    let pos = i % plan.length;
+                    if plan.generated[pos] {
+                        assert!(
+                            x.is_finite() && (x - y).abs() <= 2e-3 * y.abs().max(1.0),
+                            "{label}: position {pos}: likelihood {x} vs generation {y} ({seed:?})"
+                        );
+                    }
+                }
+            }
+        }
+    }
+    // unconstrained draws leave the boxes (so the boxes bind)
+    assert!(bound_somewhere > 0);
+}
+
 #[test]
 fn concurrent_generations_share_the_pool() {
     let _rng = shared_rng();

@@ -598,11 +598,13 @@ fn the_server_answers_as_the_evaluation_decides() {
         (log_p - total).abs() < 1e-3 * total.abs().max(1.0),
         "{mine}"
     );
+    // 50 toward the window's centre (staying inside the action's limits)
     let shift = |v: &serde_json::Value, from: usize, to: usize| {
         let mut v = v.clone();
         for p in &mut v.as_array_mut().unwrap()[from..to] {
             for x in p.as_array_mut().unwrap() {
-                *x = serde_json::json!(x.as_f64().unwrap() + 50.0);
+                let x0 = x.as_f64().unwrap();
+                *x = serde_json::json!(if x0 < 256.0 { x0 + 50.0 } else { x0 - 50.0 });
             }
         }
         v
@@ -1085,4 +1087,131 @@ fn an_evaluation_runs_the_most_likely_of_its_draws() {
     assert!(err.contains("ranks sampled draws"), "{err}");
     let err = run(0, Some(4)).unwrap_err().to_string();
     assert!(err.contains("best of 0 draws"), "{err}");
+}
+
+/// Constrained decoding through the live policy: Push-T's `action` field
+/// declares the window (`limits 0..512`, gym-pusht's action space), so
+/// every answered `action` and `plan` (both fed from it) lies inside it;
+/// the same weights without the limits draw outside. A scored value outside
+/// has `log p = -inf`, named in `outside_limits`.
+#[test]
+fn answers_lie_inside_the_fields_limits() {
+    use arpc_runtime::serve::Server;
+    let (p, sampler) = setup();
+    let device = Device::flex();
+    device.seed(5);
+    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let mut free = p.clone();
+    for f in &mut free.ir.dataset.as_mut().unwrap().fields {
+        f.limits = None;
+    }
+    let mut bounded = Server::new(&p, &sampler.stats, device.clone(), 0).unwrap();
+    let mut unbounded = Server::new(&free, &sampler.stats, device, 0).unwrap();
+    let hello = bounded.hello();
+    assert_eq!(
+        hello["fields"]["action"]["limits"],
+        serde_json::json!([[0.0, 512.0], [0.0, 512.0]]),
+        "{hello}"
+    );
+    assert_eq!(hello["tokens"]["action"]["bounded"], true, "{hello}");
+    assert_eq!(hello["tokens"]["plan"]["bounded"], true, "{hello}");
+    assert!(
+        unbounded.hello()["tokens"]["action"]
+            .get("bounded")
+            .is_none()
+    );
+    let ask = |server: &mut Server, extra: serde_json::Value| {
+        let mut request = serde_json::json!({"fields": {
+            "state": [[30, 480, 222, 200, 0.5], [20, 500, 222, 200, 0.5]],
+            "action": [[25, 490], [10, 505]],
+        }});
+        request
+            .as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        server.answer(&request.to_string())
+    };
+    let values = |a: &serde_json::Value| -> Vec<f64> {
+        ["plan", "action"]
+            .iter()
+            .flat_map(|t| {
+                a["tokens"][t]
+                    .as_array()
+                    .unwrap_or_else(|| panic!("{a}"))
+                    .clone()
+            })
+            .flat_map(|v| v.as_array().unwrap().clone())
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    let (mut outside_free, mut drawn) = (0, 0);
+    for seed in 0..12 {
+        for greedy in [false, true] {
+            let extra = if greedy {
+                serde_json::json!({"greedy": true})
+            } else {
+                serde_json::json!({"seed": seed})
+            };
+            let a = ask(&mut bounded, extra.clone());
+            for x in values(&a) {
+                assert!((-1e-3..=512.001).contains(&x), "{x} outside 0..512: {a}");
+                drawn += 1;
+            }
+            let f = ask(&mut unbounded, extra);
+            outside_free += values(&f)
+                .iter()
+                .filter(|x| !(0.0..=512.0).contains(*x))
+                .count();
+            // an answer scores as drawn: finite, under the truncated heads
+            if !greedy {
+                let s = ask(&mut bounded, serde_json::json!({"score": a["tokens"]}));
+                assert!(s["log_p"].as_f64().is_some_and(f64::is_finite), "{s}");
+                assert!(s.get("outside_limits").is_none(), "{s}");
+            }
+        }
+    }
+    assert!(drawn > 0 && outside_free > 0, "the limits never bind");
+    // a proposed chunk that leaves the window
+    let a = ask(&mut bounded, serde_json::json!({"seed": 1}));
+    let mut tokens = a["tokens"].clone();
+    tokens["action"][3] = serde_json::json!([600.0, 100.0]);
+    let s = ask(&mut bounded, serde_json::json!({"score": tokens}));
+    assert!(s["log_p"].is_null(), "{s}");
+    assert_eq!(
+        s["outside_limits"],
+        serde_json::json!({"action": [3]}),
+        "{s}"
+    );
+    assert!(s["tokens"]["action"][3].is_null(), "{s}");
+    assert!(s["tokens"]["action"][2].as_f64().is_some(), "{s}");
+}
+
+/// Demonstrations outside their field's limits are refused before training
+/// (the policy could never draw them), naming the first value outside.
+#[test]
+fn demonstrations_outside_their_limits_are_refused() {
+    let mut ir = shrink(&shipped_spec("pusht_state"), 16);
+    let data = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
+    let rb = ReplayBuffer::open(&data).unwrap();
+    // Diffusion Policy's store lies inside gym-pusht's 0..512 (setup() reads it)
+    let action = ir
+        .dataset
+        .as_mut()
+        .unwrap()
+        .fields
+        .iter_mut()
+        .find(|f| f.name == "action")
+        .unwrap();
+    assert_eq!(action.limits, Some(vec![(0.0, 512.0); 2]));
+    action.limits = Some(vec![(0.0, 512.0), (0.0, 400.0)]);
+    let err = Sampler::new(&ir, 0, &rb).err().unwrap().to_string();
+    for want in [
+        "`data.action`",
+        "leaves the limits the spec declares: value 1 of episode",
+        "outside 0..400",
+        "values outside in all",
+    ] {
+        assert!(err.contains(want), "{err}");
+    }
 }

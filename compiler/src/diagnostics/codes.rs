@@ -130,10 +130,12 @@ codes! {
     TooManyPaths = "ARP1121", "too-many-paths", Semantic, "branches and stages expand to more sequence layouts than the checker follows";
     HeatmapMapWidth = "ARP1122", "heatmap-map-width", Semantic, "a heatmap head's feature map is not as wide as the model";
     DatasetMismatch = "ARP1123", "dataset-mismatch", Semantic, "the dataset a spec declares does not match the store it is checked against (`arpc check --data`)";
+    EmptyLimits = "ARP1124", "empty-limits", Semantic, "a field's `limits` run over an empty range, or are given for a field of classes";
     UnusedToken = "ARP2001", "unused-token", Lint, "a token type is declared but no sequence uses it";
     UnusedObservation = "ARP2002", "unused-observation", Lint, "an observation is declared but nothing reads it";
     UnknownLint = "ARP2003", "unknown-lint", Lint, "`allow` names a lint that does not exist";
     UnusedEncoder = "ARP2004", "unused-encoder", Lint, "an encoder is declared but no layer, head or embedding reads it";
+    LimitsNotApplied = "ARP2005", "limits-not-applied", Lint, "a generated token reads a field with `limits` through a derivation that cannot carry them, so it is drawn unbounded";
 }
 
 impl Code {

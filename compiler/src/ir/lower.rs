@@ -169,6 +169,7 @@ pub fn lower(spec: &Spec) -> Result<Ir, Vec<LowerError>> {
                 .map(|f| FieldIr {
                     name: f.name.value.clone(),
                     shape: f.shape.clone(),
+                    limits: f.limits.as_ref().map(|l| l.value.clone()),
                 })
                 .collect(),
         }),

@@ -90,6 +90,12 @@ pub struct FieldIr {
     pub name: String,
     /// Per-step shape.
     pub shape: Vec<u64>,
+    /// The declared box of its values, one `(lo, hi)` per value of a step
+    /// (the shape's values in order), in the field's units: generation draws
+    /// the tokens fed from the field inside it (absent: unbounded; left out
+    /// of the JSON then).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub limits: Option<Vec<(f64, f64)>>,
 }
 
 /// One observation.

@@ -1,6 +1,6 @@
 //! Statements to the typed [`Spec`]: keywords, attributes, values.
 
-use super::attrs::{Arity, Attrs, Schema, Values, read_call};
+use super::attrs::{Arity, Attr, Attrs, Schema, Values, read_call};
 use crate::diagnostics::{Code, Diagnostic, backticked, did_you_mean, did_you_mean_or};
 use crate::source::Span;
 use crate::spec::*;
@@ -296,6 +296,12 @@ const DATASET: Schema = Schema {
     ]],
 };
 
+const FIELD: Schema = Schema {
+    what: "field",
+    keys: &[("limits", Arity::One)],
+    exclusive: &[],
+};
+
 const OBSERVE: Schema = Schema {
     what: "observation",
     keys: &[
@@ -479,7 +485,9 @@ impl B<'_> {
             let Some(fname) = self.need_name(f, "field action: [2]") else {
                 continue;
             };
-            let (shape, classes) = match f.terms.as_slice() {
+            let (shape_terms, rest) = f.terms.split_at(f.terms.len().min(1));
+            let attrs = FIELD.read(rest, self.diags);
+            let (shape, classes) = match shape_terms {
                 [t] => match &t.kind {
                     TermKind::List(items) => (self.v().shape(items, "a field dimension"), None),
                     TermKind::Indexed { name, items }
@@ -525,10 +533,14 @@ impl B<'_> {
                 continue;
             }
             if let Some(shape) = shape {
+                let limits = attrs
+                    .get("limits")
+                    .and_then(|a| self.field_limits(a, &shape, classes.is_some()));
                 fields.push(Field {
                     name: sp(fname),
                     shape,
                     classes,
+                    limits,
                 });
             }
         }
@@ -537,6 +549,60 @@ impl B<'_> {
             format,
             fields,
         })
+    }
+
+    /// A field's `limits lo..hi` (every value) or `[lo..hi, ...]` (one
+    /// range per value, the shape's values in order), each with `lo < hi`.
+    fn field_limits(
+        &mut self,
+        a: Attr<'_>,
+        shape: &[u64],
+        classes: bool,
+    ) -> Option<Sp<Vec<(f64, f64)>>> {
+        let t = a.value?;
+        if classes {
+            self.err(
+                Diagnostic::new(
+                    Code::EmptyLimits,
+                    a.span(),
+                    "a field of classes has no limits",
+                )
+                .label("classes are names, not values")
+                .help(
+                    "limits bound the values of a numeric field: `field action: [2] limits 0..512`",
+                ),
+            );
+            return None;
+        }
+        let count = shape.iter().product::<u64>();
+        let ranges = self.per_dim(t, count, |v, t| v.range(t, "a limit"))?;
+        let mut ok = true;
+        let items: Vec<&Term> = match &t.kind {
+            TermKind::List(items) => items.iter().collect(),
+            _ => vec![t; ranges.len()],
+        };
+        for (k, (&(lo, hi), it)) in ranges.iter().zip(items).enumerate() {
+            if !lo.is_finite() || !hi.is_finite() || lo >= hi {
+                let which = if count > 1 && matches!(t.kind, TermKind::List(_)) {
+                    format!("the limit of value {k}")
+                } else {
+                    "a limit".to_string()
+                };
+                self.err(
+                    Diagnostic::new(
+                        Code::EmptyLimits,
+                        it.span,
+                        format!(
+                            "{which} must run from a lower to a higher bound, found {lo}..{hi}"
+                        ),
+                    )
+                    .label("empty range")
+                    .help("write the lower bound first: `limits 0..512`"),
+                );
+                ok = false;
+            }
+        }
+        ok.then(|| Sp::new(ranges, a.span()))
     }
 
     fn observe(&mut self, s: &Stmt) -> Option<Observation> {

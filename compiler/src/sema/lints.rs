@@ -3,7 +3,7 @@
 
 use super::layout::{Layout, segments};
 use crate::diagnostics::{CODES, Code, Diagnostic, Group, did_you_mean_or};
-use crate::spec::{Embed, FeatureMap, Head, Source, Spec};
+use crate::spec::{DataOp, Embed, FeatureMap, Head, Source, Spec};
 use std::collections::BTreeSet;
 
 /// Runs every lint.
@@ -94,6 +94,7 @@ pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
             );
         }
     }
+    limits_not_applied(spec, diags);
     // Unknown lint names in `allow`.
     let lints: Vec<&str> = CODES
         .iter()
@@ -114,6 +115,75 @@ pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
                 )
                 .label("unknown lint")
                 .help(help),
+            );
+        }
+    }
+}
+
+/// A generated token fed from a field with `limits` through a derivation
+/// that cannot carry a box (the runtime's rule,
+/// `Sampler::segment_limits`): steps chosen or interpolated keep it, a
+/// `slice` of a one-dimensional step keeps its ranges, normalisation and
+/// `pixels` map them; anything else leaves the token unbounded.
+fn limits_not_applied(spec: &Spec, diags: &mut Vec<Diagnostic>) {
+    let Some(ds) = &spec.dataset else {
+        return;
+    };
+    for seg in segments(spec) {
+        let control = spec.token(&seg.token.value).is_none_or(|t| t.control);
+        if control || seg.train_only {
+            continue;
+        }
+        let Some(b) = spec.binding_of(seg) else {
+            continue;
+        };
+        // the field and every derivation after it, an observation's first
+        let (field, ops): (&str, Vec<&crate::spec::Sp<DataOp>>) = match &b.source.value {
+            Source::Data(f) => (f, b.ops.iter().collect()),
+            Source::Obs(o) => {
+                let Some(obs) = spec.observations.iter().find(|x| &x.name.value == o) else {
+                    continue;
+                };
+                let Some(ob) = &obs.from else { continue };
+                let Source::Data(f) = &ob.source.value else {
+                    continue;
+                };
+                (f, ob.ops.iter().chain(&b.ops).collect())
+            }
+            Source::Index => continue,
+        };
+        let Some(f) = ds.fields.iter().find(|x| x.name.value == field) else {
+            continue;
+        };
+        let Some(limits) = &f.limits else { continue };
+        let blocker = ops.into_iter().find(|op| match &op.value {
+            DataOp::Window { .. }
+            | DataOp::History { .. }
+            | DataOp::Resample { .. }
+            | DataOp::Reverse
+            | DataOp::Normalize { .. }
+            | DataOp::Pixels { .. } => false,
+            DataOp::Slice { .. } => f.shape.len() > 1,
+            _ => true,
+        });
+        if let Some(op) = blocker {
+            diags.push(
+                Diagnostic::new(
+                    Code::LimitsNotApplied,
+                    op.span,
+                    format!(
+                        "`{}` is drawn without the limits of `data.{field}`: this derivation \
+                         cannot carry them",
+                        seg.token.value
+                    ),
+                )
+                .label("the limits stop here")
+                .with(limits.span, "declared here")
+                .help(
+                    "limits reach a token through window, history, resample, reverse, slice, \
+                     normalisation and pixels: feed the token through those alone to bound \
+                     it, or `allow limits-not-applied`",
+                ),
             );
         }
     }

@@ -1,0 +1,475 @@
+//! Constrained decoding: drawing a token's values inside a box.
+//!
+//! A dataset field may declare `limits` (an environment's action space, a
+//! robot's joint limits: [`arpc_compiler::ir::FieldIr::limits`]). Every
+//! generated segment fed from it gets that box in its model units
+//! ([`crate::batch::Sampler::segment_limits`]), and generation draws inside
+//! it, exactly rather than by clipping afterwards:
+//! - **GMM heads**: the mixture truncated to the box. Component `c` is drawn
+//!   with weight `π_c Z_c`, where `Z_c` is its mass in the box (a product over
+//!   the values, the components being diagonal), and each value from its
+//!   Gaussian truncated to its range, by the inverse CDF in log space (so a
+//!   box far out in a tail still gets a draw from it, not its edge). Greedy
+//!   decoding projects the usual value (the mean, or the mixture's mean)
+//!   onto the box: the mode of a truncated Gaussian.
+//! - **class heads over bins**: codes whose value lies outside are never
+//!   drawn (greedy: the most likely code inside).
+//! - **heatmap heads**: pixels outside are never drawn.
+//!
+//! The log-probabilities generation reports are those of the distribution it
+//! drew from: the density over the box's mass, `-inf` outside. Scoring uses
+//! the same, so a generated sequence's likelihood is still the sum of its
+//! draws' log-probabilities, and a trajectory that leaves the limits scores
+//! `-inf`. Training is untouched: the loss is the reference's, over the
+//! whole line (the demonstrations lie inside their limits).
+
+use crate::error::{Result, RuntimeError};
+use crate::sample::Rng;
+
+/// `(lo, hi)` per value of a token, in model units.
+pub type Bounds = [(f64, f64)];
+
+const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
+
+/// `log Φ(x)`, the standard normal's log CDF, accurate far into the lower
+/// tail (an asymptotic series below -20, where `erfc` would underflow).
+pub fn log_ndtr(x: f64) -> f64 {
+    if x > 5.0 {
+        // Φ(x) = 1 - Φ(-x), with Φ(-x) tiny
+        (-0.5 * libm::erfc(x / std::f64::consts::SQRT_2)).ln_1p()
+    } else if x > -20.0 {
+        (0.5 * libm::erfc(-x / std::f64::consts::SQRT_2)).ln()
+    } else {
+        // log φ(x) - log(-x) + log(1 - 1/x² + 3/x⁴ - 15/x⁶ + 105/x⁸)
+        let z = 1.0 / (x * x);
+        let series = 1.0 - z * (1.0 - z * (3.0 - z * (15.0 - z * 105.0)));
+        -0.5 * x * x - HALF_LOG_2PI - (-x).ln() + series.ln()
+    }
+}
+
+/// `log(e^a - e^b)` for `b <= a`.
+fn log_diff(a: f64, b: f64) -> f64 {
+    if b == f64::NEG_INFINITY {
+        return a;
+    }
+    a + (-(b - a).exp()).ln_1p()
+}
+
+/// `log(Φ(b) - Φ(a))`: the standard normal's mass in `[a, b]`, `a <= b`,
+/// computed where it is well conditioned (a box above zero by symmetry,
+/// one around zero from `erf`).
+pub fn log_mass(a: f64, b: f64) -> f64 {
+    if a >= b {
+        return f64::NEG_INFINITY;
+    }
+    if a > 0.0 {
+        return log_mass(-b, -a);
+    }
+    if b <= 0.0 {
+        log_diff(log_ndtr(b), log_ndtr(a))
+    } else {
+        let half = |v: f64| 0.5 * libm::erf(v.abs() / std::f64::consts::SQRT_2);
+        (half(b) + half(a)).ln()
+    }
+}
+
+/// The `x` in `[lo, hi]` with `log Φ(x) = t`. `log Φ` is increasing and
+/// concave, so Newton's steps from the left of the root stay on its left
+/// and rise to it; the bracket keeps the first step honest.
+fn solve_log_ndtr(t: f64, lo: f64, hi: f64) -> f64 {
+    let mut x = lo.max(-1e3);
+    for _ in 0..200 {
+        let g = log_ndtr(x) - t;
+        // d/dx log Φ(x) = φ(x) / Φ(x)
+        let slope = (-0.5 * x * x - HALF_LOG_2PI - log_ndtr(x)).exp();
+        if !slope.is_finite() || slope <= 0.0 {
+            break;
+        }
+        let next = (x - g / slope).clamp(lo.max(-1e3), hi.min(1e3));
+        if (next - x).abs() <= 1e-13 * (1.0 + x.abs()) {
+            x = next;
+            break;
+        }
+        x = next;
+    }
+    x.clamp(lo, hi)
+}
+
+/// A standard normal draw truncated to `[a, b]` (`a < b`) from the uniform
+/// `u` in `[0, 1)`: the inverse CDF, in log space.
+pub fn truncated_standard(a: f64, b: f64, u: f64) -> f64 {
+    if a > 0.0 {
+        // by symmetry: the box's mirror below zero, read from its top
+        return -truncated_standard(-b, -a, 1.0 - u);
+    }
+    let (la, lb) = (log_ndtr(a), log_ndtr(b));
+    if b <= 0.0 {
+        // Φ(x) = Φ(a) + u (Φ(b) - Φ(a)), relative to Φ(b)
+        let r = (la - lb).exp();
+        let t = lb + (r + u * (1.0 - r)).ln();
+        return solve_log_ndtr(t, a, b);
+    }
+    // around zero: F = Φ(a) + u M; the side of 1/2 it falls on is solved in
+    // its own tail, 1 - F = Φ(-b) + (1 - u) M
+    let m = log_mass(a, b).exp();
+    let f = la.exp() + u * m;
+    if f <= 0.5 {
+        solve_log_ndtr(f.ln(), a, 0.0)
+    } else {
+        let g = log_ndtr(-b).exp() + (1.0 - u) * m;
+        -solve_log_ndtr(g.ln(), -b, 0.0)
+    }
+}
+
+/// One Gaussian's `(mean, sd)` truncated to `(lo, hi)`: its log-mass there.
+fn gaussian_log_mass(m: f64, s: f64, (lo, hi): (f64, f64)) -> f64 {
+    if s > 0.0 && s.is_finite() {
+        log_mass((lo - m) / s, (hi - m) / s)
+    } else if (lo..=hi).contains(&m) {
+        0.0
+    } else {
+        f64::NEG_INFINITY
+    }
+}
+
+/// One GMM row split: logits (empty for K = 1), means and raw
+/// log-variances, each `K x D` row-major.
+fn split(raw: &[f32], k: usize, d: usize) -> Result<(&[f32], &[f32], &[f32])> {
+    let need = if k == 1 { 2 * d } else { k + 2 * k * d };
+    if raw.len() < need {
+        return Err(RuntimeError::InvalidIr(format!(
+            "a GMM head row has {} values, K = {k} over {d} values needs {need}",
+            raw.len()
+        )));
+    }
+    Ok(if k == 1 {
+        (&[], &raw[..d], &raw[d..2 * d])
+    } else {
+        (
+            &raw[..k],
+            &raw[k..k + k * d],
+            &raw[k + k * d..k + 2 * k * d],
+        )
+    })
+}
+
+fn log_softmax(x: &[f32]) -> Vec<f64> {
+    if x.is_empty() {
+        return vec![0.0];
+    }
+    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    let s: f64 = x.iter().map(|&v| (v as f64 - m).exp()).sum();
+    x.iter().map(|&v| v as f64 - m - s.ln()).collect()
+}
+
+fn logsumexp(x: &[f64]) -> f64 {
+    let m = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if m == f64::NEG_INFINITY {
+        return m;
+    }
+    m + x.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
+}
+
+fn check_width(bounds: &Bounds, d: usize) -> Result<()> {
+    if bounds.len() == d {
+        Ok(())
+    } else {
+        Err(RuntimeError::InvalidIr(format!(
+            "limits for {} values on a token of {d}",
+            bounds.len()
+        )))
+    }
+}
+
+/// Each component's `log π_c + log Z_c` (its weight in the truncated
+/// mixture, before normalising).
+fn truncated_weights(raw: &[f32], k: usize, d: usize, bounds: &Bounds) -> Result<Vec<f64>> {
+    let (logits, mu, rv) = split(raw, k, d)?;
+    let lp = log_softmax(logits);
+    Ok((0..k)
+        .map(|c| {
+            lp[c]
+                + (0..d)
+                    .map(|j| {
+                        let s = (0.5 * rv[c * d + j] as f64).exp();
+                        gaussian_log_mass(mu[c * d + j] as f64, s, bounds[j])
+                    })
+                    .sum::<f64>()
+        })
+        .collect())
+}
+
+fn no_mass(what: &str) -> RuntimeError {
+    RuntimeError::Input(format!(
+        "the limits leave no probability to draw {what} from: every value the head can give lies \
+         outside them"
+    ))
+}
+
+/// A GMM row's value inside `bounds`: drawn from the truncated mixture with
+/// `rng`, or (greedy) the mean / mixture mean projected onto the box.
+pub fn gmm_value(
+    raw: &[f32],
+    (k, d, low_var_eval): (usize, usize, bool),
+    bounds: &Bounds,
+    rng: Option<&mut Rng>,
+) -> Result<Vec<f32>> {
+    check_width(bounds, d)?;
+    let (logits, mu, rv) = split(raw, k, d)?;
+    let clamp = |j: usize, v: f64| v.clamp(bounds[j].0, bounds[j].1) as f32;
+    let Some(g) = rng else {
+        let pi: Vec<f64> = log_softmax(logits).iter().map(|l| l.exp()).collect();
+        return Ok((0..d)
+            .map(|j| clamp(j, (0..k).map(|c| pi[c] * mu[c * d + j] as f64).sum()))
+            .collect());
+    };
+    let w = truncated_weights(raw, k, d, bounds)?;
+    let total = logsumexp(&w);
+    if total == f64::NEG_INFINITY {
+        return Err(no_mass("a value"));
+    }
+    let c = if k == 1 {
+        0
+    } else {
+        let p: Vec<f32> = w.iter().map(|l| (l - total).exp() as f32).collect();
+        g.categorical(&p)
+    };
+    Ok((0..d)
+        .map(|j| {
+            let m = mu[c * d + j] as f64;
+            if low_var_eval {
+                // the reference's near-zero variance: the mean, inside the box
+                return clamp(j, m);
+            }
+            let s = (0.5 * rv[c * d + j] as f64).exp();
+            let (lo, hi) = bounds[j];
+            if !(s > 0.0 && s.is_finite()) {
+                return clamp(j, m);
+            }
+            let z = truncated_standard((lo - m) / s, (hi - m) / s, g.uniform());
+            clamp(j, m + s * z)
+        })
+        .collect())
+}
+
+/// `+log p(x)` of a GMM row truncated to `bounds`: the mixture's density
+/// over its mass in the box; `-inf` outside.
+pub fn gmm_log_prob(raw: &[f32], k: usize, d: usize, x: &[f32], bounds: &Bounds) -> Result<f64> {
+    check_width(bounds, d)?;
+    if x.len() < d {
+        return Err(RuntimeError::Input(format!(
+            "a value of {} numbers scored on a head of {d}",
+            x.len()
+        )));
+    }
+    // (a value drawn at an edge is rounded to f32, perhaps just past it)
+    if (0..d).any(|j| !inside(x[j] as f64, bounds[j])) {
+        return Ok(f64::NEG_INFINITY);
+    }
+    let (logits, mu, rv) = split(raw, k, d)?;
+    let lp = log_softmax(logits);
+    let dens: Vec<f64> = (0..k)
+        .map(|c| {
+            lp[c]
+                + (0..d)
+                    .map(|j| {
+                        let r = rv[c * d + j] as f64;
+                        let e = x[j] as f64 - mu[c * d + j] as f64;
+                        -0.5 * r - HALF_LOG_2PI - e * e / (2.0 * r.exp())
+                    })
+                    .sum::<f64>()
+        })
+        .collect();
+    Ok(logsumexp(&dens) - logsumexp(&truncated_weights(raw, k, d, bounds)?))
+}
+
+/// Whether a value lies in a range (with the rounding of a value decoded
+/// from a code or a pixel).
+fn inside(v: f64, (lo, hi): (f64, f64)) -> bool {
+    let tol = 1e-6 * (hi - lo).abs().max(1.0);
+    v >= lo - tol && v <= hi + tol
+}
+
+/// Which of `n` choices (class codes of one dimension, or pixels) are
+/// allowed, by their values.
+pub fn allowed(n: usize, value: impl Fn(usize) -> Vec<f64>, bounds: &Bounds) -> Vec<bool> {
+    (0..n)
+        .map(|i| value(i).iter().zip(bounds).all(|(&v, &b)| inside(v, b)))
+        .collect()
+}
+
+/// A choice among `logits` restricted to `allowed`: drawn with `rng` or the
+/// most likely, with its `+log p` under the restricted softmax.
+pub fn masked_choice(logits: &[f32], allowed: &[bool], rng: Option<&mut Rng>) -> Result<usize> {
+    let mut best: Option<usize> = None;
+    for (i, (&l, &ok)) in logits.iter().zip(allowed).enumerate() {
+        if ok && best.is_none_or(|b| l > logits[b]) {
+            best = Some(i);
+        }
+    }
+    let best = best.ok_or_else(|| no_mass("a class or pixel"))?;
+    let Some(g) = rng else {
+        return Ok(best);
+    };
+    let m = logits[best];
+    let p: Vec<f32> = logits
+        .iter()
+        .zip(allowed)
+        .map(|(&l, &ok)| if ok { (l - m).exp() } else { 0.0 })
+        .collect();
+    Ok(g.categorical(&p))
+}
+
+/// `log softmax(logits)[i]` over the `allowed` entries only (`-inf` for one
+/// outside them).
+pub fn masked_log_prob(logits: &[f32], allowed: &[bool], i: usize) -> f64 {
+    if !allowed.get(i).copied().unwrap_or(false) {
+        return f64::NEG_INFINITY;
+    }
+    let kept: Vec<f64> = logits
+        .iter()
+        .zip(allowed)
+        .filter(|(_, ok)| **ok)
+        .map(|(&l, _)| l as f64)
+        .collect();
+    logits[i] as f64 - logsumexp(&kept)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Φ by a plain `erfc`, for comparison where it is accurate.
+    fn ndtr(x: f64) -> f64 {
+        0.5 * libm::erfc(-x / std::f64::consts::SQRT_2)
+    }
+
+    #[test]
+    fn log_ndtr_matches_erfc_and_its_tail_series() {
+        for x in [-19.0, -5.0, -1.0, 0.0, 0.5, 3.0, 6.0, 9.0] {
+            let want = ndtr(x).ln();
+            assert!(
+                (log_ndtr(x) - want).abs() < 1e-12 * want.abs().max(1e-3),
+                "{x}"
+            );
+        }
+        // the two sides of -20 agree (the series against erfc at -20 and -25)
+        for x in [-20.0f64, -25.0] {
+            let via_erfc = ndtr(x).ln();
+            let series = {
+                let z = 1.0 / (x * x);
+                -0.5 * x * x - HALF_LOG_2PI - (-x).ln()
+                    + (1.0 - z * (1.0 - z * (3.0 - z * (15.0 - z * 105.0)))).ln()
+            };
+            assert!((via_erfc - series).abs() < 1e-9, "{x}: {via_erfc} {series}");
+        }
+        assert!(log_ndtr(-60.0).is_finite());
+    }
+
+    #[test]
+    fn box_masses_are_right_in_the_middle_and_the_tails() {
+        let cases = [(-1.0, 1.0), (0.2, 0.3), (-3.0, -2.0), (2.0, 3.0)];
+        for (a, b) in cases {
+            let want = ndtr(b) - ndtr(a);
+            let got = log_mass(a, b).exp();
+            assert!(
+                (got - want).abs() < 1e-9 * want.max(1e-9),
+                "{a}..{b}: {got} {want}"
+            );
+        }
+        // a tiny box around 0 (where the CDFs' difference cancels): 2e-9 φ(0)
+        let want = 2e-9 * (-HALF_LOG_2PI).exp();
+        let got = log_mass(-1e-9, 1e-9).exp();
+        assert!((got - want).abs() < 1e-12 * want, "{got} {want}");
+        // far in a tail the plain difference is 0; the log mass is not
+        let far = log_mass(40.0, 41.0);
+        assert!(far.is_finite() && far < -790.0, "{far}");
+        assert!((log_mass(40.0, 41.0) - log_mass(-41.0, -40.0)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn truncated_draws_invert_the_cdf_and_stay_inside() {
+        for (a, b) in [
+            (-1.0, 2.0),
+            (0.5, 0.7),
+            (-4.0, -3.0),
+            (3.0, 8.0),
+            (-0.1, 0.1),
+        ] {
+            for u in [0.0, 0.1, 0.5, 0.9, 0.999_999] {
+                let x = truncated_standard(a, b, u);
+                assert!((a..=b).contains(&x), "{a}..{b} at {u}: {x}");
+                let f = (ndtr(x) - ndtr(a)) / (ndtr(b) - ndtr(a));
+                assert!((f - u).abs() < 1e-7, "{a}..{b} at {u}: F = {f}");
+            }
+        }
+        // a box far above the mean: draws crowd its lower edge, exponentially
+        let x = truncated_standard(30.0, 31.0, 0.5);
+        assert!((30.0..30.1).contains(&x), "{x}");
+    }
+
+    #[test]
+    fn a_truncated_draws_mean_is_the_truncated_gaussians() {
+        // E[z | a < z < b] = (φ(a) - φ(b)) / (Φ(b) - Φ(a))
+        let (a, b) = (0.5, 2.5);
+        let phi = |x: f64| (-0.5 * x * x - HALF_LOG_2PI).exp();
+        let want = (phi(a) - phi(b)) / (ndtr(b) - ndtr(a));
+        let mut g = Rng::new(7);
+        let n = 20000;
+        let mean: f64 = (0..n)
+            .map(|_| truncated_standard(a, b, g.uniform()))
+            .sum::<f64>()
+            / n as f64;
+        // the standard error is below 0.004
+        assert!((mean - want).abs() < 0.015, "{mean} vs {want}");
+    }
+
+    #[test]
+    fn a_truncated_mixtures_density_integrates_to_one_and_is_zero_outside() {
+        // K = 2 over one value: logits, means, raw log-variances
+        let raw = [0.3f32, -0.2, -0.5, 0.8, -1.0, 0.4];
+        let bounds = [(-0.4, 1.1)];
+        let steps = 20000;
+        let h = (bounds[0].1 - bounds[0].0) / steps as f64;
+        let total: f64 = (0..steps)
+            .map(|i| {
+                let x = bounds[0].0 + (i as f64 + 0.5) * h;
+                gmm_log_prob(&raw, 2, 1, &[x as f32], &bounds)
+                    .unwrap()
+                    .exp()
+                    * h
+            })
+            .sum();
+        assert!((total - 1.0).abs() < 1e-4, "{total}");
+        assert_eq!(
+            gmm_log_prob(&raw, 2, 1, &[1.2], &bounds).unwrap(),
+            f64::NEG_INFINITY
+        );
+        // every draw lies inside; greedy is the mixture mean projected
+        let mut g = Rng::new(3);
+        for _ in 0..200 {
+            let v = gmm_value(&raw, (2, 1, false), &bounds, Some(&mut g)).unwrap();
+            assert!((-0.4..=1.1).contains(&(v[0] as f64)), "{v:?}");
+        }
+        let tight = [(0.9, 1.0)];
+        let greedy = gmm_value(&raw, (2, 1, false), &tight, None).unwrap();
+        assert!((greedy[0] - 0.9).abs() < 1e-6, "{greedy:?}");
+    }
+
+    #[test]
+    fn masked_choices_never_pick_outside_and_renormalise() {
+        let logits = [2.0f32, 1.0, 0.0, -1.0];
+        let ok = [false, true, true, false];
+        assert_eq!(masked_choice(&logits, &ok, None).unwrap(), 1);
+        let mut g = Rng::new(1);
+        for _ in 0..100 {
+            let i = masked_choice(&logits, &ok, Some(&mut g)).unwrap();
+            assert!(ok[i]);
+        }
+        let p1 = masked_log_prob(&logits, &ok, 1).exp();
+        let p2 = masked_log_prob(&logits, &ok, 2).exp();
+        assert!((p1 + p2 - 1.0).abs() < 1e-12);
+        assert_eq!(masked_log_prob(&logits, &ok, 0), f64::NEG_INFINITY);
+        assert!(masked_choice(&logits, &[false; 4], None).is_err());
+    }
+}
