@@ -307,6 +307,7 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         "reads       state [5], action [2]",
         "action (16 positions, 8 executed)",
         "statistics  action: min [12, 25] max [511, 511]",
+        "limits      action 0..512 (every value): generation draws inside them",
     ] {
         assert!(stdout.contains(want), "{want}: {stdout}");
     }
@@ -389,6 +390,38 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
             .concat(),
         )
     };
+    // constrained decoding: the spec's limits, or a deployment's instead
+    let (code, stdout, err) = eval_one("16", &[]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("drawn inside the limits of `action` 0..512"),
+        "{stdout}"
+    );
+    let summary = |out: &std::path::Path| -> serde_json::Value {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+        v["summary"].clone()
+    };
+    assert_eq!(
+        summary(&out)["limits"]["action"],
+        serde_json::json!([[0.0, 512.0], [0.0, 512.0]])
+    );
+    let (code, stdout, err) = eval_one("16", &["--limits", "action=[200..300, 150..350]"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        stdout.contains("drawn inside the limits of `action` [200..300, 150..350]"),
+        "{stdout}"
+    );
+    let (code, stdout, err) = eval_one("16", &["--limits", "action=none"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(!stdout.contains("drawn inside"), "{stdout}");
+    assert!(summary(&out).get("limits").is_none());
+    let (code, _, err) = eval_one("16", &["--limits", "actions=0..1"]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("limits `actions=0..1`: no field `actions`"),
+        "{err}"
+    );
     // with inference latency: the table says so, and that in this spec's
     // one action chunk the committed actions condition nothing else
     let (code, stdout, err) = eval_one("16", &["--delay", "3"]);
@@ -1015,6 +1048,45 @@ mod serving {
         let v: serde_json::Value = serde_json::from_str(&line).unwrap();
         assert_eq!(v["id"], 1, "{line}");
         drop(stdin); // the end of the input ends the server
+        assert!(child.wait().unwrap().success());
+
+        // a deployment's limits: the hello line gives them, every answered
+        // action lies inside
+        let mut child = Command::new(env!("CARGO_BIN_EXE_arpc"))
+            .args(["serve", ckpt, "--limits", "action=200..210"])
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut stdin = child.stdin.take().unwrap();
+        let mut stdout = BufReader::new(child.stdout.take().unwrap());
+        let sampled = request.replace(r#""greedy": true"#, r#""seed": 4"#);
+        writeln!(stdin, "{request}\n{sampled}").unwrap();
+        drop(stdin);
+        let lines: Vec<serde_json::Value> = (&mut stdout)
+            .lines()
+            .map(|l| serde_json::from_str(&l.unwrap()).unwrap())
+            .collect();
+        assert_eq!(lines.len(), 3, "{lines:?}");
+        assert_eq!(
+            lines[0]["fields"]["action"]["limits"],
+            serde_json::json!([[200.0, 210.0], [200.0, 210.0]]),
+            "{}",
+            lines[0]
+        );
+        for a in &lines[1..] {
+            let xs: Vec<f64> = a["tokens"]["action"]
+                .as_array()
+                .unwrap_or_else(|| panic!("{a}"))
+                .iter()
+                .flat_map(|v| v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+                .collect();
+            assert!(
+                xs.len() == 32 && xs.iter().all(|x| (199.999..=210.001).contains(x)),
+                "{a}"
+            );
+        }
         assert!(child.wait().unwrap().success());
 
         let mut child = Command::new(env!("CARGO_BIN_EXE_arpc"))

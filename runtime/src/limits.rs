@@ -25,6 +25,8 @@
 
 use crate::error::{Result, RuntimeError};
 use crate::sample::Rng;
+use arpc_compiler::ir::Ir;
+use std::collections::BTreeMap;
 
 /// `(lo, hi)` per value of a token, in model units.
 pub type Bounds = [(f64, f64)];
@@ -335,6 +337,81 @@ pub fn masked_log_prob(logits: &[f32], allowed: &[bool], i: usize) -> f64 {
     logits[i] as f64 - logsumexp(&kept)
 }
 
+/// Every dataset field's declared limits, by field name.
+pub fn declared(ir: &Ir) -> BTreeMap<String, Vec<(f64, f64)>> {
+    ir.dataset
+        .iter()
+        .flat_map(|d| &d.fields)
+        .filter_map(|f| f.limits.clone().map(|l| (f.name.clone(), l)))
+        .collect()
+}
+
+/// `0..512`, or `[0..512, -1..1]`, as a field's ranges (one for every value
+/// when alone).
+fn parse_ranges(text: &str, count: usize) -> std::result::Result<Vec<(f64, f64)>, String> {
+    let t = text.trim();
+    let items: Vec<&str> = match t.strip_prefix('[').and_then(|r| r.strip_suffix(']')) {
+        Some(inner) => inner.split(',').map(str::trim).collect(),
+        None => vec![t],
+    };
+    let mut out = Vec::with_capacity(items.len());
+    for it in &items {
+        let (lo, hi) = it
+            .split_once("..")
+            .ok_or_else(|| format!("`{it}` is not a range: write `LO..HI`"))?;
+        let num = |v: &str| {
+            v.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| format!("`{}` in `{it}` is not a finite number", v.trim()))
+        };
+        let (lo, hi) = (num(lo)?, num(hi)?);
+        if lo >= hi {
+            return Err(format!("`{it}` is empty: write the lower bound first"));
+        }
+        out.push((lo, hi));
+    }
+    match out.len() {
+        1 => Ok(vec![out[0]; count]),
+        n if n == count => Ok(out),
+        n => Err(format!(
+            "{n} ranges for a field of {count} values a step: give one for all, or one each"
+        )),
+    }
+}
+
+/// Applies a deployment's `FIELD=LO..HI`, `FIELD=[LO..HI, ...]` (one range
+/// per value) or `FIELD=none` to `ir`: the field's limits replaced (or
+/// dropped), whatever the spec declared, for the policy's decisions from
+/// then on (a robot's workspace tighter than its dataset's). Refuses an
+/// unknown field, a wrong count and an empty range, by name.
+pub fn apply_override(ir: &mut Ir, text: &str) -> Result<()> {
+    let bad = |why: String| RuntimeError::Input(format!("limits `{text}`: {why}"));
+    let (name, ranges) = text
+        .split_once('=')
+        .ok_or_else(|| bad("write `FIELD=LO..HI`, `FIELD=[LO..HI, ...]` or `FIELD=none`".into()))?;
+    let name = name.trim().trim_start_matches("data.");
+    let fields = ir.dataset.as_mut().map(|d| &mut d.fields);
+    let Some(fields) = fields else {
+        return Err(bad("the policy's spec declares no dataset".into()));
+    };
+    let names: Vec<String> = fields.iter().map(|f| format!("`{}`", f.name)).collect();
+    let f = fields.iter_mut().find(|f| f.name == name).ok_or_else(|| {
+        bad(format!(
+            "no field `{name}` (the dataset has {})",
+            names.join(", ")
+        ))
+    })?;
+    if ranges.trim() == "none" {
+        f.limits = None;
+        return Ok(());
+    }
+    let count = f.shape.iter().product::<u64>() as usize;
+    f.limits = Some(parse_ranges(ranges, count).map_err(bad)?);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -454,6 +531,38 @@ mod tests {
         let tight = [(0.9, 1.0)];
         let greedy = gmm_value(&raw, (2, 1, false), &tight, None).unwrap();
         assert!((greedy[0] - 0.9).abs() < 1e-6, "{greedy:?}");
+    }
+
+    #[test]
+    fn overrides_replace_a_fields_limits_and_refuse_what_is_wrong() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../specs/pusht_state.arpseq");
+        let mut ir = arpc_compiler::compile_file(&path).unwrap();
+        // Push-T's action field declares gym-pusht's action space
+        assert_eq!(declared(&ir)["action"], vec![(0.0, 512.0); 2]);
+        apply_override(&mut ir, "action=100..400").unwrap();
+        assert_eq!(declared(&ir)["action"], vec![(100.0, 400.0); 2]);
+        apply_override(&mut ir, "data.action=[0..1, -2..2.5]").unwrap();
+        assert_eq!(declared(&ir)["action"], vec![(0.0, 1.0), (-2.0, 2.5)]);
+        apply_override(&mut ir, "action=none").unwrap();
+        assert!(declared(&ir).is_empty());
+        for (text, want) in [
+            (
+                "actions=0..1",
+                "no field `actions` (the dataset has `img`, `state`",
+            ),
+            (
+                "action=[0..1, 0..1, 0..1]",
+                "3 ranges for a field of 2 values",
+            ),
+            ("action=5..1", "`5..1` is empty"),
+            ("action=0..x", "`x` in `0..x` is not a finite number"),
+            ("action", "write `FIELD=LO..HI`"),
+            ("action=7", "`7` is not a range"),
+        ] {
+            let e = apply_override(&mut ir, text).unwrap_err().to_string();
+            assert!(e.contains(want), "{text}: {e}");
+        }
     }
 
     #[test]

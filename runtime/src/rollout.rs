@@ -232,6 +232,11 @@ pub struct EvalSummary {
     pub temporal_ensemble: Option<f64>,
     /// [`EvalOptions::best_of`].
     pub best_of: usize,
+    /// The fields' limits the policy's decisions were drawn inside
+    /// (constrained decoding, [`crate::limits`]), by field: `[lo, hi]` per
+    /// value.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub limits: BTreeMap<String, Vec<[f64; 2]>>,
 }
 
 impl EvalSummary {
@@ -252,7 +257,24 @@ impl EvalSummary {
             conditioned: (opts.delay > 0).then_some(opts.condition_on_committed),
             temporal_ensemble: opts.temporal_ensemble,
             best_of: opts.best_of,
+            limits: BTreeMap::new(),
         }
+    }
+
+    /// [`EvalSummary::of`] a policy, with the limits its decisions were
+    /// drawn inside.
+    pub fn of_policy(
+        policy: &Policy,
+        results: &[EpisodeResult],
+        opts: &EvalOptions,
+        wall_s: f64,
+    ) -> Self {
+        let mut s = Self::of(results, opts, wall_s);
+        s.limits = crate::limits::declared(&policy.ir)
+            .into_iter()
+            .map(|(k, v)| (k, v.into_iter().map(|(lo, hi)| [lo, hi]).collect()))
+            .collect();
+        s
     }
 }
 

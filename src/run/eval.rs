@@ -102,6 +102,12 @@ pub struct EvalArgs {
     #[arg(long, value_name = "N", default_value_t = 1, value_parser = at_least_one::<usize>,
           conflicts_with = "greedy")]
     pub best_of: usize,
+    /// Draw inside these limits instead of the ones the spec declares:
+    /// `FIELD=LO..HI`, `FIELD=[LO..HI, ...]` (one range per value) or
+    /// `FIELD=none` (unbounded); repeatable. Push-T's spec declares
+    /// `action=0..512`, the window.
+    #[arg(long = "limits", value_name = "FIELD=RANGES")]
+    pub limits: Vec<String>,
     /// Also write `episode-SEED.gif` for each episode drawn in the strip:
     /// the scene after every control step at the control rate (10 Hz), with
     /// the plan being executed drawn on it (Rust simulator).
@@ -326,7 +332,24 @@ pub(super) fn modes(s: &EvalSummary) -> String {
     } else {
         String::new()
     };
-    delay + &ensemble + &best
+    let limits: Vec<String> = s
+        .limits
+        .iter()
+        .map(|(field, l)| {
+            let r: Vec<String> = l.iter().map(|[lo, hi]| format!("{lo}..{hi}")).collect();
+            if r.windows(2).all(|w| w[0] == w[1]) {
+                format!("`{field}` {}", r.first().cloned().unwrap_or_default())
+            } else {
+                format!("`{field}` [{}]", r.join(", "))
+            }
+        })
+        .collect();
+    let limits = if limits.is_empty() {
+        String::new()
+    } else {
+        format!("drawn inside the limits of {}\n", limits.join(", "))
+    };
+    delay + &ensemble + &best + &limits
 }
 
 pub(super) fn eval_all(args: &EvalArgs) -> Result<Vec<(String, EvalSummary)>, String> {
@@ -347,8 +370,12 @@ pub(super) fn eval_all(args: &EvalArgs) -> Result<Vec<(String, EvalSummary)>, St
     let loaded = args
         .checkpoints
         .iter()
-        .map(|c| load(c, &args.backend))
-        .collect::<Result<Vec<_>, _>>()?;
+        .map(|c| {
+            let (mut policy, stats, device) = load(c, &args.backend)?;
+            override_limits(&mut policy, &args.limits)?;
+            Ok((policy, stats, device))
+        })
+        .collect::<Result<Vec<_>, String>>()?;
     let opts = EvalOptions {
         episodes: args.episodes,
         seed: args.seed,
@@ -442,7 +469,7 @@ pub(super) fn evaluate_and_write(
     })
     .map_err(|e| e.to_string())?;
     pb.finish_and_clear();
-    let summary = EvalSummary::of(&results, opts, started.elapsed().as_secs_f64());
+    let summary = EvalSummary::of_policy(policy, &results, opts, started.elapsed().as_secs_f64());
     let json = serde_json::json!({ "summary": summary, "episodes": results });
     let path = out.join("eval.json");
     write_json(&path, &json)?;

@@ -136,6 +136,37 @@ pub(super) fn info_run(args: &InfoArgs) -> Result<String, String> {
             if steps == 1 { "" } else { "s" }
         ),
     );
+    // the boxes constrained decoding draws inside (the fields the spec bounds)
+    let limits: Vec<String> = hello["fields"]
+        .as_object()
+        .map(|o| {
+            o.iter()
+                .filter_map(|(name, f)| {
+                    let r: Vec<String> = f["limits"]
+                        .as_array()?
+                        .iter()
+                        .map(|p| {
+                            let n = |v: &serde_json::Value| {
+                                v.as_f64().map_or(v.to_string(), |x| x.to_string())
+                            };
+                            format!("{}..{}", n(&p[0]), n(&p[1]))
+                        })
+                        .collect();
+                    Some(if r.windows(2).all(|w| w[0] == w[1]) {
+                        format!("{name} {} (every value)", r.first()?)
+                    } else {
+                        format!("{name} [{}]", r.join(", "))
+                    })
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    if !limits.is_empty() {
+        row(
+            "limits",
+            format!("{}: generation draws inside them", limits.join(", ")),
+        );
+    }
     let tokens: Vec<String> = hello["tokens"]
         .as_object()
         .map(|o| {

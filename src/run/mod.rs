@@ -101,6 +101,14 @@ fn load(
     Ok((policy, stats, device))
 }
 
+/// A deployment's `--limits` applied to a loaded policy's fields.
+fn override_limits(policy: &mut arpc_runtime::Policy, limits: &[String]) -> Result<(), String> {
+    for l in limits {
+        arpc_runtime::limits::apply_override(&mut policy.ir, l).map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
 /// [`load`], with what the checkpoint says about itself (its provenance).
 fn load_described(
     checkpoint: &str,

@@ -19,6 +19,11 @@ pub struct ServeArgs {
     pub seed: u64,
     #[arg(long, default_value = "flex")]
     pub backend: String,
+    /// Draw inside these limits instead of the ones the spec declares:
+    /// `FIELD=LO..HI`, `FIELD=[LO..HI, ...]` (one range per value) or
+    /// `FIELD=none`; repeatable (a workspace tighter than the dataset's).
+    #[arg(long = "limits", value_name = "FIELD=RANGES")]
+    pub limits: Vec<String>,
 }
 
 /// The longest request line `arpc serve` reads (an image policy's request of
@@ -34,7 +39,8 @@ pub fn serve(args: &ServeArgs) -> ExitCode {
 }
 
 pub(super) fn serve_run(args: &ServeArgs) -> Result<(), String> {
-    let (policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    let (mut policy, stats, device) = load(&args.checkpoint, &args.backend)?;
+    override_limits(&mut policy, &args.limits)?;
     let mut server = arpc_runtime::serve::Server::new(&policy, &stats, device, args.seed)
         .map_err(|e| format!("{}: {e}", args.checkpoint))?;
     let Some(addr) = &args.listen else {
