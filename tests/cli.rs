@@ -1021,15 +1021,20 @@ mod serving {
                 got[2]
             );
         };
-        let mut child = Command::new(env!("CARGO_BIN_EXE_arpc"))
-            .args(["serve", ckpt])
-            .stdin(std::process::Stdio::piped())
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut stdin = child.stdin.take().unwrap();
-        let mut stdout = BufReader::new(child.stdout.take().unwrap());
+        // `arpc serve ARGS` on pipes: the process, its input and its output
+        let spawn = |args: &[&str]| {
+            let mut child = Command::new(env!("CARGO_BIN_EXE_arpc"))
+                .args([&["serve"], args].concat())
+                .stdin(std::process::Stdio::piped())
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap();
+            let stdin = child.stdin.take().unwrap();
+            let stdout = BufReader::new(child.stdout.take().unwrap());
+            (child, stdin, stdout)
+        };
+        let (mut child, mut stdin, mut stdout) = spawn(&[ckpt]);
         check(&exchange(&mut stdin, &mut stdout));
         // a line over 64 MiB is refused unread (and skipped without being
         // held), and the next request is answered
@@ -1052,15 +1057,7 @@ mod serving {
 
         // a deployment's limits: the hello line gives them, every answered
         // action lies inside
-        let mut child = Command::new(env!("CARGO_BIN_EXE_arpc"))
-            .args(["serve", ckpt, "--limits", "action=200..210"])
-            .stdin(std::process::Stdio::piped())
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut stdin = child.stdin.take().unwrap();
-        let mut stdout = BufReader::new(child.stdout.take().unwrap());
+        let (mut child, mut stdin, mut stdout) = spawn(&[ckpt, "--limits", "action=200..210"]);
         let sampled = request.replace(r#""greedy": true"#, r#""seed": 4"#);
         writeln!(stdin, "{request}\n{sampled}").unwrap();
         drop(stdin);
