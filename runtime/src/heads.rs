@@ -1016,11 +1016,7 @@ fn code_allowed(t: &TokenSpec, j: usize, n: usize, b: &Bounds) -> Result<Vec<boo
             t.dim
         ))
     })?;
-    Ok(limits::allowed(
-        n,
-        |code| vec![f64::from(decode_code(t, j, code))],
-        &[range],
-    ))
+    limits::allowed(n, |code| vec![f64::from(decode_code(t, j, code))], &[range])
 }
 
 /// Which of a `w`-wide map's `n` pixels lie inside `b` (`x` then `y`).
@@ -1031,11 +1027,11 @@ fn pixel_allowed(w: usize, n: usize, b: &Bounds) -> Result<Vec<bool>> {
             b.len()
         )));
     }
-    Ok(limits::allowed(
+    limits::allowed(
         n,
         |i| pixel_of(i, w).into_iter().map(f64::from).collect(),
         b,
-    ))
+    )
 }
 
 /// [`log_prob`] with each row's `bounds` (see [`decode`]): rows with a box

@@ -79,7 +79,13 @@ pub fn log_mass(a: f64, b: f64) -> f64 {
 /// concave, so Newton's steps from the left of the root stay on its left
 /// and rise to it; the bracket keeps the first step honest.
 fn solve_log_ndtr(t: f64, lo: f64, hi: f64) -> f64 {
-    let mut x = lo.max(-1e3);
+    // (NaN included: nothing to solve in)
+    if lo.partial_cmp(&hi) != Some(std::cmp::Ordering::Less) {
+        return lo;
+    }
+    // from inside the bracket, and inside log Φ's finite range: a start
+    // right of the root is stepped left of it at once (concavity)
+    let mut x = lo.max(-40.0).min(hi);
     for _ in 0..200 {
         let g = log_ndtr(x) - t;
         // d/dx log Φ(x) = φ(x) / Φ(x)
@@ -87,19 +93,26 @@ fn solve_log_ndtr(t: f64, lo: f64, hi: f64) -> f64 {
         if !slope.is_finite() || slope <= 0.0 {
             break;
         }
-        let next = (x - g / slope).clamp(lo.max(-1e3), hi.min(1e3));
+        let next = (x - g / slope).clamp(lo, hi);
+        if !next.is_finite() {
+            break;
+        }
         if (next - x).abs() <= 1e-13 * (1.0 + x.abs()) {
             x = next;
             break;
         }
         x = next;
     }
-    x.clamp(lo, hi)
+    x
 }
 
 /// A standard normal draw truncated to `[a, b]` (`a < b`) from the uniform
 /// `u` in `[0, 1)`: the inverse CDF, in log space.
 pub fn truncated_standard(a: f64, b: f64, u: f64) -> f64 {
+    // a box that rounding closed (a huge deviation): its one point
+    if a.partial_cmp(&b) != Some(std::cmp::Ordering::Less) {
+        return a;
+    }
     if a > 0.0 {
         // by symmetry: the box's mirror below zero, read from its top
         return -truncated_standard(-b, -a, 1.0 - u);
@@ -172,14 +185,24 @@ fn logsumexp(x: &[f64]) -> f64 {
     m + x.iter().map(|v| (v - m).exp()).sum::<f64>().ln()
 }
 
-fn check_width(bounds: &Bounds, d: usize) -> Result<()> {
-    if bounds.len() == d {
-        Ok(())
-    } else {
-        Err(RuntimeError::InvalidIr(format!(
+/// The box has one range per value, each finite with `lo < hi`
+/// ([`crate::GenerateOptions::limits`] is public: nothing else checks it).
+pub fn check_bounds(bounds: &Bounds, d: usize) -> Result<()> {
+    if bounds.len() != d {
+        return Err(RuntimeError::Input(format!(
             "limits for {} values on a token of {d}",
             bounds.len()
-        )))
+        )));
+    }
+    match bounds
+        .iter()
+        .find(|(lo, hi)| !(lo.is_finite() && hi.is_finite() && lo < hi))
+    {
+        Some((lo, hi)) => Err(RuntimeError::Input(format!(
+            "the limit {lo}..{hi} is empty or not finite: a box runs from a lower to a higher \
+             finite bound"
+        ))),
+        None => Ok(()),
     }
 }
 
@@ -216,7 +239,7 @@ pub fn gmm_value(
     bounds: &Bounds,
     rng: Option<&mut Rng>,
 ) -> Result<Vec<f32>> {
-    check_width(bounds, d)?;
+    check_bounds(bounds, d)?;
     let (logits, mu, rv) = split(raw, k, d)?;
     let clamp = |j: usize, v: f64| v.clamp(bounds[j].0, bounds[j].1) as f32;
     let Some(g) = rng else {
@@ -257,7 +280,7 @@ pub fn gmm_value(
 /// `+log p(x)` of a GMM row truncated to `bounds`: the mixture's density
 /// over its mass in the box; `-inf` outside.
 pub fn gmm_log_prob(raw: &[f32], k: usize, d: usize, x: &[f32], bounds: &Bounds) -> Result<f64> {
-    check_width(bounds, d)?;
+    check_bounds(bounds, d)?;
     if x.len() < d {
         return Err(RuntimeError::Input(format!(
             "a value of {} numbers scored on a head of {d}",
@@ -294,10 +317,11 @@ fn inside(v: f64, (lo, hi): (f64, f64)) -> bool {
 
 /// Which of `n` choices (class codes of one dimension, or pixels) are
 /// allowed, by their values.
-pub fn allowed(n: usize, value: impl Fn(usize) -> Vec<f64>, bounds: &Bounds) -> Vec<bool> {
-    (0..n)
+pub fn allowed(n: usize, value: impl Fn(usize) -> Vec<f64>, bounds: &Bounds) -> Result<Vec<bool>> {
+    check_bounds(bounds, bounds.len())?;
+    Ok((0..n)
         .map(|i| value(i).iter().zip(bounds).all(|(&v, &b)| inside(v, b)))
-        .collect()
+        .collect())
 }
 
 /// A choice among `logits` restricted to `allowed`: drawn with `rng` or the
@@ -483,6 +507,15 @@ mod tests {
         // a box far above the mean: draws crowd its lower edge, exponentially
         let x = truncated_standard(30.0, 31.0, 0.5);
         assert!((30.0..30.1).contains(&x), "{x}");
+        // thousands of deviations out, either side, and a box rounding closed
+        for (a, b) in [(-5000.0, -3000.0), (3000.0, 5000.0), (1e300, 1e300)] {
+            let x = truncated_standard(a, b, 0.5);
+            assert!(x >= a && x <= b, "{a}..{b}: {x}");
+        }
+        // an unbounded line (a vanishing deviation's box): the plain median
+        assert!(truncated_standard(f64::NEG_INFINITY, f64::INFINITY, 0.5).abs() < 1e-9);
+        let q = truncated_standard(f64::NEG_INFINITY, f64::INFINITY, 0.975);
+        assert!((q - 1.959_963_985).abs() < 1e-6, "{q}");
     }
 
     #[test]
@@ -531,6 +564,20 @@ mod tests {
         let tight = [(0.9, 1.0)];
         let greedy = gmm_value(&raw, (2, 1, false), &tight, None).unwrap();
         assert!((greedy[0] - 0.9).abs() < 1e-6, "{greedy:?}");
+        // a box that is empty, reversed or not finite is refused, not drawn in
+        for bad in [
+            (1.0, 1.0),
+            (2.0, 1.0),
+            (0.0, f64::INFINITY),
+            (f64::NAN, 1.0),
+        ] {
+            let mut g = Rng::new(1);
+            let e = gmm_value(&raw, (2, 1, false), &[bad], Some(&mut g)).unwrap_err();
+            assert!(e.to_string().contains("is empty or not finite"), "{e}");
+            assert!(gmm_value(&raw, (2, 1, false), &[bad], None).is_err());
+            assert!(gmm_log_prob(&raw, 2, 1, &[0.5], &[bad]).is_err());
+            assert!(allowed(3, |i| vec![i as f64], &[bad]).is_err());
+        }
     }
 
     #[test]
