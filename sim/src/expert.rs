@@ -145,8 +145,16 @@ fn push_plan(obs: &[f64; 5]) -> Option<([f64; 2], [f64; 2], f64)> {
 }
 
 /// The scripted pusher's next action (a target position) for observation
-/// `obs` (`[agent x, y, block x, y, angle]`), or `None` when it is done.
+/// `obs` (`[agent x, y, block x, y, angle]`), or `None` when it is done:
+/// inside the action space ([`crate::pusht::ACTION_RANGE`]), as a
+/// demonstration must be (a plan past a wall is cut at the window's edge).
 pub fn act(obs: &[f64; 5]) -> Option<[f64; 2]> {
+    let (lo, hi) = crate::pusht::ACTION_RANGE;
+    plan_action(obs).map(|a| [a[0].clamp(lo, hi), a[1].clamp(lo, hi)])
+}
+
+/// [`act`] before the action space.
+fn plan_action(obs: &[f64; 5]) -> Option<[f64; 2]> {
     let agent = [obs[0], obs[1]];
     let (pre, target, err) = push_plan(obs)?;
     let push_step = (err * PUSH_GAIN).clamp(2.0, PUSH_STEP);

@@ -25,6 +25,9 @@ pub const K_V: f64 = 20.0;
 pub const SUCCESS_THRESHOLD: f64 = 0.95;
 /// gym-pusht's TimeLimit.
 pub const MAX_EPISODE_STEPS: usize = 300;
+/// The action space, each coordinate of the agent's target
+/// (gym-pusht: `Box(0, 512, (2,))`).
+pub const ACTION_RANGE: (f64, f64) = (0.0, 512.0);
 /// The goal pose (x, y, angle).
 pub const GOAL_POSE: [f64; 3] = [256.0, 256.0, std::f64::consts::FRAC_PI_4];
 /// The agent's radius (px).
