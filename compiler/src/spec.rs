@@ -474,6 +474,28 @@ pub enum DataOp {
     Euler,
 }
 
+impl DataOp {
+    /// Whether a field's `limits` reach the values after this derivation (the
+    /// one rule the checker's `limits-not-applied` and the runtime's
+    /// constrained decoding share): steps chosen or interpolated (window,
+    /// history, resample, reverse) keep the box, a `slice` of a
+    /// one-dimensional step keeps its values' ranges, normalisation and
+    /// `pixels` map them; projections, quantisation, rotations, selections
+    /// and flattening do not. `step_dims` is the field's per-step rank.
+    pub fn carries_limits(&self, step_dims: usize) -> bool {
+        match self {
+            DataOp::Window { .. }
+            | DataOp::History { .. }
+            | DataOp::Resample { .. }
+            | DataOp::Reverse
+            | DataOp::Normalize { .. }
+            | DataOp::Pixels { .. } => true,
+            DataOp::Slice { .. } => step_dims <= 1,
+            _ => false,
+        }
+    }
+}
+
 /// The sequence: items in order.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Sequence {

@@ -344,12 +344,11 @@ impl Sampler {
     /// The box a generated segment's model values are drawn in
     /// (constrained decoding, [`crate::limits`]): its field's declared
     /// `limits` carried through the derivations between the field and the
-    /// values, one `(lo, hi)` per value of the token. Steps chosen or
-    /// interpolated (window, history, resample, reverse) keep the box;
-    /// `slice` keeps its values' ranges; normalisation and `pixels` map each
-    /// range's ends with `stats`. `None` when the field declares no limits,
-    /// or when a derivation cannot carry a box (a projection, a
-    /// quantisation, a selection from a multi-dimensional step).
+    /// values, one `(lo, hi)` per value of the token, by
+    /// [`DataOp::carries_limits`]: normalisation and `pixels` map each
+    /// range's ends with `stats`, `slice` keeps its values' ranges. `None`
+    /// when the field declares no limits, or when a derivation cannot carry
+    /// a box.
     pub fn segment_limits(
         ir: &Ir,
         program: usize,
@@ -365,17 +364,14 @@ impl Sampler {
             return Ok(None);
         };
         for (op, key) in chain {
+            if !op.carries_limits(declared.shape.len()) {
+                return Ok(None);
+            }
             match op {
-                DataOp::Window { .. }
-                | DataOp::History { .. }
-                | DataOp::Resample { .. }
-                | DataOp::Reverse => {}
-                DataOp::Slice { start, end } if declared.shape.len() <= 1 => {
-                    match bx.get(start as usize..end as usize) {
-                        Some(kept) => bx = kept.to_vec(),
-                        None => return Ok(None),
-                    }
-                }
+                DataOp::Slice { start, end } => match bx.get(start as usize..end as usize) {
+                    Some(kept) => bx = kept.to_vec(),
+                    None => return Ok(None),
+                },
                 DataOp::Normalize { mode } => {
                     let st = stats.get(&key).ok_or_else(|| {
                         RuntimeError::Input(format!(
@@ -400,7 +396,8 @@ impl Sampler {
                         *r = (r.0 * half + half, r.1 * half + half);
                     }
                 }
-                _ => return Ok(None),
+                // steps chosen or interpolated: the box as it is
+                _ => {}
             }
         }
         let dim = ir

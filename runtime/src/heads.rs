@@ -17,7 +17,8 @@ use burn::prelude::*;
 use burn::tensor::activation::{elu, gelu, log_softmax, relu, softmax};
 use burn::tensor::ops::PadMode;
 
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
+/// `ln(2π) / 2`.
+pub(crate) const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 /// GaussianNLL's variance floor (PyTorch's `eps`).
 pub const GAUSSIAN_VAR_FLOOR: f64 = 1e-6;
 

@@ -24,14 +24,13 @@
 //! whole line (the demonstrations lie inside their limits).
 
 use crate::error::{Result, RuntimeError};
+use crate::heads::HALF_LOG_2PI;
 use crate::sample::Rng;
 use arpc_compiler::ir::Ir;
 use std::collections::BTreeMap;
 
 /// `(lo, hi)` per value of a token, in model units.
 pub type Bounds = [(f64, f64)];
-
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 
 /// `log Φ(x)`, the standard normal's log CDF, accurate far into the lower
 /// tail (an asymptotic series below -20, where `erfc` would underflow).
@@ -324,8 +323,9 @@ pub fn allowed(n: usize, value: impl Fn(usize) -> Vec<f64>, bounds: &Bounds) -> 
         .collect())
 }
 
-/// A choice among `logits` restricted to `allowed`: drawn with `rng` or the
-/// most likely, with its `+log p` under the restricted softmax.
+/// A choice among `logits` restricted to `allowed`: drawn with `rng` from
+/// the softmax over the allowed entries, or the most likely of them
+/// ([`masked_log_prob`] scores it).
 pub fn masked_choice(logits: &[f32], allowed: &[bool], rng: Option<&mut Rng>) -> Result<usize> {
     let mut best: Option<usize> = None;
     for (i, (&l, &ok)) in logits.iter().zip(allowed).enumerate() {

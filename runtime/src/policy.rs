@@ -89,15 +89,9 @@ pub struct GenerateOptions {
     pub limits: Vec<Option<Vec<(f64, f64)>>>,
 }
 
-impl GenerateOptions {
-    /// The boxes of `rows` drawn `b` times (batch-major, as a head's rows
-    /// are laid out): empty when none is bounded.
-    pub(crate) fn bounds_of(&self, run: &[usize], b: usize) -> Vec<Option<&[(f64, f64)]>> {
-        bounds_of(&self.limits, run, b)
-    }
-}
-
-/// [`GenerateOptions::bounds_of`] for any per-position limits.
+/// The boxes of the positions `run` drawn `b` times (batch-major, as a
+/// head's rows are laid out), from per-position `limits`
+/// ([`GenerateOptions::limits`]): empty when none is bounded.
 pub(crate) fn bounds_of<'a>(
     limits: &'a [Option<Vec<(f64, f64)>>],
     run: &[usize],
@@ -809,7 +803,7 @@ impl Policy {
                 let ts = self.spec.token(t)?;
                 let kind = HeadKind::of(ts)?;
                 let h = out.clone().narrow(1, k, e - k);
-                let mut bounds = opts.bounds_of(&run, b);
+                let mut bounds = bounds_of(&opts.limits, &run, b);
                 // a given value is kept as it is, scored 0
                 for (i, slot) in bounds.iter_mut().enumerate() {
                     if given(&run[i % run.len()]) {

@@ -775,7 +775,7 @@ impl Evaluator<'_> {
         };
         let wall_s = started.elapsed().as_secs_f64();
         self.spent_s += wall_s;
-        let summary = crate::rollout::EvalSummary::of(&results, &opts, wall_s);
+        let summary = crate::rollout::EvalSummary::of_policy(&weights, &results, &opts, wall_s);
         let score = summary.mean_max_reward;
         let best = self.rec.best.is_none_or(|b| score > b.score);
         if best {

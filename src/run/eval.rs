@@ -335,14 +335,7 @@ pub(super) fn modes(s: &EvalSummary) -> String {
     let limits: Vec<String> = s
         .limits
         .iter()
-        .map(|(field, l)| {
-            let r: Vec<String> = l.iter().map(|[lo, hi]| format!("{lo}..{hi}")).collect();
-            if r.windows(2).all(|w| w[0] == w[1]) {
-                format!("`{field}` {}", r.first().cloned().unwrap_or_default())
-            } else {
-                format!("`{field}` [{}]", r.join(", "))
-            }
-        })
+        .map(|(field, l)| format!("`{field}` {}", ranges_text(l).0))
         .collect();
     let limits = if limits.is_empty() {
         String::new()

@@ -142,20 +142,19 @@ pub(super) fn info_run(args: &InfoArgs) -> Result<String, String> {
         .map(|o| {
             o.iter()
                 .filter_map(|(name, f)| {
-                    let r: Vec<String> = f["limits"]
+                    let ranges: Vec<[f64; 2]> = f["limits"]
                         .as_array()?
                         .iter()
                         .map(|p| {
-                            let n = |v: &serde_json::Value| {
-                                v.as_f64().map_or(v.to_string(), |x| x.to_string())
-                            };
-                            format!("{}..{}", n(&p[0]), n(&p[1]))
+                            [
+                                p[0].as_f64().unwrap_or(f64::NAN),
+                                p[1].as_f64().unwrap_or(f64::NAN),
+                            ]
                         })
                         .collect();
-                    Some(if r.windows(2).all(|w| w[0] == w[1]) {
-                        format!("{name} {} (every value)", r.first()?)
-                    } else {
-                        format!("{name} [{}]", r.join(", "))
+                    Some(match ranges_text(&ranges) {
+                        (one, true) => format!("{name} {one} (every value)"),
+                        (each, false) => format!("{name} {each}"),
                     })
                 })
                 .collect()

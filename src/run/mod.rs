@@ -109,6 +109,19 @@ fn override_limits(policy: &mut arpc_runtime::Policy, limits: &[String]) -> Resu
     Ok(())
 }
 
+/// A field's limits as the spec writes them: `0..512` when one range is
+/// every value's (`true` then), `[0..1, -1..1]` otherwise.
+fn ranges_text(ranges: &[[f64; 2]]) -> (String, bool) {
+    let r: Vec<String> = ranges
+        .iter()
+        .map(|[lo, hi]| format!("{lo}..{hi}"))
+        .collect();
+    match r.first() {
+        Some(first) if r.iter().all(|x| x == first) => (first.clone(), true),
+        _ => (format!("[{}]", r.join(", ")), false),
+    }
+}
+
 /// [`load`], with what the checkpoint says about itself (its provenance).
 fn load_described(
     checkpoint: &str,

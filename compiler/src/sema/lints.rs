@@ -121,10 +121,8 @@ pub fn lint(spec: &Spec, _layouts: &[Layout], diags: &mut Vec<Diagnostic>) {
 }
 
 /// A generated token fed from a field with `limits` through a derivation
-/// that cannot carry a box (the runtime's rule,
-/// `Sampler::segment_limits`): steps chosen or interpolated keep it, a
-/// `slice` of a one-dimensional step keeps its ranges, normalisation and
-/// `pixels` map them; anything else leaves the token unbounded.
+/// that cannot carry a box ([`DataOp::carries_limits`], the rule the
+/// runtime's constrained decoding follows): the token is drawn unbounded.
 fn limits_not_applied(spec: &Spec, diags: &mut Vec<Diagnostic>) {
     let Some(ds) = &spec.dataset else {
         return;
@@ -156,16 +154,9 @@ fn limits_not_applied(spec: &Spec, diags: &mut Vec<Diagnostic>) {
             continue;
         };
         let Some(limits) = &f.limits else { continue };
-        let blocker = ops.into_iter().find(|op| match &op.value {
-            DataOp::Window { .. }
-            | DataOp::History { .. }
-            | DataOp::Resample { .. }
-            | DataOp::Reverse
-            | DataOp::Normalize { .. }
-            | DataOp::Pixels { .. } => false,
-            DataOp::Slice { .. } => f.shape.len() > 1,
-            _ => true,
-        });
+        let blocker = ops
+            .into_iter()
+            .find(|op| !op.value.carries_limits(f.shape.len()));
         if let Some(op) = blocker {
             diags.push(
                 Diagnostic::new(
