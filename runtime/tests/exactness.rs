@@ -328,7 +328,11 @@ fn binding_limits(p: &Policy, plan: &ProgramPlan) -> Vec<Option<Vec<(f64, f64)>>
 
 #[test]
 fn constrained_generation_stays_inside_its_limits_and_scores_itself() {
-    let _rng = shared_rng();
+    // alone (`write`): it builds every shipped spec's policy from the
+    // device generator, and as one more reader beside the others it changed
+    // the weights they draw (CI at acaf7ad: `cpu_engine_generation_equals_burn`
+    // met a greedy heatmap tie on ndarray)
+    let _rng = DEVICE_RNG.write().unwrap_or_else(|e| e.into_inner());
     let device = device();
     let mut bound_somewhere = 0;
     for (name, p) in small_policies() {
