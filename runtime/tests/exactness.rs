@@ -30,16 +30,17 @@ fn device() -> Device {
 
 const OPTS: InitOptions = InitOptions::PROBE;
 
-/// burn's device generator is process-wide: the dropout test below seeds it
-/// and needs every draw between its calls, and the engine-against-autodiff
-/// test seeds it for the weights its tolerance was set on, so those run
-/// alone (`write`) and the tests that draw (every other one) share (`read`).
-/// (Under `read`, another test's draws or seeding interleave with a test's
-/// own: its weights and inputs differ from run to run.)
-static DEVICE_RNG: std::sync::RwLock<()> = std::sync::RwLock::new(());
+/// burn's device generator is process-wide, and every test here seeds it
+/// and draws its weights and contexts from it, so every test runs alone:
+/// with two at once, one's draws interleave with the other's, and a test's
+/// weights change from run to run. (They shared the generator once: on some
+/// interleavings the engine's greedy pixel and burn's fell on either side
+/// of a near-tie, and the comparison of those pixels, exact by design,
+/// failed.) Each test holds this lock from its first draw to its end.
+static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-fn shared_rng() -> std::sync::RwLockReadGuard<'static, ()> {
-    DEVICE_RNG.read().unwrap_or_else(|e| e.into_inner())
+fn alone() -> std::sync::MutexGuard<'static, ()> {
+    DEVICE_RNG.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn small_policies() -> Vec<(String, Policy)> {
@@ -63,7 +64,7 @@ fn rows(t: Tensor<3>, idx: &[usize]) -> Vec<f32> {
 
 #[test]
 fn interleaved_training_equals_per_chunk_passes() {
-    let _rng = shared_rng();
+    let _rng = alone();
     let device = device();
     let mut checked = 0;
     for (name, p) in small_policies() {
@@ -121,7 +122,7 @@ fn prompt_of(plan: &ProgramPlan, values: &Tensor<3>) -> Tensor<3> {
 
 #[test]
 fn cached_generation_equals_recomputation_and_likelihood_matches() {
-    let _rng = shared_rng();
+    let _rng = alone();
     let device = device();
     for (name, p) in small_policies() {
         for prog in 0..p.ir.programs.len() {
@@ -241,7 +242,7 @@ fn assert_engine_matches_burn(
 
 #[test]
 fn cpu_engine_generation_equals_burn() {
-    let _rng = shared_rng();
+    let _rng = alone();
     let device = device();
     let mut checked = 0;
     // three threads: a heatmap head splits its token rows into three groups
@@ -328,11 +329,7 @@ fn binding_limits(p: &Policy, plan: &ProgramPlan) -> Vec<Option<Vec<(f64, f64)>>
 
 #[test]
 fn constrained_generation_stays_inside_its_limits_and_scores_itself() {
-    // alone (`write`): it builds every shipped spec's policy from the
-    // device generator, and as one more reader beside the others it changed
-    // the weights they draw (CI at acaf7ad: `cpu_engine_generation_equals_burn`
-    // met a greedy heatmap tie on ndarray)
-    let _rng = DEVICE_RNG.write().unwrap_or_else(|e| e.into_inner());
+    let _rng = alone();
     let device = device();
     let mut bound_somewhere = 0;
     for (name, p) in small_policies() {
@@ -428,7 +425,7 @@ fn constrained_generation_stays_inside_its_limits_and_scores_itself() {
 
 #[test]
 fn concurrent_generations_share_the_pool() {
-    let _rng = shared_rng();
+    let _rng = alone();
     let (p, engine, plan, prompt, ctx) = small_pusht_prompt(1, 21);
     let opts = GenerateOptions::default();
     let pool = rayon::ThreadPoolBuilder::new()
@@ -468,7 +465,7 @@ fn concurrent_generations_share_the_pool() {
 /// group, spanning several batch entries.
 #[test]
 fn cpu_engine_folded_heatmap_equals_burn() {
-    let _rng = shared_rng();
+    let _rng = alone();
     let (p, engine, plan, prompt, ctx) = small_pusht_prompt(8, 9);
     for (seed, values_only) in [(None, false), (Some(3), false), (None, true)] {
         let opts = GenerateOptions {
@@ -566,7 +563,7 @@ fn learned_map_with_projection() -> Option<(String, arpc_compiler::ir::Ir)> {
 /// (the surrogate backward) reach the encoder's weights.
 #[test]
 fn engine_backprop_equals_burn_autodiff() {
-    let _rng = DEVICE_RNG.write().unwrap_or_else(|e| e.into_inner());
+    let _rng = alone();
     use arpc_runtime::Backprop;
     let device = device().autodiff();
     let mut checked = 0;
@@ -740,7 +737,7 @@ fn engine_backprop_equals_burn_autodiff() {
 /// self-attention, the MLP).
 #[test]
 fn engine_backprop_with_dropout_matches_finite_differences() {
-    let _rng = DEVICE_RNG.write().unwrap_or_else(|e| e.into_inner());
+    let _rng = alone();
     use arpc_runtime::Backprop;
     use burn::module::Param;
     let spec = "spec fd {
@@ -825,7 +822,7 @@ fn engine_backprop_with_dropout_matches_finite_differences() {
 
 #[test]
 fn prefix_conditioned_generation_keeps_the_given_tokens() {
-    let _rng = shared_rng();
+    let _rng = alone();
     let device = device();
     let p = small_pusht();
     let plan = p.plan(0).unwrap();
@@ -878,7 +875,7 @@ fn prefix_conditioned_generation_keeps_the_given_tokens() {
 /// Central finite differences of a head loss against autodiff.
 #[test]
 fn head_loss_gradients_match_finite_differences() {
-    let _rng = shared_rng();
+    let _rng = alone();
     let device = device().autodiff();
     let cases: Vec<(HeadKind, usize, Vec<f32>)> = vec![
         (
