@@ -355,11 +355,25 @@ impl Sampler {
         segment: usize,
         stats: &BTreeMap<String, Stats>,
     ) -> Result<Option<Vec<(f64, f64)>>> {
+        Self::carried_limits(ir, program, segment, stats, &crate::limits::declared(ir))
+    }
+
+    /// [`Sampler::segment_limits`] with each field's box (in its units, one
+    /// range per value, by field name) taken from `fields` instead of the
+    /// spec's declarations: a deployment's or a request's limits.
+    pub fn carried_limits(
+        ir: &Ir,
+        program: usize,
+        segment: usize,
+        stats: &BTreeMap<String, Stats>,
+        fields: &BTreeMap<String, Vec<(f64, f64)>>,
+    ) -> Result<Option<Vec<(f64, f64)>>> {
         let (token, field, chain) = Self::chain_of(ir, program, segment)?;
         let declared = field
             .as_ref()
             .and_then(|f| ir.dataset.as_ref()?.fields.iter().find(|x| &x.name == f));
-        let Some((declared, mut bx)) = declared.and_then(|f| f.limits.clone().map(|l| (f, l)))
+        let Some((declared, mut bx)) =
+            declared.and_then(|f| fields.get(&f.name).map(|l| (f, l.clone())))
         else {
             return Ok(None);
         };

@@ -436,6 +436,66 @@ pub fn apply_override(ir: &mut Ir, text: &str) -> Result<()> {
     Ok(())
 }
 
+/// The fields' boxes with a request's `narrower` ones laid over them (by
+/// field name, in the field's units; one range for every value, or one
+/// each): each requested range is intersected with the one in force
+/// (`in_force`, the spec's or a deployment's), so a request can tighten the
+/// box a policy draws in, never widen it past its action space. Refuses an
+/// unknown field, a wrong count, an empty or non-finite range and a range
+/// that misses the one in force, by name.
+pub fn narrow(
+    ir: &Ir,
+    in_force: &BTreeMap<String, Vec<(f64, f64)>>,
+    narrower: &BTreeMap<String, Vec<(f64, f64)>>,
+) -> std::result::Result<BTreeMap<String, Vec<(f64, f64)>>, String> {
+    let fields = ir.dataset.as_ref().map_or(&[][..], |d| &d.fields[..]);
+    let mut out = in_force.clone();
+    for (name, ranges) in narrower {
+        let f = fields.iter().find(|f| &f.name == name).ok_or_else(|| {
+            let names: Vec<String> = fields.iter().map(|f| format!("`{}`", f.name)).collect();
+            format!(
+                "no field `{name}` to limit (the dataset has {})",
+                names.join(", ")
+            )
+        })?;
+        let count = f.shape.iter().product::<u64>() as usize;
+        let ranges = match ranges.len() {
+            1 => vec![ranges[0]; count],
+            n if n == count => ranges.clone(),
+            n => {
+                return Err(format!(
+                    "{n} ranges for `{name}`, a field of {count} values a step: give one for \
+                     all, or one each"
+                ));
+            }
+        };
+        let held = in_force.get(name);
+        let mut kept = Vec::with_capacity(count);
+        for (j, &(lo, hi)) in ranges.iter().enumerate() {
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(format!(
+                    "the range {lo}..{hi} of `{name}` (value {j}) is empty or not finite: a \
+                     range runs from a lower to a higher finite bound"
+                ));
+            }
+            let (a, b) = match held.and_then(|h| h.get(j)) {
+                Some(&(hlo, hhi)) => (lo.max(hlo), hi.min(hhi)),
+                None => (lo, hi),
+            };
+            if a >= b {
+                let (hlo, hhi) = held.and_then(|h| h.get(j)).copied().unwrap_or((lo, hi));
+                return Err(format!(
+                    "the range {lo}..{hi} of `{name}` (value {j}) lies outside its limits \
+                     {hlo}..{hhi}: a request narrows the limits in force, it cannot leave them"
+                ));
+            }
+            kept.push((a, b));
+        }
+        out.insert(name.clone(), kept);
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -610,6 +670,55 @@ mod tests {
             let e = apply_override(&mut ir, text).unwrap_err().to_string();
             assert!(e.contains(want), "{text}: {e}");
         }
+    }
+
+    #[test]
+    fn a_request_narrows_the_limits_in_force_and_never_widens_them() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../specs/pusht_state.arpseq");
+        let ir = arpc_compiler::compile_file(&path).unwrap();
+        let in_force = declared(&ir);
+        let ask = |pairs: Vec<(f64, f64)>| {
+            narrow(
+                &ir,
+                &in_force,
+                &BTreeMap::from([("action".to_string(), pairs)]),
+            )
+        };
+        // intersected with 0..512: one range for both values, then one each
+        assert_eq!(
+            ask(vec![(-100.0, 300.0)]).unwrap()["action"],
+            vec![(0.0, 300.0); 2]
+        );
+        assert_eq!(
+            ask(vec![(100.0, 200.0), (400.0, 900.0)]).unwrap()["action"],
+            vec![(100.0, 200.0), (400.0, 512.0)]
+        );
+        // fields the request leaves alone keep theirs; none declared: as asked
+        assert_eq!(narrow(&ir, &in_force, &BTreeMap::new()).unwrap(), in_force);
+        let none = BTreeMap::new();
+        let free = narrow(
+            &ir,
+            &none,
+            &BTreeMap::from([("action".to_string(), vec![(600.0, 700.0)])]),
+        );
+        assert_eq!(free.unwrap()["action"], vec![(600.0, 700.0); 2]);
+        for (pairs, want) in [
+            (vec![(600.0, 700.0)], "lies outside its limits 0..512"),
+            (vec![(0.0, 1.0); 3], "3 ranges for `action`"),
+            (vec![(3.0, 3.0)], "is empty or not finite"),
+            (vec![(0.0, f64::NAN)], "is empty or not finite"),
+        ] {
+            let e = ask(pairs.clone()).unwrap_err();
+            assert!(e.contains(want), "{pairs:?}: {e}");
+        }
+        let e = narrow(
+            &ir,
+            &in_force,
+            &BTreeMap::from([("actions".to_string(), vec![(0.0, 1.0)])]),
+        )
+        .unwrap_err();
+        assert!(e.contains("no field `actions` to limit"), "{e}");
     }
 
     #[test]

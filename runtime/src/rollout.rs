@@ -674,7 +674,7 @@ impl<'a> Controller<'a> {
         let decided = match gen_seed {
             Some(seed) if best_of > 1 => {
                 self.live
-                    .decide_best_of(history.fields(), seed, given, best_of)?
+                    .decide_best_of(history.fields(), seed, given, best_of, self.live.limits())?
                     .0
             }
             _ => self.live.decide_given(history.fields(), gen_seed, given)?,

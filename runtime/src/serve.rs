@@ -78,6 +78,17 @@
 //! as the total, and the answer names those positions,
 //! `"outside_limits": {TOKEN: [index, ...]}`.
 //!
+//! `"limits": {FIELD: [lo, hi]}` (one range for every value) or
+//! `{FIELD: [[lo, hi], ...]}` (one each), in the field's units, narrows the
+//! box for this request alone (an operator's safety box: a region the arm
+//! must keep to for this decision): each range is intersected with the
+//! field's limits in force, so a request can tighten them, never leave them
+//! ([`LivePolicy::narrowed`]). The decision is drawn inside the narrowed
+//! box, and a `score` with them scores under it. A range outside the limits
+//! in force, an unknown field, and a field that bounds no generated token
+//! (only observed, or fed through a derivation that cannot carry a box)
+//! are refused.
+//!
 //! A request that cannot be answered (not
 //! JSON, an unknown key, a missing field, a step of the wrong size, a value
 //! that is not a finite number, a given token the sequence does not
@@ -131,6 +142,10 @@ impl Decision {
 /// `(index, executed)`.
 type Segment = (usize, String, Vec<(usize, bool)>);
 
+/// Per position of the program, the box constrained decoding draws it in
+/// (model units, one range per value), `None` where it is unbounded.
+pub type PositionLimits = Vec<Option<Vec<(f64, f64)>>>;
+
 /// A policy ready to decide from live observations: its first program's
 /// plan, the checkpoint's normalisation statistics and the CPU engine.
 pub struct LivePolicy<'a> {
@@ -146,7 +161,7 @@ pub struct LivePolicy<'a> {
     engine: CpuEngine,
     /// Per position, the box constrained decoding draws it in (from the
     /// fields' declared limits, in model units).
-    limits: Vec<Option<Vec<(f64, f64)>>>,
+    limits: PositionLimits,
 }
 
 impl<'a> LivePolicy<'a> {
@@ -174,16 +189,13 @@ impl<'a> LivePolicy<'a> {
             }
         }
         let plan = policy.plan(0)?;
-        let mut limits = vec![None; plan.length];
-        for (seg, _, pos) in &segments {
-            if let Some(bx) = Sampler::segment_limits(ir, 0, *seg, stats)? {
-                for &(i, _) in pos {
-                    if let Some(slot) = limits.get_mut(i) {
-                        *slot = Some(bx.clone());
-                    }
-                }
-            }
-        }
+        let limits = position_limits(
+            ir,
+            plan.length,
+            &segments,
+            stats,
+            &crate::limits::declared(ir),
+        )?;
         Ok(Self {
             policy,
             stats,
@@ -206,6 +218,39 @@ impl<'a> LivePolicy<'a> {
     /// The dataset fields a decision reads.
     pub fn needed_fields(&self) -> &[String] {
         &self.needed
+    }
+
+    /// Per position, the box a decision draws it in: the fields' limits
+    /// (the spec's, or a deployment's laid over them in the IR).
+    pub fn limits(&self) -> &PositionLimits {
+        &self.limits
+    }
+
+    /// [`LivePolicy::limits`] with some fields' boxes narrowed (by field
+    /// name, in the field's units: one range for every value, or one each),
+    /// as one request asks (an operator's safety box for this decision).
+    /// Each range is intersected with the field's limits in force, so the
+    /// box can only shrink. Refuses an unknown field, a wrong count, an
+    /// empty range, a range outside the limits in force, and a field whose
+    /// box reaches no generated token (none is fed from it, or only through
+    /// a derivation that cannot carry a box, as `arpc check`'s
+    /// limits-not-applied says).
+    pub fn narrowed(&self, narrower: &BTreeMap<String, Vec<(f64, f64)>>) -> Result<PositionLimits> {
+        let ir = &self.policy.ir;
+        let fields = crate::limits::narrow(ir, &crate::limits::declared(ir), narrower)
+            .map_err(RuntimeError::Input)?;
+        for name in narrower.keys() {
+            let alone = BTreeMap::from([(name.clone(), fields[name].clone())]);
+            let reached =
+                position_limits(ir, self.plan.length, &self.segments, self.stats, &alone)?;
+            if reached.iter().all(Option::is_none) {
+                return Err(RuntimeError::Input(format!(
+                    "limits on `{name}` bound nothing this policy generates: no generated token \
+                     is fed from `{name}` through derivations that carry a box"
+                )));
+            }
+        }
+        position_limits(ir, self.plan.length, &self.segments, self.stats, &fields)
     }
 
     /// Generates the program from `fields` (the steps seen so far, the
@@ -231,7 +276,19 @@ impl<'a> LivePolicy<'a> {
         seed: Option<u64>,
         given: &BTreeMap<String, Vec<Vec<f32>>>,
     ) -> Result<Decision> {
-        let (mut draws, _) = self.draw(fields, seed, given, 1, false)?;
+        self.decide_within(fields, seed, given, &self.limits)
+    }
+
+    /// [`LivePolicy::decide_given`] drawn inside `limits` (per position, as
+    /// [`LivePolicy::narrowed`] gives them) instead of the policy's own.
+    pub fn decide_within(
+        &self,
+        fields: BTreeMap<String, Field>,
+        seed: Option<u64>,
+        given: &BTreeMap<String, Vec<Vec<f32>>>,
+        limits: &PositionLimits,
+    ) -> Result<Decision> {
+        let (mut draws, _) = self.draw(fields, seed, given, 1, false, limits)?;
         draws
             .pop()
             .ok_or_else(|| RuntimeError::InvalidIr("a generation drew nothing".into()))
@@ -241,21 +298,23 @@ impl<'a> LivePolicy<'a> {
     /// of `n`), keeping the draw the policy itself finds most likely: the
     /// highest `+log p` of its generated values (given values count 0;
     /// the earliest of equal ones). Likelihood reranking, best-of-N
-    /// sampling with the model as its own judge. Returns that decision,
-    /// its index and every draw's `+log p`.
+    /// sampling with the model as its own judge, inside `limits` (the
+    /// policy's own, [`LivePolicy::limits`], or narrower ones). Returns that
+    /// decision, its index and every draw's `+log p`.
     pub fn decide_best_of(
         &self,
         fields: BTreeMap<String, Field>,
         seed: u64,
         given: &BTreeMap<String, Vec<Vec<f32>>>,
         n: usize,
+        limits: &PositionLimits,
     ) -> Result<(Decision, usize, Vec<f32>)> {
         if n == 0 {
             return Err(RuntimeError::Input(
                 "best of 0 draws: draw at least one".into(),
             ));
         }
-        let (draws, log_p) = self.draw(fields, Some(seed), given, n, true)?;
+        let (draws, log_p) = self.draw(fields, Some(seed), given, n, true, limits)?;
         let log_p = log_p.ok_or_else(|| {
             RuntimeError::InvalidIr("a scored generation gave no log-probabilities".into())
         })?;
@@ -274,8 +333,9 @@ impl<'a> LivePolicy<'a> {
         Ok((decision, best, log_p))
     }
 
-    /// `n` draws of the program after `fields` (one batch), decoded, and
-    /// with `scored` each draw's `+log p` of its generated values.
+    /// `n` draws of the program after `fields` (one batch) inside `limits`,
+    /// decoded, and with `scored` each draw's `+log p` of its generated
+    /// values.
     fn draw(
         &self,
         fields: BTreeMap<String, Field>,
@@ -283,6 +343,7 @@ impl<'a> LivePolicy<'a> {
         given: &BTreeMap<String, Vec<Vec<f32>>>,
         n: usize,
         scored: bool,
+        limits: &PositionLimits,
     ) -> Result<(Vec<Decision>, Option<Vec<f32>>)> {
         let ir = &self.policy.ir;
         let d = self.policy.spec.value_width;
@@ -302,7 +363,7 @@ impl<'a> LivePolicy<'a> {
                 seed,
                 values_only: !scored,
                 given: given_at,
-                limits: self.limits.clone(),
+                limits: limits.clone(),
                 ..Default::default()
             },
         )?;
@@ -364,6 +425,18 @@ impl<'a> LivePolicy<'a> {
         fields: BTreeMap<String, Field>,
         values: &BTreeMap<String, Vec<Vec<f32>>>,
     ) -> Result<Vec<(String, Vec<f32>)>> {
+        self.score_within(fields, values, &self.limits)
+    }
+
+    /// [`LivePolicy::score`] under the distribution truncated to `limits`
+    /// (as [`LivePolicy::narrowed`] gives them): what a decision drawn
+    /// inside them scores.
+    pub fn score_within(
+        &self,
+        fields: BTreeMap<String, Field>,
+        values: &BTreeMap<String, Vec<Vec<f32>>>,
+        limits: &PositionLimits,
+    ) -> Result<Vec<(String, Vec<f32>)>> {
         let mut generated: BTreeMap<&str, usize> = BTreeMap::new();
         for (_, token, pos) in &self.segments {
             *generated.entry(token.as_str()).or_default() += pos.len();
@@ -381,7 +454,7 @@ impl<'a> LivePolicy<'a> {
         let (_, sequence, _, contexts) = self.prepare(fields, values)?;
         let lp = self
             .policy
-            .log_likelihood_within(&self.plan, sequence, &contexts, &self.limits)?
+            .log_likelihood_within(&self.plan, sequence, &contexts, limits)?
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| RuntimeError::Input(format!("{e:?}")))?;
@@ -518,8 +591,8 @@ impl<'a> LivePolicy<'a> {
 pub const MAX_BEST_OF: u64 = 256;
 
 /// The keys a request may hold.
-const REQUEST_KEYS: [&str; 7] = [
-    "id", "fields", "given", "seed", "greedy", "score", "best_of",
+const REQUEST_KEYS: [&str; 8] = [
+    "id", "fields", "given", "seed", "greedy", "score", "best_of", "limits",
 ];
 
 /// Answers requests with a [`LivePolicy`] (see the module docs for the
@@ -599,7 +672,7 @@ impl<'a> Server<'a> {
             // the last chunk a robot runs while the next is computed (real-time
             // chunking's d <= s <= H - d)
             "max_delay": crate::rollout::max_delay(ir),
-            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"given\": {TOKEN: [value, ...]}, \"seed\": N or \"greedy\": true, \"best_of\": N}; or {\"id\": any, \"fields\": {..}, \"score\": {TOKEN: [value, ...]}} for the log-likelihood of those values",
+            "request": "one JSON object a line: {\"id\": any, \"fields\": {NAME: [step, ...]}, \"given\": {TOKEN: [value, ...]}, \"seed\": N or \"greedy\": true, \"best_of\": N, \"limits\": {FIELD: [lo, hi] or [[lo, hi], ...]}}; or {\"id\": any, \"fields\": {..}, \"score\": {TOKEN: [value, ...]}, \"limits\": {..}} for the log-likelihood of those values",
         })
     }
 
@@ -676,8 +749,18 @@ impl<'a> Server<'a> {
             .as_object()
             .ok_or("`fields` is an object of field name to steps")?;
         let fields = self.fields(given)?;
+        // a request's own box, inside the policy's: this decision only
+        let narrowed = match obj.get("limits") {
+            Some(v) => Some(
+                self.live
+                    .narrowed(&field_ranges(v)?)
+                    .map_err(|e| e.to_string())?,
+            ),
+            None => None,
+        };
+        let limits = narrowed.as_ref().unwrap_or(&self.live.limits);
         if let Some(v) = obj.get("score") {
-            return self.score(obj, fields, v);
+            return self.score(obj, fields, v, limits);
         }
         let committed = match obj.get("given") {
             Some(v) => token_values(v, "given")?,
@@ -706,14 +789,14 @@ impl<'a> Server<'a> {
             (Some(n), Some(seed)) => {
                 let (d, chosen, log_p) = self
                     .live
-                    .decide_best_of(fields, seed, &committed, n)
+                    .decide_best_of(fields, seed, &committed, n, limits)
                     .map_err(|e| e.to_string())?;
                 reranked = Some((chosen, log_p));
                 d
             }
             (None, _) => self
                 .live
-                .decide_given(fields, seed, &committed)
+                .decide_within(fields, seed, &committed, limits)
                 .map_err(|e| e.to_string())?,
         };
         let ms = millis(start);
@@ -736,12 +819,14 @@ impl<'a> Server<'a> {
     }
 
     /// The answer to a `score` request (`v`, the values scored; `obj`, the
-    /// whole request; `fields`, its observations).
+    /// whole request; `fields`, its observations; `limits`, the boxes the
+    /// distribution is truncated to).
     fn score(
         &self,
         obj: &Map<String, Value>,
         fields: BTreeMap<String, Field>,
         v: &Value,
+        limits: &PositionLimits,
     ) -> std::result::Result<Map<String, Value>, String> {
         if let Some(k) = ["given", "seed", "greedy", "best_of"]
             .iter()
@@ -756,7 +841,7 @@ impl<'a> Server<'a> {
         let start = std::time::Instant::now();
         let scored = self
             .live
-            .score(fields, &values)
+            .score_within(fields, &values, limits)
             .map_err(|e| e.to_string())?;
         let ms = millis(start);
         let total: f64 = scored
@@ -862,6 +947,28 @@ impl<'a> Server<'a> {
     }
 }
 
+/// Per position of a program of `length`, the box of its segment (from
+/// `segments`) carried from its field's range in `fields`, in model units.
+fn position_limits(
+    ir: &arpc_compiler::ir::Ir,
+    length: usize,
+    segments: &[Segment],
+    stats: &BTreeMap<String, Stats>,
+    fields: &BTreeMap<String, Vec<(f64, f64)>>,
+) -> Result<PositionLimits> {
+    let mut limits = vec![None; length];
+    for (seg, _, pos) in segments {
+        if let Some(bx) = Sampler::carried_limits(ir, 0, *seg, stats, fields)? {
+            for &(i, _) in pos {
+                if let Some(slot) = limits.get_mut(i) {
+                    *slot = Some(bx.clone());
+                }
+            }
+        }
+    }
+    Ok(limits)
+}
+
 /// A request's `{TOKEN: [[..], ..]}` (under `key`, `given` or `score`) as
 /// each token's values.
 fn token_values(
@@ -885,6 +992,33 @@ fn token_values(
             .map(<[f32]>::to_vec)
             .collect();
         out.insert(token.clone(), values);
+    }
+    Ok(out)
+}
+
+/// A request's `"limits": {FIELD: [LO, HI] or [[LO, HI], ...]}` as each
+/// field's ranges (one for every value, or one each).
+fn field_ranges(v: &Value) -> std::result::Result<BTreeMap<String, Vec<(f64, f64)>>, String> {
+    let shape = "`limits` is an object of field name to a range [lo, hi], or one range a value \
+                 [[lo, hi], ...]";
+    let g = v.as_object().ok_or(shape)?;
+    let pair = |r: &Value| -> Option<(f64, f64)> {
+        match r.as_array()?.as_slice() {
+            [lo, hi] => Some((lo.as_f64()?, hi.as_f64()?)),
+            _ => None,
+        }
+    };
+    let mut out = BTreeMap::new();
+    for (field, r) in g {
+        let ranges = match pair(r) {
+            Some(one) => vec![one],
+            None => r
+                .as_array()
+                .filter(|a| !a.is_empty())
+                .and_then(|a| a.iter().map(pair).collect::<Option<Vec<_>>>())
+                .ok_or_else(|| format!("limits `{field}`: {r} is not a range: {shape}"))?,
+        };
+        out.insert(field.clone(), ranges);
     }
     Ok(out)
 }

@@ -1215,3 +1215,144 @@ fn demonstrations_outside_their_limits_are_refused() {
         assert!(err.contains(want), "{err}");
     }
 }
+
+/// A request's own `limits` narrow the box for that decision only: every
+/// answered `plan` and `action` value lies inside them (per value, or one
+/// range for all), greedy, sampled and best-of-N alike; the next request
+/// without them draws in the spec's box again; `score` under them is the
+/// distribution truncated to them (a value outside is named). On a policy
+/// whose spec declares no limits they bound the draws alone. A range that
+/// leaves the limits in force, an unknown field, a field that bounds no
+/// generated token, a wrong count and an empty range are refused by name.
+#[test]
+fn a_request_narrows_the_limits_of_its_own_decision() {
+    use arpc_runtime::serve::Server;
+    use serde_json::json;
+    let (p, sampler) = setup();
+    let device = Device::flex();
+    device.seed(5);
+    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let mut free = p.clone();
+    for f in &mut free.ir.dataset.as_mut().unwrap().fields {
+        f.limits = None;
+    }
+    let mut bounded = Server::new(&p, &sampler.stats, device.clone(), 0).unwrap();
+    let mut unbounded = Server::new(&free, &sampler.stats, device, 0).unwrap();
+    let ask = |server: &mut Server, extra: serde_json::Value| {
+        let mut request = json!({"fields": {
+            "state": [[230, 240, 222, 200, 0.5], [232, 244, 222, 200, 0.5]],
+            "action": [[231, 242], [233, 246]],
+        }});
+        request
+            .as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        server.answer(&request.to_string())
+    };
+    // every answered (x, y), plan and actions
+    let points = |a: &serde_json::Value| -> Vec<(f64, f64)> {
+        ["plan", "action"]
+            .iter()
+            .flat_map(|t| {
+                a["tokens"][t]
+                    .as_array()
+                    .unwrap_or_else(|| panic!("{a}"))
+                    .clone()
+            })
+            .map(|v| (v[0].as_f64().unwrap(), v[1].as_f64().unwrap()))
+            .collect()
+    };
+    let inside = |(x, y): (f64, f64), bx: [(f64, f64); 2]| {
+        let within = |v: f64, (lo, hi): (f64, f64)| v >= lo - 1e-3 && v <= hi + 1e-3;
+        within(x, bx[0]) && within(y, bx[1])
+    };
+    let tight = [(200.0, 260.0), (100.0, 400.0)];
+    let (mut drawn, mut left) = (0, 0);
+    for server in [&mut bounded, &mut unbounded] {
+        for seed in 0..6 {
+            for how in [
+                json!({"seed": seed}),
+                json!({"greedy": true}),
+                json!({"seed": seed, "best_of": 3}),
+            ] {
+                let mut narrowed = how.clone();
+                narrowed["limits"] = json!({"action": [[200, 260], [100, 400]]});
+                let a = ask(server, narrowed);
+                for pt in points(&a) {
+                    assert!(inside(pt, tight), "{pt:?} outside {tight:?}: {a}");
+                    drawn += 1;
+                }
+                // one range for every value
+                let mut one = how.clone();
+                one["limits"] = json!({"action": [210, 250]});
+                let b = ask(server, one);
+                for pt in points(&b) {
+                    assert!(inside(pt, [(210.0, 250.0); 2]), "{pt:?}: {b}");
+                }
+                // scored under the same box: finite, nothing outside
+                if how.get("seed").is_some() {
+                    let s = ask(
+                        server,
+                        json!({"score": a["tokens"], "limits": {"action": [[200, 260], [100, 400]]}}),
+                    );
+                    assert!(s["log_p"].as_f64().is_some_and(f64::is_finite), "{s}");
+                    assert!(s.get("outside_limits").is_none(), "{s}");
+                }
+                // the next request draws in the policy's own box again
+                let c = ask(server, how);
+                left += points(&c)
+                    .into_iter()
+                    .filter(|&pt| !inside(pt, tight))
+                    .count();
+            }
+        }
+    }
+    assert!(drawn > 0 && left > 0, "the request's limits never bind");
+    // a drawn chunk scored under a box that excludes its first action
+    let a = ask(&mut bounded, json!({"seed": 2}));
+    let x0 = a["tokens"]["action"][0][0].as_f64().unwrap();
+    let s = ask(
+        &mut bounded,
+        json!({"score": a["tokens"], "limits": {"action": [[x0 + 1.0, 512.0], [0, 512]]}}),
+    );
+    assert!(s["log_p"].is_null(), "{s}");
+    assert!(
+        s["outside_limits"]["action"]
+            .as_array()
+            .unwrap()
+            .contains(&json!(0)),
+        "{s}"
+    );
+    for (limits, want) in [
+        (
+            json!({"action": [600, 700]}),
+            "lies outside its limits 0..512",
+        ),
+        (json!({"actions": [0, 100]}), "no field `actions` to limit"),
+        (
+            json!({"state": [0, 100]}),
+            "limits on `state` bound nothing this policy generates",
+        ),
+        (
+            json!({"action": [[0, 1], [0, 1], [0, 1]]}),
+            "3 ranges for `action`",
+        ),
+        (json!({"action": [5, 5]}), "is empty or not finite"),
+        (json!({"action": [1, 2, 3]}), "is not a range"),
+        (json!({"action": []}), "is not a range"),
+        (json!([0, 1]), "`limits` is an object of field name"),
+    ] {
+        let e = ask(&mut bounded, json!({"seed": 1, "limits": limits}));
+        let err = e["error"].as_str().unwrap_or_else(|| panic!("{e}"));
+        assert!(err.contains(want), "{limits}: {err}");
+    }
+    // without declared limits, a request's box is the only one
+    let e = ask(
+        &mut unbounded,
+        json!({"seed": 1, "limits": {"action": [100, 150]}}),
+    );
+    assert!(e.get("error").is_none(), "{e}");
+    for pt in points(&e) {
+        assert!(inside(pt, [(100.0, 150.0); 2]), "{pt:?}: {e}");
+    }
+}
