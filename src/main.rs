@@ -76,7 +76,8 @@ enum Command {
         deny_warnings: bool,
         /// Also check each spec's `dataset` block against this replay
         /// buffer (its zarr metadata and chunk files: fields, per-step
-        /// shapes, row counts, element types, codecs, missing chunks),
+        /// shapes, row counts, element types, codecs, missing chunks), and
+        /// the values of every field that declares `limits` against them,
         /// before any training.
         #[arg(long, value_name = "STORE")]
         data: Option<String>,
@@ -289,8 +290,16 @@ fn check(
             Ok(text) => {
                 let mut checked = check_file(&f, &text, &FsLoader);
                 if let (Some(store), Some(spec)) = (data, &checked.spec) {
-                    let found =
-                        arpc_compiler::dataset::check_store(spec, std::path::Path::new(store));
+                    let store = std::path::Path::new(store);
+                    let found = arpc_compiler::dataset::check_store(spec, store);
+                    // the values, once the metadata agrees (a build without
+                    // the runtime reads no chunk)
+                    #[cfg(feature = "runtime")]
+                    let found = if found.iter().any(|d| d.is_error()) {
+                        found
+                    } else {
+                        run::check_limits(spec, store)
+                    };
                     checked.diagnostics.extend(found);
                 }
                 results.push((f, walked, checked));

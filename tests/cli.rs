@@ -39,6 +39,54 @@ fn check_reports_errors_with_exit_1() {
     );
 }
 
+/// `arpc check --data` reads the values of every field that declares
+/// `limits` and names the first one outside them, at the declaration, as
+/// `arpc train` would refuse it; Diffusion Policy's store lies inside
+/// gym-pusht's 0..512.
+#[test]
+fn check_data_finds_demonstrations_outside_their_limits() {
+    let store = "../shared/data/pusht/pusht_cchi_v7_replay.zarr";
+    let (code, _, err) = arpc(&["check", "specs/pusht_state.arpseq", "--data", store]);
+    assert_eq!(code, 0, "{err}");
+    let dir = std::env::temp_dir().join(format!("arpc-cli-limits-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("common")).unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let data = std::fs::read_to_string(root.join("specs/common/pusht_data.arpseq")).unwrap();
+    assert!(data.contains("limits 0..512"), "{data}");
+    std::fs::write(
+        dir.join("common/pusht_data.arpseq"),
+        data.replace("limits 0..512", "limits [0..512, 0..400]"),
+    )
+    .unwrap();
+    std::fs::copy(
+        root.join("specs/pusht_state.arpseq"),
+        dir.join("pusht_state.arpseq"),
+    )
+    .unwrap();
+    let spec = dir.join("pusht_state.arpseq");
+    let (code, _, err) = arpc(&[
+        "check",
+        "--color",
+        "never",
+        &spec.to_string_lossy(),
+        "--data",
+        store,
+    ]);
+    std::fs::remove_dir_all(&dir).ok();
+    assert_eq!(code, 1, "{err}");
+    for want in [
+        "ARP1123",
+        "`data/action` in `../shared/data/pusht/pusht_cchi_v7_replay.zarr` leaves its limits",
+        "outside 0..400",
+        "values outside in all",
+        "limits [0..512, 0..400]",
+        "declared here",
+        "widen the limits",
+    ] {
+        assert!(err.contains(want), "{want}: {err}");
+    }
+}
+
 #[test]
 fn check_json_lists_every_diagnostic() {
     let (code, out, _) = arpc(&["check", "--format", "json", "tests/ui/many_errors.arpseq"]);

@@ -567,32 +567,13 @@ impl Sampler {
                 limits.len()
             )));
         }
-        let out = |i: usize, v: f32| {
-            let (lo, hi) = limits[i % n];
-            !(lo..=hi).contains(&f64::from(v))
-        };
-        let Some(first) = f.data.iter().enumerate().position(|(i, &v)| out(i, v)) else {
-            return Ok(());
-        };
-        let count = f
-            .data
-            .iter()
-            .enumerate()
-            .filter(|&(i, &v)| out(i, v))
-            .count();
-        let (row, k) = (first / n, first % n);
-        let (ep, step) = episodes
-            .iter()
-            .enumerate()
-            .find(|(_, r)| r.contains(&row))
-            .map_or((0, row), |(e, r)| (e, row - r.start));
-        let (lo, hi) = limits[k];
-        Err(RuntimeError::Input(format!(
-            "`data.{name}` in {at} leaves the limits the spec declares: value {k} of episode \
-             {ep}'s step {step} is {}, outside {lo}..{hi} ({count} values outside in all). Widen \
-             the limits, or correct the demonstrations",
-            f.data[first]
-        )))
+        match crate::limits::outside(limits, f, episodes)? {
+            None => Ok(()),
+            Some(o) => Err(RuntimeError::Input(format!(
+                "`data.{name}` in {at} leaves the limits the spec declares: {o}. Widen the \
+                 limits, or correct the demonstrations"
+            ))),
+        }
     }
 
     /// Loads every field the program's bindings (and the observations they

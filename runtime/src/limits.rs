@@ -370,6 +370,78 @@ pub fn declared(ir: &Ir) -> BTreeMap<String, Vec<(f64, f64)>> {
         .collect()
 }
 
+/// The first value of a field's demonstrations outside its limits, and how
+/// many are ([`outside`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Outside {
+    /// The episode, the step in it and the value's index in the step.
+    pub episode: usize,
+    pub step: usize,
+    pub index: usize,
+    /// The value and the range it leaves.
+    pub value: f32,
+    pub range: (f64, f64),
+    /// Values outside their ranges in all.
+    pub count: usize,
+}
+
+impl std::fmt::Display for Outside {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "value {} of episode {}'s step {} is {}, outside {}..{} ({} values outside in all)",
+            self.index, self.episode, self.step, self.value, self.range.0, self.range.1, self.count
+        )
+    }
+}
+
+/// Where `field`'s values (rows split into `episodes`) leave `limits` (one
+/// range per value of a row, or one for all): `None` when none do.
+/// Refuses a count of ranges that fits neither.
+pub fn outside(
+    limits: &[(f64, f64)],
+    field: &crate::data::Field,
+    episodes: &[std::ops::Range<usize>],
+) -> Result<Option<Outside>> {
+    let n = field.row_len().max(1);
+    let range = |i: usize| match limits.len() {
+        1 => Some(limits[0]),
+        l if l == n => Some(limits[i % n]),
+        _ => None,
+    };
+    if range(0).is_none() {
+        return Err(RuntimeError::InvalidIr(format!(
+            "{} limits for steps of {n} values",
+            limits.len()
+        )));
+    }
+    let out =
+        |i: usize, v: f32| range(i).is_some_and(|(lo, hi)| !(lo..=hi).contains(&f64::from(v)));
+    let Some(first) = field.data.iter().enumerate().position(|(i, &v)| out(i, v)) else {
+        return Ok(None);
+    };
+    let count = field
+        .data
+        .iter()
+        .enumerate()
+        .filter(|&(i, &v)| out(i, v))
+        .count();
+    let (row, index) = (first / n, first % n);
+    let (episode, step) = episodes
+        .iter()
+        .enumerate()
+        .find(|(_, r)| r.contains(&row))
+        .map_or((0, row), |(e, r)| (e, row - r.start));
+    Ok(Some(Outside {
+        episode,
+        step,
+        index,
+        value: field.data[first],
+        range: range(first).unwrap_or((f64::NAN, f64::NAN)),
+        count,
+    }))
+}
+
 /// `0..512`, or `[0..512, -1..1]`, as a field's ranges (one for every value
 /// when alone).
 fn parse_ranges(text: &str, count: usize) -> std::result::Result<Vec<(f64, f64)>, String> {

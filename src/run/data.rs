@@ -1,6 +1,7 @@
 //! `arpc data`: what a replay buffer holds, its Push-T scenes and episode videos.
 
 use super::*;
+use arpc_compiler::diagnostics::{Code, Diagnostic};
 use arpc_runtime::data::ReplayBuffer;
 use std::path::Path;
 use std::process::ExitCode;
@@ -27,6 +28,70 @@ pub struct DataArgs {
     /// Output folder of `--video`.
     #[arg(long, default_value = ".", requires = "video")]
     pub out: String,
+}
+
+/// `arpc check --data`'s reading of values: every field of `spec`'s
+/// dataset that declares `limits`, read from `store`, against them (as
+/// `arpc train` refuses demonstrations outside them, before it trains). The
+/// diagnostic points at the limits and names the first value outside.
+pub fn check_limits(spec: &arpc_compiler::spec::Spec, store: &Path) -> Vec<Diagnostic> {
+    let Some(ds) = &spec.dataset else {
+        return Vec::new();
+    };
+    let bounded: Vec<_> = ds
+        .fields
+        .iter()
+        .filter_map(|f| f.limits.as_ref().map(|l| (f, l)))
+        .collect();
+    if bounded.is_empty() {
+        return Vec::new();
+    }
+    let shown = store.display();
+    let rb = match ReplayBuffer::open(store) {
+        Ok(rb) => rb,
+        Err(e) => {
+            return vec![
+                Diagnostic::new(
+                    Code::DatasetMismatch,
+                    ds.name.span,
+                    format!("`{shown}`: {e}"),
+                )
+                .label("checked against the store here"),
+            ];
+        }
+    };
+    let episodes = rb.episodes();
+    let mut out = Vec::new();
+    for (f, limits) in bounded {
+        let name = &f.name.value;
+        let found = rb
+            .read(name)
+            .and_then(|values| arpc_runtime::limits::outside(&limits.value, &values, &episodes));
+        match found {
+            Ok(None) => {}
+            Ok(Some(o)) => out.push(
+                Diagnostic::new(
+                    Code::DatasetMismatch,
+                    limits.span,
+                    format!("`data/{name}` in `{shown}` leaves its limits: {o}"),
+                )
+                .label("declared here")
+                .help(
+                    "the policy never draws outside its limits, so `arpc train` refuses these \
+                     demonstrations: widen the limits, or correct the data",
+                ),
+            ),
+            Err(e) => out.push(
+                Diagnostic::new(
+                    Code::DatasetMismatch,
+                    f.name.span,
+                    format!("`data/{name}` in `{shown}`: {e}"),
+                )
+                .label("declared here"),
+            ),
+        }
+    }
+    out
 }
 
 /// `arpc data`.
