@@ -13,6 +13,7 @@ mod common;
 use arpc_runtime::batch::Sampler;
 use arpc_runtime::data::ReplayBuffer;
 use arpc_runtime::rollout::{EnvKind, EvalOptions, EvalSummary, evaluate};
+use arpc_runtime::serve::Server;
 use arpc_runtime::{InitOptions, Policy};
 use burn::prelude::*;
 use common::*;
@@ -258,7 +259,7 @@ fn image_policies_run_closed_loop_on_rendered_frames() {
     let err = evaluate(&p, &sampler.stats, &gym, &device, &|_, _| {}).unwrap_err();
     assert!(err.to_string().contains("Rust simulator only"), "{err}");
     // served: the frame as nested lists [step][row][column][channel]
-    let mut server = arpc_runtime::serve::Server::new(&p, &sampler.stats, device, 0).unwrap();
+    let mut server = Server::new(&p, &sampler.stats, device, 0).unwrap();
     assert_eq!(
         server.hello()["fields"]["img"]["shape"],
         serde_json::json!([96, 96, 3])
@@ -358,7 +359,6 @@ fn malformed_evaluation_requests_are_refused_by_name() {
 /// problem, and the server goes on.
 #[test]
 fn the_server_answers_as_the_evaluation_decides() {
-    use arpc_runtime::serve::Server;
     let (p, sampler) = setup();
     let device = Device::flex();
     // every block live (the reference's init zeroes the AdaLN gates, and
@@ -688,7 +688,6 @@ fn the_server_answers_as_the_evaluation_decides() {
 /// answer lists them.
 #[test]
 fn a_token_of_two_segments_is_given_and_scored_across_them() {
-    use arpc_runtime::serve::Server;
     let ir = compile(
         "two.arpseq",
         "spec two {
@@ -720,14 +719,7 @@ fn a_token_of_two_segments_is_given_and_scored_across_them() {
         "state": [[222, 97, 222, 200, 0.5], [222, 97, 222, 200, 0.5]],
         "action": [[222, 97], [222, 97]],
     });
-    let ask = |server: &mut Server, extra: serde_json::Value| {
-        let mut request = serde_json::json!({"fields": fields});
-        request
-            .as_object_mut()
-            .unwrap()
-            .extend(extra.as_object().unwrap().clone());
-        server.answer(&request.to_string())
-    };
+    let ask = |server: &mut Server, extra: serde_json::Value| ask_with(server, &fields, extra);
     let own = ask(&mut server, serde_json::json!({"greedy": true}));
     let values = |a: &serde_json::Value| -> Vec<[f64; 2]> {
         a["tokens"]["action"]
@@ -993,22 +985,15 @@ fn recorded_states_are_drawn_as_the_store_recorded_them() {
 /// seeded answer.
 #[test]
 fn best_of_answers_the_draw_the_policy_finds_most_likely() {
-    use arpc_runtime::serve::Server;
     let (p, sampler) = setup();
     let device = Device::flex();
     let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
     let mut server = Server::new(&p, &sampler.stats, device, 0).unwrap();
-    let ask = |server: &mut Server, extra: serde_json::Value| {
-        let mut request = serde_json::json!({"fields": {
-            "state": [[222, 97, 222, 200, 0.5], [224, 99, 222, 200, 0.5]],
-            "action": [[222, 97], [224, 99]],
-        }});
-        request
-            .as_object_mut()
-            .unwrap()
-            .extend(extra.as_object().unwrap().clone());
-        server.answer(&request.to_string())
-    };
+    let fields = serde_json::json!({
+        "state": [[222, 97, 222, 200, 0.5], [224, 99, 222, 200, 0.5]],
+        "action": [[222, 97], [224, 99]],
+    });
+    let ask = |server: &mut Server, extra: serde_json::Value| ask_with(server, &fields, extra);
     let best = ask(&mut server, serde_json::json!({"seed": 3, "best_of": 6}));
     let draws: Vec<f64> = best["draws_log_p"]
         .as_array()
@@ -1089,14 +1074,10 @@ fn an_evaluation_runs_the_most_likely_of_its_draws() {
     assert!(err.contains("best of 0 draws"), "{err}");
 }
 
-/// Constrained decoding through the live policy: Push-T's `action` field
-/// declares the window (`limits 0..512`, gym-pusht's action space), so
-/// every answered `action` and `plan` (both fed from it) lies inside it;
-/// the same weights without the limits draw outside. A scored value outside
-/// has `log p = -inf`, named in `outside_limits`.
-#[test]
-fn answers_lie_inside_the_fields_limits() {
-    use arpc_runtime::serve::Server;
+/// A probe-initialised Push-T state policy (its `action` declares
+/// gym-pusht's 0..512), the same weights with no limits declared, and the
+/// sampler whose statistics they serve with.
+fn bounded_and_free() -> (Policy, Policy, Sampler) {
     let (p, sampler) = setup();
     let device = Device::flex();
     device.seed(5);
@@ -1105,6 +1086,33 @@ fn answers_lie_inside_the_fields_limits() {
     for f in &mut free.ir.dataset.as_mut().unwrap().fields {
         f.limits = None;
     }
+    (p, free, sampler)
+}
+
+/// The server's answer to a request of the observations `fields` with
+/// `extra`'s keys.
+fn ask_with(
+    server: &mut Server,
+    fields: &serde_json::Value,
+    extra: serde_json::Value,
+) -> serde_json::Value {
+    let mut request = serde_json::json!({ "fields": fields });
+    request
+        .as_object_mut()
+        .unwrap()
+        .extend(extra.as_object().unwrap().clone());
+    server.answer(&request.to_string())
+}
+
+/// Constrained decoding through the live policy: Push-T's `action` field
+/// declares the window (`limits 0..512`, gym-pusht's action space), so
+/// every answered `action` and `plan` (both fed from it) lies inside it;
+/// the same weights without the limits draw outside. A scored value outside
+/// has `log p = -inf`, named in `outside_limits`.
+#[test]
+fn answers_lie_inside_the_fields_limits() {
+    let (p, free, sampler) = bounded_and_free();
+    let device = Device::flex();
     let mut bounded = Server::new(&p, &sampler.stats, device.clone(), 0).unwrap();
     let mut unbounded = Server::new(&free, &sampler.stats, device, 0).unwrap();
     let hello = bounded.hello();
@@ -1120,17 +1128,12 @@ fn answers_lie_inside_the_fields_limits() {
             .get("bounded")
             .is_none()
     );
-    let ask = |server: &mut Server, extra: serde_json::Value| {
-        let mut request = serde_json::json!({"fields": {
-            "state": [[30, 480, 222, 200, 0.5], [20, 500, 222, 200, 0.5]],
-            "action": [[25, 490], [10, 505]],
-        }});
-        request
-            .as_object_mut()
-            .unwrap()
-            .extend(extra.as_object().unwrap().clone());
-        server.answer(&request.to_string())
-    };
+    // near the window's corner, where unbounded draws leave it
+    let near = serde_json::json!({
+        "state": [[30, 480, 222, 200, 0.5], [20, 500, 222, 200, 0.5]],
+        "action": [[25, 490], [10, 505]],
+    });
+    let ask = |server: &mut Server, extra: serde_json::Value| ask_with(server, &near, extra);
     let values = |a: &serde_json::Value| -> Vec<f64> {
         ["plan", "action"]
             .iter()
@@ -1226,29 +1229,16 @@ fn demonstrations_outside_their_limits_are_refused() {
 /// generated token, a wrong count and an empty range are refused by name.
 #[test]
 fn a_request_narrows_the_limits_of_its_own_decision() {
-    use arpc_runtime::serve::Server;
     use serde_json::json;
-    let (p, sampler) = setup();
+    let (p, free, sampler) = bounded_and_free();
     let device = Device::flex();
-    device.seed(5);
-    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
-    let mut free = p.clone();
-    for f in &mut free.ir.dataset.as_mut().unwrap().fields {
-        f.limits = None;
-    }
     let mut bounded = Server::new(&p, &sampler.stats, device.clone(), 0).unwrap();
     let mut unbounded = Server::new(&free, &sampler.stats, device, 0).unwrap();
-    let ask = |server: &mut Server, extra: serde_json::Value| {
-        let mut request = json!({"fields": {
-            "state": [[230, 240, 222, 200, 0.5], [232, 244, 222, 200, 0.5]],
-            "action": [[231, 242], [233, 246]],
-        }});
-        request
-            .as_object_mut()
-            .unwrap()
-            .extend(extra.as_object().unwrap().clone());
-        server.answer(&request.to_string())
-    };
+    let centre = json!({
+        "state": [[230, 240, 222, 200, 0.5], [232, 244, 222, 200, 0.5]],
+        "action": [[231, 242], [233, 246]],
+    });
+    let ask = |server: &mut Server, extra: serde_json::Value| ask_with(server, &centre, extra);
     // every answered (x, y), plan and actions
     let points = |a: &serde_json::Value| -> Vec<(f64, f64)> {
         ["plan", "action"]
