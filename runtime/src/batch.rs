@@ -422,6 +422,17 @@ impl Sampler {
         if bx.len() != dim {
             return Ok(None);
         }
+        // a bound past f32's range, mapped to model units, is no bound
+        if let Some(&(lo, hi)) = bx
+            .iter()
+            .find(|(lo, hi)| !(lo.is_finite() && hi.is_finite()))
+        {
+            return Err(RuntimeError::Input(format!(
+                "the limits of `{}` are too wide to carry to `{token}` ({}..{} in its model \
+                 units): give bounds within ±3.4e38, or none",
+                declared.name, lo, hi
+            )));
+        }
         Ok(Some(bx))
     }
 

@@ -32,6 +32,20 @@ use std::collections::BTreeMap;
 /// `(lo, hi)` per value of a token, in model units.
 pub type Bounds = [(f64, f64)];
 
+/// `lo..hi` for a message, each bound as [`number`] writes it.
+pub fn range_text((lo, hi): (f64, f64)) -> String {
+    format!("{}..{}", number(lo), number(hi))
+}
+
+/// A bound for a message: `512`, `0.25`, or `1e308` (not its 309 digits).
+pub fn number(x: f64) -> String {
+    if x == 0.0 || !x.is_finite() || (1e-4..1e15).contains(&x.abs()) {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
 /// `log Φ(x)`, the standard normal's log CDF, accurate far into the lower
 /// tail (an asymptotic series below -20, where `erfc` would underflow).
 pub fn log_ndtr(x: f64) -> f64 {
@@ -197,9 +211,10 @@ pub fn check_bounds(bounds: &Bounds, d: usize) -> Result<()> {
         .iter()
         .find(|(lo, hi)| !(lo.is_finite() && hi.is_finite() && lo < hi))
     {
-        Some((lo, hi)) => Err(RuntimeError::Input(format!(
-            "the limit {lo}..{hi} is empty or not finite: a box runs from a lower to a higher \
-             finite bound"
+        Some(&r) => Err(RuntimeError::Input(format!(
+            "the limit {} is empty or not finite: a box runs from a lower to a higher finite \
+             bound",
+            range_text(r)
         ))),
         None => Ok(()),
     }
@@ -389,8 +404,13 @@ impl std::fmt::Display for Outside {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "value {} of episode {}'s step {} is {}, outside {}..{} ({} values outside in all)",
-            self.index, self.episode, self.step, self.value, self.range.0, self.range.1, self.count
+            "value {} of episode {}'s step {} is {}, outside {} ({} values outside in all)",
+            self.index,
+            self.episode,
+            self.step,
+            self.value,
+            range_text(self.range),
+            self.count
         )
     }
 }
@@ -546,8 +566,9 @@ pub fn narrow(
         for (j, &(lo, hi)) in ranges.iter().enumerate() {
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
                 return Err(format!(
-                    "the range {lo}..{hi} of `{name}` (value {j}) is empty or not finite: a \
-                     range runs from a lower to a higher finite bound"
+                    "the range {} of `{name}` (value {j}) is empty or not finite: a range runs \
+                     from a lower to a higher finite bound",
+                    range_text((lo, hi))
                 ));
             }
             let (a, b) = match held.and_then(|h| h.get(j)) {
@@ -555,10 +576,12 @@ pub fn narrow(
                 None => (lo, hi),
             };
             if a >= b {
-                let (hlo, hhi) = held.and_then(|h| h.get(j)).copied().unwrap_or((lo, hi));
+                let held = held.and_then(|h| h.get(j)).copied().unwrap_or((lo, hi));
                 return Err(format!(
-                    "the range {lo}..{hi} of `{name}` (value {j}) lies outside its limits \
-                     {hlo}..{hhi}: a request narrows the limits in force, it cannot leave them"
+                    "the range {} of `{name}` (value {j}) lies outside its limits {}: a request \
+                     narrows the limits in force, it cannot leave them",
+                    range_text((lo, hi)),
+                    range_text(held)
                 ));
             }
             kept.push((a, b));
@@ -780,6 +803,8 @@ mod tests {
             (vec![(0.0, 1.0); 3], "3 ranges for `action`"),
             (vec![(3.0, 3.0)], "is empty or not finite"),
             (vec![(0.0, f64::NAN)], "is empty or not finite"),
+            // bounds written short, not in 309 digits
+            (vec![(1e308, -1e308)], "the range 1e308..-1e308 of `action`"),
         ] {
             let e = ask(pairs.clone()).unwrap_err();
             assert!(e.contains(want), "{pairs:?}: {e}");

@@ -114,7 +114,7 @@ fn override_limits(policy: &mut arpc_runtime::Policy, limits: &[String]) -> Resu
 fn ranges_text(ranges: &[[f64; 2]]) -> (String, bool) {
     let r: Vec<String> = ranges
         .iter()
-        .map(|[lo, hi]| format!("{lo}..{hi}"))
+        .map(|&[lo, hi]| arpc_runtime::limits::range_text((lo, hi)))
         .collect();
     match r.first() {
         Some(first) if r.iter().all(|x| x == first) => (first.clone(), true),
