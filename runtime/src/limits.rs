@@ -404,13 +404,16 @@ impl std::fmt::Display for Outside {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "value {} of episode {}'s step {} is {}, outside {} ({} values outside in all)",
+            "value {} of episode {}'s step {} is {}, outside {} ({})",
             self.index,
             self.episode,
             self.step,
             self.value,
             range_text(self.range),
-            self.count
+            match self.count {
+                1 => "the only value outside".to_string(),
+                n => format!("{n} values outside in all"),
+            }
         )
     }
 }

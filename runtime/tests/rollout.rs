@@ -1346,3 +1346,117 @@ fn a_request_narrows_the_limits_of_its_own_decision() {
         assert!(inside(pt, [(100.0, 150.0); 2]), "{pt:?}: {e}");
     }
 }
+
+/// A joint field's per-value limits reach each generated token through its
+/// derivations: `slice` keeps its values' ranges, `meanstd` and `minmax`
+/// map each range's ends with the sampler's statistics of what they
+/// normalise, `window` keeps the box; and the check refuses
+/// demonstrations past them by value.
+#[test]
+fn a_joint_fields_limits_follow_its_slices_and_normalisations() {
+    use arpc_runtime::data::{Field, write_replay_buffer};
+    let spec = "spec joints {
+  dataset d: zarr_replay {
+    field q: [3] limits [-1..1, 0..2, 5..6]
+    field obs: [3]
+  }
+  observe obs: vector[3] frames 1 from data.obs
+  encoder vision: mlp on obs tokens 1 dim 16
+  token a: continuous[2] embed linear head gmm(1)
+  token b: continuous[3] norm minmax embed linear head gmm(1)
+  sequence {
+    a x4 chunk 4 from data.q |> window(4) |> slice(1..3) |> meanstd
+    b x4 chunk 4 from data.q |> window(4)
+  }
+  model { layers 1 dim 16 heads 2 mlp 32 cross vision }
+}";
+    let ir = compile("joints.arpseq", spec);
+    // two episodes of a slow sweep inside the limits
+    let rows = 40;
+    let q: Vec<f32> = (0..rows)
+        .flat_map(|r| {
+            let t = r as f32 / rows as f32;
+            [-0.9 + 1.6 * t, 0.1 + 1.5 * t * t, 5.2 + 0.5 * t]
+        })
+        .collect();
+    let dir = std::env::temp_dir().join(format!("arpc-joint-limits-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let write = |name: &str, q: &[f32]| {
+        let path = dir.join(name);
+        let field = |data: Vec<f32>| Field {
+            shape: vec![rows, 3],
+            data,
+        };
+        write_replay_buffer(
+            &path,
+            &[("q", &field(q.to_vec())), ("obs", &field(q.to_vec()))],
+            &[25, rows],
+        )
+        .unwrap();
+        ReplayBuffer::open(&path).unwrap()
+    };
+    let sampler = Sampler::new(&ir, 0, &write("in.zarr", &q)).unwrap();
+    let seg_of = |name: &str| {
+        ir.programs[0]
+            .positions
+            .iter()
+            .find(|p| p.name == name)
+            .unwrap()
+            .segment
+    };
+    let got = |name: &str| {
+        Sampler::segment_limits(&ir, 0, seg_of(name), &sampler.stats)
+            .unwrap()
+            .unwrap_or_else(|| panic!("`{name}` got no box"))
+    };
+    // by hand: the statistics of the values each normalisation sees
+    let column =
+        |j: usize| -> Vec<f64> { q.iter().skip(j).step_by(3).map(|&v| f64::from(v)).collect() };
+    let mean_std = |v: &[f64]| {
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / v.len() as f64;
+        (m, var.sqrt())
+    };
+    let a = got("a");
+    let declared = [(-1.0, 1.0), (0.0, 2.0), (5.0, 6.0)];
+    assert_eq!(a.len(), 2);
+    for (k, j) in [1, 2].into_iter().enumerate() {
+        let (m, s) = mean_std(&column(j));
+        let want = ((declared[j].0 - m) / s, (declared[j].1 - m) / s);
+        assert!(
+            (a[k].0 - want.0).abs() < 1e-3 * want.0.abs().max(1.0)
+                && (a[k].1 - want.1).abs() < 1e-3 * want.1.abs().max(1.0),
+            "`a` value {k} (q's {j}): {:?}, want {want:?}",
+            a[k]
+        );
+    }
+    let b = got("b");
+    for j in 0..3 {
+        let c = column(j);
+        let (lo, hi) = c
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+        let map = |v: f64| (v - lo) * 2.0 / (hi - lo) - 1.0;
+        let want = (map(declared[j].0), map(declared[j].1));
+        assert!(
+            (b[j].0 - want.0).abs() < 1e-3 && (b[j].1 - want.1).abs() < 1e-3,
+            "`b` value {j}: {:?}, want {want:?}",
+            b[j]
+        );
+        // the data's own span maps inside the box
+        assert!(b[j].0 <= -1.0 + 1e-4 && b[j].1 >= 1.0 - 1e-4, "{:?}", b[j]);
+    }
+    // one value past its range: refused by value, episode and step
+    let mut past = q.clone();
+    past[3 * 30 + 2] = 6.5;
+    let err = Sampler::new(&ir, 0, &write("past.zarr", &past))
+        .err()
+        .unwrap()
+        .to_string();
+    std::fs::remove_dir_all(&dir).ok();
+    assert!(
+        err.contains("value 2 of episode 1's step 5 is 6.5, outside 5..6 (the only value outside)"),
+        "{err}"
+    );
+}
