@@ -240,7 +240,8 @@ impl<'a> LivePolicy<'a> {
         let fields = crate::limits::narrow(ir, &crate::limits::declared(ir), narrower)
             .map_err(RuntimeError::Input)?;
         for name in narrower.keys() {
-            let alone = BTreeMap::from([(name.clone(), fields[name].clone())]);
+            let bx = fields.get(name).cloned().unwrap_or_default();
+            let alone = BTreeMap::from([(name.clone(), bx)]);
             let reached =
                 position_limits(ir, self.plan.length, &self.segments, self.stats, &alone)?;
             if reached.iter().all(Option::is_none) {
