@@ -1157,8 +1157,31 @@ mod serving {
             let mut writer = stream;
             check(&exchange(&mut writer, &mut reader));
         }
+        // the Python client of examples/, over TCP, then spawning the
+        // server itself: its example calls, checked by its `--check`
+        let step = r#"{"state": [230, 240, 222, 200, 0.5], "action": [231, 242]}"#;
+        let client = |args: &[&str]| {
+            let out = Command::new("python3")
+                .arg("examples/serve_client.py")
+                .args(args)
+                .args(["--check", "--step", step])
+                .current_dir(env!("CARGO_MANIFEST_DIR"))
+                .output()
+                .unwrap();
+            let (stdout, stderr) = (
+                String::from_utf8_lossy(&out.stdout).into_owned(),
+                String::from_utf8_lossy(&out.stderr).into_owned(),
+            );
+            assert!(out.status.success(), "{stdout}{stderr}");
+            assert!(
+                stdout.starts_with("ok: `tiny_state` executes 8 values"),
+                "{stdout}"
+            );
+        };
+        client(&["--address", &addr]);
         let _ = child.kill();
         let _ = child.wait();
+        client(&["--arpc", env!("CARGO_BIN_EXE_arpc"), ckpt]);
         // a checkpoint that does not load is refused before the server starts
         let (code, _, err) = arpc(&["serve", "tests/data/tiny_state.arpseq"]);
         assert_eq!(code, 1);
