@@ -22,6 +22,8 @@ pub struct ServeArgs {
     /// Draw inside these limits instead of the ones the spec declares:
     /// `FIELD=LO..HI`, `FIELD=[LO..HI, ...]` (one range per value) or
     /// `FIELD=none`; repeatable (a workspace tighter than the dataset's).
+    /// A request's own `"limits": {FIELD: [LO, HI]}` narrows them further
+    /// for its one decision.
     #[arg(long = "limits", value_name = "FIELD=RANGES")]
     pub limits: Vec<String>,
 }
