@@ -358,6 +358,38 @@ impl Sampler {
         Self::carried_limits(ir, program, segment, stats, &crate::limits::declared(ir))
     }
 
+    /// Per position of `program` (of `length` positions), the box its
+    /// generated values are drawn and scored in, each generated segment's
+    /// [`Sampler::carried_limits`] from `fields`' boxes; `None` for the
+    /// positions without one (given, control, or fed from an unbounded
+    /// field). What [`crate::GenerateOptions::limits`] and
+    /// [`crate::Policy::log_likelihood_within`] take.
+    pub fn position_limits(
+        ir: &Ir,
+        program: usize,
+        length: usize,
+        stats: &BTreeMap<String, Stats>,
+        fields: &BTreeMap<String, Vec<(f64, f64)>>,
+    ) -> Result<crate::limits::PositionLimits> {
+        let p = ir
+            .programs
+            .get(program)
+            .ok_or_else(|| RuntimeError::Input(format!("no program {program}")))?;
+        let mut limits = vec![None; length];
+        let mut done: Option<usize> = None;
+        let mut bx = None;
+        for pos in p.positions.iter().filter(|x| x.generated) {
+            if done != Some(pos.segment) {
+                bx = Self::carried_limits(ir, program, pos.segment, stats, fields)?;
+                done = Some(pos.segment);
+            }
+            if let (Some(b), Some(slot)) = (&bx, limits.get_mut(pos.index)) {
+                *slot = Some(b.clone());
+            }
+        }
+        Ok(limits)
+    }
+
     /// [`Sampler::segment_limits`] with each field's box (in its units, one
     /// range per value, by field name) taken from `fields` instead of the
     /// spec's declarations: a deployment's or a request's limits.

@@ -32,6 +32,10 @@ use std::collections::BTreeMap;
 /// `(lo, hi)` per value of a token, in model units.
 pub type Bounds = [(f64, f64)];
 
+/// Per position of a program, the box constrained decoding draws it in
+/// (model units, one range per value), `None` where it is unbounded.
+pub type PositionLimits = Vec<Option<Vec<(f64, f64)>>>;
+
 /// `lo..hi` for a message, each bound as [`number`] writes it.
 pub fn range_text((lo, hi): (f64, f64)) -> String {
     format!("{}..{}", number(lo), number(hi))

@@ -142,9 +142,7 @@ impl Decision {
 /// `(index, executed)`.
 type Segment = (usize, String, Vec<(usize, bool)>);
 
-/// Per position of the program, the box constrained decoding draws it in
-/// (model units, one range per value), `None` where it is unbounded.
-pub type PositionLimits = Vec<Option<Vec<(f64, f64)>>>;
+pub use crate::limits::PositionLimits;
 
 /// A policy ready to decide from live observations: its first program's
 /// plan, the checkpoint's normalisation statistics and the CPU engine.
@@ -189,13 +187,8 @@ impl<'a> LivePolicy<'a> {
             }
         }
         let plan = policy.plan(0)?;
-        let limits = position_limits(
-            ir,
-            plan.length,
-            &segments,
-            stats,
-            &crate::limits::declared(ir),
-        )?;
+        let limits =
+            Sampler::position_limits(ir, 0, plan.length, stats, &crate::limits::declared(ir))?;
         Ok(Self {
             policy,
             stats,
@@ -242,8 +235,7 @@ impl<'a> LivePolicy<'a> {
         for name in narrower.keys() {
             let bx = fields.get(name).cloned().unwrap_or_default();
             let alone = BTreeMap::from([(name.clone(), bx)]);
-            let reached =
-                position_limits(ir, self.plan.length, &self.segments, self.stats, &alone)?;
+            let reached = Sampler::position_limits(ir, 0, self.plan.length, self.stats, &alone)?;
             if reached.iter().all(Option::is_none) {
                 return Err(RuntimeError::Input(format!(
                     "limits on `{name}` bound nothing this policy generates: no generated token \
@@ -251,7 +243,7 @@ impl<'a> LivePolicy<'a> {
                 )));
             }
         }
-        position_limits(ir, self.plan.length, &self.segments, self.stats, &fields)
+        Sampler::position_limits(ir, 0, self.plan.length, self.stats, &fields)
     }
 
     /// Generates the program from `fields` (the steps seen so far, the
@@ -946,28 +938,6 @@ impl<'a> Server<'a> {
         }
         Ok(out)
     }
-}
-
-/// Per position of a program of `length`, the box of its segment (from
-/// `segments`) carried from its field's range in `fields`, in model units.
-fn position_limits(
-    ir: &arpc_compiler::ir::Ir,
-    length: usize,
-    segments: &[Segment],
-    stats: &BTreeMap<String, Stats>,
-    fields: &BTreeMap<String, Vec<(f64, f64)>>,
-) -> Result<PositionLimits> {
-    let mut limits = vec![None; length];
-    for (seg, _, pos) in segments {
-        if let Some(bx) = Sampler::carried_limits(ir, 0, *seg, stats, fields)? {
-            for &(i, _) in pos {
-                if let Some(slot) = limits.get_mut(i) {
-                    *slot = Some(bx.clone());
-                }
-            }
-        }
-    }
-    Ok(limits)
 }
 
 /// A request's `{TOKEN: [[..], ..]}` (under `key`, `given` or `score`) as

@@ -1460,3 +1460,64 @@ fn a_joint_fields_limits_follow_its_slices_and_normalisations() {
         "{err}"
     );
 }
+
+/// Demonstrations are scored (`arpc score`) under the distribution the
+/// policy draws from: [`Sampler::position_limits`] gives the generated
+/// positions of the tokens fed from a bounded field their box (each
+/// segment's [`Sampler::segment_limits`]) and no other position one, and
+/// under them every demonstrated value scores finite and at least as high
+/// as under the same heads without the box (a truncated density is the
+/// density over the box's mass), higher where the box cuts mass off.
+#[test]
+fn demonstrations_score_under_the_truncated_heads() {
+    let (p, free, sampler) = bounded_and_free();
+    let device = Device::flex();
+    let plan = p.plan(0).unwrap();
+    let ir = &p.ir;
+    let limits = Sampler::position_limits(
+        ir,
+        0,
+        plan.length,
+        &sampler.stats,
+        &arpc_runtime::limits::declared(ir),
+    )
+    .unwrap();
+    let prog = &ir.programs[0];
+    for pos in &prog.positions {
+        let want = if pos.generated {
+            Sampler::segment_limits(ir, 0, pos.segment, &sampler.stats).unwrap()
+        } else {
+            None
+        };
+        assert_eq!(
+            limits[pos.index], want,
+            "position {} ({})",
+            pos.index, pos.name
+        );
+        if pos.generated {
+            assert!(limits[pos.index].is_some(), "{} unbounded", pos.name);
+        }
+    }
+    assert!(
+        limits.iter().any(Option::is_none),
+        "the control tokens got a box"
+    );
+    let anchors = sampler.anchors(16, 1, 7);
+    let some: Vec<(usize, usize)> = anchors.iter().step_by(997).copied().take(8).collect();
+    let inp = arpc_runtime::batch::inputs(&p, &sampler, &plan, 0, &some, &device).unwrap();
+    let within = data_n(
+        p.log_likelihood_within(&plan, inp.values.clone(), &inp.contexts, &limits)
+            .unwrap(),
+    );
+    let plain = data_n(
+        free.log_likelihood(&plan, inp.values, &inp.contexts)
+            .unwrap(),
+    );
+    let mut raised = 0;
+    for (i, (w, f)) in within.iter().zip(&plain).enumerate() {
+        assert!(w.is_finite() && f.is_finite(), "{i}: {w} {f}");
+        assert!(*w >= f - 1e-3 * f.abs().max(1.0), "{i}: {w} < {f}");
+        raised += usize::from(*w > f + 1e-4);
+    }
+    assert!(raised > 0, "the box never cut mass off");
+}

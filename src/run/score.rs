@@ -62,6 +62,17 @@ pub(super) fn score_run(args: &ScoreArgs) -> Result<String, String> {
     // the checkpoint's statistics, not the data's: the policy was trained on those
     sampler.stats = stats;
     let plan = policy.plan(0).map_err(|e| e.to_string())?;
+    // the distribution the policy draws from: its heads truncated to the
+    // fields' limits (the demonstrations lie inside them: `Sampler::new`
+    // checked), as `arpc serve`'s `score` gives it
+    let limits = Sampler::position_limits(
+        &policy.ir,
+        0,
+        plan.length,
+        &sampler.stats,
+        &arpc_runtime::limits::declared(&policy.ir),
+    )
+    .map_err(|e| e.to_string())?;
     let episodes = rb.episodes();
     let n_eps = args.episodes.unwrap_or(episodes.len()).min(episodes.len());
     let anchors: Vec<(usize, usize)> = (0..n_eps)
@@ -87,10 +98,12 @@ pub(super) fn score_run(args: &ScoreArgs) -> Result<String, String> {
     for chunk in anchors.chunks(args.batch.max(1)) {
         let inp = inputs(&policy, &sampler, &plan, 0, chunk, &device).map_err(|e| e.to_string())?;
         let lp = policy
-            .log_likelihood(&plan, inp.values, &inp.contexts)
+            .log_likelihood_within(&plan, inp.values, &inp.contexts, &limits)
             .map_err(|e| e.to_string())?;
         // padded targets (past an episode's end) are not the demonstrator's
-        let masked = (lp * inp.weights.clone()).sum_dim(1);
+        // (left out, not multiplied by 0: a -inf times 0 is no number)
+        let padded = inp.weights.clone().equal_elem(0.0);
+        let masked = (lp.mask_fill(padded, 0.0) * inp.weights.clone()).sum_dim(1);
         let lp: Vec<f32> = masked
             .into_data()
             .try_to_vec()
