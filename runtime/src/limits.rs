@@ -41,6 +41,43 @@ pub fn range_text((lo, hi): (f64, f64)) -> String {
     format!("{}..{}", number(lo), number(hi))
 }
 
+/// Whether `lo..hi` is a box's range: finite bounds, the lower first.
+pub fn is_range((lo, hi): (f64, f64)) -> bool {
+    lo.is_finite() && hi.is_finite() && lo < hi
+}
+
+/// A field's ranges, one a value of its `count`: one range for all of them
+/// or one each, as written (`None` for another count).
+fn per_value(ranges: &[(f64, f64)], count: usize) -> Option<Vec<(f64, f64)>> {
+    match ranges {
+        [one] => Some(vec![*one; count]),
+        each if each.len() == count => Some(each.to_vec()),
+        _ => None,
+    }
+}
+
+/// "{n} ranges for {what} of {count} values a step": `what` is `a field`,
+/// or the field named (`` `action`, a field ``).
+fn count_error(n: usize, what: &str, count: usize) -> String {
+    format!("{n} ranges for {what} of {count} values a step: give one for all, or one each")
+}
+
+/// The index of the dataset field `name` among `fields`, or a message
+/// naming the ones there are (`what` after the name: ` to limit`).
+fn field_index(
+    fields: &[arpc_compiler::ir::FieldIr],
+    name: &str,
+    what: &str,
+) -> std::result::Result<usize, String> {
+    fields.iter().position(|f| f.name == name).ok_or_else(|| {
+        let names: Vec<String> = fields.iter().map(|f| format!("`{}`", f.name)).collect();
+        format!(
+            "no field `{name}`{what} (the dataset has {})",
+            names.join(", ")
+        )
+    })
+}
+
 /// A bound for a message: `512`, `0.25`, or `1e308` (not its 309 digits).
 pub fn number(x: f64) -> String {
     if x == 0.0 || !x.is_finite() || (1e-4..1e15).contains(&x.abs()) {
@@ -211,10 +248,7 @@ pub fn check_bounds(bounds: &Bounds, d: usize) -> Result<()> {
             bounds.len()
         )));
     }
-    match bounds
-        .iter()
-        .find(|(lo, hi)| !(lo.is_finite() && hi.is_finite() && lo < hi))
-    {
+    match bounds.iter().find(|&&r| !is_range(r)) {
         Some(&r) => Err(RuntimeError::Input(format!(
             "the limit {} is empty or not finite: a box runs from a lower to a higher finite \
              bound",
@@ -431,19 +465,14 @@ pub fn outside(
     episodes: &[std::ops::Range<usize>],
 ) -> Result<Option<Outside>> {
     let n = field.row_len().max(1);
-    let range = |i: usize| match limits.len() {
-        1 => Some(limits[0]),
-        l if l == n => Some(limits[i % n]),
-        _ => None,
+    let limits = per_value(limits, n).ok_or_else(|| {
+        RuntimeError::InvalidIr(format!("{} limits for steps of {n} values", limits.len()))
+    })?;
+    let range = |i: usize| limits[i % n];
+    let out = |i: usize, v: f32| {
+        let (lo, hi) = range(i);
+        !(lo..=hi).contains(&f64::from(v))
     };
-    if range(0).is_none() {
-        return Err(RuntimeError::InvalidIr(format!(
-            "{} limits for steps of {n} values",
-            limits.len()
-        )));
-    }
-    let out =
-        |i: usize, v: f32| range(i).is_some_and(|(lo, hi)| !(lo..=hi).contains(&f64::from(v)));
     let Some(first) = field.data.iter().enumerate().position(|(i, &v)| out(i, v)) else {
         return Ok(None);
     };
@@ -464,7 +493,7 @@ pub fn outside(
         step,
         index,
         value: field.data[first],
-        range: range(first).unwrap_or((f64::NAN, f64::NAN)),
+        range: range(first),
         count,
     }))
 }
@@ -490,18 +519,12 @@ fn parse_ranges(text: &str, count: usize) -> std::result::Result<Vec<(f64, f64)>
                 .ok_or_else(|| format!("`{}` in `{it}` is not a finite number", v.trim()))
         };
         let (lo, hi) = (num(lo)?, num(hi)?);
-        if lo >= hi {
+        if !is_range((lo, hi)) {
             return Err(format!("`{it}` is empty: write the lower bound first"));
         }
         out.push((lo, hi));
     }
-    match out.len() {
-        1 => Ok(vec![out[0]; count]),
-        n if n == count => Ok(out),
-        n => Err(format!(
-            "{n} ranges for a field of {count} values a step: give one for all, or one each"
-        )),
-    }
+    per_value(&out, count).ok_or_else(|| count_error(out.len(), "a field", count))
 }
 
 /// Applies a deployment's `FIELD=LO..HI`, `FIELD=[LO..HI, ...]` (one range
@@ -519,13 +542,8 @@ pub fn apply_override(ir: &mut Ir, text: &str) -> Result<()> {
     let Some(fields) = fields else {
         return Err(bad("the policy's spec declares no dataset".into()));
     };
-    let names: Vec<String> = fields.iter().map(|f| format!("`{}`", f.name)).collect();
-    let f = fields.iter_mut().find(|f| f.name == name).ok_or_else(|| {
-        bad(format!(
-            "no field `{name}` (the dataset has {})",
-            names.join(", ")
-        ))
-    })?;
+    let i = field_index(fields, name, "").map_err(bad)?;
+    let f = &mut fields[i];
     if ranges.trim() == "none" {
         f.limits = None;
         return Ok(());
@@ -550,28 +568,14 @@ pub fn narrow(
     let fields = ir.dataset.as_ref().map_or(&[][..], |d| &d.fields[..]);
     let mut out = in_force.clone();
     for (name, ranges) in narrower {
-        let f = fields.iter().find(|f| &f.name == name).ok_or_else(|| {
-            let names: Vec<String> = fields.iter().map(|f| format!("`{}`", f.name)).collect();
-            format!(
-                "no field `{name}` to limit (the dataset has {})",
-                names.join(", ")
-            )
-        })?;
+        let f = &fields[field_index(fields, name, " to limit")?];
         let count = f.shape.iter().product::<u64>() as usize;
-        let ranges = match ranges.len() {
-            1 => vec![ranges[0]; count],
-            n if n == count => ranges.clone(),
-            n => {
-                return Err(format!(
-                    "{n} ranges for `{name}`, a field of {count} values a step: give one for \
-                     all, or one each"
-                ));
-            }
-        };
+        let ranges = per_value(ranges, count)
+            .ok_or_else(|| count_error(ranges.len(), &format!("`{name}`, a field"), count))?;
         let held = in_force.get(name);
         let mut kept = Vec::with_capacity(count);
         for (j, &(lo, hi)) in ranges.iter().enumerate() {
-            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            if !is_range((lo, hi)) {
                 return Err(format!(
                     "the range {} of `{name}` (value {j}) is empty or not finite: a range runs \
                      from a lower to a higher finite bound",
