@@ -358,7 +358,7 @@ impl Sampler {
         Self::carried_limits(ir, program, segment, stats, &crate::limits::declared(ir))
     }
 
-    /// Per position of `program` (of `length` positions), the box its
+    /// Per position of `program`, the box its
     /// generated values are drawn and scored in, each generated segment's
     /// [`Sampler::carried_limits`] from `fields`' boxes; `None` for the
     /// positions without one (given, control, or fed from an unbounded
@@ -367,7 +367,6 @@ impl Sampler {
     pub fn position_limits(
         ir: &Ir,
         program: usize,
-        length: usize,
         stats: &BTreeMap<String, Stats>,
         fields: &BTreeMap<String, Vec<(f64, f64)>>,
     ) -> Result<crate::limits::PositionLimits> {
@@ -375,7 +374,7 @@ impl Sampler {
             .programs
             .get(program)
             .ok_or_else(|| RuntimeError::Input(format!("no program {program}")))?;
-        let mut limits = vec![None; length];
+        let mut limits = vec![None; p.positions.len()];
         let mut done: Option<usize> = None;
         let mut bx = None;
         for pos in p.positions.iter().filter(|x| x.generated) {

@@ -187,8 +187,7 @@ impl<'a> LivePolicy<'a> {
             }
         }
         let plan = policy.plan(0)?;
-        let limits =
-            Sampler::position_limits(ir, 0, plan.length, stats, &crate::limits::declared(ir))?;
+        let limits = Sampler::position_limits(ir, 0, stats, &crate::limits::declared(ir))?;
         Ok(Self {
             policy,
             stats,
@@ -235,7 +234,7 @@ impl<'a> LivePolicy<'a> {
         for name in narrower.keys() {
             let bx = fields.get(name).cloned().unwrap_or_default();
             let alone = BTreeMap::from([(name.clone(), bx)]);
-            let reached = Sampler::position_limits(ir, 0, self.plan.length, self.stats, &alone)?;
+            let reached = Sampler::position_limits(ir, 0, self.stats, &alone)?;
             if reached.iter().all(Option::is_none) {
                 return Err(RuntimeError::Input(format!(
                     "limits on `{name}` bound nothing this policy generates: no generated token \
@@ -243,7 +242,7 @@ impl<'a> LivePolicy<'a> {
                 )));
             }
         }
-        Sampler::position_limits(ir, 0, self.plan.length, self.stats, &fields)
+        Sampler::position_limits(ir, 0, self.stats, &fields)
     }
 
     /// Generates the program from `fields` (the steps seen so far, the

@@ -1089,6 +1089,11 @@ fn bounded_and_free() -> (Policy, Policy, Sampler) {
     (p, free, sampler)
 }
 
+/// A server of `p` with `sampler`'s statistics, its own draws seeded 0.
+fn server<'a>(p: &'a Policy, sampler: &'a Sampler) -> Server<'a> {
+    Server::new(p, &sampler.stats, Device::flex(), 0).unwrap()
+}
+
 /// The server's answer to a request of the observations `fields` with
 /// `extra`'s keys.
 fn ask_with(
@@ -1112,9 +1117,7 @@ fn ask_with(
 #[test]
 fn answers_lie_inside_the_fields_limits() {
     let (p, free, sampler) = bounded_and_free();
-    let device = Device::flex();
-    let mut bounded = Server::new(&p, &sampler.stats, device.clone(), 0).unwrap();
-    let mut unbounded = Server::new(&free, &sampler.stats, device, 0).unwrap();
+    let (mut bounded, mut unbounded) = (server(&p, &sampler), server(&free, &sampler));
     let hello = bounded.hello();
     assert_eq!(
         hello["fields"]["action"]["limits"],
@@ -1231,9 +1234,7 @@ fn demonstrations_outside_their_limits_are_refused() {
 fn a_request_narrows_the_limits_of_its_own_decision() {
     use serde_json::json;
     let (p, free, sampler) = bounded_and_free();
-    let device = Device::flex();
-    let mut bounded = Server::new(&p, &sampler.stats, device.clone(), 0).unwrap();
-    let mut unbounded = Server::new(&free, &sampler.stats, device, 0).unwrap();
+    let (mut bounded, mut unbounded) = (server(&p, &sampler), server(&free, &sampler));
     let centre = json!({
         "state": [[230, 240, 222, 200, 0.5], [232, 244, 222, 200, 0.5]],
         "action": [[231, 242], [233, 246]],
@@ -1474,14 +1475,9 @@ fn demonstrations_score_under_the_truncated_heads() {
     let device = Device::flex();
     let plan = p.plan(0).unwrap();
     let ir = &p.ir;
-    let limits = Sampler::position_limits(
-        ir,
-        0,
-        plan.length,
-        &sampler.stats,
-        &arpc_runtime::limits::declared(ir),
-    )
-    .unwrap();
+    let limits =
+        Sampler::position_limits(ir, 0, &sampler.stats, &arpc_runtime::limits::declared(ir))
+            .unwrap();
     let prog = &ir.programs[0];
     for pos in &prog.positions {
         let want = if pos.generated {

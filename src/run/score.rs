@@ -68,7 +68,6 @@ pub(super) fn score_run(args: &ScoreArgs) -> Result<String, String> {
     let limits = Sampler::position_limits(
         &policy.ir,
         0,
-        plan.length,
         &sampler.stats,
         &arpc_runtime::limits::declared(&policy.ir),
     )
