@@ -295,12 +295,12 @@ fn check(
                     // the values, once the metadata agrees (a build without
                     // the runtime reads no chunk)
                     #[cfg(feature = "runtime")]
-                    let found = if found.iter().any(|d| d.is_error()) {
-                        found
-                    } else {
-                        run::check_limits(spec, store)
-                    };
+                    let values = !found.iter().any(|d| d.is_error());
                     checked.diagnostics.extend(found);
+                    #[cfg(feature = "runtime")]
+                    if values {
+                        checked.diagnostics.extend(run::check_limits(spec, store));
+                    }
                 }
                 results.push((f, walked, checked));
             }
