@@ -142,7 +142,7 @@ def check(policy, fields):
         assert "no field `no_such_field`" in str(e), e
     else:
         raise AssertionError("an unknown field was not refused")
-    return a, s
+    return a, s, len(bounded)
 
 
 def main(argv=None):
@@ -175,8 +175,11 @@ def _run(args):
                 n *= d
             fields[name] = [step.get(name, [0.0] * n)] * f["steps"]
         if args.check:
-            a, s = check(policy, fields)
-            print(f"ok: `{hello['spec']}` executes {len(a['execute'])} values, log p {s['log_p']:.2f}")
+            a, s, narrowed = check(policy, fields)
+            print(
+                f"ok: `{hello['spec']}` executes {len(a['execute'])} values, log p "
+                f"{s['log_p']:.2f}, {narrowed} field(s) narrowed"
+            )
         else:
             a = policy.decide(fields, greedy=True)
             print(f"`{hello['spec']}` (hash {hello['spec_hash']}) answered in {a['ms']} ms:")

@@ -1177,6 +1177,11 @@ mod serving {
                 stdout.starts_with("ok: `tiny_state` executes 8 values"),
                 "{stdout}"
             );
+            // its box on `action` was checked, not skipped
+            assert!(
+                stdout.trim_end().ends_with(", 1 field(s) narrowed"),
+                "{stdout}"
+            );
         };
         client(&["--address", &addr]);
         let _ = child.kill();
