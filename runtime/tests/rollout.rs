@@ -1089,6 +1089,23 @@ fn bounded_and_free() -> (Policy, Policy, Sampler) {
     (p, free, sampler)
 }
 
+/// Every answered `plan` and `action` value of a Push-T answer, in order.
+fn answered(a: &serde_json::Value) -> Vec<Vec<f64>> {
+    ["plan", "action"]
+        .iter()
+        .flat_map(|t| {
+            a["tokens"][t]
+                .as_array()
+                .unwrap_or_else(|| panic!("{a}"))
+                .clone()
+        })
+        .map(|v| {
+            let v = v.as_array().unwrap_or_else(|| panic!("{a}"));
+            v.iter().map(|x| x.as_f64().unwrap()).collect()
+        })
+        .collect()
+}
+
 /// A server of `p` with `sampler`'s statistics, its own draws seeded 0.
 fn server<'a>(p: &'a Policy, sampler: &'a Sampler) -> Server<'a> {
     Server::new(p, &sampler.stats, Device::flex(), 0).unwrap()
@@ -1137,19 +1154,7 @@ fn answers_lie_inside_the_fields_limits() {
         "action": [[25, 490], [10, 505]],
     });
     let ask = |server: &mut Server, extra: serde_json::Value| ask_with(server, &near, extra);
-    let values = |a: &serde_json::Value| -> Vec<f64> {
-        ["plan", "action"]
-            .iter()
-            .flat_map(|t| {
-                a["tokens"][t]
-                    .as_array()
-                    .unwrap_or_else(|| panic!("{a}"))
-                    .clone()
-            })
-            .flat_map(|v| v.as_array().unwrap().clone())
-            .map(|x| x.as_f64().unwrap())
-            .collect()
-    };
+    let values = |a: &serde_json::Value| -> Vec<f64> { answered(a).concat() };
     let (mut outside_free, mut drawn) = (0, 0);
     for seed in 0..12 {
         for greedy in [false, true] {
@@ -1242,16 +1247,7 @@ fn a_request_narrows_the_limits_of_its_own_decision() {
     let ask = |server: &mut Server, extra: serde_json::Value| ask_with(server, &centre, extra);
     // every answered (x, y), plan and actions
     let points = |a: &serde_json::Value| -> Vec<(f64, f64)> {
-        ["plan", "action"]
-            .iter()
-            .flat_map(|t| {
-                a["tokens"][t]
-                    .as_array()
-                    .unwrap_or_else(|| panic!("{a}"))
-                    .clone()
-            })
-            .map(|v| (v[0].as_f64().unwrap(), v[1].as_f64().unwrap()))
-            .collect()
+        answered(a).iter().map(|v| (v[0], v[1])).collect()
     };
     let inside = |(x, y): (f64, f64), bx: [(f64, f64); 2]| {
         let within = |v: f64, (lo, hi): (f64, f64)| v >= lo - 1e-3 && v <= hi + 1e-3;
