@@ -4,7 +4,8 @@
 //! `upsample.rs`, through [`Policy::loss_gradients`]). `attention.rs` is
 //! the attention both share; `split.rs` splits a small generation pass
 //! over two threads; `gemm.rs` is the checked wrapper over the kernels;
-//! `peak.rs` finds a greedy heatmap pixel without the whole heatmap.
+//! `peak.rs` finds a greedy heatmap pixel without the whole heatmap;
+//! `winograd.rs` runs generation's wide 3 x 3 convolutions.
 //!
 //! Generation at batch 1 runs thousands of small tensor operations (30 blocks
 //! of about 40 ops per pass for Push-T); through burn each costs an
@@ -33,6 +34,7 @@ mod gemm;
 mod peak;
 mod split;
 mod upsample;
+mod winograd;
 
 pub(crate) use backprop::loss_gradients;
 pub(crate) use corr::{token_times_map, token_times_map_backward};
@@ -616,6 +618,10 @@ fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
 /// through an im2col product.
 const DIRECT_COUT: usize = 4;
 
+/// Input and output channels from which a generation's 3 x 3 convolution
+/// runs by Winograd's algorithm ([`Conv::winograd`]).
+const WINOGRAD_CHANNELS: usize = 8;
+
 /// `Σ a_i b_i`, in eight interleaved partial sums (so it vectorises).
 pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
@@ -670,6 +676,10 @@ struct Conv {
     /// `[cout, (dy, dx, cin)]`, for a direct convolution (an im2col and a
     /// matrix-vector product would copy the input `k²` times to read it once).
     wt: Option<Vec<f32>>,
+    /// A wide 3 x 3 convolution's filters transformed for Winograd's
+    /// F(2 x 2, 3 x 3) (`engine/winograd.rs`), which generation's heatmap
+    /// heads run instead of the im2col product ([`Conv::winograd`]).
+    wino: Option<winograd::Winograd>,
     b: Option<Vec<f32>>,
     k: usize,
     cin: usize,
@@ -732,6 +742,7 @@ impl Conv {
         Ok(Conv {
             w,
             wt,
+            wino: None,
             b: c.bias.as_ref().map(param).transpose()?,
             k,
             cin,
@@ -753,12 +764,28 @@ impl Conv {
         Ok(Conv {
             w,
             wt: None,
+            wino: None,
             b: b_all,
             k: a.k,
             cin: a.cin,
             cout,
             depthwise: false,
         })
+    }
+
+    /// The same convolution, run by Winograd's F(2 x 2, 3 x 3) when it is a
+    /// dense 3 x 3 one wide enough for the 2.25 times fewer multiply-adds
+    /// to pay for the transforms (both sides at least [`WINOGRAD_CHANNELS`]
+    /// channels); unchanged otherwise.
+    fn winograd(mut self) -> Self {
+        if self.k == 3
+            && !self.depthwise
+            && self.cin >= WINOGRAD_CHANNELS
+            && self.cout >= WINOGRAD_CHANNELS
+        {
+            self.wino = winograd::Winograd::new(&self.w, self.cin, self.cout);
+        }
+        self
     }
 
     /// `[N, h, w, cin] -> [N, h, w, cout]` (depthwise: the maps in
@@ -786,6 +813,10 @@ impl Conv {
                         }
                     });
                 });
+            return Ok(y);
+        }
+        if let Some(wino) = &self.wino {
+            wino.forward_add(x, &mut y, (n, h, w))?;
             return Ok(y);
         }
         let taps = k * k * cin;
@@ -1319,7 +1350,7 @@ impl Heatmap {
         let corr = p.corr_proj.as_ref().map(Corr::new).transpose()?;
         let out = [
             Conv::new(&net_out.c0)?,
-            Conv::new(&net_out.c2)?,
+            Conv::new(&net_out.c2)?.winograd(),
             Conv::new(&net_out.c4)?,
         ];
         let mask = (
@@ -1334,7 +1365,7 @@ impl Heatmap {
         };
         let first = match folded {
             Some(f) => FirstConvs::Folded(f),
-            None => FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?),
+            None => FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?.winograd()),
         };
         Ok(Some(Heatmap {
             first,
@@ -2020,6 +2051,7 @@ mod tests {
             let conv = Conv {
                 w: (0..cin * 9 * rr).map(|_| rand() * 20.0).collect(),
                 wt: None,
+                wino: None,
                 b: Some((0..9 * rr).map(|_| rand() * 10.0).collect()),
                 k: 1,
                 cin,

@@ -305,6 +305,7 @@ mod tests {
         let conv = Conv {
             w: (0..cin * 9 * rr).map(|_| rng.normal() * s).collect(),
             wt: None,
+            wino: None,
             b: Some((0..9 * rr).map(|_| rng.normal() * scale).collect()),
             k: 1,
             cin,
