@@ -19,15 +19,24 @@ use burn::prelude::*;
 use common::*;
 use std::path::Path;
 
+/// A policy of `ir` with weights drawn from burn's device generator seeded
+/// with `seed`, under the lock that keeps another test's draws from landing
+/// between the seed and these (the weights are then the same on every run,
+/// so a failure reproduces).
+fn seeded(ir: &arpc_compiler::ir::Ir, opts: &InitOptions, seed: u64) -> Policy {
+    let _rng = device_rng();
+    let device = Device::flex();
+    device.seed(seed);
+    Policy::new(ir, opts, &device).unwrap()
+}
+
 fn setup() -> (Policy, Sampler) {
     let ir = shrink(&shipped_spec("pusht_state"), 16);
     let data = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
     let rb = ReplayBuffer::open(&data).unwrap();
     let sampler = Sampler::new(&ir, 0, &rb).unwrap();
-    let device = Device::flex();
-    device.seed(3);
-    let p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
+    let p = seeded(&ir, &InitOptions::default(), 3);
     (p, sampler)
 }
 
@@ -240,7 +249,7 @@ fn image_policies_run_closed_loop_on_rendered_frames() {
     let rb = ReplayBuffer::open(&rendered_replay_buffer(&dir, 1, 12)).unwrap();
     let sampler = Sampler::new(&ir, 0, &rb).unwrap();
     let device = Device::flex();
-    let p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
+    let p = seeded(&ir, &InitOptions::default(), 11);
     let opts = EvalOptions {
         episodes: 1,
         max_steps: 16,
@@ -363,7 +372,7 @@ fn the_server_answers_as_the_evaluation_decides() {
     let device = Device::flex();
     // every block live (the reference's init zeroes the AdaLN gates, and
     // identity blocks would decide the same whatever they are given)
-    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let p = seeded(&p.ir, &InitOptions::PROBE, 12);
     let opts = EvalOptions {
         episodes: 1,
         seed: 100_000,
@@ -712,7 +721,7 @@ fn a_token_of_two_segments_is_given_and_scored_across_them() {
         .join("../../shared/data/pusht/pusht_cchi_v7_replay.zarr");
     let sampler = Sampler::new(&ir, 0, &ReplayBuffer::open(&data).unwrap()).unwrap();
     let device = Device::flex();
-    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
+    let p = seeded(&ir, &InitOptions::PROBE, 13);
     let mut server = Server::new(&p, &sampler.stats, device, 0).unwrap();
     assert_eq!(server.hello()["tokens"]["action"]["positions"], 12);
     let fields = serde_json::json!({
@@ -804,8 +813,8 @@ fn a_delayed_policy_runs_the_committed_actions_first() {
     let _ = std::fs::remove_dir_all(&dir);
     let (whole, sampler) = setup();
     let device = Device::flex();
-    let chunked = Policy::new(&chunked, &InitOptions::PROBE, &device).unwrap();
-    let whole = Policy::new(&whole.ir, &InitOptions::PROBE, &device).unwrap();
+    let chunked = seeded(&chunked, &InitOptions::PROBE, 14);
+    let whole = seeded(&whole.ir, &InitOptions::PROBE, 15);
     let run = |p: &Policy, delay: usize, conditioned: bool| {
         let opts = EvalOptions {
             episodes: 1,
@@ -881,7 +890,7 @@ fn executing(ir: &arpc_compiler::ir::Ir, range: std::ops::Range<usize>) -> arpc_
 fn temporal_ensembling_weighs_every_chunks_prediction_oldest_first() {
     let (p, sampler) = setup();
     let device = Device::flex();
-    let shipped = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let shipped = seeded(&p.ir, &InitOptions::PROBE, 16);
     // the same weights, other positions executed
     let policy = |ir: arpc_compiler::ir::Ir| Policy {
         ir,
@@ -987,7 +996,7 @@ fn recorded_states_are_drawn_as_the_store_recorded_them() {
 fn best_of_answers_the_draw_the_policy_finds_most_likely() {
     let (p, sampler) = setup();
     let device = Device::flex();
-    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let p = seeded(&p.ir, &InitOptions::PROBE, 17);
     let mut server = Server::new(&p, &sampler.stats, device, 0).unwrap();
     let fields = serde_json::json!({
         "state": [[222, 97, 222, 200, 0.5], [224, 99, 222, 200, 0.5]],
@@ -1047,7 +1056,7 @@ fn best_of_answers_the_draw_the_policy_finds_most_likely() {
 fn an_evaluation_runs_the_most_likely_of_its_draws() {
     let (p, sampler) = setup();
     let device = Device::flex();
-    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let p = seeded(&p.ir, &InitOptions::PROBE, 18);
     let run = |best_of: usize, sample_seed: Option<u64>| {
         let opts = EvalOptions {
             episodes: 1,
@@ -1079,9 +1088,7 @@ fn an_evaluation_runs_the_most_likely_of_its_draws() {
 /// sampler whose statistics they serve with.
 fn bounded_and_free() -> (Policy, Policy, Sampler) {
     let (p, sampler) = setup();
-    let device = Device::flex();
-    device.seed(5);
-    let p = Policy::new(&p.ir, &InitOptions::PROBE, &device).unwrap();
+    let p = seeded(&p.ir, &InitOptions::PROBE, 5);
     let mut free = p.clone();
     for f in &mut free.ir.dataset.as_mut().unwrap().fields {
         f.limits = None;

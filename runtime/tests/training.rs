@@ -86,6 +86,7 @@ fn batch(p: &Policy, device: &Device) -> Tensor<3> {
 fn global_clipping_scales_every_gradient_by_one_factor() {
     let _rng = device_rng();
     let device = Device::flex().autodiff();
+    device.seed(2);
     let ir = spec("constant", "");
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = p.plan(0).unwrap();
@@ -187,6 +188,7 @@ fn ema_follows_the_weights_with_the_diffusion_policy_decay() {
     let _rng = device_rng();
     use arpc_runtime::train::Ema;
     let device = Device::flex();
+    device.seed(4);
     let ir = spec("constant", "");
     let p = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
     let mut ema = Ema::new(&p.model, 0.75, 0.9999);
