@@ -54,6 +54,16 @@ fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {
     })
 }
 
+/// [`conv_w`], run by Winograd's algorithm where it is a wide 3 x 3
+/// convolution ([`Conv::winograd`]).
+fn winograd_w(c: &Conv2d) -> Result<upsample::ConvW> {
+    let w = conv_w(c)?;
+    Ok(upsample::ConvW {
+        conv: w.conv.winograd(),
+        b: w.b,
+    })
+}
+
 /// The upsampler and cross-entropy of a heatmap head, forward and backward
 /// (see `engine/upsample.rs`): from the first convolutions' outputs `a`,
 /// `m0` (`[N h w, hidden]` channels-last, `shape` = `(N, h, w)`), soft
@@ -73,7 +83,7 @@ pub(crate) fn heatmap_term(
 /// A head's upsampler weights after its first convolutions.
 fn upsampler_w(up: &ConvUpsample) -> Result<upsample::UpsamplerW> {
     Ok(upsample::UpsamplerW {
-        c2: conv_w(&up.net_out.c2)?,
+        c2: winograd_w(&up.net_out.c2)?,
         c4: conv_w(&up.net_out.c4)?,
         mask: conv_w(&up.net_mask.c2)?,
         r: up.up,

@@ -226,7 +226,80 @@ impl ConvW {
     }
 }
 
+/// A convolution's input as its products read it: im2col columns, or, for
+/// a convolution that runs by Winograd's algorithm, the transformed 4 x 4
+/// windows (`engine/winograd.rs`, 4 values per input value against the
+/// columns' 9).
+pub(super) enum Spatial {
+    Cols(Vec<f32>),
+    Tiles(Vec<f32>),
+}
+
 impl ConvW {
+    /// The input `x` `[N, h, w, cin]` prepared for [`ConvW::forward_spatial`]
+    /// and [`ConvW::backward_spatial`].
+    pub(super) fn spatial(&self, x: &[f32], dims: (usize, usize, usize)) -> Result<Spatial> {
+        let (_, h, w) = dims;
+        Ok(match &self.conv.wino {
+            Some(wino) => Spatial::Tiles(wino.input_tiles(x, dims)?),
+            None => Spatial::Cols(im2col(x, h, w, self.cin(), self.k())),
+        })
+    }
+
+    /// The convolution with its bias, `[N, h, w, cout]`.
+    pub(super) fn forward_spatial(
+        &self,
+        x: &Spatial,
+        dims: (usize, usize, usize),
+    ) -> Result<Vec<f32>> {
+        let (n, h, w) = dims;
+        let px = n * h * w;
+        match (x, &self.conv.wino) {
+            (Spatial::Cols(cols), _) => self.forward(cols, px, 1.0, true),
+            (Spatial::Tiles(v), Some(wino)) => {
+                let mut y = vec![0.0; px * self.cout()];
+                for r in y.chunks_exact_mut(self.cout().max(1)) {
+                    r.copy_from_slice(&self.b);
+                }
+                let m = wino.products(v, n * h.div_ceil(2) * w.div_ceil(2), false)?;
+                wino.add_outputs(&m, &mut y, dims)?;
+                Ok(y)
+            }
+            (Spatial::Tiles(_), None) => Err(shape_error("upsampler convolution")),
+        }
+    }
+
+    /// The weights' gradients and the input's from the output's `dy`
+    /// `[N, h, w, cout]` (the input `x` dropped once the weights' are done).
+    pub(super) fn backward_spatial(
+        &self,
+        x: Spatial,
+        dy: &[f32],
+        dims: (usize, usize, usize),
+    ) -> Result<(ConvG, Vec<f32>)> {
+        let (n, h, w) = dims;
+        let px = n * h * w;
+        match (x, &self.conv.wino) {
+            (Spatial::Cols(cols), _) => {
+                let g = self.weight_grads(&cols, dy, px, 1.0, None)?;
+                drop(cols);
+                Ok((g, self.input_grad(dy, h, w)?))
+            }
+            (Spatial::Tiles(v), Some(wino)) => {
+                let dm = wino.output_grads(dy, dims)?;
+                let m = wino.weight_grads(&v, &dm, n * h.div_ceil(2) * w.div_ceil(2))?;
+                drop(v);
+                // (a sum over every pixel of every row: in f64)
+                let b = column_sums(dy, self.cout())
+                    .into_iter()
+                    .map(|v| v as f32)
+                    .collect();
+                Ok((ConvG { m, b }, wino.input_grads(&dm, dims)?))
+            }
+            (Spatial::Tiles(_), None) => Err(shape_error("upsampler convolution")),
+        }
+    }
+
     /// The backward of a convolution to one channel (which the engine runs
     /// directly over the taps, without an im2col) from `dy` `[N, h, w]`: the
     /// weight gradients and `dx`.
@@ -303,8 +376,9 @@ pub(crate) struct TermGrads {
 
 /// A heatmap head's two first convolutions (`net_out.c0`, `net_mask.c0`:
 /// both `k x k` from the correlation's channels to the hidden width) as one
-/// convolution to twice the hidden width, so both branches share one im2col
-/// and one product, forward and backward.
+/// convolution to twice the hidden width, so both branches share one
+/// prepared input (im2col columns or Winograd windows, [`Spatial`]) and one
+/// set of products, forward and backward.
 pub(crate) struct FirstW {
     both: ConvW,
     hidden: usize,
@@ -316,7 +390,7 @@ impl FirstW {
         if mask.k() != out.k() || mask.cin() != out.cin() || mask.cout() != hid {
             return Err(shape_error("heatmap head (first convolutions)"));
         }
-        let conv = super::Conv::joined(&out.conv, &mask.conv)?;
+        let conv = super::Conv::joined(&out.conv, &mask.conv)?.winograd();
         let b = [out.b.as_slice(), &mask.b].concat();
         Ok(FirstW {
             both: ConvW { conv, b },
@@ -371,8 +445,9 @@ pub(crate) fn heatmap_term_from_corr(
     if corr.len() != px * c {
         return Err(shape_error("heatmap head (correlation)"));
     }
-    let cols = im2col(corr, h, w, c, first.both.k());
-    let y = first.both.forward(&cols, px, 1.0, true)?; // [px, 2 hid]
+    let dims = (n, h, w);
+    let x = first.both.spatial(corr, dims)?;
+    let y = first.both.forward_spatial(&x, dims)?; // [px, 2 hid]
     let (a, m0) = split_channels(&y, 2 * hid, hid);
     drop(y);
     let mut term = heatmap_term(up, &a, &m0, n, h, w, labels, row_weights)?;
@@ -380,9 +455,7 @@ pub(crate) fn heatmap_term_from_corr(
     let (da, dm0) = (std::mem::take(&mut term.da), std::mem::take(&mut term.dm0));
     let dy = join_channels(&da, hid, &dm0, hid);
     drop((da, dm0));
-    let g = first.both.weight_grads(&cols, &dy, px, 1.0, None)?;
-    drop(cols);
-    let dcorr = first.both.input_grad(&dy, h, w)?;
+    let (g, dcorr) = first.both.backward_spatial(x, &dy, dims)?;
     let (out_c0, mask_c0) = first.split(&g);
     Ok(CorrTermGrads {
         term,
@@ -501,9 +574,9 @@ pub(crate) fn heatmap_term(
         return Err(shape_error("heatmap head"));
     }
     // forward: the logit branch
-    let a1 = relu(a);
-    let cols1 = im2col(&a1, h, w, hid, up.c2.k());
-    let a2 = up.c2.forward(&cols1, px, 1.0, true)?;
+    let dims = (n, h, w);
+    let a1 = up.c2.spatial(&relu(a), dims)?;
+    let a2 = up.c2.forward_spatial(&a1, dims)?;
     let a3 = relu(&a2);
     let low = up.c4.conv.forward(&a3, n, h, w)?; // [N, h, w]
     // the convex weights' logits, [N h w, 9 r²] in PyTorch's k r² + ij order
@@ -627,9 +700,7 @@ pub(crate) fn heatmap_term(
     // back through the logit branch
     let (g4, mut da2) = up.c4.backward_one(&a3, &dlow, h, w)?;
     relu_backward(&mut da2, &a2);
-    let g2 = up.c2.weight_grads(&cols1, &da2, px, 1.0, None)?;
-    drop(cols1);
-    let mut da = up.c2.input_grad(&da2, h, w)?;
+    let (g2, mut da) = up.c2.backward_spatial(a1, &da2, dims)?;
     relu_backward(&mut da, a);
     let burn_layout = |c: &ConvW, g: ConvG| ConvG {
         m: conv_weights(&g.m, c.cout(), c.cin(), c.k()),

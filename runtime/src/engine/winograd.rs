@@ -17,8 +17,17 @@
 //! against 2.2; ALOHA's 256 -> 256 hidden one of one guide point 2.5 ms
 //! against 4.1, its joined 128 -> 512 first ones 2.8 against 4.2 (not the
 //! full 2.25 times: each of the 16 products reads its own `[cin, cout]`
-//! matrix, 4 MB in all for ALOHA, from L3). Training keeps the im2col
-//! products, whose backward passes reuse the columns.
+//! matrix, 4 MB in all for ALOHA, from L3).
+//!
+//! Training runs the same convolutions so, backward too, each step through
+//! the adjoint of the forward's linear maps: the products' gradients are
+//! the output gradients transformed by `A` (`A dy A^T`), the filters'
+//! gradient `G^T (v^T dm) G` from the kept windows `v`, the input's the
+//! products' gradients through the transposed filters and `B`, added into
+//! the overlapping windows. Three products of 2.25 times fewer
+//! multiply-adds each, and windows of 4 values per input value instead of
+//! the im2col columns' 9 (340 MB of columns for Push-T's hidden
+//! convolution at batch 128).
 
 use super::gemm::{self, Mat, PARALLEL_OPS};
 use super::shape_error;
@@ -81,135 +90,390 @@ impl Winograd {
         &self,
         x: &[f32],
         y: &mut [f32],
-        (n, h, w): (usize, usize, usize),
+        dims: (usize, usize, usize),
     ) -> Result<()> {
-        let (cin, cout) = (self.cin, self.cout);
-        if x.len() != n * h * w * cin || y.len() != n * h * w * cout {
+        let v = self.input_tiles(x, dims)?;
+        let m = self.products(&v, tiles(dims), false)?;
+        self.add_outputs(&m, y, dims)
+    }
+
+    /// The transformed 4 x 4 input windows `B^T d B` of `x` `[N, h, w, cin]`,
+    /// `[16, tiles, cin]` (tiles row-major per image, the images in order;
+    /// one window from `(2 ty - 1, 2 tx - 1)` per 2 x 2 block of outputs,
+    /// zero off the map).
+    pub(super) fn input_tiles(&self, x: &[f32], dims: (usize, usize, usize)) -> Result<Vec<f32>> {
+        let (n, h, w) = dims;
+        let cin = self.cin;
+        if x.len() != n * h * w * cin {
             return Err(shape_error("convolution"));
         }
         let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
-        let tiles = n * th * tw;
-        if tiles == 0 || cin == 0 || cout == 0 {
-            return Ok(());
-        }
-        // the transformed input, `[16, tiles, cin]`
+        let mut v = vec![0.0f32; 16 * tiles(dims) * cin];
         let zeros = vec![0.0f32; cin];
-        let mut v = vec![0.0f32; 16 * tiles * cin];
-        let mut rows = vec![0.0f32; 16 * cin];
-        for t in 0..tiles {
-            let (ni, ty, tx) = (t / (th * tw), (t / tw) % th, t % tw);
-            // the 4 x 4 window from (2 ty - 1, 2 tx - 1), zero off the map
-            let d = |r: usize, c: usize| -> &[f32] {
-                let (sy, sx) = ((2 * ty + r).wrapping_sub(1), (2 * tx + c).wrapping_sub(1));
-                if sy < h && sx < w {
-                    &x[((ni * h + sy) * w + sx) * cin..][..cin]
-                } else {
-                    &zeros
+        each_image(by_image(&mut v, n, th * tw * cin), cin, |ni, mut planes| {
+            let xn = &x[ni * h * w * cin..(ni + 1) * h * w * cin];
+            let mut rows = vec![0.0f32; 16 * cin];
+            for lt in 0..th * tw {
+                let (ty, tx) = (lt / tw, lt % tw);
+                let d = |r: usize, c: usize| -> &[f32] {
+                    let (sy, sx) = ((2 * ty + r).wrapping_sub(1), (2 * tx + c).wrapping_sub(1));
+                    if sy < h && sx < w {
+                        &xn[(sy * w + sx) * cin..][..cin]
+                    } else {
+                        &zeros
+                    }
+                };
+                // B^T d: each column's four rows, `rows[a][c]`
+                for c in 0..4 {
+                    let [o0, o1, o2, o3] = quad(&mut rows, cin, |a| a * 4 + c);
+                    transform4([d(0, c), d(1, c), d(2, c), d(3, c)], [o0, o1, o2, o3]);
                 }
-            };
-            // B^T d: each column's four rows
-            for c in 0..4 {
-                let (d0, d1, d2, d3) = (d(0, c), d(1, c), d(2, c), d(3, c));
-                let mut out = rows.chunks_exact_mut(cin).skip(c).step_by(4);
-                let (Some(o0), Some(o1), Some(o2), Some(o3)) =
-                    (out.next(), out.next(), out.next(), out.next())
-                else {
-                    return Err(shape_error("convolution"));
-                };
-                transform4(d0, d1, d2, d3, [o0, o1, o2, o3]);
+                // then times B: each row's four columns, into the planes
+                for a in 0..4 {
+                    let r = quarters(&rows[a * 4 * cin..(a + 1) * 4 * cin], cin);
+                    let [p0, p1, p2, p3] = &mut planes[a * 4..a * 4 + 4] else {
+                        return Err(shape_error("convolution"));
+                    };
+                    let at = lt * cin..(lt + 1) * cin;
+                    transform4(
+                        r,
+                        [
+                            &mut p0[at.clone()],
+                            &mut p1[at.clone()],
+                            &mut p2[at.clone()],
+                            &mut p3[at],
+                        ],
+                    );
+                }
             }
-            // then times B: each row's four columns, into the tile's slots
-            for a in 0..4 {
-                let r = &rows[a * 4 * cin..(a + 1) * 4 * cin];
-                let (r0, r1, r2, r3) = (
-                    &r[..cin],
-                    &r[cin..2 * cin],
-                    &r[2 * cin..3 * cin],
-                    &r[3 * cin..],
-                );
-                let mut outs = v
-                    .chunks_exact_mut(tiles * cin)
-                    .skip(a * 4)
-                    .take(4)
-                    .map(|plane| &mut plane[t * cin..(t + 1) * cin]);
-                let (Some(o0), Some(o1), Some(o2), Some(o3)) =
-                    (outs.next(), outs.next(), outs.next(), outs.next())
-                else {
-                    return Err(shape_error("convolution"));
-                };
-                transform4(r0, r1, r2, r3, [o0, o1, o2, o3]);
-            }
-        }
-        // the 16 products, `[16, tiles, cout]`, over the threads when
-        // they are worth it (a generation step's one token on ALOHA's map)
-        let mut m = vec![0.0f32; 16 * tiles * cout];
-        let product = |(xi, part): (usize, &mut [f32])| {
-            gemm::kernel(
-                part,
-                cout,
-                Mat::rows(&v[xi * tiles * cin..(xi + 1) * tiles * cin], tiles, cin),
-                Mat::rows(&self.u[xi * cin * cout..(xi + 1) * cin * cout], cin, cout),
-                false,
-            )
-        };
-        let ok = if 16 * tiles * cin * cout >= 2 * PARALLEL_OPS {
-            m.par_chunks_mut(tiles * cout).enumerate().all(product)
+            Ok(())
+        })?;
+        Ok(v)
+    }
+
+    /// The 16 products `[tiles, cin] x [cin, cout]` of transformed windows
+    /// `v` (`[16, tiles, cin]`) with the transformed filters, `[16, tiles,
+    /// cout]`; with `transposed`, of transformed output gradients `[16,
+    /// tiles, cout]` with the filters transposed, `[16, tiles, cin]` (the
+    /// input gradient's). A product big enough for the kernels to split
+    /// runs split, one after the other; smaller ones run side by side when
+    /// together they are worth the threads (a generation step's one token
+    /// on ALOHA's map).
+    pub(super) fn products(&self, v: &[f32], tiles: usize, transposed: bool) -> Result<Vec<f32>> {
+        let (cin, cout) = if transposed {
+            (self.cout, self.cin)
         } else {
-            m.chunks_mut(tiles * cout).enumerate().all(product)
+            (self.cin, self.cout)
         };
-        if !ok {
+        if v.len() != 16 * tiles * cin {
             return Err(shape_error("convolution"));
         }
-        // the outputs: A^T m A per tile, the pixels on the map only
-        let mut half = vec![0.0f32; 8 * cout];
-        for t in 0..tiles {
-            let (ni, ty, tx) = (t / (th * tw), (t / tw) % th, t % tw);
-            let mt = |a: usize, b: usize| &m[((a * 4 + b) * tiles + t) * cout..][..cout];
-            // A^T m: each column's two rows
-            for c in 0..4 {
-                let (top, bottom) = half.split_at_mut(4 * cout);
-                let o0 = &mut top[c * cout..(c + 1) * cout];
-                let o1 = &mut bottom[c * cout..(c + 1) * cout];
-                output2(mt(0, c), mt(1, c), mt(2, c), mt(3, c), o0, o1);
+        let mut m = vec![0.0f32; 16 * tiles * cout];
+        if m.is_empty() || cin == 0 {
+            return Ok(m);
+        }
+        let filters = |xi: usize| {
+            let u = &self.u[xi * cin * cout..(xi + 1) * cin * cout];
+            if transposed {
+                // U[xi] is [cout, cin] here (the forward's [cin, cout])
+                Mat {
+                    data: u,
+                    rows: cin,
+                    cols: cout,
+                    rs: 1,
+                    cs: cin,
+                }
+            } else {
+                Mat::rows(u, cin, cout)
             }
-            // then times A, added into the pixels on the map
-            for i in 0..2 {
-                let oy = 2 * ty + i;
-                if oy >= h {
-                    continue;
+        };
+        let lhs = |xi: usize| Mat::rows(&v[xi * tiles * cin..(xi + 1) * tiles * cin], tiles, cin);
+        let ops = tiles * cin * cout;
+        let ok = if ops < PARALLEL_OPS && 16 * ops >= 2 * PARALLEL_OPS {
+            m.par_chunks_mut(tiles * cout)
+                .enumerate()
+                .all(|(xi, part)| gemm::kernel(part, cout, lhs(xi), filters(xi), false))
+        } else {
+            m.chunks_mut(tiles * cout)
+                .enumerate()
+                .all(|(xi, part)| gemm::matmul(part, cout, lhs(xi), filters(xi), false))
+        };
+        if ok {
+            Ok(m)
+        } else {
+            Err(shape_error("convolution"))
+        }
+    }
+
+    /// `y += A^T m A` for every tile of the products `m` (`[16, tiles,
+    /// cout]`), into the outputs on the map of `y` `[N, h, w, cout]`.
+    pub(super) fn add_outputs(
+        &self,
+        m: &[f32],
+        y: &mut [f32],
+        dims: (usize, usize, usize),
+    ) -> Result<()> {
+        let (n, h, w) = dims;
+        let (cout, t_all) = (self.cout, tiles(dims));
+        if m.len() != 16 * t_all * cout || y.len() != n * h * w * cout {
+            return Err(shape_error("convolution"));
+        }
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let images: Vec<&mut [f32]> = y.chunks_mut((h * w * cout).max(1)).collect();
+        each_image(images, cout, |ni, yn| {
+            let mut half = vec![0.0f32; 8 * cout];
+            for lt in 0..th * tw {
+                let (ty, tx) = (lt / tw, lt % tw);
+                let t = ni * th * tw + lt;
+                let mt = |a: usize, b: usize| &m[((a * 4 + b) * t_all + t) * cout..][..cout];
+                // A^T m: each column's two rows, `half[i][c]`
+                for c in 0..4 {
+                    let (top, bottom) = half.split_at_mut(4 * cout);
+                    output2(
+                        [mt(0, c), mt(1, c), mt(2, c), mt(3, c)],
+                        [
+                            &mut top[c * cout..(c + 1) * cout],
+                            &mut bottom[c * cout..(c + 1) * cout],
+                        ],
+                    );
                 }
-                let r = &half[i * 4 * cout..(i + 1) * 4 * cout];
-                let (r0, r1, r2, r3) = (
-                    &r[..cout],
-                    &r[cout..2 * cout],
-                    &r[2 * cout..3 * cout],
-                    &r[3 * cout..],
-                );
-                let at = ((ni * h + oy) * w + 2 * tx) * cout;
-                let (y0, y1) = if 2 * tx + 1 < w {
-                    let (y0, y1) = y[at..at + 2 * cout].split_at_mut(cout);
-                    (y0, Some(y1))
-                } else {
-                    (&mut y[at..at + cout], None)
+                // then times A, added into the pixels on the map
+                for i in 0..2 {
+                    let oy = 2 * ty + i;
+                    if oy >= h {
+                        continue;
+                    }
+                    let [r0, r1, r2, r3] = quarters(&half[i * 4 * cout..(i + 1) * 4 * cout], cout);
+                    let at = (oy * w + 2 * tx) * cout;
+                    for (j, yv) in yn[at..at + cout].iter_mut().enumerate() {
+                        *yv += r0[j] + r1[j] + r2[j];
+                    }
+                    if 2 * tx + 1 < w {
+                        for (j, yv) in yn[at + cout..at + 2 * cout].iter_mut().enumerate() {
+                            *yv += r1[j] - r2[j] - r3[j];
+                        }
+                    }
+                }
+            }
+            Ok(())
+        })
+    }
+
+    /// The output gradients `dy` (`[N, h, w, cout]`) transformed as the
+    /// products' gradients, `A dy A^T` per tile (the adjoint of
+    /// [`Winograd::add_outputs`]; zero off the map), `[16, tiles, cout]`.
+    pub(super) fn output_grads(&self, dy: &[f32], dims: (usize, usize, usize)) -> Result<Vec<f32>> {
+        let (n, h, w) = dims;
+        let cout = self.cout;
+        if dy.len() != n * h * w * cout {
+            return Err(shape_error("convolution (gradient)"));
+        }
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let mut dm = vec![0.0f32; 16 * tiles(dims) * cout];
+        let zeros = vec![0.0f32; cout];
+        each_image(
+            by_image(&mut dm, n, th * tw * cout),
+            cout,
+            |ni, mut planes| {
+                let dyn_ = &dy[ni * h * w * cout..(ni + 1) * h * w * cout];
+                let mut cols = vec![0.0f32; 8 * cout];
+                for lt in 0..th * tw {
+                    let (ty, tx) = (lt / tw, lt % tw);
+                    let g = |i: usize, j: usize| -> &[f32] {
+                        let (oy, ox) = (2 * ty + i, 2 * tx + j);
+                        if oy < h && ox < w {
+                            &dyn_[(oy * w + ox) * cout..][..cout]
+                        } else {
+                            &zeros
+                        }
+                    };
+                    // dy A^T: each output row's four columns, `cols[i][b]`
+                    for i in 0..2 {
+                        let [o0, o1, o2, o3] =
+                            quad(&mut cols[i * 4 * cout..(i + 1) * 4 * cout], cout, |b| b);
+                        expand2([g(i, 0), g(i, 1)], [o0, o1, o2, o3]);
+                    }
+                    // then A times it: each column's four rows, into the planes
+                    let (top, bottom) = cols.split_at(4 * cout);
+                    for b in 0..4 {
+                        let (u0, u1) = (
+                            &top[b * cout..(b + 1) * cout],
+                            &bottom[b * cout..(b + 1) * cout],
+                        );
+                        let at = lt * cout..(lt + 1) * cout;
+                        let mut rows = planes
+                            .iter_mut()
+                            .skip(b)
+                            .step_by(4)
+                            .map(|p| &mut p[at.clone()]);
+                        let (Some(o0), Some(o1), Some(o2), Some(o3)) =
+                            (rows.next(), rows.next(), rows.next(), rows.next())
+                        else {
+                            return Err(shape_error("convolution (gradient)"));
+                        };
+                        expand2([u0, u1], [o0, o1, o2, o3]);
+                    }
+                }
+                Ok(())
+            },
+        )?;
+        Ok(dm)
+    }
+
+    /// The filters' gradient from the transformed windows `v` (`[16,
+    /// tiles, cin]`) and the products' gradients `dm` (`[16, tiles,
+    /// cout]`): `dU = v^T dm` per point, then `G^T dU G`, in the im2col
+    /// order of [`Winograd::new`]'s weights, `[(dy 3 + dx) cin + ci, cout]`.
+    pub(super) fn weight_grads(&self, v: &[f32], dm: &[f32], tiles: usize) -> Result<Vec<f32>> {
+        let (cin, cout) = (self.cin, self.cout);
+        if v.len() != 16 * tiles * cin || dm.len() != 16 * tiles * cout {
+            return Err(shape_error("convolution (weight gradient)"));
+        }
+        let mut du = vec![0.0f32; 16 * cin * cout];
+        let ok = du
+            .chunks_mut((cin * cout).max(1))
+            .enumerate()
+            .all(|(xi, part)| {
+                let vt = Mat {
+                    data: &v[xi * tiles * cin..(xi + 1) * tiles * cin],
+                    rows: cin,
+                    cols: tiles,
+                    rs: 1,
+                    cs: cin,
                 };
-                for (j, yv) in y0.iter_mut().enumerate() {
-                    *yv += r0[j] + r1[j] + r2[j];
-                }
-                if let Some(y1) = y1 {
-                    for (j, yv) in y1.iter_mut().enumerate() {
-                        *yv += r1[j] - r2[j] - r3[j];
+                let g = Mat::rows(&dm[xi * tiles * cout..(xi + 1) * tiles * cout], tiles, cout);
+                gemm::matmul(part, cout, vt, g, false)
+            });
+        if !ok {
+            return Err(shape_error("convolution (weight gradient)"));
+        }
+        let mut dw = vec![0.0f32; 9 * cin * cout];
+        for dy in 0..3 {
+            for dx in 0..3 {
+                for a in 0..4 {
+                    for b in 0..4 {
+                        let f = G[a][dy] * G[b][dx];
+                        if f == 0.0 {
+                            continue;
+                        }
+                        let src = &du[(a * 4 + b) * cin * cout..(a * 4 + b + 1) * cin * cout];
+                        let dst =
+                            &mut dw[(dy * 3 + dx) * cin * cout..(dy * 3 + dx + 1) * cin * cout];
+                        for (d, s) in dst.iter_mut().zip(src) {
+                            *d += f * s;
+                        }
                     }
                 }
             }
         }
-        Ok(())
+        Ok(dw)
     }
+
+    /// The input's gradient `[N, h, w, cin]` from the products' gradients
+    /// `dm` (`[16, tiles, cout]`): `dv = dm U^T` per point, then each tile's
+    /// `B dv B^T` added into its window's pixels on the map (the adjoint of
+    /// [`Winograd::input_tiles`]).
+    pub(super) fn input_grads(&self, dm: &[f32], dims: (usize, usize, usize)) -> Result<Vec<f32>> {
+        let (n, h, w) = dims;
+        let (cin, t_all) = (self.cin, tiles(dims));
+        let dv = self.products(dm, t_all, true)?;
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        let mut dx = vec![0.0f32; n * h * w * cin];
+        let images: Vec<&mut [f32]> = dx.chunks_mut((h * w * cin).max(1)).collect();
+        each_image(images, cin, |ni, xn| {
+            let mut rows = vec![0.0f32; 16 * cin];
+            let mut win = vec![0.0f32; 16 * cin];
+            for lt in 0..th * tw {
+                let (ty, tx) = (lt / tw, lt % tw);
+                let t = ni * th * tw + lt;
+                let pt = |a: usize, b: usize| &dv[((a * 4 + b) * t_all + t) * cin..][..cin];
+                // dv B^T: each row's four columns, `rows[a][c]`
+                for a in 0..4 {
+                    let [o0, o1, o2, o3] = quad(&mut rows, cin, |c| a * 4 + c);
+                    transpose4([pt(a, 0), pt(a, 1), pt(a, 2), pt(a, 3)], [o0, o1, o2, o3]);
+                }
+                // then B times it: each column's four rows, `win[r][c]`
+                for c in 0..4 {
+                    let u = [0, 1, 2, 3].map(|a| &rows[(a * 4 + c) * cin..(a * 4 + c + 1) * cin]);
+                    let [o0, o1, o2, o3] = quad(&mut win, cin, |r| r * 4 + c);
+                    transpose4(u, [o0, o1, o2, o3]);
+                }
+                // added into the window's pixels on the map
+                for r in 0..4 {
+                    for c in 0..4 {
+                        let (sy, sx) = ((2 * ty + r).wrapping_sub(1), (2 * tx + c).wrapping_sub(1));
+                        if sy < h && sx < w {
+                            let dst = &mut xn[(sy * w + sx) * cin..][..cin];
+                            for (d, s) in dst.iter_mut().zip(&win[(r * 4 + c) * cin..]) {
+                                *d += s;
+                            }
+                        }
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        Ok(dx)
+    }
+}
+
+/// The 2 x 2 output tiles of `N` maps of `h x w`.
+fn tiles((n, h, w): (usize, usize, usize)) -> usize {
+    n * h.div_ceil(2) * w.div_ceil(2)
+}
+
+/// Each image's part of each of the 16 planes of a `[16, N T, ch]` buffer
+/// (`per_image` = `T ch` values per plane), so the images' tiles can be
+/// written side by side.
+fn by_image(buf: &mut [f32], n: usize, per_image: usize) -> Vec<Vec<&mut [f32]>> {
+    let mut out: Vec<Vec<&mut [f32]>> = (0..n).map(|_| Vec::with_capacity(16)).collect();
+    for plane in buf.chunks_exact_mut((n * per_image).max(1)) {
+        for (img, part) in out.iter_mut().zip(plane.chunks_exact_mut(per_image.max(1))) {
+            img.push(part);
+        }
+    }
+    out
+}
+
+/// `f(image, its part)` for every image, over the threads when there are
+/// several and their channels make each worth a task.
+fn each_image<T: Send>(
+    parts: Vec<T>,
+    channels: usize,
+    f: impl Fn(usize, T) -> Result<()> + Sync + Send,
+) -> Result<()> {
+    if parts.len() > 1 && channels >= 8 {
+        parts
+            .into_par_iter()
+            .enumerate()
+            .try_for_each(|(i, p)| f(i, p))
+    } else {
+        parts.into_iter().enumerate().try_for_each(|(i, p)| f(i, p))
+    }
+}
+
+/// Four disjoint `ch`-wide rows of `buf`, rows `at(0)..at(3)` (distinct,
+/// increasing).
+fn quad(buf: &mut [f32], ch: usize, at: impl Fn(usize) -> usize) -> [&mut [f32]; 4] {
+    let mut rest = buf;
+    let mut taken = 0;
+    [0, 1, 2, 3].map(|k| {
+        let (_, tail) = std::mem::take(&mut rest).split_at_mut((at(k) - taken) * ch);
+        let (row, tail) = tail.split_at_mut(ch);
+        rest = tail;
+        taken = at(k) + 1;
+        row
+    })
+}
+
+/// The four `ch`-wide quarters of a `4 ch` row.
+fn quarters(r: &[f32], ch: usize) -> [&[f32]; 4] {
+    [0, 1, 2, 3].map(|k| &r[k * ch..(k + 1) * ch])
 }
 
 /// `B^T` applied to four channel vectors: `o = (d0 - d2, d1 + d2, d2 - d1,
 /// d1 - d3)`, one row or column stage of the input transform.
-fn transform4(d0: &[f32], d1: &[f32], d2: &[f32], d3: &[f32], o: [&mut [f32]; 4]) {
-    let [o0, o1, o2, o3] = o;
+fn transform4([d0, d1, d2, d3]: [&[f32]; 4], [o0, o1, o2, o3]: [&mut [f32]; 4]) {
     let n = d0.len();
     let (d1, d2, d3) = (&d1[..n], &d2[..n], &d3[..n]);
     let (o0, o1, o2, o3) = (&mut o0[..n], &mut o1[..n], &mut o2[..n], &mut o3[..n]);
@@ -221,14 +485,47 @@ fn transform4(d0: &[f32], d1: &[f32], d2: &[f32], d3: &[f32], o: [&mut [f32]; 4]
     }
 }
 
+/// `B` applied to four channel vectors (the transpose of [`transform4`]):
+/// `o = (u0, u1 - u2 + u3, u1 + u2 - u0, -u3)`.
+fn transpose4([u0, u1, u2, u3]: [&[f32]; 4], [o0, o1, o2, o3]: [&mut [f32]; 4]) {
+    let n = u0.len();
+    let (u1, u2, u3) = (&u1[..n], &u2[..n], &u3[..n]);
+    let (o0, o1, o2, o3) = (&mut o0[..n], &mut o1[..n], &mut o2[..n], &mut o3[..n]);
+    for j in 0..n {
+        o0[j] = u0[j];
+        o1[j] = u1[j] - u2[j] + u3[j];
+        o2[j] = u1[j] + u2[j] - u0[j];
+        o3[j] = -u3[j];
+    }
+}
+
 /// `A^T` applied to four channel vectors: `o0 = m0 + m1 + m2`, `o1 = m1 -
 /// m2 - m3`, one row stage of the output transform.
-fn output2(m0: &[f32], m1: &[f32], m2: &[f32], m3: &[f32], o0: &mut [f32], o1: &mut [f32]) {
+fn output2([m0, m1, m2, m3]: [&[f32]; 4], [o0, o1]: [&mut [f32]; 2]) {
     let n = m0.len();
     let (m1, m2, m3, o0, o1) = (&m1[..n], &m2[..n], &m3[..n], &mut o0[..n], &mut o1[..n]);
     for j in 0..n {
         o0[j] = m0[j] + m1[j] + m2[j];
         o1[j] = m1[j] - m2[j] - m3[j];
+    }
+}
+
+/// `A` applied to two channel vectors (the transpose of [`output2`]):
+/// `o = (u0, u0 + u1, u0 - u1, -u1)`.
+fn expand2([u0, u1]: [&[f32]; 2], [o0, o1, o2, o3]: [&mut [f32]; 4]) {
+    let n = u0.len();
+    let (u1, o0, o1, o2, o3) = (
+        &u1[..n],
+        &mut o0[..n],
+        &mut o1[..n],
+        &mut o2[..n],
+        &mut o3[..n],
+    );
+    for j in 0..n {
+        o0[j] = u0[j];
+        o1[j] = u0[j] + u1[j];
+        o2[j] = u0[j] - u1[j];
+        o3[j] = -u1[j];
     }
 }
 
@@ -293,6 +590,62 @@ mod tests {
                     "{n}x{h}x{w}, {cin} -> {cout}: {got} against {}",
                     want + 0.5
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn its_gradients_equal_the_direct_convolutions() {
+        for &(n, h, w, cin, cout) in &[(2, 6, 6, 5, 7), (1, 5, 3, 3, 4), (3, 1, 2, 2, 9)] {
+            let x: Vec<f32> = (0..n * h * w * cin)
+                .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
+                .collect();
+            let wt: Vec<f32> = (0..9 * cin * cout)
+                .map(|i| ((i * 104_729) % 97) as f32 / 48.0 - 1.0)
+                .collect();
+            let dy: Vec<f32> = (0..n * h * w * cout)
+                .map(|i| ((i * 3571) % 89) as f32 / 44.0 - 1.0)
+                .collect();
+            // the direct sums, in f64
+            let mut dw = vec![0.0f64; 9 * cin * cout];
+            let mut dx = vec![0.0f64; n * h * w * cin];
+            for ni in 0..n {
+                for oy in 0..h {
+                    for ox in 0..w {
+                        for tap in 0..9 {
+                            let (sy, sx) = (
+                                (oy + tap / 3).wrapping_sub(1),
+                                (ox + tap % 3).wrapping_sub(1),
+                            );
+                            if sy >= h || sx >= w {
+                                continue;
+                            }
+                            for ci in 0..cin {
+                                let xi = ((ni * h + sy) * w + sx) * cin + ci;
+                                for co in 0..cout {
+                                    let g = f64::from(dy[((ni * h + oy) * w + ox) * cout + co]);
+                                    dw[(tap * cin + ci) * cout + co] += f64::from(x[xi]) * g;
+                                    dx[xi] += f64::from(wt[(tap * cin + ci) * cout + co]) * g;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            let wino = Winograd::new(&wt, cin, cout).unwrap();
+            let dims = (n, h, w);
+            let v = wino.input_tiles(&x, dims).unwrap();
+            let dm = wino.output_grads(&dy, dims).unwrap();
+            let got_w = wino.weight_grads(&v, &dm, tiles(dims)).unwrap();
+            let got_x = wino.input_grads(&dm, dims).unwrap();
+            for (label, got, want) in [("weights", &got_w, &dw), ("input", &got_x, &dx)] {
+                assert_eq!(got.len(), want.len());
+                for (g, e) in got.iter().zip(want) {
+                    assert!(
+                        (f64::from(*g) - e).abs() < 1e-4 * (1.0 + e.abs()),
+                        "{n}x{h}x{w}, {cin} -> {cout}, {label}: {g} against {e}"
+                    );
+                }
             }
         }
     }
