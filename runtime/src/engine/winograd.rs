@@ -102,53 +102,21 @@ impl Winograd {
     /// one window from `(2 ty - 1, 2 tx - 1)` per 2 x 2 block of outputs,
     /// zero off the map).
     pub(super) fn input_tiles(&self, x: &[f32], dims: (usize, usize, usize)) -> Result<Vec<f32>> {
-        let (n, h, w) = dims;
         let cin = self.cin;
-        if x.len() != n * h * w * cin {
-            return Err(shape_error("convolution"));
-        }
-        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
-        let mut v = vec![0.0f32; 16 * tiles(dims) * cin];
-        let zeros = vec![0.0f32; cin];
-        each_image(by_image(&mut v, n, th * tw * cin), cin, |ni, mut planes| {
-            let xn = &x[ni * h * w * cin..(ni + 1) * h * w * cin];
-            let mut rows = vec![0.0f32; 16 * cin];
-            for lt in 0..th * tw {
-                let (ty, tx) = (lt / tw, lt % tw);
-                let d = |r: usize, c: usize| -> &[f32] {
-                    let (sy, sx) = ((2 * ty + r).wrapping_sub(1), (2 * tx + c).wrapping_sub(1));
-                    if sy < h && sx < w {
-                        &xn[(sy * w + sx) * cin..][..cin]
-                    } else {
-                        &zeros
-                    }
-                };
-                // B^T d: each column's four rows, `rows[a][c]`
-                for c in 0..4 {
-                    let [o0, o1, o2, o3] = quad(&mut rows, cin, |a| a * 4 + c);
-                    transform4([d(0, c), d(1, c), d(2, c), d(3, c)], [o0, o1, o2, o3]);
-                }
-                // then times B: each row's four columns, into the planes
-                for a in 0..4 {
-                    let r = quarters(&rows[a * 4 * cin..(a + 1) * 4 * cin], cin);
-                    let [p0, p1, p2, p3] = &mut planes[a * 4..a * 4 + 4] else {
-                        return Err(shape_error("convolution"));
-                    };
-                    let at = lt * cin..(lt + 1) * cin;
-                    transform4(
-                        r,
-                        [
-                            &mut p0[at.clone()],
-                            &mut p1[at.clone()],
-                            &mut p2[at.clone()],
-                            &mut p3[at],
-                        ],
-                    );
-                }
+        into_planes(x, dims, cin, |d, lt, planes, rows| {
+            let d = |r, c| d.px(r, c);
+            // B^T d: each column's four rows, `rows[a][c]`
+            for c in 0..4 {
+                let [o0, o1, o2, o3] = quad(rows, cin, |a| a * 4 + c);
+                transform4([d(0, c), d(1, c), d(2, c), d(3, c)], [o0, o1, o2, o3]);
+            }
+            // then times B: each row's four columns, into points a * 4 + b
+            for a in 0..4 {
+                let r = quarters(&rows[a * 4 * cin..(a + 1) * 4 * cin], cin);
+                transform4(r, points(planes, lt, cin, |b| a * 4 + b)?);
             }
             Ok(())
-        })?;
-        Ok(v)
+        })
     }
 
     /// The 16 products `[tiles, cin] x [cin, cout]` of transformed windows
@@ -263,61 +231,27 @@ impl Winograd {
     /// products' gradients, `A dy A^T` per tile (the adjoint of
     /// [`Winograd::add_outputs`]; zero off the map), `[16, tiles, cout]`.
     pub(super) fn output_grads(&self, dy: &[f32], dims: (usize, usize, usize)) -> Result<Vec<f32>> {
-        let (n, h, w) = dims;
         let cout = self.cout;
-        if dy.len() != n * h * w * cout {
-            return Err(shape_error("convolution (gradient)"));
-        }
-        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
-        let mut dm = vec![0.0f32; 16 * tiles(dims) * cout];
-        let zeros = vec![0.0f32; cout];
-        each_image(
-            by_image(&mut dm, n, th * tw * cout),
-            cout,
-            |ni, mut planes| {
-                let dyn_ = &dy[ni * h * w * cout..(ni + 1) * h * w * cout];
-                let mut cols = vec![0.0f32; 8 * cout];
-                for lt in 0..th * tw {
-                    let (ty, tx) = (lt / tw, lt % tw);
-                    let g = |i: usize, j: usize| -> &[f32] {
-                        let (oy, ox) = (2 * ty + i, 2 * tx + j);
-                        if oy < h && ox < w {
-                            &dyn_[(oy * w + ox) * cout..][..cout]
-                        } else {
-                            &zeros
-                        }
-                    };
-                    // dy A^T: each output row's four columns, `cols[i][b]`
-                    for i in 0..2 {
-                        let [o0, o1, o2, o3] =
-                            quad(&mut cols[i * 4 * cout..(i + 1) * 4 * cout], cout, |b| b);
-                        expand2([g(i, 0), g(i, 1)], [o0, o1, o2, o3]);
-                    }
-                    // then A times it: each column's four rows, into the planes
-                    let (top, bottom) = cols.split_at(4 * cout);
-                    for b in 0..4 {
-                        let (u0, u1) = (
-                            &top[b * cout..(b + 1) * cout],
-                            &bottom[b * cout..(b + 1) * cout],
-                        );
-                        let at = lt * cout..(lt + 1) * cout;
-                        let mut rows = planes
-                            .iter_mut()
-                            .skip(b)
-                            .step_by(4)
-                            .map(|p| &mut p[at.clone()]);
-                        let (Some(o0), Some(o1), Some(o2), Some(o3)) =
-                            (rows.next(), rows.next(), rows.next(), rows.next())
-                        else {
-                            return Err(shape_error("convolution (gradient)"));
-                        };
-                        expand2([u0, u1], [o0, o1, o2, o3]);
-                    }
-                }
-                Ok(())
-            },
-        )?;
-        Ok(dm)
+        // (the 2 x 2 outputs of a tile start one pixel after its window)
+        into_planes(dy, dims, cout, |g, lt, planes, cols| {
+            let g = |r, c| g.px(r, c);
+            // dy A^T: each output row's four columns, `cols[i][b]`
+            for i in 0..2 {
+                let [o0, o1, o2, o3] =
+                    quad(&mut cols[i * 4 * cout..(i + 1) * 4 * cout], cout, |b| b);
+                expand2([g(i + 1, 1), g(i + 1, 2)], [o0, o1, o2, o3]);
+            }
+            // then A times it: each column's four rows, into points a * 4 + b
+            let (top, bottom) = cols.split_at(4 * cout);
+            for b in 0..4 {
+                let u = [
+                    &top[b * cout..(b + 1) * cout],
+                    &bottom[b * cout..(b + 1) * cout],
+                ];
+                expand2(u, points(planes, lt, cout, |a| a * 4 + b)?);
+            }
+            Ok(())
+        })
     }
 
     /// The filters' gradient from the transformed windows `v` (`[16,
@@ -433,6 +367,86 @@ fn by_image(buf: &mut [f32], n: usize, per_image: usize) -> Vec<Vec<&mut [f32]>>
         }
     }
     out
+}
+
+/// A fresh `[16, tiles, ch]` buffer with each tile's 16 points written by
+/// `f(window, tile, planes, scratch)`: the tile's 4 x 4 [`Window`] of `src`
+/// (`[N, h, w, ch]`; it starts at `(2 ty - 1, 2 tx - 1)`);
+/// `planes` the tile's image's part of each plane (the tile `lt` of it);
+/// `scratch` `16 ch` values of the image's own. The images side by side.
+fn into_planes(
+    src: &[f32],
+    dims: (usize, usize, usize),
+    ch: usize,
+    f: impl Fn(&Window<'_>, usize, &mut [&mut [f32]], &mut [f32]) -> Result<()> + Sync,
+) -> Result<Vec<f32>> {
+    let (n, h, w) = dims;
+    if src.len() != n * h * w * ch {
+        return Err(shape_error("convolution"));
+    }
+    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    let mut out = vec![0.0f32; 16 * tiles(dims) * ch];
+    let zeros = vec![0.0f32; ch];
+    each_image(by_image(&mut out, n, th * tw * ch), ch, |ni, mut planes| {
+        let img = &src[ni * h * w * ch..(ni + 1) * h * w * ch];
+        let mut scratch = vec![0.0f32; 16 * ch];
+        for lt in 0..th * tw {
+            let window = Window {
+                img,
+                zeros: &zeros,
+                dims: (h, w, ch),
+                at: (2 * (lt / tw), 2 * (lt % tw)),
+            };
+            f(&window, lt, &mut planes, &mut scratch)?;
+        }
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// One tile's 4 x 4 window of an image `[h, w, ch]`: the pixels from
+/// `(y0 - 1, x0 - 1)` (`at` = `(y0, x0)`), zeros off the map.
+struct Window<'a> {
+    img: &'a [f32],
+    zeros: &'a [f32],
+    dims: (usize, usize, usize),
+    at: (usize, usize),
+}
+
+impl<'a> Window<'a> {
+    /// The window's pixel at row `r`, column `c` (0 to 3).
+    fn px(&self, r: usize, c: usize) -> &'a [f32] {
+        let (h, w, ch) = self.dims;
+        let (sy, sx) = (
+            (self.at.0 + r).wrapping_sub(1),
+            (self.at.1 + c).wrapping_sub(1),
+        );
+        if sy < h && sx < w {
+            &self.img[(sy * w + sx) * ch..][..ch]
+        } else {
+            self.zeros
+        }
+    }
+}
+
+/// Tile `lt`'s `ch` values in the four planes `at(0)..at(3)` (distinct,
+/// increasing) of an image's planes.
+fn points<'a>(
+    planes: &'a mut [&mut [f32]],
+    lt: usize,
+    ch: usize,
+    at: impl Fn(usize) -> usize,
+) -> Result<[&'a mut [f32]; 4]> {
+    let span = lt * ch..(lt + 1) * ch;
+    let mut picked = planes
+        .iter_mut()
+        .enumerate()
+        .filter(|(i, _)| (0..4).any(|k| at(k) == *i))
+        .map(|(_, p)| p.get_mut(span.clone()));
+    match (picked.next(), picked.next(), picked.next(), picked.next()) {
+        (Some(Some(a)), Some(Some(b)), Some(Some(c)), Some(Some(d))) => Ok([a, b, c, d]),
+        _ => Err(shape_error("convolution")),
+    }
 }
 
 /// `f(image, its part)` for every image, over the threads when there are
