@@ -5,7 +5,9 @@
 //!   passes, on the pusht, pusht_flat and aloha_paper layouts (and the
 //!   released aloha layout);
 //! - generation at batch 1 with versus without the KV cache, every spec, and
-//!   the CPU engine (`arpc_runtime::engine`) against burn.
+//!   the CPU engine (`arpc_runtime::engine`) against burn;
+//! - the heatmap heads' 3 x 3 convolutions by Winograd's algorithm against
+//!   the im2col product, at the shipped specs' shapes.
 //!
 //! It first names the machine and measures its large matrix products' rate,
 //! and ends with the issue's figures (the reference's times, the targets)
@@ -13,7 +15,7 @@
 //! compares across machines. Ratios are measured in one run.
 //!
 //! `cargo bench -p arpc-runtime --bench runtime`; `ARPC_BENCH_QUICK=1` runs
-//! one iteration of each, `ARPC_BENCH_ONLY=train|gen|machine` one part,
+//! one iteration of each, `ARPC_BENCH_ONLY=train|gen|conv|machine` one part,
 //! `ARPC_BENCH_SPECS=pusht,aloha` those specs.
 #![allow(
     clippy::print_stdout,
@@ -199,6 +201,60 @@ fn machine() -> f64 {
     square_rate.max(convex_rate)
 }
 
+/// The heatmap heads' wide 3 x 3 convolutions by Winograd's F(2 x 2,
+/// 3 x 3) against the im2col product they ran as before, at the shipped
+/// specs' shapes (the median of 5 after a warm-up, both in this run).
+fn convolutions() {
+    println!(
+        "\n## heatmap heads' 3 x 3 convolutions, Winograd F(2 x 2, 3 x 3) against one im2col product (median of 5)"
+    );
+    println!("| convolution | maps | im2col | Winograd | Winograd vs im2col |");
+    println!("|---|---|---|---|---|");
+    // (label, maps [n, h, w], channels in and out)
+    type Case = (&'static str, (usize, usize, usize), (usize, usize));
+    let cases: [Case; 4] = [
+        (
+            "Push-T hidden, a generation step's 4 plan tokens",
+            (4, 12, 12),
+            (128, 128),
+        ),
+        (
+            "Push-T hidden, a training step's 512 plan tokens",
+            (512, 12, 12),
+            (128, 128),
+        ),
+        ("ALOHA hidden, one guide point", (1, 15, 20), (256, 256)),
+        (
+            "ALOHA first (both branches), one guide point",
+            (1, 15, 20),
+            (128, 512),
+        ),
+    ];
+    for (label, (n, h, w), (cin, cout)) in cases {
+        let x: Vec<f32> = (0..n * h * w * cin)
+            .map(|i| (i % 13) as f32 / 13.0)
+            .collect();
+        let wt: Vec<f32> = (0..9 * cin * cout)
+            .map(|i| (i % 7) as f32 / 7.0 - 0.5)
+            .collect();
+        let run = |winograd: bool| {
+            time(5, || {
+                std::hint::black_box(
+                    arpc_runtime::engine::convolution3(&x, &wt, (n, h, w), (cin, cout), winograd)
+                        .unwrap(),
+                );
+            })
+        };
+        let (direct, wino) = (run(false), run(true));
+        println!(
+            "| {label}: {cin} -> {cout} | {n} x {h} x {w} | {:.2} ms | {:.2} ms | {:.2}x |",
+            direct * 1e3,
+            wino * 1e3,
+            direct / wino
+        );
+    }
+}
+
 /// What a figure of the issue times.
 #[derive(Clone, Copy, PartialEq)]
 enum Figure {
@@ -320,10 +376,16 @@ fn main() {
             .unwrap_or(1),
         std::env::var("GLIBC_TUNABLES").unwrap_or_else(|_| "unset".into())
     );
-    // ARPC_BENCH_ONLY=train|gen|machine runs one part
+    // ARPC_BENCH_ONLY=train|gen|conv|machine runs one part
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
     let machine_rate = machine();
     if only == "machine" {
+        return;
+    }
+    if only.is_empty() || only == "conv" {
+        convolutions();
+    }
+    if only == "conv" {
         return;
     }
     // the engine's figures, as they are measured, for [`AGAINST`]

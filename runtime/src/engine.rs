@@ -217,6 +217,58 @@ pub fn product(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Result<Vec
     fresh("matrix product", Mat::rows(a, m, k), Mat::rows(b, k, n))
 }
 
+/// A 3 x 3 convolution (stride 1, zero padding 1, no bias) of
+/// channels-last maps `x` `[n, h, w, cin]` with weights `weights`
+/// `[cout, cin, 3, 3]` (burn's layout), as the heatmap heads run it: by
+/// Winograd's F(2 x 2, 3 x 3) with `winograd` (both channel counts at least
+/// 8), as one im2col product without. What the benchmark measures the two
+/// against each other with. An error when a length disagrees with the
+/// shapes, or Winograd's is asked of too few channels.
+pub fn convolution3(
+    x: &[f32],
+    weights: &[f32],
+    (n, h, w): (usize, usize, usize),
+    (cin, cout): (usize, usize),
+    winograd: bool,
+) -> Result<Vec<f32>> {
+    if weights.len() != 9 * cin * cout || x.len() != n * h * w * cin {
+        return Err(RuntimeError::Input(format!(
+            "a 3 x 3 convolution of [{n}, {h}, {w}, {cin}] maps to {cout} channels needs {} input and {} weight values, not {} and {}",
+            n * h * w * cin,
+            9 * cin * cout,
+            x.len(),
+            weights.len()
+        )));
+    }
+    let mut im = vec![0.0; weights.len()];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for tap in 0..9 {
+                im[(tap * cin + ci) * cout + co] = weights[(co * cin + ci) * 9 + tap];
+            }
+        }
+    }
+    let mut conv = Conv {
+        w: im,
+        wt: None,
+        wino: None,
+        b: None,
+        k: 3,
+        cin,
+        cout,
+        depthwise: false,
+    };
+    if winograd {
+        conv = conv.winograd();
+        if conv.wino.is_none() {
+            return Err(RuntimeError::Input(format!(
+                "Winograd's convolutions need {WINOGRAD_CHANNELS} channels or more, not {cin} -> {cout}"
+            )));
+        }
+    }
+    conv.forward(x, n, h, w)
+}
+
 /// `dst = lhs rhs` (`+=` with `accumulate`), or an error naming `what`.
 fn mm(
     what: &str,
@@ -2149,5 +2201,54 @@ mod tests {
         assert_eq!(elu(1e30), 1e30);
         assert!((elu(-1e30) + 1.0).abs() < 1e-6);
         assert!(elu(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn the_benchmarks_convolutions_agree_and_refuse_bad_shapes() {
+        let (n, h, w, cin, cout) = (2, 5, 6, 8, 9);
+        let x: Vec<f32> = (0..n * h * w * cin)
+            .map(|i| (i % 11) as f32 / 11.0 - 0.5)
+            .collect();
+        let wt: Vec<f32> = (0..9 * cin * cout)
+            .map(|i| (i % 7) as f32 / 7.0 - 0.5)
+            .collect();
+        let direct = convolution3(&x, &wt, (n, h, w), (cin, cout), false).unwrap();
+        let wino = convolution3(&x, &wt, (n, h, w), (cin, cout), true).unwrap();
+        assert_eq!(direct.len(), n * h * w * cout);
+        for (a, b) in direct.iter().zip(&wino) {
+            assert!((a - b).abs() < 1e-5 * (1.0 + a.abs()), "{a} against {b}");
+        }
+        // one output by hand: pixel (0, 0) of image 0, channel 0 (taps
+        // off the map are zero padding)
+        let mut want = 0.0f32;
+        for tap in 0..9 {
+            let (sy, sx) = ((tap / 3) as isize - 1, (tap % 3) as isize - 1);
+            if sy < 0 || sx < 0 {
+                continue;
+            }
+            for ci in 0..cin {
+                want += x[(sy as usize * w + sx as usize) * cin + ci] * wt[ci * 9 + tap];
+            }
+        }
+        assert!(
+            (direct[0] - want).abs() < 1e-5,
+            "{} against {want}",
+            direct[0]
+        );
+        assert!(convolution3(&x[1..], &wt, (n, h, w), (cin, cout), false).is_err());
+        assert!(convolution3(&x, &wt[1..], (n, h, w), (cin, cout), true).is_err());
+        let narrow = convolution3(
+            &x[..n * h * w * 4],
+            &wt[..9 * 4 * cout],
+            (n, h, w),
+            (4, cout),
+            true,
+        );
+        assert!(
+            narrow
+                .unwrap_err()
+                .to_string()
+                .contains("8 channels or more")
+        );
     }
 }
