@@ -238,11 +238,9 @@ fn convolutions() {
             .map(|i| (i % 7) as f32 / 7.0 - 0.5)
             .collect();
         let run = |winograd: bool| {
+            let conv = arpc_runtime::engine::Convolution3::new(&wt, (cin, cout), winograd).unwrap();
             time(5, || {
-                std::hint::black_box(
-                    arpc_runtime::engine::convolution3(&x, &wt, (n, h, w), (cin, cout), winograd)
-                        .unwrap(),
-                );
+                std::hint::black_box(conv.forward(&x, (n, h, w)).unwrap());
             })
         };
         let (direct, wino) = (run(false), run(true));

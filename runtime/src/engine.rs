@@ -218,55 +218,59 @@ pub fn product(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Result<Vec
 }
 
 /// A 3 x 3 convolution (stride 1, zero padding 1, no bias) of
-/// channels-last maps `x` `[n, h, w, cin]` with weights `weights`
-/// `[cout, cin, 3, 3]` (burn's layout), as the heatmap heads run it: by
-/// Winograd's F(2 x 2, 3 x 3) with `winograd` (both channel counts at least
-/// 8), as one im2col product without. What the benchmark measures the two
-/// against each other with. An error when a length disagrees with the
-/// shapes, or Winograd's is asked of too few channels.
-pub fn convolution3(
-    x: &[f32],
-    weights: &[f32],
-    (n, h, w): (usize, usize, usize),
-    (cin, cout): (usize, usize),
-    winograd: bool,
-) -> Result<Vec<f32>> {
-    if weights.len() != 9 * cin * cout || x.len() != n * h * w * cin {
-        return Err(RuntimeError::Input(format!(
-            "a 3 x 3 convolution of [{n}, {h}, {w}, {cin}] maps to {cout} channels needs {} input and {} weight values, not {} and {}",
-            n * h * w * cin,
-            9 * cin * cout,
-            x.len(),
-            weights.len()
-        )));
-    }
-    let mut im = vec![0.0; weights.len()];
-    for co in 0..cout {
-        for ci in 0..cin {
-            for tap in 0..9 {
-                im[(tap * cin + ci) * cout + co] = weights[(co * cin + ci) * 9 + tap];
-            }
-        }
-    }
-    let mut conv = Conv {
-        w: im,
-        wt: None,
-        wino: None,
-        b: None,
-        k: 3,
-        cin,
-        cout,
-        depthwise: false,
-    };
-    if winograd {
-        conv = conv.winograd();
-        if conv.wino.is_none() {
+/// channels-last maps, as the heatmap heads run it: by Winograd's
+/// F(2 x 2, 3 x 3) or as one im2col product. What the benchmark measures
+/// the two against each other with, its weights prepared once as a
+/// generation's are.
+pub struct Convolution3(Conv);
+
+impl Convolution3 {
+    /// From weights `[cout, cin, 3, 3]` (burn's layout), by Winograd's
+    /// algorithm with `winograd` (both channel counts at least 8). An
+    /// error when the weights' length disagrees with the channels, or
+    /// Winograd's is asked of too few.
+    pub fn new(weights: &[f32], (cin, cout): (usize, usize), winograd: bool) -> Result<Self> {
+        if weights.len() != 9 * cin * cout {
             return Err(RuntimeError::Input(format!(
-                "Winograd's convolutions need {WINOGRAD_CHANNELS} channels or more, not {cin} -> {cout}"
+                "a 3 x 3 convolution from {cin} to {cout} channels needs {} weights, not {}",
+                9 * cin * cout,
+                weights.len()
             )));
         }
+        let mut im = vec![0.0; weights.len()];
+        for co in 0..cout {
+            for ci in 0..cin {
+                for tap in 0..9 {
+                    im[(tap * cin + ci) * cout + co] = weights[(co * cin + ci) * 9 + tap];
+                }
+            }
+        }
+        let mut conv = Conv {
+            w: im,
+            wt: None,
+            wino: None,
+            b: None,
+            k: 3,
+            cin,
+            cout,
+            depthwise: false,
+        };
+        if winograd {
+            conv = conv.winograd();
+            if conv.wino.is_none() {
+                return Err(RuntimeError::Input(format!(
+                    "Winograd's convolutions need {WINOGRAD_CHANNELS} channels or more, not {cin} -> {cout}"
+                )));
+            }
+        }
+        Ok(Convolution3(conv))
     }
-    conv.forward(x, n, h, w)
+
+    /// The convolution of `x` `[n, h, w, cin]`: `[n, h, w, cout]`. An error
+    /// when `x`'s length disagrees with the shape.
+    pub fn forward(&self, x: &[f32], (n, h, w): (usize, usize, usize)) -> Result<Vec<f32>> {
+        self.0.forward(x, n, h, w)
+    }
 }
 
 /// `dst = lhs rhs` (`+=` with `accumulate`), or an error naming `what`.
@@ -2212,8 +2216,9 @@ mod tests {
         let wt: Vec<f32> = (0..9 * cin * cout)
             .map(|i| (i % 7) as f32 / 7.0 - 0.5)
             .collect();
-        let direct = convolution3(&x, &wt, (n, h, w), (cin, cout), false).unwrap();
-        let wino = convolution3(&x, &wt, (n, h, w), (cin, cout), true).unwrap();
+        let conv = |winograd| Convolution3::new(&wt, (cin, cout), winograd).unwrap();
+        let direct = conv(false).forward(&x, (n, h, w)).unwrap();
+        let wino = conv(true).forward(&x, (n, h, w)).unwrap();
         assert_eq!(direct.len(), n * h * w * cout);
         for (a, b) in direct.iter().zip(&wino) {
             assert!((a - b).abs() < 1e-5 * (1.0 + a.abs()), "{a} against {b}");
@@ -2235,20 +2240,14 @@ mod tests {
             "{} against {want}",
             direct[0]
         );
-        assert!(convolution3(&x[1..], &wt, (n, h, w), (cin, cout), false).is_err());
-        assert!(convolution3(&x, &wt[1..], (n, h, w), (cin, cout), true).is_err());
-        let narrow = convolution3(
-            &x[..n * h * w * 4],
-            &wt[..9 * 4 * cout],
-            (n, h, w),
-            (4, cout),
-            true,
-        );
+        assert!(conv(false).forward(&x[1..], (n, h, w)).is_err());
+        assert!(conv(true).forward(&x[1..], (n, h, w)).is_err());
+        assert!(Convolution3::new(&wt[1..], (cin, cout), false).is_err());
+        let narrow = Convolution3::new(&wt[..9 * 4 * cout], (4, cout), true);
         assert!(
             narrow
-                .unwrap_err()
-                .to_string()
-                .contains("8 channels or more")
+                .err()
+                .is_some_and(|e| e.to_string().contains("8 channels or more"))
         );
     }
 }

@@ -187,12 +187,25 @@ impl Winograd {
             return Err(shape_error("convolution"));
         }
         let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
-        let images: Vec<&mut [f32]> = y.chunks_mut((h * w * cout).max(1)).collect();
-        each_image(images, cout, |ni, yn| {
+        // parts of whole rows of tiles, each the pixel rows they cover
+        let rows = n * th;
+        let rpp = rows_per_part(rows, m.len());
+        let first_row = |tr: usize| (tr / th) * h + 2 * (tr % th);
+        let mut parts = Vec::with_capacity(rows.div_ceil(rpp));
+        let mut rest = y;
+        for p in 0..rows.div_ceil(rpp) {
+            let end = first_row(((p + 1) * rpp).min(rows));
+            let (part, tail) =
+                std::mem::take(&mut rest).split_at_mut((end - first_row(p * rpp)) * w * cout);
+            parts.push(part);
+            rest = tail;
+        }
+        each_part(parts, |p, yp| {
+            let top_row = first_row(p * rpp);
             let mut half = vec![0.0f32; 8 * cout];
-            for lt in 0..th * tw {
-                let (ty, tx) = (lt / tw, lt % tw);
-                let t = ni * th * tw + lt;
+            let last = (((p + 1) * rpp).min(rows)) * tw;
+            for t in p * rpp * tw..last {
+                let (ni, ty, tx) = (t / (th * tw), (t / tw) % th, t % tw);
                 let mt = |a: usize, b: usize| &m[((a * 4 + b) * t_all + t) * cout..][..cout];
                 // A^T m: each column's two rows, `half[i][c]`
                 for c in 0..4 {
@@ -212,12 +225,12 @@ impl Winograd {
                         continue;
                     }
                     let [r0, r1, r2, r3] = quarters(&half[i * 4 * cout..(i + 1) * 4 * cout], cout);
-                    let at = (oy * w + 2 * tx) * cout;
-                    for (j, yv) in yn[at..at + cout].iter_mut().enumerate() {
+                    let at = ((ni * h + oy - top_row) * w + 2 * tx) * cout;
+                    for (j, yv) in yp[at..at + cout].iter_mut().enumerate() {
                         *yv += r0[j] + r1[j] + r2[j];
                     }
                     if 2 * tx + 1 < w {
-                        for (j, yv) in yn[at + cout..at + 2 * cout].iter_mut().enumerate() {
+                        for (j, yv) in yp[at + cout..at + 2 * cout].iter_mut().enumerate() {
                             *yv += r1[j] - r2[j] - r3[j];
                         }
                     }
@@ -314,7 +327,7 @@ impl Winograd {
         let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
         let mut dx = vec![0.0f32; n * h * w * cin];
         let images: Vec<&mut [f32]> = dx.chunks_mut((h * w * cin).max(1)).collect();
-        each_image(images, cin, |ni, xn| {
+        each_part(images, |ni, xn| {
             let mut rows = vec![0.0f32; 16 * cin];
             let mut win = vec![0.0f32; 16 * cin];
             for lt in 0..th * tw {
@@ -356,24 +369,41 @@ fn tiles((n, h, w): (usize, usize, usize)) -> usize {
     n * h.div_ceil(2) * w.div_ceil(2)
 }
 
-/// Each image's part of each of the 16 planes of a `[16, N T, ch]` buffer
-/// (`per_image` = `T ch` values per plane), so the images' tiles can be
-/// written side by side.
-fn by_image(buf: &mut [f32], n: usize, per_image: usize) -> Vec<Vec<&mut [f32]>> {
-    let mut out: Vec<Vec<&mut [f32]>> = (0..n).map(|_| Vec::with_capacity(16)).collect();
-    for plane in buf.chunks_exact_mut((n * per_image).max(1)) {
-        for (img, part) in out.iter_mut().zip(plane.chunks_exact_mut(per_image.max(1))) {
-            img.push(part);
+/// Each part's share of each of the 16 planes of a `[16, tiles, ch]`
+/// buffer (`per_part` values per plane, the last part's the rest), so the
+/// parts' tiles can be written side by side.
+fn by_part(buf: &mut [f32], per_part: usize) -> Vec<Vec<&mut [f32]>> {
+    let plane = buf.len() / 16;
+    let parts = plane.div_ceil(per_part.max(1));
+    let mut out: Vec<Vec<&mut [f32]>> = (0..parts).map(|_| Vec::with_capacity(16)).collect();
+    for p in buf.chunks_exact_mut(plane.max(1)) {
+        for (part, chunk) in out.iter_mut().zip(p.chunks_mut(per_part.max(1))) {
+            part.push(chunk);
         }
     }
     out
 }
 
+/// Rows of tiles (`tw` tiles each, all the maps' in order) per part of a
+/// transform: every row in one part when the work is small (`values`
+/// written in all), else about two parts per thread.
+fn rows_per_part(tile_rows: usize, values: usize) -> usize {
+    if values < PARALLEL_VALUES {
+        return tile_rows.max(1);
+    }
+    tile_rows.div_ceil(2 * rayon::current_num_threads()).max(1)
+}
+
+/// Values a transform writes from which it splits over the threads (a
+/// Push-T generation step's hidden convolution, 16 x 144 x 128, does).
+const PARALLEL_VALUES: usize = 1 << 16;
+
 /// A fresh `[16, tiles, ch]` buffer with each tile's 16 points written by
 /// `f(window, tile, planes, scratch)`: the tile's 4 x 4 [`Window`] of `src`
 /// (`[N, h, w, ch]`; it starts at `(2 ty - 1, 2 tx - 1)`);
-/// `planes` the tile's image's part of each plane (the tile `lt` of it);
-/// `scratch` `16 ch` values of the image's own. The images side by side.
+/// `planes` the tile's part of each plane (the tile `lt` of it); `scratch`
+/// `16 ch` values of the part's own. The parts (rows of tiles) side by
+/// side.
 fn into_planes(
     src: &[f32],
     dims: (usize, usize, usize),
@@ -387,15 +417,18 @@ fn into_planes(
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
     let mut out = vec![0.0f32; 16 * tiles(dims) * ch];
     let zeros = vec![0.0f32; ch];
-    each_image(by_image(&mut out, n, th * tw * ch), ch, |ni, mut planes| {
-        let img = &src[ni * h * w * ch..(ni + 1) * h * w * ch];
+    let rpp = rows_per_part(n * th, out.len());
+    each_part(by_part(&mut out, rpp * tw * ch), |part, mut planes| {
         let mut scratch = vec![0.0f32; 16 * ch];
-        for lt in 0..th * tw {
+        let count = planes.first().map_or(0, |p| p.len() / ch.max(1));
+        for lt in 0..count {
+            let t = part * rpp * tw + lt;
+            let ni = t / (th * tw);
             let window = Window {
-                img,
+                img: &src[ni * h * w * ch..(ni + 1) * h * w * ch],
                 zeros: &zeros,
                 dims: (h, w, ch),
-                at: (2 * (lt / tw), 2 * (lt % tw)),
+                at: (2 * ((t / tw) % th), 2 * (t % tw)),
             };
             f(&window, lt, &mut planes, &mut scratch)?;
         }
@@ -449,14 +482,13 @@ fn points<'a>(
     }
 }
 
-/// `f(image, its part)` for every image, over the threads when there are
-/// several and their channels make each worth a task.
-fn each_image<T: Send>(
+/// `f(index, part)` for every part, over the threads when there are
+/// several.
+fn each_part<T: Send>(
     parts: Vec<T>,
-    channels: usize,
     f: impl Fn(usize, T) -> Result<()> + Sync + Send,
 ) -> Result<()> {
-    if parts.len() > 1 && channels >= 8 {
+    if parts.len() > 1 {
         parts
             .into_par_iter()
             .enumerate()
@@ -584,6 +616,9 @@ mod tests {
     fn equals_the_direct_convolution_on_even_and_odd_maps() {
         for &(n, h, w, cin, cout) in &[
             (2, 12, 12, 5, 7),
+            // big enough to split over the threads by rows of tiles, one part
+            // across the two maps
+            (2, 17, 15, 32, 40),
             (1, 15, 20, 3, 4),
             (1, 1, 1, 2, 3),
             (3, 5, 2, 1, 1),
@@ -610,7 +645,12 @@ mod tests {
 
     #[test]
     fn its_gradients_equal_the_direct_convolutions() {
-        for &(n, h, w, cin, cout) in &[(2, 6, 6, 5, 7), (1, 5, 3, 3, 4), (3, 1, 2, 2, 9)] {
+        for &(n, h, w, cin, cout) in &[
+            (2, 6, 6, 5, 7),
+            (2, 17, 15, 32, 40),
+            (1, 5, 3, 3, 4),
+            (3, 1, 2, 2, 9),
+        ] {
             let x: Vec<f32> = (0..n * h * w * cin)
                 .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
                 .collect();
