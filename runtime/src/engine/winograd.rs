@@ -579,6 +579,14 @@ fn expand2([u0, u1]: [&[f32]; 2], [o0, o1, o2, o3]: [&mut [f32]; 4]) {
 mod tests {
     use super::*;
 
+    /// `len` values spread over -1..1 without a pattern the transforms
+    /// could hide an error in (`i · mul mod modulus`, scaled).
+    fn spread(len: usize, mul: usize, modulus: usize) -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i * mul) % modulus) as f32 / (modulus / 2) as f32 - 1.0)
+            .collect()
+    }
+
     /// The direct sum of a 3 x 3 convolution, in f64.
     fn direct(
         x: &[f32],
@@ -623,12 +631,10 @@ mod tests {
             (1, 1, 1, 2, 3),
             (3, 5, 2, 1, 1),
         ] {
-            let x: Vec<f32> = (0..n * h * w * cin)
-                .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
-                .collect();
-            let wt: Vec<f32> = (0..9 * cin * cout)
-                .map(|i| ((i * 104_729) % 97) as f32 / 48.0 - 1.0)
-                .collect();
+            let (x, wt) = (
+                spread(n * h * w * cin, 7919, 101),
+                spread(9 * cin * cout, 104_729, 97),
+            );
             let want = direct(&x, &wt, (n, h, w), cin, cout);
             let wino = Winograd::new(&wt, cin, cout).unwrap();
             let mut y = vec![0.5f32; n * h * w * cout];
@@ -651,15 +657,11 @@ mod tests {
             (1, 5, 3, 3, 4),
             (3, 1, 2, 2, 9),
         ] {
-            let x: Vec<f32> = (0..n * h * w * cin)
-                .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
-                .collect();
-            let wt: Vec<f32> = (0..9 * cin * cout)
-                .map(|i| ((i * 104_729) % 97) as f32 / 48.0 - 1.0)
-                .collect();
-            let dy: Vec<f32> = (0..n * h * w * cout)
-                .map(|i| ((i * 3571) % 89) as f32 / 44.0 - 1.0)
-                .collect();
+            let (x, wt) = (
+                spread(n * h * w * cin, 7919, 101),
+                spread(9 * cin * cout, 104_729, 97),
+            );
+            let dy = spread(n * h * w * cout, 3571, 89);
             // the direct sums, in f64
             let mut dw = vec![0.0f64; 9 * cin * cout];
             let mut dx = vec![0.0f64; n * h * w * cin];
