@@ -684,8 +684,11 @@ fn im2col(x: &[f32], h: usize, w: usize, c: usize, k: usize) -> Vec<f32> {
 /// through an im2col product.
 const DIRECT_COUT: usize = 4;
 
-/// Input and output channels from which a generation's 3 x 3 convolution
-/// runs by Winograd's algorithm ([`Conv::winograd`]).
+/// Input and output channels from which a heatmap head's 3 x 3
+/// convolution runs by Winograd's algorithm ([`Conv::winograd`]), in
+/// generation and in training. The exactness suite's shrunken policies
+/// have 8-channel heads, so at 8 it runs through Winograd: raising this
+/// would take it out of those tests.
 const WINOGRAD_CHANNELS: usize = 8;
 
 /// `Σ a_i b_i`, in eight interleaved partial sums (so it vectorises).
