@@ -22,12 +22,22 @@ use std::path::Path;
 /// A policy of `ir` with weights drawn from burn's device generator seeded
 /// with `seed`, under the lock that keeps another test's draws from landing
 /// between the seed and these (the weights are then the same on every run,
-/// so a failure reproduces).
+/// so a failure reproduces). burn draws a parameter's initial value when it
+/// is first read, not when the module is built, so every parameter is read
+/// here, under the lock.
 fn seeded(ir: &arpc_compiler::ir::Ir, opts: &InitOptions, seed: u64) -> Policy {
+    struct Touch;
+    impl burn::module::ModuleVisitor for Touch {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let _ = param.val();
+        }
+    }
     let _rng = device_rng();
     let device = Device::flex();
     device.seed(seed);
-    Policy::new(ir, opts, &device).unwrap()
+    let p = Policy::new(ir, opts, &device).unwrap();
+    burn::module::Module::visit(&p.model, &mut Touch);
+    p
 }
 
 fn setup() -> (Policy, Sampler) {
