@@ -57,11 +57,9 @@ fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {
 /// [`conv_w`], run by Winograd's algorithm where it is a wide 3 x 3
 /// convolution ([`Conv::winograd`]).
 fn winograd_w(c: &Conv2d) -> Result<upsample::ConvW> {
-    let w = conv_w(c)?;
-    Ok(upsample::ConvW {
-        conv: w.conv.winograd(),
-        b: w.b,
-    })
+    let mut w = conv_w(c)?;
+    w.conv = w.conv.winograd();
+    Ok(w)
 }
 
 /// The upsampler and cross-entropy of a heatmap head, forward and backward

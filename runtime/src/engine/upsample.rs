@@ -261,8 +261,7 @@ impl ConvW {
                 for r in y.chunks_exact_mut(self.cout().max(1)) {
                     r.copy_from_slice(&self.b);
                 }
-                let m = wino.products(v, n * h.div_ceil(2) * w.div_ceil(2), false)?;
-                wino.add_outputs(&m, &mut y, dims)?;
+                wino.add_tiles(v, &mut y, dims)?;
                 Ok(y)
             }
             (Spatial::Tiles(_), None) => Err(shape_error("upsampler convolution")),
@@ -287,7 +286,7 @@ impl ConvW {
             }
             (Spatial::Tiles(v), Some(wino)) => {
                 let dm = wino.output_grads(dy, dims)?;
-                let m = wino.weight_grads(&v, &dm, n * h.div_ceil(2) * w.div_ceil(2))?;
+                let m = wino.weight_grads(&v, &dm, dims)?;
                 drop(v);
                 // (a sum over every pixel of every row: in f64)
                 let b = column_sums(dy, self.cout())

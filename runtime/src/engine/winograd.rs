@@ -92,8 +92,18 @@ impl Winograd {
         y: &mut [f32],
         dims: (usize, usize, usize),
     ) -> Result<()> {
-        let v = self.input_tiles(x, dims)?;
-        let m = self.products(&v, tiles(dims), false)?;
+        self.add_tiles(&self.input_tiles(x, dims)?, y, dims)
+    }
+
+    /// `y += conv(x)` from `x`'s transformed windows `v` ([`Winograd::input_tiles`]
+    /// of maps of `dims`): the 16 products, then the output transform.
+    pub(super) fn add_tiles(
+        &self,
+        v: &[f32],
+        y: &mut [f32],
+        dims: (usize, usize, usize),
+    ) -> Result<()> {
+        let m = self.products(v, tiles(dims), false)?;
         self.add_outputs(&m, y, dims)
     }
 
@@ -127,7 +137,7 @@ impl Winograd {
     /// runs split, one after the other; smaller ones run side by side when
     /// together they are worth the threads (a generation step's one token
     /// on ALOHA's map).
-    pub(super) fn products(&self, v: &[f32], tiles: usize, transposed: bool) -> Result<Vec<f32>> {
+    fn products(&self, v: &[f32], tiles: usize, transposed: bool) -> Result<Vec<f32>> {
         let (cin, cout) = if transposed {
             (self.cout, self.cin)
         } else {
@@ -175,12 +185,7 @@ impl Winograd {
 
     /// `y += A^T m A` for every tile of the products `m` (`[16, tiles,
     /// cout]`), into the outputs on the map of `y` `[N, h, w, cout]`.
-    pub(super) fn add_outputs(
-        &self,
-        m: &[f32],
-        y: &mut [f32],
-        dims: (usize, usize, usize),
-    ) -> Result<()> {
+    fn add_outputs(&self, m: &[f32], y: &mut [f32], dims: (usize, usize, usize)) -> Result<()> {
         let (n, h, w) = dims;
         let (cout, t_all) = (self.cout, tiles(dims));
         if m.len() != 16 * t_all * cout || y.len() != n * h * w * cout {
@@ -271,8 +276,13 @@ impl Winograd {
     /// tiles, cin]`) and the products' gradients `dm` (`[16, tiles,
     /// cout]`): `dU = v^T dm` per point, then `G^T dU G`, in the im2col
     /// order of [`Winograd::new`]'s weights, `[(dy 3 + dx) cin + ci, cout]`.
-    pub(super) fn weight_grads(&self, v: &[f32], dm: &[f32], tiles: usize) -> Result<Vec<f32>> {
-        let (cin, cout) = (self.cin, self.cout);
+    pub(super) fn weight_grads(
+        &self,
+        v: &[f32],
+        dm: &[f32],
+        dims: (usize, usize, usize),
+    ) -> Result<Vec<f32>> {
+        let (cin, cout, tiles) = (self.cin, self.cout, tiles(dims));
         if v.len() != 16 * tiles * cin || dm.len() != 16 * tiles * cout {
             return Err(shape_error("convolution (weight gradient)"));
         }
@@ -692,7 +702,7 @@ mod tests {
             let dims = (n, h, w);
             let v = wino.input_tiles(&x, dims).unwrap();
             let dm = wino.output_grads(&dy, dims).unwrap();
-            let got_w = wino.weight_grads(&v, &dm, tiles(dims)).unwrap();
+            let got_w = wino.weight_grads(&v, &dm, dims).unwrap();
             let got_x = wino.input_grads(&dm, dims).unwrap();
             for (label, got, want) in [("weights", &got_w, &dw), ("input", &got_x, &dx)] {
                 assert_eq!(got.len(), want.len());
