@@ -5,7 +5,8 @@
 //! the attention both share; `split.rs` splits a small generation pass
 //! over two threads; `gemm.rs` is the checked wrapper over the kernels;
 //! `peak.rs` finds a greedy heatmap pixel without the whole heatmap;
-//! `winograd.rs` runs generation's wide 3 x 3 convolutions.
+//! `winograd.rs` runs the heads' wide 3 x 3 convolutions, in generation
+//! and training.
 //!
 //! Generation at batch 1 runs thousands of small tensor operations (30 blocks
 //! of about 40 ops per pass for Push-T); through burn each costs an
@@ -217,7 +218,8 @@ pub fn product(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Result<Vec
 
 /// A 3 x 3 convolution (stride 1, zero padding 1, no bias) of
 /// channels-last maps, as the heatmap heads run it: by Winograd's
-/// F(2 x 2, 3 x 3) or as one im2col product. What the benchmark measures
+/// F(2 x 2, 3 x 3) or as without it (one im2col product; directly over the
+/// taps to 4 output channels or fewer). What the benchmark measures
 /// the two against each other with, its weights prepared once as a
 /// generation's are.
 pub struct Convolution3(Conv);
@@ -235,24 +237,7 @@ impl Convolution3 {
                 weights.len()
             )));
         }
-        let mut im = vec![0.0; weights.len()];
-        for co in 0..cout {
-            for ci in 0..cin {
-                for tap in 0..9 {
-                    im[(tap * cin + ci) * cout + co] = weights[(co * cin + ci) * 9 + tap];
-                }
-            }
-        }
-        let mut conv = Conv {
-            w: im,
-            wt: None,
-            wino: None,
-            b: None,
-            k: 3,
-            cin,
-            cout,
-            depthwise: false,
-        };
+        let mut conv = Conv::from_raw(weights, (cin, cout, 3), false, None);
         if winograd {
             conv = conv.winograd();
             if conv.wino.is_none() {
@@ -744,8 +729,8 @@ struct Conv {
     /// matrix-vector product would copy the input `k²` times to read it once).
     wt: Option<Vec<f32>>,
     /// A wide 3 x 3 convolution's filters transformed for Winograd's
-    /// F(2 x 2, 3 x 3) (`engine/winograd.rs`), which generation's heatmap
-    /// heads run instead of the im2col product ([`Conv::winograd`]).
+    /// F(2 x 2, 3 x 3) (`engine/winograd.rs`), which the heatmap heads run
+    /// instead of the im2col product ([`Conv::winograd`]).
     wino: Option<winograd::Winograd>,
     b: Option<Vec<f32>>,
     k: usize,
@@ -769,8 +754,19 @@ impl Conv {
             ));
         }
         let raw = param(&c.weight)?; // [cout, cin_g, k, k]
-        let k = kh;
         let cin = if depthwise { cout } else { cin_g };
+        let b = c.bias.as_ref().map(param).transpose()?;
+        Ok(Conv::from_raw(&raw, (cin, cout, kh), depthwise, b))
+    }
+
+    /// From weights in burn's `[cout, cin, k, k]` layout (`[c, 1, k, k]`
+    /// depthwise) and the bias.
+    fn from_raw(
+        raw: &[f32],
+        (cin, cout, k): (usize, usize, usize),
+        depthwise: bool,
+        b: Option<Vec<f32>>,
+    ) -> Conv {
         let w = if depthwise {
             // [c, 1, k, k] to [(dy, dx), c]: a tap's weights contiguous
             // over the channels, as the pixels are
@@ -806,16 +802,16 @@ impl Conv {
             }
             t
         });
-        Ok(Conv {
+        Conv {
             w,
             wt,
             wino: None,
-            b: c.bias.as_ref().map(param).transpose()?,
+            b,
             k,
             cin,
             cout,
             depthwise,
-        })
+        }
     }
 
     /// Two convolutions of one input as one: `a`'s output channels, then
