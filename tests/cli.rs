@@ -613,6 +613,13 @@ fn train_writes_a_checkpoint_and_metrics_and_refuses_unbuilt_encoders() {
         (Some(2), Some(false), Some("decisions"))
     );
     assert!(v["median_ms"].as_f64().unwrap() > 0.0 && v["delay_steps"].is_null());
+    // the layers' work beside the time, as the compiler counts it
+    assert!(
+        v["layer_rows"].as_u64().unwrap() > 0
+            && v["layer_gflop"].as_f64().unwrap() > 0.0
+            && v["pass_weights_mb"].as_f64().unwrap() > 0.0,
+        "{stdout}"
+    );
     let (code, _, err) = arpc(&["latency", &ckpt, "--rate", "-3"]);
     assert_eq!(code, 2, "{err}");
     // a spec before training: its generation alone

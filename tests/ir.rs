@@ -435,6 +435,46 @@ fn flat_gains_most_from_interleaving() {
     assert!(flat > ratio("pusht") && flat > ratio("aloha_paper"));
 }
 
+/// The decoding work the compiler counts, against a count by hand of the
+/// ALOHA layouts: 4 blocks of width d = 512 (MLP 2048) with cross-attention
+/// to 301 vision tokens and AdaLN, so each row meets 20 d^2 weights a block
+/// (self-attention 4 d^2, the MLP 2 d 2048, cross-attention's queries and
+/// outputs 2 d^2, AdaLN 6 d^2), and 2 d multiply-adds for each key it
+/// attends to; the vision tokens' keys and values cost 2 d^2 each a block,
+/// once.
+/// The released layout's total is the 5.9 GFLOP.
+#[test]
+fn decoding_work_matches_a_count_by_hand() {
+    let cost = |n: &str| {
+        let c = common::check_path(std::path::Path::new(&format!("specs/{n}.arpseq")));
+        let ir = c.spec.and_then(|s| lower(&s).ok());
+        ir.map(|ir| ir.programs[0].cost.clone())
+            .unwrap_or_else(|| unreachable!("{n} lowers"))
+    };
+    let (d, blocks, vision) = (512u64, 4u64, 301u64);
+    let weights = 20 * d * d;
+    let kv = blocks * vision * 2 * d * d;
+    // one pass: the state token and the 100 empty action tokens, each
+    // attending to all 101 and to the vision tokens
+    let released = cost("aloha");
+    assert_eq!(released.decode_rows, vec![101]);
+    assert_eq!(released.pass_weights, blocks * weights);
+    let pass = |rows: u64, keys: u64| blocks * rows * (weights + 2 * d * (keys + vision));
+    assert_eq!(released.decode_macs, pass(101, 101) + kv);
+    let gflop = 2.0 * released.decode_macs as f64 / 1e9;
+    assert!((gflop - 5.9).abs() < 0.1, "{gflop} GFLOP");
+    // the paper's order: each waypoint pass runs the token generated last
+    // (the state, first) and the next empty token; the last runs the last
+    // waypoint and the 100 empty action tokens
+    let paper = cost("aloha_paper");
+    let mut rows = vec![2; 10];
+    rows.push(101);
+    assert_eq!(paper.decode_rows, rows);
+    let waypoints: u64 = (0..10).map(|n| pass(2, n + 2)).sum();
+    assert_eq!(paper.decode_macs, waypoints + pass(101, 111) + kv);
+    assert_eq!(paper.pass_weights, blocks * weights);
+}
+
 /// The IR's texts write kinds, embeddings, heads and derivations as a spec
 /// does: each shipped spec holds what its rendering says.
 #[test]

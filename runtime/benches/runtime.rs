@@ -9,10 +9,12 @@
 //! - the heatmap heads' 3 x 3 convolutions by Winograd's algorithm against
 //!   the im2col product, at the shipped specs' shapes.
 //!
-//! It first names the machine and measures its large matrix products' rate,
-//! and ends with the issue's figures (the reference's times, the targets)
-//! beside the engine's, each also as a share of a product rate, which
-//! compares across machines. Ratios are measured in one run.
+//! It first names the machine and measures its large matrix products' rate
+//! and the rate a batch-1 pass reads weights at, and ends with the issue's
+//! figures (the reference's times, the targets) beside the engine's, each
+//! also as a share of a product rate, which compares across machines, and
+//! for a generation the least time its layers' work (the compiler's count)
+//! takes at this machine's two rates. Ratios are measured in one run.
 //!
 //! `cargo bench -p arpc-runtime --bench runtime`; `ARPC_BENCH_QUICK=1` runs
 //! one iteration of each, `ARPC_BENCH_ONLY=train|gen|conv|machine` one part,
@@ -172,10 +174,13 @@ fn simd() -> &'static str {
 /// on it (the median of 5 after a warm-up): burn-flex's and the engine's at
 /// 2048 x 2048 x 2048, and the engine's at the shape of an ALOHA step's
 /// convex-weights products (24000 x 256 x 9216, three per head, half the
-/// step's FLOPs). The issue's targets assume about 300 GFLOP/s: absolute
-/// times from two machines compare only through these. Returns the
-/// engine's faster rate, the one [`against`] takes for the machine's.
-fn machine() -> f64 {
+/// step's FLOPs), and the rate at which two rows' product reads 84 MB of
+/// weights (a batch-1 pass of few rows through ALOHA's blocks). The
+/// issue's targets assume about 300 GFLOP/s: absolute times from two
+/// machines compare only through these. Returns the engine's faster
+/// product rate, the one [`against`] takes for the machine's, and the
+/// reading rate.
+fn machine() -> Machine {
     let device = Device::flex();
     let n = 2048;
     let a = Tensor::<2>::random([n, n], burn::tensor::Distribution::Default, &device);
@@ -193,12 +198,50 @@ fn machine() -> f64 {
         2.0 * (m * k * n) as f64 / s / 1e9
     };
     let (square_rate, convex_rate) = (rate(n, n, n), rate(24000, 256, 9216));
+    // two rows against 84 MB of weights (ALOHA's four blocks' 21 M): a
+    // batch-1 pass of few rows, whose time is reading the weights
+    // (its 2 x 2 k n FLOP and its 4 k n bytes of weights are one number, so
+    // its GFLOP/s is its GB/s)
+    let stream_rate = rate(2, 2048, 10240);
     println!(
-        "\n## machine: {} ({}): float32 products at {n} x {n} x {n} run at {burn_rate:.0} GFLOP/s (burn-flex) and {square_rate:.0} GFLOP/s (the engine); at 24000 x 256 x 9216 (ALOHA's convex weights) the engine's run at {convex_rate:.0} GFLOP/s",
+        "\n## machine: {} ({}): float32 products at {n} x {n} x {n} run at {burn_rate:.0} GFLOP/s (burn-flex) and {square_rate:.0} GFLOP/s (the engine); at 24000 x 256 x 9216 (ALOHA's convex weights) the engine's run at {convex_rate:.0} GFLOP/s; two rows against 84 MB of weights (a batch-1 pass through ALOHA's blocks) read them at {stream_rate:.1} GB/s",
         cpu_name(),
         simd(),
     );
-    square_rate.max(convex_rate)
+    Machine {
+        rate: square_rate.max(convex_rate),
+        stream: stream_rate,
+    }
+}
+
+/// What [`machine`] measured: the engine's float32 product rate (GFLOP/s)
+/// and the rate at which a product of two rows reads its weights (GB/s).
+#[derive(Clone, Copy)]
+struct Machine {
+    rate: f64,
+    stream: f64,
+}
+
+/// The least time one batch-1 generation of `name`'s first program can take
+/// here for the work of its layers alone, from the compiler's count
+/// (`Cost::decode_rows`, `decode_macs`, `pass_weights`) and this machine's
+/// measured rates: each pass multiplies its rows by every layer weight, at
+/// the product rate, but cannot take less than reading those weights once
+/// (a pass of few rows is bound by memory, not arithmetic); the rest of the
+/// layers' work (attention, the contexts' keys and values) at the product
+/// rate. Embeddings, heads and encoders are not counted, so the engine's
+/// whole generation takes longer than this.
+fn layers_floor(name: &str, m: Machine) -> Option<f64> {
+    let ir = load(name);
+    let c = &ir.programs.first()?.cost;
+    let w = c.pass_weights as f64;
+    let (mut t, mut weight_macs) = (0.0, 0.0);
+    for &rows in &c.decode_rows {
+        let rows = rows as f64;
+        weight_macs += rows * w;
+        t += (2.0 * rows * w / (m.rate * 1e9)).max(4.0 * w / (m.stream * 1e9));
+    }
+    Some(t + 2.0 * (c.decode_macs as f64 - weight_macs).max(0.0) / (m.rate * 1e9))
 }
 
 /// The heatmap heads' wide 3 x 3 convolutions by Winograd's F(2 x 2,
@@ -312,15 +355,18 @@ const AGAINST: [(&str, Figure, f64, f64, Option<f64>); 5] = [
 /// machine's measured product rate and the target's as a share of the
 /// 300 GFLOP/s the issue assumes (the share compares across machines; the
 /// engine does less work than the reference's count in places, so it can
-/// pass 100 %).
-fn against(measured: &[(Figure, f64)], machine_rate: f64) {
+/// pass 100 %); and for a generation, the least time its layers' work
+/// takes at this machine's measured rates ([`layers_floor`]).
+fn against(measured: &[(Figure, f64)], m: Machine) {
+    let machine_rate = m.rate;
     println!(
         "\n## against the reference implementation and the targets (the reference's figures and the 300 GFLOP/s were measured on the issue's machine, not this one)"
     );
     println!(
-        "| figure | CPU engine | reference (arp.py) | target | reference's work per engine time | share of this machine's {machine_rate:.0} GFLOP/s | target's share of 300 GFLOP/s |"
+        "| figure | CPU engine | reference (arp.py) | target | reference's work per engine time | share of this machine's {machine_rate:.0} GFLOP/s | target's share of 300 GFLOP/s | least time for the layers' work here ({machine_rate:.0} GFLOP/s, weights read at {:.1} GB/s) |",
+        m.stream
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     let show = |t: f64| {
         if t < 1.0 {
             format!("{:.1} ms", t * 1e3)
@@ -341,8 +387,12 @@ fn against(measured: &[(Figure, f64)], machine_rate: f64) {
             ),
             None => "(no work count given) | | ".into(),
         };
+        let floor = match figure {
+            Figure::Generation(name) => layers_floor(name, m).map_or(String::new(), show),
+            Figure::Step(_) => String::new(),
+        };
         println!(
-            "| {what} | {} | {} | {} | {rates} |",
+            "| {what} | {} | {} | {} | {rates} | {floor} |",
             show(*t),
             show(reference),
             show(target),
@@ -376,7 +426,7 @@ fn main() {
     );
     // ARPC_BENCH_ONLY=train|gen|conv|machine runs one part
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
-    let machine_rate = machine();
+    let machine = machine();
     if only == "machine" {
         return;
     }
@@ -462,5 +512,5 @@ fn main() {
             );
         }
     }
-    against(&measured, machine_rate);
+    against(&measured, machine);
 }

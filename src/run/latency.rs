@@ -179,6 +179,15 @@ pub(super) fn latency_report(args: &LatencyArgs, timed: Timed) -> Result<String,
     let at = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize];
     let (median, p90, slowest) = (at(0.5), at(0.9), at(1.0));
     let passes = ir.programs.first().map_or(0, |p| p.cost.decoding_steps);
+    // the layers' work of one generation, as the compiler counts it
+    let (layer_rows, layer_gflop, weights_mb) = ir.programs.first().map_or((0, 0.0, 0.0), |p| {
+        let c = &p.cost;
+        (
+            c.decode_rows.iter().sum::<u64>(),
+            2.0 * c.decode_macs as f64 / 1e9,
+            4.0 * c.pass_weights as f64 / 1e6,
+        )
+    });
     let executed = ir.programs.first().map_or(0, |p| {
         p.positions.iter().filter(|x| x.executed).count() as u64
     });
@@ -197,6 +206,9 @@ pub(super) fn latency_report(args: &LatencyArgs, timed: Timed) -> Result<String,
         "sampled": !args.greedy,
         "threads": threads,
         "passes": passes,
+        "layer_rows": layer_rows,
+        "layer_gflop": layer_gflop,
+        "pass_weights_mb": weights_mb,
         "median_ms": median * 1e3,
         "p90_ms": p90 * 1e3,
         "slowest_ms": slowest * 1e3,
@@ -231,6 +243,14 @@ pub(super) fn latency_report(args: &LatencyArgs, timed: Timed) -> Result<String,
             args.runs,
             if args.greedy { "greedy" } else { "sampled" },
             if passes == 1 { "" } else { "es" }
+        ),
+    );
+    rows.row(
+        "layers' work",
+        format!(
+            "{layer_gflop:.3} GFLOP over {layer_rows} row{} (its embeddings, heads and encoders \
+             not counted); each pass reads the layers' {weights_mb:.1} MB of float32 weights",
+            if layer_rows == 1 { "" } else { "s" }
         ),
     );
     if let Some((rate, d)) = budget {

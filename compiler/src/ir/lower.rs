@@ -120,18 +120,7 @@ pub fn lower(spec: &Spec) -> Result<Ir, Vec<LowerError>> {
             }
         })
         .collect();
-    let mut programs = Vec::new();
-    for l in &lays {
-        let stage = l
-            .stage
-            .as_ref()
-            .and_then(|n| stages.iter().find(|s| &s.name.value == n));
-        match program(spec, &tokens, &model, l, stage.copied()) {
-            Ok(p) => programs.push(p),
-            Err(e) => errors.push(e),
-        }
-    }
-    let contexts = spec
+    let contexts: Vec<ContextIr> = spec
         .encoders
         .iter()
         .map(|e| ContextIr {
@@ -147,6 +136,17 @@ pub fn lower(spec: &Spec) -> Result<Ir, Vec<LowerError>> {
                 .collect(),
         })
         .collect();
+    let mut programs = Vec::new();
+    for l in &lays {
+        let stage = l
+            .stage
+            .as_ref()
+            .and_then(|n| stages.iter().find(|s| &s.name.value == n));
+        match program(spec, &tokens, &model, &contexts, l, stage.copied()) {
+            Ok(p) => programs.push(p),
+            Err(e) => errors.push(e),
+        }
+    }
     if !errors.is_empty() {
         return Err(errors);
     }
@@ -279,6 +279,7 @@ fn program(
     spec: &Spec,
     tokens: &[TokenIr],
     model: &ModelIr,
+    contexts: &[ContextIr],
     l: &Layout,
     stage: Option<&crate::spec::Stage>,
 ) -> Result<Program, LowerError> {
@@ -503,17 +504,18 @@ fn program(
         },
         bindings,
     };
-    let layer_count = match stage.and_then(|s| s.layers.as_ref()) {
-        Some(g) => model.layers.iter().filter(|l| l.group == g.value).count() as u64,
-        None => model.layers.len() as u64,
+    let layers: Vec<&LayerIr> = match stage.and_then(|s| s.layers.as_ref()) {
+        Some(g) => model.layers.iter().filter(|l| l.group == g.value).collect(),
+        None => model.layers.iter().collect(),
     };
-    let cost = cost(
+    let mut cost = cost(
         &positions,
         chunks,
         model,
-        layer_count,
+        layers.len() as u64,
         steps.iter().filter(|s| s.action == "generate").count() as u64,
     );
+    decode_cost(&mut cost, &steps, model, &layers, contexts);
     Ok(Program {
         name,
         stage: l.stage.clone(),
@@ -671,7 +673,75 @@ fn cost(
         interleaved_macs,
         mac_ratio: ratio(naive_macs, interleaved_macs),
         decoding_steps,
+        decode_rows: Vec::new(),
+        decode_macs: 0,
+        pass_weights: 0,
     }
+}
+
+/// One decision's decoding work ([`Cost::decode_rows`],
+/// [`Cost::decode_macs`], [`Cost::pass_weights`]), counted as the runtime
+/// runs the plan: each `generate` step one pass over the real tokens of its
+/// prefix that no earlier pass ran and its chunk's empty tokens, against the
+/// keys of every real token run so far and of the chunk. Saturating, so a
+/// huge spec cannot overflow.
+fn decode_cost(
+    cost: &mut Cost,
+    steps: &[Step],
+    model: &ModelIr,
+    layers: &[&LayerIr],
+    contexts: &[ContextIr],
+) {
+    let d = model.dim;
+    let sq = d.saturating_mul(d);
+    // per layer: (weights every row meets, cross-attention context tokens
+    // and their width)
+    let per_layer: Vec<(u64, u64, u64)> = layers
+        .iter()
+        .map(|l| {
+            let context = l
+                .cross
+                .as_ref()
+                .and_then(|c| contexts.iter().find(|x| &x.name == c))
+                .and_then(|x| x.tokens)
+                .map_or((0, 0), |[t, w]| (t, w));
+            let cross = if l.cross.is_some() { 2 * sq } else { 0 };
+            let adaln = if l.adaln { 6 * sq } else { 0 };
+            let weights = (4 * sq)
+                .saturating_add(d.saturating_mul(model.mlp).saturating_mul(2))
+                .saturating_add(cross)
+                .saturating_add(adaln);
+            (weights, context.0, context.1)
+        })
+        .collect();
+    let mut cached: Vec<usize> = Vec::new();
+    let mut rows = Vec::new();
+    let mut macs = 0u64;
+    for s in steps.iter().filter(|s| s.action == "generate") {
+        let pending: Vec<usize> = s
+            .prefix
+            .iter()
+            .copied()
+            .filter(|p| !cached.contains(p))
+            .collect();
+        let r = (pending.len() + s.predicts.len()) as u64;
+        let keys = (cached.len() as u64) + r;
+        for &(weights, t, _) in &per_layer {
+            let attention = keys.saturating_add(t).saturating_mul(2 * d);
+            macs = macs.saturating_add(r.saturating_mul(weights.saturating_add(attention)));
+        }
+        cached.extend(pending);
+        rows.push(r);
+    }
+    if !rows.is_empty() {
+        for &(_, t, w) in &per_layer {
+            // the context's keys and values, once a decision
+            macs = macs.saturating_add(t.saturating_mul(w).saturating_mul(2 * d));
+        }
+    }
+    cost.decode_rows = rows;
+    cost.decode_macs = macs;
+    cost.pass_weights = per_layer.iter().fold(0, |a, l| a.saturating_add(l.0));
 }
 
 #[cfg(test)]

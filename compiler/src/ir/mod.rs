@@ -519,4 +519,23 @@ pub struct Cost {
     pub mac_ratio: f64,
     /// Sequential forward passes per control step at inference.
     pub decoding_steps: u64,
+    /// Rows of each decoding pass with the KV cache, in order: the real
+    /// tokens the step conditions on that no earlier pass ran, then the
+    /// chunk's empty tokens.
+    #[serde(default)]
+    pub decode_rows: Vec<u64>,
+    /// Multiply-adds of one decision's decoding passes through the layers,
+    /// with the KV cache: every row's projections, MLP, cross-attention and
+    /// AdaLN, its attention entries, and the keys and values of the
+    /// cross-attention contexts once. Unlike the training counts (the
+    /// paper's: projections and MLP only) it counts cross-attention and
+    /// AdaLN; like them it leaves out the embeddings, heads and encoders.
+    #[serde(default)]
+    pub decode_macs: u64,
+    /// Weights every row of a pass is multiplied by (the layers'
+    /// projections, MLPs, cross-attention queries and outputs, AdaLN): a
+    /// pass of few rows reads them all once, so its time is bound by
+    /// memory, not arithmetic.
+    #[serde(default)]
+    pub pass_weights: u64,
 }

@@ -262,14 +262,14 @@ pub fn cost_text(ir: &Ir) -> String {
     let w = name_width(ir.programs.iter().map(|p| p.name.as_str()), 20);
     let _ = writeln!(
         out,
-        "{:<w$} length chunks  naive-attn  interleaved  ratio   naive-MACs   inter-MACs  ratio  decode-steps",
+        "{:<w$} length chunks  naive-attn  interleaved  ratio   naive-MACs   inter-MACs  ratio  decode-steps  decode-rows  decode-MACs  pass-weights",
         "program"
     );
     for p in &ir.programs {
         let c = &p.cost;
         let _ = writeln!(
             out,
-            "{:<w$} {:>6} {:>6} {:>11} {:>12} {:>6.2} {:>12} {:>12} {:>6.2} {:>6}",
+            "{:<w$} {:>6} {:>6} {:>11} {:>12} {:>6.2} {:>12} {:>12} {:>6.2} {:>12} {:>12} {:>12} {:>13}",
             p.name,
             c.length,
             c.chunks,
@@ -279,7 +279,10 @@ pub fn cost_text(ir: &Ir) -> String {
             c.naive_macs,
             c.interleaved_macs,
             c.mac_ratio,
-            c.decoding_steps
+            c.decoding_steps,
+            c.decode_rows.iter().sum::<u64>(),
+            c.decode_macs,
+            c.pass_weights
         );
     }
     out
