@@ -194,6 +194,18 @@ fn fresh(what: &str, lhs: Mat<'_>, rhs: Mat<'_>) -> Result<Vec<f32>> {
     gemm::product(lhs, rhs).ok_or_else(|| shape_error(what))
 }
 
+/// Whether this CPU has AVX-512 (gemm's kernels then use it).
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// The threads the engine splits its work over (rayon's pool:
 /// `RAYON_NUM_THREADS`, or one per core).
 pub fn threads() -> usize {
@@ -275,21 +287,53 @@ fn mm(
 /// `y = x W + b`, `W` `[din, dout]` as burn stores it.
 #[derive(Clone)]
 struct Lin {
-    w: Vec<f32>,
+    w: Weights,
     b: Option<Vec<f32>>,
     din: usize,
     dout: usize,
 }
 
+/// A linear layer's weights `[din, dout]`: packed in panels for the
+/// engine's AVX2 kernel ([`gemm::Packed`]), or row-major for gemm's (a CPU
+/// without AVX2, or with AVX-512, whose wider kernels gemm picks).
+#[derive(Clone)]
+enum Weights {
+    Panels(gemm::Packed),
+    Rows(Vec<f32>),
+}
+
 impl Lin {
+    /// Generation's layer: its weights packed where the engine's kernel
+    /// runs.
     fn new(l: &Linear) -> Result<Self> {
+        let mut lin = Lin::row_major(l)?;
+        if let Weights::Rows(w) = &lin.w
+            && !has_avx512()
+            && let Some(p) = gemm::Packed::new(w, lin.din, lin.dout)
+        {
+            lin.w = Weights::Panels(p);
+        }
+        Ok(lin)
+    }
+
+    /// The layer with row-major weights (training's, whose backward reads
+    /// them transposed, and whose weights change every step).
+    fn row_major(l: &Linear) -> Result<Self> {
         let [din, dout] = l.weight.val().dims();
         Ok(Lin {
-            w: param(&l.weight)?,
+            w: Weights::Rows(param(&l.weight)?),
             b: l.bias.as_ref().map(param).transpose()?,
             din,
             dout,
         })
+    }
+
+    /// The row-major weights, `None` once packed.
+    fn rows(&self) -> Option<&[f32]> {
+        match &self.w {
+            Weights::Rows(w) => Some(w),
+            Weights::Panels(_) => None,
+        }
     }
 
     /// `[rows, din]` (row stride `rs`) -> `[rows, dout]`.
@@ -301,21 +345,27 @@ impl Lin {
             rs,
             cs: 1,
         };
+        let w = match &self.w {
+            Weights::Panels(p) => {
+                let mut y = match &self.b {
+                    Some(b) => b.repeat(rows),
+                    None => vec![0.0; rows * self.dout],
+                };
+                if !p.matmul(&mut y, self.dout, lhs, self.b.is_some()) {
+                    return Err(shape_error("linear layer"));
+                }
+                return Ok(y);
+            }
+            Weights::Rows(w) => Mat::rows(w, self.din, self.dout),
+        };
         let Some(b) = &self.b else {
-            return fresh("linear layer", lhs, Mat::rows(&self.w, self.din, self.dout));
+            return fresh("linear layer", lhs, w);
         };
         let mut y = vec![0.0; rows * self.dout];
         for r in y.chunks_exact_mut(self.dout) {
             r.copy_from_slice(b);
         }
-        mm(
-            "linear layer",
-            &mut y,
-            self.dout,
-            lhs,
-            Mat::rows(&self.w, self.din, self.dout),
-            true,
-        )?;
+        mm("linear layer", &mut y, self.dout, lhs, w, true)?;
         Ok(y)
     }
 

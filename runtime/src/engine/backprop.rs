@@ -60,7 +60,7 @@ struct Lin {
 
 impl Lin {
     fn new(l: &Linear) -> Result<Self> {
-        let e = super::Lin::new(l)?;
+        let e = super::Lin::row_major(l)?;
         Ok(Lin {
             gw: vec![0.0; e.din * e.dout],
             gb: if e.b.is_some() {
@@ -96,10 +96,11 @@ impl Lin {
                 }
             }
         }
+        let w = self.l.rows().ok_or_else(|| shape_error("linear layer"))?;
         fresh(
             "linear layer (input gradient)",
             Mat::rows(dy, rows, dout),
-            transposed(&self.l.w, din, dout),
+            transposed(w, din, dout),
         )
     }
 

@@ -1,5 +1,6 @@
 //! A safe, checked matrix product over `f32` slices, on the `gemm` crate
-//! (the kernels burn-flex itself runs).
+//! (the kernels burn-flex itself runs), and generation's linear layers'
+//! products on weights packed once ([`Packed`], an AVX2 kernel).
 //!
 //! This module holds the runtime's `unsafe` code but for one statistics call
 //! (`allocator::free_heap`). The safety argument is
@@ -8,6 +9,10 @@
 //! distinct elements to distinct places (so the kernel's writes, which may be
 //! spread over rayon threads, never alias). The borrow checker gives the rest:
 //! the destination is a unique `&mut` borrow, the operands shared borrows.
+//! [`Packed`]'s kernel reads through pointers into slices whose lengths its
+//! safe caller checked, and writes through pointers into distinct rows of a
+//! destination split into one `&mut` slice a row and thread; it runs only
+//! where the CPU reports AVX2 and FMA.
 //!
 //! Two builders return fresh buffers without zeroing them first (a training
 //! step's largest buffers, the convex weights' logits and the im2col columns,
@@ -488,6 +493,318 @@ pub(crate) fn par_build(
     v
 }
 
+/// Columns of one panel of [`Packed`] weights: two AVX2 registers of `f32`.
+const PANEL: usize = 16;
+
+/// Depth of one kernel call: a panel's `DEPTH_BLOCK x PANEL` slice (32 KB)
+/// passes over a row block's kernels, each loading its sums from the
+/// destination once and storing them once (with half the depth, the extra
+/// loads and stores cost a tenth of the kernel here).
+const DEPTH_BLOCK: usize = 512;
+
+/// Most rows that one sweep over the panels takes: their slice of the left
+/// operand (up to 384 KB) stays in L2 while every panel passes over it.
+/// Each sweep reads all the weights, so the rows split into equal blocks
+/// (a batch-1 ALOHA pass's 101 rows are one): a short last block would
+/// read them all again for little work.
+const ROW_BLOCK: usize = 192;
+
+/// Rows of one kernel call: 6 rows x 2 registers of sums, with the two
+/// registers of weights and one broadcast, fill 15 of AVX2's 16.
+const KERNEL_ROWS: usize = 6;
+
+/// A layer's weights `[k, n]` packed once for generation's products
+/// `x W`: panels of [`PANEL`] columns, each `k x PANEL` and contiguous (the
+/// last padded with zeros), so a product reads the weights in order and
+/// never packs them again. gemm packs its operand on every call (about an
+/// eighth of a batch-1 ALOHA pass), and reads a two-row pass's weights at
+/// two thirds of a plain stream.
+///
+/// The kernel is AVX2 + FMA; [`Packed::new`] gives `None` on a machine
+/// without them, where a layer keeps its row-major weights and gemm.
+#[derive(Clone)]
+pub(crate) struct Packed {
+    panels: Vec<f32>,
+    k: usize,
+    n: usize,
+}
+
+impl Packed {
+    /// `w` `[k, n]` row-major, packed; `None` when `w` is not `k x n`, the
+    /// shape is empty, or this CPU lacks AVX2 and FMA.
+    pub(crate) fn new(w: &[f32], k: usize, n: usize) -> Option<Self> {
+        if !has_avx2_fma() || k == 0 || n == 0 || Some(w.len()) != k.checked_mul(n) {
+            return None;
+        }
+        let count = n.div_ceil(PANEL);
+        let mut panels = vec![0.0; count.checked_mul(k)?.checked_mul(PANEL)?];
+        for (jb, panel) in panels.chunks_exact_mut(k * PANEL).enumerate() {
+            let (j0, cols) = (jb * PANEL, PANEL.min(n - jb * PANEL));
+            for (row, out) in w.chunks_exact(n).zip(panel.chunks_exact_mut(PANEL)) {
+                out[..cols].copy_from_slice(&row[j0..j0 + cols]);
+            }
+        }
+        Some(Packed { panels, k, n })
+    }
+
+    /// `dst = lhs W` (or `dst += lhs W` with `accumulate`) into the
+    /// row-major `lhs.rows x n` matrix at `dst[i dst_rs + j]`, its column
+    /// panels split over the threads where the product is big enough (or
+    /// reads enough weights) to gain from two cores. Each element sums its
+    /// depth in the same order whatever the rows and threads, so a row's
+    /// result does not depend on the rows beside it. `false`, with `dst`
+    /// untouched, when the shapes disagree, `lhs` is not row-contiguous
+    /// (`cs != 1`) or a view reaches past its slice.
+    pub(crate) fn matmul(
+        &self,
+        dst: &mut [f32],
+        dst_rs: usize,
+        lhs: Mat<'_>,
+        accumulate: bool,
+    ) -> bool {
+        let (m, k, n) = (lhs.rows, self.k, self.n);
+        let panels = n.div_ceil(PANEL);
+        let threads = if m <= FEW_ROWS && k.saturating_mul(n) >= WIDE_RHS {
+            // few rows: reading the weights is the time, and two cores read
+            // faster than one
+            rayon::current_num_threads()
+        } else if m.saturating_mul(k).saturating_mul(n) >= PARALLEL_OPS {
+            rayon::current_num_threads()
+        } else {
+            1
+        };
+        self.matmul_on(dst, dst_rs, lhs, accumulate, threads.clamp(1, panels))
+    }
+
+    /// [`Packed::matmul`] over `threads` ranges of panels.
+    fn matmul_on(
+        &self,
+        dst: &mut [f32],
+        dst_rs: usize,
+        lhs: Mat<'_>,
+        accumulate: bool,
+        threads: usize,
+    ) -> bool {
+        let (m, k, n) = (lhs.rows, self.k, self.n);
+        if lhs.cols != k || lhs.cs != 1 || dst_rs < n || !in_bounds(&lhs) {
+            return false;
+        }
+        if m == 0 {
+            return true;
+        }
+        if (m - 1) * dst_rs + n > dst.len() {
+            return false;
+        }
+        // each thread's columns of every row, as its own slices
+        let panels = n.div_ceil(PANEL);
+        let per = panels.div_ceil(threads.max(1));
+        let mut parts: Vec<(usize, Vec<&mut [f32]>)> = (0..panels.div_ceil(per))
+            .map(|t| (t * per, Vec::with_capacity(m)))
+            .collect();
+        for row in dst.chunks_mut(dst_rs).take(m) {
+            let mut rest = &mut row[..n];
+            for (first, rows) in &mut parts {
+                let width = (per * PANEL).min(n - *first * PANEL);
+                let (mine, after) = rest.split_at_mut(width);
+                rows.push(mine);
+                rest = after;
+            }
+        }
+        let run = |(first, mut rows): (usize, Vec<&mut [f32]>)| {
+            let count = per.min(panels - first);
+            self.panels_into(&mut rows, lhs, first..first + count, accumulate)
+        };
+        if parts.len() == 1 {
+            parts.into_iter().all(run)
+        } else {
+            parts
+                .into_par_iter()
+                .map(run)
+                .reduce(|| true, |a, b| a && b)
+        }
+    }
+
+    /// The panels `which` of `lhs W` into `rows` (row `i`'s columns from
+    /// panel `which.start` on), blocked for the caches: depth blocks of
+    /// [`DEPTH_BLOCK`], row blocks of [`ROW_BLOCK`], each panel's slice
+    /// passing over a row block's kernels of [`KERNEL_ROWS`].
+    fn panels_into(
+        &self,
+        rows: &mut [&mut [f32]],
+        lhs: Mat<'_>,
+        which: std::ops::Range<usize>,
+        accumulate: bool,
+    ) -> bool {
+        let (m, k) = (lhs.rows, self.k);
+        let block_rows = m.div_ceil(m.div_ceil(ROW_BLOCK));
+        let mut ok = true;
+        for k0 in (0..k).step_by(DEPTH_BLOCK) {
+            let kc = DEPTH_BLOCK.min(k - k0);
+            let load = k0 > 0 || accumulate;
+            for i0 in (0..m).step_by(block_rows) {
+                let i1 = (i0 + block_rows).min(m);
+                for jb in which.clone() {
+                    let w = &self.panels[(jb * k + k0) * PANEL..(jb * k + k0 + kc) * PANEL];
+                    let c0 = (jb - which.start) * PANEL;
+                    let cols = c0..c0 + PANEL.min(self.n - jb * PANEL);
+                    let mut i = i0;
+                    while i < i1 {
+                        let r = (i1 - i).min(KERNEL_ROWS);
+                        let x = lhs.data.get(i * lhs.rs + k0..).unwrap_or_default();
+                        let out = &mut rows[i..i + r];
+                        let c = cols.clone();
+                        ok &= match r {
+                            6 => kernel_rows::<6>(x, lhs.rs, w, out, c, load),
+                            5 => kernel_rows::<5>(x, lhs.rs, w, out, c, load),
+                            4 => kernel_rows::<4>(x, lhs.rs, w, out, c, load),
+                            3 => kernel_rows::<3>(x, lhs.rs, w, out, c, load),
+                            2 => kernel_rows::<2>(x, lhs.rs, w, out, c, load),
+                            _ => kernel_rows::<1>(x, lhs.rs, w, out, c, load),
+                        };
+                        i += r;
+                    }
+                }
+            }
+        }
+        ok
+    }
+}
+
+/// Whether this CPU runs [`Packed`]'s kernel.
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `out[r][cols] (+)= x_r w` for the `R` rows `x_r` of `x` (stride `rs`,
+/// each from its first value on) and a panel's `kc x PANEL` slice `w` (`kc
+/// = w.len() / PANEL`), adding to the destination's values when `load`:
+/// the sums in depth order, one fused multiply-add a term, from the
+/// destination's value or from 0. A full panel's columns are read and
+/// written in place, a last, narrower one's through a copy. `false` when
+/// `out` is not `R` rows holding `cols`, `x` holds fewer than `(R - 1) rs +
+/// kc` values, or this CPU lacks AVX2 and FMA.
+fn kernel_rows<const R: usize>(
+    x: &[f32],
+    rs: usize,
+    w: &[f32],
+    out: &mut [&mut [f32]],
+    cols: std::ops::Range<usize>,
+    load: bool,
+) -> bool {
+    let kc = w.len() / PANEL;
+    let width = cols.len();
+    if R == 0
+        || kc == 0
+        || width == 0
+        || width > PANEL
+        || out.len() != R
+        || out.iter().any(|row| row.len() < cols.end)
+        || x.len() < (R - 1) * rs + kc
+        || !has_avx2_fma()
+    {
+        return false;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if width == PANEL {
+            let mut c = [std::ptr::null_mut(); R];
+            for (slot, row) in c.iter_mut().zip(out.iter_mut()) {
+                *slot = row[cols.clone()].as_mut_ptr();
+            }
+            // SAFETY: AVX2 and FMA are present, `x` and `w` hold what the
+            // kernel reads (all checked above), and each `c[r]` points at
+            // the PANEL values `cols` of a distinct row of `out` (all R set:
+            // `out` holds R rows), which stays uniquely borrowed, and
+            // untouched, through the call.
+            unsafe { avx2_kernel::<R>(x, rs, w, kc, c, load) };
+        } else {
+            let mut tmp = [[0.0f32; PANEL]; R];
+            for (t, row) in tmp.iter_mut().zip(out.iter()) {
+                t[..width].copy_from_slice(&row[cols.clone()]);
+            }
+            let mut c = [std::ptr::null_mut(); R];
+            for (slot, t) in c.iter_mut().zip(tmp.iter_mut()) {
+                *slot = t.as_mut_ptr();
+            }
+            // SAFETY: as above, each `c[r]` pointing at the PANEL values of
+            // its own row of `tmp`.
+            unsafe { avx2_kernel::<R>(x, rs, w, kc, c, load) };
+            for (t, row) in tmp.iter().zip(out.iter_mut()) {
+                row[cols.clone()].copy_from_slice(&t[..width]);
+            }
+        }
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = load;
+        false
+    }
+}
+
+/// The AVX2 kernel of [`kernel_rows`]: `R x 2` registers of sums, loaded
+/// from `c` when `load` (else 0), per depth step two loads of the panel and
+/// per row one broadcast and two fused multiply-adds, stored to `c`.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `x.len() >= (R - 1) rs + kc`,
+/// `w.len() >= kc PANEL`; each `c[r]` is valid for reads and writes of
+/// `PANEL` values, and nothing else reads or writes them, or overlaps `x`
+/// or `w`, during the call.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn avx2_kernel<const R: usize>(
+    x: &[f32],
+    rs: usize,
+    w: &[f32],
+    kc: usize,
+    c: [*mut f32; R],
+    load: bool,
+) {
+    use std::arch::x86_64::{
+        _mm256_broadcast_ss, _mm256_fmadd_ps, _mm256_loadu_ps, _mm256_setzero_ps, _mm256_storeu_ps,
+    };
+    let mut lo = [_mm256_setzero_ps(); R];
+    let mut hi = [_mm256_setzero_ps(); R];
+    if load {
+        for r in 0..R {
+            // SAFETY: c[r] holds PANEL = 16 values (the contract).
+            unsafe {
+                lo[r] = _mm256_loadu_ps(c[r]);
+                hi[r] = _mm256_loadu_ps(c[r].add(8));
+            }
+        }
+    }
+    let (xp, wp) = (x.as_ptr(), w.as_ptr());
+    for p in 0..kc {
+        // SAFETY: p PANEL + 15 < kc PANEL <= w.len(), and r rs + p <=
+        // (R - 1) rs + kc - 1 < x.len() (the contract).
+        unsafe {
+            let w0 = _mm256_loadu_ps(wp.add(p * PANEL));
+            let w1 = _mm256_loadu_ps(wp.add(p * PANEL + 8));
+            for r in 0..R {
+                let a = _mm256_broadcast_ss(&*xp.add(r * rs + p));
+                lo[r] = _mm256_fmadd_ps(a, w0, lo[r]);
+                hi[r] = _mm256_fmadd_ps(a, w1, hi[r]);
+            }
+        }
+    }
+    for r in 0..R {
+        // SAFETY: c[r] holds PANEL = 16 values (the contract).
+        unsafe {
+            _mm256_storeu_ps(c[r], lo[r]);
+            _mm256_storeu_ps(c[r].add(8), hi[r]);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -777,5 +1094,119 @@ mod tests {
             Mat::rows(&a, 3, 2),
             false
         ));
+    }
+
+    /// `m` rows of `k` (row stride `k + 3`), from a fixed sequence.
+    fn strided_rows(m: usize, k: usize) -> Vec<f32> {
+        (0..m * (k + 3)).map(|i| (i as f32 * 0.37).sin()).collect()
+    }
+
+    #[test]
+    fn packed_products_equal_the_naive_one() {
+        // past a panel (16 columns), a depth block (512) and a row block
+        // (192), with every kernel height (1 to 6 rows) at the ends
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (2, 3, 15),
+            (5, 511, 16),
+            (7, 513, 17),
+            (13, 1030, 40),
+            (200, 40, 33),
+        ] {
+            let rs = k + 3;
+            let a = strided_rows(m, k);
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+            let Some(packed) = Packed::new(&b, k, n) else {
+                // a CPU without AVX2 and FMA keeps gemm's products
+                assert!(!has_avx2_fma());
+                return;
+            };
+            let dense: Vec<f32> = (0..m * k).map(|i| a[(i / k) * rs + i % k]).collect();
+            let want = naive(&dense, &b, m, k, n);
+            let lhs = Mat {
+                data: &a,
+                rows: m,
+                cols: k,
+                rs,
+                cs: 1,
+            };
+            for (threads, accumulate) in [(1, false), (2, true), (3, false), (7, true)] {
+                // the destination's rows are wider than the product: the
+                // rest of each row stays as it was
+                let dst_rs = n + 2;
+                let mut c = vec![0.5; m * dst_rs];
+                assert!(packed.matmul_on(&mut c, dst_rs, lhs, accumulate, threads));
+                let base = if accumulate { 0.5 } else { 0.0 };
+                for i in 0..m {
+                    for j in 0..n {
+                        let (got, w) = (c[i * dst_rs + j], base + want[i * n + j]);
+                        assert!(
+                            (got - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                            "{m} x {k} x {n}, {threads} threads: ({i}, {j}) {got} vs {w}"
+                        );
+                    }
+                    assert_eq!(&c[i * dst_rs + n..(i + 1) * dst_rs], &[0.5, 0.5]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_packed_rows_product_does_not_depend_on_the_other_rows() {
+        // what makes a cached pass's rows equal a recomputed pass's: a row
+        // sums its depth in one order, whatever rows and threads run beside it
+        let (m, k, n) = (13, 700, 35);
+        let a = strided_rows(m, k);
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        let Some(packed) = Packed::new(&b, k, n) else {
+            assert!(!has_avx2_fma());
+            return;
+        };
+        let view = |first: usize, rows: usize| Mat {
+            data: &a[first * (k + 3)..],
+            rows,
+            cols: k,
+            rs: k + 3,
+            cs: 1,
+        };
+        let mut all = vec![0.0; m * n];
+        assert!(packed.matmul_on(&mut all, n, view(0, m), false, 2));
+        for i in 0..m {
+            let mut one = vec![0.0; n];
+            assert!(packed.matmul_on(&mut one, n, view(i, 1), false, 1));
+            assert_eq!(one, all[i * n..(i + 1) * n], "row {i}");
+        }
+    }
+
+    #[test]
+    fn packed_products_refuse_what_does_not_fit() {
+        let b = vec![1.0; 6];
+        assert!(Packed::new(&b, 4, 2).is_none(), "6 values are not 4 x 2");
+        assert!(Packed::new(&[], 0, 2).is_none());
+        let Some(packed) = Packed::new(&b, 3, 2) else {
+            assert!(!has_avx2_fma());
+            return;
+        };
+        let a = vec![1.0; 12];
+        let mut c = vec![7.0; 8];
+        // depth 4 against 3 rows of weights
+        assert!(!packed.matmul(&mut c, 2, Mat::rows(&a, 3, 4), false));
+        // a column stride
+        let cols = Mat {
+            data: &a,
+            rows: 2,
+            cols: 3,
+            rs: 1,
+            cs: 2,
+        };
+        assert!(!packed.matmul(&mut c, 2, cols, false));
+        // a destination too short for its rows, or rows narrower than the product
+        assert!(!packed.matmul(&mut c[..3], 2, Mat::rows(&a, 2, 3), false));
+        assert!(!packed.matmul(&mut c, 1, Mat::rows(&a, 2, 3), false));
+        // a view past its slice
+        assert!(!packed.matmul(&mut c, 2, Mat::rows(&a[..5], 2, 3), false));
+        assert_eq!(c, vec![7.0; 8], "a refused product writes nothing");
+        assert!(packed.matmul(&mut c, 2, Mat::rows(&a, 4, 3), false));
+        assert_eq!(c, vec![3.0; 8]);
     }
 }
