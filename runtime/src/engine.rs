@@ -194,18 +194,6 @@ fn fresh(what: &str, lhs: Mat<'_>, rhs: Mat<'_>) -> Result<Vec<f32>> {
     gemm::product(lhs, rhs).ok_or_else(|| shape_error(what))
 }
 
-/// Whether this CPU has AVX-512 (gemm's kernels then use it).
-fn has_avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
 /// The threads the engine splits its work over (rayon's pool:
 /// `RAYON_NUM_THREADS`, or one per core).
 pub fn threads() -> usize {
@@ -308,8 +296,7 @@ impl Lin {
     fn new(l: &Linear) -> Result<Self> {
         let mut lin = Lin::row_major(l)?;
         if let Weights::Rows(w) = &lin.w
-            && !has_avx512()
-            && let Some(p) = gemm::Packed::new(w, lin.din, lin.dout)
+            && let Some(p) = gemm::Packed::for_this_cpu(w, lin.din, lin.dout)
         {
             lin.w = Weights::Panels(p);
         }

@@ -530,6 +530,15 @@ pub(crate) struct Packed {
 }
 
 impl Packed {
+    /// [`Packed::new`] where generation should run it: not where the CPU
+    /// has AVX-512, whose wider kernels gemm picks.
+    pub(crate) fn for_this_cpu(w: &[f32], k: usize, n: usize) -> Option<Self> {
+        if has_avx512() {
+            return None;
+        }
+        Packed::new(w, k, n)
+    }
+
     /// `w` `[k, n]` row-major, packed; `None` when `w` is not `k x n`, the
     /// shape is empty, or this CPU lacks AVX2 and FMA.
     pub(crate) fn new(w: &[f32], k: usize, n: usize) -> Option<Self> {
@@ -576,8 +585,9 @@ impl Packed {
         self.matmul_on(dst, dst_rs, lhs, accumulate, threads.clamp(1, panels))
     }
 
-    /// [`Packed::matmul`] over `threads` ranges of panels.
-    fn matmul_on(
+    /// [`Packed::matmul`] over `threads` ranges of panels (1: on the
+    /// calling thread alone, for a caller that runs one product a thread).
+    pub(crate) fn matmul_on(
         &self,
         dst: &mut [f32],
         dst_rs: usize,
@@ -667,6 +677,18 @@ impl Packed {
             }
         }
         ok
+    }
+}
+
+/// Whether this CPU has AVX-512 (gemm's kernels then use it).
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
