@@ -332,27 +332,32 @@ impl Lin {
             rs,
             cs: 1,
         };
-        let w = match &self.w {
+        // with a bias, the product adds to its rows
+        let mut y = match (&self.w, &self.b) {
+            (Weights::Rows(w), None) => {
+                return fresh("linear layer", lhs, Mat::rows(w, self.din, self.dout));
+            }
+            (_, Some(b)) => b.repeat(rows),
+            (Weights::Panels(_), None) => vec![0.0; rows * self.dout],
+        };
+        let add = self.b.is_some();
+        match &self.w {
             Weights::Panels(p) => {
-                let mut y = match &self.b {
-                    Some(b) => b.repeat(rows),
-                    None => vec![0.0; rows * self.dout],
-                };
-                if !p.matmul(&mut y, self.dout, lhs, self.b.is_some()) {
+                if !p.matmul(&mut y, self.dout, lhs, add) {
                     return Err(shape_error("linear layer"));
                 }
-                return Ok(y);
             }
-            Weights::Rows(w) => Mat::rows(w, self.din, self.dout),
-        };
-        let Some(b) = &self.b else {
-            return fresh("linear layer", lhs, w);
-        };
-        let mut y = vec![0.0; rows * self.dout];
-        for r in y.chunks_exact_mut(self.dout) {
-            r.copy_from_slice(b);
+            Weights::Rows(w) => {
+                mm(
+                    "linear layer",
+                    &mut y,
+                    self.dout,
+                    lhs,
+                    Mat::rows(w, self.din, self.dout),
+                    add,
+                )?;
+            }
         }
-        mm("linear layer", &mut y, self.dout, lhs, w, true)?;
         Ok(y)
     }
 

@@ -508,14 +508,7 @@ fn program(
         Some(g) => model.layers.iter().filter(|l| l.group == g.value).collect(),
         None => model.layers.iter().collect(),
     };
-    let mut cost = cost(
-        &positions,
-        chunks,
-        model,
-        layers.len() as u64,
-        steps.iter().filter(|s| s.action == "generate").count() as u64,
-    );
-    decode_cost(&mut cost, &steps, model, &layers, contexts);
+    let cost = cost(&positions, chunks, model, (&layers, contexts), &steps);
     Ok(Program {
         name,
         stage: l.stage.clone(),
@@ -637,9 +630,10 @@ fn cost(
     positions: &[PositionIr],
     chunks: usize,
     model: &ModelIr,
-    layers: u64,
-    decoding_steps: u64,
+    (layer_list, contexts): (&[&LayerIr], &[ContextIr]),
+    steps: &[Step],
 ) -> Cost {
+    let layers = layer_list.len() as u64;
     let l = positions.len() as u64;
     let mut sizes = vec![0u64; chunks];
     for p in positions {
@@ -663,6 +657,7 @@ fn cost(
     let naive_macs = layers * (2 * d * naive_attention + naive_tokens * per_token);
     let interleaved_macs = layers * (2 * d * interleaved_attention + 2 * l * per_token);
     let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    let decode = decode_work(steps, positions.len(), model, layer_list, contexts);
     Cost {
         length: l,
         chunks: chunks as u64,
@@ -672,26 +667,33 @@ fn cost(
         naive_macs,
         interleaved_macs,
         mac_ratio: ratio(naive_macs, interleaved_macs),
-        decoding_steps,
-        decode_rows: Vec::new(),
-        decode_macs: 0,
-        pass_weights: 0,
+        decoding_steps: decode.rows.len() as u64,
+        decode_rows: decode.rows,
+        decode_macs: decode.macs,
+        pass_weights: decode.pass_weights,
     }
 }
 
-/// One decision's decoding work ([`Cost::decode_rows`],
-/// [`Cost::decode_macs`], [`Cost::pass_weights`]), counted as the runtime
-/// runs the plan: each `generate` step one pass over the real tokens of its
-/// prefix that no earlier pass ran and its chunk's empty tokens, against the
-/// keys of every real token run so far and of the chunk. Saturating, so a
-/// huge spec cannot overflow.
-fn decode_cost(
-    cost: &mut Cost,
+/// One decision's decoding work: [`Cost::decode_rows`],
+/// [`Cost::decode_macs`], [`Cost::pass_weights`].
+struct DecodeWork {
+    rows: Vec<u64>,
+    macs: u64,
+    pass_weights: u64,
+}
+
+/// One decision's decoding work, counted as the runtime runs the plan:
+/// each `generate` step one pass over the real tokens of its prefix that no
+/// earlier pass ran (of the `length` positions) and its chunk's empty
+/// tokens, against the keys of every real token run so far and of the
+/// chunk. Saturating, so a huge spec cannot overflow.
+fn decode_work(
     steps: &[Step],
+    length: usize,
     model: &ModelIr,
     layers: &[&LayerIr],
     contexts: &[ContextIr],
-) {
+) -> DecodeWork {
     let d = model.dim;
     let sq = d.saturating_mul(d);
     // per layer: (weights every row meets, cross-attention context tokens
@@ -714,23 +716,28 @@ fn decode_cost(
             (weights, context.0, context.1)
         })
         .collect();
-    let mut cached: Vec<usize> = Vec::new();
+    // which positions an earlier pass ran, and how many
+    let mut cached = vec![false; length];
+    let mut cached_count = 0u64;
     let mut rows = Vec::new();
     let mut macs = 0u64;
     for s in steps.iter().filter(|s| s.action == "generate") {
-        let pending: Vec<usize> = s
-            .prefix
-            .iter()
-            .copied()
-            .filter(|p| !cached.contains(p))
-            .collect();
-        let r = (pending.len() + s.predicts.len()) as u64;
-        let keys = (cached.len() as u64) + r;
+        let mut pending = 0u64;
+        for &p in &s.prefix {
+            if let Some(seen) = cached.get_mut(p)
+                && !*seen
+            {
+                *seen = true;
+                pending += 1;
+            }
+        }
+        let r = pending + s.predicts.len() as u64;
+        let keys = cached_count + r;
         for &(weights, t, _) in &per_layer {
             let attention = keys.saturating_add(t).saturating_mul(2 * d);
             macs = macs.saturating_add(r.saturating_mul(weights.saturating_add(attention)));
         }
-        cached.extend(pending);
+        cached_count += pending;
         rows.push(r);
     }
     if !rows.is_empty() {
@@ -739,9 +746,11 @@ fn decode_cost(
             macs = macs.saturating_add(t.saturating_mul(w).saturating_mul(2 * d));
         }
     }
-    cost.decode_rows = rows;
-    cost.decode_macs = macs;
-    cost.pass_weights = per_layer.iter().fold(0, |a, l| a.saturating_add(l.0));
+    DecodeWork {
+        rows,
+        macs,
+        pass_weights: per_layer.iter().fold(0, |a, l| a.saturating_add(l.0)),
+    }
 }
 
 #[cfg(test)]

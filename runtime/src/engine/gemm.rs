@@ -573,11 +573,10 @@ impl Packed {
     ) -> bool {
         let (m, k, n) = (lhs.rows, self.k, self.n);
         let panels = n.div_ceil(PANEL);
-        let threads = if m <= FEW_ROWS && k.saturating_mul(n) >= WIDE_RHS {
-            // few rows: reading the weights is the time, and two cores read
-            // faster than one
-            rayon::current_num_threads()
-        } else if m.saturating_mul(k).saturating_mul(n) >= PARALLEL_OPS {
+        // few rows against many weights: reading them is the time, and two
+        // cores read faster than one
+        let reads = m <= FEW_ROWS && k.saturating_mul(n) >= WIDE_RHS;
+        let threads = if reads || m.saturating_mul(k).saturating_mul(n) >= PARALLEL_OPS {
             rayon::current_num_threads()
         } else {
             1

@@ -597,6 +597,19 @@ mod tests {
             .collect()
     }
 
+    /// Maps `[n, h, w, cin]` and filters in im2col order for `cout`
+    /// channels, each [`spread`].
+    fn maps_and_filters(
+        (n, h, w): (usize, usize, usize),
+        cin: usize,
+        cout: usize,
+    ) -> (Vec<f32>, Vec<f32>) {
+        (
+            spread(n * h * w * cin, 7919, 101),
+            spread(9 * cin * cout, 104_729, 97),
+        )
+    }
+
     /// The direct sum of a 3 x 3 convolution, in f64.
     fn direct(
         x: &[f32],
@@ -641,10 +654,7 @@ mod tests {
             (1, 1, 1, 2, 3),
             (3, 5, 2, 1, 1),
         ] {
-            let (x, wt) = (
-                spread(n * h * w * cin, 7919, 101),
-                spread(9 * cin * cout, 104_729, 97),
-            );
+            let (x, wt) = maps_and_filters((n, h, w), cin, cout);
             let want = direct(&x, &wt, (n, h, w), cin, cout);
             let wino = Winograd::new(&wt, cin, cout).unwrap();
             let mut y = vec![0.5f32; n * h * w * cout];
@@ -667,10 +677,7 @@ mod tests {
             (1, 5, 3, 3, 4),
             (3, 1, 2, 2, 9),
         ] {
-            let (x, wt) = (
-                spread(n * h * w * cin, 7919, 101),
-                spread(9 * cin * cout, 104_729, 97),
-            );
+            let (x, wt) = maps_and_filters((n, h, w), cin, cout);
             let dy = spread(n * h * w * cout, 3571, 89);
             // the direct sums, in f64
             let mut dw = vec![0.0f64; 9 * cin * cout];
