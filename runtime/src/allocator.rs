@@ -10,6 +10,15 @@
 //! and the trim threshold keeps the memory in the heap for reuse (measured:
 //! 7.1 M page faults to 1.3 M, 21.7 s to 14.7 s per Push-T step).
 //!
+//! The heap also asks for transparent huge pages (`glibc.malloc.hugetlb=1`,
+//! glibc 2.35 on; older ones ignore it, and it does nothing where the system
+//! has them off). A generation pass of few rows streams all the blocks'
+//! weights (84 MB for ALOHA) through 4 KB pages, a TLB miss every page; on
+//! 2 MB pages the 28 products of a two-row ALOHA pass read them 0-20 %
+//! faster (3.0-3.3 ms to 2.6-3.1 ms, alternating processes on the 2-core
+//! EPYC), and a training step's first round takes 1.4 k page faults
+//! instead of 680 k.
+//!
 //! glibc reads its tunables only at start-up, so [`reexec_with_tuned_malloc`]
 //! starts the same program again with `GLIBC_TUNABLES` set. It is a no-op
 //! off glibc, when the variable is already set (by the user, or by the
@@ -20,8 +29,9 @@
 //! [`check_batch_fits`] a training batch whose activations it cannot hold
 //! (the kernel would kill the step).
 
-/// The tunables: no mmap for heap allocations, no trimming, 256 MB top pad.
-pub const TUNABLES: &str = "glibc.malloc.mmap_threshold=4294967295:glibc.malloc.trim_threshold=68719476736:glibc.malloc.top_pad=268435456";
+/// The tunables: no mmap for heap allocations, no trimming, 256 MB top pad,
+/// transparent huge pages.
+pub const TUNABLES: &str = "glibc.malloc.mmap_threshold=4294967295:glibc.malloc.trim_threshold=68719476736:glibc.malloc.top_pad=268435456:glibc.malloc.hugetlb=1";
 
 /// Re-executes the running program with [`TUNABLES`] when it runs on glibc
 /// without them. Returns only when it did not re-execute: `Ok(())` when there

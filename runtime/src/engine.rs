@@ -169,7 +169,7 @@ use burn::nn::{BatchNorm, LayerNorm, Linear};
 use burn::prelude::*;
 use gemm::{Mat, matmul};
 use rayon::prelude::*;
-use split::{Exchange, Rows, run_split, split_rows};
+use split::{Exchange, Rows, run_split, split_columns, split_rows};
 use std::collections::HashMap;
 
 /// A tensor's values as `f32`.
@@ -363,6 +363,95 @@ impl Lin {
 
     fn forward(&self, x: &[f32], rows: usize) -> Result<Vec<f32>> {
         self.forward_strided(x, rows, self.din)
+    }
+
+    /// The columns thread `part` of `parts` computes where threads share
+    /// this layer's products ([`Share::Columns`]); `None` with row-major
+    /// weights.
+    fn part_columns(&self, part: usize, parts: usize) -> Option<std::ops::Range<usize>> {
+        match &self.w {
+            Weights::Panels(p) => Some(p.part_columns(part, parts)),
+            Weights::Rows(_) => None,
+        }
+    }
+
+    /// `[rows, din]` -> the columns `cols` of `[rows, dout]`, on this
+    /// thread: the same values as those columns of [`Lin::forward`]'s.
+    fn forward_columns(
+        &self,
+        x: &[f32],
+        rows: usize,
+        cols: std::ops::Range<usize>,
+    ) -> Result<Vec<f32>> {
+        let Weights::Panels(p) = &self.w else {
+            return Err(shape_error("linear layer"));
+        };
+        let mut y = match &self.b {
+            Some(b) => b
+                .get(cols.clone())
+                .ok_or_else(|| shape_error("linear layer"))?
+                .repeat(rows),
+            None => vec![0.0; rows * cols.len()],
+        };
+        if !p.matmul_columns(&mut y, Mat::rows(x, rows, self.din), cols, self.b.is_some()) {
+            return Err(shape_error("linear layer"));
+        }
+        Ok(y)
+    }
+}
+
+/// How the threads of a generation pass share its work.
+enum Share<'s, 'a> {
+    /// One thread runs the pass (its products may still split over the
+    /// pool, each a fork and a join).
+    Alone,
+    /// Two threads ([`run_split`]), each on half the rows, hand each other
+    /// their keys and values once per layer.
+    Rows(&'s mut Exchange<'a>),
+    /// Two threads ([`run_split`]) on all the rows, each computing its half
+    /// of every product's columns and handing it to the other, and both
+    /// running the rest (norms, attention, activations) alike. For passes
+    /// of few rows against large weights, whose time is reading the
+    /// weights: the two cores share the reading as a product split over the
+    /// pool does, but meet at a spinning barrier, where the pool's sleeping
+    /// thread takes 50-100 microseconds to wake for each of a pass's 28
+    /// products (ALOHA).
+    Columns {
+        me: usize,
+        exchange: &'s mut Exchange<'a>,
+    },
+}
+
+impl Share<'_, '_> {
+    /// This thread's `qkv` rows -> the pass's.
+    fn qkv(&mut self, own: Vec<f32>) -> Result<Vec<f32>> {
+        match self {
+            Share::Rows(exchange) => exchange(own),
+            Share::Alone | Share::Columns { .. } => Ok(own),
+        }
+    }
+
+    /// `lin` over this thread's rows `x` (`[rows, din]`): `[rows, dout]`.
+    fn linear(&mut self, lin: &Lin, x: &[f32], rows: usize) -> Result<Vec<f32>> {
+        let Share::Columns { me, exchange } = self else {
+            return lin.forward(x, rows);
+        };
+        let (Some(mine), Some(first)) = (lin.part_columns(*me, 2), lin.part_columns(0, 2)) else {
+            return Err(shape_error("linear layer"));
+        };
+        let both = exchange(lin.forward_columns(x, rows, mine)?)?;
+        let (w0, n) = (first.len(), lin.dout);
+        let w1 = n - w0;
+        if both.len() != rows * n {
+            return Err(shape_error("linear layer"));
+        }
+        let (a, b) = both.split_at(rows * w0);
+        let mut y = Vec::with_capacity(rows * n);
+        for i in 0..rows {
+            y.extend_from_slice(&a[i * w0..(i + 1) * w0]);
+            y.extend_from_slice(&b[i * w1..(i + 1) * w1]);
+        }
+        Ok(y)
     }
 }
 
@@ -1584,12 +1673,31 @@ impl Heatmap {
     }
 }
 
+/// How [`CpuEngine`] runs one generation pass ([`CpuEngine::pass_threads`]).
+/// Each gives the same numbers bit for bit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PassThreads {
+    /// On one thread, its large products split over the pool.
+    One,
+    /// On two threads, each running the layers on half the rows and handing
+    /// the other its keys and values once per layer (few rows of a narrow
+    /// model: batch-1 Push-T).
+    RowHalves,
+    /// On two threads, each computing half of every product's columns for
+    /// all the rows and handing them to the other (few rows against wide
+    /// weights: ALOHA's two-row passes).
+    ColumnHalves,
+}
+
 /// A policy's weights as plain buffers, for generation on the CPU.
 pub struct CpuEngine {
     dim: usize,
     /// The widest input or output of the blocks' linear layers (whether a
     /// pass splits over two threads, see [`split_rows`]).
     widest: usize,
+    /// Whether every linear layer of the blocks has packed weights (which
+    /// [`Share::Columns`] needs).
+    packed: bool,
     blocks: Vec<EngineBlock>,
     /// The LayerNorm after each block, when every block is normalised.
     layer_norms: Vec<Norm>,
@@ -1631,26 +1739,38 @@ impl CpuEngine {
                 None => None,
             });
         }
-        let widest = blocks
-            .iter()
-            .flat_map(|b| {
+        let linears = || {
+            blocks.iter().flat_map(|b| {
                 [&b.c_attn, &b.c_proj, &b.fc1, &b.fc2]
                     .into_iter()
                     .chain(b.adaln.as_ref())
                     .chain(b.cross.iter().flat_map(|c| [&c.q, &c.kv, &c.proj]))
-                    .map(|l| l.dout.max(l.din))
             })
-            .max()
-            .unwrap_or(0);
+        };
+        let widest = linears().map(|l| l.dout.max(l.din)).max().unwrap_or(0);
+        let packed = linears().all(|l| l.rows().is_none());
         Ok(CpuEngine {
             dim: policy.spec.dim,
             widest,
+            packed,
             blocks,
             layer_norms,
             final_ln,
             cross_names,
             heatmaps,
         })
+    }
+
+    /// How a generation pass of `rows` rows (batch times queries) runs on
+    /// the calling thread's rayon pool.
+    pub fn pass_threads(&self, rows: usize) -> PassThreads {
+        if split_columns(rows, self.widest, self.dim, self.packed) {
+            PassThreads::ColumnHalves
+        } else if split_rows(rows, self.widest, self.dim) {
+            PassThreads::RowHalves
+        } else {
+            PassThreads::One
+        }
     }
 
     /// [`Policy::generate`], with the passes and heatmap heads run here:
@@ -1726,7 +1846,7 @@ impl CpuEngine {
         (blocked, keys): (&[bool], usize),
         cache: Option<&LayerCache>,
         cross: Option<&CrossKv>,
-        exchange: &mut Exchange<'_>,
+        share: &mut Share<'_, '_>,
     ) -> Result<Vec<f32>> {
         let n = self.dim;
         let own = rows.r1 - rows.r0;
@@ -1742,7 +1862,7 @@ impl CpuEngine {
         if let Some(cr) = &blk.cross {
             let CrossKv { kv, t, kt } = cross.ok_or_else(|| shape_error("cross-attention"))?;
             let t = *t;
-            let qc = cr.q.forward(&cr.norm.apply(x, n), own)?;
+            let qc = share.linear(&cr.q, &cr.norm.apply(x, n), own)?;
             let mut a = vec![0.0; own * n];
             for (bi, first, last) in rows.by_batch() {
                 let at = (bi * q + first - rows.r0) * n;
@@ -1767,21 +1887,22 @@ impl CpuEngine {
                     None,
                 )?;
             }
-            let mut a = cr.proj.forward(&a, own)?;
+            let mut a = share.linear(&cr.proj, &a, own)?;
             match &blk.adaln {
                 Some(ada) => {
                     if blk.norm_before_adaln {
                         Norm::plain(BLOCK_LN_EPS).apply_in_place(&mut a, n);
                     }
                     silu(&mut a);
-                    modulation = Some(ada.forward(&a, own)?);
+                    modulation = Some(share.linear(ada, &a, own)?);
                 }
                 None => add_residual(x, &a, n, None, 0),
             }
         }
         let modulation = modulation.as_deref();
         let h = pre_norm(x, n, &blk.ln_attn, modulation, SHIFT_ATTN);
-        let qkv = exchange(blk.c_attn.forward(&h, own)?)?; // [b q, 3n]
+        let qkv = share.linear(&blk.c_attn, &h, own)?;
+        let qkv = share.qkv(qkv)?; // [b q, 3n]
         let cached = cache.map_or(0, |c| c.len);
         if cached + q != keys || qkv.len() != rows.b * q * 3 * n {
             return Err(shape_error("key cache"));
@@ -1817,12 +1938,12 @@ impl CpuEngine {
                 Some(&blocked[first * keys..last * keys]),
             )?;
         }
-        let sa = blk.c_proj.forward(&sa, own)?;
+        let sa = share.linear(&blk.c_proj, &sa, own)?;
         add_residual(x, &sa, n, modulation, GATE_ATTN);
         let h2 = pre_norm(x, n, &blk.ln_mlp, modulation, SHIFT_MLP);
-        let mut f = blk.fc1.forward(&h2, own)?;
+        let mut f = share.linear(&blk.fc1, &h2, own)?;
         gelu_tanh(&mut f);
-        let f = blk.fc2.forward(&f, own)?;
+        let f = share.linear(&blk.fc2, &f, own)?;
         add_residual(x, &f, n, modulation, GATE_MLP);
         if let Some(ln) = self.layer_norms.get(l) {
             ln.apply_in_place(x, n);
@@ -1844,7 +1965,7 @@ impl CpuEngine {
         pass: (&[bool], usize, bool),
         caches: &[LayerCache],
         cross: &HashMap<usize, CrossKv>,
-        exchange: &mut Exchange<'_>,
+        share: &mut Share<'_, '_>,
     ) -> Result<Vec<Vec<f32>>> {
         let (blocked, keys, keep_qkv) = pass;
         let mut kept = Vec::new();
@@ -1856,7 +1977,7 @@ impl CpuEngine {
                 (blocked, keys),
                 caches.get(li),
                 cross.get(&l),
-                exchange,
+                share,
             )?;
             if keep_qkv {
                 kept.push(qkv);
@@ -1940,23 +2061,46 @@ impl Session<'_> {
             b,
             q,
         };
-        let (x, kept) = if split_rows(rows, e.widest, n) {
-            let half = rows / 2;
-            run_split(x, half * n, |me, x, exchange| {
-                let r = if me == 0 {
-                    Rows { r1: half, ..all }
-                } else {
-                    Rows { r0: half, ..all }
-                };
-                let pass = (blocked, keys, keep_qkv && me == 0);
-                e.stack(layers, x, r, pass, caches, cross, exchange)
-            })?
-        } else {
-            let mut x = x;
-            let mut exchange = |own: Vec<f32>| -> Result<Vec<f32>> { Ok(own) };
-            let pass = (blocked, keys, keep_qkv);
-            let kept = e.stack(layers, &mut x, all, pass, caches, cross, &mut exchange)?;
-            (x, kept)
+        let (x, kept) = match e.pass_threads(rows) {
+            PassThreads::RowHalves => {
+                let half = rows / 2;
+                run_split(x, half * n, |me, x, exchange| {
+                    let r = if me == 0 {
+                        Rows { r1: half, ..all }
+                    } else {
+                        Rows { r0: half, ..all }
+                    };
+                    let pass = (blocked, keys, keep_qkv && me == 0);
+                    e.stack(
+                        layers,
+                        x,
+                        r,
+                        pass,
+                        caches,
+                        cross,
+                        &mut Share::Rows(exchange),
+                    )
+                })?
+            }
+            PassThreads::ColumnHalves => {
+                // each thread its own copy of the rows, which both keep alike
+                let len = x.len();
+                let mut copies = x.clone();
+                copies.extend_from_slice(&x);
+                let (mut x, kept) = run_split(copies, len, |me, x, exchange| {
+                    let pass = (blocked, keys, keep_qkv && me == 0);
+                    let mut share = Share::Columns { me, exchange };
+                    e.stack(layers, x, all, pass, caches, cross, &mut share)
+                })?;
+                x.truncate(len);
+                (x, kept)
+            }
+            PassThreads::One => {
+                let mut x = x;
+                let pass = (blocked, keys, keep_qkv);
+                let kept = e.stack(layers, &mut x, all, pass, caches, cross, &mut Share::Alone)?;
+                (x, kept)
+            }
         };
         if let Some(keep) = keep {
             for (cache, qkv) in self.cache.iter_mut().zip(&kept) {

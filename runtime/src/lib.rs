@@ -32,7 +32,7 @@ pub mod vision;
 
 /// The burn version the runtime is built on, for callers that hold its tensors.
 pub use burn;
-pub use engine::CpuEngine;
+pub use engine::{CpuEngine, PassThreads};
 pub use error::{Result, RuntimeError};
 pub use model::{Cct, Contexts, InitOptions};
 pub use policy::{Backprop, GenerateOptions, Generated, LossOutput, Policy, TrainPass};

@@ -459,6 +459,67 @@ fn concurrent_generations_share_the_pool() {
     }
 }
 
+/// ALOHA's paper order at 256 wide: its passes of two rows a batch entry
+/// against 256 x 1536 weights run on two threads, each computing half of
+/// every product's columns (`PassThreads::ColumnHalves`), which gives what
+/// one thread gives, bit for bit, greedy and seeded, with and without the
+/// cache.
+#[test]
+fn passes_sharing_their_columns_equal_one_thread() {
+    let _rng = alone();
+    let device = device();
+    device.seed(3);
+    let p = Policy::new(&shrink(&shipped_spec("aloha_paper"), 256), &OPTS, &device).unwrap();
+    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+    let plan = p.plan(0).unwrap();
+    let values = random_values(&p, &plan, 2, &mut Rng::new(8), &device);
+    let ctx = random_contexts(&p, 2, &device);
+    let prompt = prompt_of(&plan, &values);
+    let pool = |n| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .unwrap()
+    };
+    let (one, two) = (pool(1), pool(2));
+    assert_eq!(
+        one.install(|| engine.pass_threads(4)),
+        arpc_runtime::PassThreads::One
+    );
+    // the engine packs its weights (which the split needs) on x86-64 with
+    // AVX2 and FMA but no AVX-512, as on CI's machines
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma")
+        && !std::arch::is_x86_feature_detected!("avx512f")
+    {
+        assert_eq!(
+            two.install(|| engine.pass_threads(4)),
+            arpc_runtime::PassThreads::ColumnHalves
+        );
+    }
+    for (seed, no_cache, values_only) in [
+        (None, false, false),
+        (Some(6), false, false),
+        (None, true, false),
+        (None, false, true),
+    ] {
+        let opts = GenerateOptions {
+            seed,
+            no_cache,
+            values_only,
+            ..GenerateOptions::default()
+        };
+        let run = |pool: &rayon::ThreadPool| {
+            let g = pool
+                .install(|| engine.generate(&p, &plan, prompt.clone(), &ctx, &opts))
+                .unwrap();
+            (data(g.values), g.log_probs.map(data_n))
+        };
+        assert!(run(&one) == run(&two), "{opts:?}");
+    }
+}
+
 /// The engine's heatmap heads fold a learned map into their first
 /// convolutions (the test above covers batch 2, a few rows per group);
 /// here Push-T's 4 plan tokens at batch 8: 32 rows, many to each thread's

@@ -633,6 +633,52 @@ impl Packed {
         }
     }
 
+    /// The columns of part `part` of `parts` (whole panels, the last part
+    /// short or empty): the columns [`Packed::matmul_columns`] gives one of
+    /// `parts` threads that share a product.
+    pub(crate) fn part_columns(&self, part: usize, parts: usize) -> std::ops::Range<usize> {
+        let per = self.n.div_ceil(PANEL).div_ceil(parts.max(1)) * PANEL;
+        let start = part.saturating_mul(per).min(self.n);
+        start..start.saturating_add(per).min(self.n)
+    }
+
+    /// `dst = lhs W[:, cols]` (or `+=` with `accumulate`) into the row-major
+    /// `lhs.rows x cols.len()` matrix `dst`, on the calling thread: the
+    /// columns of a product that threads share (`cols` from
+    /// [`Packed::part_columns`]), each the same sum as [`Packed::matmul`]'s.
+    /// `false`, with `dst` untouched, when the shapes disagree, `cols` does
+    /// not start at a panel or ends inside one before the last, or `lhs` is
+    /// not row-contiguous. An empty `cols` (a part with no panels) writes
+    /// nothing.
+    pub(crate) fn matmul_columns(
+        &self,
+        dst: &mut [f32],
+        lhs: Mat<'_>,
+        cols: std::ops::Range<usize>,
+        accumulate: bool,
+    ) -> bool {
+        let (m, width) = (lhs.rows, cols.len());
+        if width == 0 {
+            return dst.is_empty() && cols.start <= self.n;
+        }
+        if lhs.cols != self.k
+            || lhs.cs != 1
+            || !in_bounds(&lhs)
+            || !cols.start.is_multiple_of(PANEL)
+            || cols.end > self.n
+            || (!cols.end.is_multiple_of(PANEL) && cols.end != self.n)
+            || Some(dst.len()) != m.checked_mul(width)
+        {
+            return false;
+        }
+        if m == 0 {
+            return true;
+        }
+        let mut rows: Vec<&mut [f32]> = dst.chunks_exact_mut(width).collect();
+        let which = cols.start / PANEL..cols.end.div_ceil(PANEL);
+        self.panels_into(&mut rows, lhs, which, accumulate)
+    }
+
     /// The panels `which` of `lhs W` into `rows` (row `i`'s columns from
     /// panel `which.start` on), blocked for the caches: depth blocks of
     /// [`DEPTH_BLOCK`], row blocks of [`ROW_BLOCK`], each panel's slice
@@ -1229,5 +1275,53 @@ mod tests {
         assert_eq!(c, vec![7.0; 8], "a refused product writes nothing");
         assert!(packed.matmul(&mut c, 2, Mat::rows(&a, 4, 3), false));
         assert_eq!(c, vec![3.0; 8]);
+    }
+
+    #[test]
+    fn a_products_column_parts_are_its_columns_bit_for_bit() {
+        // 40 columns: three panels, the last short; 2, 3 and 4 parts (the
+        // last of 4 empty)
+        let (m, k, n) = (3, 600, 40);
+        let a = strided_rows(m, k);
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.07).sin()).collect();
+        let Some(packed) = Packed::new(&b, k, n) else {
+            assert!(!has_avx2_fma());
+            return;
+        };
+        let lhs = Mat {
+            data: &a,
+            rows: m,
+            cols: k,
+            rs: k + 3,
+            cs: 1,
+        };
+        let mut whole = vec![0.25; m * n];
+        assert!(packed.matmul_on(&mut whole, n, lhs, true, 1));
+        for parts in [2, 3, 4] {
+            let mut seen = 0;
+            for part in 0..parts {
+                let cols = packed.part_columns(part, parts);
+                assert!(cols.start == seen.min(n), "{parts} parts: {cols:?}");
+                seen = cols.end.max(seen);
+                let mut y = vec![0.25; m * cols.len()];
+                assert!(packed.matmul_columns(&mut y, lhs, cols.clone(), true));
+                for i in 0..m {
+                    assert_eq!(
+                        y[i * cols.len()..(i + 1) * cols.len()],
+                        whole[i * n + cols.start..i * n + cols.end],
+                        "{parts} parts, part {part}, row {i}"
+                    );
+                }
+            }
+            assert_eq!(seen, n);
+        }
+        // refusals: a start inside a panel, an end inside one before the
+        // last, past the columns, a destination of another size
+        let mut y = vec![7.0; m * 16];
+        assert!(!packed.matmul_columns(&mut y, lhs, 8..24, false));
+        assert!(!packed.matmul_columns(&mut y, lhs, 0..8, false));
+        assert!(!packed.matmul_columns(&mut y, lhs, 32..48, false));
+        assert!(!packed.matmul_columns(&mut y, lhs, 0..32, false));
+        assert_eq!(y, vec![7.0; m * 16], "a refused product writes nothing");
     }
 }

@@ -227,6 +227,29 @@ pub(super) fn split_rows(rows: usize, widest: usize, dim: usize) -> bool {
         && rows.saturating_mul(widest).saturating_mul(dim) < PARALLEL_OPS
 }
 
+/// Rows up to which a pass against large weights shares each product's
+/// columns between two threads ([`split_columns`]): the products' time is
+/// reading the weights, and the rest, which both threads run alike, is
+/// small.
+const COLUMN_ROWS: usize = 16;
+
+/// Weights (`k n`) from which a few-row product's time is reading them:
+/// gemm's threshold for splitting such a product over the pool.
+const WIDE_WEIGHTS: usize = 1 << 18;
+
+/// Whether a pass of `rows` rows runs on two threads sharing each
+/// product's columns (every layer packed, `packed`): few rows against
+/// layers of `widest x dim` weights wide enough that reading them is a
+/// product's time. It comes before [`split_rows`], whose threads would each
+/// read all the weights. ALOHA's passes of two rows a batch entry do (up to
+/// batch 8); its 101-row pass and Push-T's (64 wide) do not.
+pub(super) fn split_columns(rows: usize, widest: usize, dim: usize, packed: bool) -> bool {
+    packed
+        && rows <= COLUMN_ROWS
+        && rayon::current_num_threads() >= 2
+        && widest.saturating_mul(dim) >= WIDE_WEIGHTS
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
