@@ -423,6 +423,14 @@ enum Share<'s, 'a> {
 }
 
 impl Share<'_, '_> {
+    /// Whether work inside the pass may split over the pool: not on a
+    /// split pass's threads, which wait for each other at their barrier (a
+    /// thread waiting on the pool could take another pass's half there,
+    /// which would wait for a thread stuck in this pass).
+    fn may_fork(&self) -> bool {
+        matches!(self, Share::Alone)
+    }
+
     /// This thread's `qkv` rows -> the pass's.
     fn qkv(&mut self, own: Vec<f32>) -> Result<Vec<f32>> {
         match self {
@@ -1885,6 +1893,7 @@ impl CpuEngine {
                     n,
                     blk.heads,
                     None,
+                    share.may_fork(),
                 )?;
             }
             let mut a = share.linear(&cr.proj, &a, own)?;
@@ -1936,6 +1945,7 @@ impl CpuEngine {
                 n,
                 blk.heads,
                 Some(&blocked[first * keys..last * keys]),
+                share.may_fork(),
             )?;
         }
         let sa = share.linear(&blk.c_proj, &sa, own)?;

@@ -463,7 +463,7 @@ fn concurrent_generations_share_the_pool() {
 /// against 256 x 1536 weights run on two threads, each computing half of
 /// every product's columns (`PassThreads::ColumnHalves`), which gives what
 /// one thread gives, bit for bit, greedy and seeded, with and without the
-/// cache.
+/// cache, and with other generations sharing the threads.
 #[test]
 fn passes_sharing_their_columns_equal_one_thread() {
     let _rng = alone();
@@ -518,6 +518,31 @@ fn passes_sharing_their_columns_equal_one_thread() {
         };
         assert!(run(&one) == run(&two), "{opts:?}");
     }
+    // three generations at once on the two threads: each pass's halves wait
+    // for each other, never for another pass's
+    let opts = GenerateOptions::default();
+    let alone = data(
+        engine
+            .generate(&p, &plan, prompt.clone(), &ctx, &opts)
+            .unwrap()
+            .values,
+    );
+    std::thread::scope(|s| {
+        let workers: Vec<_> = (0..3)
+            .map(|_| {
+                s.spawn(|| {
+                    two.install(|| engine.generate(&p, &plan, prompt.clone(), &ctx, &opts))
+                        .unwrap()
+                })
+            })
+            .collect();
+        for w in workers {
+            assert!(
+                data(w.join().unwrap().values) == alone,
+                "a concurrent generation differs"
+            );
+        }
+    });
 }
 
 /// The engine's heatmap heads fold a learned map into their first

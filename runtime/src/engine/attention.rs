@@ -11,7 +11,9 @@ use rayon::prelude::*;
 /// Scaled dot-product attention of `q` queries against `keys` keys, every
 /// head, into `out` (`[q, n]` rows). `q`, `k`, `v` are strided row views of
 /// width `n`; `blocked` is `[q, keys]` (`true` = masked out); a fully blocked
-/// row gives zeros, as burn's fused op does.
+/// row gives zeros, as burn's fused op does. With `parallel` false it runs
+/// on the calling thread alone (inside a pass's two threads, which must not
+/// wait on the pool); either way each head's numbers are the same.
 #[allow(
     clippy::too_many_arguments,
     reason = "three strided operands, their shapes and the mask"
@@ -26,6 +28,7 @@ pub(super) fn attend(
     n: usize,
     heads: usize,
     blocked: Option<&[bool]>,
+    parallel: bool,
 ) -> Result<()> {
     if heads == 0 {
         return Err(shape_error("attention"));
@@ -42,6 +45,7 @@ pub(super) fn attend(
         heads,
         blocked,
         scale,
+        parallel,
     };
     if queries * keys * dh <= SMALL_ATTENTION || matches!(k, Keys::ByHead(_)) {
         attend_small(out, &ops)
@@ -73,6 +77,8 @@ struct Operands<'a> {
     heads: usize,
     blocked: Option<&'a [bool]>,
     scale: f32,
+    /// Whether the heads may split over the pool.
+    parallel: bool,
 }
 
 /// [`attend`] through two matrix products per head.
@@ -134,14 +140,15 @@ fn attend_products(out: &mut [f32], ops: &Operands<'_>) -> Result<()> {
     // the heads over the threads when there is enough work in them (ALOHA's
     // 101 queries against 101 and 301 keys); each head's products are too
     // small to split themselves
-    let parts: Vec<Vec<f32>> = if heads > 1 && queries * keys * n >= PARALLEL_OPS / 4 {
-        (0..heads)
-            .into_par_iter()
-            .map(head)
-            .collect::<Result<_>>()?
-    } else {
-        (0..heads).map(head).collect::<Result<_>>()?
-    };
+    let parts: Vec<Vec<f32>> =
+        if ops.parallel && heads > 1 && queries * keys * n >= PARALLEL_OPS / 4 {
+            (0..heads)
+                .into_par_iter()
+                .map(head)
+                .collect::<Result<_>>()?
+        } else {
+            (0..heads).map(head).collect::<Result<_>>()?
+        };
     for (h, oh) in parts.iter().enumerate() {
         for (i, src) in oh.chunks_exact(dh.max(1)).enumerate() {
             out.get_mut(i * n + h * dh..i * n + (h + 1) * dh)
@@ -348,6 +355,7 @@ mod tests {
             heads,
             blocked,
             scale: 0.5,
+            parallel: true,
         };
         for mask in [None, Some(&blocked[..])] {
             let (mut a, mut b) = (vec![9.0; queries * n], vec![7.0; queries * n]);
@@ -392,6 +400,7 @@ mod tests {
             heads,
             blocked: Some(&blocked[..]),
             scale: 0.5,
+            parallel: true,
         };
         attend_small(&mut a, &ops).unwrap();
         attend_products(&mut b, &ops).unwrap();
@@ -423,6 +432,7 @@ mod tests {
                 n,
                 heads,
                 None,
+                true,
             )
         };
         let (mut a, mut b) = (vec![0.0; queries * n], vec![0.0; queries * n]);
