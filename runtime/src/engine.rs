@@ -1278,8 +1278,8 @@ fn channels_last(x: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
 /// inside a block), so each output is the same sum as the plain
 /// convolution's.
 struct ConvexUp {
-    /// `[cin, (block, tap, sub-pixel of the block)]`.
-    w: Vec<f32>,
+    /// The weights, columns `(block, tap, sub-pixel of the block)`.
+    w: BlockWeights,
     /// The bias in the same column order (zeros without one).
     b: Vec<f32>,
     cin: usize,
@@ -1290,6 +1290,17 @@ struct ConvexUp {
     /// and the least and largest bias (the greedy search's bounds,
     /// `engine/peak.rs`).
     tap_range: [(f32, f32, f32); 9],
+}
+
+/// A [`ConvexUp`]'s weights: each block's `[cin, 9 s]` packed for the
+/// engine's kernel ([`gemm::Packed`]: a greedy search's product is 8 cells
+/// against a block's 576 columns, few rows against many weights, where
+/// gemm's kernels spent a quarter of their time packing the cells), or
+/// `[cin, (block, tap, sub-pixel)]` row-major for gemm's (a CPU without
+/// AVX2, or with AVX-512).
+enum BlockWeights {
+    Packed(Vec<gemm::Packed>),
+    Rows(Vec<f32>),
 }
 
 /// Sub-pixels per [`ConvexUp`] block, at least: a product of at least
@@ -1324,6 +1335,24 @@ impl ConvexUp {
                 }
             }
         }
+        // each block's columns, packed
+        let total = cout;
+        let packed: Option<Vec<gemm::Packed>> = (0..r.div_ceil(rows_per_block))
+            .map(|bi| {
+                let (i0, i1) = (bi * rows_per_block, ((bi + 1) * rows_per_block).min(r));
+                let (col0, width) = (9 * r * i0, 9 * (i1 - i0) * r);
+                let block: Vec<f32> = w
+                    .chunks_exact(total)
+                    .flat_map(|row| &row[col0..col0 + width])
+                    .copied()
+                    .collect();
+                gemm::Packed::for_this_cpu(&block, cin, width)
+            })
+            .collect();
+        let w = match packed {
+            Some(p) => BlockWeights::Packed(p),
+            None => BlockWeights::Rows(w),
+        };
         let mut tap_range = [(0.0f32, f32::INFINITY, f32::NEG_INFINITY); 9];
         for (k, range) in tap_range.iter_mut().enumerate() {
             for ij in 0..rr {
@@ -1415,14 +1444,22 @@ impl ConvexUp {
             let i1 = (i0 + self.rows_per_block).min(r);
             let s = (i1 - i0) * r;
             let col0 = 9 * r * i0;
-            let rhs = Mat {
-                data: self.w.get(col0..).unwrap_or_default(),
-                rows: cin,
-                cols: 9 * s,
-                rs: self.w.len() / cin.max(1),
-                cs: 1,
+            let done = match &self.w {
+                BlockWeights::Packed(blocks) => blocks
+                    .get(i0 / self.rows_per_block.max(1))
+                    .is_some_and(|p| p.matmul_on(&mut buf, 9 * s, lhs, false, 1)),
+                BlockWeights::Rows(w) => {
+                    let rhs = Mat {
+                        data: w.get(col0..).unwrap_or_default(),
+                        rows: cin,
+                        cols: 9 * s,
+                        rs: w.len() / cin.max(1),
+                        cs: 1,
+                    };
+                    gemm::kernel(&mut buf, 9 * s, lhs, rhs, false)
+                }
             };
-            if !gemm::kernel(&mut buf, 9 * s, lhs, rhs, false) {
+            if !done {
                 return Err(shape_error("heatmap upsampler"));
             }
             let bias = self

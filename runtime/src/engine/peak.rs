@@ -300,9 +300,14 @@ mod tests {
     /// A random upsampler: weights `scale / sqrt(cin)` times a normal, the
     /// bias a normal times `scale`.
     fn upsampler(rng: &mut Rng, cin: usize, r: usize, scale: f32) -> ConvexUp {
+        ConvexUp::new(&upsampler_conv(rng, cin, r, scale), r).unwrap()
+    }
+
+    /// [`upsampler`]'s convolution.
+    fn upsampler_conv(rng: &mut Rng, cin: usize, r: usize, scale: f32) -> Conv {
         let rr = r * r;
         let s = scale / (cin as f32).sqrt();
-        let conv = Conv {
+        Conv {
             w: (0..cin * 9 * rr).map(|_| rng.normal() * s).collect(),
             wt: None,
             wino: None,
@@ -311,8 +316,7 @@ mod tests {
             cin,
             cout: 9 * rr,
             depthwise: false,
-        };
-        ConvexUp::new(&conv, r).unwrap()
+        }
     }
 
     /// The first largest logit of the whole upsampled map, as decoding
@@ -414,8 +418,9 @@ mod tests {
     fn a_nan_logit_gives_up() {
         let mut rng = Rng::new(5);
         let (h, w, cin) = (3, 3, 4);
-        let mut up = upsampler(&mut rng, cin, 2, 1.0);
-        up.w[5] = f32::NAN;
+        let mut conv = upsampler_conv(&mut rng, cin, 2, 1.0);
+        conv.w[5] = f32::NAN;
+        let up = ConvexUp::new(&conv, 2).unwrap();
         let low = vec![0.5; h * w];
         let m: Vec<f32> = (0..h * w * cin).map(|_| rng.normal().max(0.0)).collect();
         assert!(up.search(&low, &m, (h, w)).unwrap().is_none());
