@@ -409,8 +409,9 @@ enum Share<'s, 'a> {
     /// their keys and values once per layer.
     Rows(&'s mut Exchange<'a>),
     /// Two threads ([`run_split`]) on all the rows, each computing its half
-    /// of every product's columns and handing it to the other, and both
-    /// running the rest (norms, attention, activations) alike. For passes
+    /// of every product's columns (and of every attention's heads) and
+    /// handing it to the other, and both running the rest (norms,
+    /// modulation, residuals) alike. For passes
     /// of few rows against large weights, whose time is reading the
     /// weights: the two cores share the reading as a product split over the
     /// pool does, but meet at a spinning barrier, where the pool's sleeping
@@ -441,17 +442,58 @@ impl Share<'_, '_> {
 
     /// `lin` over this thread's rows `x` (`[rows, din]`): `[rows, dout]`.
     fn linear(&mut self, lin: &Lin, x: &[f32], rows: usize) -> Result<Vec<f32>> {
-        let Share::Columns { me, exchange } = self else {
-            return lin.forward(x, rows);
+        self.linear_then(lin, x, rows, |_| {})
+    }
+
+    /// [`Share::linear`], then `f` over its output (an activation, which
+    /// each thread applies to its own columns before handing them over).
+    fn linear_then(
+        &mut self,
+        lin: &Lin,
+        x: &[f32],
+        rows: usize,
+        f: impl Fn(&mut [f32]),
+    ) -> Result<Vec<f32>> {
+        let me = match self {
+            Share::Columns { me, .. } => *me,
+            Share::Alone | Share::Rows(_) => {
+                let mut y = lin.forward(x, rows)?;
+                f(&mut y);
+                return Ok(y);
+            }
         };
-        let (Some(mine), Some(first)) = (lin.part_columns(*me, 2), lin.part_columns(0, 2)) else {
+        let (Some(mine), Some(first)) = (lin.part_columns(me, 2), lin.part_columns(0, 2)) else {
             return Err(shape_error("linear layer"));
         };
-        let both = exchange(lin.forward_columns(x, rows, mine)?)?;
-        let (w0, n) = (first.len(), lin.dout);
-        let w1 = n - w0;
+        let mut y = lin.forward_columns(x, rows, mine)?;
+        f(&mut y);
+        self.gather(y, rows, first.len(), lin.dout)
+    }
+
+    /// The heads of an attention of `heads` heads this thread computes: all
+    /// of them, or with [`Share::Columns`] its half (the first thread the
+    /// first `ceil(heads / 2)`).
+    fn heads(&self, heads: usize) -> std::ops::Range<usize> {
+        let half = heads.div_ceil(2);
+        match self {
+            Share::Columns { me: 0, .. } => 0..half,
+            Share::Columns { .. } => half..heads,
+            Share::Alone | Share::Rows(_) => 0..heads,
+        }
+    }
+
+    /// This thread's columns `own` (`[rows, width]`) of a `[rows, n]` matrix
+    /// -> the matrix: with [`Share::Columns`], the first thread's `[rows,
+    /// w0]` and the second's `[rows, n - w0]` side by side (`w0`: the first
+    /// thread's width); otherwise `own` is the matrix.
+    fn gather(&mut self, own: Vec<f32>, rows: usize, w0: usize, n: usize) -> Result<Vec<f32>> {
+        let Share::Columns { exchange, .. } = self else {
+            return Ok(own);
+        };
+        let both = exchange(own)?;
+        let w1 = n.checked_sub(w0).ok_or_else(|| shape_error("pass"))?;
         if both.len() != rows * n {
-            return Err(shape_error("linear layer"));
+            return Err(shape_error("pass"));
         }
         let (a, b) = both.split_at(rows * w0);
         let mut y = Vec::with_capacity(rows * n);
@@ -1908,31 +1950,41 @@ impl CpuEngine {
             let CrossKv { kv, t, kt } = cross.ok_or_else(|| shape_error("cross-attention"))?;
             let t = *t;
             let qc = share.linear(&cr.q, &cr.norm.apply(x, n), own)?;
-            let mut a = vec![0.0; own * n];
-            for (bi, first, last) in rows.by_batch() {
-                let at = (bi * q + first - rows.r0) * n;
+            let (hs, dh) = (share.heads(blk.heads), n / blk.heads.max(1));
+            let (o, width) = (hs.start * dh, hs.len() * dh);
+            let mut a = vec![0.0; own * width];
+            for (bi, first, last) in rows.by_batch().filter(|_| width > 0) {
+                let at = bi * q + first - rows.r0;
                 let kvb = kv
                     .get(bi * t * 2 * n..(bi + 1) * t * 2 * n)
                     .ok_or_else(|| shape_error("cross-attention"))?;
-                let values = kvb.get(n..).ok_or_else(|| shape_error("cross-attention"))?;
-                let dst = &mut a[at..at + (last - first) * n];
+                let (k_rows, values) = (
+                    kvb.get(o..).ok_or_else(|| shape_error("cross-attention"))?,
+                    kvb.get(n + o..)
+                        .ok_or_else(|| shape_error("cross-attention"))?,
+                );
+                let dst = &mut a[at * width..(at + last - first) * width];
                 let keys = match kt.get(bi) {
-                    Some(ktb) if last - first <= attention::FEW_QUERIES => Keys::ByHead(ktb),
-                    _ => Keys::Rows(kvb, 2 * n),
+                    Some(ktb) if last - first <= attention::FEW_QUERIES => Keys::ByHead(
+                        ktb.get(o * t..(o + width) * t)
+                            .ok_or_else(|| shape_error("cross-attention"))?,
+                    ),
+                    _ => Keys::Rows(k_rows, 2 * n),
                 };
                 attend(
                     dst,
-                    (&qc[at..], n),
+                    (&qc[at * n + o..], n),
                     keys,
                     (values, 2 * n),
                     last - first,
                     t,
-                    n,
-                    blk.heads,
+                    width,
+                    hs.len(),
                     None,
                     share.may_fork(),
                 )?;
             }
+            let a = share.gather(a, own, blk.heads.div_ceil(2) * dh, n)?;
             let mut a = share.linear(&cr.proj, &a, own)?;
             match &blk.adaln {
                 Some(ada) => {
@@ -1953,10 +2005,12 @@ impl CpuEngine {
         if cached + q != keys || qkv.len() != rows.b * q * 3 * n {
             return Err(shape_error("key cache"));
         }
-        let mut sa = vec![0.0; own * n];
+        let (hs, dh) = (share.heads(blk.heads), n / blk.heads.max(1));
+        let (o, width) = (hs.start * dh, hs.len() * dh);
+        let mut sa = vec![0.0; own * width];
         let mut kall = vec![0.0; keys * n];
         let mut vall = vec![0.0; keys * n];
-        for (bi, first, last) in rows.by_batch() {
+        for (bi, first, last) in rows.by_batch().filter(|_| width > 0) {
             if let Some(c) = cache.filter(|_| cached > 0) {
                 let (kc, vc) = (
                     c.k.get(bi).ok_or_else(|| shape_error("key cache"))?,
@@ -1971,25 +2025,25 @@ impl CpuEngine {
                 kall[d..d + n].copy_from_slice(&src[n..2 * n]);
                 vall[d..d + n].copy_from_slice(&src[2 * n..]);
             }
-            let at = (bi * q + first - rows.r0) * n;
+            let at = bi * q + first - rows.r0;
             attend(
-                &mut sa[at..at + (last - first) * n],
-                (&qkv[(bi * q + first) * 3 * n..], 3 * n),
-                Keys::Rows(&kall, n),
-                (&vall, n),
+                &mut sa[at * width..(at + last - first) * width],
+                (&qkv[(bi * q + first) * 3 * n + o..], 3 * n),
+                Keys::Rows(&kall[o..], n),
+                (&vall[o..], n),
                 last - first,
                 keys,
-                n,
-                blk.heads,
+                width,
+                hs.len(),
                 Some(&blocked[first * keys..last * keys]),
                 share.may_fork(),
             )?;
         }
+        let sa = share.gather(sa, own, blk.heads.div_ceil(2) * dh, n)?;
         let sa = share.linear(&blk.c_proj, &sa, own)?;
         add_residual(x, &sa, n, modulation, GATE_ATTN);
         let h2 = pre_norm(x, n, &blk.ln_mlp, modulation, SHIFT_MLP);
-        let mut f = share.linear(&blk.fc1, &h2, own)?;
-        gelu_tanh(&mut f);
+        let f = share.linear_then(&blk.fc1, &h2, own, gelu_tanh)?;
         let f = share.linear(&blk.fc2, &f, own)?;
         add_residual(x, &f, n, modulation, GATE_MLP);
         if let Some(ln) = self.layer_norms.get(l) {

@@ -229,8 +229,10 @@ pub(super) fn split_rows(rows: usize, widest: usize, dim: usize) -> bool {
 
 /// Rows up to which a pass against large weights shares each product's
 /// columns between two threads ([`split_columns`]): the products' time is
-/// reading the weights, and the rest, which both threads run alike, is
-/// small.
+/// reading the weights. Above it they are arithmetic, and splitting each
+/// over the pool is faster (in one process, ALOHA's released layout, one
+/// 101-row pass: 41.7-42.0 ms a generation that way against 44.8-45.3 with
+/// the halves, which both norm, modulate and copy all the rows).
 const COLUMN_ROWS: usize = 16;
 
 /// Weights (`k n`) from which a few-row product's time is reading them:
@@ -238,11 +240,12 @@ const COLUMN_ROWS: usize = 16;
 const WIDE_WEIGHTS: usize = 1 << 18;
 
 /// Whether a pass of `rows` rows runs on two threads sharing each
-/// product's columns (every layer packed, `packed`): few rows against
-/// layers of `widest x dim` weights wide enough that reading them is a
-/// product's time. It comes before [`split_rows`], whose threads would each
-/// read all the weights. ALOHA's passes of two rows a batch entry do (up to
-/// batch 8); its 101-row pass and Push-T's (64 wide) do not.
+/// product's columns and each attention's heads (every layer packed,
+/// `packed`): few rows against layers of `widest x dim` weights wide enough
+/// that reading them is a product's time. It comes before [`split_rows`],
+/// whose threads would each read all the weights. ALOHA's passes of two
+/// rows a batch entry do (up to batch 8); its 101-row pass and Push-T's
+/// (64 wide) do not.
 pub(super) fn split_columns(rows: usize, widest: usize, dim: usize, packed: bool) -> bool {
     packed
         && rows <= COLUMN_ROWS
