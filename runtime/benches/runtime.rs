@@ -63,6 +63,24 @@ fn timings<F: FnMut()>(iters: usize, mut f: F) -> (f64, f64) {
     (median(v), fastest)
 }
 
+/// The medians of `a` and `b` run in turn, `iters` times each after a
+/// warm-up of both: a comparison that the machine's slow stretches reach
+/// alike.
+fn alternating_timings<A: FnMut(), B: FnMut()>(iters: usize, mut a: A, mut b: B) -> (f64, f64) {
+    a();
+    b();
+    let (mut ta, mut tb) = (Vec::with_capacity(iters), Vec::with_capacity(iters));
+    for _ in 0..iters {
+        let t = Instant::now();
+        a();
+        ta.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        b();
+        tb.push(t.elapsed().as_secs_f64());
+    }
+    (median(ta), median(tb))
+}
+
 /// One training step: the interleaved pass the loss runs (dead real rows
 /// dropped), the full interleaved pass, and naive per-chunk passes.
 fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f64; 4] {
@@ -105,12 +123,15 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f
 /// Batch-1 generation, greedy: the CPU engine with log-probabilities and
 /// without them (values only: its heatmap heads search for their pixel),
 /// burn with the KV cache, burn recomputing (medians), the engine's fastest
-/// run with log-probabilities, and the passes.
-fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, usize) {
+/// run with log-probabilities, the passes, and values only on the engine
+/// with its weights packed and on gemm's kernels alone
+/// ([`CpuEngine::unpacked`]), run in turn.
+fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, usize, (f64, f64)) {
     let device = Device::flex();
     let ir = load(name);
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let engine = CpuEngine::new(&p).unwrap();
+    let unpacked = CpuEngine::unpacked(&p).unwrap();
     let plan = p.plan(program).unwrap();
     let v = random_values(&p, &plan, 1, &mut Rng::new(1), &device);
     let ctx = random_contexts(&p, 1, &device);
@@ -140,7 +161,15 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, 
             fastest = min;
         }
     }
-    (out, fastest, passes)
+    let opts = GenerateOptions {
+        values_only: true,
+        ..GenerateOptions::default()
+    };
+    let run = |e: &CpuEngine| {
+        e.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
+    };
+    let packing = alternating_timings(4 * iters + 1, || run(&engine), || run(&unpacked));
+    (out, fastest, passes, packing)
 }
 
 /// The processor's name as Linux gives it, or "unknown".
@@ -476,9 +505,9 @@ fn main() {
         8 * gen_iters + 1
     );
     println!(
-        "| spec | passes | CPU engine | CPU engine, fastest | CPU engine, values only | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) |"
+        "| spec | passes | CPU engine | CPU engine, fastest | CPU engine, values only | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) | values only: packed vs gemm's kernels, in turn |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let gen_specs: &[&str] = if only == "train" {
         &[]
     } else {
@@ -494,13 +523,13 @@ fn main() {
     for &name in gen_specs.iter().filter(|n| wanted(n)) {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
-            let ([engine, values, cached, full], fastest, passes) =
+            let ([engine, values, cached, full], fastest, passes, (packed, gemm)) =
                 generation_time(name, prog, gen_iters);
             if prog == 0 {
                 measured.push((Figure::Generation(name), values));
             }
             println!(
-                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x |",
+                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x | {:.2} vs {:.2} ms, {:.2}x |",
                 ir.programs[prog].name,
                 engine * 1e3,
                 fastest * 1e3,
@@ -508,7 +537,10 @@ fn main() {
                 cached * 1e3,
                 full * 1e3,
                 cached / engine,
-                full / cached
+                full / cached,
+                packed * 1e3,
+                gemm * 1e3,
+                gemm / packed
             );
         }
     }

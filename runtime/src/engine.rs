@@ -291,11 +291,12 @@ enum Weights {
 }
 
 impl Lin {
-    /// Generation's layer: its weights packed where the engine's kernel
-    /// runs.
-    fn new(l: &Linear) -> Result<Self> {
+    /// Generation's layer: with `pack`, its weights packed where the
+    /// engine's kernel runs.
+    fn new(l: &Linear, pack: bool) -> Result<Self> {
         let mut lin = Lin::row_major(l)?;
         if let Weights::Rows(w) = &lin.w
+            && pack
             && let Some(p) = gemm::Packed::for_this_cpu(w, lin.din, lin.dout)
         {
             lin.w = Weights::Panels(p);
@@ -767,29 +768,33 @@ struct EngineBlock {
 }
 
 impl EngineBlock {
-    fn new(b: &Block) -> Result<Self> {
+    fn new(b: &Block, pack: bool) -> Result<Self> {
         let norm = |ln: &Option<LayerNorm>| match ln {
             Some(ln) => Norm::affine(ln, BLOCK_LN_EPS),
             None => Ok(Norm::plain(BLOCK_LN_EPS)),
         };
         let cross = match (&b.cond_attn, &b.norm_cond) {
             (Some(ca), Some(nc)) => Some(Cross {
-                q: Lin::new(&ca.q_attn)?,
-                kv: Lin::new(&ca.kv_attn)?,
-                proj: Lin::new(&ca.c_proj)?,
+                q: Lin::new(&ca.q_attn, pack)?,
+                kv: Lin::new(&ca.kv_attn, pack)?,
+                proj: Lin::new(&ca.c_proj, pack)?,
                 norm: Norm::affine(nc, BLOCK_LN_EPS)?,
             }),
             _ => None,
         };
         Ok(EngineBlock {
-            c_attn: Lin::new(&b.attn.c_attn)?,
-            c_proj: Lin::new(&b.attn.c_proj)?,
-            fc1: Lin::new(&b.mlp.fc1)?,
-            fc2: Lin::new(&b.mlp.fc2)?,
+            c_attn: Lin::new(&b.attn.c_attn, pack)?,
+            c_proj: Lin::new(&b.attn.c_proj, pack)?,
+            fc1: Lin::new(&b.mlp.fc1, pack)?,
+            fc2: Lin::new(&b.mlp.fc2, pack)?,
             ln_attn: norm(&b.ln_attn)?,
             ln_mlp: norm(&b.ln_mlp)?,
             cross,
-            adaln: b.adaln_modulation.as_ref().map(Lin::new).transpose()?,
+            adaln: b
+                .adaln_modulation
+                .as_ref()
+                .map(|l| Lin::new(l, pack))
+                .transpose()?,
             heads: b.n_head,
             norm_before_adaln: b.norm_before_adaln,
         })
@@ -1350,7 +1355,9 @@ enum BlockWeights {
 const CONVEX_BLOCK: usize = 64;
 
 impl ConvexUp {
-    fn new(c: &Conv, r: usize) -> Result<Self> {
+    /// From the weight branch's 1 x 1 convolution `c` and the factor `r`;
+    /// with `pack`, its blocks packed where the engine's kernel runs.
+    fn new(c: &Conv, r: usize, pack: bool) -> Result<Self> {
         let rr = r * r;
         if c.k != 1 || c.depthwise || c.cout != 9 * rr || r == 0 {
             return Err(shape_error("heatmap upsampler"));
@@ -1388,7 +1395,8 @@ impl ConvexUp {
                     .flat_map(|row| &row[col0..col0 + width])
                     .copied()
                     .collect();
-                gemm::Packed::for_this_cpu(&block, cin, width)
+                pack.then(|| gemm::Packed::for_this_cpu(&block, cin, width))
+                    .flatten()
             })
             .collect();
         let w = match packed {
@@ -1607,7 +1615,7 @@ fn cell_logits(
 }
 
 impl Heatmap {
-    fn new(p: &Predictor, head: &Head) -> Result<Option<Self>> {
+    fn new(p: &Predictor, head: &Head, pack: bool) -> Result<Option<Self>> {
         let (Some(up), Head::Heatmap { map, .. }) = (&p.upsample, head) else {
             return Ok(None);
         };
@@ -1636,7 +1644,7 @@ impl Heatmap {
         ];
         let mask = (
             Conv::new(&net_mask.c0)?,
-            ConvexUp::new(&Conv::new(&net_mask.c2)?, *r)?,
+            ConvexUp::new(&Conv::new(&net_mask.c2)?, *r, pack)?,
         );
         let folded = match (&learned, &corr) {
             (Some(m), None) => Folded::new(&out[0], m, height, width)
@@ -1799,11 +1807,24 @@ impl CpuEngine {
     /// Copies `policy`'s weights (its current values: build the engine again
     /// after training changes them).
     pub fn new(policy: &Policy) -> Result<Self> {
+        CpuEngine::build(policy, true)
+    }
+
+    /// [`CpuEngine::new`] with every product on gemm's kernels, as on a CPU
+    /// without AVX2 and FMA or with AVX-512 (whose weights are not packed
+    /// for the engine's kernel): the same numbers to float rounding, and no
+    /// pass split by columns. For comparisons, and for testing that path on
+    /// any machine.
+    pub fn unpacked(policy: &Policy) -> Result<Self> {
+        CpuEngine::build(policy, false)
+    }
+
+    fn build(policy: &Policy, pack: bool) -> Result<Self> {
         let m = &policy.model;
         let blocks = m
             .blocks
             .iter()
-            .map(EngineBlock::new)
+            .map(|b| EngineBlock::new(b, pack))
             .collect::<Result<Vec<_>>>()?;
         let layer_norms = m
             .layer_norms
@@ -1822,7 +1843,7 @@ impl CpuEngine {
         for (t, p) in m.token_predictors.iter().enumerate() {
             let ts = policy.spec.token(t)?;
             heatmaps.push(match &ts.head {
-                Some(h) => Heatmap::new(p, &h.kind)?,
+                Some(h) => Heatmap::new(p, &h.kind, pack)?,
                 None => None,
             });
         }
@@ -2411,41 +2432,47 @@ mod tests {
             let cells = count * h * w;
             let m: Vec<f32> = (0..cells * cin).map(|_| rand()).collect();
             let low: Vec<f32> = (0..cells).map(|_| rand() * 4.0).collect();
-            let fused = ConvexUp::new(&conv, r).unwrap();
-            assert_eq!(fused.rows_per_block, CONVEX_BLOCK.div_ceil(r).min(r));
-            let got = pool.install(|| fused.forward(&m, &low, (count, h, w)).unwrap());
-            let (hr, wr) = (h * r, w * r);
-            assert_eq!(got.len(), count * hr * wr);
-            for cell in 0..cells {
-                let (ni, y, x) = (cell / (h * w), cell / w % h, cell % w);
-                for ij in 0..rr {
-                    let logit = |k: usize| {
-                        let c = k * rr + ij;
-                        let dot: f32 = (0..cin)
-                            .map(|ci| m[cell * cin + ci] * conv.w[ci * conv.cout + c])
-                            .sum();
-                        0.1 * (dot + conv.b.as_ref().unwrap()[c])
-                    };
-                    let mx = (0..9).map(logit).fold(f32::NEG_INFINITY, f32::max);
-                    let (mut sum, mut acc) = (0.0, 0.0);
-                    for k in 0..9 {
-                        let (sy, sx) = ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
-                        let tap = if sy < h && sx < w {
-                            low[(ni * h + sy) * w + sx]
-                        } else {
-                            0.0
+            // the blocks packed for the engine's kernel (where the CPU runs
+            // it; r = 10: blocks of 630 and 270 columns, short last panels),
+            // and row-major for gemm's
+            for pack in [true, false] {
+                let fused = ConvexUp::new(&conv, r, pack).unwrap();
+                assert_eq!(fused.rows_per_block, CONVEX_BLOCK.div_ceil(r).min(r));
+                let got = pool.install(|| fused.forward(&m, &low, (count, h, w)).unwrap());
+                let (hr, wr) = (h * r, w * r);
+                assert_eq!(got.len(), count * hr * wr);
+                for cell in 0..cells {
+                    let (ni, y, x) = (cell / (h * w), cell / w % h, cell % w);
+                    for ij in 0..rr {
+                        let logit = |k: usize| {
+                            let c = k * rr + ij;
+                            let dot: f32 = (0..cin)
+                                .map(|ci| m[cell * cin + ci] * conv.w[ci * conv.cout + c])
+                                .sum();
+                            0.1 * (dot + conv.b.as_ref().unwrap()[c])
                         };
-                        let e = (logit(k) - mx).exp();
-                        sum += e;
-                        acc += e * tap;
+                        let mx = (0..9).map(logit).fold(f32::NEG_INFINITY, f32::max);
+                        let (mut sum, mut acc) = (0.0, 0.0);
+                        for k in 0..9 {
+                            let (sy, sx) =
+                                ((y + k / 3).wrapping_sub(1), (x + k % 3).wrapping_sub(1));
+                            let tap = if sy < h && sx < w {
+                                low[(ni * h + sy) * w + sx]
+                            } else {
+                                0.0
+                            };
+                            let e = (logit(k) - mx).exp();
+                            sum += e;
+                            acc += e * tap;
+                        }
+                        let want = acc / sum;
+                        let at = (ni * hr + y * r + ij / r) * wr + x * r + ij % r;
+                        assert!(
+                            (got[at] - want).abs() <= 1e-5 * want.abs().max(1.0),
+                            "r {r}, cell {cell}, sub-pixel {ij}, packed {pack}: {} against {want}",
+                            got[at]
+                        );
                     }
-                    let want = acc / sum;
-                    let at = (ni * hr + y * r + ij / r) * wr + x * r + ij % r;
-                    assert!(
-                        (got[at] - want).abs() <= 1e-5 * want.abs().max(1.0),
-                        "r {r}, cell {cell}, sub-pixel {ij}: {} against {want}",
-                        got[at]
-                    );
                 }
             }
         }

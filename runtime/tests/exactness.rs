@@ -253,6 +253,9 @@ fn cpu_engine_generation_equals_burn() {
         .unwrap();
     for (name, p) in small_policies() {
         let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+        // gemm's kernels throughout, as on a CPU without AVX2 and FMA or
+        // with AVX-512
+        let unpacked = arpc_runtime::CpuEngine::unpacked(&p).unwrap();
         for prog in 0..p.ir.programs.len() {
             let plan = p.plan(prog).unwrap();
             let mut rng = Rng::new(4);
@@ -286,6 +289,14 @@ fn cpu_engine_generation_equals_burn() {
                 pool.install(|| {
                     assert_engine_matches_burn(&label, &p, &engine, &plan, &prompt, &ctx, &opts)
                 });
+                if opts.seed.is_none() && !opts.no_cache && opts.given.is_empty() {
+                    let label = format!("{label} (unpacked)");
+                    pool.install(|| {
+                        assert_engine_matches_burn(
+                            &label, &p, &unpacked, &plan, &prompt, &ctx, &opts,
+                        )
+                    });
+                }
                 checked += 1;
             }
         }
@@ -482,6 +493,12 @@ fn passes_sharing_their_columns_equal_one_thread() {
             .unwrap()
     };
     let (one, two) = (pool(1), pool(2));
+    let unpacked = arpc_runtime::CpuEngine::unpacked(&p).unwrap();
+    assert_ne!(
+        two.install(|| unpacked.pass_threads(4)),
+        arpc_runtime::PassThreads::ColumnHalves,
+        "the column split needs packed weights"
+    );
     assert_eq!(
         one.install(|| engine.pass_threads(4)),
         arpc_runtime::PassThreads::One

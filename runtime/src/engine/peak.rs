@@ -300,7 +300,7 @@ mod tests {
     /// A random upsampler: weights `scale / sqrt(cin)` times a normal, the
     /// bias a normal times `scale`.
     fn upsampler(rng: &mut Rng, cin: usize, r: usize, scale: f32) -> ConvexUp {
-        ConvexUp::new(&upsampler_conv(rng, cin, r, scale), r).unwrap()
+        ConvexUp::new(&upsampler_conv(rng, cin, r, scale), r, true).unwrap()
     }
 
     /// [`upsampler`]'s convolution.
@@ -420,7 +420,7 @@ mod tests {
         let (h, w, cin) = (3, 3, 4);
         let mut conv = upsampler_conv(&mut rng, cin, 2, 1.0);
         conv.w[5] = f32::NAN;
-        let up = ConvexUp::new(&conv, 2).unwrap();
+        let up = ConvexUp::new(&conv, 2, true).unwrap();
         let low = vec![0.5; h * w];
         let m: Vec<f32> = (0..h * w * cin).map(|_| rng.normal().max(0.0)).collect();
         assert!(up.search(&low, &m, (h, w)).unwrap().is_none());
