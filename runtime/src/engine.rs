@@ -169,7 +169,7 @@ use burn::nn::{BatchNorm, LayerNorm, Linear};
 use burn::prelude::*;
 use gemm::{Mat, matmul};
 use rayon::prelude::*;
-use split::{Exchange, Rows, run_split, split_columns, split_rows};
+use split::{Exchange, Rows, joined, run_split, split_columns, split_rows};
 use std::collections::HashMap;
 
 /// A tensor's values as `f32`.
@@ -436,7 +436,7 @@ impl Share<'_, '_> {
     /// This thread's `qkv` rows -> the pass's.
     fn qkv(&mut self, own: Vec<f32>) -> Result<Vec<f32>> {
         match self {
-            Share::Rows(exchange) => exchange(own),
+            Share::Rows(exchange) => joined(*exchange, own),
             Share::Alone | Share::Columns { .. } => Ok(own),
         }
     }
@@ -491,16 +491,19 @@ impl Share<'_, '_> {
         let Share::Columns { exchange, .. } = self else {
             return Ok(own);
         };
-        let both = exchange(own)?;
         let w1 = n.checked_sub(w0).ok_or_else(|| shape_error("pass"))?;
-        if both.len() != rows * n {
+        let mut y = Vec::new();
+        exchange(own, &mut |a, b| {
+            if a.len() == rows * w0 && b.len() == rows * w1 {
+                y.reserve_exact(rows * n);
+                for i in 0..rows {
+                    y.extend_from_slice(&a[i * w0..(i + 1) * w0]);
+                    y.extend_from_slice(&b[i * w1..(i + 1) * w1]);
+                }
+            }
+        })?;
+        if y.len() != rows * n {
             return Err(shape_error("pass"));
-        }
-        let (a, b) = both.split_at(rows * w0);
-        let mut y = Vec::with_capacity(rows * n);
-        for i in 0..rows {
-            y.extend_from_slice(&a[i * w0..(i + 1) * w0]);
-            y.extend_from_slice(&b[i * w1..(i + 1) * w1]);
         }
         Ok(y)
     }

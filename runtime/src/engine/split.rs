@@ -4,7 +4,7 @@
 
 use super::gemm::PARALLEL_OPS;
 use crate::error::{Result, RuntimeError};
-use std::sync::Mutex;
+use std::sync::{Mutex, RwLock};
 
 /// The rows `r0..r1` of a pass's `b q` rows that one thread runs, and the
 /// pass's shape.
@@ -29,9 +29,20 @@ impl Rows {
     }
 }
 
-/// How a thread's `qkv` rows `[r1 - r0, 3n]` become the whole pass's
-/// `[b q, 3n]`: as they are on one thread, handed over on two.
-pub(super) type Exchange<'a> = dyn FnMut(Vec<f32>) -> Result<Vec<f32>> + 'a;
+/// How the two threads of a split pass hand each other their parts (a
+/// thread's `qkv` rows, or its columns of a product): each gives its own,
+/// and once both have, `f` reads both in place, the first thread's part
+/// then the second's.
+pub(super) type Exchange<'a> =
+    dyn FnMut(Vec<f32>, &mut dyn FnMut(&[f32], &[f32])) -> Result<()> + 'a;
+
+/// Both threads' parts through `exchange`, the first thread's then the
+/// second's.
+pub(super) fn joined(exchange: &mut Exchange<'_>, own: Vec<f32>) -> Result<Vec<f32>> {
+    let mut out = Vec::new();
+    exchange(own, &mut |a, b| out = [a, b].concat())?;
+    Ok(out)
+}
 
 /// A barrier for the two threads of a split pass. It spins first (a pass
 /// waits once per layer, a few microseconds apart, where a futex wake-up
@@ -166,9 +177,10 @@ pub(super) fn run_split<R: Send>(
     work: impl Fn(usize, &mut Vec<f32>, &mut Exchange<'_>) -> Result<R> + Sync,
 ) -> Result<(Vec<f32>, R)> {
     let barrier = SpinBarrier::new(2);
-    // each thread's rows, by layer parity: a thread writes its slot of one
-    // parity while its partner may still read the other's
-    let slots: [[Mutex<Vec<f32>>; 2]; 2] = Default::default();
+    // each thread's part, by the parity of the hand-over: a thread writes
+    // its slot of one parity while its partner may still read the other's;
+    // both read both slots at once
+    let slots: [[RwLock<Vec<f32>>; 2]; 2] = Default::default();
     let panicked = || RuntimeError::Input("a generation thread panicked".into());
     let mut x = x;
     let tail = x.split_off(at.min(x.len()));
@@ -177,15 +189,15 @@ pub(super) fn run_split<R: Send>(
         let mut guard = LeaveGuard(&barrier, me, false);
         let mut x = std::mem::take(&mut *parts[me].lock().map_err(|_| panicked())?);
         let mut layer = 0usize;
-        let mut exchange = |own: Vec<f32>| -> Result<Vec<f32>> {
+        let mut exchange = |own: Vec<f32>, f: &mut dyn FnMut(&[f32], &[f32])| -> Result<()> {
             let parity = layer % 2;
             layer += 1;
-            *slots[me][parity].lock().map_err(|_| panicked())? = own;
+            *slots[me][parity].write().map_err(|_| panicked())? = own;
             barrier.wait()?;
-            // both slots locked in one order by both threads
-            let first = slots[0][parity].lock().map_err(|_| panicked())?;
-            let second = slots[1][parity].lock().map_err(|_| panicked())?;
-            Ok([&first[..], &second[..]].concat())
+            let first = slots[0][parity].read().map_err(|_| panicked())?;
+            let second = slots[1][parity].read().map_err(|_| panicked())?;
+            f(&first, &second);
+            Ok(())
         };
         let out = work(me, &mut x, &mut exchange);
         guard.2 = out.is_ok();
@@ -328,7 +340,7 @@ mod tests {
                     if me == failing {
                         return Err(RuntimeError::Input("boom".into()));
                     }
-                    exchange(vec![0.0])?;
+                    joined(exchange, vec![0.0])?;
                     Ok(())
                 })
             });
@@ -340,7 +352,7 @@ mod tests {
             .install(|| {
                 run_split(vec![1.0, 2.0, 3.0], 1, |me, x, exchange| {
                     x.iter_mut().for_each(|v| *v *= 10.0);
-                    exchange(vec![me as f32])
+                    joined(exchange, vec![me as f32])
                 })
             })
             .unwrap();
