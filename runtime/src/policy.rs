@@ -468,6 +468,28 @@ impl Policy {
         self.loss_from_hat(plan, &hat, targets.unwrap_or(values), contexts, weights)
     }
 
+    /// [`Policy::loss`] with the heatmap heads' upsampling and
+    /// cross-entropy (and their first convolutions, token times map and
+    /// correlation projection) run forward and backward on the CPU engine,
+    /// as [`Backprop::Engine`]'s step runs them: the same value, and through
+    /// burn's autodiff the same gradients, with respect to the parameters,
+    /// the stream rows and the context maps (a feature map from an encoder
+    /// of your own gets its gradient). Much faster than burn's heads at the
+    /// real shapes.
+    pub fn loss_on_engine_heads(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        targets: Option<Tensor<3>>,
+        contexts: &Contexts,
+        weights: Option<Tensor<2>>,
+        training: bool,
+    ) -> Result<LossOutput> {
+        let hat = self.train_hat(plan, values.clone(), contexts, training)?;
+        let targets = targets.unwrap_or(values);
+        self.loss_terms(plan, &hat, targets, contexts, weights, true)
+    }
+
     /// The training loss and the gradient of its total with respect to
     /// every parameter (the policy must live on an autodiff device).
     /// [`Backprop::Engine`] runs the block stack's forward and backward on

@@ -1042,3 +1042,80 @@ fn head_loss_gradients_match_finite_differences() {
         }
     }
 }
+
+/// The loss's gradient with respect to a context map (ALOHA's `vision`
+/// map, which its heatmap heads multiply by their tokens and project
+/// through BatchNorms in training mode): with the heads on the CPU engine
+/// (`Policy::loss_on_engine_heads`, the engine step's heads) it equals
+/// burn's autodiff through burn's heads at every entry, and burn's matches
+/// finite differences at the entries of largest gradient. The gradient an
+/// encoder producing the map receives.
+#[test]
+fn context_map_gradient_matches_burn_and_finite_differences() {
+    let _rng = alone();
+    let device = device().autodiff();
+    device.seed(9);
+    let p = Policy::new(&shrink(&shipped_spec("aloha"), 16), &OPTS, &device).unwrap();
+    let plan = p.plan(0).unwrap();
+    let values = random_values(&p, &plan, 2, &mut Rng::new(4), &device);
+    let mut ctx = random_contexts(&p, 2, &device);
+    let name =
+        p.ir.contexts
+            .iter()
+            .find(|c| c.map.is_some())
+            .map(|c| c.name.clone())
+            .unwrap();
+    let dims = ctx.maps[&name].dims();
+    let map_v = data_n(ctx.maps[&name].clone());
+    // the loss (heads on the engine or in burn) at map values `v`, and the
+    // map's gradient when asked
+    let mut loss_at = |v: Vec<f32>, engine: bool, grad: bool| {
+        let t = Tensor::<4>::from_data(TensorData::new(v, dims), &device);
+        let t = if grad { t.require_grad() } else { t };
+        ctx.maps.insert(name.clone(), t.clone());
+        let loss = if engine {
+            p.loss_on_engine_heads(&plan, values.clone(), None, &ctx, None, true)
+        } else {
+            p.loss(&plan, values.clone(), None, &ctx, None, true)
+        }
+        .unwrap()
+        .total;
+        let value = f64::from(data_n(loss.clone())[0]);
+        let g = grad.then(|| data_n(t.grad(&loss.backward()).expect("the loss reads the map")));
+        (value, g)
+    };
+    let (lb, gb) = loss_at(map_v.clone(), false, true);
+    let (le, ge) = loss_at(map_v.clone(), true, true);
+    let (gb, ge) = (gb.unwrap(), ge.unwrap());
+    assert!(
+        (lb - le).abs() <= 1e-5 * lb.abs().max(1.0),
+        "loss {le} against {lb}"
+    );
+    let largest = gb.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(largest > 1e-6, "a zero map gradient");
+    let worst = gb
+        .iter()
+        .zip(&ge)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(
+        worst <= 1e-3 * largest,
+        "the engine heads' map gradient differs from burn's by {worst:e} of {largest:e}"
+    );
+    let mut order: Vec<usize> = (0..gb.len()).collect();
+    order.sort_by(|&a, &b| gb[b].abs().total_cmp(&gb[a].abs()));
+    let h = 5e-2f32;
+    for &i in &order[..4] {
+        let mut at = |delta: f32| {
+            let mut v = map_v.clone();
+            v[i] += delta;
+            loss_at(v, false, false).0
+        };
+        let fd = (at(h) - at(-h)) / (2.0 * f64::from(h));
+        let err = (fd - f64::from(gb[i])).abs();
+        assert!(
+            err <= 5e-2 * f64::from(largest) + 5e-2 * fd.abs(),
+            "map entry {i}: autodiff {} against finite differences {fd}",
+            gb[i]
+        );
+    }
+}
