@@ -81,6 +81,52 @@ pub(crate) fn product(lhs: Mat<'_>, rhs: Mat<'_>) -> Option<Vec<f32>> {
     Some(v)
 }
 
+/// `count` products side by side in one fresh buffer, never zeroed before
+/// the kernels write it: product `i`, of the operands `operands(i)`, fills
+/// `[i plane, (i + 1) plane)` row-major (row stride its columns). With
+/// `side_by_side` the products run over the threads, each on one thread;
+/// otherwise one after the other, each split as [`matmul`] splits it.
+/// `None` when a product's shapes disagree, it does not fill its plane
+/// exactly, or a view reaches past its slice.
+pub(crate) fn fresh_products<'a>(
+    count: usize,
+    plane: usize,
+    side_by_side: bool,
+    operands: impl Fn(usize) -> (Mat<'a>, Mat<'a>) + Sync,
+) -> Option<Vec<f32>> {
+    let len = count.checked_mul(plane)?;
+    if plane == 0 {
+        return Some(Vec::new());
+    }
+    let mut v = Vec::with_capacity(len);
+    let slots = v.spare_capacity_mut().get_mut(..len)?;
+    let run = |(i, out): (usize, &mut [MaybeUninit<f32>])| {
+        let (lhs, rhs) = operands(i);
+        if lhs.rows.checked_mul(rhs.cols) != Some(plane) {
+            return false;
+        }
+        if side_by_side {
+            kernel(out, rhs.cols, lhs, rhs, false)
+        } else {
+            matmul(out, rhs.cols, lhs, rhs, false)
+        }
+    };
+    let done = if side_by_side {
+        slots.par_chunks_mut(plane).enumerate().all(run)
+    } else {
+        slots.chunks_mut(plane).enumerate().all(run)
+    };
+    if !done {
+        return None;
+    }
+    // SAFETY: the chunks of `plane` slots cover the first `len`; for each,
+    // a product of `lhs.rows x rhs.cols = plane` elements with row stride
+    // `rhs.cols`, not accumulating, returned true, so it wrote every slot
+    // of its chunk (see `Dst`).
+    unsafe { v.set_len(len) };
+    Some(v)
+}
+
 /// A destination element: a value, or a fresh buffer's slot, which the
 /// products only write. Both have `f32`'s layout.
 pub(crate) trait Dst: Send + Sync + Sized {
@@ -1323,5 +1369,29 @@ mod tests {
         assert!(!packed.matmul_columns(&mut y, lhs, 32..48, false));
         assert!(!packed.matmul_columns(&mut y, lhs, 0..32, false));
         assert_eq!(y, vec![7.0; m * 16], "a refused product writes nothing");
+    }
+
+    #[test]
+    fn fresh_products_fill_their_planes_or_refuse() {
+        let (m, k, n) = (5, 7, 9);
+        let a: Vec<f32> = (0..3 * m * k).map(|i| (i as f32 * 0.3).sin()).collect();
+        let b: Vec<f32> = (0..3 * k * n).map(|i| (i as f32 * 0.7).cos()).collect();
+        let operands = |i: usize| {
+            (
+                Mat::rows(&a[i * m * k..(i + 1) * m * k], m, k),
+                Mat::rows(&b[i * k * n..(i + 1) * k * n], k, n),
+            )
+        };
+        for side_by_side in [false, true] {
+            let got = fresh_products(3, m * n, side_by_side, operands).unwrap();
+            for i in 0..3 {
+                let want = naive(&a[i * m * k..(i + 1) * m * k], &b[i * k * n..], m, k, n);
+                let plane = &got[i * m * n..(i + 1) * m * n];
+                assert!(plane.iter().zip(&want).all(|(x, y)| (x - y).abs() <= 1e-5));
+            }
+            // a product that does not fill its plane
+            assert!(fresh_products(3, m * n + 1, side_by_side, operands).is_none());
+        }
+        assert_eq!(fresh_products(0, m * n, true, operands), Some(Vec::new()));
     }
 }

@@ -146,9 +146,8 @@ impl Winograd {
         if v.len() != 16 * tiles * cin {
             return Err(shape_error("convolution"));
         }
-        let mut m = vec![0.0f32; 16 * tiles * cout];
-        if m.is_empty() || cin == 0 {
-            return Ok(m);
+        if tiles * cout == 0 || cin == 0 {
+            return Ok(vec![0.0f32; 16 * tiles * cout]);
         }
         let filters = |xi: usize| {
             let u = &self.u[xi * cin * cout..(xi + 1) * cin * cout];
@@ -167,20 +166,11 @@ impl Winograd {
         };
         let lhs = |xi: usize| Mat::rows(&v[xi * tiles * cin..(xi + 1) * tiles * cin], tiles, cin);
         let ops = tiles * cin * cout;
-        let ok = if ops < PARALLEL_OPS && 16 * ops >= 2 * PARALLEL_OPS {
-            m.par_chunks_mut(tiles * cout)
-                .enumerate()
-                .all(|(xi, part)| gemm::kernel(part, cout, lhs(xi), filters(xi), false))
-        } else {
-            m.chunks_mut(tiles * cout)
-                .enumerate()
-                .all(|(xi, part)| gemm::matmul(part, cout, lhs(xi), filters(xi), false))
-        };
-        if ok {
-            Ok(m)
-        } else {
-            Err(shape_error("convolution"))
-        }
+        let side_by_side = ops < PARALLEL_OPS && 16 * ops >= 2 * PARALLEL_OPS;
+        // a fresh buffer, which the products write whole (2.6 MB for one
+        // ALOHA guide point's first convolution, never zeroed first)
+        gemm::fresh_products(16, tiles * cout, side_by_side, |xi| (lhs(xi), filters(xi)))
+            .ok_or_else(|| shape_error("convolution"))
     }
 
     /// `y += A^T m A` for every tile of the products `m` (`[16, tiles,
