@@ -326,6 +326,18 @@ impl Lin {
 
     /// `[rows, din]` (row stride `rs`) -> `[rows, dout]`.
     fn forward_strided(&self, x: &[f32], rows: usize, rs: usize) -> Result<Vec<f32>> {
+        self.forward_with(x, rows, rs, false)
+    }
+
+    /// [`Lin::forward`] on the calling thread alone (inside a split pass,
+    /// whose threads must not wait on the pool).
+    fn forward_here(&self, x: &[f32], rows: usize) -> Result<Vec<f32>> {
+        self.forward_with(x, rows, self.din, true)
+    }
+
+    /// `[rows, din]` (row stride `rs`) -> `[rows, dout]`, on this thread
+    /// alone with `here`, else with big products split over the pool.
+    fn forward_with(&self, x: &[f32], rows: usize, rs: usize, here: bool) -> Result<Vec<f32>> {
         let lhs = Mat {
             data: x,
             rows,
@@ -335,29 +347,29 @@ impl Lin {
         };
         // with a bias, the product adds to its rows
         let mut y = match (&self.w, &self.b) {
-            (Weights::Rows(w), None) => {
+            (Weights::Rows(w), None) if !here => {
                 return fresh("linear layer", lhs, Mat::rows(w, self.din, self.dout));
             }
             (_, Some(b)) => b.repeat(rows),
-            (Weights::Panels(_), None) => vec![0.0; rows * self.dout],
+            (_, None) => vec![0.0; rows * self.dout],
         };
         let add = self.b.is_some();
-        match &self.w {
-            Weights::Panels(p) => {
-                if !p.matmul(&mut y, self.dout, lhs, add) {
-                    return Err(shape_error("linear layer"));
+        let done = match &self.w {
+            Weights::Panels(p) if here => p.matmul_on(&mut y, self.dout, lhs, add, 1),
+            Weights::Panels(p) => p.matmul(&mut y, self.dout, lhs, add),
+            Weights::Rows(w) => {
+                let rhs = Mat::rows(w, self.din, self.dout);
+                // (the kernel refuses an empty product, which matmul runs
+                // on this thread)
+                if here && rows * self.din * self.dout > 0 {
+                    gemm::kernel(&mut y, self.dout, lhs, rhs, add)
+                } else {
+                    matmul(&mut y, self.dout, lhs, rhs, add)
                 }
             }
-            Weights::Rows(w) => {
-                mm(
-                    "linear layer",
-                    &mut y,
-                    self.dout,
-                    lhs,
-                    Mat::rows(w, self.din, self.dout),
-                    add,
-                )?;
-            }
+        };
+        if !done {
+            return Err(shape_error("linear layer"));
         }
         Ok(y)
     }
@@ -458,7 +470,11 @@ impl Share<'_, '_> {
         let me = match self {
             Share::Columns { me, .. } => *me,
             Share::Alone | Share::Rows(_) => {
-                let mut y = lin.forward(x, rows)?;
+                let mut y = if matches!(self, Share::Rows(_)) {
+                    lin.forward_here(x, rows)?
+                } else {
+                    lin.forward(x, rows)?
+                };
                 f(&mut y);
                 return Ok(y);
             }
