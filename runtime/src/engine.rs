@@ -1958,8 +1958,9 @@ struct Session<'e> {
 
 impl CpuEngine {
     /// One block over the rows `rows` of a pass, in place on `x` (those
-    /// rows, `[r1 - r0, n]`). Self-attention needs every row's keys:
-    /// `exchange` turns this thread's `qkv` into the pass's. Returns the
+    /// rows, `[r1 - r0, n]`), its work shared with the pass's other thread
+    /// as `share` says (self-attention needs every row's keys: with
+    /// [`Share::Rows`] the threads hand each other their `qkv`). Returns the
     /// pass's `qkv`, from which the caller caches the real rows' keys.
     #[allow(
         clippy::too_many_arguments,
@@ -2178,8 +2179,8 @@ impl Session<'_> {
     }
 
     /// The block stack over a pass's rows `x` (`[b q, n]`), on this thread
-    /// or split over two (see [`split_rows`]); with the cache, the real rows'
-    /// keys and values join it.
+    /// or split over two by rows or by columns ([`CpuEngine::pass_threads`]);
+    /// with the cache, the real rows' keys and values join it.
     fn run_stack(
         &mut self,
         layers: &[usize],
