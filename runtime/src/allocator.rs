@@ -14,10 +14,10 @@
 //! glibc 2.35 on; older ones ignore it, and it does nothing where the system
 //! has them off). A generation pass of few rows streams all the blocks'
 //! weights (84 MB for ALOHA) through 4 KB pages, a TLB miss every page; on
-//! 2 MB pages the 28 products of a two-row ALOHA pass read them 0-20 %
-//! faster (3.0-3.3 ms to 2.6-3.1 ms, alternating processes on the 2-core
-//! EPYC), and a training step's first round takes 1.4 k page faults
-//! instead of 680 k.
+//! 2 MB pages the 28 products of a two-row ALOHA pass read them in 2.6-3.1
+//! ms against 2.9-3.9 ms (eight processes each way, alternating, on the
+//! 2-core EPYC; some pairs equal), and a training step's first round takes
+//! 1.4 k page faults instead of 680 k.
 //!
 //! glibc reads its tunables only at start-up, so [`reexec_with_tuned_malloc`]
 //! starts the same program again with `GLIBC_TUNABLES` set. It is a no-op
