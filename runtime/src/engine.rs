@@ -436,6 +436,11 @@ enum Share<'s, 'a> {
     },
 }
 
+/// The heads the first thread of a [`Share::Columns`] pass computes.
+fn first_heads(heads: usize) -> usize {
+    heads.div_ceil(2)
+}
+
 impl Share<'_, '_> {
     /// Whether work inside the pass may split over the pool: not on a
     /// split pass's threads, which wait for each other at their barrier (a
@@ -470,10 +475,9 @@ impl Share<'_, '_> {
         let me = match self {
             Share::Columns { me, .. } => *me,
             Share::Alone | Share::Rows(_) => {
-                let mut y = if matches!(self, Share::Rows(_)) {
-                    lin.forward_here(x, rows)?
-                } else {
-                    lin.forward(x, rows)?
+                let mut y = match self {
+                    Share::Rows(_) => lin.forward_here(x, rows)?,
+                    _ => lin.forward(x, rows)?,
                 };
                 f(&mut y);
                 return Ok(y);
@@ -491,12 +495,25 @@ impl Share<'_, '_> {
     /// of them, or with [`Share::Columns`] its half (the first thread the
     /// first `ceil(heads / 2)`).
     fn heads(&self, heads: usize) -> std::ops::Range<usize> {
-        let half = heads.div_ceil(2);
+        let half = first_heads(heads);
         match self {
             Share::Columns { me: 0, .. } => 0..half,
             Share::Columns { .. } => half..heads,
             Share::Alone | Share::Rows(_) => 0..heads,
         }
+    }
+
+    /// This thread's heads' outputs `own` ([`Share::heads`], `[rows,
+    /// width]`) of an attention of `heads` heads -> its `[rows, n]` output.
+    fn gather_heads(
+        &mut self,
+        own: Vec<f32>,
+        rows: usize,
+        heads: usize,
+        n: usize,
+    ) -> Result<Vec<f32>> {
+        let w0 = first_heads(heads) * (n / heads.max(1));
+        self.gather(own, rows, w0, n)
     }
 
     /// This thread's columns `own` (`[rows, width]`) of a `[rows, n]` matrix
@@ -1404,13 +1421,12 @@ impl ConvexUp {
             }
         }
         // each block's columns, packed
-        let total = cout;
         let packed: Option<Vec<gemm::Packed>> = (0..r.div_ceil(rows_per_block))
             .map(|bi| {
                 let (i0, i1) = (bi * rows_per_block, ((bi + 1) * rows_per_block).min(r));
                 let (col0, width) = (9 * r * i0, 9 * (i1 - i0) * r);
                 let block: Vec<f32> = w
-                    .chunks_exact(total)
+                    .chunks_exact(cout)
                     .flat_map(|row| &row[col0..col0 + width])
                     .copied()
                     .collect();
@@ -2025,7 +2041,7 @@ impl CpuEngine {
                     share.may_fork(),
                 )?;
             }
-            let a = share.gather(a, own, blk.heads.div_ceil(2) * dh, n)?;
+            let a = share.gather_heads(a, own, blk.heads, n)?;
             let mut a = share.linear(&cr.proj, &a, own)?;
             match &blk.adaln {
                 Some(ada) => {
@@ -2080,7 +2096,7 @@ impl CpuEngine {
                 share.may_fork(),
             )?;
         }
-        let sa = share.gather(sa, own, blk.heads.div_ceil(2) * dh, n)?;
+        let sa = share.gather_heads(sa, own, blk.heads, n)?;
         let sa = share.linear(&blk.c_proj, &sa, own)?;
         add_residual(x, &sa, n, modulation, GATE_ATTN);
         let h2 = pre_norm(x, n, &blk.ln_mlp, modulation, SHIFT_MLP);

@@ -464,8 +464,9 @@ impl Policy {
         weights: Option<Tensor<2>>,
         training: bool,
     ) -> Result<LossOutput> {
-        let hat = self.train_hat(plan, values.clone(), contexts, training)?;
-        self.loss_from_hat(plan, &hat, targets.unwrap_or(values), contexts, weights)
+        let (values, targets) = (values.clone(), targets.unwrap_or(values));
+        let hat = self.train_hat(plan, values, contexts, training)?;
+        self.loss_terms(plan, &hat, targets, contexts, weights, false)
     }
 
     /// [`Policy::loss`] with the heatmap heads' upsampling and
@@ -485,8 +486,8 @@ impl Policy {
         weights: Option<Tensor<2>>,
         training: bool,
     ) -> Result<LossOutput> {
-        let hat = self.train_hat(plan, values.clone(), contexts, training)?;
-        let targets = targets.unwrap_or(values);
+        let (values, targets) = (values.clone(), targets.unwrap_or(values));
+        let hat = self.train_hat(plan, values, contexts, training)?;
         self.loss_terms(plan, &hat, targets, contexts, weights, true)
     }
 
