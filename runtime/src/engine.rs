@@ -954,6 +954,9 @@ struct Conv {
     /// F(2 x 2, 3 x 3) (`engine/winograd.rs`), which the heatmap heads run
     /// instead of the im2col product ([`Conv::winograd`]).
     wino: Option<winograd::Winograd>,
+    /// A 1 x 1 convolution's weights packed for the engine's kernel
+    /// ([`Conv::packed`]).
+    packed: Option<gemm::Packed>,
     b: Option<Vec<f32>>,
     k: usize,
     cin: usize,
@@ -1028,6 +1031,7 @@ impl Conv {
             w,
             wt,
             wino: None,
+            packed: None,
             b,
             k,
             cin,
@@ -1050,6 +1054,7 @@ impl Conv {
             w,
             wt: None,
             wino: None,
+            packed: None,
             b: b_all,
             k: a.k,
             cin: a.cin,
@@ -1073,7 +1078,27 @@ impl Conv {
         self
     }
 
-    /// `[N, h, w, cin] -> [N, h, w, cout]` (depthwise: the maps in
+    /// With `pack`, a dense 1 x 1 convolution's weights packed for the
+    /// engine's kernel where it runs (generation's correlation projections:
+    /// gemm packs them again at every call).
+    fn packed(mut self, pack: bool) -> Self {
+        if pack && self.k == 1 && !self.depthwise {
+            self.packed = gemm::Packed::for_this_cpu(&self.w, self.cin, self.cout);
+        }
+        self
+    }
+
+    /// [`Conv::winograd`], with `pack` its filters packed for the engine's
+    /// kernel.
+    fn winograd_packed(self, pack: bool) -> Self {
+        let mut c = self.winograd();
+        if pack {
+            c.wino = c.wino.map(winograd::Winograd::packed);
+        }
+        c
+    }
+
+    /// `[N, h, w, cin] -> [N, h, w, cout]` (depthwise: the output rows in
     /// parallel).
     fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let (k, cin, cout) = (self.k, self.cin, self.cout);
@@ -1088,15 +1113,33 @@ impl Conv {
         }
         let hw = h * w;
         if self.depthwise {
-            y.par_chunks_mut((hw * cout).max(1))
-                .zip(x.par_chunks((hw * cin).max(1)))
-                .for_each(|(yn, xn)| {
-                    for_each_tap(h, w, k, |po, tap, pi| {
-                        let (yp, xp) = (&mut yn[po * cout..(po + 1) * cout], &xn[pi * cin..]);
-                        for ((yv, wv), xv) in yp.iter_mut().zip(&self.w[tap * cout..]).zip(xp) {
-                            *yv += wv * xv;
+            // one task per output row of every map (a generation step's
+            // one map runs on all the threads), each pixel's taps added in
+            // the order (dy, dx) row-major
+            let pad = k / 2;
+            y.par_chunks_mut((w * cout).max(1))
+                .enumerate()
+                .for_each(|(row, yr)| {
+                    let (ni, oy) = (row / h.max(1), row % h.max(1));
+                    for dy in 0..k {
+                        let Some(iy) = (oy + dy).checked_sub(pad).filter(|&iy| iy < h) else {
+                            continue;
+                        };
+                        let xr = &x[(ni * h + iy) * w * cin..(ni * h + iy + 1) * w * cin];
+                        for (ox, yp) in yr.chunks_exact_mut(cout).enumerate() {
+                            for dx in 0..k {
+                                let Some(ix) = (ox + dx).checked_sub(pad).filter(|&ix| ix < w)
+                                else {
+                                    continue;
+                                };
+                                let wt = &self.w[(dy * k + dx) * cout..(dy * k + dx + 1) * cout];
+                                let xp = &xr[ix * cin..(ix + 1) * cin];
+                                for ((yv, wv), xv) in yp.iter_mut().zip(wt).zip(xp) {
+                                    *yv += wv * xv;
+                                }
+                            }
                         }
-                    });
+                    }
                 });
             return Ok(y);
         }
@@ -1120,6 +1163,13 @@ impl Conv {
             return Ok(y);
         }
         let rows = n * hw;
+        if let Some(p) = &self.packed {
+            return if p.matmul(&mut y, cout, Mat::rows(x, rows, cin), self.b.is_some()) {
+                Ok(y)
+            } else {
+                Err(shape_error("convolution"))
+            };
+        }
         let cols;
         let lhs = if k == 1 {
             Mat::rows(x, rows, cin)
@@ -1187,13 +1237,13 @@ struct Corr {
 }
 
 impl Corr {
-    fn new(c: &CorrProj) -> Result<Self> {
+    fn new(c: &CorrProj, pack: bool) -> Result<Self> {
         Ok(Corr {
-            c0: Conv::new(&c.c0)?,
+            c0: Conv::new(&c.c0)?.packed(pack),
             b1: Bn::new(&c.b1)?,
             c3: Conv::new(&c.c3)?,
             b4: Bn::new(&c.b4)?,
-            c6: Conv::new(&c.c6)?,
+            c6: Conv::new(&c.c6)?.packed(pack),
             b7: Bn::new(&c.b7)?,
         })
     }
@@ -1671,10 +1721,14 @@ impl Heatmap {
             net_mask,
             up: r,
         } = up;
-        let corr = p.corr_proj.as_ref().map(Corr::new).transpose()?;
+        let corr = p
+            .corr_proj
+            .as_ref()
+            .map(|c| Corr::new(c, pack))
+            .transpose()?;
         let out = [
             Conv::new(&net_out.c0)?,
-            Conv::new(&net_out.c2)?.winograd(),
+            Conv::new(&net_out.c2)?.winograd_packed(pack),
             Conv::new(&net_out.c4)?,
         ];
         let mask = (
@@ -1689,7 +1743,7 @@ impl Heatmap {
         };
         let first = match folded {
             Some(f) => FirstConvs::Folded(f),
-            None => FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?.winograd()),
+            None => FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?.winograd_packed(pack)),
         };
         Ok(Some(Heatmap {
             first,
@@ -2459,6 +2513,7 @@ mod tests {
                 w: (0..cin * 9 * rr).map(|_| rand() * 20.0).collect(),
                 wt: None,
                 wino: None,
+                packed: None,
                 b: Some((0..9 * rr).map(|_| rand() * 10.0).collect()),
                 k: 1,
                 cin,

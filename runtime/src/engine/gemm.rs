@@ -127,6 +127,55 @@ pub(crate) fn fresh_products<'a>(
     Some(v)
 }
 
+/// [`fresh_products`] against packed right operands: product `i` is
+/// `lhs W` for `(lhs, W) = operands(i)`, filling `[i plane, (i + 1) plane)`.
+/// Each product's plane is zeroed by the thread that then computes it
+/// (in its cache, and over the threads when side by side). `None` when a
+/// product's shapes disagree or it does not fill its plane exactly.
+pub(crate) fn fresh_packed_products<'a>(
+    count: usize,
+    plane: usize,
+    side_by_side: bool,
+    operands: impl Fn(usize) -> (Mat<'a>, &'a Packed) + Sync,
+) -> Option<Vec<f32>> {
+    let len = count.checked_mul(plane)?;
+    if plane == 0 {
+        return Some(Vec::new());
+    }
+    let mut v = Vec::with_capacity(len);
+    let slots = v.spare_capacity_mut().get_mut(..len)?;
+    let threads = if side_by_side {
+        1
+    } else {
+        rayon::current_num_threads()
+    };
+    let run = |(i, out): (usize, &mut [MaybeUninit<f32>])| {
+        for slot in out.iter_mut() {
+            slot.write(0.0);
+        }
+        // SAFETY: every element of `out` was written just above, and
+        // `MaybeUninit<f32>` has `f32`'s layout.
+        let out: &mut [f32] =
+            unsafe { &mut *(std::ptr::from_mut::<[MaybeUninit<f32>]>(out) as *mut [f32]) };
+        let (lhs, w) = operands(i);
+        lhs.rows.checked_mul(w.n) == Some(plane)
+            && w.matmul_on(out, w.n, lhs, false, threads.clamp(1, w.n.div_ceil(PANEL)))
+    };
+    let done = if side_by_side {
+        slots.par_chunks_mut(plane).enumerate().all(run)
+    } else {
+        slots.chunks_mut(plane).enumerate().all(run)
+    };
+    if !done {
+        return None;
+    }
+    // SAFETY: every chunk of `plane` slots, which together cover the first
+    // `len`, was zeroed by its task before `done` could be true (`all` ran
+    // each task to the end, every one returning true).
+    unsafe { v.set_len(len) };
+    Some(v)
+}
+
 /// A destination element: a value, or a fresh buffer's slot, which the
 /// products only write. Both have `f32`'s layout.
 pub(crate) trait Dst: Send + Sync + Sized {
@@ -1393,5 +1442,36 @@ mod tests {
             assert!(fresh_products(3, m * n + 1, side_by_side, operands).is_none());
         }
         assert_eq!(fresh_products(0, m * n, true, operands), Some(Vec::new()));
+    }
+
+    #[test]
+    fn fresh_packed_products_fill_their_planes_or_refuse() {
+        // 20 columns: a full panel and a short one
+        let (m, k, n) = (13, 9, 20);
+        let a: Vec<f32> = (0..3 * m * k).map(|i| (i as f32 * 0.3).sin()).collect();
+        let b: Vec<f32> = (0..3 * k * n).map(|i| (i as f32 * 0.7).cos()).collect();
+        let Some(packed) = (0..3)
+            .map(|i| Packed::new(&b[i * k * n..(i + 1) * k * n], k, n))
+            .collect::<Option<Vec<_>>>()
+        else {
+            // no AVX2 and FMA: nothing is packed, and the engine never calls it
+            assert!(!has_avx2_fma());
+            return;
+        };
+        let operands = |i: usize| (Mat::rows(&a[i * m * k..(i + 1) * m * k], m, k), &packed[i]);
+        for side_by_side in [false, true] {
+            let got = fresh_packed_products(3, m * n, side_by_side, operands).unwrap();
+            assert_eq!(got.len(), 3 * m * n);
+            for i in 0..3 {
+                let want = naive(&a[i * m * k..(i + 1) * m * k], &b[i * k * n..], m, k, n);
+                let plane = &got[i * m * n..(i + 1) * m * n];
+                assert!(plane.iter().zip(&want).all(|(x, y)| (x - y).abs() <= 1e-5));
+            }
+            assert!(fresh_packed_products(3, m * n + 1, side_by_side, operands).is_none());
+        }
+        assert_eq!(
+            fresh_packed_products(0, m * n, true, operands),
+            Some(Vec::new())
+        );
     }
 }

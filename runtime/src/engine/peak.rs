@@ -311,6 +311,7 @@ mod tests {
             w: (0..cin * 9 * rr).map(|_| rng.normal() * s).collect(),
             wt: None,
             wino: None,
+            packed: None,
             b: Some((0..9 * rr).map(|_| rng.normal() * scale).collect()),
             k: 1,
             cin,

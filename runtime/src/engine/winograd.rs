@@ -17,7 +17,11 @@
 //! against 2.2; ALOHA's 256 -> 256 hidden one of one guide point 2.5 ms
 //! against 4.1, its joined 128 -> 512 first ones 2.8 against 4.2 (not the
 //! full 2.25 times: each of the 16 products reads its own `[cin, cout]`
-//! matrix, 4 MB in all for ALOHA, from L3).
+//! matrix, 4 MB in all for ALOHA, from L3). In generation the 16 matrices
+//! are packed once for the engine's AVX2 kernel ([`Winograd::packed`]):
+//! gemm packs its right operand at every call, and the products, timed
+//! alternating with gemm's in one process on the 2-core EPYC, took 4-20%
+//! less (ALOHA's paper order, nut_screw and Push-T alike).
 //!
 //! Training runs the same convolutions so, backward too, each step through
 //! the adjoint of the forward's linear maps: the products' gradients are
@@ -52,6 +56,9 @@ pub(super) struct Winograd {
     u: Vec<f32>,
     cin: usize,
     cout: usize,
+    /// The 16 matrices packed for the engine's kernel ([`Winograd::packed`]),
+    /// for the forward products; `None`: gemm's kernels.
+    packed: Option<Vec<gemm::Packed>>,
 }
 
 impl Winograd {
@@ -81,7 +88,24 @@ impl Winograd {
                 }
             }
         }
-        Some(Winograd { u, cin, cout })
+        Some(Winograd {
+            u,
+            cin,
+            cout,
+            packed: None,
+        })
+    }
+
+    /// The same, its forward products on filters packed once for the
+    /// engine's kernel where it runs ([`gemm::Packed::for_this_cpu`]).
+    pub(super) fn packed(mut self) -> Self {
+        let size = self.cin * self.cout;
+        self.packed = self
+            .u
+            .chunks_exact(size.max(1))
+            .map(|u| gemm::Packed::for_this_cpu(u, self.cin, self.cout))
+            .collect();
+        self
     }
 
     /// `y += conv(x)` for channels-last maps `x` `[N, h, w, cin]` into `y`
@@ -167,6 +191,12 @@ impl Winograd {
         let lhs = |xi: usize| Mat::rows(&v[xi * tiles * cin..(xi + 1) * tiles * cin], tiles, cin);
         let ops = tiles * cin * cout;
         let side_by_side = ops < PARALLEL_OPS && 16 * ops >= 2 * PARALLEL_OPS;
+        if let (false, Some(packed)) = (transposed, &self.packed) {
+            return gemm::fresh_packed_products(16, tiles * cout, side_by_side, |xi| {
+                (lhs(xi), &packed[xi])
+            })
+            .ok_or_else(|| shape_error("convolution"));
+        }
         // a fresh buffer, which the products write whole (2.6 MB for one
         // ALOHA guide point's first convolution, never zeroed first)
         gemm::fresh_products(16, tiles * cout, side_by_side, |xi| (lhs(xi), filters(xi)))
@@ -646,15 +676,24 @@ mod tests {
         ] {
             let (x, wt) = maps_and_filters((n, h, w), cin, cout);
             let want = direct(&x, &wt, (n, h, w), cin, cout);
-            let wino = Winograd::new(&wt, cin, cout).unwrap();
-            let mut y = vec![0.5f32; n * h * w * cout];
-            wino.forward_add(&x, &mut y, (n, h, w)).unwrap();
-            for (got, want) in y.iter().zip(&want) {
-                assert!(
-                    (f64::from(*got) - 0.5 - want).abs() < 1e-5 * (1.0 + want.abs()),
-                    "{n}x{h}x{w}, {cin} -> {cout}: {got} against {}",
-                    want + 0.5
-                );
+            // on gemm's kernels, then on filters packed for the engine's
+            // (where this CPU runs it: AVX2 without AVX-512)
+            let packs = gemm::Packed::for_this_cpu(&[1.0], 1, 1).is_some();
+            for pack in [false, true] {
+                let mut wino = Winograd::new(&wt, cin, cout).unwrap();
+                if pack {
+                    wino = wino.packed();
+                    assert_eq!(wino.packed.is_some(), packs);
+                }
+                let mut y = vec![0.5f32; n * h * w * cout];
+                wino.forward_add(&x, &mut y, (n, h, w)).unwrap();
+                for (got, want) in y.iter().zip(&want) {
+                    assert!(
+                        (f64::from(*got) - 0.5 - want).abs() < 1e-5 * (1.0 + want.abs()),
+                        "{n}x{h}x{w}, {cin} -> {cout} (packed {pack}): {got} against {}",
+                        want + 0.5
+                    );
+                }
             }
         }
     }
