@@ -238,9 +238,16 @@ impl ReplayBuffer {
                         "holds {t}, not a number type arpc reads (float32/64, signed or \
                          unsigned integers, bool)"
                     ),
-                    ReadError::Array(e) => {
-                        format!("cannot read rows {range:?} (truncated or corrupt chunk?): {e}")
-                    }
+                    ReadError::Array(e) => match first_corrupt_chunk(&a, &subset) {
+                        Some((key, rows, e)) => format!(
+                            "chunk `{key}` (rows {}..{}) cannot be decoded (truncated or \
+                             corrupt?): {e}",
+                            rows.start, rows.end
+                        ),
+                        None => {
+                            format!("cannot read rows {range:?} (truncated or corrupt chunk?): {e}")
+                        }
+                    },
                 },
             )
         })?;
@@ -311,6 +318,28 @@ impl ReplayBuffer {
         }
         Ok(())
     }
+}
+
+/// The first chunk covering `subset` that does not decode: its key, its
+/// rows and the decoder's error, to name the file in a read's error (a
+/// store of thousands of chunks with one bad file).
+fn first_corrupt_chunk(
+    a: &Array<FilesystemStore>,
+    subset: &ArraySubset,
+) -> Option<(String, Range<u64>, zarrs::array::ArrayError)> {
+    let chunks = a.chunks_in_array_subset(subset).ok()??;
+    chunks.indices().into_iter().find_map(|indices| {
+        let e = a
+            .retrieve_chunk::<zarrs::array::ArrayBytes<'static>>(&indices)
+            .err()?;
+        let rows = a
+            .chunk_subset(&indices)
+            .ok()
+            .and_then(|c| c.to_ranges().first().cloned())
+            .map(|r| r.start..r.end.min(a.shape().first().copied().unwrap_or(r.end)))
+            .unwrap_or_default();
+        Some((a.chunk_key(&indices).to_string(), rows, e))
+    })
 }
 
 /// Why [`retrieve_as_f32`] failed.

@@ -123,7 +123,9 @@ fn a_truncated_chunk_is_named() {
     let rb = ReplayBuffer::open(&p).unwrap();
     let e = rb.read("action").unwrap_err().to_string();
     assert!(
-        e.contains("data/action") && e.contains("truncated or corrupt"),
+        e.contains("data/action")
+            && e.contains("chunk `data/action/3.0` (rows ")
+            && e.contains("truncated or corrupt"),
         "{e}"
     );
 }
@@ -411,4 +413,172 @@ fn a_field_of_another_width_than_declared_is_refused() {
         e.contains("`data/state` is [3] a step") && e.contains("declares `field state: [5]`"),
         "{e}"
     );
+}
+
+/// One zarr v2 array of `rows x width` float32 values in chunks of
+/// `chunk_rows` rows, as other writers lay it out: the compressor's JSON and
+/// how each chunk's bytes are encoded, the byte order, the chunk keys'
+/// separator.
+struct Layout {
+    compressor: serde_json::Value,
+    encode: fn(&[u8]) -> Vec<u8>,
+    big_endian: bool,
+    separator: Option<&'static str>,
+}
+
+fn write_layout(
+    store: &Path,
+    name: &str,
+    values: &[f32],
+    width: usize,
+    chunk_rows: usize,
+    l: &Layout,
+) {
+    let dir = store.join(name);
+    std::fs::create_dir_all(&dir).unwrap();
+    let rows = values.len() / width;
+    let mut meta = serde_json::json!({
+        "zarr_format": 2, "shape": [rows, width], "chunks": [chunk_rows, width],
+        "dtype": if l.big_endian { ">f4" } else { "<f4" },
+        "compressor": l.compressor, "filters": null, "order": "C", "fill_value": 0.0,
+    });
+    if let Some(s) = l.separator {
+        meta["dimension_separator"] = s.into();
+    }
+    std::fs::write(dir.join(".zarray"), meta.to_string()).unwrap();
+    let sep = l.separator.unwrap_or(".");
+    for (ci, chunk) in values.chunks(chunk_rows * width).enumerate() {
+        // a last chunk short of rows is padded to the whole chunk
+        let mut padded = chunk.to_vec();
+        padded.resize(chunk_rows * width, 0.0);
+        let bytes: Vec<u8> = padded
+            .iter()
+            .flat_map(|v| {
+                if l.big_endian {
+                    v.to_be_bytes()
+                } else {
+                    v.to_le_bytes()
+                }
+            })
+            .collect();
+        let key = dir.join(format!("{ci}{sep}0"));
+        std::fs::create_dir_all(key.parent().unwrap()).unwrap();
+        std::fs::write(key, (l.encode)(&bytes)).unwrap();
+    }
+}
+
+fn blosc(cname: zarrs::array::codec::BloscCompressor) -> impl Fn(&[u8]) -> Vec<u8> {
+    use zarrs::array::codec::{BloscCompressionLevel, BloscShuffleMode, blosc_compress_bytes};
+    move |b: &[u8]| {
+        let level = BloscCompressionLevel::try_from(5u8).unwrap();
+        blosc_compress_bytes(b, level, BloscShuffleMode::Shuffle, 4, cname, 0, 1).unwrap()
+    }
+}
+
+#[test]
+fn zarr_v2_stores_of_other_writers_read_alike() {
+    use zarrs::array::codec::BloscCompressor;
+    // Diffusion Policy's ReplayBuffer compresses with Blosc lz4 by default
+    // (the real Push-T store is zstd); zlib and blosclz are numcodecs'
+    // other Blosc choices; zarr-python's nested stores key chunks `0/0`;
+    // big-endian arrays come from other machines and tools
+    fn lz4(b: &[u8]) -> Vec<u8> {
+        blosc(BloscCompressor::LZ4)(b)
+    }
+    fn zlib(b: &[u8]) -> Vec<u8> {
+        blosc(BloscCompressor::Zlib)(b)
+    }
+    fn blosclz(b: &[u8]) -> Vec<u8> {
+        blosc(BloscCompressor::BloscLZ)(b)
+    }
+    fn raw(b: &[u8]) -> Vec<u8> {
+        b.to_vec()
+    }
+    let spec = |cname: &str| serde_json::json!({"id": "blosc", "cname": cname, "clevel": 5, "shuffle": 1, "blocksize": 0});
+    let layouts = [
+        (
+            "lz4",
+            Layout {
+                compressor: spec("lz4"),
+                encode: lz4,
+                big_endian: false,
+                separator: None,
+            },
+        ),
+        (
+            "zlib",
+            Layout {
+                compressor: spec("zlib"),
+                encode: zlib,
+                big_endian: false,
+                separator: Some("/"),
+            },
+        ),
+        (
+            "blosclz",
+            Layout {
+                compressor: spec("blosclz"),
+                encode: blosclz,
+                big_endian: true,
+                separator: None,
+            },
+        ),
+        (
+            "raw",
+            Layout {
+                compressor: serde_json::Value::Null,
+                encode: raw,
+                big_endian: true,
+                separator: Some("/"),
+            },
+        ),
+    ];
+    // 7 rows in chunks of 3: the last chunk short, every read crossing one
+    let state: Vec<f32> = (0..7 * 5)
+        .map(|i| (i as f32 * 0.37).sin() * 100.0)
+        .collect();
+    let action: Vec<f32> = (0..7 * 2).map(|i| i as f32 - 3.5).collect();
+    for (label, layout) in &layouts {
+        let dir =
+            std::env::temp_dir().join(format!("arpc-layout-{label}-{}.zarr", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let _scratch = Scratch(dir.clone());
+        for g in ["", "data", "meta"] {
+            std::fs::create_dir_all(dir.join(g)).unwrap();
+            std::fs::write(dir.join(g).join(".zgroup"), r#"{"zarr_format": 2}"#).unwrap();
+        }
+        let ends: Vec<u8> = [3i64, 7].iter().flat_map(|v| v.to_le_bytes()).collect();
+        raw_array(&dir, "meta/episode_ends", "<i8", &[2], &ends);
+        write_layout(&dir, "data/state", &state, 5, 3, layout);
+        write_layout(&dir, "data/action", &action, 2, 3, layout);
+        let rb = ReplayBuffer::open(&dir).unwrap_or_else(|e| panic!("{label}: {e}"));
+        assert_eq!(rb.episode_ends, vec![3, 7], "{label}");
+        assert_eq!(rb.read("state").unwrap().data, state, "{label}");
+        assert_eq!(rb.read("state").unwrap().shape, vec![7, 5], "{label}");
+        assert_eq!(
+            rb.read_rows("action", 2..6).unwrap().data,
+            action[4..12],
+            "{label}"
+        );
+        // a corrupt compressed chunk is named, not read as zeros
+        if !layout.compressor.is_null() {
+            let key = dir
+                .join("data/state")
+                .join(format!("1{}0", layout.separator.unwrap_or(".")));
+            let mut bytes = std::fs::read(&key).unwrap();
+            bytes.truncate(bytes.len() / 2);
+            std::fs::write(&key, bytes).unwrap();
+            let e = ReplayBuffer::open(&dir)
+                .and_then(|rb| rb.read("state"))
+                .unwrap_err()
+                .to_string();
+            let sep = layout.separator.unwrap_or(".");
+            assert!(
+                e.contains(&format!(
+                    "chunk `data/state/1{sep}0` (rows 3..6) cannot be decoded"
+                )),
+                "{label}: {e}"
+            );
+        }
+    }
 }
