@@ -94,13 +94,7 @@ pub(crate) fn fresh_products<'a>(
     side_by_side: bool,
     operands: impl Fn(usize) -> (Mat<'a>, Mat<'a>) + Sync,
 ) -> Option<Vec<f32>> {
-    let len = count.checked_mul(plane)?;
-    if plane == 0 {
-        return Some(Vec::new());
-    }
-    let mut v = Vec::with_capacity(len);
-    let slots = v.spare_capacity_mut().get_mut(..len)?;
-    let run = |(i, out): (usize, &mut [MaybeUninit<f32>])| {
+    let fill = |i: usize, out: &mut [MaybeUninit<f32>]| {
         let (lhs, rhs) = operands(i);
         if lhs.rows.checked_mul(rhs.cols) != Some(plane) {
             return false;
@@ -111,20 +105,11 @@ pub(crate) fn fresh_products<'a>(
             matmul(out, rhs.cols, lhs, rhs, false)
         }
     };
-    let done = if side_by_side {
-        slots.par_chunks_mut(plane).enumerate().all(run)
-    } else {
-        slots.chunks_mut(plane).enumerate().all(run)
-    };
-    if !done {
-        return None;
-    }
-    // SAFETY: the chunks of `plane` slots cover the first `len`; for each,
-    // a product of `lhs.rows x rhs.cols = plane` elements with row stride
-    // `rhs.cols`, not accumulating, returned true, so it wrote every slot
-    // of its chunk (see `Dst`).
-    unsafe { v.set_len(len) };
-    Some(v)
+    // SAFETY: `fill` returns true only after a product of `lhs.rows x
+    // rhs.cols = plane` elements with row stride `rhs.cols`, not
+    // accumulating, returned true, so it wrote every slot of its plane
+    // (see `Dst`).
+    unsafe { fresh_planes(count, plane, side_by_side, fill) }
 }
 
 /// [`fresh_products`] against packed right operands: product `i` is
@@ -138,18 +123,12 @@ pub(crate) fn fresh_packed_products<'a>(
     side_by_side: bool,
     operands: impl Fn(usize) -> (Mat<'a>, &'a Packed) + Sync,
 ) -> Option<Vec<f32>> {
-    let len = count.checked_mul(plane)?;
-    if plane == 0 {
-        return Some(Vec::new());
-    }
-    let mut v = Vec::with_capacity(len);
-    let slots = v.spare_capacity_mut().get_mut(..len)?;
     let threads = if side_by_side {
         1
     } else {
         rayon::current_num_threads()
     };
-    let run = |(i, out): (usize, &mut [MaybeUninit<f32>])| {
+    let fill = |i: usize, out: &mut [MaybeUninit<f32>]| {
         for slot in out.iter_mut() {
             slot.write(0.0);
         }
@@ -161,6 +140,31 @@ pub(crate) fn fresh_packed_products<'a>(
         lhs.rows.checked_mul(w.n) == Some(plane)
             && w.matmul_on(out, w.n, lhs, false, threads.clamp(1, w.n.div_ceil(PANEL)))
     };
+    // SAFETY: `fill` writes every slot of its plane before anything else.
+    unsafe { fresh_planes(count, plane, side_by_side, fill) }
+}
+
+/// A fresh buffer of `count` planes of `plane` values, plane `i` filled by
+/// `fill(i, plane)` (over the threads with `side_by_side`, else in turn);
+/// `None` when a fill returns false.
+///
+/// # Safety
+///
+/// `fill` must have written every slot of its plane whenever it returns
+/// true: the buffer's values are then read as initialised.
+unsafe fn fresh_planes(
+    count: usize,
+    plane: usize,
+    side_by_side: bool,
+    fill: impl Fn(usize, &mut [MaybeUninit<f32>]) -> bool + Sync,
+) -> Option<Vec<f32>> {
+    let len = count.checked_mul(plane)?;
+    if plane == 0 {
+        return Some(Vec::new());
+    }
+    let mut v = Vec::with_capacity(len);
+    let slots = v.spare_capacity_mut().get_mut(..len)?;
+    let run = |(i, out): (usize, &mut [MaybeUninit<f32>])| fill(i, out);
     let done = if side_by_side {
         slots.par_chunks_mut(plane).enumerate().all(run)
     } else {
@@ -169,9 +173,9 @@ pub(crate) fn fresh_packed_products<'a>(
     if !done {
         return None;
     }
-    // SAFETY: every chunk of `plane` slots, which together cover the first
-    // `len`, was zeroed by its task before `done` could be true (`all` ran
-    // each task to the end, every one returning true).
+    // SAFETY: the chunks of `plane` slots cover the first `len`, and `all`
+    // saw every fill return true, each having written its whole chunk (the
+    // caller's contract).
     unsafe { v.set_len(len) };
     Some(v)
 }
