@@ -1265,9 +1265,50 @@ fn data_summarises_a_replay_buffer() {
         "{out}"
     );
     let gif = std::fs::File::open(dir.join("films").join("episode-0.gif")).unwrap();
-    let mut frames = gif::DecodeOptions::new().read_info(gif).unwrap();
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::RGBA);
+    let mut frames = options.read_info(gif).unwrap();
     let mut n = 0;
-    while frames.read_next_frame().unwrap().is_some() {
+    while let Some(f) = frames.read_next_frame().unwrap() {
+        // what a frame shows: the scene drawn from the recorded state, and
+        // beside it the store's own camera image of the same step; the block
+        // and the agent stand at the same place in both
+        if n % 40 == 0 {
+            let (w, h) = (usize::from(f.width), usize::from(f.height));
+            assert_eq!(f.buffer.len(), w * h * 4, "frame {n}");
+            let px = |x: usize, y: usize| &f.buffer[(y * w + x) * 4..(y * w + x) * 4 + 3];
+            for (colour, what, least) in [
+                ([143u8, 163, 184], "the block", 300),
+                ([65, 105, 225], "the agent", 20),
+            ] {
+                // the pixels of that colour in one half of the scene, below
+                // the two lines of text
+                let centroid = |x0: usize| {
+                    let (mut sx, mut sy, mut count) = (0.0, 0.0, 0usize);
+                    for y in 20..h {
+                        for x in x0..x0 + 192 {
+                            let c = px(x, y);
+                            if c.iter().zip(colour).all(|(&a, b)| a.abs_diff(b) <= 24) {
+                                sx += x as f64 - x0 as f64;
+                                sy += y as f64;
+                                count += 1;
+                            }
+                        }
+                    }
+                    assert!(
+                        count >= least,
+                        "frame {n}: {count} pixels of {what} at x {x0}"
+                    );
+                    (sx / count as f64, sy / count as f64)
+                };
+                let (drawn, recorded) = (centroid(0), centroid(196));
+                assert!(
+                    (drawn.0 - recorded.0).abs() < 4.0 && (drawn.1 - recorded.1).abs() < 4.0,
+                    "frame {n}: {what} drawn at {drawn:?}, the store's image shows it at \
+                     {recorded:?}"
+                );
+            }
+        }
         n += 1;
     }
     assert_eq!(n, 161);
