@@ -2609,6 +2609,97 @@ mod tests {
         assert!(elu(f32::NAN).is_nan());
     }
 
+    /// A convolution's output by its definition: `[N, h, w, cout]` from
+    /// channels-last `x`, weights `w[(tap cin' + ci) cout + co]` (`cin' = 1`
+    /// depthwise), zero padding `k / 2`.
+    fn direct_conv(c: &Conv, x: &[f32], (n, h, w): (usize, usize, usize)) -> Vec<f32> {
+        let (k, cin, cout) = (c.k, c.cin, c.cout);
+        let mut y = vec![0.0f64; n * h * w * cout];
+        for ni in 0..n {
+            for oy in 0..h {
+                for ox in 0..w {
+                    for co in 0..cout {
+                        let mut acc = c.b.as_ref().map_or(0.0, |b| f64::from(b[co]));
+                        for tap in 0..k * k {
+                            let (iy, ix) = (
+                                (oy + tap / k).wrapping_sub(k / 2),
+                                (ox + tap % k).wrapping_sub(k / 2),
+                            );
+                            if iy >= h || ix >= w {
+                                continue;
+                            }
+                            let px = &x[((ni * h + iy) * w + ix) * cin..][..cin];
+                            if c.depthwise {
+                                acc += f64::from(c.w[tap * cout + co]) * f64::from(px[co]);
+                            } else {
+                                for (ci, xv) in px.iter().enumerate() {
+                                    acc += f64::from(c.w[(tap * cin + ci) * cout + co])
+                                        * f64::from(*xv);
+                                }
+                            }
+                        }
+                        y[((ni * h + oy) * w + ox) * cout + co] = acc;
+                    }
+                }
+            }
+        }
+        y.into_iter().map(|v| v as f32).collect()
+    }
+
+    #[test]
+    fn packed_pointwise_and_row_split_depthwise_convolutions_are_the_plain_ones() {
+        let mut state = 7u64;
+        let mut rand = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let (n, h, w) = (2, 3, 5);
+        // a 1 x 1 convolution of a full panel and a short one, with a bias
+        let (cin, cout) = (40, 24);
+        let conv = Conv {
+            w: (0..cin * cout).map(|_| rand()).collect(),
+            wt: None,
+            wino: None,
+            packed: None,
+            b: Some((0..cout).map(|_| rand()).collect()),
+            k: 1,
+            cin,
+            cout,
+            depthwise: false,
+        };
+        let x: Vec<f32> = (0..n * h * w * cin).map(|_| rand()).collect();
+        let want = direct_conv(&conv, &x, (n, h, w));
+        let packs = gemm::Packed::for_this_cpu(&[1.0], 1, 1).is_some();
+        let packed = conv.packed(true);
+        assert_eq!(packed.packed.is_some(), packs);
+        let got = packed.forward(&x, n, h, w).unwrap();
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5 * (1.0 + b.abs()), "{a} against {b}");
+        }
+        assert!(packed.forward(&x[1..], n, h, w).is_err());
+        // a depthwise 5 x 5 over two maps, its rows split over the threads
+        let c = 16;
+        let dw = Conv {
+            w: (0..25 * c).map(|_| rand()).collect(),
+            wt: None,
+            wino: None,
+            packed: None,
+            b: Some((0..c).map(|_| rand()).collect()),
+            k: 5,
+            cin: c,
+            cout: c,
+            depthwise: true,
+        };
+        let x: Vec<f32> = (0..n * h * w * c).map(|_| rand()).collect();
+        let want = direct_conv(&dw, &x, (n, h, w));
+        let got = dw.forward(&x, n, h, w).unwrap();
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5 * (1.0 + b.abs()), "{a} against {b}");
+        }
+    }
+
     #[test]
     fn the_benchmarks_convolutions_agree_and_refuse_bad_shapes() {
         let (n, h, w, cin, cout) = (2, 5, 6, 8, 9);
