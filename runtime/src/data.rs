@@ -299,10 +299,7 @@ impl ReplayBuffer {
                 .map_err(|e| err(&self.path, array_name, format!("cannot read `{key}`: {e}")))?
                 .is_some();
             if !present {
-                let rows = a
-                    .chunk_subset(&indices)
-                    .ok()
-                    .and_then(|c| c.to_ranges().first().cloned())
+                let rows = chunk_rows(a, &indices)
                     .map(|r| format!(" (rows {}..{})", r.start, r.end))
                     .unwrap_or_default();
                 return Err(err(
@@ -332,14 +329,16 @@ fn first_corrupt_chunk(
         let e = a
             .retrieve_chunk::<zarrs::array::ArrayBytes<'static>>(&indices)
             .err()?;
-        let rows = a
-            .chunk_subset(&indices)
-            .ok()
-            .and_then(|c| c.to_ranges().first().cloned())
-            .map(|r| r.start..r.end.min(a.shape().first().copied().unwrap_or(r.end)))
-            .unwrap_or_default();
+        let rows = chunk_rows(a, &indices).unwrap_or_default();
         Some((a.chunk_key(&indices).to_string(), rows, e))
     })
+}
+
+/// The array's rows a chunk holds (a short last chunk's up to the last
+/// row), to name them in an error.
+fn chunk_rows(a: &Array<FilesystemStore>, indices: &[u64]) -> Option<Range<u64>> {
+    let r = a.chunk_subset(indices).ok()?.to_ranges().first()?.clone();
+    Some(r.start..r.end.min(a.shape().first().copied().unwrap_or(r.end)))
 }
 
 /// Why [`retrieve_as_f32`] failed.

@@ -472,16 +472,16 @@ impl Share<'_, '_> {
         rows: usize,
         f: impl Fn(&mut [f32]),
     ) -> Result<Vec<f32>> {
+        let whole = |y: Result<Vec<f32>>| {
+            y.map(|mut y| {
+                f(&mut y);
+                y
+            })
+        };
         let me = match self {
             Share::Columns { me, .. } => *me,
-            Share::Alone | Share::Rows(_) => {
-                let mut y = match self {
-                    Share::Rows(_) => lin.forward_here(x, rows)?,
-                    _ => lin.forward(x, rows)?,
-                };
-                f(&mut y);
-                return Ok(y);
-            }
+            Share::Rows(_) => return whole(lin.forward_here(x, rows)),
+            Share::Alone => return whole(lin.forward(x, rows)),
         };
         let (Some(mine), Some(first)) = (lin.part_columns(me, 2), lin.part_columns(0, 2)) else {
             return Err(shape_error("linear layer"));
@@ -1078,24 +1078,20 @@ impl Conv {
         self
     }
 
-    /// With `pack`, a dense 1 x 1 convolution's weights packed for the
-    /// engine's kernel where it runs (generation's correlation projections:
-    /// gemm packs them again at every call).
+    /// With `pack`, the weights generation multiplies by packed for the
+    /// engine's kernel where it runs (gemm packs them again at every call):
+    /// a Winograd convolution's 16 filter matrices, or a dense 1 x 1
+    /// convolution's weights (the correlation projections).
     fn packed(mut self, pack: bool) -> Self {
-        if pack && self.k == 1 && !self.depthwise {
+        if !pack {
+            return self;
+        }
+        if let Some(wino) = self.wino.take() {
+            self.wino = Some(wino.packed());
+        } else if self.k == 1 && !self.depthwise {
             self.packed = gemm::Packed::for_this_cpu(&self.w, self.cin, self.cout);
         }
         self
-    }
-
-    /// [`Conv::winograd`], with `pack` its filters packed for the engine's
-    /// kernel.
-    fn winograd_packed(self, pack: bool) -> Self {
-        let mut c = self.winograd();
-        if pack {
-            c.wino = c.wino.map(winograd::Winograd::packed);
-        }
-        c
     }
 
     /// `[N, h, w, cin] -> [N, h, w, cout]` (depthwise: the output rows in
@@ -1117,23 +1113,19 @@ impl Conv {
             // one map runs on all the threads), each pixel's taps added in
             // the order (dy, dx) row-major
             let pad = k / 2;
+            // the taps `d` of output `o` whose input `o + d - pad` is on a
+            // side of `len`
+            let on_map = |o: usize, len: usize| pad.saturating_sub(o)..k.min(len + pad - o);
             y.par_chunks_mut((w * cout).max(1))
                 .enumerate()
                 .for_each(|(row, yr)| {
                     let (ni, oy) = (row / h.max(1), row % h.max(1));
-                    for dy in 0..k {
-                        let Some(iy) = (oy + dy).checked_sub(pad).filter(|&iy| iy < h) else {
-                            continue;
-                        };
-                        let xr = &x[(ni * h + iy) * w * cin..(ni * h + iy + 1) * w * cin];
+                    for dy in on_map(oy, h) {
+                        let xr = &x[(ni * h + oy + dy - pad) * w * cin..][..w * cin];
                         for (ox, yp) in yr.chunks_exact_mut(cout).enumerate() {
-                            for dx in 0..k {
-                                let Some(ix) = (ox + dx).checked_sub(pad).filter(|&ix| ix < w)
-                                else {
-                                    continue;
-                                };
-                                let wt = &self.w[(dy * k + dx) * cout..(dy * k + dx + 1) * cout];
-                                let xp = &xr[ix * cin..(ix + 1) * cin];
+                            for dx in on_map(ox, w) {
+                                let wt = &self.w[(dy * k + dx) * cout..][..cout];
+                                let xp = &xr[(ox + dx - pad) * cin..][..cin];
                                 for ((yv, wv), xv) in yp.iter_mut().zip(wt).zip(xp) {
                                     *yv += wv * xv;
                                 }
@@ -1728,7 +1720,7 @@ impl Heatmap {
             .transpose()?;
         let out = [
             Conv::new(&net_out.c0)?,
-            Conv::new(&net_out.c2)?.winograd_packed(pack),
+            Conv::new(&net_out.c2)?.winograd().packed(pack),
             Conv::new(&net_out.c4)?,
         ];
         let mask = (
@@ -1743,7 +1735,7 @@ impl Heatmap {
         };
         let first = match folded {
             Some(f) => FirstConvs::Folded(f),
-            None => FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?.winograd_packed(pack)),
+            None => FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?.winograd().packed(pack)),
         };
         Ok(Some(Heatmap {
             first,

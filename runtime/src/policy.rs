@@ -464,9 +464,7 @@ impl Policy {
         weights: Option<Tensor<2>>,
         training: bool,
     ) -> Result<LossOutput> {
-        let (values, targets) = (values.clone(), targets.unwrap_or(values));
-        let hat = self.train_hat(plan, values, contexts, training)?;
-        self.loss_terms(plan, &hat, targets, contexts, weights, false)
+        self.loss_with(plan, values, targets, contexts, weights, training, false)
     }
 
     /// [`Policy::loss`] with the heatmap heads' upsampling and
@@ -486,9 +484,28 @@ impl Policy {
         weights: Option<Tensor<2>>,
         training: bool,
     ) -> Result<LossOutput> {
-        let (values, targets) = (values.clone(), targets.unwrap_or(values));
+        self.loss_with(plan, values, targets, contexts, weights, training, true)
+    }
+
+    /// [`Policy::loss`], its heatmap heads on the CPU engine with
+    /// `engine_heads` ([`Policy::loss_on_engine_heads`]).
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "the two public losses' arguments and which heads run them"
+    )]
+    fn loss_with(
+        &self,
+        plan: &ProgramPlan,
+        values: Tensor<3>,
+        targets: Option<Tensor<3>>,
+        contexts: &Contexts,
+        weights: Option<Tensor<2>>,
+        training: bool,
+        engine_heads: bool,
+    ) -> Result<LossOutput> {
+        let targets = targets.unwrap_or_else(|| values.clone());
         let hat = self.train_hat(plan, values, contexts, training)?;
-        self.loss_terms(plan, &hat, targets, contexts, weights, true)
+        self.loss_terms(plan, &hat, targets, contexts, weights, engine_heads)
     }
 
     /// The training loss and the gradient of its total with respect to

@@ -416,14 +416,43 @@ fn a_field_of_another_width_than_declared_is_refused() {
 }
 
 /// One zarr v2 array of `rows x width` float32 values in chunks of
-/// `chunk_rows` rows, as other writers lay it out: the compressor's JSON and
-/// how each chunk's bytes are encoded, the byte order, the chunk keys'
-/// separator.
+/// `chunk_rows` rows, as other writers lay it out: its chunks compressed by
+/// Blosc with `cname` (byte shuffle) or stored raw, the byte order, the
+/// chunk keys' separator.
 struct Layout {
-    compressor: serde_json::Value,
-    encode: fn(&[u8]) -> Vec<u8>,
+    cname: Option<zarrs::array::codec::BloscCompressor>,
     big_endian: bool,
     separator: Option<&'static str>,
+}
+
+impl Layout {
+    /// The `.zarray`'s compressor: numcodecs' Blosc, or none.
+    fn compressor(&self) -> serde_json::Value {
+        use zarrs::array::codec::BloscCompressor;
+        let Some(cname) = self.cname else {
+            return serde_json::Value::Null;
+        };
+        let name = match cname {
+            BloscCompressor::LZ4 => "lz4",
+            BloscCompressor::Zlib => "zlib",
+            BloscCompressor::BloscLZ => "blosclz",
+            other => panic!("no test layout uses {other:?}"),
+        };
+        serde_json::json!({"id": "blosc", "cname": name, "clevel": 5, "shuffle": 1, "blocksize": 0})
+    }
+
+    /// A chunk's bytes as stored.
+    fn encode(&self, bytes: &[u8]) -> Vec<u8> {
+        use zarrs::array::codec::{BloscCompressionLevel, BloscShuffleMode, blosc_compress_bytes};
+        match self.cname {
+            Some(cname) => {
+                let level = BloscCompressionLevel::try_from(5u8).unwrap();
+                blosc_compress_bytes(bytes, level, BloscShuffleMode::Shuffle, 4, cname, 0, 1)
+                    .unwrap()
+            }
+            None => bytes.to_vec(),
+        }
+    }
 }
 
 fn write_layout(
@@ -440,7 +469,7 @@ fn write_layout(
     let mut meta = serde_json::json!({
         "zarr_format": 2, "shape": [rows, width], "chunks": [chunk_rows, width],
         "dtype": if l.big_endian { ">f4" } else { "<f4" },
-        "compressor": l.compressor, "filters": null, "order": "C", "fill_value": 0.0,
+        "compressor": l.compressor(), "filters": null, "order": "C", "fill_value": 0.0,
     });
     if let Some(s) = l.separator {
         meta["dimension_separator"] = s.into();
@@ -463,15 +492,7 @@ fn write_layout(
             .collect();
         let key = dir.join(format!("{ci}{sep}0"));
         std::fs::create_dir_all(key.parent().unwrap()).unwrap();
-        std::fs::write(key, (l.encode)(&bytes)).unwrap();
-    }
-}
-
-fn blosc(cname: zarrs::array::codec::BloscCompressor) -> impl Fn(&[u8]) -> Vec<u8> {
-    use zarrs::array::codec::{BloscCompressionLevel, BloscShuffleMode, blosc_compress_bytes};
-    move |b: &[u8]| {
-        let level = BloscCompressionLevel::try_from(5u8).unwrap();
-        blosc_compress_bytes(b, level, BloscShuffleMode::Shuffle, 4, cname, 0, 1).unwrap()
+        std::fs::write(key, l.encode(&bytes)).unwrap();
     }
 }
 
@@ -482,56 +503,22 @@ fn zarr_v2_stores_of_other_writers_read_alike() {
     // (the real Push-T store is zstd); zlib and blosclz are numcodecs'
     // other Blosc choices; zarr-python's nested stores key chunks `0/0`;
     // big-endian arrays come from other machines and tools
-    fn lz4(b: &[u8]) -> Vec<u8> {
-        blosc(BloscCompressor::LZ4)(b)
-    }
-    fn zlib(b: &[u8]) -> Vec<u8> {
-        blosc(BloscCompressor::Zlib)(b)
-    }
-    fn blosclz(b: &[u8]) -> Vec<u8> {
-        blosc(BloscCompressor::BloscLZ)(b)
-    }
-    fn raw(b: &[u8]) -> Vec<u8> {
-        b.to_vec()
-    }
-    let spec = |cname: &str| serde_json::json!({"id": "blosc", "cname": cname, "clevel": 5, "shuffle": 1, "blocksize": 0});
+    let layout = |cname, big_endian, separator| Layout {
+        cname,
+        big_endian,
+        separator,
+    };
     let layouts = [
-        (
-            "lz4",
-            Layout {
-                compressor: spec("lz4"),
-                encode: lz4,
-                big_endian: false,
-                separator: None,
-            },
-        ),
+        ("lz4", layout(Some(BloscCompressor::LZ4), false, None)),
         (
             "zlib",
-            Layout {
-                compressor: spec("zlib"),
-                encode: zlib,
-                big_endian: false,
-                separator: Some("/"),
-            },
+            layout(Some(BloscCompressor::Zlib), false, Some("/")),
         ),
         (
             "blosclz",
-            Layout {
-                compressor: spec("blosclz"),
-                encode: blosclz,
-                big_endian: true,
-                separator: None,
-            },
+            layout(Some(BloscCompressor::BloscLZ), true, None),
         ),
-        (
-            "raw",
-            Layout {
-                compressor: serde_json::Value::Null,
-                encode: raw,
-                big_endian: true,
-                separator: Some("/"),
-            },
-        ),
+        ("raw", layout(None, true, Some("/"))),
     ];
     // 7 rows in chunks of 3: the last chunk short, every read crossing one
     let state: Vec<f32> = (0..7 * 5)
@@ -561,7 +548,7 @@ fn zarr_v2_stores_of_other_writers_read_alike() {
             "{label}"
         );
         // a corrupt compressed chunk is named, not read as zeros
-        if !layout.compressor.is_null() {
+        if layout.cname.is_some() {
             let key = dir
                 .join("data/state")
                 .join(format!("1{}0", layout.separator.unwrap_or(".")));

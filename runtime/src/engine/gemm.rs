@@ -113,8 +113,9 @@ pub(crate) fn fresh_products<'a>(
 }
 
 /// [`fresh_products`] against packed right operands: product `i` is
-/// `lhs W` for `(lhs, W) = operands(i)`, filling `[i plane, (i + 1) plane)`.
-/// Each product's plane is zeroed by the thread that then computes it
+/// `lhs W` for `(lhs, W) = operands(i)`, filling `[i plane, (i + 1) plane)`,
+/// side by side or in turn as there (each then split as
+/// [`Packed::matmul`] splits it). Each product's plane is zeroed by the thread that then computes it
 /// (in its cache, and over the threads when side by side). `None` when a
 /// product's shapes disagree or it does not fill its plane exactly.
 pub(crate) fn fresh_packed_products<'a>(
@@ -123,11 +124,6 @@ pub(crate) fn fresh_packed_products<'a>(
     side_by_side: bool,
     operands: impl Fn(usize) -> (Mat<'a>, &'a Packed) + Sync,
 ) -> Option<Vec<f32>> {
-    let threads = if side_by_side {
-        1
-    } else {
-        rayon::current_num_threads()
-    };
     let fill = |i: usize, out: &mut [MaybeUninit<f32>]| {
         for slot in out.iter_mut() {
             slot.write(0.0);
@@ -138,7 +134,11 @@ pub(crate) fn fresh_packed_products<'a>(
             unsafe { &mut *(std::ptr::from_mut::<[MaybeUninit<f32>]>(out) as *mut [f32]) };
         let (lhs, w) = operands(i);
         lhs.rows.checked_mul(w.n) == Some(plane)
-            && w.matmul_on(out, w.n, lhs, false, threads.clamp(1, w.n.div_ceil(PANEL)))
+            && if side_by_side {
+                w.matmul_on(out, w.n, lhs, false, 1)
+            } else {
+                w.matmul(out, w.n, lhs, false)
+            }
     };
     // SAFETY: `fill` writes every slot of its plane before anything else.
     unsafe { fresh_planes(count, plane, side_by_side, fill) }
