@@ -1296,6 +1296,10 @@ struct Heatmap {
     width: usize,
     /// The two first convolutions (logit branch, then weight branch).
     first: FirstConvs,
+    /// Bounds a greedy search puts on the weight branch's hidden features
+    /// from the head's input, before computing them (`engine/peak.rs`);
+    /// `None` for a folded head, or weights that give none.
+    hidden_bound: Option<peak::HiddenBound>,
 }
 
 /// A heatmap head's two branches before the upsampling.
@@ -1733,12 +1737,16 @@ impl Heatmap {
                 .map(|(a, b)| [a, b]),
             _ => None,
         };
-        let first = match folded {
-            Some(f) => FirstConvs::Folded(f),
-            None => FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?.winograd().packed(pack)),
+        let (first, hidden_bound) = match folded {
+            Some(f) => (FirstConvs::Folded(f), None),
+            None => (
+                FirstConvs::Joined(Conv::joined(&out[0], &mask.0)?.winograd().packed(pack)),
+                peak::HiddenBound::new(&mask.0),
+            ),
         };
         Ok(Some(Heatmap {
             first,
+            hidden_bound,
             learned,
             context,
             channels,
@@ -1826,7 +1834,7 @@ impl Heatmap {
         if rows.len() != count * c {
             return Err(shape_error("heatmap head"));
         }
-        let (mut a, mut m) = match &self.first {
+        let (a, mut m) = match &self.first {
             FirstConvs::Folded([fo, fm]) => {
                 (fo.forward(rows, count, c)?, fm.forward(rows, count, c)?)
             }
@@ -1835,10 +1843,7 @@ impl Heatmap {
                 split_channels(&both.forward(&x, count, h, w)?, both.cout, self.out[0].cout)
             }
         };
-        relu(&mut a);
-        let mut a = self.out[1].forward(&a, count, h, w)?;
-        relu(&mut a);
-        let low = self.out[2].forward(&a, count, h, w)?; // [N, h, w, 1]
+        let low = self.low_logits(a, count, h, w)?;
         relu(&mut m);
         Ok(Branches {
             low,
@@ -1846,6 +1851,15 @@ impl Heatmap {
             h,
             w,
         })
+    }
+
+    /// The logit branch after its first convolution (`a`, `[N, h, w, c]`):
+    /// the low-resolution logits `[N, h, w]`.
+    fn low_logits(&self, mut a: Vec<f32>, count: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+        relu(&mut a);
+        let mut a = self.out[1].forward(&a, count, h, w)?;
+        relu(&mut a);
+        self.out[2].forward(&a, count, h, w) // [N, h, w, 1]
     }
 }
 

@@ -113,15 +113,20 @@ pub(crate) fn fresh_products<'a>(
 }
 
 /// [`fresh_products`] against packed right operands: product `i` is
-/// `lhs W` for `(lhs, W) = operands(i)`, filling `[i plane, (i + 1) plane)`,
-/// side by side or in turn as there (each then split as
-/// [`Packed::matmul`] splits it). Each product's plane is zeroed by the thread that then computes it
-/// (in its cache, and over the threads when side by side). `None` when a
-/// product's shapes disagree or it does not fill its plane exactly.
+/// `lhs W[:, cols]` for `(lhs, W) = operands(i)` (`cols`: all of `W`'s
+/// columns, or a range [`Packed::matmul_columns`] takes, such as one
+/// branch of a joined convolution), filling `[i plane, (i + 1) plane)`,
+/// side by side or in turn as there (each then split as [`Packed::matmul`]
+/// splits it; a product of part of the columns runs on one thread). Each
+/// product's plane is zeroed by the thread that then computes it (in its
+/// cache, and over the threads when side by side). Each value is the same
+/// sum whatever the columns taken. `None` when a product's shapes disagree
+/// or it does not fill its plane exactly.
 pub(crate) fn fresh_packed_products<'a>(
     count: usize,
     plane: usize,
     side_by_side: bool,
+    cols: std::ops::Range<usize>,
     operands: impl Fn(usize) -> (Mat<'a>, &'a Packed) + Sync,
 ) -> Option<Vec<f32>> {
     let fill = |i: usize, out: &mut [MaybeUninit<f32>]| {
@@ -133,6 +138,10 @@ pub(crate) fn fresh_packed_products<'a>(
         let out: &mut [f32] =
             unsafe { &mut *(std::ptr::from_mut::<[MaybeUninit<f32>]>(out) as *mut [f32]) };
         let (lhs, w) = operands(i);
+        if cols != (0..w.n) {
+            return lhs.rows.checked_mul(cols.len()) == Some(plane)
+                && w.matmul_columns(out, lhs, cols.clone(), false);
+        }
         lhs.rows.checked_mul(w.n) == Some(plane)
             && if side_by_side {
                 w.matmul_on(out, w.n, lhs, false, 1)
@@ -741,6 +750,15 @@ impl Packed {
         start..start.saturating_add(per).min(self.n)
     }
 
+    /// Whether [`Packed::matmul_columns`] takes the columns `cols`: from a
+    /// panel's first column to a panel's last or the matrix's.
+    pub(crate) fn takes_columns(&self, cols: &std::ops::Range<usize>) -> bool {
+        cols.start.is_multiple_of(PANEL)
+            && cols.start <= cols.end
+            && cols.end <= self.n
+            && (cols.end.is_multiple_of(PANEL) || cols.end == self.n)
+    }
+
     /// `dst = lhs W[:, cols]` (or `+=` with `accumulate`) into the row-major
     /// `lhs.rows x cols.len()` matrix `dst`, on the calling thread: the
     /// columns of a product that threads share (`cols` from
@@ -763,9 +781,7 @@ impl Packed {
         if lhs.cols != self.k
             || lhs.cs != 1
             || !in_bounds(&lhs)
-            || !cols.start.is_multiple_of(PANEL)
-            || cols.end > self.n
-            || (!cols.end.is_multiple_of(PANEL) && cols.end != self.n)
+            || !self.takes_columns(&cols)
             || Some(dst.len()) != m.checked_mul(width)
         {
             return false;
@@ -1464,17 +1480,30 @@ mod tests {
         };
         let operands = |i: usize| (Mat::rows(&a[i * m * k..(i + 1) * m * k], m, k), &packed[i]);
         for side_by_side in [false, true] {
-            let got = fresh_packed_products(3, m * n, side_by_side, operands).unwrap();
+            let got = fresh_packed_products(3, m * n, side_by_side, 0..n, operands).unwrap();
             assert_eq!(got.len(), 3 * m * n);
             for i in 0..3 {
                 let want = naive(&a[i * m * k..(i + 1) * m * k], &b[i * k * n..], m, k, n);
                 let plane = &got[i * m * n..(i + 1) * m * n];
                 assert!(plane.iter().zip(&want).all(|(x, y)| (x - y).abs() <= 1e-5));
             }
-            assert!(fresh_packed_products(3, m * n + 1, side_by_side, operands).is_none());
+            // the columns of one panel, or of the short last one: the same
+            // values as the whole product's, bit for bit
+            for cols in [0..16, 16..20] {
+                let w = cols.len();
+                let part =
+                    fresh_packed_products(3, m * w, side_by_side, cols.clone(), operands).unwrap();
+                for (i, row) in part.chunks_exact(w).enumerate() {
+                    assert_eq!(row, &got[i * n + cols.start..i * n + cols.end], "{cols:?}");
+                }
+                // a range inside a panel, or a plane of the whole width
+                assert!(fresh_packed_products(3, m * 4, side_by_side, 4..8, operands).is_none());
+                assert!(fresh_packed_products(3, m * n, side_by_side, cols, operands).is_none());
+            }
+            assert!(fresh_packed_products(3, m * n + 1, side_by_side, 0..n, operands).is_none());
         }
         assert_eq!(
-            fresh_packed_products(0, m * n, true, operands),
+            fresh_packed_products(0, m * n, true, 0..n, operands),
             Some(Vec::new())
         );
     }

@@ -23,6 +23,12 @@
 //! alternating with gemm's in one process on the 2-core EPYC, took 4-20%
 //! less (ALOHA's paper order, nut_screw and Push-T alike).
 //!
+//! A greedy heatmap search takes part of a joined convolution: the logit
+//! branch's channels over the whole map ([`Winograd::add_tiles_columns`]),
+//! the weight branch's at the few tiles it evaluates
+//! ([`Winograd::tile_blocks`]), each value the whole convolution's, bit for
+//! bit, on packed filters.
+//!
 //! Training runs the same convolutions so, backward too, each step through
 //! the adjoint of the forward's linear maps: the products' gradients are
 //! the output gradients transformed by `A` (`A dy A^T`), the filters'
@@ -127,8 +133,66 @@ impl Winograd {
         y: &mut [f32],
         dims: (usize, usize, usize),
     ) -> Result<()> {
-        let m = self.products(v, tiles(dims), false)?;
-        self.add_outputs(&m, y, dims)
+        self.add_tiles_columns(v, y, dims, 0..self.cout)
+    }
+
+    /// [`Winograd::add_tiles`] for the output channels `cols` alone (one
+    /// branch of a joined convolution), into `y` `[N, h, w, cols.len()]`.
+    /// On packed filters each value is the same sum as the whole
+    /// convolution's, bit for bit.
+    pub(super) fn add_tiles_columns(
+        &self,
+        v: &[f32],
+        y: &mut [f32],
+        dims: (usize, usize, usize),
+        cols: std::ops::Range<usize>,
+    ) -> Result<()> {
+        let width = cols.len();
+        let m = self.column_products(v, tiles(dims), cols)?;
+        add_outputs(&m, width, y, dims)
+    }
+
+    /// The output channels `cols` of the tiles `which` alone (indices into
+    /// the tiles of `x`'s transformed windows `v`, `[16, tiles, cin]`),
+    /// without a bias: `[which.len(), 2, 2, cols.len()]`, each tile's 2 x 2
+    /// block of outputs row-major (a block's pixels past the map's edge are
+    /// computed too, and mean nothing). On packed filters each value is the
+    /// same sum as [`Winograd::add_tiles_columns`] adds at that pixel, bit
+    /// for bit: a greedy search computes its weight branch at the few cells
+    /// it evaluates this way (`engine/peak.rs`).
+    pub(super) fn tile_blocks(
+        &self,
+        v: &[f32],
+        tiles: usize,
+        which: &[usize],
+        cols: std::ops::Range<usize>,
+    ) -> Result<Vec<f32>> {
+        let (cin, width, nt) = (self.cin, cols.len(), which.len());
+        if v.len() != 16 * tiles * cin || which.iter().any(|&t| t >= tiles) {
+            return Err(shape_error("convolution"));
+        }
+        let mut picked = Vec::with_capacity(16 * nt * cin);
+        for plane in v.chunks_exact((tiles * cin).max(1)) {
+            for &t in which {
+                picked.extend_from_slice(&plane[t * cin..(t + 1) * cin]);
+            }
+        }
+        let m = self.column_products(&picked, nt, cols)?;
+        let mut out = vec![0.0f32; nt * 4 * width];
+        let mut half = vec![0.0f32; 8 * width];
+        for (t, block) in out.chunks_exact_mut((4 * width).max(1)).enumerate() {
+            let mt = |a: usize, b: usize| &m[((a * 4 + b) * nt + t) * width..][..width];
+            output_rows(mt, &mut half, width);
+            for i in 0..2 {
+                let [r0, r1, r2, r3] = quarters(&half[i * 4 * width..(i + 1) * 4 * width], width);
+                let (left, right) = block[i * 2 * width..(i + 1) * 2 * width].split_at_mut(width);
+                for j in 0..width {
+                    left[j] = r0[j] + r1[j] + r2[j];
+                    right[j] = r1[j] - r2[j] - r3[j];
+                }
+            }
+        }
+        Ok(out)
     }
 
     /// The transformed 4 x 4 input windows `B^T d B` of `x` `[N, h, w, cin]`,
@@ -153,121 +217,87 @@ impl Winograd {
         })
     }
 
-    /// The 16 products `[tiles, cin] x [cin, cout]` of transformed windows
-    /// `v` (`[16, tiles, cin]`) with the transformed filters, `[16, tiles,
-    /// cout]`; with `transposed`, of transformed output gradients `[16,
-    /// tiles, cout]` with the filters transposed, `[16, tiles, cin]` (the
-    /// input gradient's). A product big enough for the kernels to split
-    /// runs split, one after the other; smaller ones run side by side when
-    /// together they are worth the threads (a generation step's one token
-    /// on ALOHA's map).
-    fn products(&self, v: &[f32], tiles: usize, transposed: bool) -> Result<Vec<f32>> {
-        let (cin, cout) = if transposed {
-            (self.cout, self.cin)
-        } else {
-            (self.cin, self.cout)
-        };
-        if v.len() != 16 * tiles * cin {
+    /// The 16 products of transformed output gradients `dm` (`[16, tiles,
+    /// cout]`) with the filters transposed, `[16, tiles, cin]` (the input
+    /// gradient's), as [`Winograd::column_products`] runs the forward's.
+    fn transposed_products(&self, dm: &[f32], tiles: usize) -> Result<Vec<f32>> {
+        let (cout, cin) = (self.cin, self.cout);
+        if dm.len() != 16 * tiles * cin {
             return Err(shape_error("convolution"));
         }
         if tiles * cout == 0 || cin == 0 {
             return Ok(vec![0.0f32; 16 * tiles * cout]);
         }
-        let filters = |xi: usize| {
-            let u = &self.u[xi * cin * cout..(xi + 1) * cin * cout];
-            if transposed {
-                // U[xi] is [cout, cin] here (the forward's [cin, cout])
-                Mat {
-                    data: u,
-                    rows: cin,
-                    cols: cout,
-                    rs: 1,
-                    cs: cin,
-                }
-            } else {
-                Mat::rows(u, cin, cout)
-            }
+        // U[xi] is [cout, cin] here (the forward's [cin, cout])
+        let filters = |xi: usize| Mat {
+            data: &self.u[xi * cin * cout..(xi + 1) * cin * cout],
+            rows: cin,
+            cols: cout,
+            rs: 1,
+            cs: cin,
         };
+        let lhs = |xi: usize| Mat::rows(&dm[xi * tiles * cin..(xi + 1) * tiles * cin], tiles, cin);
+        gemm::fresh_products(16, tiles * cout, side_by_side(tiles * cin * cout), |xi| {
+            (lhs(xi), filters(xi))
+        })
+        .ok_or_else(|| shape_error("convolution"))
+    }
+
+    /// The 16 forward products `[tiles, cin] x [cin, cols.len()]` of
+    /// transformed windows `v` (`[16, tiles, cin]`) with the transformed
+    /// filters' output channels `cols`, `[16, tiles, cols.len()]`; on packed
+    /// filters each value the same sum whatever `cols`. A product big
+    /// enough for the kernels to split runs split, one after the other;
+    /// smaller ones run side by side when together they are worth the
+    /// threads (a generation step's one token on ALOHA's map). The buffer
+    /// is fresh, and the products write it whole (2.6 MB for one ALOHA
+    /// guide point's first convolutions, each plane written by the thread
+    /// that computes it).
+    fn column_products(
+        &self,
+        v: &[f32],
+        tiles: usize,
+        cols: std::ops::Range<usize>,
+    ) -> Result<Vec<f32>> {
+        let (cin, cout, width) = (self.cin, self.cout, cols.len());
+        if v.len() != 16 * tiles * cin || cols.start > cols.end || cols.end > cout {
+            return Err(shape_error("convolution"));
+        }
+        if tiles * width == 0 || cin == 0 {
+            return Ok(vec![0.0f32; 16 * tiles * width]);
+        }
         let lhs = |xi: usize| Mat::rows(&v[xi * tiles * cin..(xi + 1) * tiles * cin], tiles, cin);
-        let ops = tiles * cin * cout;
-        let side_by_side = ops < PARALLEL_OPS && 16 * ops >= 2 * PARALLEL_OPS;
-        if let (false, Some(packed)) = (transposed, &self.packed) {
-            return gemm::fresh_packed_products(16, tiles * cout, side_by_side, |xi| {
+        let side_by_side = side_by_side(tiles * cin * width);
+        if let Some(packed) = &self.packed {
+            if !packed.iter().all(|p| p.takes_columns(&cols)) {
+                // channels that split a panel (a head whose branches are
+                // not multiples of 16 wide): all of them, then those
+                let all = self.column_products(v, tiles, 0..cout)?;
+                return Ok(all
+                    .chunks_exact(cout)
+                    .flat_map(|px| &px[cols.clone()])
+                    .copied()
+                    .collect());
+            }
+            return gemm::fresh_packed_products(16, tiles * width, side_by_side, cols, |xi| {
                 (lhs(xi), &packed[xi])
             })
             .ok_or_else(|| shape_error("convolution"));
         }
-        // a fresh buffer, which the products write whole (2.6 MB for one
-        // ALOHA guide point's first convolution, never zeroed first)
-        gemm::fresh_products(16, tiles * cout, side_by_side, |xi| (lhs(xi), filters(xi)))
+        // gemm's kernels on a view of the columns
+        let filters = |xi: usize| Mat {
+            data: &self.u[xi * cin * cout + cols.start..(xi + 1) * cin * cout],
+            rows: cin,
+            cols: width,
+            rs: cout,
+            cs: 1,
+        };
+        gemm::fresh_products(16, tiles * width, side_by_side, |xi| (lhs(xi), filters(xi)))
             .ok_or_else(|| shape_error("convolution"))
     }
-
-    /// `y += A^T m A` for every tile of the products `m` (`[16, tiles,
-    /// cout]`), into the outputs on the map of `y` `[N, h, w, cout]`.
-    fn add_outputs(&self, m: &[f32], y: &mut [f32], dims: (usize, usize, usize)) -> Result<()> {
-        let (n, h, w) = dims;
-        let (cout, t_all) = (self.cout, tiles(dims));
-        if m.len() != 16 * t_all * cout || y.len() != n * h * w * cout {
-            return Err(shape_error("convolution"));
-        }
-        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
-        // parts of whole rows of tiles, each the pixel rows they cover
-        let rows = n * th;
-        let rpp = rows_per_part(rows, m.len());
-        let first_row = |tr: usize| (tr / th) * h + 2 * (tr % th);
-        let mut parts = Vec::with_capacity(rows.div_ceil(rpp));
-        let mut rest = y;
-        for p in 0..rows.div_ceil(rpp) {
-            let end = first_row(((p + 1) * rpp).min(rows));
-            let (part, tail) =
-                std::mem::take(&mut rest).split_at_mut((end - first_row(p * rpp)) * w * cout);
-            parts.push(part);
-            rest = tail;
-        }
-        each_part(parts, |p, yp| {
-            let top_row = first_row(p * rpp);
-            let mut half = vec![0.0f32; 8 * cout];
-            let last = (((p + 1) * rpp).min(rows)) * tw;
-            for t in p * rpp * tw..last {
-                let (ni, ty, tx) = (t / (th * tw), (t / tw) % th, t % tw);
-                let mt = |a: usize, b: usize| &m[((a * 4 + b) * t_all + t) * cout..][..cout];
-                // A^T m: each column's two rows, `half[i][c]`
-                for c in 0..4 {
-                    let (top, bottom) = half.split_at_mut(4 * cout);
-                    output2(
-                        [mt(0, c), mt(1, c), mt(2, c), mt(3, c)],
-                        [
-                            &mut top[c * cout..(c + 1) * cout],
-                            &mut bottom[c * cout..(c + 1) * cout],
-                        ],
-                    );
-                }
-                // then times A, added into the pixels on the map
-                for i in 0..2 {
-                    let oy = 2 * ty + i;
-                    if oy >= h {
-                        continue;
-                    }
-                    let [r0, r1, r2, r3] = quarters(&half[i * 4 * cout..(i + 1) * 4 * cout], cout);
-                    let at = ((ni * h + oy - top_row) * w + 2 * tx) * cout;
-                    for (j, yv) in yp[at..at + cout].iter_mut().enumerate() {
-                        *yv += r0[j] + r1[j] + r2[j];
-                    }
-                    if 2 * tx + 1 < w {
-                        for (j, yv) in yp[at + cout..at + 2 * cout].iter_mut().enumerate() {
-                            *yv += r1[j] - r2[j] - r3[j];
-                        }
-                    }
-                }
-            }
-            Ok(())
-        })
-    }
-
     /// The output gradients `dy` (`[N, h, w, cout]`) transformed as the
     /// products' gradients, `A dy A^T` per tile (the adjoint of
-    /// [`Winograd::add_outputs`]; zero off the map), `[16, tiles, cout]`.
+    /// [`add_outputs`]; zero off the map), `[16, tiles, cout]`.
     pub(super) fn output_grads(&self, dy: &[f32], dims: (usize, usize, usize)) -> Result<Vec<f32>> {
         let cout = self.cout;
         // (the 2 x 2 outputs of a tile start one pixel after its window)
@@ -353,7 +383,7 @@ impl Winograd {
     pub(super) fn input_grads(&self, dm: &[f32], dims: (usize, usize, usize)) -> Result<Vec<f32>> {
         let (n, h, w) = dims;
         let (cin, t_all) = (self.cin, tiles(dims));
-        let dv = self.products(dm, t_all, true)?;
+        let dv = self.transposed_products(dm, t_all)?;
         let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
         let mut dx = vec![0.0f32; n * h * w * cin];
         let images: Vec<&mut [f32]> = dx.chunks_mut((h * w * cin).max(1)).collect();
@@ -394,6 +424,74 @@ impl Winograd {
     }
 }
 
+/// `y += A^T m A` for every tile of the products `m` (`[16, tiles,
+/// cout]`), into the outputs on the map of `y` `[N, h, w, cout]`.
+fn add_outputs(m: &[f32], cout: usize, y: &mut [f32], dims: (usize, usize, usize)) -> Result<()> {
+    let (n, h, w) = dims;
+    let t_all = tiles(dims);
+    if m.len() != 16 * t_all * cout || y.len() != n * h * w * cout {
+        return Err(shape_error("convolution"));
+    }
+    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    // parts of whole rows of tiles, each the pixel rows they cover
+    let rows = n * th;
+    let rpp = rows_per_part(rows, m.len());
+    let first_row = |tr: usize| (tr / th) * h + 2 * (tr % th);
+    let mut parts = Vec::with_capacity(rows.div_ceil(rpp));
+    let mut rest = y;
+    for p in 0..rows.div_ceil(rpp) {
+        let end = first_row(((p + 1) * rpp).min(rows));
+        let (part, tail) =
+            std::mem::take(&mut rest).split_at_mut((end - first_row(p * rpp)) * w * cout);
+        parts.push(part);
+        rest = tail;
+    }
+    each_part(parts, |p, yp| {
+        let top_row = first_row(p * rpp);
+        let mut half = vec![0.0f32; 8 * cout];
+        let last = (((p + 1) * rpp).min(rows)) * tw;
+        for t in p * rpp * tw..last {
+            let (ni, ty, tx) = (t / (th * tw), (t / tw) % th, t % tw);
+            let mt = |a: usize, b: usize| &m[((a * 4 + b) * t_all + t) * cout..][..cout];
+            output_rows(mt, &mut half, cout);
+            // then times A, added into the pixels on the map
+            for i in 0..2 {
+                let oy = 2 * ty + i;
+                if oy >= h {
+                    continue;
+                }
+                let [r0, r1, r2, r3] = quarters(&half[i * 4 * cout..(i + 1) * 4 * cout], cout);
+                let at = ((ni * h + oy - top_row) * w + 2 * tx) * cout;
+                for (j, yv) in yp[at..at + cout].iter_mut().enumerate() {
+                    *yv += r0[j] + r1[j] + r2[j];
+                }
+                if 2 * tx + 1 < w {
+                    for (j, yv) in yp[at + cout..at + 2 * cout].iter_mut().enumerate() {
+                        *yv += r1[j] - r2[j] - r3[j];
+                    }
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+/// A tile's first stage of the output transform, `A^T m` (`mt(a, b)`: its
+/// product at point `(a, b)`, `ch` values): each column's two rows, into
+/// `half` `[2, 4, ch]`.
+fn output_rows<'m>(mt: impl Fn(usize, usize) -> &'m [f32], half: &mut [f32], ch: usize) {
+    let (top, bottom) = half.split_at_mut(4 * ch);
+    for c in 0..4 {
+        output2(
+            [mt(0, c), mt(1, c), mt(2, c), mt(3, c)],
+            [
+                &mut top[c * ch..(c + 1) * ch],
+                &mut bottom[c * ch..(c + 1) * ch],
+            ],
+        );
+    }
+}
+
 /// The 2 x 2 output tiles of `N` maps of `h x w`.
 fn tiles((n, h, w): (usize, usize, usize)) -> usize {
     n * h.div_ceil(2) * w.div_ceil(2)
@@ -422,6 +520,13 @@ fn rows_per_part(tile_rows: usize, values: usize) -> usize {
         return tile_rows.max(1);
     }
     tile_rows.div_ceil(2 * rayon::current_num_threads()).max(1)
+}
+
+/// Whether the 16 products of `ops` multiply-adds each run side by side,
+/// one a thread: when each is too small for the kernels to split and
+/// together they are worth the threads.
+fn side_by_side(ops: usize) -> bool {
+    ops < PARALLEL_OPS && 16 * ops >= 2 * PARALLEL_OPS
 }
 
 /// Values a transform writes from which it splits over the threads (a
@@ -695,6 +800,88 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// One branch of a joined convolution (its output channels `cols`),
+    /// over the whole maps or at a few tiles alone, is that part of the
+    /// whole convolution: bit for bit on packed filters (a greedy search
+    /// relies on it), to float rounding on gemm's.
+    #[test]
+    fn its_channels_and_tiles_alone_are_the_whole_ones() {
+        // 40 channels: on packed filters, panels of 16, 16 and a short 8
+        let (n, h, w, cin, cout) = (2, 7, 9, 12, 40);
+        let (x, wt) = maps_and_filters((n, h, w), cin, cout);
+        let dims = (n, h, w);
+        let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+        for pack in [false, true] {
+            let mut wino = Winograd::new(&wt, cin, cout).unwrap();
+            if pack {
+                wino = wino.packed();
+            }
+            let exact = pack && wino.packed.is_some();
+            let same = |a: f32, b: f32| {
+                if exact {
+                    a.to_bits() == b.to_bits()
+                } else {
+                    (a - b).abs() <= 1e-5 * (1.0 + b.abs())
+                }
+            };
+            let v = wino.input_tiles(&x, dims).unwrap();
+            let mut whole = vec![0.25f32; n * h * w * cout];
+            wino.add_tiles(&v, &mut whole, dims).unwrap();
+            // the last tile of a map: its right column and bottom row off it
+            let which = [0, 5, tw * th - 1, tw * th + 2 * tw + 3];
+            // (20..40 and 4..20 split panels: all the channels computed, then those)
+            for cols in [0..16, 16..40, 32..40, 0..40, 20..40, 4..20] {
+                let width = cols.len();
+                let mut part = vec![0.25f32; n * h * w * width];
+                wino.add_tiles_columns(&v, &mut part, dims, cols.clone())
+                    .unwrap();
+                for (px, row) in part.chunks_exact(width).enumerate() {
+                    let want = &whole[px * cout + cols.start..px * cout + cols.end];
+                    assert!(
+                        row.iter().zip(want).all(|(a, b)| same(*a, *b)),
+                        "{cols:?} pixel {px} (packed {pack})"
+                    );
+                }
+                let blocks = wino
+                    .tile_blocks(&v, n * th * tw, &which, cols.clone())
+                    .unwrap();
+                assert_eq!(blocks.len(), which.len() * 4 * width);
+                for (&t, block) in which.iter().zip(blocks.chunks_exact(4 * width)) {
+                    let (ni, ty, tx) = (t / (th * tw), (t / tw) % th, t % tw);
+                    for (k, px) in block.chunks_exact(width).enumerate() {
+                        let (oy, ox) = (2 * ty + k / 2, 2 * tx + k % 2);
+                        if oy >= h || ox >= w {
+                            continue;
+                        }
+                        let at = ((ni * h + oy) * w + ox) * width;
+                        assert!(
+                            px.iter()
+                                .zip(&part[at..at + width])
+                                .all(|(a, b)| same(0.25 + *a, *b)),
+                            "{cols:?} tile {t}, pixel {k} (packed {pack})"
+                        );
+                    }
+                }
+            }
+            // a tile past the maps', channels past the filters'
+            assert!(
+                wino.tile_blocks(&v, n * th * tw, &[n * th * tw], 0..8)
+                    .is_err()
+            );
+            assert!(wino.tile_blocks(&v, n * th * tw, &[0], 32..48).is_err());
+            assert!(wino.tile_blocks(&v[1..], n * th * tw, &[0], 0..8).is_err());
+            // no tiles at all: nothing to take, and no panic
+            assert_eq!(
+                wino.tile_blocks(&[], 0, &[], 0..8).unwrap(),
+                Vec::<f32>::new()
+            );
+            assert_eq!(
+                wino.tile_blocks(&v, n * th * tw, &[], 0..8).unwrap(),
+                Vec::<f32>::new()
+            );
         }
     }
 
