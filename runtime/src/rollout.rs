@@ -1024,7 +1024,57 @@ pub fn evaluate_until(
 
 #[cfg(test)]
 mod tests {
-    use super::temporal_ensemble;
+    use super::{Decision, PushT, frame, temporal_ensemble};
+
+    /// The centroid, in the 192 x 192 frame, of the pixels within `tol` of
+    /// `colour` (per channel), and their count.
+    fn centroid(img: &arpc_sim::render::Image, colour: [u8; 3], tol: u8) -> ([f64; 2], usize) {
+        let (mut sum, mut n) = ([0.0, 0.0], 0);
+        for y in 0..img.height {
+            for x in 0..img.width {
+                let px = img.get(x, y);
+                if px.iter().zip(colour).all(|(&a, b)| a.abs_diff(b) <= tol) {
+                    sum[0] += x as f64;
+                    sum[1] += y as f64;
+                    n += 1;
+                }
+            }
+        }
+        ([sum[0] / n.max(1) as f64, sum[1] / n.max(1) as f64], n)
+    }
+
+    /// What a recorded frame draws: the scene, then the plan (orange) and
+    /// the executed positions (red) where the decision put them in the
+    /// arena, scaled to the frame; the agent (blue) where the simulator has
+    /// it. The points lie off the block and the agent, in the open arena.
+    #[test]
+    fn a_frame_draws_the_plan_where_the_decision_puts_it() {
+        // agent at (100, 400), block at (400, 400)
+        let sim = PushT::reset_to_state([100.0, 400.0, 400.0, 400.0, 0.0]).unwrap();
+        let decision = Decision {
+            actions: vec![[120.0, 110.0]],
+            plan: vec![[330.0, 150.0]],
+            executed_token: Vec::new(),
+        };
+        let f = frame(&sim, &decision, 7);
+        assert_eq!((f.step, f.image.width, f.image.height), (7, 192, 192));
+        let scale = 192.0 / 512.0;
+        for (what, colour, at) in [
+            ("the plan", [230, 120, 30], [330.0, 150.0]),
+            ("the executed position", [200, 30, 30], [120.0, 110.0]),
+            ("the agent", arpc_sim::render::ROYAL_BLUE, [100.0, 400.0]),
+        ] {
+            let (c, n) = centroid(&f.image, colour, 30);
+            let want = [at[0] * scale, at[1] * scale];
+            assert!(
+                n > 0 && (c[0] - want[0]).abs() <= 1.0 && (c[1] - want[1]).abs() <= 1.0,
+                "{what}: {n} pixels about {c:?}, drawn at {want:?}"
+            );
+        }
+        // nothing else in the plan's colour: one disc each
+        let (_, n_plan) = centroid(&f.image, [230, 120, 30], 30);
+        assert!(n_plan < 40, "{n_plan} orange pixels");
+    }
 
     #[test]
     fn ensemble_weights_fall_from_the_oldest_prediction() {
