@@ -15,7 +15,9 @@ request line and its answer:
         policy.score(fields, answer["tokens"])["log_p"]
 
 An answer the server refuses raises `ArpcError` with its message; the server
-goes on. Run this file to try a checkpoint (`--check` runs the calls above
+goes on. Over TCP the server answers one client at a time, and a client that
+connects takes over: the one it replaced gets `ArpcError` at its next call
+(connect again to be served again). Run this file to try a checkpoint (`--check` runs the calls above
 and checks what they answer; the tests run it so).
 """
 
@@ -63,10 +65,20 @@ class ArpcPolicy:
     def _ask(self, request):
         self._id += 1
         request = {"id": self._id, **request}
-        self._w.write(json.dumps(request) + "\n")
-        self._w.flush()
-        line = self._r.readline()
+        try:
+            self._w.write(json.dumps(request) + "\n")
+            self._w.flush()
+            line = self._r.readline()
+        except OSError as e:
+            line, why = "", f" ({e})"
+        else:
+            why = ""
         if not line:
+            if self._sock is not None:
+                raise ArpcError(
+                    "the server closed the connection: it ended, or another client connected "
+                    f"and took over{why}"
+                )
             raise ArpcError("the server ended")
         answer = json.loads(line)
         if "error" in answer:
@@ -176,6 +188,16 @@ def _run(args):
             fields[name] = [step.get(name, [0.0] * n)] * f["steps"]
         if args.check:
             a, s, narrowed = check(policy, fields)
+            if args.address is not None:
+                # a client that connects takes over: this one is refused next
+                with ArpcPolicy(address=args.address) as other:
+                    assert other.decide(fields, greedy=True)["execute"]
+                    try:
+                        policy.decide(fields, greedy=True)
+                    except ArpcError as e:
+                        assert "took over" in str(e), e
+                    else:
+                        raise AssertionError("the client taken over from was answered")
             print(
                 f"ok: `{hello['spec']}` executes {len(a['execute'])} values, log p "
                 f"{s['log_p']:.2f}, {narrowed} field(s) narrowed"

@@ -1164,6 +1164,25 @@ mod serving {
             let mut writer = stream;
             check(&exchange(&mut writer, &mut reader));
         }
+        // a client that falls silent (a controller that crashed, a dropped
+        // link) holds the server only until the next one connects: that one
+        // takes over, and the silent one's connection is closed
+        let silent = std::net::TcpStream::connect(&addr).unwrap();
+        let mut silent = BufReader::new(silent);
+        let mut hello = String::new();
+        silent.read_line(&mut hello).unwrap();
+        assert!(hello.contains("tiny_state"), "{hello}");
+        let stream = std::net::TcpStream::connect(&addr).unwrap();
+        // (a server that kept serving the silent one fails here, not hangs)
+        stream
+            .set_read_timeout(Some(std::time::Duration::from_secs(120)))
+            .unwrap();
+        let mut reader = BufReader::new(stream.try_clone().unwrap());
+        let mut writer = stream;
+        check(&exchange(&mut writer, &mut reader));
+        let mut rest = String::new();
+        assert_eq!(silent.read_line(&mut rest).unwrap(), 0, "{rest}");
+        drop(writer);
         // the Python client of examples/, over TCP, then spawning the
         // server itself: its example calls, checked by its `--check`
         let step = r#"{"state": [230, 240, 222, 200, 0.5], "action": [231, 242]}"#;

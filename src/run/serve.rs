@@ -8,7 +8,10 @@ pub struct ServeArgs {
     /// A checkpoint written by `arpc train`.
     pub checkpoint: String,
     /// Listen for TCP connections at this address (e.g. 127.0.0.1:7878),
-    /// one client at a time, instead of reading stdin and writing stdout.
+    /// one client at a time, instead of reading stdin and writing stdout. A
+    /// client that connects while another is served takes over once the
+    /// answer in progress is written (a controller reconnecting after a
+    /// crash or a dropped link is never locked out by its dead connection).
     /// There is no authentication: listen on the robot's own machine or a
     /// trusted network.
     #[arg(long)]
@@ -61,36 +64,105 @@ pub(super) fn serve_run(args: &ServeArgs) -> Result<(), String> {
         .local_addr()
         .map_or_else(|_| addr.clone(), |a| a.to_string());
     eprintln!(
-        "serving `{}` at {local}: one client at a time, one JSON request a line",
+        "serving `{}` at {local}: one client at a time (a new one takes over), one JSON request a \
+         line",
         policy.ir.spec
     );
-    for stream in listener.incoming() {
-        let stream = match stream {
-            Ok(s) => s,
-            Err(e) => {
-                eprintln!("a connection failed: {e}");
-                continue;
+    // connections arrive on a thread of their own, so that one made while
+    // another is served takes over between two requests: a controller that
+    // reconnects after a crash or a dropped link is not locked out by its
+    // own dead connection, which TCP would hold open for hours
+    let (tx, incoming) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for stream in listener.incoming() {
+            if tx.send(stream).is_err() {
+                break;
             }
+        }
+    });
+    let mut next: Option<std::net::TcpStream> = None;
+    loop {
+        let stream = match next.take() {
+            Some(s) => s,
+            None => match incoming.recv() {
+                Ok(Ok(s)) => s,
+                Ok(Err(e)) => {
+                    eprintln!("a connection failed: {e}");
+                    continue;
+                }
+                Err(_) => return Ok(()),
+            },
         };
-        let peer = stream
-            .peer_addr()
-            .map_or_else(|_| "a client".to_string(), |a| a.to_string());
+        let peer = peer_of(&stream);
         eprintln!("{peer} connected");
         let _ = stream.set_nodelay(true);
-        let mut reader = match stream.try_clone() {
-            Ok(s) => std::io::BufReader::new(s),
+        let watched = match stream
+            .try_clone()
+            .and_then(|s| s.set_read_timeout(Some(WATCH)).map(|()| s))
+        {
+            Ok(s) => s,
             Err(e) => {
                 eprintln!("{peer}: {e}");
                 continue;
             }
         };
+        let mut reader = std::io::BufReader::new(Watched {
+            stream: watched,
+            incoming: &incoming,
+            next: &mut next,
+        });
         let mut writer = stream;
-        match converse(&mut server, &mut reader, &mut writer) {
-            Ok(()) => eprintln!("{peer} left"),
-            Err(e) => eprintln!("{peer}: {e}"),
+        let done = converse(&mut server, &mut reader, &mut writer);
+        drop(reader);
+        match (done, &next) {
+            (Ok(()), _) => eprintln!("{peer} left"),
+            (Err(_), Some(newer)) => eprintln!("{peer} dropped: {} took over", peer_of(newer)),
+            (Err(e), None) => eprintln!("{peer}: {e}"),
         }
     }
-    Ok(())
+}
+
+/// How often a served connection waiting for its next request checks for a
+/// newer one.
+const WATCH: std::time::Duration = std::time::Duration::from_millis(200);
+
+/// A stream's peer, for the log.
+fn peer_of(stream: &std::net::TcpStream) -> String {
+    stream
+        .peer_addr()
+        .map_or_else(|_| "a client".to_string(), |a| a.to_string())
+}
+
+/// A served connection's input, read with a timeout: while it waits, a
+/// newer connection ends it (an error, the newer one left in `next`).
+struct Watched<'a> {
+    stream: std::net::TcpStream,
+    incoming: &'a std::sync::mpsc::Receiver<std::io::Result<std::net::TcpStream>>,
+    next: &'a mut Option<std::net::TcpStream>,
+}
+
+impl std::io::Read for Watched<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        use std::io::ErrorKind;
+        loop {
+            match self.stream.read(buf) {
+                Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
+                    match self.incoming.try_recv() {
+                        Ok(Ok(newer)) => {
+                            *self.next = Some(newer);
+                            return Err(std::io::Error::new(
+                                ErrorKind::ConnectionAborted,
+                                "another client connected",
+                            ));
+                        }
+                        Ok(Err(e)) => eprintln!("a connection failed: {e}"),
+                        Err(_) => {}
+                    }
+                }
+                other => return other,
+            }
+        }
+    }
 }
 
 /// The hello line, then an answer line for every request line until the
