@@ -821,6 +821,27 @@ mod tests {
                 );
             }
         }
+        // zero weights and biases: every sub-pixel is its cell's 9 taps'
+        // mean, whatever the features, and the bound and the floor are that
+        // mean but for their slack (a bound that fell back to the largest
+        // tap, or a floor to the least, fails here)
+        let up = upsampler(&mut rng, cin, r, 0.0);
+        let low: Vec<f32> = (0..h * w).map(|_| rng.normal()).collect();
+        let m: Vec<f32> = (0..h * w * cin).map(|_| rng.normal().max(0.0)).collect();
+        let out = up.forward(&m, &low, (1, h, w)).unwrap();
+        for p in 0..h * w {
+            let (y, x) = (p / w, p % w);
+            let taps = taps_around(&low, (y, x), (h, w));
+            let mean = taps.iter().sum::<f32>() / 9.0;
+            let n = f64::from(norm(&m[p * cin..(p + 1) * cin]));
+            let v = out[(y * r) * w * r + x * r];
+            let (bound, floor) = (up.bound(&taps, n), up.floor(&taps, n));
+            assert!((v - mean).abs() < 1e-5, "cell {p}: {v} against {mean}");
+            assert!(
+                floor <= v && v <= bound && bound - floor < 1e-4,
+                "cell {p}: {v} between {floor} and {bound}"
+            );
+        }
     }
 
     /// The bound on the largest singular value holds, and is within 5 %
@@ -906,6 +927,32 @@ mod tests {
                 "scale {scale}: the bounds {mean} times the norms"
             );
         }
+        // where Cauchy-Schwarz is an equality (one output channel, no bias,
+        // a patch equal to the filter), the bound is the norm itself but
+        // for its slack: a bound any tighter (a missing factor, a norm
+        // squared where it should not be) fails here, which the random
+        // maps' 3 to 5 times looser bounds would not show
+        let (c, k) = (3, 3);
+        let raw: Vec<f32> = (0..c * k * k).map(|_| rng.normal()).collect();
+        let conv = Conv::from_raw(&raw, (c, 1, k), false, None);
+        let mut x = vec![0.0f32; k * k * c];
+        for ci in 0..c {
+            for tap in 0..k * k {
+                x[tap * c + ci] = raw[ci * k * k + tap] * 2.5;
+            }
+        }
+        let norms = HiddenBound::new(&conv).unwrap().norms(&x, (1, k, k), c);
+        let centre = conv.forward(&x, 1, k, k).unwrap()[k * k / 2];
+        let want = 2.5 * raw.iter().map(|v| v * v).sum::<f32>();
+        assert!(
+            (centre - want).abs() <= 1e-4 * want,
+            "{centre} against {want}"
+        );
+        let bound = norms[k * k / 2];
+        assert!(
+            bound >= centre && bound <= 1.05 * centre,
+            "the aligned patch: {bound} against its features' norm {centre}"
+        );
         let mut nan = Conv::from_raw(&[0.0; 9], (1, 1, 3), false, Some(vec![f32::NAN]));
         assert!(HiddenBound::new(&nan).is_none());
         nan.b = None;
