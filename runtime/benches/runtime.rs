@@ -124,14 +124,18 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f
 /// without them (values only: its heatmap heads search for their pixel),
 /// burn with the KV cache, burn recomputing (medians), the engine's fastest
 /// run with log-probabilities, the passes, and values only on the engine
-/// with its weights packed and on gemm's kernels alone
-/// ([`CpuEngine::unpacked`]), run in turn.
+/// with its weights packed for its AVX2 kernel ([`CpuEngine::packed`],
+/// whether or not [`CpuEngine::new`] packs them on this CPU) and on gemm's
+/// kernels alone ([`CpuEngine::unpacked`]), run in turn.
 fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, usize, (f64, f64)) {
     let device = Device::flex();
     let ir = load(name);
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let engine = CpuEngine::new(&p).unwrap();
-    let unpacked = CpuEngine::unpacked(&p).unwrap();
+    let (packed, unpacked) = (
+        CpuEngine::packed(&p).unwrap(),
+        CpuEngine::unpacked(&p).unwrap(),
+    );
     let plan = p.plan(program).unwrap();
     let v = random_values(&p, &plan, 1, &mut Rng::new(1), &device);
     let ctx = random_contexts(&p, 1, &device);
@@ -168,7 +172,7 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, 
     let run = |e: &CpuEngine| {
         e.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
     };
-    let packing = alternating_timings(4 * iters + 1, || run(&engine), || run(&unpacked));
+    let packing = alternating_timings(4 * iters + 1, || run(&packed), || run(&unpacked));
     (out, fastest, passes, packing)
 }
 

@@ -297,7 +297,7 @@ impl Lin {
         let mut lin = Lin::row_major(l)?;
         if let Weights::Rows(w) = &lin.w
             && pack
-            && let Some(p) = gemm::Packed::for_this_cpu(w, lin.din, lin.dout)
+            && let Some(p) = gemm::Packed::new(w, lin.din, lin.dout)
         {
             lin.w = Weights::Panels(p);
         }
@@ -1089,7 +1089,7 @@ impl Conv {
         if let Some(wino) = self.wino.take() {
             self.wino = Some(wino.packed());
         } else if self.k == 1 && !self.depthwise {
-            self.packed = gemm::Packed::for_this_cpu(&self.w, self.cin, self.cout);
+            self.packed = gemm::Packed::new(&self.w, self.cin, self.cout);
         }
         self
     }
@@ -1476,7 +1476,7 @@ impl ConvexUp {
                     .flat_map(|row| &row[col0..col0 + width])
                     .copied()
                     .collect();
-                pack.then(|| gemm::Packed::for_this_cpu(&block, cin, width))
+                pack.then(|| gemm::Packed::new(&block, cin, width))
                     .flatten()
             })
             .collect();
@@ -1901,8 +1901,13 @@ pub struct CpuEngine {
 impl CpuEngine {
     /// Copies `policy`'s weights (its current values: build the engine again
     /// after training changes them).
+    ///
+    /// Generation's weights are packed for the engine's AVX2 kernel where
+    /// the CPU has AVX2 and FMA, except where it has AVX-512 too: there
+    /// gemm's wider kernels are faster ([`CpuEngine::packed`] forces the
+    /// packing, [`CpuEngine::unpacked`] leaves every product to gemm).
     pub fn new(policy: &Policy) -> Result<Self> {
-        CpuEngine::build(policy, true)
+        CpuEngine::build(policy, !gemm::gemm_is_faster())
     }
 
     /// [`CpuEngine::new`] with every product on gemm's kernels, as on a CPU
@@ -1912,6 +1917,16 @@ impl CpuEngine {
     /// any machine.
     pub fn unpacked(policy: &Policy) -> Result<Self> {
         CpuEngine::build(policy, false)
+    }
+
+    /// [`CpuEngine::new`] with generation's weights packed for the engine's
+    /// AVX2 kernel wherever the CPU has AVX2 and FMA, AVX-512 or not (on a
+    /// CPU without them, the same as [`CpuEngine::unpacked`]): the same
+    /// numbers to float rounding. For comparisons, and for testing that
+    /// path, and the passes split by columns that need it, on any such
+    /// machine.
+    pub fn packed(policy: &Policy) -> Result<Self> {
+        CpuEngine::build(policy, true)
     }
 
     fn build(policy: &Policy, pack: bool) -> Result<Self> {
@@ -2677,7 +2692,7 @@ mod tests {
         };
         let x: Vec<f32> = (0..n * h * w * cin).map(|_| rand()).collect();
         let want = direct_conv(&conv, &x, (n, h, w));
-        let packs = gemm::Packed::for_this_cpu(&[1.0], 1, 1).is_some();
+        let packs = gemm::Packed::new(&[1.0], 1, 1).is_some();
         let packed = conv.packed(true);
         assert_eq!(packed.packed.is_some(), packs);
         let got = packed.forward(&x, n, h, w).unwrap();

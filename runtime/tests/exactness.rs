@@ -254,8 +254,10 @@ fn cpu_engine_generation_equals_burn() {
     for (name, p) in small_policies() {
         let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
         // gemm's kernels throughout, as on a CPU without AVX2 and FMA or
-        // with AVX-512
+        // with AVX-512; and the engine's AVX2 kernel, as on a CPU with AVX2
+        // and FMA but not AVX-512 (where the CPU has them)
         let unpacked = arpc_runtime::CpuEngine::unpacked(&p).unwrap();
+        let packed = arpc_runtime::CpuEngine::packed(&p).unwrap();
         for prog in 0..p.ir.programs.len() {
             let plan = p.plan(prog).unwrap();
             let mut rng = Rng::new(4);
@@ -290,12 +292,14 @@ fn cpu_engine_generation_equals_burn() {
                     assert_engine_matches_burn(&label, &p, &engine, &plan, &prompt, &ctx, &opts)
                 });
                 if opts.seed.is_none() && !opts.no_cache && opts.given.is_empty() {
-                    let label = format!("{label} (unpacked)");
-                    pool.install(|| {
-                        assert_engine_matches_burn(
-                            &label, &p, &unpacked, &plan, &prompt, &ctx, &opts,
-                        )
-                    });
+                    for (kind, other) in [("unpacked", &unpacked), ("packed", &packed)] {
+                        let label = format!("{label} ({kind})");
+                        pool.install(|| {
+                            assert_engine_matches_burn(
+                                &label, &p, other, &plan, &prompt, &ctx, &opts,
+                            )
+                        });
+                    }
                 }
                 checked += 1;
             }
@@ -474,14 +478,18 @@ fn concurrent_generations_share_the_pool() {
 /// against 256 x 1536 weights run on two threads, each computing half of
 /// every product's columns (`PassThreads::ColumnHalves`), which gives what
 /// one thread gives, bit for bit, greedy and seeded, with and without the
-/// cache, and with other generations sharing the threads.
+/// cache, and with other generations sharing the threads. The split needs
+/// the weights packed for the engine's AVX2 kernel, which
+/// `CpuEngine::packed` does wherever the CPU has AVX2 and FMA (`new` leaves
+/// the products to gemm's kernels where it has AVX-512 too; their rounding
+/// may differ with the number of threads).
 #[test]
 fn passes_sharing_their_columns_equal_one_thread() {
     let _rng = alone();
     let device = device();
     device.seed(3);
     let p = Policy::new(&shrink(&shipped_spec("aloha_paper"), 256), &OPTS, &device).unwrap();
-    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+    let engine = arpc_runtime::CpuEngine::packed(&p).unwrap();
     let plan = p.plan(0).unwrap();
     let values = random_values(&p, &plan, 2, &mut Rng::new(8), &device);
     let ctx = random_contexts(&p, 2, &device);
@@ -504,12 +512,9 @@ fn passes_sharing_their_columns_equal_one_thread() {
         arpc_runtime::PassThreads::One
     );
     // the engine packs its weights (which the split needs) on x86-64 with
-    // AVX2 and FMA but no AVX-512, as on CI's machines
+    // AVX2 and FMA, as on CI's machines
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2")
-        && std::arch::is_x86_feature_detected!("fma")
-        && !std::arch::is_x86_feature_detected!("avx512f")
-    {
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         assert_eq!(
             two.install(|| engine.pass_threads(4)),
             arpc_runtime::PassThreads::ColumnHalves

@@ -638,15 +638,6 @@ pub(crate) struct Packed {
 }
 
 impl Packed {
-    /// [`Packed::new`] where generation should run it: not where the CPU
-    /// has AVX-512, whose wider kernels gemm picks.
-    pub(crate) fn for_this_cpu(w: &[f32], k: usize, n: usize) -> Option<Self> {
-        if has_avx512() {
-            return None;
-        }
-        Packed::new(w, k, n)
-    }
-
     /// `w` `[k, n]` row-major, packed; `None` when `w` is not `k x n`, the
     /// shape is empty, or this CPU lacks AVX2 and FMA.
     pub(crate) fn new(w: &[f32], k: usize, n: usize) -> Option<Self> {
@@ -838,6 +829,18 @@ impl Packed {
         }
         ok
     }
+}
+
+/// Whether generation should leave its products to gemm's kernels rather
+/// than pack its weights for the engine's AVX2 one: where the CPU has
+/// AVX-512, whose wider kernels gemm picks. Measured on a 2-core AMD EPYC
+/// with AVX-512, alternating the two in one process (values-only
+/// generation): ALOHA's released layout 20.3 ms on gemm's against 30.7 on
+/// the packed kernel, its paper order 84.0 against 89.7, Push-T 3.04
+/// against 3.43; on the AVX2 EPYC without it the packed kernel was
+/// 1.15-1.28x faster.
+pub(crate) fn gemm_is_faster() -> bool {
+    has_avx512()
 }
 
 /// Whether this CPU has AVX-512 (gemm's kernels then use it).

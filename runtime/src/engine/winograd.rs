@@ -103,13 +103,13 @@ impl Winograd {
     }
 
     /// The same, its forward products on filters packed once for the
-    /// engine's kernel where it runs ([`gemm::Packed::for_this_cpu`]).
+    /// engine's kernel where it runs (AVX2 and FMA: [`gemm::Packed::new`]).
     pub(super) fn packed(mut self) -> Self {
         let size = self.cin * self.cout;
         self.packed = self
             .u
             .chunks_exact(size.max(1))
-            .map(|u| gemm::Packed::for_this_cpu(u, self.cin, self.cout))
+            .map(|u| gemm::Packed::new(u, self.cin, self.cout))
             .collect();
         self
     }
@@ -782,8 +782,8 @@ mod tests {
             let (x, wt) = maps_and_filters((n, h, w), cin, cout);
             let want = direct(&x, &wt, (n, h, w), cin, cout);
             // on gemm's kernels, then on filters packed for the engine's
-            // (where this CPU runs it: AVX2 without AVX-512)
-            let packs = gemm::Packed::for_this_cpu(&[1.0], 1, 1).is_some();
+            // (where this CPU runs it: AVX2 and FMA)
+            let packs = gemm::Packed::new(&[1.0], 1, 1).is_some();
             for pack in [false, true] {
                 let mut wino = Winograd::new(&wt, cin, cout).unwrap();
                 if pack {
