@@ -25,6 +25,12 @@ mod video;
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
+/// The system allocator, counting while `arpc train` measures what a
+/// training sample needs in memory (`arpc_runtime::allocator::watch`).
+#[cfg(feature = "runtime")]
+#[global_allocator]
+static ALLOCATOR: arpc_runtime::allocator::Counting = arpc_runtime::allocator::Counting;
+
 #[derive(Parser)]
 #[command(
     name = "arpc",

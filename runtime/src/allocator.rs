@@ -120,71 +120,262 @@ pub fn check_fits(what: &str, parameters: u128, copies: u128) -> crate::Result<(
     )))
 }
 
-/// Refuses, before the first step, a training batch whose activations
-/// (`per_sample` floats a sample, a lower bound such as
-/// [`crate::spec::ModelSpec::activation_floats_per_sample`]) beside the four
-/// copies of the model's parameters are more than the memory available: the
-/// step would otherwise be killed by the kernel mid-way, with no message.
-pub fn check_batch_fits(parameters: u128, per_sample: u128, batch: usize) -> crate::Result<()> {
+/// What a training step holds in memory: a part that does not grow with
+/// the batch and a part a sample adds, in bytes, either estimated (a lower
+/// bound) or measured.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StepMemory {
+    /// Bytes whatever the batch (the parameters' copies, ...).
+    pub fixed: u128,
+    /// Bytes a sample adds.
+    pub per_sample: u128,
+    /// Measured on small batches ([`watch`]), not estimated.
+    pub measured: bool,
+}
+
+impl StepMemory {
+    /// The lower bound from the spec alone: `per_sample` floats of
+    /// activations a sample (such as
+    /// [`crate::spec::ModelSpec::activation_floats_per_sample`]) beside the
+    /// four copies of the model's `parameters` (the weights, their
+    /// gradients and AdamW's two moments).
+    pub fn estimated(parameters: u128, per_sample: u128) -> Self {
+        StepMemory {
+            fixed: parameters.saturating_mul(16),
+            per_sample: per_sample.saturating_mul(4).max(1),
+            measured: false,
+        }
+    }
+
+    /// From the peak memory of the loss and its gradients at two batch
+    /// sizes (`[(batch, bytes)]`, from [`watch`]): the slope a sample, a
+    /// quarter more (in the tests a sample of a batch of 24 takes up to 12 %
+    /// more than between batches of 2 and 8: buffers that grow by steps,
+    /// such as a vector's doubling capacity),
+    /// and the intercept, beside what the steps hold through the next ones
+    /// (AdamW's two moments and an EMA's copy, `parameters` three times
+    /// over); `None` when the two batches are not two increasing ones.
+    pub fn measured(probes: [(usize, u64); 2], parameters: u128) -> Option<Self> {
+        let [(b1, m1), (b2, m2)] = probes;
+        if b2 <= b1 {
+            return None;
+        }
+        let slope = u128::from(m2.saturating_sub(m1)) / (b2 - b1) as u128;
+        let per_sample = (slope + slope / 4).max(1);
+        let intercept = u128::from(m1).saturating_sub(slope.saturating_mul(b1 as u128));
+        Some(StepMemory {
+            fixed: intercept.saturating_add(parameters.saturating_mul(12)),
+            per_sample,
+            measured: true,
+        })
+    }
+
+    /// The bytes a step at `batch` needs.
+    pub fn at(&self, batch: usize) -> u128 {
+        self.per_sample
+            .saturating_mul(batch as u128)
+            .saturating_add(self.fixed)
+    }
+}
+
+/// Refuses, before the first step, a training batch whose memory `m` is
+/// more than the memory available: the step would otherwise be killed by
+/// the kernel mid-way, with no message.
+pub fn check_batch_fits(m: &StepMemory, batch: usize) -> crate::Result<()> {
     match available_memory() {
-        Some(available) => batch_fits(parameters, per_sample, batch, available),
+        Some(available) => batch_fits(m, batch, available),
         None => Ok(()),
     }
 }
 
-fn batch_fits(
-    parameters: u128,
-    per_sample: u128,
-    batch: usize,
-    available: u64,
-) -> crate::Result<()> {
-    let fixed = parameters.saturating_mul(16);
-    let sample = per_sample.saturating_mul(4).max(1);
-    let bytes = sample.saturating_mul(batch as u128).saturating_add(fixed);
+fn batch_fits(m: &StepMemory, batch: usize, available: u64) -> crate::Result<()> {
+    let bytes = m.at(batch);
     let available = u128::from(available);
     if bytes <= available {
         return Ok(());
     }
     let gb = |b: u128| b as f64 / 1e9;
-    let most = available.saturating_sub(fixed) / sample;
+    let sample = m.per_sample.max(1);
+    let most = available.saturating_sub(m.fixed) / sample;
+    let what = if m.measured {
+        "measurement"
+    } else {
+        "estimate"
+    };
     let advice = if most == 0 {
         "even one sample does not fit; narrow `dim` or `mlp`, or use fewer layers".to_string()
     } else {
-        format!("use a smaller `--batch` (this estimate leaves room for at most {most})")
+        format!("use a smaller `--batch` (this {what} leaves room for at most {most})")
+    };
+    let per_sample = if m.measured {
+        format!(
+            "{:.2} MB a sample, measured on two small batches",
+            sample as f64 / 1e6
+        )
+    } else {
+        format!("{:.2} MB of activations a sample", sample as f64 / 1e6)
     };
     Err(crate::RuntimeError::Unsupported(format!(
-        "a training step at batch {batch} needs at least {:.1} GB ({:.2} MB of activations a sample, \
-         and the parameters with their gradients and AdamW's moments), more than the {:.1} GB of \
-         memory available; {advice}",
+        "a training step at batch {batch} needs {} {:.1} GB ({per_sample}, and the parameters \
+         with their gradients and AdamW's moments), more than the {:.1} GB of memory available; \
+         {advice}",
+        if m.measured { "about" } else { "at least" },
         gb(bytes),
-        sample as f64 / 1e6,
         gb(available),
     )))
 }
 
+/// The system allocator, counting what is allocated while [`watch`] runs:
+/// install it as the program's global allocator (`arpc` does) and
+/// [`watch`] measures a call's peak memory, from which `arpc train` works
+/// out what a training sample needs before the first step. Outside a watch
+/// it only reads one flag per allocation.
+pub struct Counting;
+
+/// Whether a [`watch`] is counting.
+static WATCHING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+/// Bytes allocated less bytes freed since the watch began (negative when
+/// the call frees memory allocated before it).
+static NET: std::sync::atomic::AtomicI64 = std::sync::atomic::AtomicI64::new(0);
+/// The largest [`NET`] since the watch began.
+static PEAK: std::sync::atomic::AtomicI64 = std::sync::atomic::AtomicI64::new(0);
+/// One watch at a time.
+static WATCH_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn counted(bytes: usize, grow: bool) {
+    use std::sync::atomic::Ordering::Relaxed;
+    if WATCHING.load(Relaxed) {
+        let b = i64::try_from(bytes).unwrap_or(i64::MAX);
+        if grow {
+            let now = NET.fetch_add(b, Relaxed).saturating_add(b);
+            PEAK.fetch_max(now, Relaxed);
+        } else {
+            NET.fetch_sub(b, Relaxed);
+        }
+    }
+}
+
+// SAFETY: every call goes to the system allocator with the caller's
+// arguments unchanged, so `System`'s guarantees are this allocator's; the
+// counting touches only atomics and allocates nothing.
+#[allow(unsafe_code, reason = "a global allocator that forwards to System")]
+unsafe impl std::alloc::GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        // SAFETY: the caller's contract for `alloc`, passed on.
+        let p = unsafe { std::alloc::System.alloc(layout) };
+        if !p.is_null() {
+            counted(layout.size(), true);
+        }
+        p
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        // SAFETY: the caller's contract for `alloc_zeroed`, passed on.
+        let p = unsafe { std::alloc::System.alloc_zeroed(layout) };
+        if !p.is_null() {
+            counted(layout.size(), true);
+        }
+        p
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        // SAFETY: the caller's contract for `dealloc`, passed on.
+        unsafe { std::alloc::System.dealloc(ptr, layout) };
+        counted(layout.size(), false);
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new: usize) -> *mut u8 {
+        // SAFETY: the caller's contract for `realloc`, passed on.
+        let p = unsafe { std::alloc::System.realloc(ptr, layout, new) };
+        if !p.is_null() {
+            counted(layout.size(), false);
+            counted(new, true);
+        }
+        p
+    }
+}
+
+/// Runs `f` and returns, beside its result, the most memory it held at
+/// once beyond what was allocated when it began (bytes allocated less bytes
+/// freed, over every thread), or `None` when [`Counting`] is not the
+/// program's allocator. Watches run one at a time; allocations other
+/// threads make meanwhile are counted too.
+pub fn watch<T>(f: impl FnOnce() -> T) -> (T, Option<u64>) {
+    use std::sync::atomic::Ordering::SeqCst;
+    let _one = WATCH_LOCK
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    NET.store(0, SeqCst);
+    PEAK.store(0, SeqCst);
+    WATCHING.store(true, SeqCst);
+    // an allocation of our own shows whether the counting allocator is in
+    // place (it is then freed, so the watch's count starts from zero again)
+    drop(std::hint::black_box(vec![0u8; 64]));
+    let installed = PEAK.load(SeqCst) > 0;
+    NET.store(0, SeqCst);
+    PEAK.store(0, SeqCst);
+    let out = f();
+    WATCHING.store(false, SeqCst);
+    let peak = u64::try_from(PEAK.load(SeqCst)).unwrap_or(0);
+    (out, installed.then_some(peak))
+}
+
 #[cfg(test)]
 mod fit_tests {
-    use super::batch_fits;
+    use super::{StepMemory, batch_fits};
 
     #[test]
     fn a_batch_beyond_the_memory_is_refused_with_the_batch_that_fits() {
         // 1 MB of parameters (4 MB with gradients and moments), 1 MB a sample
-        let (params, per_sample) = (250_000, 250_000);
-        assert!(batch_fits(params, per_sample, 96, 100_000_000).is_ok());
-        let err = batch_fits(params, per_sample, 97, 100_000_000)
-            .unwrap_err()
-            .to_string();
+        let m = StepMemory::estimated(250_000, 250_000);
+        assert!(batch_fits(&m, 96, 100_000_000).is_ok());
+        let err = batch_fits(&m, 97, 100_000_000).unwrap_err().to_string();
         assert!(
-            err.contains("at batch 97") && err.contains("leaves room for at most 96"),
+            err.contains("at batch 97")
+                && err.contains("at least")
+                && err.contains("this estimate leaves room for at most 96"),
             "{err}"
         );
         assert!(err.contains("1.00 MB of activations a sample"), "{err}");
-        let err = batch_fits(params, per_sample, 1, 4_500_000)
-            .unwrap_err()
-            .to_string();
+        let err = batch_fits(&m, 1, 4_500_000).unwrap_err().to_string();
         assert!(err.contains("even one sample does not fit"), "{err}");
         // absurd sizes saturate instead of overflowing
-        assert!(batch_fits(u128::MAX, u128::MAX, usize::MAX, u64::MAX).is_err());
+        let huge = StepMemory::estimated(u128::MAX, u128::MAX);
+        assert!(batch_fits(&huge, usize::MAX, u64::MAX).is_err());
+    }
+
+    /// Two probes give the slope a sample and the part that does not grow,
+    /// beside the optimiser's and the EMA's copies of the parameters.
+    #[test]
+    fn two_probes_give_a_samples_bytes() {
+        // 10 MB at batch 2 and 18 MB at batch 6: 2 MB a sample (2.5 with
+        // the margin), 6 MB fixed
+        let m = StepMemory::measured([(2, 10_000_000), (6, 18_000_000)], 1_000).unwrap();
+        assert_eq!(
+            (m.per_sample, m.fixed, m.measured),
+            (2_500_000, 6_012_000, true)
+        );
+        assert_eq!(m.at(10), 31_012_000);
+        let err = batch_fits(&m, 50, 100_000_000).unwrap_err().to_string();
+        assert!(
+            err.contains("needs about 0.1 GB")
+                && err.contains("2.50 MB a sample, measured on two small batches")
+                && err.contains("this measurement leaves room for at most 37"),
+            "{err}"
+        );
+        // a probe that fell (memory freed by the larger batch) still gives
+        // a sample a byte; two probes at one batch give nothing
+        let flat = StepMemory::measured([(2, 10), (6, 5)], 0).unwrap();
+        assert_eq!(flat.per_sample, 1);
+        assert!(StepMemory::measured([(3, 1), (3, 2)], 0).is_none());
+    }
+
+    /// This test binary keeps the system allocator: a watch says it cannot
+    /// count (and `arpc train` then checks the spec's lower bound alone).
+    #[test]
+    fn a_watch_without_the_counting_allocator_counts_nothing() {
+        let (v, peak) = super::watch(|| vec![1u8; 1 << 20]);
+        assert_eq!((v.len(), peak), (1 << 20, None));
     }
 }
 

@@ -835,6 +835,77 @@ pub struct RunSummary {
     pub best: Option<(u64, f64)>,
 }
 
+/// A training step's loss and gradients on small batches of the run's
+/// data, to measure what a sample needs in memory.
+pub struct StepProbe<'a> {
+    /// A policy of the run's spec (not the one trained: a step on it may
+    /// update BatchNorm's running statistics).
+    pub policy: &'a Policy,
+    /// Its program 0.
+    pub plan: &'a ProgramPlan,
+    /// The run's sampler, and its windows.
+    pub sampler: &'a crate::batch::Sampler,
+    pub anchors: &'a [(usize, usize)],
+    /// An autodiff device.
+    pub device: &'a Device,
+    pub backprop: crate::policy::Backprop,
+}
+
+impl StepProbe<'_> {
+    /// The batch sizes measured, after a first call at batch 1 (which
+    /// allocates what later calls reuse).
+    pub const BATCHES: [usize; 2] = [2, 8];
+
+    /// The most memory the batch's inputs, the loss and its gradients hold
+    /// at once at `batch` ([`crate::allocator::watch`]); `None` where the
+    /// counting allocator is not the program's.
+    pub fn peak(&self, batch: usize) -> Result<Option<u64>> {
+        let windows: Vec<(usize, usize)> =
+            self.anchors.iter().cycle().take(batch).copied().collect();
+        if windows.len() != batch {
+            return Err(RuntimeError::Input("no training windows to measure".into()));
+        }
+        let (done, peak) = crate::allocator::watch(|| -> Result<()> {
+            let inputs = crate::batch::training_inputs(
+                self.policy,
+                self.sampler,
+                self.plan,
+                0,
+                &windows,
+                self.device,
+                &mut crate::sample::Rng::new(0),
+            )?;
+            self.policy
+                .loss_gradients(
+                    self.plan,
+                    inputs.values,
+                    &inputs.contexts,
+                    Some(inputs.weights),
+                    self.backprop,
+                )
+                .map(drop)
+        });
+        done?;
+        Ok(peak)
+    }
+
+    /// What a step needs ([`crate::allocator::StepMemory::measured`], with
+    /// the model's `parameters`), or `None` where the counting allocator is
+    /// not the program's.
+    pub fn memory(&self, parameters: u128) -> Result<Option<crate::allocator::StepMemory>> {
+        if self.peak(1)?.is_none() {
+            return Ok(None);
+        }
+        let [small, large] = Self::BATCHES;
+        Ok(match (self.peak(small)?, self.peak(large)?) {
+            (Some(a), Some(b)) => {
+                crate::allocator::StepMemory::measured([(small, a), (large, b)], parameters)
+            }
+            _ => None,
+        })
+    }
+}
+
 /// Trains program 0 of `ir` on the replay buffer at `data` (Diffusion
 /// Policy windows: horizon 16, one padded step before an episode, seven
 /// after), with the spec's optimiser, schedule, clipping and EMA.
@@ -902,15 +973,6 @@ pub fn run_on_replay(
     } else {
         device.clone().autodiff()
     };
-    device.seed(ir.train.seed);
-    let mut policy = Policy::new(ir, &crate::model::InitOptions::default(), &device)?;
-    let plan = policy.plan(0)?;
-    let rows = plan.live_real().len() + plan.length;
-    crate::allocator::check_batch_fits(
-        spec.parameter_count(),
-        spec.activation_floats_per_sample(rows),
-        opts.batch,
-    )?;
     let (horizon, pad_before, pad_after) = (16, 1, 7);
     let anchors = sampler.anchors(horizon, pad_before, pad_after);
     if anchors.is_empty() {
@@ -923,6 +985,35 @@ pub fn run_on_replay(
             horizon - pad_before - pad_after
         )));
     }
+    // a batch the memory cannot hold is refused before the first step: by
+    // the spec's lower bound, then by what two small batches measure (on a
+    // policy of its own, before the run's seed is set, so that the run
+    // draws what it would without the measurement)
+    {
+        let probe = Policy::new(ir, &crate::model::InitOptions::default(), &device)?;
+        let plan = probe.plan(0)?;
+        let rows = plan.live_real().len() + plan.length;
+        let parameters = spec.parameter_count();
+        let estimate = crate::allocator::StepMemory::estimated(
+            parameters,
+            spec.activation_floats_per_sample(rows),
+        );
+        crate::allocator::check_batch_fits(&estimate, opts.batch)?;
+        let step = StepProbe {
+            policy: &probe,
+            plan: &plan,
+            sampler: &sampler,
+            anchors: &anchors,
+            device: &device,
+            backprop: opts.backprop,
+        };
+        if let Some(measured) = step.memory(parameters)? {
+            crate::allocator::check_batch_fits(&measured, opts.batch)?;
+        }
+    }
+    device.seed(ir.train.seed);
+    let mut policy = Policy::new(ir, &crate::model::InitOptions::default(), &device)?;
+    let plan = policy.plan(0)?;
     // a first batch, so that a binding the data cannot feed fails before
     // the folder is touched (each step draws its own batch from its seed)
     crate::batch::training_inputs(

@@ -1,0 +1,118 @@
+//! What `arpc train` measures of a training step's memory before the first
+//! step, against what steps then hold: this binary counts its allocations
+//! as `arpc` does (`allocator::Counting`).
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    reason = "tests fail by panicking"
+)]
+
+mod common;
+
+use arpc_runtime::allocator::{Counting, StepMemory, watch};
+use arpc_runtime::batch::Sampler;
+use arpc_runtime::data::ReplayBuffer;
+use arpc_runtime::train::{StepProbe, optimizer, train_step};
+use arpc_runtime::{Backprop, InitOptions, ModelSpec, Policy};
+use burn::prelude::*;
+use common::*;
+
+#[global_allocator]
+static ALLOCATOR: Counting = Counting;
+
+/// The measurement on batches of 2 and 8 predicts the peak of optimiser
+/// steps at a larger batch, from above and closely: for the state variant
+/// (its MLP encoder) and the image variant (its ResNet-18 and images). The
+/// spec's lower bound is below it.
+#[test]
+fn two_small_batches_predict_a_steps_memory() {
+    let _rng = device_rng();
+    let dir = std::env::temp_dir().join(format!("arpc-memory-{}", std::process::id()));
+    let data = rendered_replay_buffer(&dir, 3, 40);
+    let rb = ReplayBuffer::open(&data).unwrap();
+    let device = Device::flex().autodiff();
+    for (name, ir, backprop) in [
+        (
+            "pusht_state",
+            shrink(&shipped_spec("pusht_state"), 32),
+            Backprop::Engine,
+        ),
+        ("pusht (image)", small_image_spec(), Backprop::Engine),
+    ] {
+        let sampler = Sampler::new(&ir, 0, &rb).unwrap();
+        let anchors = sampler.anchors(16, 1, 7);
+        device.seed(0);
+        let mut policy = Policy::new(&ir, &InitOptions::default(), &device).unwrap();
+        let plan = policy.plan(0).unwrap();
+        let probe = StepProbe {
+            policy: &policy,
+            plan: &plan,
+            sampler: &sampler,
+            anchors: &anchors,
+            device: &device,
+            backprop,
+        };
+        let spec = ModelSpec::from_ir(&ir).unwrap();
+        let parameters = spec.parameter_count();
+        let m = probe.memory(parameters).unwrap().expect("counted");
+        assert!(m.measured);
+        let rows = plan.live_real().len() + plan.length;
+        let estimate = StepMemory::estimated(parameters, spec.activation_floats_per_sample(rows));
+        assert!(
+            estimate.per_sample <= m.per_sample,
+            "{name}: the lower bound {} above the measured {}",
+            estimate.per_sample,
+            m.per_sample
+        );
+        // the loss and gradients alone at batch 24: the measured line
+        let batch = 24;
+        let call = probe.peak(batch).unwrap().unwrap();
+        let line = m.at(batch) - parameters * 12;
+        assert!(
+            u128::from(call) <= line && line * 10 <= u128::from(call) * 13,
+            "{name}: {call} bytes at batch {batch}, the line gives {line} ({m:?})"
+        );
+        // a whole step (inputs, loss, gradients, AdamW's first update): the
+        // measurement's figure with its allowance for the moments holds it
+        let mut optim = optimizer(&ir.train).unwrap();
+        let windows: Vec<(usize, usize)> = anchors.iter().cycle().take(batch).copied().collect();
+        let mut run_step = |seed: u64| {
+            let inputs = arpc_runtime::batch::training_inputs(
+                &policy,
+                &sampler,
+                &plan,
+                0,
+                &windows,
+                &device,
+                &mut arpc_runtime::sample::Rng::new(seed),
+            )
+            .unwrap();
+            train_step(
+                &mut policy,
+                &mut optim,
+                &plan,
+                inputs.values,
+                &inputs.contexts,
+                Some(inputs.weights),
+                seed,
+                10,
+                backprop,
+            )
+            .unwrap();
+        };
+        // the first step allocates AdamW's moments after its gradients; from
+        // the second on, they are there all through the step
+        let ((), step) = watch(|| {
+            run_step(0);
+            run_step(1);
+        });
+        let step = u128::from(step.unwrap());
+        assert!(
+            step <= m.at(batch) && step * 10 >= m.at(batch) * 7,
+            "{name}: a step at batch {batch} held {step} bytes; the measurement gives {}",
+            m.at(batch)
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
