@@ -283,7 +283,9 @@ struct Lin {
 
 /// A linear layer's weights `[din, dout]`: packed in panels for the
 /// engine's AVX2 kernel ([`gemm::Packed`]), or row-major for gemm's (a CPU
-/// without AVX2, or with AVX-512, whose wider kernels gemm picks).
+/// without AVX2, or an engine that does not pack: [`CpuEngine::new`] on a
+/// CPU with AVX-512, whose wider kernels gemm picks, or
+/// [`CpuEngine::unpacked`]).
 #[derive(Clone)]
 enum Weights {
     Panels(gemm::Packed),
@@ -1425,8 +1427,7 @@ struct ConvexUp {
 /// engine's kernel ([`gemm::Packed`]: a greedy search's product is 8 cells
 /// against a block's 576 columns, few rows against many weights, where
 /// gemm's kernels spent a quarter of their time packing the cells), or
-/// `[cin, (block, tap, sub-pixel)]` row-major for gemm's (a CPU without
-/// AVX2, or with AVX-512).
+/// `[cin, (block, tap, sub-pixel)]` row-major for gemm's (as [`Weights`]).
 enum BlockWeights {
     Packed(Vec<gemm::Packed>),
     Rows(Vec<f32>),

@@ -889,18 +889,31 @@ impl StepProbe<'_> {
         Ok(peak)
     }
 
-    /// What a step needs ([`crate::allocator::StepMemory::measured`], with
-    /// the model's `parameters`), or `None` where the counting allocator is
+    /// What a step needs by the spec alone, a lower bound
+    /// ([`crate::allocator::StepMemory::estimated`]: the block stack's tape
+    /// over the plan's training rows, and the parameters' four copies).
+    pub fn lower_bound(&self) -> crate::allocator::StepMemory {
+        let spec = &self.policy.spec;
+        let rows = self.plan.live_real().len() + self.plan.length;
+        crate::allocator::StepMemory::estimated(
+            spec.parameter_count(),
+            spec.activation_floats_per_sample(rows),
+        )
+    }
+
+    /// What a step needs, measured ([`crate::allocator::StepMemory::measured`]
+    /// on [`StepProbe::BATCHES`]), or `None` where the counting allocator is
     /// not the program's.
-    pub fn memory(&self, parameters: u128) -> Result<Option<crate::allocator::StepMemory>> {
+    pub fn memory(&self) -> Result<Option<crate::allocator::StepMemory>> {
         if self.peak(1)?.is_none() {
             return Ok(None);
         }
         let [small, large] = Self::BATCHES;
         Ok(match (self.peak(small)?, self.peak(large)?) {
-            (Some(a), Some(b)) => {
-                crate::allocator::StepMemory::measured([(small, a), (large, b)], parameters)
-            }
+            (Some(a), Some(b)) => crate::allocator::StepMemory::measured(
+                [(small, a), (large, b)],
+                self.policy.spec.parameter_count(),
+            ),
             _ => None,
         })
     }
@@ -992,13 +1005,6 @@ pub fn run_on_replay(
     {
         let probe = Policy::new(ir, &crate::model::InitOptions::default(), &device)?;
         let plan = probe.plan(0)?;
-        let rows = plan.live_real().len() + plan.length;
-        let parameters = spec.parameter_count();
-        let estimate = crate::allocator::StepMemory::estimated(
-            parameters,
-            spec.activation_floats_per_sample(rows),
-        );
-        crate::allocator::check_batch_fits(&estimate, opts.batch)?;
         let step = StepProbe {
             policy: &probe,
             plan: &plan,
@@ -1007,7 +1013,8 @@ pub fn run_on_replay(
             device: &device,
             backprop: opts.backprop,
         };
-        if let Some(measured) = step.memory(parameters)? {
+        crate::allocator::check_batch_fits(&step.lower_bound(), opts.batch)?;
+        if let Some(measured) = step.memory()? {
             crate::allocator::check_batch_fits(&measured, opts.batch)?;
         }
     }

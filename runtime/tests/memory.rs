@@ -10,7 +10,7 @@
 
 mod common;
 
-use arpc_runtime::allocator::{Counting, StepMemory, watch};
+use arpc_runtime::allocator::{Counting, watch};
 use arpc_runtime::batch::Sampler;
 use arpc_runtime::data::ReplayBuffer;
 use arpc_runtime::train::{StepProbe, optimizer, train_step};
@@ -53,12 +53,10 @@ fn two_small_batches_predict_a_steps_memory() {
             device: &device,
             backprop,
         };
-        let spec = ModelSpec::from_ir(&ir).unwrap();
-        let parameters = spec.parameter_count();
-        let m = probe.memory(parameters).unwrap().expect("counted");
+        let parameters = ModelSpec::from_ir(&ir).unwrap().parameter_count();
+        let m = probe.memory().unwrap().expect("counted");
         assert!(m.measured);
-        let rows = plan.live_real().len() + plan.length;
-        let estimate = StepMemory::estimated(parameters, spec.activation_floats_per_sample(rows));
+        let estimate = probe.lower_bound();
         assert!(
             estimate.per_sample <= m.per_sample,
             "{name}: the lower bound {} above the measured {}",
