@@ -21,6 +21,38 @@ fn main() {
     // BURN=1 profiles burn's path instead of the CPU engine's
     let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
     let burn = std::env::var("BURN").is_ok();
+    // ALT=1: values-only generations alternating `CpuEngine::new` with
+    // `CpuEngine::packed` (with UNPACKED=1, `CpuEngine::unpacked`), each
+    // one's mean
+    if std::env::var("ALT").is_ok() {
+        let other = if std::env::var("UNPACKED").is_ok() {
+            arpc_runtime::CpuEngine::unpacked(&p).unwrap()
+        } else {
+            arpc_runtime::CpuEngine::packed(&p).unwrap()
+        };
+        let opts = GenerateOptions {
+            values_only: true,
+            ..GenerateOptions::default()
+        };
+        let mut t = [0.0f64; 2];
+        for i in 0..n {
+            let e = if i % 2 == 0 { &engine } else { &other };
+            let s = Instant::now();
+            e.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
+            t[i % 2] += s.elapsed().as_secs_f64();
+        }
+        let label = if std::env::var("UNPACKED").is_ok() {
+            "unpacked"
+        } else {
+            "packed"
+        };
+        println!(
+            "{name}: new {:.2} ms, {label} {:.2} ms per generation, values only",
+            t[0] * 2e3 / n as f64,
+            t[1] * 2e3 / n as f64
+        );
+        return;
+    }
     // SEED=s: sample with that seed (greedy without it);
     // VALUES=1: values only (greedy heatmap heads search for their pixel);
     // BOTH=1: alternate the two, timing each apart

@@ -480,9 +480,12 @@ fn concurrent_generations_share_the_pool() {
 /// one thread gives, bit for bit, greedy and seeded, with and without the
 /// cache, and with other generations sharing the threads. The split needs
 /// the weights packed for the engine's AVX2 kernel, which
-/// `CpuEngine::packed` does wherever the CPU has AVX2 and FMA (`new` leaves
-/// the products to gemm's kernels where it has AVX-512 too; their rounding
-/// may differ with the number of threads).
+/// `CpuEngine::packed` does wherever the CPU has AVX2 and FMA. `new` packs
+/// them too there, but where the CPU has AVX-512 it keeps them row-major as
+/// well, for gemm's kernels in its passes of many rows, whose rounding may
+/// differ with the number of threads: it is compared here for the split
+/// alone (its layers' choice of weights is tested in the engine's unit
+/// tests).
 #[test]
 fn passes_sharing_their_columns_equal_one_thread() {
     let _rng = alone();
@@ -512,13 +515,16 @@ fn passes_sharing_their_columns_equal_one_thread() {
         arpc_runtime::PassThreads::One
     );
     // the engine packs its weights (which the split needs) on x86-64 with
-    // AVX2 and FMA, as on CI's machines
+    // AVX2 and FMA, as on CI's machines, and so does `new`
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        assert_eq!(
-            two.install(|| engine.pass_threads(4)),
-            arpc_runtime::PassThreads::ColumnHalves
-        );
+        let default = arpc_runtime::CpuEngine::new(&p).unwrap();
+        for e in [&engine, &default] {
+            assert_eq!(
+                two.install(|| e.pass_threads(4)),
+                arpc_runtime::PassThreads::ColumnHalves
+            );
+        }
     }
     for (seed, no_cache, values_only) in [
         (None, false, false),

@@ -831,14 +831,17 @@ impl Packed {
     }
 }
 
-/// Whether generation should leave its products to gemm's kernels rather
-/// than pack its weights for the engine's AVX2 one: where the CPU has
-/// AVX-512, whose wider kernels gemm picks. Measured on a 2-core AMD EPYC
-/// with AVX-512, alternating the two in one process (values-only
-/// generation): ALOHA's released layout 20.3 ms on gemm's against 30.7 on
-/// the packed kernel, its paper order 84.0 against 89.7, Push-T 3.04
-/// against 3.43; on the AVX2 EPYC without it the packed kernel was
-/// 1.15-1.28x faster.
+/// Whether generation should leave its products of many rows and its
+/// heads to gemm's kernels rather than the engine's AVX2 one: where the
+/// CPU has AVX-512, whose wider kernels gemm picks. Measured on a 2-core
+/// AMD EPYC with AVX-512, alternating the two in one process (values-only
+/// generation, everything on one kernel or the other): ALOHA's released
+/// layout 20.3 ms on gemm's against 30.7 on the packed kernel, its paper
+/// order 84.0 against 89.7, Push-T 3.04 against 3.43; on the AVX2 EPYC
+/// without it the packed kernel was 1.15-1.28x faster. Products of few
+/// rows (a pass of one or two tokens) read their weights faster from the
+/// engine's panels even there, so the engine keeps both
+/// (`Layout::Both` in `engine.rs`).
 pub(crate) fn gemm_is_faster() -> bool {
     has_avx512()
 }
