@@ -63,22 +63,21 @@ fn timings<F: FnMut()>(iters: usize, mut f: F) -> (f64, f64) {
     (median(v), fastest)
 }
 
-/// The medians of `a` and `b` run in turn, `iters` times each after a
-/// warm-up of both: a comparison that the machine's slow stretches reach
-/// alike.
-fn alternating_timings<A: FnMut(), B: FnMut()>(iters: usize, mut a: A, mut b: B) -> (f64, f64) {
-    a();
-    b();
-    let (mut ta, mut tb) = (Vec::with_capacity(iters), Vec::with_capacity(iters));
-    for _ in 0..iters {
-        let t = Instant::now();
-        a();
-        ta.push(t.elapsed().as_secs_f64());
-        let t = Instant::now();
-        b();
-        tb.push(t.elapsed().as_secs_f64());
+/// The medians of `runs` run in turn, `iters` times each after a warm-up
+/// of each: a comparison that the machine's slow stretches reach alike.
+fn in_turn<const N: usize>(iters: usize, runs: [&dyn Fn(); N]) -> [f64; N] {
+    for r in runs {
+        r();
     }
-    (median(ta), median(tb))
+    let mut times: [Vec<f64>; N] = std::array::from_fn(|_| Vec::with_capacity(iters));
+    for _ in 0..iters {
+        for (r, t) in runs.iter().zip(times.iter_mut()) {
+            let start = Instant::now();
+            r();
+            t.push(start.elapsed().as_secs_f64());
+        }
+    }
+    times.map(median)
 }
 
 /// One training step: the interleaved pass the loss runs (dead real rows
@@ -123,11 +122,11 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f
 /// Batch-1 generation, greedy: the CPU engine with log-probabilities and
 /// without them (values only: its heatmap heads search for their pixel),
 /// burn with the KV cache, burn recomputing (medians), the engine's fastest
-/// run with log-probabilities, the passes, and values only on the engine
-/// with its weights packed for its AVX2 kernel ([`CpuEngine::packed`],
-/// whether or not [`CpuEngine::new`] packs them on this CPU) and on gemm's
-/// kernels alone ([`CpuEngine::unpacked`]), run in turn.
-fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, usize, (f64, f64)) {
+/// run with log-probabilities, the passes, and values only, run in turn,
+/// on [`CpuEngine::new`], on the engine with every weight packed for its
+/// AVX2 kernel ([`CpuEngine::packed`], whatever [`CpuEngine::new`] packs
+/// on this CPU) and on gemm's kernels alone ([`CpuEngine::unpacked`]).
+fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, usize, [f64; 3]) {
     let device = Device::flex();
     let ir = load(name);
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
@@ -172,7 +171,10 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, 
     let run = |e: &CpuEngine| {
         e.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
     };
-    let packing = alternating_timings(4 * iters + 1, || run(&packed), || run(&unpacked));
+    let packing = in_turn(
+        4 * iters + 1,
+        [&|| run(&engine), &|| run(&packed), &|| run(&unpacked)],
+    );
     (out, fastest, passes, packing)
 }
 
@@ -509,7 +511,7 @@ fn main() {
         8 * gen_iters + 1
     );
     println!(
-        "| spec | passes | CPU engine | CPU engine, fastest | CPU engine, values only | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) | values only: packed vs gemm's kernels, in turn |"
+        "| spec | passes | CPU engine | CPU engine, fastest | CPU engine, values only | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) | values only, in turn: the engine / every weight packed / gemm's kernels alone |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
     let gen_specs: &[&str] = if only == "train" {
@@ -527,13 +529,13 @@ fn main() {
     for &name in gen_specs.iter().filter(|n| wanted(n)) {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
-            let ([engine, values, cached, full], fastest, passes, (packed, gemm)) =
+            let ([engine, values, cached, full], fastest, passes, [default, packed, gemm]) =
                 generation_time(name, prog, gen_iters);
             if prog == 0 {
                 measured.push((Figure::Generation(name), values));
             }
             println!(
-                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x | {:.2} vs {:.2} ms, {:.2}x |",
+                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x | {:.2} / {:.2} / {:.2} ms |",
                 ir.programs[prog].name,
                 engine * 1e3,
                 fastest * 1e3,
@@ -542,9 +544,9 @@ fn main() {
                 full * 1e3,
                 cached / engine,
                 full / cached,
+                default * 1e3,
                 packed * 1e3,
                 gemm * 1e3,
-                gemm / packed
             );
         }
     }
