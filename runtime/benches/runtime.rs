@@ -123,18 +123,14 @@ fn train_step_time(name: &str, program: usize, batch: usize, iters: usize) -> [f
 /// without them (values only: its heatmap heads search for their pixel),
 /// burn with the KV cache, burn recomputing (medians), the engine's fastest
 /// run with log-probabilities, the passes, and values only, run in turn,
-/// on [`CpuEngine::new`], on the engine with every weight packed for its
-/// AVX2 kernel ([`CpuEngine::packed`], whatever [`CpuEngine::new`] packs
-/// on this CPU) and on gemm's kernels alone ([`CpuEngine::unpacked`]).
-fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, usize, [f64; 3]) {
+/// on [`CpuEngine::new`] and on gemm's kernels alone
+/// ([`CpuEngine::unpacked`]).
+fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, usize, [f64; 2]) {
     let device = Device::flex();
     let ir = load(name);
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let engine = CpuEngine::new(&p).unwrap();
-    let (packed, unpacked) = (
-        CpuEngine::packed(&p).unwrap(),
-        CpuEngine::unpacked(&p).unwrap(),
-    );
+    let unpacked = CpuEngine::unpacked(&p).unwrap();
     let plan = p.plan(program).unwrap();
     let v = random_values(&p, &plan, 1, &mut Rng::new(1), &device);
     let ctx = random_contexts(&p, 1, &device);
@@ -171,10 +167,7 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, 
     let run = |e: &CpuEngine| {
         e.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
     };
-    let packing = in_turn(
-        4 * iters + 1,
-        [&|| run(&engine), &|| run(&packed), &|| run(&unpacked)],
-    );
+    let packing = in_turn(4 * iters + 1, [&|| run(&engine), &|| run(&unpacked)]);
     (out, fastest, passes, packing)
 }
 
@@ -511,7 +504,7 @@ fn main() {
         8 * gen_iters + 1
     );
     println!(
-        "| spec | passes | CPU engine | CPU engine, fastest | CPU engine, values only | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) | values only, in turn: the engine / every weight packed / gemm's kernels alone |"
+        "| spec | passes | CPU engine | CPU engine, fastest | CPU engine, values only | burn, KV cache | burn, recompute | engine vs burn cached | KV cache vs recompute (burn) | values only, in turn: the engine vs gemm's kernels alone |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
     let gen_specs: &[&str] = if only == "train" {
@@ -529,13 +522,13 @@ fn main() {
     for &name in gen_specs.iter().filter(|n| wanted(n)) {
         let ir = load(name);
         for prog in 0..ir.programs.len().min(3) {
-            let ([engine, values, cached, full], fastest, passes, [default, packed, gemm]) =
+            let ([engine, values, cached, full], fastest, passes, [default, gemm]) =
                 generation_time(name, prog, gen_iters);
             if prog == 0 {
                 measured.push((Figure::Generation(name), values));
             }
             println!(
-                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x | {:.2} / {:.2} / {:.2} ms |",
+                "| {name}/{} | {passes} | {:.2} ms | {:.2} ms | {:.2} ms | {:.1} ms | {:.1} ms | {:.1}x | {:.2}x | {:.2} vs {:.2} ms, {:.2}x |",
                 ir.programs[prog].name,
                 engine * 1e3,
                 fastest * 1e3,
@@ -545,8 +538,8 @@ fn main() {
                 cached / engine,
                 full / cached,
                 default * 1e3,
-                packed * 1e3,
                 gemm * 1e3,
+                gemm / default,
             );
         }
     }

@@ -22,14 +22,9 @@ fn main() {
     let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
     let burn = std::env::var("BURN").is_ok();
     // ALT=1: values-only generations alternating `CpuEngine::new` with
-    // `CpuEngine::packed` (with UNPACKED=1, `CpuEngine::unpacked`), each
-    // one's mean
+    // `CpuEngine::unpacked` (gemm's kernels alone), each one's mean
     if std::env::var("ALT").is_ok() {
-        let other = if std::env::var("UNPACKED").is_ok() {
-            arpc_runtime::CpuEngine::unpacked(&p).unwrap()
-        } else {
-            arpc_runtime::CpuEngine::packed(&p).unwrap()
-        };
+        let other = arpc_runtime::CpuEngine::unpacked(&p).unwrap();
         let opts = GenerateOptions {
             values_only: true,
             ..GenerateOptions::default()
@@ -41,13 +36,8 @@ fn main() {
             e.generate(&p, &plan, v.clone(), &ctx, &opts).unwrap();
             t[i % 2] += s.elapsed().as_secs_f64();
         }
-        let label = if std::env::var("UNPACKED").is_ok() {
-            "unpacked"
-        } else {
-            "packed"
-        };
         println!(
-            "{name}: new {:.2} ms, {label} {:.2} ms per generation, values only",
+            "{name}: new {:.2} ms, unpacked {:.2} ms per generation, values only",
             t[0] * 2e3 / n as f64,
             t[1] * 2e3 / n as f64
         );

@@ -282,94 +282,26 @@ struct Lin {
 }
 
 /// A linear layer's weights `[din, dout]`: packed in panels for the
-/// engine's AVX2 kernel ([`gemm::Packed`]), row-major for gemm's (a CPU
-/// without AVX2, training's layers, or [`CpuEngine::unpacked`]), or both
-/// ([`Layout::Both`]: [`CpuEngine::new`] on a CPU with AVX-512).
+/// engine's kernels ([`gemm::Packed`]), or row-major for gemm's (a CPU
+/// without AVX2 and FMA, training's layers, or [`CpuEngine::unpacked`]).
 #[derive(Clone)]
 enum Weights {
     Panels(gemm::Packed),
     Rows(Vec<f32>),
-    /// Row-major for products of more than [`PANEL_ROWS`] rows, packed for
-    /// the others.
-    Both(Vec<f32>, gemm::Packed),
-}
-
-/// Rows up to which a product on [`Weights::Both`] reads the panels: the
-/// passes that share their products' columns ([`split_columns`]) have at
-/// most this many, and run on panels alone.
-const PANEL_ROWS: usize = split::COLUMN_ROWS;
-
-/// How a [`CpuEngine`] lays out generation's weights.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Layout {
-    /// Row-major: every product on gemm's kernels.
-    Rows,
-    /// Packed in panels for the engine's AVX2 kernel, where the CPU has
-    /// AVX2 and FMA.
-    Panels,
-    /// The blocks' linear layers both ways, where the CPU has AVX2 and FMA
-    /// and the blocks are wide enough for their few-row passes to split by
-    /// columns ([`split_columns`]), the other weights row-major (all of
-    /// them for narrower blocks, whose few-row products are arithmetic,
-    /// which gemm's AVX-512 kernels do faster): a product of few rows reads panels,
-    /// which the engine's kernel streams from memory faster than gemm's
-    /// kernels read row-major weights (its time is reading them), and one
-    /// of many rows runs on gemm's AVX-512 kernels, faster than the
-    /// engine's AVX2 one (its time is arithmetic). The blocks' weights
-    /// then take twice their memory.
-    Both,
-}
-
-impl Layout {
-    /// Whether the weights outside the blocks' linear layers are packed.
-    fn packs_heads(self) -> bool {
-        self == Layout::Panels
-    }
-}
-
-/// The weights a product of `rows` rows reads.
-enum View<'a> {
-    Panels(&'a gemm::Packed),
-    Rows(&'a [f32]),
 }
 
 impl Lin {
-    /// Generation's layer, its weights laid out as `layout` asks where the
-    /// engine's kernel runs (row-major elsewhere).
-    fn new(l: &Linear, layout: Layout) -> Result<Self> {
+    /// Generation's layer: with `pack`, its weights packed where the
+    /// engine's kernel runs.
+    fn new(l: &Linear, pack: bool) -> Result<Self> {
         let mut lin = Lin::row_major(l)?;
-        if let Weights::Rows(w) = &mut lin.w
-            && layout != Layout::Rows
+        if let Weights::Rows(w) = &lin.w
+            && pack
             && let Some(p) = gemm::Packed::new(w, lin.din, lin.dout)
         {
-            lin.w = match layout {
-                Layout::Both => Weights::Both(std::mem::take(w), p),
-                _ => Weights::Panels(p),
-            };
+            lin.w = Weights::Panels(p);
         }
         Ok(lin)
-    }
-
-    /// The weights a product of `rows` rows reads.
-    fn view(&self, rows: usize) -> View<'_> {
-        match &self.w {
-            Weights::Panels(p) => View::Panels(p),
-            Weights::Both(_, p) if rows <= PANEL_ROWS => View::Panels(p),
-            Weights::Rows(w) | Weights::Both(w, _) => View::Rows(w),
-        }
-    }
-
-    /// [`Weights::Both`] -> its row-major weights alone.
-    fn drop_panels(&mut self) {
-        if let Weights::Both(w, _) = &mut self.w {
-            self.w = Weights::Rows(std::mem::take(w));
-        }
-    }
-
-    /// Whether the layer has packed weights (which [`Share::Columns`]
-    /// needs).
-    fn has_panels(&self) -> bool {
-        matches!(self.w, Weights::Panels(_) | Weights::Both(..))
     }
 
     /// The layer with row-major weights (training's, whose backward reads
@@ -387,7 +319,7 @@ impl Lin {
     /// The row-major weights, `None` once packed.
     fn rows(&self) -> Option<&[f32]> {
         match &self.w {
-            Weights::Rows(w) | Weights::Both(w, _) => Some(w),
+            Weights::Rows(w) => Some(w),
             Weights::Panels(_) => None,
         }
     }
@@ -414,19 +346,18 @@ impl Lin {
             cs: 1,
         };
         // with a bias, the product adds to its rows
-        let view = self.view(rows);
-        let mut y = match (&view, &self.b) {
-            (View::Rows(w), None) if !here => {
+        let mut y = match (&self.w, &self.b) {
+            (Weights::Rows(w), None) if !here => {
                 return fresh("linear layer", lhs, Mat::rows(w, self.din, self.dout));
             }
             (_, Some(b)) => b.repeat(rows),
             (_, None) => vec![0.0; rows * self.dout],
         };
         let add = self.b.is_some();
-        let done = match view {
-            View::Panels(p) if here => p.matmul_on(&mut y, self.dout, lhs, add, 1),
-            View::Panels(p) => p.matmul(&mut y, self.dout, lhs, add),
-            View::Rows(w) => {
+        let done = match &self.w {
+            Weights::Panels(p) if here => p.matmul_on(&mut y, self.dout, lhs, add, 1),
+            Weights::Panels(p) => p.matmul(&mut y, self.dout, lhs, add),
+            Weights::Rows(w) => {
                 let rhs = Mat::rows(w, self.din, self.dout);
                 // (the kernel refuses an empty product, which matmul runs
                 // on this thread)
@@ -452,7 +383,7 @@ impl Lin {
     /// weights.
     fn part_columns(&self, part: usize, parts: usize) -> Option<std::ops::Range<usize>> {
         match &self.w {
-            Weights::Panels(p) | Weights::Both(_, p) => Some(p.part_columns(part, parts)),
+            Weights::Panels(p) => Some(p.part_columns(part, parts)),
             Weights::Rows(_) => None,
         }
     }
@@ -465,7 +396,7 @@ impl Lin {
         rows: usize,
         cols: std::ops::Range<usize>,
     ) -> Result<Vec<f32>> {
-        let (Weights::Panels(p) | Weights::Both(_, p)) = &self.w else {
+        let Weights::Panels(p) = &self.w else {
             return Err(shape_error("linear layer"));
         };
         let mut y = match &self.b {
@@ -873,57 +804,32 @@ struct EngineBlock {
 }
 
 impl EngineBlock {
-    /// The block's linear layers.
-    fn linears(&self) -> impl Iterator<Item = &Lin> {
-        [&self.c_attn, &self.c_proj, &self.fc1, &self.fc2]
-            .into_iter()
-            .chain(self.adaln.as_ref())
-            .chain(self.cross.iter().flat_map(|c| [&c.q, &c.kv, &c.proj]))
-    }
-
-    /// [`EngineBlock::linears`], to change.
-    fn linears_mut(&mut self) -> impl Iterator<Item = &mut Lin> {
-        [
-            &mut self.c_attn,
-            &mut self.c_proj,
-            &mut self.fc1,
-            &mut self.fc2,
-        ]
-        .into_iter()
-        .chain(self.adaln.as_mut())
-        .chain(
-            self.cross
-                .iter_mut()
-                .flat_map(|c| [&mut c.q, &mut c.kv, &mut c.proj]),
-        )
-    }
-
-    fn new(b: &Block, layout: Layout) -> Result<Self> {
+    fn new(b: &Block, pack: bool) -> Result<Self> {
         let norm = |ln: &Option<LayerNorm>| match ln {
             Some(ln) => Norm::affine(ln, BLOCK_LN_EPS),
             None => Ok(Norm::plain(BLOCK_LN_EPS)),
         };
         let cross = match (&b.cond_attn, &b.norm_cond) {
             (Some(ca), Some(nc)) => Some(Cross {
-                q: Lin::new(&ca.q_attn, layout)?,
-                kv: Lin::new(&ca.kv_attn, layout)?,
-                proj: Lin::new(&ca.c_proj, layout)?,
+                q: Lin::new(&ca.q_attn, pack)?,
+                kv: Lin::new(&ca.kv_attn, pack)?,
+                proj: Lin::new(&ca.c_proj, pack)?,
                 norm: Norm::affine(nc, BLOCK_LN_EPS)?,
             }),
             _ => None,
         };
         Ok(EngineBlock {
-            c_attn: Lin::new(&b.attn.c_attn, layout)?,
-            c_proj: Lin::new(&b.attn.c_proj, layout)?,
-            fc1: Lin::new(&b.mlp.fc1, layout)?,
-            fc2: Lin::new(&b.mlp.fc2, layout)?,
+            c_attn: Lin::new(&b.attn.c_attn, pack)?,
+            c_proj: Lin::new(&b.attn.c_proj, pack)?,
+            fc1: Lin::new(&b.mlp.fc1, pack)?,
+            fc2: Lin::new(&b.mlp.fc2, pack)?,
             ln_attn: norm(&b.ln_attn)?,
             ln_mlp: norm(&b.ln_mlp)?,
             cross,
             adaln: b
                 .adaln_modulation
                 .as_ref()
-                .map(|l| Lin::new(l, layout))
+                .map(|l| Lin::new(l, pack))
                 .transpose()?,
             heads: b.n_head,
             norm_before_adaln: b.norm_before_adaln,
@@ -1995,23 +1901,12 @@ impl CpuEngine {
     /// Copies `policy`'s weights (its current values: build the engine again
     /// after training changes them).
     ///
-    /// Generation's weights are packed for the engine's AVX2 kernel where
-    /// the CPU has AVX2 and FMA. Where it has AVX-512 too, the blocks'
-    /// linear layers keep their row-major weights as well, for gemm's wider
-    /// kernels in products of many rows, where those are faster, and the
-    /// heads keep theirs row-major alone ([`Layout::Both`]; the blocks'
-    /// weights then take twice their memory, 168 MB for ALOHA's).
-    /// [`CpuEngine::packed`] packs everything, [`CpuEngine::unpacked`]
-    /// leaves every product to gemm.
+    /// Generation's weights are packed for the engine's kernels where the
+    /// CPU has AVX2 and FMA (AVX-512's kernels where it has that too), and
+    /// left row-major for gemm's kernels elsewhere ([`CpuEngine::unpacked`]
+    /// leaves every product to gemm on any CPU).
     pub fn new(policy: &Policy) -> Result<Self> {
-        CpuEngine::build(
-            policy,
-            if gemm::gemm_is_faster() {
-                Layout::Both
-            } else {
-                Layout::Panels
-            },
-        )
+        CpuEngine::build(policy, true)
     }
 
     /// [`CpuEngine::new`] with every product on gemm's kernels, as on a CPU
@@ -2019,25 +1914,15 @@ impl CpuEngine {
     /// pass split by columns. For comparisons, and for testing that path on
     /// any machine.
     pub fn unpacked(policy: &Policy) -> Result<Self> {
-        CpuEngine::build(policy, Layout::Rows)
+        CpuEngine::build(policy, false)
     }
 
-    /// [`CpuEngine::new`] with generation's weights packed for the engine's
-    /// AVX2 kernel wherever the CPU has AVX2 and FMA, AVX-512 or not (on a
-    /// CPU without them, the same as [`CpuEngine::unpacked`]): the same
-    /// numbers to float rounding. For comparisons, and for testing that
-    /// path, and the passes split by columns that need it, on any such
-    /// machine.
-    pub fn packed(policy: &Policy) -> Result<Self> {
-        CpuEngine::build(policy, Layout::Panels)
-    }
-
-    fn build(policy: &Policy, layout: Layout) -> Result<Self> {
+    fn build(policy: &Policy, pack: bool) -> Result<Self> {
         let m = &policy.model;
-        let mut blocks = m
+        let blocks = m
             .blocks
             .iter()
-            .map(|b| EngineBlock::new(b, layout))
+            .map(|b| EngineBlock::new(b, pack))
             .collect::<Result<Vec<_>>>()?;
         let layer_norms = m
             .layer_norms
@@ -2056,25 +1941,20 @@ impl CpuEngine {
         for (t, p) in m.token_predictors.iter().enumerate() {
             let ts = policy.spec.token(t)?;
             heatmaps.push(match &ts.head {
-                Some(h) => Heatmap::new(p, &h.kind, layout.packs_heads())?,
+                Some(h) => Heatmap::new(p, &h.kind, pack)?,
                 None => None,
             });
         }
-        let widest = blocks
-            .iter()
-            .flat_map(EngineBlock::linears)
-            .map(|l| l.dout.max(l.din))
-            .max()
-            .unwrap_or(0);
-        if layout == Layout::Both && widest.saturating_mul(policy.spec.dim) < split::WIDE_WEIGHTS {
-            for b in &mut blocks {
-                b.linears_mut().for_each(Lin::drop_panels);
-            }
-        }
-        let packed = blocks
-            .iter()
-            .flat_map(EngineBlock::linears)
-            .all(Lin::has_panels);
+        let linears = || {
+            blocks.iter().flat_map(|b| {
+                [&b.c_attn, &b.c_proj, &b.fc1, &b.fc2]
+                    .into_iter()
+                    .chain(b.adaln.as_ref())
+                    .chain(b.cross.iter().flat_map(|c| [&c.q, &c.kv, &c.proj]))
+            })
+        };
+        let widest = linears().map(|l| l.dout.max(l.din)).max().unwrap_or(0);
+        let packed = linears().all(|l| l.rows().is_none());
         Ok(CpuEngine {
             dim: policy.spec.dim,
             widest,
@@ -2558,57 +2438,6 @@ impl Session<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn both_layouts_read_panels_for_few_rows_and_row_major_weights_for_many() {
-        let (din, dout) = (600, 80);
-        let w: Vec<f32> = (0..din * dout)
-            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013)
-            .collect();
-        let b: Vec<f32> = (0..dout).map(|i| i as f32 * 0.01 - 0.3).collect();
-        // (without AVX2 and FMA there are no panels, and nothing to choose)
-        let Some(p) = gemm::Packed::new(&w, din, dout) else {
-            return;
-        };
-        let lin = |w| Lin {
-            w,
-            b: Some(b.clone()),
-            din,
-            dout,
-        };
-        let rows_only = lin(Weights::Rows(w.clone()));
-        let panels = lin(Weights::Panels(p.clone()));
-        let both = lin(Weights::Both(w.clone(), p));
-        assert!(both.has_panels() && panels.has_panels() && !rows_only.has_panels());
-        let mut differ = [false; 2];
-        for rows in [1, 2, 5, PANEL_ROWS, PANEL_ROWS + 1, 40] {
-            let x: Vec<f32> = (0..rows * din)
-                .map(|i| ((i * 53 % 97) as f32 - 48.0) * 0.021)
-                .collect();
-            let few = rows <= PANEL_ROWS;
-            let want = if few { &panels } else { &rows_only };
-            let got = both.forward(&x, rows).unwrap();
-            assert_eq!(got, want.forward(&x, rows).unwrap(), "{rows} rows");
-            assert_eq!(
-                both.forward_here(&x, rows).unwrap(),
-                want.forward_here(&x, rows).unwrap(),
-                "{rows} rows, on this thread"
-            );
-            // (the two kernels round apart, so the test tells them apart)
-            differ[usize::from(few)] |= got != rows_only.forward(&x, rows).unwrap();
-            // a column split reads the panels, as the packed layer's does
-            for part in 0..2 {
-                let cols = both.part_columns(part, 2).unwrap();
-                assert_eq!(cols, panels.part_columns(part, 2).unwrap());
-                assert_eq!(
-                    both.forward_columns(&x, rows, cols.clone()).unwrap(),
-                    panels.forward_columns(&x, rows, cols).unwrap()
-                );
-            }
-        }
-        assert_eq!(differ, [false, true], "panels and gemm round alike here");
-        assert!(rows_only.part_columns(0, 2).is_none());
-    }
 
     #[test]
     fn the_public_product_is_the_naive_one_and_checks_its_shapes() {

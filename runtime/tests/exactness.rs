@@ -253,11 +253,10 @@ fn cpu_engine_generation_equals_burn() {
         .unwrap();
     for (name, p) in small_policies() {
         let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
-        // gemm's kernels throughout, as on a CPU without AVX2 and FMA or
-        // with AVX-512; and the engine's AVX2 kernel, as on a CPU with AVX2
-        // and FMA but not AVX-512 (where the CPU has them)
+        // gemm's kernels throughout, as on a CPU without AVX2 and FMA (the
+        // engine's own kernels, AVX2's and AVX-512's, give the same values
+        // bit for bit: engine/gemm.rs tests them)
         let unpacked = arpc_runtime::CpuEngine::unpacked(&p).unwrap();
-        let packed = arpc_runtime::CpuEngine::packed(&p).unwrap();
         for prog in 0..p.ir.programs.len() {
             let plan = p.plan(prog).unwrap();
             let mut rng = Rng::new(4);
@@ -292,14 +291,12 @@ fn cpu_engine_generation_equals_burn() {
                     assert_engine_matches_burn(&label, &p, &engine, &plan, &prompt, &ctx, &opts)
                 });
                 if opts.seed.is_none() && !opts.no_cache && opts.given.is_empty() {
-                    for (kind, other) in [("unpacked", &unpacked), ("packed", &packed)] {
-                        let label = format!("{label} ({kind})");
-                        pool.install(|| {
-                            assert_engine_matches_burn(
-                                &label, &p, other, &plan, &prompt, &ctx, &opts,
-                            )
-                        });
-                    }
+                    let label = format!("{label} (unpacked)");
+                    pool.install(|| {
+                        assert_engine_matches_burn(
+                            &label, &p, &unpacked, &plan, &prompt, &ctx, &opts,
+                        )
+                    });
                 }
                 checked += 1;
             }
@@ -479,20 +476,15 @@ fn concurrent_generations_share_the_pool() {
 /// every product's columns (`PassThreads::ColumnHalves`), which gives what
 /// one thread gives, bit for bit, greedy and seeded, with and without the
 /// cache, and with other generations sharing the threads. The split needs
-/// the weights packed for the engine's AVX2 kernel, which
-/// `CpuEngine::packed` does wherever the CPU has AVX2 and FMA. `new` packs
-/// them too there, but where the CPU has AVX-512 it keeps them row-major as
-/// well, for gemm's kernels in its passes of many rows, whose rounding may
-/// differ with the number of threads: it is compared here for the split
-/// alone (its layers' choice of weights is tested in the engine's unit
-/// tests).
+/// the weights packed for the engine's kernels, which `CpuEngine::new`
+/// does wherever the CPU has AVX2 and FMA.
 #[test]
 fn passes_sharing_their_columns_equal_one_thread() {
     let _rng = alone();
     let device = device();
     device.seed(3);
     let p = Policy::new(&shrink(&shipped_spec("aloha_paper"), 256), &OPTS, &device).unwrap();
-    let engine = arpc_runtime::CpuEngine::packed(&p).unwrap();
+    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
     let plan = p.plan(0).unwrap();
     let values = random_values(&p, &plan, 2, &mut Rng::new(8), &device);
     let ctx = random_contexts(&p, 2, &device);
@@ -515,16 +507,13 @@ fn passes_sharing_their_columns_equal_one_thread() {
         arpc_runtime::PassThreads::One
     );
     // the engine packs its weights (which the split needs) on x86-64 with
-    // AVX2 and FMA, as on CI's machines, and so does `new`
+    // AVX2 and FMA, as on CI's machines
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        let default = arpc_runtime::CpuEngine::new(&p).unwrap();
-        for e in [&engine, &default] {
-            assert_eq!(
-                two.install(|| e.pass_threads(4)),
-                arpc_runtime::PassThreads::ColumnHalves
-            );
-        }
+        assert_eq!(
+            two.install(|| engine.pass_threads(4)),
+            arpc_runtime::PassThreads::ColumnHalves
+        );
     }
     for (seed, no_cache, values_only) in [
         (None, false, false),

@@ -601,7 +601,8 @@ pub(crate) fn par_build(
     v
 }
 
-/// Columns of one panel of [`Packed`] weights: two AVX2 registers of `f32`.
+/// Columns of one panel of [`Packed`] weights: two AVX2 registers of `f32`,
+/// or one AVX-512 register.
 const PANEL: usize = 16;
 
 /// Depth of one kernel call: a panel's `DEPTH_BLOCK x PANEL` slice (32 KB)
@@ -621,6 +622,23 @@ const ROW_BLOCK: usize = 192;
 /// registers of weights and one broadcast, fill 15 of AVX2's 16.
 const KERNEL_ROWS: usize = 6;
 
+/// Rows of one kernel call where the CPU has AVX-512: 8 rows x 2 registers
+/// of sums (two panels at once, [`kernel_pair`]), with two registers of
+/// weights and the broadcasts, in 19 of its 32. With 12 rows the compiler
+/// spilled sums to the stack (101 rows against ALOHA's block weights, one
+/// thread: 117-121 GFLOP/s against gemm's 163-170; with 8 rows 172-181,
+/// 6 rows 177-182).
+const KERNEL_ROWS_AVX512: usize = 8;
+
+/// Rows of one kernel call on this CPU.
+fn kernel_rows_here() -> usize {
+    if has_avx512() {
+        KERNEL_ROWS_AVX512
+    } else {
+        KERNEL_ROWS
+    }
+}
+
 /// A layer's weights `[k, n]` packed once for generation's products
 /// `x W`: panels of [`PANEL`] columns, each `k x PANEL` and contiguous (the
 /// last padded with zeros), so a product reads the weights in order and
@@ -628,8 +646,16 @@ const KERNEL_ROWS: usize = 6;
 /// eighth of a batch-1 ALOHA pass), and reads a two-row pass's weights at
 /// two thirds of a plain stream.
 ///
-/// The kernel is AVX2 + FMA; [`Packed::new`] gives `None` on a machine
-/// without them, where a layer keeps its row-major weights and gemm.
+/// The kernels are AVX2 + FMA, and AVX-512 where the CPU has it (the same
+/// fused multiply-adds in the same order: the same values); [`Packed::new`]
+/// gives `None` on a machine without AVX2 and FMA, where a layer keeps its
+/// row-major weights and gemm. On the 2-core EPYC with AVX-512 the
+/// AVX-512 kernels made generation 1.05-1.10x faster than gemm's kernels
+/// on row-major weights for the blocks' many-row products and the heads,
+/// with panels for the few-row ones (alternating in one process: ALOHA's
+/// paper order 75.0 against 78.6 ms, its released layout 23.2 against
+/// 25.1, Push-T 4.5 against 4.9, Push-T flat 4.6 against 5.1), where the
+/// AVX2 kernel had been slower than gemm's (ALOHA 30.7 ms against 20.3).
 #[derive(Clone)]
 pub(crate) struct Packed {
     panels: Vec<f32>,
@@ -798,23 +824,54 @@ impl Packed {
     ) -> bool {
         let (m, k) = (lhs.rows, self.k);
         let block_rows = m.div_ceil(m.div_ceil(ROW_BLOCK));
+        let (step, wide) = (kernel_rows_here(), has_avx512());
         let mut ok = true;
         for k0 in (0..k).step_by(DEPTH_BLOCK) {
             let kc = DEPTH_BLOCK.min(k - k0);
             let load = k0 > 0 || accumulate;
             for i0 in (0..m).step_by(block_rows) {
                 let i1 = (i0 + block_rows).min(m);
-                for jb in which.clone() {
+                let mut jb = which.start;
+                while jb < which.end {
                     let w = &self.panels[(jb * k + k0) * PANEL..(jb * k + k0 + kc) * PANEL];
                     let c0 = (jb - which.start) * PANEL;
+                    // two full panels at once where the CPU has AVX-512
+                    let pair = wide && jb + 1 < which.end && (jb + 2) * PANEL <= self.n;
+                    if pair {
+                        let j1 = jb + 1;
+                        let w1 = &self.panels[(j1 * k + k0) * PANEL..(j1 * k + k0 + kc) * PANEL];
+                        let cols = c0..c0 + 2 * PANEL;
+                        let mut i = i0;
+                        while i < i1 {
+                            let r = (i1 - i).min(step);
+                            let x = lhs.data.get(i * lhs.rs + k0..).unwrap_or_default();
+                            let out = &mut rows[i..i + r];
+                            let c = cols.clone();
+                            ok &= match r {
+                                8 => kernel_pair::<8>(x, lhs.rs, [w, w1], out, c, load),
+                                7 => kernel_pair::<7>(x, lhs.rs, [w, w1], out, c, load),
+                                6 => kernel_pair::<6>(x, lhs.rs, [w, w1], out, c, load),
+                                5 => kernel_pair::<5>(x, lhs.rs, [w, w1], out, c, load),
+                                4 => kernel_pair::<4>(x, lhs.rs, [w, w1], out, c, load),
+                                3 => kernel_pair::<3>(x, lhs.rs, [w, w1], out, c, load),
+                                2 => kernel_pair::<2>(x, lhs.rs, [w, w1], out, c, load),
+                                _ => kernel_pair::<1>(x, lhs.rs, [w, w1], out, c, load),
+                            };
+                            i += r;
+                        }
+                        jb += 2;
+                        continue;
+                    }
                     let cols = c0..c0 + PANEL.min(self.n - jb * PANEL);
                     let mut i = i0;
                     while i < i1 {
-                        let r = (i1 - i).min(KERNEL_ROWS);
+                        let r = (i1 - i).min(step);
                         let x = lhs.data.get(i * lhs.rs + k0..).unwrap_or_default();
                         let out = &mut rows[i..i + r];
                         let c = cols.clone();
                         ok &= match r {
+                            8 => kernel_rows::<8>(x, lhs.rs, w, out, c, load),
+                            7 => kernel_rows::<7>(x, lhs.rs, w, out, c, load),
                             6 => kernel_rows::<6>(x, lhs.rs, w, out, c, load),
                             5 => kernel_rows::<5>(x, lhs.rs, w, out, c, load),
                             4 => kernel_rows::<4>(x, lhs.rs, w, out, c, load),
@@ -824,6 +881,7 @@ impl Packed {
                         };
                         i += r;
                     }
+                    jb += 1;
                 }
             }
         }
@@ -831,22 +889,8 @@ impl Packed {
     }
 }
 
-/// Whether generation should leave its products of many rows and its
-/// heads to gemm's kernels rather than the engine's AVX2 one: where the
-/// CPU has AVX-512, whose wider kernels gemm picks. Measured on a 2-core
-/// AMD EPYC with AVX-512, alternating the two in one process (values-only
-/// generation, everything on one kernel or the other): ALOHA's released
-/// layout 20.3 ms on gemm's against 30.7 on the packed kernel, its paper
-/// order 84.0 against 89.7, Push-T 3.04 against 3.43; on the AVX2 EPYC
-/// without it the packed kernel was 1.15-1.28x faster. Products of few
-/// rows (a pass of one or two tokens) read their weights faster from the
-/// engine's panels even there, so the engine keeps both
-/// (`Layout::Both` in `engine.rs`).
-pub(crate) fn gemm_is_faster() -> bool {
-    has_avx512()
-}
-
-/// Whether this CPU has AVX-512 (gemm's kernels then use it).
+/// Whether this CPU has AVX-512 (the engine's kernels, and gemm's, then
+/// use it).
 fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -911,7 +955,7 @@ fn kernel_rows<const R: usize>(
             // the PANEL values `cols` of a distinct row of `out` (all R set:
             // `out` holds R rows), which stays uniquely borrowed, and
             // untouched, through the call.
-            unsafe { avx2_kernel::<R>(x, rs, w, kc, c, load) };
+            unsafe { kernel_here::<R>(x, rs, w, kc, c, load) };
         } else {
             let mut tmp = [[0.0f32; PANEL]; R];
             for (t, row) in tmp.iter_mut().zip(out.iter()) {
@@ -923,7 +967,7 @@ fn kernel_rows<const R: usize>(
             }
             // SAFETY: as above, each `c[r]` pointing at the PANEL values of
             // its own row of `tmp`.
-            unsafe { avx2_kernel::<R>(x, rs, w, kc, c, load) };
+            unsafe { kernel_here::<R>(x, rs, w, kc, c, load) };
             for (t, row) in tmp.iter().zip(out.iter_mut()) {
                 row[cols.clone()].copy_from_slice(&t[..width]);
             }
@@ -934,6 +978,176 @@ fn kernel_rows<const R: usize>(
     {
         let _ = load;
         false
+    }
+}
+
+/// [`kernel_rows`] over two adjacent full panels `w` (`kc x PANEL` each)
+/// at once, into the `2 PANEL` columns `cols` of `out`, on AVX-512: each
+/// value the same sum as [`kernel_rows`] gives it. `false` when `out` is
+/// not `R` rows holding `cols`, `cols` is not two panels wide, the panels'
+/// depths differ, `x` holds fewer than `(R - 1) rs + kc` values, or this
+/// CPU lacks AVX-512.
+fn kernel_pair<const R: usize>(
+    x: &[f32],
+    rs: usize,
+    w: [&[f32]; 2],
+    out: &mut [&mut [f32]],
+    cols: std::ops::Range<usize>,
+    load: bool,
+) -> bool {
+    let kc = w[0].len() / PANEL;
+    if R == 0
+        || kc == 0
+        || w[1].len() != w[0].len()
+        || cols.len() != 2 * PANEL
+        || out.len() != R
+        || out.iter().any(|row| row.len() < cols.end)
+        || x.len() < (R - 1) * rs + kc
+        || !has_avx512()
+    {
+        return false;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut c = [std::ptr::null_mut(); R];
+        for (slot, row) in c.iter_mut().zip(out.iter_mut()) {
+            *slot = row[cols.clone()].as_mut_ptr();
+        }
+        // SAFETY: AVX-512F is present, `x` and both panels hold what the
+        // kernel reads (all checked above), and each `c[r]` points at the
+        // 2 PANEL values `cols` of a distinct row of `out` (all R set),
+        // which stays uniquely borrowed, and untouched, through the call.
+        unsafe { avx512_pair_kernel::<R>(x, rs, w, kc, c, load) };
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = load;
+        false
+    }
+}
+
+/// [`avx512_kernel`] over two panels: `R x 2` registers of sums, per depth
+/// step one load of each panel and per row one broadcast and two fused
+/// multiply-adds (the broadcast serves twice the columns).
+///
+/// # Safety
+/// The CPU has AVX-512F; `x.len() >= (R - 1) rs + kc`, each `w` holds `kc
+/// PANEL` values; each `c[r]` is valid for reads and writes of `2 PANEL`
+/// values, and nothing else reads or writes them, or overlaps `x` or `w`,
+/// during the call.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn avx512_pair_kernel<const R: usize>(
+    x: &[f32],
+    rs: usize,
+    w: [&[f32]; 2],
+    kc: usize,
+    c: [*mut f32; R],
+    load: bool,
+) {
+    use std::arch::x86_64::{
+        _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
+    };
+    let mut lo = [_mm512_setzero_ps(); R];
+    let mut hi = [_mm512_setzero_ps(); R];
+    if load {
+        for r in 0..R {
+            // SAFETY: c[r] holds 2 PANEL values (the contract).
+            unsafe {
+                lo[r] = _mm512_loadu_ps(c[r]);
+                hi[r] = _mm512_loadu_ps(c[r].add(PANEL));
+            }
+        }
+    }
+    let (xp, w0p, w1p) = (x.as_ptr(), w[0].as_ptr(), w[1].as_ptr());
+    for p in 0..kc {
+        // SAFETY: p PANEL + 15 < kc PANEL <= each w's length, and r rs + p
+        // <= (R - 1) rs + kc - 1 < x.len() (the contract).
+        unsafe {
+            let w0 = _mm512_loadu_ps(w0p.add(p * PANEL));
+            let w1 = _mm512_loadu_ps(w1p.add(p * PANEL));
+            for r in 0..R {
+                let a = _mm512_set1_ps(*xp.add(r * rs + p));
+                lo[r] = _mm512_fmadd_ps(a, w0, lo[r]);
+                hi[r] = _mm512_fmadd_ps(a, w1, hi[r]);
+            }
+        }
+    }
+    for r in 0..R {
+        // SAFETY: c[r] holds 2 PANEL values (the contract).
+        unsafe {
+            _mm512_storeu_ps(c[r], lo[r]);
+            _mm512_storeu_ps(c[r].add(PANEL), hi[r]);
+        }
+    }
+}
+
+/// The kernel of [`kernel_rows`] for this CPU: AVX-512's where it has it,
+/// else AVX2's. Both run the same fused multiply-adds in the same order,
+/// so they give the same values, bit for bit.
+///
+/// # Safety
+/// As [`avx2_kernel`]'s.
+#[cfg(target_arch = "x86_64")]
+unsafe fn kernel_here<const R: usize>(
+    x: &[f32],
+    rs: usize,
+    w: &[f32],
+    kc: usize,
+    c: [*mut f32; R],
+    load: bool,
+) {
+    if has_avx512() {
+        // SAFETY: AVX-512F is present; the rest is the caller's contract.
+        unsafe { avx512_kernel::<R>(x, rs, w, kc, c, load) }
+    } else {
+        // SAFETY: the caller's contract.
+        unsafe { avx2_kernel::<R>(x, rs, w, kc, c, load) }
+    }
+}
+
+/// [`avx2_kernel`] on AVX-512: `R` registers of sums (a panel's 16
+/// columns each), per depth step one load of the panel and per row one
+/// broadcast and one fused multiply-add.
+///
+/// # Safety
+/// The CPU has AVX-512F; otherwise as [`avx2_kernel`]'s.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn avx512_kernel<const R: usize>(
+    x: &[f32],
+    rs: usize,
+    w: &[f32],
+    kc: usize,
+    c: [*mut f32; R],
+    load: bool,
+) {
+    use std::arch::x86_64::{
+        _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
+    };
+    let mut acc = [_mm512_setzero_ps(); R];
+    if load {
+        for (sum, &cr) in acc.iter_mut().zip(&c) {
+            // SAFETY: c[r] holds PANEL = 16 values (the contract).
+            *sum = unsafe { _mm512_loadu_ps(cr) };
+        }
+    }
+    let (xp, wp) = (x.as_ptr(), w.as_ptr());
+    for p in 0..kc {
+        // SAFETY: p PANEL + 15 < kc PANEL <= w.len(), and r rs + p <=
+        // (R - 1) rs + kc - 1 < x.len() (the contract).
+        unsafe {
+            let w0 = _mm512_loadu_ps(wp.add(p * PANEL));
+            for (r, sum) in acc.iter_mut().enumerate() {
+                let a = _mm512_set1_ps(*xp.add(r * rs + p));
+                *sum = _mm512_fmadd_ps(a, w0, *sum);
+            }
+        }
+    }
+    for (sum, &cr) in acc.iter().zip(&c) {
+        // SAFETY: c[r] holds PANEL = 16 values (the contract).
+        unsafe { _mm512_storeu_ps(cr, *sum) };
     }
 }
 
@@ -996,6 +1210,123 @@ unsafe fn avx2_kernel<const R: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each panel kernel on this CPU (AVX2's, and AVX-512's where it has
+    /// it) against fused multiply-adds in depth order one value at a time,
+    /// bit for bit, for every row count a kernel call takes, from zero and
+    /// from the destination's values.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn the_panel_kernels_are_fused_multiply_adds_in_depth_order() {
+        if !has_avx2_fma() {
+            return;
+        }
+        let (kc, rs) = (37, 41);
+        let x: Vec<f32> = (0..12 * rs)
+            .map(|i| ((i * 29 % 83) as f32 - 41.0) * 0.037)
+            .collect();
+        let w: Vec<f32> = (0..kc * PANEL)
+            .map(|i| ((i * 17 % 89) as f32 - 44.0) * 0.051)
+            .collect();
+        let start: Vec<f32> = (0..12 * PANEL).map(|i| i as f32 * 0.25 - 3.0).collect();
+        let want = |rows: usize, load: bool| -> Vec<f32> {
+            let mut c = if load {
+                start[..rows * PANEL].to_vec()
+            } else {
+                vec![0.0; rows * PANEL]
+            };
+            for r in 0..rows {
+                for p in 0..kc {
+                    for j in 0..PANEL {
+                        let v = &mut c[r * PANEL + j];
+                        *v = x[r * rs + p].mul_add(w[p * PANEL + j], *v);
+                    }
+                }
+            }
+            c
+        };
+        type Kernel<const R: usize> = unsafe fn(&[f32], usize, &[f32], usize, [*mut f32; R], bool);
+        fn run<const R: usize>(
+            kernel: Kernel<R>,
+            (x, rs, w, kc): (&[f32], usize, &[f32], usize),
+            start: &[f32],
+            load: bool,
+        ) -> Vec<f32> {
+            let mut c = start[..R * PANEL].to_vec();
+            let ptrs: [*mut f32; R] = std::array::from_fn(|r| c[r * PANEL..].as_mut_ptr());
+            // SAFETY: the kernels' contract: the CPU has their features
+            // (checked by the caller), x holds (R - 1) rs + kc values, w
+            // kc PANEL, each pointer PANEL values of its own row of `c`.
+            unsafe { kernel(x, rs, w, kc, ptrs, load) };
+            c
+        }
+        macro_rules! rows {
+            ($kernel:ident, $($r:literal),*) => {
+                $(
+                    for load in [false, true] {
+                        let got = run::<$r>($kernel::<$r>, (&x, rs, &w, kc), &start, load);
+                        assert!(
+                            got.iter().zip(want($r, load)).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{} rows, load {load}, {}",
+                            $r,
+                            stringify!($kernel)
+                        );
+                    }
+                )*
+            };
+        }
+        rows!(avx2_kernel, 1, 2, 3, 4, 5, 6);
+        if !has_avx512() {
+            return;
+        }
+        rows!(avx512_kernel, 1, 2, 3, 4, 5, 6, 7, 8);
+        // two panels at once: the second panel's columns from the second
+        // slice of weights
+        let w2: Vec<f32> = w.iter().rev().map(|v| v * 1.5 + 0.01).collect();
+        let start2: Vec<f32> = (0..8 * 2 * PANEL).map(|i| i as f32 * 0.125 - 5.0).collect();
+        let want2 = |rows: usize, load: bool| -> Vec<f32> {
+            let mut c = if load {
+                start2[..rows * 2 * PANEL].to_vec()
+            } else {
+                vec![0.0; rows * 2 * PANEL]
+            };
+            for r in 0..rows {
+                for p in 0..kc {
+                    for j in 0..2 * PANEL {
+                        let wj = if j < PANEL {
+                            w[p * PANEL + j]
+                        } else {
+                            w2[p * PANEL + j - PANEL]
+                        };
+                        let v = &mut c[r * 2 * PANEL + j];
+                        *v = x[r * rs + p].mul_add(wj, *v);
+                    }
+                }
+            }
+            c
+        };
+        macro_rules! pairs {
+            ($($r:literal),*) => {
+                $(
+                    for load in [false, true] {
+                        let mut c = start2[..$r * 2 * PANEL].to_vec();
+                        let ptrs: [*mut f32; $r] =
+                            std::array::from_fn(|r| c[r * 2 * PANEL..].as_mut_ptr());
+                        // SAFETY: AVX-512F is present (checked above), x holds
+                        // (R - 1) rs + kc values, each w kc PANEL, each pointer
+                        // 2 PANEL values of its own row of `c`.
+                        unsafe { avx512_pair_kernel::<$r>(&x, rs, [&w, &w2], kc, ptrs, load) };
+                        assert!(
+                            c.iter().zip(want2($r, load)).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{} rows, load {load}, two panels",
+                            $r
+                        );
+                    }
+                )*
+            };
+        }
+        pairs!(1, 2, 3, 4, 5, 6, 7, 8);
+    }
 
     fn naive(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
         let mut c = vec![0.0; m * n];

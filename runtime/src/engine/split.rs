@@ -245,11 +245,11 @@ pub(super) fn split_rows(rows: usize, widest: usize, dim: usize) -> bool {
 /// over the pool is faster (in one process, ALOHA's released layout, one
 /// 101-row pass: 41.7-42.0 ms a generation that way against 44.8-45.3 with
 /// the halves, which both norm, modulate and copy all the rows).
-pub(super) const COLUMN_ROWS: usize = 16;
+const COLUMN_ROWS: usize = 16;
 
 /// Weights (`k n`) from which a few-row product's time is reading them:
 /// gemm's threshold for splitting such a product over the pool.
-pub(super) const WIDE_WEIGHTS: usize = 1 << 18;
+const WIDE_WEIGHTS: usize = 1 << 18;
 
 /// Whether a pass of `rows` rows runs on two threads sharing each
 /// product's columns and each attention's heads (every layer packed,
