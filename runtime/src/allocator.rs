@@ -242,6 +242,15 @@ static PEAK: std::sync::atomic::AtomicI64 = std::sync::atomic::AtomicI64::new(0)
 /// One watch at a time.
 static WATCH_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
+/// `p`, a fresh block of `bytes` from the system allocator, counted when it
+/// is one.
+fn counted_new(p: *mut u8, bytes: usize) -> *mut u8 {
+    if !p.is_null() {
+        counted(bytes, true);
+    }
+    p
+}
+
 fn counted(bytes: usize, grow: bool) {
     use std::sync::atomic::Ordering::Relaxed;
     if WATCHING.load(Relaxed) {
@@ -262,20 +271,15 @@ fn counted(bytes: usize, grow: bool) {
 unsafe impl std::alloc::GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
         // SAFETY: the caller's contract for `alloc`, passed on.
-        let p = unsafe { std::alloc::System.alloc(layout) };
-        if !p.is_null() {
-            counted(layout.size(), true);
-        }
-        p
+        counted_new(unsafe { std::alloc::System.alloc(layout) }, layout.size())
     }
 
     unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
         // SAFETY: the caller's contract for `alloc_zeroed`, passed on.
-        let p = unsafe { std::alloc::System.alloc_zeroed(layout) };
-        if !p.is_null() {
-            counted(layout.size(), true);
-        }
-        p
+        counted_new(
+            unsafe { std::alloc::System.alloc_zeroed(layout) },
+            layout.size(),
+        )
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
@@ -289,10 +293,29 @@ unsafe impl std::alloc::GlobalAlloc for Counting {
         let p = unsafe { std::alloc::System.realloc(ptr, layout, new) };
         if !p.is_null() {
             counted(layout.size(), false);
-            counted(new, true);
         }
-        p
+        counted_new(p, new)
     }
+}
+
+/// Whether [`Counting`] is the program's allocator: an allocation of our
+/// own, counted, shows it (the caller holds [`WATCH_LOCK`]).
+fn installed() -> bool {
+    use std::sync::atomic::Ordering::SeqCst;
+    NET.store(0, SeqCst);
+    PEAK.store(0, SeqCst);
+    WATCHING.store(true, SeqCst);
+    drop(std::hint::black_box(vec![0u8; 64]));
+    WATCHING.store(false, SeqCst);
+    PEAK.load(SeqCst) > 0
+}
+
+/// Whether [`watch`] can count: [`Counting`] is the program's allocator.
+pub fn counting() -> bool {
+    let _one = WATCH_LOCK
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    installed()
 }
 
 /// Runs `f` and returns, beside its result, the most memory it held at
@@ -305,15 +328,10 @@ pub fn watch<T>(f: impl FnOnce() -> T) -> (T, Option<u64>) {
     let _one = WATCH_LOCK
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let installed = installed();
     NET.store(0, SeqCst);
     PEAK.store(0, SeqCst);
     WATCHING.store(true, SeqCst);
-    // an allocation of our own shows whether the counting allocator is in
-    // place (it is then freed, so the watch's count starts from zero again)
-    drop(std::hint::black_box(vec![0u8; 64]));
-    let installed = PEAK.load(SeqCst) > 0;
-    NET.store(0, SeqCst);
-    PEAK.store(0, SeqCst);
     let out = f();
     WATCHING.store(false, SeqCst);
     let peak = u64::try_from(PEAK.load(SeqCst)).unwrap_or(0);
@@ -376,6 +394,7 @@ mod fit_tests {
     fn a_watch_without_the_counting_allocator_counts_nothing() {
         let (v, peak) = super::watch(|| vec![1u8; 1 << 20]);
         assert_eq!((v.len(), peak), (1 << 20, None));
+        assert!(!super::counting());
     }
 }
 

@@ -905,9 +905,11 @@ impl StepProbe<'_> {
     /// on [`StepProbe::BATCHES`]), or `None` where the counting allocator is
     /// not the program's.
     pub fn memory(&self) -> Result<Option<crate::allocator::StepMemory>> {
-        if self.peak(1)?.is_none() {
+        if !crate::allocator::counting() {
             return Ok(None);
         }
+        // the first call allocates what later calls reuse
+        self.peak(1)?;
         let [small, large] = Self::BATCHES;
         Ok(match (self.peak(small)?, self.peak(large)?) {
             (Some(a), Some(b)) => crate::allocator::StepMemory::measured(

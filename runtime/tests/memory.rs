@@ -14,7 +14,7 @@ use arpc_runtime::allocator::{Counting, watch};
 use arpc_runtime::batch::Sampler;
 use arpc_runtime::data::ReplayBuffer;
 use arpc_runtime::train::{StepProbe, optimizer, train_step};
-use arpc_runtime::{Backprop, InitOptions, ModelSpec, Policy};
+use arpc_runtime::{Backprop, InitOptions, Policy};
 use burn::prelude::*;
 use common::*;
 
@@ -53,7 +53,7 @@ fn two_small_batches_predict_a_steps_memory() {
             device: &device,
             backprop,
         };
-        let parameters = ModelSpec::from_ir(&ir).unwrap().parameter_count();
+        let parameters = policy.spec.parameter_count();
         let m = probe.memory().unwrap().expect("counted");
         assert!(m.measured);
         let estimate = probe.lower_bound();

@@ -639,6 +639,23 @@ fn kernel_rows_here() -> usize {
     }
 }
 
+/// `$f::<R>(args)` for the row count `$r` of one kernel call (1 to
+/// [`KERNEL_ROWS_AVX512`]; the const generic needs its value spelt out).
+macro_rules! by_rows {
+    ($r:expr, $f:ident($($arg:expr),*)) => {
+        match $r {
+            8 => $f::<8>($($arg),*),
+            7 => $f::<7>($($arg),*),
+            6 => $f::<6>($($arg),*),
+            5 => $f::<5>($($arg),*),
+            4 => $f::<4>($($arg),*),
+            3 => $f::<3>($($arg),*),
+            2 => $f::<2>($($arg),*),
+            _ => $f::<1>($($arg),*),
+        }
+    };
+}
+
 /// A layer's weights `[k, n]` packed once for generation's products
 /// `x W`: panels of [`PANEL`] columns, each `k x PANEL` and contiguous (the
 /// last padded with zeros), so a product reads the weights in order and
@@ -833,55 +850,29 @@ impl Packed {
                 let i1 = (i0 + block_rows).min(m);
                 let mut jb = which.start;
                 while jb < which.end {
-                    let w = &self.panels[(jb * k + k0) * PANEL..(jb * k + k0 + kc) * PANEL];
-                    let c0 = (jb - which.start) * PANEL;
+                    let panel =
+                        |j: usize| &self.panels[(j * k + k0) * PANEL..(j * k + k0 + kc) * PANEL];
+                    let (w, c0) = (panel(jb), (jb - which.start) * PANEL);
                     // two full panels at once where the CPU has AVX-512
-                    let pair = wide && jb + 1 < which.end && (jb + 2) * PANEL <= self.n;
-                    if pair {
-                        let j1 = jb + 1;
-                        let w1 = &self.panels[(j1 * k + k0) * PANEL..(j1 * k + k0 + kc) * PANEL];
-                        let cols = c0..c0 + 2 * PANEL;
-                        let mut i = i0;
-                        while i < i1 {
-                            let r = (i1 - i).min(step);
-                            let x = lhs.data.get(i * lhs.rs + k0..).unwrap_or_default();
-                            let out = &mut rows[i..i + r];
-                            let c = cols.clone();
-                            ok &= match r {
-                                8 => kernel_pair::<8>(x, lhs.rs, [w, w1], out, c, load),
-                                7 => kernel_pair::<7>(x, lhs.rs, [w, w1], out, c, load),
-                                6 => kernel_pair::<6>(x, lhs.rs, [w, w1], out, c, load),
-                                5 => kernel_pair::<5>(x, lhs.rs, [w, w1], out, c, load),
-                                4 => kernel_pair::<4>(x, lhs.rs, [w, w1], out, c, load),
-                                3 => kernel_pair::<3>(x, lhs.rs, [w, w1], out, c, load),
-                                2 => kernel_pair::<2>(x, lhs.rs, [w, w1], out, c, load),
-                                _ => kernel_pair::<1>(x, lhs.rs, [w, w1], out, c, load),
-                            };
-                            i += r;
-                        }
-                        jb += 2;
-                        continue;
-                    }
-                    let cols = c0..c0 + PANEL.min(self.n - jb * PANEL);
+                    let w1 = (wide && jb + 1 < which.end && (jb + 2) * PANEL <= self.n)
+                        .then(|| panel(jb + 1));
+                    let cols = match w1 {
+                        Some(_) => c0..c0 + 2 * PANEL,
+                        None => c0..c0 + PANEL.min(self.n - jb * PANEL),
+                    };
                     let mut i = i0;
                     while i < i1 {
                         let r = (i1 - i).min(step);
                         let x = lhs.data.get(i * lhs.rs + k0..).unwrap_or_default();
                         let out = &mut rows[i..i + r];
                         let c = cols.clone();
-                        ok &= match r {
-                            8 => kernel_rows::<8>(x, lhs.rs, w, out, c, load),
-                            7 => kernel_rows::<7>(x, lhs.rs, w, out, c, load),
-                            6 => kernel_rows::<6>(x, lhs.rs, w, out, c, load),
-                            5 => kernel_rows::<5>(x, lhs.rs, w, out, c, load),
-                            4 => kernel_rows::<4>(x, lhs.rs, w, out, c, load),
-                            3 => kernel_rows::<3>(x, lhs.rs, w, out, c, load),
-                            2 => kernel_rows::<2>(x, lhs.rs, w, out, c, load),
-                            _ => kernel_rows::<1>(x, lhs.rs, w, out, c, load),
+                        ok &= match w1 {
+                            Some(w1) => by_rows!(r, kernel_pair(x, lhs.rs, [w, w1], out, c, load)),
+                            None => by_rows!(r, kernel_rows(x, lhs.rs, w, out, c, load)),
                         };
                         i += r;
                     }
-                    jb += 1;
+                    jb += if w1.is_some() { 2 } else { 1 };
                 }
             }
         }
@@ -1017,69 +1008,13 @@ fn kernel_pair<const R: usize>(
         // kernel reads (all checked above), and each `c[r]` points at the
         // 2 PANEL values `cols` of a distinct row of `out` (all R set),
         // which stays uniquely borrowed, and untouched, through the call.
-        unsafe { avx512_pair_kernel::<R>(x, rs, w, kc, c, load) };
+        unsafe { avx512_kernel::<R, 2>(x, rs, w, kc, c, load) };
         true
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
         let _ = load;
         false
-    }
-}
-
-/// [`avx512_kernel`] over two panels: `R x 2` registers of sums, per depth
-/// step one load of each panel and per row one broadcast and two fused
-/// multiply-adds (the broadcast serves twice the columns).
-///
-/// # Safety
-/// The CPU has AVX-512F; `x.len() >= (R - 1) rs + kc`, each `w` holds `kc
-/// PANEL` values; each `c[r]` is valid for reads and writes of `2 PANEL`
-/// values, and nothing else reads or writes them, or overlaps `x` or `w`,
-/// during the call.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn avx512_pair_kernel<const R: usize>(
-    x: &[f32],
-    rs: usize,
-    w: [&[f32]; 2],
-    kc: usize,
-    c: [*mut f32; R],
-    load: bool,
-) {
-    use std::arch::x86_64::{
-        _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
-    };
-    let mut lo = [_mm512_setzero_ps(); R];
-    let mut hi = [_mm512_setzero_ps(); R];
-    if load {
-        for r in 0..R {
-            // SAFETY: c[r] holds 2 PANEL values (the contract).
-            unsafe {
-                lo[r] = _mm512_loadu_ps(c[r]);
-                hi[r] = _mm512_loadu_ps(c[r].add(PANEL));
-            }
-        }
-    }
-    let (xp, w0p, w1p) = (x.as_ptr(), w[0].as_ptr(), w[1].as_ptr());
-    for p in 0..kc {
-        // SAFETY: p PANEL + 15 < kc PANEL <= each w's length, and r rs + p
-        // <= (R - 1) rs + kc - 1 < x.len() (the contract).
-        unsafe {
-            let w0 = _mm512_loadu_ps(w0p.add(p * PANEL));
-            let w1 = _mm512_loadu_ps(w1p.add(p * PANEL));
-            for r in 0..R {
-                let a = _mm512_set1_ps(*xp.add(r * rs + p));
-                lo[r] = _mm512_fmadd_ps(a, w0, lo[r]);
-                hi[r] = _mm512_fmadd_ps(a, w1, hi[r]);
-            }
-        }
-    }
-    for r in 0..R {
-        // SAFETY: c[r] holds 2 PANEL values (the contract).
-        unsafe {
-            _mm512_storeu_ps(c[r], lo[r]);
-            _mm512_storeu_ps(c[r].add(PANEL), hi[r]);
-        }
     }
 }
 
@@ -1100,25 +1035,30 @@ unsafe fn kernel_here<const R: usize>(
 ) {
     if has_avx512() {
         // SAFETY: AVX-512F is present; the rest is the caller's contract.
-        unsafe { avx512_kernel::<R>(x, rs, w, kc, c, load) }
+        unsafe { avx512_kernel::<R, 1>(x, rs, [w], kc, c, load) }
     } else {
         // SAFETY: the caller's contract.
         unsafe { avx2_kernel::<R>(x, rs, w, kc, c, load) }
     }
 }
 
-/// [`avx2_kernel`] on AVX-512: `R` registers of sums (a panel's 16
-/// columns each), per depth step one load of the panel and per row one
-/// broadcast and one fused multiply-add.
+/// [`avx2_kernel`] on AVX-512, over `P` adjacent panels at once (each
+/// `w[q]` holds one panel's `kc x PANEL` slice, each `c[r]` the row's `P
+/// PANEL` values): `R x P` registers of sums, per depth step one load of
+/// each panel and per row one broadcast and `P` fused multiply-adds (with
+/// two panels the broadcast serves twice the columns).
 ///
 /// # Safety
-/// The CPU has AVX-512F; otherwise as [`avx2_kernel`]'s.
+/// The CPU has AVX-512F; `x.len() >= (R - 1) rs + kc`, each `w[q]` holds
+/// `kc PANEL` values; each `c[r]` is valid for reads and writes of `P
+/// PANEL` values, and nothing else reads or writes them, or overlaps `x` or
+/// `w`, during the call.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn avx512_kernel<const R: usize>(
+unsafe fn avx512_kernel<const R: usize, const P: usize>(
     x: &[f32],
     rs: usize,
-    w: &[f32],
+    w: [&[f32]; P],
     kc: usize,
     c: [*mut f32; R],
     load: bool,
@@ -1126,28 +1066,35 @@ unsafe fn avx512_kernel<const R: usize>(
     use std::arch::x86_64::{
         _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
     };
-    let mut acc = [_mm512_setzero_ps(); R];
+    let mut acc = [[_mm512_setzero_ps(); P]; R];
     if load {
-        for (sum, &cr) in acc.iter_mut().zip(&c) {
-            // SAFETY: c[r] holds PANEL = 16 values (the contract).
-            *sum = unsafe { _mm512_loadu_ps(cr) };
-        }
-    }
-    let (xp, wp) = (x.as_ptr(), w.as_ptr());
-    for p in 0..kc {
-        // SAFETY: p PANEL + 15 < kc PANEL <= w.len(), and r rs + p <=
-        // (R - 1) rs + kc - 1 < x.len() (the contract).
-        unsafe {
-            let w0 = _mm512_loadu_ps(wp.add(p * PANEL));
-            for (r, sum) in acc.iter_mut().enumerate() {
-                let a = _mm512_set1_ps(*xp.add(r * rs + p));
-                *sum = _mm512_fmadd_ps(a, w0, *sum);
+        for (sums, &cr) in acc.iter_mut().zip(&c) {
+            for (q, sum) in sums.iter_mut().enumerate() {
+                // SAFETY: c[r] holds P PANEL values (the contract).
+                *sum = unsafe { _mm512_loadu_ps(cr.add(q * PANEL)) };
             }
         }
     }
-    for (sum, &cr) in acc.iter().zip(&c) {
-        // SAFETY: c[r] holds PANEL = 16 values (the contract).
-        unsafe { _mm512_storeu_ps(cr, *sum) };
+    let xp = x.as_ptr();
+    let wp = w.map(<[f32]>::as_ptr);
+    for p in 0..kc {
+        // SAFETY: p PANEL + 15 < kc PANEL <= each w's length, and r rs + p
+        // <= (R - 1) rs + kc - 1 < x.len() (the contract).
+        unsafe {
+            let ws = wp.map(|wq| _mm512_loadu_ps(wq.add(p * PANEL)));
+            for (r, sums) in acc.iter_mut().enumerate() {
+                let a = _mm512_set1_ps(*xp.add(r * rs + p));
+                for (sum, &wq) in sums.iter_mut().zip(&ws) {
+                    *sum = _mm512_fmadd_ps(a, wq, *sum);
+                }
+            }
+        }
+    }
+    for (sums, &cr) in acc.iter().zip(&c) {
+        for (q, sum) in sums.iter().enumerate() {
+            // SAFETY: c[r] holds P PANEL values (the contract).
+            unsafe { _mm512_storeu_ps(cr.add(q * PANEL), *sum) };
+        }
     }
 }
 
@@ -1260,6 +1207,21 @@ mod tests {
             unsafe { kernel(x, rs, w, kc, ptrs, load) };
             c
         }
+        /// The AVX-512 kernel over one panel, as [`Kernel`] takes it.
+        ///
+        /// # Safety
+        /// As [`avx512_kernel`]'s.
+        unsafe fn avx512_one<const R: usize>(
+            x: &[f32],
+            rs: usize,
+            w: &[f32],
+            kc: usize,
+            c: [*mut f32; R],
+            load: bool,
+        ) {
+            // SAFETY: the caller's contract, passed on.
+            unsafe { avx512_kernel::<R, 1>(x, rs, [w], kc, c, load) }
+        }
         macro_rules! rows {
             ($kernel:ident, $($r:literal),*) => {
                 $(
@@ -1279,7 +1241,7 @@ mod tests {
         if !has_avx512() {
             return;
         }
-        rows!(avx512_kernel, 1, 2, 3, 4, 5, 6, 7, 8);
+        rows!(avx512_one, 1, 2, 3, 4, 5, 6, 7, 8);
         // two panels at once: the second panel's columns from the second
         // slice of weights
         let w2: Vec<f32> = w.iter().rev().map(|v| v * 1.5 + 0.01).collect();
@@ -1315,7 +1277,7 @@ mod tests {
                         // SAFETY: AVX-512F is present (checked above), x holds
                         // (R - 1) rs + kc values, each w kc PANEL, each pointer
                         // 2 PANEL values of its own row of `c`.
-                        unsafe { avx512_pair_kernel::<$r>(&x, rs, [&w, &w2], kc, ptrs, load) };
+                        unsafe { avx512_kernel::<$r, 2>(&x, rs, [&w, &w2], kc, ptrs, load) };
                         assert!(
                             c.iter().zip(want2($r, load)).all(|(a, b)| a.to_bits() == b.to_bits()),
                             "{} rows, load {load}, two panels",
