@@ -39,7 +39,7 @@ mod winograd;
 
 pub(crate) use backprop::loss_gradients;
 pub(crate) use corr::{token_times_map, token_times_map_backward};
-pub(crate) use gemm::par_build;
+pub(crate) use gemm::{par_build, warm_threads};
 pub(crate) use upsample::ConvG as ConvGrads;
 
 fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {

@@ -908,7 +908,10 @@ impl StepProbe<'_> {
         if !crate::allocator::counting() {
             return Ok(None);
         }
-        // the first call allocates what later calls reuse
+        // what a thread allocates once for its life (gemm's scratch) lands
+        // before the measurement, on every thread; the first call allocates
+        // what later calls reuse
+        crate::engine::warm_threads();
         self.peak(1)?;
         let [small, large] = Self::BATCHES;
         Ok(match (self.peak(small)?, self.peak(large)?) {

@@ -24,7 +24,8 @@ static ALLOCATOR: Counting = Counting;
 /// The measurement on batches of 2 and 8 predicts the peak of optimiser
 /// steps at a larger batch, from above and closely: for the state variant
 /// (its MLP encoder) and the image variant (its ResNet-18 and images). The
-/// spec's lower bound is below it.
+/// spec's lower bound is below it. The measurement does not depend on
+/// which threads ran products before it.
 #[test]
 fn two_small_batches_predict_a_steps_memory() {
     let _rng = device_rng();
@@ -32,6 +33,7 @@ fn two_small_batches_predict_a_steps_memory() {
     let data = rendered_replay_buffer(&dir, 3, 40);
     let rb = ReplayBuffer::open(&data).unwrap();
     let device = Device::flex().autodiff();
+    let mut keep = Vec::new();
     for (name, ir, backprop) in [
         (
             "pusht_state",
@@ -55,6 +57,36 @@ fn two_small_batches_predict_a_steps_memory() {
         };
         let parameters = policy.spec.parameter_count();
         let m = probe.memory().unwrap().expect("counted");
+        if name == "pusht_state" {
+            // on two threads that have never run a product (a fresh pool),
+            // the measurement is the one of two threads that have: what a
+            // thread allocates once for its life (gemm's scratch) lands in
+            // neither of its two batches
+            let two = || {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(2)
+                    .build()
+                    .unwrap()
+            };
+            let pool = two();
+            let other = two();
+            let fresh = pool.install(|| probe.memory().unwrap().expect("counted"));
+            let warm = pool.install(|| probe.memory().unwrap().expect("counted"));
+            let second = other.install(|| probe.memory().unwrap().expect("counted"));
+            // (to a few kilobytes: rayon's own bookkeeping varies with the
+            // scheduling; one thread's scratch moves a sample's share by
+            // its L2 cache over six, some 170 kB on a 1 MiB L2)
+            for m in [fresh, second] {
+                assert!(
+                    m.per_sample.abs_diff(warm.per_sample) <= 16 << 10
+                        && m.fixed.abs_diff(warm.fixed) <= 64 << 10,
+                    "measured on fresh threads {m:?}, on warm ones {warm:?}"
+                );
+            }
+            // pools dropped now would free their threads' memory during
+            // the measurements below
+            keep.extend([pool, other]);
+        }
         assert!(m.measured);
         let estimate = probe.lower_bound();
         assert!(

@@ -505,6 +505,24 @@ pub(crate) fn kernel<T: Dst>(
     true
 }
 
+/// Runs one small product on every thread of the calling pool and on the
+/// calling thread, so that gemm's per-thread scratch (its `L2_SLAB`, an
+/// L2 cache's worth, allocated by a thread's first product and kept for
+/// the thread's life) exists on all of them. A memory measurement that
+/// runs after this sees no such allocation land in it by chance, on
+/// whichever thread happened to run its first product under it.
+pub(crate) fn warm_threads() {
+    const N: usize = 32;
+    let product = || {
+        let a = vec![0.0f32; N * N];
+        let mut out = vec![0.0f32; N * N];
+        let m = Mat::rows(&a, N, N);
+        kernel(&mut out, N, m, m, false)
+    };
+    rayon::broadcast(|_| product());
+    product();
+}
+
 /// gemm's `dst (+)= lhs rhs` into the row-major `lhs.rows x rhs.cols`
 /// matrix at `dst[i dst_rs + j]`, on this thread.
 ///
