@@ -623,6 +623,21 @@ pub(crate) fn par_build(
 /// or one AVX-512 register.
 const PANEL: usize = 16;
 
+/// Depth steps ahead that the AVX-512 kernel prefetches each panel when it
+/// runs few rows ([`PREFETCH_ROWS`]): 64 steps of 64 bytes, 4 KB. A pass of
+/// few rows is bound by reading the weights, and the hardware prefetcher
+/// loses each panel's stream where it ends (32 KB for a depth of 512), so
+/// two rows against ALOHA's 84 MB of block weights read them at 18-22 GB/s
+/// on one thread against 25-29 with this prefetch, and at 35-38.5 GB/s on
+/// two against 39-40 (best of 30, in turn, noisy 2-core EPYC; a plain
+/// stream read 36-40 and 45-46 there). 16 and 96 steps gained less.
+const PREFETCH_DISTANCE: usize = 64;
+
+/// Rows up to which a kernel call prefetches: with more, each panel's slice
+/// is read again from L2 for every few rows, and the products are bound by
+/// the multiply-adds.
+const PREFETCH_ROWS: usize = 4;
+
 /// Depth of one kernel call: a panel's `DEPTH_BLOCK x PANEL` slice (32 KB)
 /// passes over a row block's kernels, each loading its sums from the
 /// destination once and storing them once (with half the depth, the extra
@@ -1082,7 +1097,8 @@ unsafe fn avx512_kernel<const R: usize, const P: usize>(
     load: bool,
 ) {
     use std::arch::x86_64::{
-        _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps, _mm512_setzero_ps, _mm512_storeu_ps,
+        _MM_HINT_T0, _mm_prefetch, _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_set1_ps,
+        _mm512_setzero_ps, _mm512_storeu_ps,
     };
     let mut acc = [[_mm512_setzero_ps(); P]; R];
     if load {
@@ -1100,6 +1116,16 @@ unsafe fn avx512_kernel<const R: usize, const P: usize>(
         // <= (R - 1) rs + kc - 1 < x.len() (the contract).
         unsafe {
             let ws = wp.map(|wq| _mm512_loadu_ps(wq.add(p * PANEL)));
+            if R <= PREFETCH_ROWS {
+                // a hint only, so an address past the panel (the next one's,
+                // or past the weights) is harmless: it never faults
+                for &wq in &wp {
+                    _mm_prefetch::<_MM_HINT_T0>(
+                        wq.wrapping_add((p + PREFETCH_DISTANCE) * PANEL)
+                            .cast::<i8>(),
+                    );
+                }
+            }
             for (r, sums) in acc.iter_mut().enumerate() {
                 let a = _mm512_set1_ps(*xp.add(r * rs + p));
                 for (sum, &wq) in sums.iter_mut().zip(&ws) {
