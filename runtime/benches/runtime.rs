@@ -446,11 +446,12 @@ fn main() {
     let quick = std::env::var("ARPC_BENCH_QUICK").is_ok();
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
     println!(
-        "arpc runtime benchmark: burn 0.22.1 flex (CPU), {} logical cores, RAYON_NUM_THREADS={threads}, GLIBC_TUNABLES={}",
+        "arpc runtime benchmark: burn 0.22.1 flex (CPU), {} logical cores, RAYON_NUM_THREADS={threads}, GLIBC_TUNABLES={}, the engine's kernels: {}",
         std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1),
-        std::env::var("GLIBC_TUNABLES").unwrap_or_else(|_| "unset".into())
+        std::env::var("GLIBC_TUNABLES").unwrap_or_else(|_| "unset".into()),
+        arpc_runtime::engine::kernels()
     );
     // ARPC_BENCH_ONLY=train|gen|conv|machine runs one part
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();

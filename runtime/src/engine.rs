@@ -194,6 +194,13 @@ fn fresh(what: &str, lhs: Mat<'_>, rhs: Mat<'_>) -> Result<Vec<f32>> {
     gemm::product(lhs, rhs).ok_or_else(|| shape_error(what))
 }
 
+/// The kernels the engine's packed products run here, in words:
+/// `AVX-512`, `AVX2 + FMA` (also on AVX-512 under `ARPC_KERNELS=avx2`), or
+/// gemm's where the CPU lacks AVX2 and FMA.
+pub fn kernels() -> &'static str {
+    gemm::kernels_in_use()
+}
+
 /// The threads the engine splits its work over (rayon's pool:
 /// `RAYON_NUM_THREADS`, or one per core).
 pub fn threads() -> usize {
@@ -1902,9 +1909,12 @@ impl CpuEngine {
     /// after training changes them).
     ///
     /// Generation's weights are packed for the engine's kernels where the
-    /// CPU has AVX2 and FMA (AVX-512's kernels where it has that too), and
-    /// left row-major for gemm's kernels elsewhere ([`CpuEngine::unpacked`]
-    /// leaves every product to gemm on any CPU).
+    /// CPU has AVX2 and FMA (AVX-512's kernels where it has that too, unless
+    /// `ARPC_KERNELS=avx2` asks for AVX2's: the same values, bit for bit),
+    /// and left row-major for gemm's kernels elsewhere
+    /// ([`CpuEngine::unpacked`] leaves every product to gemm on any CPU).
+    /// An error when `ARPC_KERNELS` is set to anything but `native` or
+    /// `avx2`.
     pub fn new(policy: &Policy) -> Result<Self> {
         CpuEngine::build(policy, true)
     }
@@ -1918,6 +1928,7 @@ impl CpuEngine {
     }
 
     fn build(policy: &Policy, pack: bool) -> Result<Self> {
+        gemm::kernels().map_err(RuntimeError::Input)?;
         let m = &policy.model;
         let blocks = m
             .blocks

@@ -665,7 +665,7 @@ const KERNEL_ROWS_AVX512: usize = 8;
 
 /// Rows of one kernel call on this CPU.
 fn kernel_rows_here() -> usize {
-    if has_avx512() {
+    if avx512_kernels() {
         KERNEL_ROWS_AVX512
     } else {
         KERNEL_ROWS
@@ -874,7 +874,7 @@ impl Packed {
     ) -> bool {
         let (m, k) = (lhs.rows, self.k);
         let block_rows = m.div_ceil(m.div_ceil(ROW_BLOCK));
-        let (step, wide) = (kernel_rows_here(), has_avx512());
+        let (step, wide) = (kernel_rows_here(), avx512_kernels());
         let mut ok = true;
         for k0 in (0..k).step_by(DEPTH_BLOCK) {
             let kc = DEPTH_BLOCK.min(k - k0);
@@ -913,8 +913,90 @@ impl Packed {
     }
 }
 
-/// Whether this CPU has AVX-512 (the engine's kernels, and gemm's, then
-/// use it).
+/// Which of the engine's own kernels its packed products run: this CPU's
+/// widest (AVX-512's where it has it, else AVX2's), or AVX2's on any CPU
+/// that has AVX2 and FMA. Both give the same values, bit for bit (the same
+/// fused multiply-adds in the same order); `ARPC_KERNELS=avx2` is there to
+/// test, and time, the AVX2 kernels on an AVX-512 machine. gemm's own
+/// kernels (row-major products) are not affected.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Kernels {
+    /// `ARPC_KERNELS` unset, empty or `native`.
+    Native,
+    /// `ARPC_KERNELS=avx2`.
+    Avx2,
+}
+
+#[cfg(test)]
+mod kernel_setting_tests {
+    use super::Kernels;
+
+    #[test]
+    fn arpc_kernels_takes_native_or_avx2_and_names_anything_else() {
+        for v in [None, Some(""), Some("native"), Some(" native ")] {
+            assert_eq!(Kernels::parse(v), Ok(Kernels::Native), "{v:?}");
+        }
+        assert_eq!(Kernels::parse(Some("avx2")), Ok(Kernels::Avx2));
+        let err = Kernels::parse(Some("avx512")).unwrap_err();
+        assert!(
+            err.contains("ARPC_KERNELS=\"avx512\"")
+                && err.contains("`native`")
+                && err.contains("`avx2`"),
+            "{err}"
+        );
+    }
+}
+
+impl Kernels {
+    /// The setting `value` of `ARPC_KERNELS` (`None`: unset).
+    fn parse(value: Option<&str>) -> Result<Kernels, String> {
+        match value.map(str::trim) {
+            None | Some("" | "native") => Ok(Kernels::Native),
+            Some("avx2") => Ok(Kernels::Avx2),
+            Some(other) => Err(format!(
+                "ARPC_KERNELS={other:?}: the engine's kernels are `native` (this CPU's widest, the default) or `avx2`"
+            )),
+        }
+    }
+}
+
+/// `ARPC_KERNELS`, read once for the process: the kernels, or why the
+/// value is not one.
+pub(crate) fn kernels() -> Result<Kernels, String> {
+    static SETTING: std::sync::OnceLock<Result<Kernels, String>> = std::sync::OnceLock::new();
+    SETTING
+        .get_or_init(|| {
+            let value = std::env::var_os("ARPC_KERNELS");
+            match value.as_ref().map(|v| v.to_str()) {
+                Some(None) => Err("ARPC_KERNELS is not UTF-8".into()),
+                Some(Some(v)) => Kernels::parse(Some(v)),
+                None => Kernels::parse(None),
+            }
+        })
+        .clone()
+}
+
+/// Whether the packed products run AVX-512's kernels: this CPU has it and
+/// `ARPC_KERNELS` does not ask for AVX2's ([`CpuEngine::new`] refuses a
+/// value that is neither).
+///
+/// [`CpuEngine::new`]: super::CpuEngine::new
+fn avx512_kernels() -> bool {
+    has_avx512() && kernels() != Ok(Kernels::Avx2)
+}
+
+/// The kernels the engine's packed products run on this CPU, in words.
+pub(crate) fn kernels_in_use() -> &'static str {
+    if !has_avx2_fma() {
+        "gemm's (no AVX2 and FMA)"
+    } else if avx512_kernels() {
+        "AVX-512"
+    } else {
+        "AVX2 + FMA"
+    }
+}
+
+/// Whether this CPU has AVX-512 (gemm's kernels then use it).
 fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -1066,7 +1148,7 @@ unsafe fn kernel_here<const R: usize>(
     c: [*mut f32; R],
     load: bool,
 ) {
-    if has_avx512() {
+    if avx512_kernels() {
         // SAFETY: AVX-512F is present; the rest is the caller's contract.
         unsafe { avx512_kernel::<R, 1>(x, rs, [w], kc, c, load) }
     } else {
