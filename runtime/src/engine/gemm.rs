@@ -927,26 +927,6 @@ pub(crate) enum Kernels {
     Avx2,
 }
 
-#[cfg(test)]
-mod kernel_setting_tests {
-    use super::Kernels;
-
-    #[test]
-    fn arpc_kernels_takes_native_or_avx2_and_names_anything_else() {
-        for v in [None, Some(""), Some("native"), Some(" native ")] {
-            assert_eq!(Kernels::parse(v), Ok(Kernels::Native), "{v:?}");
-        }
-        assert_eq!(Kernels::parse(Some("avx2")), Ok(Kernels::Avx2));
-        let err = Kernels::parse(Some("avx512")).unwrap_err();
-        assert!(
-            err.contains("ARPC_KERNELS=\"avx512\"")
-                && err.contains("`native`")
-                && err.contains("`avx2`"),
-            "{err}"
-        );
-    }
-}
-
 impl Kernels {
     /// The setting `value` of `ARPC_KERNELS` (`None`: unset).
     fn parse(value: Option<&str>) -> Result<Kernels, String> {
@@ -1283,6 +1263,21 @@ unsafe fn avx2_kernel<const R: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn arpc_kernels_takes_native_or_avx2_and_names_anything_else() {
+        for v in [None, Some(""), Some("native"), Some(" native ")] {
+            assert_eq!(Kernels::parse(v), Ok(Kernels::Native), "{v:?}");
+        }
+        assert_eq!(Kernels::parse(Some("avx2")), Ok(Kernels::Avx2));
+        let err = Kernels::parse(Some("avx512")).unwrap_err();
+        assert!(
+            err.contains("ARPC_KERNELS=\"avx512\"")
+                && err.contains("`native`")
+                && err.contains("`avx2`"),
+            "{err}"
+        );
+    }
 
     /// Each panel kernel on this CPU (AVX2's, and AVX-512's where it has
     /// it) against fused multiply-adds in depth order one value at a time,
