@@ -259,34 +259,34 @@ impl TokenKind {
     }
 }
 
-/// Token embeddings (the reference's registry names in brackets).
+/// Token embeddings (the reference's registry names in parentheses).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "embed")]
 pub enum Embed {
-    /// `Linear(dim, n)` [`linear`].
+    /// `Linear(dim, n)` (`linear`).
     Linear,
-    /// One learned table per dimension, summed [`discrete`].
+    /// One learned table per dimension, summed (`discrete`).
     Table,
-    /// The class index or bin code reads rows of a context tensor [`discrete` with `embed_from`].
+    /// The class index or bin code reads rows of a context tensor (`discrete` with `embed_from`).
     TableFrom {
         /// The context.
         context: String,
     },
-    /// Sinusoid of the value, sin half then cos half [`position_1d`].
+    /// Sinusoid of the value, sin half then cos half (`position_1d`).
     Sincos1d,
-    /// 2-d sinusoid of a pixel [`position_2d`]; see the IR docs for the reference's quirk.
+    /// 2-d sinusoid of a pixel (`position_2d`); see the IR docs for the reference's quirk.
     Sincos2d,
-    /// Inverse-distance sampling of a feature map at the pixel [`feat_grid_2d`].
+    /// Inverse-distance sampling of a feature map at the pixel (`feat_grid_2d`).
     Grid {
         /// The feature map (an encoder).
         map: String,
         /// Pixels per feature-map cell.
         stride: u64,
     },
-    /// All zeros [`zero`].
+    /// All zeros (`zero`).
     Zero,
     /// A continuous value quantised into `bins` bins over its range, then a
-    /// learned table [`discrete` on an `is_continuous` token, the flat ablation].
+    /// learned table (`discrete` on an `is_continuous` token, the flat ablation).
     Binned {
         /// Bins per dimension.
         bins: u64,

@@ -1,5 +1,5 @@
 //! The IR's structural invariants, checked on an IR that did not come
-//! straight from [`super::lower`] (a checkpoint's metadata, a hand-edited
+//! straight from [`super::lower()`] (a checkpoint's metadata, a hand-edited
 //! JSON file): every index in range, every shape consistent with the kinds
 //! and the model, every name resolved. Lowering produces IR that passes by
 //! construction (tested on every shipped spec); the runtime checks any IR it

@@ -1317,7 +1317,7 @@ fn add(total: &mut Option<Tensor<1>>, t: Tensor<1>) {
     });
 }
 
-/// [`Policy::loss_gradients`] with the block stack on the engine: the
+/// [`Policy::loss_gradients`](crate::Policy::loss_gradients) with the block stack on the engine: the
 /// stack's forward here, the heads and losses in burn on its output as a
 /// leaf, the stack's backward here, and one backward of the linear surrogate
 /// of the stack's inputs (and the contexts) through the embeddings and
