@@ -293,8 +293,9 @@ unsafe impl std::alloc::GlobalAlloc for Counting {
         let p = unsafe { std::alloc::System.realloc(ptr, layout, new) };
         if !p.is_null() {
             counted(layout.size(), false);
+            counted(new, true);
         }
-        counted_new(p, new)
+        p
     }
 }
 

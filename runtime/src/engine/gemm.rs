@@ -942,27 +942,28 @@ impl Kernels {
 
 /// `ARPC_KERNELS`, read once for the process: the kernels, or why the
 /// value is not one.
-pub(crate) fn kernels() -> Result<Kernels, String> {
+fn setting() -> &'static Result<Kernels, String> {
     static SETTING: std::sync::OnceLock<Result<Kernels, String>> = std::sync::OnceLock::new();
-    SETTING
-        .get_or_init(|| {
-            let value = std::env::var_os("ARPC_KERNELS");
-            match value.as_ref().map(|v| v.to_str()) {
-                Some(None) => Err("ARPC_KERNELS is not UTF-8".into()),
-                Some(Some(v)) => Kernels::parse(Some(v)),
-                None => Kernels::parse(None),
-            }
-        })
-        .clone()
+    SETTING.get_or_init(|| match std::env::var("ARPC_KERNELS") {
+        Ok(v) => Kernels::parse(Some(&v)),
+        Err(std::env::VarError::NotPresent) => Kernels::parse(None),
+        Err(std::env::VarError::NotUnicode(_)) => Err("ARPC_KERNELS is not UTF-8".into()),
+    })
+}
+
+/// [`setting`], for a caller that refuses a bad value.
+pub(crate) fn kernels() -> Result<Kernels, String> {
+    setting().clone()
 }
 
 /// Whether the packed products run AVX-512's kernels: this CPU has it and
 /// `ARPC_KERNELS` does not ask for AVX2's ([`CpuEngine::new`] refuses a
-/// value that is neither).
+/// value that is neither). Asked on every kernel call: the setting is
+/// borrowed, never copied.
 ///
 /// [`CpuEngine::new`]: super::CpuEngine::new
 fn avx512_kernels() -> bool {
-    has_avx512() && kernels() != Ok(Kernels::Avx2)
+    has_avx512() && !matches!(setting(), Ok(Kernels::Avx2))
 }
 
 /// The kernels the engine's packed products run on this CPU, in words.
