@@ -7,7 +7,10 @@
 //! - generation at batch 1 with versus without the KV cache, every spec, and
 //!   the CPU engine (`arpc_runtime::engine`) against burn;
 //! - the heatmap heads' 3 x 3 convolutions by Winograd's algorithm against
-//!   the im2col product, at the shipped specs' shapes.
+//!   the im2col product, at the shipped specs' shapes;
+//! - Push-T's image encoder (ResNet-18), forward: the engine's, which a
+//!   decision runs, against burn's, at one decision's and at a 50-episode
+//!   evaluation's batch.
 //!
 //! It first names the machine and measures its large matrix products' rate
 //! and the rate a batch-1 pass reads weights at, and ends with the issue's
@@ -17,7 +20,7 @@
 //! takes at this machine's two rates. Ratios are measured in one run.
 //!
 //! `cargo bench -p arpc-runtime --bench runtime`; `ARPC_BENCH_QUICK=1` runs
-//! one iteration of each, `ARPC_BENCH_ONLY=train|gen|conv|machine` one part,
+//! one iteration of each, `ARPC_BENCH_ONLY=train|gen|conv|encoder|machine` one part,
 //! `ARPC_BENCH_SPECS=pusht,aloha` those specs.
 #![allow(
     clippy::print_stdout,
@@ -169,6 +172,58 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, 
     };
     let packing = in_turn(4 * iters + 1, [&|| run(&engine), &|| run(&unpacked)]);
     (out, fastest, passes, packing)
+}
+
+/// The image encoders' forward pass (Push-T's `resnet18`, 96 x 96 frames
+/// cropped to 84), the engine's ([`CpuEngine::encode`], what a decision
+/// runs) against burn's ([`Policy::encode`], what training runs), in turn,
+/// at batch 1 (one decision: two frames) and at a 50-episode evaluation's
+/// batch (100 frames).
+fn encoders(iters: usize) {
+    println!(
+        "\n## image encoder (Push-T's ResNet-18: 96 x 96 frames cropped to 84), forward: the engine against burn, in turn (median of {iters})"
+    );
+    println!("| batch | frames | CPU engine | burn | engine vs burn |");
+    println!("|---|---|---|---|---|");
+    let device = Device::flex();
+    let ir = load("pusht");
+    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
+    let engine = CpuEngine::new(&p).unwrap();
+    let mut rng = Rng::new(3);
+    for batch in [1, 50] {
+        let mut obs = std::collections::HashMap::new();
+        let mut frames = 0;
+        for e in &p.spec.encoders {
+            let n = batch * e.frames * e.in_dim;
+            let v: Vec<f32> = (0..n).map(|_| 255.0 * rng.uniform() as f32).collect();
+            obs.insert(
+                e.observation.clone(),
+                Tensor::<3>::from_data(TensorData::new(v, [batch, e.frames, e.in_dim]), &device),
+            );
+            frames += batch * e.frames;
+        }
+        let ctx = arpc_runtime::model::Contexts::default;
+        let [ours, burns] = in_turn(
+            iters,
+            [
+                &|| {
+                    engine.encode(&p, &obs, ctx()).unwrap();
+                },
+                &|| {
+                    // read back, as a decision reads the tokens
+                    for t in p.encode(&obs, ctx()).unwrap().tokens.into_values() {
+                        t.into_data();
+                    }
+                },
+            ],
+        );
+        println!(
+            "| {batch} | {frames} | {:.1} ms | {:.1} ms | {:.2}x |",
+            ours * 1e3,
+            burns * 1e3,
+            burns / ours
+        );
+    }
 }
 
 /// The processor's name as Linux gives it, or "unknown".
@@ -453,7 +508,7 @@ fn main() {
         std::env::var("GLIBC_TUNABLES").unwrap_or_else(|_| "unset".into()),
         arpc_runtime::engine::kernels()
     );
-    // ARPC_BENCH_ONLY=train|gen|conv|machine runs one part
+    // ARPC_BENCH_ONLY=train|gen|conv|encoder|machine runs one part
     let only = std::env::var("ARPC_BENCH_ONLY").unwrap_or_default();
     let machine = machine();
     if only == "machine" {
@@ -462,7 +517,10 @@ fn main() {
     if only.is_empty() || only == "conv" {
         convolutions();
     }
-    if only == "conv" {
+    if only.is_empty() || only == "encoder" {
+        encoders(if quick { 1 } else { 5 });
+    }
+    if only == "conv" || only == "encoder" {
         return;
     }
     // the engine's figures, as they are measured, for [`AGAINST`]

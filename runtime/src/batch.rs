@@ -1057,7 +1057,40 @@ pub fn inputs(
     anchors: &[(usize, usize)],
     device: &burn::prelude::Device,
 ) -> Result<Inputs> {
-    inputs_with(policy, sampler, plan, program, anchors, device, None)
+    inputs_with(
+        policy,
+        sampler,
+        plan,
+        program,
+        anchors,
+        device,
+        Encoding::Burn,
+    )
+}
+
+/// [`inputs`] with the image encoders run by `engine`
+/// ([`CpuEngine::encode`]: no gradient, the same tokens to float rounding),
+/// as a decision computes them.
+///
+/// [`CpuEngine::encode`]: crate::engine::CpuEngine::encode
+pub fn inputs_on(
+    engine: &crate::engine::CpuEngine,
+    policy: &crate::policy::Policy,
+    sampler: &Sampler,
+    plan: &ProgramPlan,
+    program: usize,
+    anchors: &[(usize, usize)],
+    device: &burn::prelude::Device,
+) -> Result<Inputs> {
+    inputs_with(
+        policy,
+        sampler,
+        plan,
+        program,
+        anchors,
+        device,
+        Encoding::Engine(engine),
+    )
 }
 
 /// [`inputs`] for training: each image frame a `resnet18` encoder reads is
@@ -1075,7 +1108,15 @@ pub fn training_inputs(
     device: &burn::prelude::Device,
     rng: &mut crate::sample::Rng,
 ) -> Result<Inputs> {
-    inputs_with(policy, sampler, plan, program, anchors, device, Some(rng))
+    inputs_with(
+        policy,
+        sampler,
+        plan,
+        program,
+        anchors,
+        device,
+        Encoding::Training(rng),
+    )
 }
 
 /// Shifts each `[h, w, 3]` frame of `frames` so that its centre `crop`
@@ -1100,6 +1141,17 @@ fn random_crops(frames: &mut [f32], h: usize, w: usize, crop: usize, rng: &mut c
     }
 }
 
+/// How [`inputs_with`] runs the encoders.
+enum Encoding<'a> {
+    /// burn's encoders, the image frames' centre crops.
+    Burn,
+    /// burn's encoders (their gradients), the image frames cropped at
+    /// random positions drawn from the generator ([`training_inputs`]).
+    Training(&'a mut crate::sample::Rng),
+    /// The engine's image encoders, the centre crops ([`inputs_on`]).
+    Engine(&'a crate::engine::CpuEngine),
+}
+
 fn inputs_with(
     policy: &crate::policy::Policy,
     sampler: &Sampler,
@@ -1107,7 +1159,7 @@ fn inputs_with(
     program: usize,
     anchors: &[(usize, usize)],
     device: &burn::prelude::Device,
-    mut augment: Option<&mut crate::sample::Rng>,
+    mut encoding: Encoding<'_>,
 ) -> Result<Inputs> {
     use burn::prelude::{Tensor, TensorData};
     let ir = &policy.ir;
@@ -1154,8 +1206,13 @@ fn inputs_with(
                 crop,
                 ..
             },
-        ) = (augment.as_deref_mut(), &e.kind)
-        {
+        ) = (
+            match &mut encoding {
+                Encoding::Training(rng) => Some(&mut **rng),
+                _ => None,
+            },
+            &e.kind,
+        ) {
             random_crops(&mut v, *height, *width, *crop, rng);
         }
         obs_t.insert(
@@ -1163,7 +1220,10 @@ fn inputs_with(
             Tensor::<3>::from_data(TensorData::new(v, [b, e.frames, e.in_dim]), device),
         );
     }
-    let contexts = policy.encode(&obs_t, crate::model::Contexts::default())?;
+    let contexts = match encoding {
+        Encoding::Engine(e) => e.encode(policy, &obs_t, crate::model::Contexts::default())?,
+        _ => policy.encode(&obs_t, crate::model::Contexts::default())?,
+    };
     Ok(Inputs {
         values,
         weights,

@@ -33,6 +33,7 @@ mod backprop;
 mod corr;
 mod gemm;
 mod peak;
+mod resnet;
 mod split;
 mod upsample;
 mod winograd;
@@ -1902,6 +1903,8 @@ pub struct CpuEngine {
     cross_names: Vec<Option<String>>,
     /// Heatmap heads by token type (other heads run in burn).
     heatmaps: Vec<Option<Heatmap>>,
+    /// The image encoders, in the model's order ([`CpuEngine::encode`]).
+    resnets: Vec<resnet::EngineResNet>,
 }
 
 impl CpuEngine {
@@ -1964,6 +1967,11 @@ impl CpuEngine {
                     .chain(b.cross.iter().flat_map(|c| [&c.q, &c.kv, &c.proj]))
             })
         };
+        let resnets = m
+            .image_encoders
+            .iter()
+            .map(|e| resnet::EngineResNet::new(e, pack))
+            .collect::<Result<Vec<_>>>()?;
         let widest = linears().map(|l| l.dout.max(l.din)).max().unwrap_or(0);
         let packed = linears().all(|l| l.rows().is_none());
         Ok(CpuEngine {
@@ -1975,6 +1983,31 @@ impl CpuEngine {
             final_ln,
             cross_names,
             heatmaps,
+            resnets,
+        })
+    }
+
+    /// [`Policy::encode`] with the image encoders (`resnet18`) run by the
+    /// engine (`engine/resnet.rs`): the same tokens to float rounding,
+    /// without burn's graph, for decisions that need no gradient (serving,
+    /// closed-loop evaluation, scoring). The other encoders run in burn.
+    pub fn encode(
+        &self,
+        policy: &Policy,
+        observations: &HashMap<String, Tensor<3>>,
+        contexts: Contexts,
+    ) -> Result<Contexts> {
+        policy.encode_by(observations, contexts, |i, o, frame| {
+            let e = self.resnets.get(i)?;
+            Some((|| {
+                let [b, f, _] = o.dims();
+                let device = o.device();
+                let tokens = e.forward(&vec_of(o.clone())?, b * f, frame)?;
+                Ok(Tensor::from_data(
+                    TensorData::new(tokens, [b, f, e.dim()]),
+                    &device,
+                ))
+            })())
         })
     }
 

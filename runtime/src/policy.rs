@@ -141,8 +141,22 @@ impl Policy {
     pub fn encode(
         &self,
         observations: &std::collections::HashMap<String, Tensor<3>>,
-        mut contexts: Contexts,
+        contexts: Contexts,
     ) -> Result<Contexts> {
+        self.encode_by(observations, contexts, |_, _, _| None)
+    }
+
+    /// [`Policy::encode`] with the image encoders run by `image` where it
+    /// gives their tokens (its arguments: the image encoder's index among
+    /// them, its observation, the frame geometry), by burn where it gives
+    /// `None`.
+    pub(crate) fn encode_by(
+        &self,
+        observations: &std::collections::HashMap<String, Tensor<3>>,
+        mut contexts: Contexts,
+        image: impl Fn(usize, &Tensor<3>, crate::vision::Frame) -> Option<Result<Tensor<3>>>,
+    ) -> Result<Contexts> {
+        let mut image_index = 0;
         let (mut mlps, mut images) = (self.model.encoders.iter(), self.model.image_encoders.iter());
         for e in &self.spec.encoders {
             let o = observations.get(&e.observation).ok_or_else(|| {
@@ -174,14 +188,19 @@ impl Policy {
                     width,
                     crop,
                     ..
-                } => images.next().ok_or_else(missing)?.forward(
-                    o.clone(),
-                    crate::vision::Frame {
+                } => {
+                    let frame = crate::vision::Frame {
                         height,
                         width,
                         crop,
-                    },
-                ),
+                    };
+                    let encoder = images.next().ok_or_else(missing)?;
+                    image_index += 1;
+                    match image(image_index - 1, o, frame) {
+                        Some(tokens) => tokens?,
+                        None => encoder.forward(o.clone(), frame),
+                    }
+                }
             };
             contexts.tokens.insert(e.name.clone(), tokens);
         }

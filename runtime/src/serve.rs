@@ -95,7 +95,7 @@
 //! generate or of the wrong size) gets `{"id": .., "error": ".."}` naming the
 //! problem, and the server goes on with the next one.
 
-use crate::batch::{Sampler, inputs};
+use crate::batch::{Sampler, inputs_on};
 use crate::data::{Field, Stats};
 use crate::engine::CpuEngine;
 use crate::error::{Result, RuntimeError};
@@ -486,7 +486,8 @@ impl<'a> LivePolicy<'a> {
             .and_then(|f| f.shape.first())
             .map_or(0, |&r| r.saturating_sub(1));
         let sampler = Sampler::live(ir, 0, fields, self.stats.clone())?;
-        let inp = inputs(
+        let inp = inputs_on(
+            &self.engine,
             self.policy,
             &sampler,
             &self.plan,

@@ -1530,3 +1530,54 @@ fn demonstrations_score_under_the_truncated_heads() {
     }
     assert!(raised > 0, "the box never cut mass off");
 }
+
+#[test]
+fn a_decisions_image_tokens_are_those_of_burns_encoder() {
+    // a decision encodes its frames on the CPU engine (`batch::inputs_on`),
+    // training through burn (`batch::inputs`): the same tokens to float
+    // rounding, at Push-T's crop (84 of 96: the encoder's last map is 3 x 3,
+    // so its spatial softmax tells frames apart)
+    let ir = common::shrink(&shipped_spec("pusht"), 16);
+    let dir = std::env::temp_dir().join(format!("arpc-img-tokens-{}", std::process::id()));
+    let rb = ReplayBuffer::open(&rendered_replay_buffer(&dir, 1, 12)).unwrap();
+    let sampler = Sampler::new(&ir, 0, &rb).unwrap();
+    let device = Device::flex();
+    let p = seeded(&ir, &InitOptions::default(), 5);
+    let engine = arpc_runtime::CpuEngine::new(&p).unwrap();
+    let plan = p.plan(0).unwrap();
+    let anchors = [(0, 2), (0, 9)];
+    let theirs = arpc_runtime::batch::inputs(&p, &sampler, &plan, 0, &anchors, &device).unwrap();
+    let ours =
+        arpc_runtime::batch::inputs_on(&engine, &p, &sampler, &plan, 0, &anchors, &device).unwrap();
+    assert_eq!(
+        ours.values.into_data().try_to_vec::<f32>().unwrap(),
+        theirs.values.into_data().try_to_vec::<f32>().unwrap()
+    );
+    assert_eq!(ours.contexts.tokens.len(), 1);
+    for (name, t) in &theirs.contexts.tokens {
+        let want = t.clone().into_data().try_to_vec::<f32>().unwrap();
+        let got = ours.contexts.tokens[name]
+            .clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert_eq!(got.len(), want.len());
+        let half = want.len() / 2;
+        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let apart = want[..half]
+            .iter()
+            .zip(&want[half..])
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            apart > 1e-3 * scale,
+            "the two steps' frames give the same tokens"
+        );
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (g - w).abs() <= 1e-4 * (1.0 + scale),
+                "`{name}` value {i}: {g} vs {w}"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
