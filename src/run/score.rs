@@ -1,7 +1,7 @@
 //! `arpc score`: the likelihood of demonstration windows under a checkpoint.
 
 use super::*;
-use arpc_runtime::batch::{Sampler, inputs};
+use arpc_runtime::batch::{Sampler, inputs, inputs_on};
 use arpc_runtime::data::ReplayBuffer;
 use std::path::Path;
 use std::process::ExitCode;
@@ -94,8 +94,18 @@ pub(super) fn score_run(args: &ScoreArgs) -> Result<String, String> {
         "{elapsed_precise} [{bar:30}] {pos}/{len} windows  eta {eta}",
     );
     let mut per_ep: Vec<(f64, usize, f64)> = vec![(0.0, 0, 0.0); n_eps];
+    // on a CPU backend the image encoders run on the CPU engine, as a
+    // decision's do (no gradient is taken here)
+    let engine = (args.backend != "wgpu" && !policy.model.image_encoders.is_empty())
+        .then(|| arpc_runtime::CpuEngine::new(&policy))
+        .transpose()
+        .map_err(|e| e.to_string())?;
     for chunk in anchors.chunks(args.batch.max(1)) {
-        let inp = inputs(&policy, &sampler, &plan, 0, chunk, &device).map_err(|e| e.to_string())?;
+        let inp = match &engine {
+            Some(e) => inputs_on(e, &policy, &sampler, &plan, 0, chunk, &device),
+            None => inputs(&policy, &sampler, &plan, 0, chunk, &device),
+        }
+        .map_err(|e| e.to_string())?;
         let lp = policy
             .log_likelihood_within(&plan, inp.values, &inp.contexts, &limits)
             .map_err(|e| e.to_string())?;
