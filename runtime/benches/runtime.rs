@@ -224,6 +224,44 @@ fn encoders(iters: usize) {
             burns / ours
         );
     }
+    // a training step's loss and gradients (the optimiser's update aside),
+    // the frames encoded on the engine (its backward gives the encoder's
+    // gradients) or by burn (its autodiff does), the blocks on the engine
+    // either way (`Backprop::Engine`)
+    let batch = 32;
+    let device = Device::flex().autodiff();
+    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
+    let plan = p.plan(0).unwrap();
+    let mut obs = std::collections::HashMap::new();
+    for e in &p.spec.encoders {
+        let n = batch * e.frames * e.in_dim;
+        let v: Vec<f32> = (0..n).map(|_| 255.0 * rng.uniform() as f32).collect();
+        obs.insert(
+            e.observation.clone(),
+            Tensor::<3>::from_data(TensorData::new(v, [batch, e.frames, e.in_dim]), &device),
+        );
+    }
+    let values = random_values(&p, &plan, batch, &mut rng, &device);
+    let step = |engine: bool| {
+        let ctx = arpc_runtime::model::Contexts::default();
+        let ctx = if engine {
+            arpc_runtime::engine::encode_for_training(&p, &obs, ctx)
+        } else {
+            p.encode(&obs, ctx)
+        }
+        .unwrap();
+        p.loss_gradients(&plan, values.clone(), &ctx, None, Backprop::Engine)
+            .unwrap();
+    };
+    let [ours, burns] = in_turn(iters.min(3), [&|| step(true), &|| step(false)]);
+    println!(
+        "\nA Push-T image training step's loss and gradients at batch {batch} ({} frames), the blocks on the engine: the encoder on the engine {:.2} s, through burn {:.2} s ({:.2}x; median of {})",
+        2 * batch,
+        ours,
+        burns,
+        burns / ours,
+        iters.min(3)
+    );
 }
 
 /// The processor's name as Linux gives it, or "unknown".

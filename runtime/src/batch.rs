@@ -1115,7 +1115,33 @@ pub fn training_inputs(
         program,
         anchors,
         device,
-        Encoding::Training(rng),
+        Encoding::Training { rng, engine: false },
+    )
+}
+
+/// [`training_inputs`] with the image encoders (`resnet18`) run on the CPU
+/// engine, their tapes kept in the contexts, for a step whose gradients
+/// the engine computes (`Backprop::Engine`, which gives the encoders'
+/// gradients from those tapes; `Backprop::Burn` refuses these contexts):
+/// the same tokens and gradients as burn's encoder to float rounding, a
+/// few times faster (`engine/resnet.rs`).
+pub fn training_inputs_on(
+    policy: &crate::policy::Policy,
+    sampler: &Sampler,
+    plan: &ProgramPlan,
+    program: usize,
+    anchors: &[(usize, usize)],
+    device: &burn::prelude::Device,
+    rng: &mut crate::sample::Rng,
+) -> Result<Inputs> {
+    inputs_with(
+        policy,
+        sampler,
+        plan,
+        program,
+        anchors,
+        device,
+        Encoding::Training { rng, engine: true },
     )
 }
 
@@ -1145,9 +1171,15 @@ fn random_crops(frames: &mut [f32], h: usize, w: usize, crop: usize, rng: &mut c
 enum Encoding<'a> {
     /// burn's encoders, the image frames' centre crops.
     Burn,
-    /// burn's encoders (their gradients), the image frames cropped at
-    /// random positions drawn from the generator ([`training_inputs`]).
-    Training(&'a mut crate::sample::Rng),
+    /// The image frames cropped at random positions drawn from the
+    /// generator, encoded by burn's encoders (their gradients through
+    /// burn's autodiff, [`training_inputs`]), or with `engine` the image
+    /// encoders on the CPU engine, their tapes kept for its backward
+    /// ([`training_inputs_on`]).
+    Training {
+        rng: &'a mut crate::sample::Rng,
+        engine: bool,
+    },
     /// The engine's image encoders, the centre crops ([`inputs_on`]).
     Engine(&'a crate::engine::CpuEngine),
 }
@@ -1208,7 +1240,7 @@ fn inputs_with(
             },
         ) = (
             match &mut encoding {
-                Encoding::Training(rng) => Some(&mut **rng),
+                Encoding::Training { rng, .. } => Some(&mut **rng),
                 _ => None,
             },
             &e.kind,
@@ -1222,6 +1254,9 @@ fn inputs_with(
     }
     let contexts = match encoding {
         Encoding::Engine(e) => e.encode(policy, &obs_t, crate::model::Contexts::default())?,
+        Encoding::Training { engine: true, .. } => {
+            crate::engine::encode_for_training(policy, &obs_t, crate::model::Contexts::default())?
+        }
         _ => policy.encode(&obs_t, crate::model::Contexts::default())?,
     };
     Ok(Inputs {

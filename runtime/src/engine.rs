@@ -41,6 +41,7 @@ mod winograd;
 pub(crate) use backprop::loss_gradients;
 pub(crate) use corr::{token_times_map, token_times_map_backward};
 pub(crate) use gemm::{par_build, warm_threads};
+pub(crate) use resnet::encoder_param_ids;
 pub(crate) use upsample::ConvG as ConvGrads;
 
 fn conv_w(c: &Conv2d) -> Result<upsample::ConvW> {
@@ -904,6 +905,62 @@ const DIRECT_COUT: usize = 4;
 /// would take it out of those tests.
 const WINOGRAD_CHANNELS: usize = 8;
 
+/// The row-major `[rows, cols]` matrix `x` transposed, `[cols, rows]`, by
+/// blocks of 32 x 32 (a plain loop writes, or reads, a value per cache
+/// line), the output's row blocks in parallel.
+fn transpose(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const B: usize = 32;
+    let mut y = vec![0.0f32; x.len()];
+    if rows == 0 || cols == 0 || x.len() != rows * cols {
+        return y;
+    }
+    y.par_chunks_mut(B * rows).enumerate().for_each(|(jb, yb)| {
+        let j0 = jb * B;
+        let jn = yb.len() / rows;
+        for i0 in (0..rows).step_by(B) {
+            for i in i0..(i0 + B).min(rows) {
+                let xr = &x[i * cols + j0..i * cols + j0 + jn];
+                for (dj, v) in xr.iter().enumerate() {
+                    yb[dj * rows + i] = *v;
+                }
+            }
+        }
+    });
+    y
+}
+
+/// A convolution's weights from burn's `[cout, cin, k, k]` to the engine's
+/// im2col rows `[(dy, dx, cin), cout]`.
+fn conv_rows(raw: &[f32], cin: usize, cout: usize, k: usize) -> Vec<f32> {
+    let (kk, taps) = (k * k, k * k * cin);
+    // per output channel, (cin, tap) to (tap, cin); then the transpose
+    let mut per = vec![0.0f32; raw.len()];
+    for (src, dst) in raw.chunks_exact(taps).zip(per.chunks_exact_mut(taps)) {
+        for ci in 0..cin {
+            for t in 0..kk {
+                dst[t * cin + ci] = src[ci * kk + t];
+            }
+        }
+    }
+    transpose(&per, cout, taps)
+}
+
+/// The inverse of [`conv_rows`]: the engine's `[(dy, dx, cin), cout]` to
+/// burn's `[cout, cin, k, k]` (a gradient's layout).
+pub(crate) fn conv_burn_layout(w: &[f32], cin: usize, cout: usize, k: usize) -> Vec<f32> {
+    let (kk, taps) = (k * k, k * k * cin);
+    let per = transpose(w, taps, cout);
+    let mut out = vec![0.0f32; w.len()];
+    for (src, dst) in per.chunks_exact(taps).zip(out.chunks_exact_mut(taps)) {
+        for ci in 0..cin {
+            for t in 0..kk {
+                dst[ci * kk + t] = src[t * cin + ci];
+            }
+        }
+    }
+    out
+}
+
 /// `Σ a_i b_i`, in eight interleaved partial sums (so it vectorises).
 pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; 8];
@@ -1012,18 +1069,7 @@ impl Conv {
             }
             w
         } else {
-            let mut w = vec![0.0; k * k * cin * cout];
-            for co in 0..cout {
-                for ci in 0..cin {
-                    for dy in 0..k {
-                        for dx in 0..k {
-                            w[((dy * k + dx) * cin + ci) * cout + co] =
-                                raw[((co * cin + ci) * k + dy) * k + dx];
-                        }
-                    }
-                }
-            }
-            w
+            conv_rows(raw, cin, cout, k)
         };
         let taps = k * k * cin;
         let wt = (!depthwise && cout <= DIRECT_COUT).then(|| {
@@ -1870,6 +1916,58 @@ impl Heatmap {
     }
 }
 
+/// An image encoder's tokens computed on the engine for training
+/// ([`encode_for_training`]): the encoder (the weights of that step) and
+/// what its backward reads.
+#[derive(Clone)]
+pub(crate) struct EngineImages {
+    /// The encoder's index among the model's image encoders.
+    pub(crate) encoder: usize,
+    pub(crate) weights: std::sync::Arc<resnet::EngineResNet>,
+    pub(crate) tape: std::sync::Arc<resnet::ResNetTape>,
+}
+
+impl std::fmt::Debug for EngineImages {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "EngineImages(encoder {}, {:?})", self.encoder, self.tape)
+    }
+}
+
+/// [`Policy::encode`] for a training step whose gradients the engine
+/// computes (`Backprop::Engine`): each image encoder (`resnet18`) runs on
+/// the engine with its tape kept, its tokens a plain tensor recorded in
+/// [`Contexts::images`], from which `loss_gradients` gives the encoder's
+/// gradients; the other encoders run in burn. The encoders are built from
+/// the policy's weights as they are now.
+pub fn encode_for_training(
+    policy: &Policy,
+    observations: &HashMap<String, Tensor<3>>,
+    contexts: Contexts,
+) -> Result<Contexts> {
+    policy.encode_by(observations, contexts, |i, ctx, name, o, frame| {
+        let burn_encoder = policy.model.image_encoders.get(i)?;
+        Some((|| {
+            let e = resnet::EngineResNet::new(burn_encoder, false)?;
+            let [b, f, _] = o.dims();
+            let device = o.device();
+            let (tokens, tape) = e.forward_train(&vec_of(o.clone())?, b * f, frame)?;
+            let dim = e.dim();
+            ctx.images.insert(
+                name.to_string(),
+                EngineImages {
+                    encoder: i,
+                    weights: std::sync::Arc::new(e),
+                    tape: std::sync::Arc::new(tape),
+                },
+            );
+            Ok(Tensor::from_data(
+                TensorData::new(tokens, [b, f, dim]),
+                &device,
+            ))
+        })())
+    })
+}
+
 /// How [`CpuEngine`] runs one generation pass ([`CpuEngine::pass_threads`]).
 /// Each gives the same numbers bit for bit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -1997,7 +2095,7 @@ impl CpuEngine {
         observations: &HashMap<String, Tensor<3>>,
         contexts: Contexts,
     ) -> Result<Contexts> {
-        policy.encode_by(observations, contexts, |i, o, frame| {
+        policy.encode_by(observations, contexts, |i, _, _, o, frame| {
             let e = self.resnets.get(i)?;
             Some((|| {
                 let [b, f, _] = o.dims();
@@ -2619,6 +2717,25 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn convolution_layouts_are_the_plain_loops_permutations() {
+        // past the transpose's 32 x 32 blocks on both sides, and 1 x 1
+        for (cin, cout, k) in [(3, 64, 7), (37, 45, 3), (70, 33, 1), (1, 1, 1)] {
+            let raw: Vec<f32> = (0..cout * cin * k * k).map(|i| i as f32).collect();
+            let mut want = vec![0.0; raw.len()];
+            for co in 0..cout {
+                for ci in 0..cin {
+                    for t in 0..k * k {
+                        want[(t * cin + ci) * cout + co] = raw[(co * cin + ci) * k * k + t];
+                    }
+                }
+            }
+            let rows = conv_rows(&raw, cin, cout, k);
+            assert_eq!(rows, want, "{cin} -> {cout}, {k} x {k}");
+            assert_eq!(conv_burn_layout(&rows, cin, cout, k), raw);
         }
     }
 

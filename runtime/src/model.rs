@@ -42,6 +42,11 @@ pub struct Contexts {
     pub tokens: HashMap<String, Tensor<3>>,
     /// Feature maps `[B, C, H, W]`.
     pub maps: HashMap<String, Tensor<4>>,
+    /// Tokens of `tokens` that an image encoder computed on the CPU engine
+    /// for training, by context name: what the engine's backward reads to
+    /// give that encoder's gradients (`Backprop::Engine` only; see
+    /// [`crate::batch::training_inputs_on`]).
+    pub(crate) images: HashMap<String, crate::engine::EngineImages>,
 }
 
 impl Contexts {
@@ -76,6 +81,8 @@ impl Contexts {
                 .iter()
                 .map(|(k, v)| (k.clone(), v.clone().select(0, index.clone())))
                 .collect(),
+            // a selection's tokens are not what the tapes recorded
+            images: HashMap::new(),
         }
     }
 }

@@ -52,8 +52,10 @@ pub struct LossOutput {
 /// How a training step computes its gradients ([`Policy::loss_gradients`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Backprop {
-    /// The block stack's forward and backward on the CPU engine, by hand;
-    /// embeddings, heads, losses and encoders in burn. The default: several
+    /// The block stack's forward and backward on the CPU engine, by hand
+    /// (and the image encoders' where their contexts come from
+    /// [`crate::batch::training_inputs_on`]); embeddings, heads, losses and
+    /// the other encoders in burn. The default: several
     /// times faster on the CPU, where burn's op-by-op autodiff spends a
     /// narrow model's step on allocation and copies.
     #[default]
@@ -126,9 +128,23 @@ pub struct Generated {
 
 impl Policy {
     /// A freshly initialised policy for `ir`.
+    ///
+    /// Every parameter is drawn here, in the module's order: burn draws a
+    /// parameter's initial value when it is first read, so the weights
+    /// would otherwise depend on the order in which the first step reads
+    /// them (burn's image encoder and the engine's read the encoder's
+    /// parameters in different orders, and `Backprop::Burn` and
+    /// `Backprop::Engine` the model's).
     pub fn new(ir: &Ir, opts: &InitOptions, device: &Device) -> Result<Self> {
+        struct Draw;
+        impl burn::module::ModuleVisitor for Draw {
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                let _ = param.val();
+            }
+        }
         let spec = ModelSpec::from_ir(ir)?;
         let model = Cct::new(&spec, opts, device)?;
+        burn::module::Module::visit(&model, &mut Draw);
         Ok(Policy {
             ir: ir.clone(),
             spec,
@@ -143,18 +159,24 @@ impl Policy {
         observations: &std::collections::HashMap<String, Tensor<3>>,
         contexts: Contexts,
     ) -> Result<Contexts> {
-        self.encode_by(observations, contexts, |_, _, _| None)
+        self.encode_by(observations, contexts, |_, _, _, _, _| None)
     }
 
     /// [`Policy::encode`] with the image encoders run by `image` where it
     /// gives their tokens (its arguments: the image encoder's index among
-    /// them, its observation, the frame geometry), by burn where it gives
-    /// `None`.
+    /// them, the contexts so far, the context's name, its observation, the
+    /// frame geometry), by burn where it gives `None`.
     pub(crate) fn encode_by(
         &self,
         observations: &std::collections::HashMap<String, Tensor<3>>,
         mut contexts: Contexts,
-        image: impl Fn(usize, &Tensor<3>, crate::vision::Frame) -> Option<Result<Tensor<3>>>,
+        mut image: impl FnMut(
+            usize,
+            &mut Contexts,
+            &str,
+            &Tensor<3>,
+            crate::vision::Frame,
+        ) -> Option<Result<Tensor<3>>>,
     ) -> Result<Contexts> {
         let mut image_index = 0;
         let (mut mlps, mut images) = (self.model.encoders.iter(), self.model.image_encoders.iter());
@@ -196,7 +218,7 @@ impl Policy {
                     };
                     let encoder = images.next().ok_or_else(missing)?;
                     image_index += 1;
-                    match image(image_index - 1, o, frame) {
+                    match image(image_index - 1, &mut contexts, &e.name, o, frame) {
                         Some(tokens) => tokens?,
                         None => encoder.forward(o.clone(), frame),
                     }
@@ -530,8 +552,10 @@ impl Policy {
     /// The training loss and the gradient of its total with respect to
     /// every parameter (the policy must live on an autodiff device).
     /// [`Backprop::Engine`] runs the block stack's forward and backward on
-    /// the CPU engine and the rest in burn; [`Backprop::Burn`] runs all of it
-    /// through burn's autodiff. The two agree to float rounding
+    /// the CPU engine (and the image encoders' backward, for contexts from
+    /// [`crate::batch::training_inputs_on`]) and the rest in burn;
+    /// [`Backprop::Burn`] runs all of it through burn's autodiff, and
+    /// refuses contexts encoded on the engine. The two agree to float rounding
     /// (`runtime/tests/exactness.rs`), and dropout draws from the device's
     /// seeded generator either way (different masks, the same law).
     pub fn loss_gradients(
@@ -549,6 +573,15 @@ impl Policy {
         }
         match backprop {
             Backprop::Burn => {
+                if !contexts.images.is_empty() {
+                    return Err(RuntimeError::Input(
+                        "these contexts' image tokens were computed on the CPU engine \
+                         (`batch::training_inputs_on`), whose gradients only \
+                         `Backprop::Engine` gives: encode them with `batch::training_inputs` \
+                         for `Backprop::Burn`"
+                            .into(),
+                    ));
+                }
                 let loss = self.loss(plan, values, None, contexts, weights, true)?;
                 let grads = GradientsParams::from_grads(loss.total.backward(), &self.model);
                 Ok((loss, grads))

@@ -135,6 +135,33 @@ pub struct StepReport {
     pub lr: f64,
 }
 
+/// A training step's inputs for `backprop`: with the engine's backprop the
+/// image encoders run on the CPU engine too
+/// ([`crate::batch::training_inputs_on`]), with burn's through burn.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "training_inputs' arguments and the backprop"
+)]
+fn step_inputs(
+    backprop: crate::policy::Backprop,
+    policy: &Policy,
+    sampler: &crate::batch::Sampler,
+    plan: &crate::spec::ProgramPlan,
+    program: usize,
+    anchors: &[(usize, usize)],
+    device: &Device,
+    rng: &mut crate::sample::Rng,
+) -> Result<crate::batch::Inputs> {
+    match backprop {
+        crate::policy::Backprop::Engine => {
+            crate::batch::training_inputs_on(policy, sampler, plan, program, anchors, device, rng)
+        }
+        crate::policy::Backprop::Burn => {
+            crate::batch::training_inputs(policy, sampler, plan, program, anchors, device, rng)
+        }
+    }
+}
+
 /// One training step: the interleaved loss and its gradients
 /// ([`Policy::loss_gradients`], by `backprop`), global clipping (when
 /// the spec sets `clip`), and an optimiser step at the scheduled rate.
@@ -866,7 +893,8 @@ impl StepProbe<'_> {
             return Err(RuntimeError::Input("no training windows to measure".into()));
         }
         let (done, peak) = crate::allocator::watch(|| -> Result<()> {
-            let inputs = crate::batch::training_inputs(
+            let inputs = step_inputs(
+                self.backprop,
                 self.policy,
                 self.sampler,
                 self.plan,
@@ -1028,7 +1056,8 @@ pub fn run_on_replay(
     let plan = policy.plan(0)?;
     // a first batch, so that a binding the data cannot feed fails before
     // the folder is touched (each step draws its own batch from its seed)
-    crate::batch::training_inputs(
+    step_inputs(
+        opts.backprop,
         &policy,
         &sampler,
         &plan,
@@ -1236,7 +1265,16 @@ pub fn run_on_replay(
             values,
             weights,
             contexts: ctx,
-        } = crate::batch::training_inputs(&policy, &sampler, &plan, 0, &batch, &device, &mut rng)?;
+        } = step_inputs(
+            opts.backprop,
+            &policy,
+            &sampler,
+            &plan,
+            0,
+            &batch,
+            &device,
+            &mut rng,
+        )?;
         let report = train_step(
             &mut policy,
             &mut optim,

@@ -108,7 +108,13 @@ fn two_small_batches_predict_a_steps_memory() {
         let mut optim = optimizer(&ir.train).unwrap();
         let windows: Vec<(usize, usize)> = anchors.iter().cycle().take(batch).copied().collect();
         let mut run_step = |seed: u64| {
-            let inputs = arpc_runtime::batch::training_inputs(
+            // the inputs as `arpc train` builds them for the backprop: with
+            // the engine's, the image frames encoded on the engine
+            let encode = match backprop {
+                arpc_runtime::Backprop::Engine => arpc_runtime::batch::training_inputs_on,
+                arpc_runtime::Backprop::Burn => arpc_runtime::batch::training_inputs,
+            };
+            let inputs = encode(
                 &policy,
                 &sampler,
                 &plan,

@@ -135,3 +135,106 @@ fn pusht_image_policy_trains_through_the_resnet_encoder() {
     assert_ne!(before, after, "the encoder is trained");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_engines_image_encoder_trains_with_burns_gradients() {
+    // `arpc train` encodes a step's frames on the CPU engine and takes the
+    // encoder's gradients from the engine's backward (`training_inputs_on`
+    // with `Backprop::Engine`): every parameter's gradient as burn's
+    // autodiff gives it through burn's encoder, to float rounding. At
+    // Push-T's crop (84 of 96) the encoder's last map is 3 x 3.
+    let _rng = device_rng();
+    use arpc_runtime::Backprop;
+    use arpc_runtime::batch::{training_inputs, training_inputs_on};
+    let ir = common::shrink(&shipped_spec("pusht"), 16);
+    let dir = std::env::temp_dir().join(format!("arpc-img-grads-{}", std::process::id()));
+    let rb = ReplayBuffer::open(&rendered_replay_buffer(&dir, 2, 20)).unwrap();
+    let sampler = Sampler::new(&ir, 0, &rb).unwrap();
+    let device = Device::flex().autodiff();
+    device.seed(3);
+    // AdaLN gates randomised: zeroed, as a fresh model's are, they give the
+    // vision tokens, and so the encoder, no gradient
+    let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
+    let plan = p.plan(0).unwrap();
+    let anchors: Vec<(usize, usize)> = sampler
+        .anchors(16, 1, 7)
+        .into_iter()
+        .step_by(5)
+        .take(3)
+        .collect();
+    let grads = |engine: bool| {
+        let mut rng = arpc_runtime::sample::Rng::new(9);
+        let inp = if engine {
+            training_inputs_on(&p, &sampler, &plan, 0, &anchors, &device, &mut rng)
+        } else {
+            training_inputs(&p, &sampler, &plan, 0, &anchors, &device, &mut rng)
+        }
+        .unwrap();
+        let bp = if engine {
+            Backprop::Engine
+        } else {
+            Backprop::Burn
+        };
+        let (loss, g) = p
+            .loss_gradients(&plan, inp.values, &inp.contexts, Some(inp.weights), bp)
+            .unwrap();
+        (loss.total.into_scalar::<f32>(), g)
+    };
+    let (want_loss, want) = grads(false);
+    let (got_loss, got) = grads(true);
+    assert!(
+        (want_loss - got_loss).abs() <= 1e-4 * (1.0 + want_loss.abs()),
+        "{got_loss} vs {want_loss}"
+    );
+    struct Compare<'a> {
+        want: &'a burn::optim::GradientsParams,
+        got: &'a burn::optim::GradientsParams,
+        seen: usize,
+        live: usize,
+    }
+    impl burn::module::ModuleVisitor for Compare<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let (Some(w), g) = (self.want.get::<D>(param.id), self.got.get::<D>(param.id)) else {
+                return;
+            };
+            let g = g.unwrap_or_else(|| panic!("no gradient for a parameter of {:?}", w.dims()));
+            let (w, g) = (
+                w.into_data().try_to_vec::<f32>().unwrap(),
+                g.into_data().try_to_vec::<f32>().unwrap(),
+            );
+            let scale = w.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let err = g
+                .iter()
+                .zip(&w)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                err <= 1e-3 * scale + 1e-7,
+                "off by {err} at scale {scale} ({} values)",
+                w.len()
+            );
+            self.seen += 1;
+            self.live += usize::from(scale > 1e-6);
+        }
+    }
+    let mut c = Compare {
+        want: &want,
+        got: &got,
+        seen: 0,
+        live: 0,
+    };
+    burn::module::Module::visit(&p.model, &mut c);
+    let all = c.seen;
+    (c.seen, c.live) = (0, 0);
+    burn::module::Module::visit(&p.model.image_encoders[0], &mut c);
+    // every encoder parameter compared, and with a gradient, but for the
+    // keypoints' bias: the spatial softmax does not change when a map
+    // shifts, so its gradient is 0
+    assert!(
+        c.seen >= 60 && c.live + 1 == c.seen,
+        "{} of {} live",
+        c.live,
+        c.seen
+    );
+    assert!(all > c.seen, "{all} parameters compared");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -70,7 +70,7 @@ pub struct TrainArgs {
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum BackpropChoice {
-    /// The CPU engine for the block stack, burn for the rest.
+    /// The CPU engine for the block stack and the image encoders, burn for the rest.
     Engine,
     /// burn's autodiff for everything.
     Burn,

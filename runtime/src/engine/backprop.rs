@@ -1426,16 +1426,26 @@ pub(crate) fn loss_gradients(
     }
     let y = Tensor::<3>::from_data(TensorData::new(ys, [b, s, n]), &device).require_grad();
     let leaves = crate::model::Contexts {
+        // the engine's image tokens are plain tensors: leaves too, so the
+        // heads' gradient reaches them
         tokens: contexts
             .tokens
             .iter()
-            .map(|(k, v)| (k.clone(), leaf(v)))
+            .map(|(k, v)| {
+                let l = if contexts.images.contains_key(k) && !v.is_tracked() {
+                    v.clone().require_grad()
+                } else {
+                    leaf(v)
+                };
+                (k.clone(), l)
+            })
             .collect(),
         maps: contexts
             .maps
             .iter()
             .map(|(k, v)| (k.clone(), leaf(v)))
             .collect(),
+        images: std::collections::HashMap::new(),
     };
     let hat = y.clone().narrow(1, live.len(), plan.length);
     let loss = policy.loss_terms(plan, &hat, values, &leaves, weights, true)?;
@@ -1478,8 +1488,11 @@ pub(crate) fn loss_gradients(
         let g = Tensor::<3>::from_data(TensorData::new(dinputs.x, [b, s, n]), &inner);
         add(&mut total, surrogate(&x, g));
     }
+    // the engine's image encoders' tokens' gradients, for their backward
+    let mut images = Vec::new();
     for (k, v) in &contexts.tokens {
-        if !v.is_tracked() {
+        let image = contexts.images.get(k);
+        if !v.is_tracked() && image.is_none() {
             continue;
         }
         let mut g = leaves.tokens.get(k).and_then(|l| l.grad(&g1));
@@ -1493,8 +1506,10 @@ pub(crate) fn loss_gradients(
                 None => d,
             });
         }
-        if let Some(g) = g {
-            add(&mut total, surrogate(v, g));
+        match (g, image) {
+            (Some(g), Some(img)) => images.push((img, super::vec_of(g)?)),
+            (Some(g), None) => add(&mut total, surrogate(v, g)),
+            (None, _) => {}
         }
     }
     for (k, v) in &contexts.maps {
@@ -1517,7 +1532,45 @@ pub(crate) fn loss_gradients(
         });
     }
     trainer.register(&mut grads, &inner);
+    for (img, g) in images {
+        register_image_grads(policy, img, &g, &mut grads, &inner)?;
+    }
     Ok((loss, grads))
+}
+
+/// The backward of an image encoder the engine ran ([`Contexts::images`])
+/// from its tokens' gradient `g`, its parameters' gradients added into
+/// `grads`.
+///
+/// [`Contexts::images`]: crate::model::Contexts
+fn register_image_grads(
+    policy: &crate::Policy,
+    img: &super::EngineImages,
+    g: &[f32],
+    grads: &mut GradientsParams,
+    device: &Device,
+) -> Result<()> {
+    let encoder = policy
+        .model
+        .image_encoders
+        .get(img.encoder)
+        .ok_or_else(|| shape_error("image encoder"))?;
+    let ids = super::encoder_param_ids(encoder).ok_or_else(|| shape_error("image encoder"))?;
+    let layouts = img
+        .weights
+        .burn_layouts(img.weights.backward(&img.tape, g)?)?;
+    if ids.len() != layouts.len() {
+        return Err(shape_error("image encoder (parameters)"));
+    }
+    for (id, (v, shape)) in ids.into_iter().zip(layouts) {
+        match shape[..] {
+            [a] => register(grads, id, &v, [a], device),
+            [a, b] => register(grads, id, &v, [a, b], device),
+            [a, b, c, d] => register(grads, id, &v, [a, b, c, d], device),
+            _ => return Err(shape_error("image encoder (parameters)")),
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

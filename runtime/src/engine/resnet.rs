@@ -480,6 +480,760 @@ fn max_pool3(x: &[f32], (n, h, w, c): (usize, usize, usize, usize)) -> (Vec<f32>
     (y, ho, wo)
 }
 
+// ---- training: the forward with what the backward reads, and the backward
+
+/// The transposed view of a row-major `rows x cols` matrix.
+fn transposed(data: &[f32], rows: usize, cols: usize) -> Mat<'_> {
+    Mat {
+        data,
+        rows: cols,
+        cols: rows,
+        rs: 1,
+        cs: cols,
+    }
+}
+
+/// The gradients of one encoder's parameters, in [`EngineResNet`]'s order
+/// ([`EngineResNet::params`]), each in the engine's layout until
+/// [`EngineResNet::burn_layouts`].
+pub(crate) type ParamGrads = Vec<Vec<f32>>;
+
+/// A GroupNorm's normalised input and `1 / sqrt(var + eps)` per map and
+/// group.
+struct GnTape {
+    xhat: Vec<f32>,
+    inv: Vec<f32>,
+}
+
+struct BlockTape {
+    x: Vec<f32>,
+    dims: (usize, usize),
+    g1: GnTape,
+    h1: Vec<f32>,
+    mid: (usize, usize),
+    g2: GnTape,
+    gd: Option<GnTape>,
+    y: Vec<f32>,
+}
+
+/// What the backward of one group of frames reads.
+struct GroupTape {
+    n: usize,
+    x0: Vec<f32>,
+    g1: GnTape,
+    y1: Vec<f32>,
+    d1: (usize, usize),
+    /// Per pooled value, the index into `y1` of the value that won.
+    pool: Vec<u32>,
+    blocks: Vec<BlockTape>,
+    x4: Vec<f32>,
+    d4: (usize, usize),
+    attn: Vec<f32>,
+    coords: Vec<f32>,
+    feat: Vec<f32>,
+}
+
+/// The forward of a batch of frames with what its backward reads
+/// ([`EngineResNet::forward_train`]).
+pub(crate) struct ResNetTape {
+    groups: Vec<GroupTape>,
+}
+
+impl std::fmt::Debug for ResNetTape {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let frames: usize = self.groups.iter().map(|g| g.n).sum();
+        write!(f, "ResNetTape({frames} frames)")
+    }
+}
+
+impl Gn {
+    /// [`Gn::apply`] keeping the normalised input and the inverse
+    /// deviations for [`Gn::backward`].
+    fn apply_keep(
+        &self,
+        x: &mut [f32],
+        n: usize,
+        shortcut: Option<&[f32]>,
+        relu: bool,
+    ) -> Result<GnTape> {
+        let c = self.gamma.len();
+        if n == 0 || !x.len().is_multiple_of(n * c) {
+            return Err(shape_error("image encoder (GroupNorm)"));
+        }
+        let map = x.len() / n;
+        let cg = c / self.groups;
+        let per_group = (map / c * cg) as f64;
+        let mut xhat = vec![0.0f32; x.len()];
+        let mut inv = vec![0.0f32; n * self.groups];
+        xhat.par_chunks_mut(map)
+            .zip(inv.par_chunks_mut(self.groups))
+            .zip(x.par_chunks(map))
+            .for_each(|((xh, iv), xm)| {
+                let mut sums = vec![0.0f64; c];
+                for px in xm.chunks_exact(c) {
+                    for (s, &v) in sums.iter_mut().zip(px) {
+                        *s += f64::from(v);
+                    }
+                }
+                let mean: Vec<f64> = sums
+                    .chunks_exact(cg)
+                    .map(|g| g.iter().sum::<f64>() / per_group)
+                    .collect();
+                let mut sq = vec![0.0f64; c];
+                for px in xm.chunks_exact(c) {
+                    for (ci, (s, &v)) in sq.iter_mut().zip(px).enumerate() {
+                        let d = f64::from(v) - mean[ci / cg];
+                        *s += d * d;
+                    }
+                }
+                let inv64: Vec<f64> = sq
+                    .chunks_exact(cg)
+                    .map(|g| 1.0 / (g.iter().sum::<f64>() / per_group + self.eps).sqrt())
+                    .collect();
+                for (o, v) in iv.iter_mut().zip(&inv64) {
+                    *o = *v as f32;
+                }
+                for (hp, px) in xh.chunks_exact_mut(c).zip(xm.chunks_exact(c)) {
+                    for ci in 0..c {
+                        let g = ci / cg;
+                        hp[ci] = ((f64::from(px[ci]) - mean[g]) * inv64[g]) as f32;
+                    }
+                }
+            });
+        x.par_chunks_mut(map)
+            .zip(xhat.par_chunks(map))
+            .enumerate()
+            .for_each(|(ni, (xm, xh))| {
+                let sc = shortcut.map(|s| &s[ni * map..(ni + 1) * map]);
+                for (pi, (px, hp)) in xm.chunks_exact_mut(c).zip(xh.chunks_exact(c)).enumerate() {
+                    for ci in 0..c {
+                        let mut v = hp[ci] * self.gamma[ci] + self.beta[ci];
+                        if let Some(s) = sc {
+                            v += s[pi * c + ci];
+                        }
+                        px[ci] = if relu { v.max(0.0) } else { v };
+                    }
+                }
+            });
+        Ok(GnTape { xhat, inv })
+    }
+
+    /// The input's gradient from the output's `dy` (before any shortcut
+    /// and ReLU), adding the affine weights' gradients into `dgamma` and
+    /// `dbeta`.
+    fn backward(
+        &self,
+        dy: &[f32],
+        tape: &GnTape,
+        n: usize,
+        dgamma: &mut [f32],
+        dbeta: &mut [f32],
+    ) -> Result<Vec<f32>> {
+        let c = self.gamma.len();
+        if dy.len() != tape.xhat.len() || n == 0 || !dy.len().is_multiple_of(n * c) {
+            return Err(shape_error("image encoder (GroupNorm backward)"));
+        }
+        let map = dy.len() / n;
+        let groups = self.groups;
+        let cg = c / groups;
+        let m = (map / c * cg) as f32;
+        let mut dx = vec![0.0f32; dy.len()];
+        let partial: Vec<(Vec<f64>, Vec<f64>)> = dx
+            .par_chunks_mut(map)
+            .zip(dy.par_chunks(map))
+            .zip(tape.xhat.par_chunks(map))
+            .zip(tape.inv.par_chunks(groups))
+            .map(|(((dxm, dym), xh), iv)| {
+                let (mut dg, mut db) = (vec![0.0f64; c], vec![0.0f64; c]);
+                // per group: Σ dxhat and Σ dxhat xhat
+                let (mut s1, mut s2) = (vec![0.0f64; groups], vec![0.0f64; groups]);
+                for (dp, hp) in dym.chunks_exact(c).zip(xh.chunks_exact(c)) {
+                    for ci in 0..c {
+                        let (d, h) = (f64::from(dp[ci]), f64::from(hp[ci]));
+                        dg[ci] += d * h;
+                        db[ci] += d;
+                        let dh = d * f64::from(self.gamma[ci]);
+                        s1[ci / cg] += dh;
+                        s2[ci / cg] += dh * h;
+                    }
+                }
+                let (s1, s2): (Vec<f32>, Vec<f32>) = (
+                    s1.iter().map(|&v| v as f32).collect(),
+                    s2.iter().map(|&v| v as f32).collect(),
+                );
+                for ((op, dp), hp) in dxm
+                    .chunks_exact_mut(c)
+                    .zip(dym.chunks_exact(c))
+                    .zip(xh.chunks_exact(c))
+                {
+                    for ci in 0..c {
+                        let g = ci / cg;
+                        let dh = dp[ci] * self.gamma[ci];
+                        op[ci] = iv[g] / m * (m * dh - s1[g] - hp[ci] * s2[g]);
+                    }
+                }
+                (dg, db)
+            })
+            .collect();
+        for (dg, db) in partial {
+            for ci in 0..c {
+                dgamma[ci] += dg[ci] as f32;
+                dbeta[ci] += db[ci] as f32;
+            }
+        }
+        Ok(dx)
+    }
+}
+
+/// col2im: the input's gradient `[n, h, w, c]` from the im2col rows'
+/// gradient `[n ho wo, k² c]` of [`im2col_strided`], each map in parallel.
+fn col2im_strided(
+    dcols: &[f32],
+    (n, h, w, c): (usize, usize, usize, usize),
+    k: usize,
+    s: usize,
+    (ho, wo): (usize, usize),
+) -> Vec<f32> {
+    let row = k * k * c;
+    let pad = k / 2;
+    let mut dx = vec![0.0f32; n * h * w * c];
+    dx.par_chunks_mut((h * w * c).max(1))
+        .zip(dcols.par_chunks((ho * wo * row).max(1)))
+        .for_each(|(dxm, dc)| {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let r = &dc[(oy * wo + ox) * row..(oy * wo + ox + 1) * row];
+                    for dy in 0..k {
+                        let Some(iy) = (oy * s + dy).checked_sub(pad).filter(|&v| v < h) else {
+                            continue;
+                        };
+                        for dx_ in 0..k {
+                            let Some(ix) = (ox * s + dx_).checked_sub(pad).filter(|&v| v < w)
+                            else {
+                                continue;
+                            };
+                            let t = &r[(dy * k + dx_) * c..(dy * k + dx_ + 1) * c];
+                            let o = &mut dxm[(iy * w + ix) * c..(iy * w + ix + 1) * c];
+                            for (ov, tv) in o.iter_mut().zip(t) {
+                                *ov += tv;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    dx
+}
+
+impl StridedConv {
+    /// The backward of [`StridedConv::forward`] on input `x`
+    /// (`[n, h, w, cin]`) from the output's gradient `dy` (`[n, ho, wo,
+    /// cout]`): adds the weights' gradient (`[(dy, dx, cin), cout]`) into
+    /// `gw` and the bias's into `gb` (where it has one), and gives the
+    /// input's gradient with `want_dx`.
+    fn backward(
+        &self,
+        x: &[f32],
+        (n, h, w): (usize, usize, usize),
+        dy: &[f32],
+        grads: (&mut [f32], Option<&mut [f32]>),
+        want_dx: bool,
+    ) -> Result<Option<Vec<f32>>> {
+        let c = &self.conv;
+        let (k, cin, cout, s) = (c.k, c.cin, c.cout, self.stride);
+        let (ho, wo) = (self.out_len(h), self.out_len(w));
+        let rows = n * ho * wo;
+        let taps = k * k * cin;
+        let (gw, gb) = grads;
+        if x.len() != n * h * w * cin || dy.len() != rows * cout || gw.len() != taps * cout {
+            return Err(shape_error("image encoder (convolution backward)"));
+        }
+        let plain = k == 1 && s == 1;
+        let cols_buf;
+        let cols: &[f32] = if plain {
+            x
+        } else {
+            cols_buf = im2col_strided(x, (n, h, w, cin), k, s, (ho, wo));
+            &cols_buf
+        };
+        mm(
+            "image encoder (weights' gradient)",
+            gw,
+            cout,
+            transposed(cols, rows, taps),
+            Mat::rows(dy, rows, cout),
+            true,
+        )?;
+        if let Some(gb) = gb {
+            for r in dy.chunks_exact(cout) {
+                for (g, v) in gb.iter_mut().zip(r) {
+                    *g += v;
+                }
+            }
+        }
+        if !want_dx {
+            return Ok(None);
+        }
+        let dcols = super::fresh(
+            "image encoder (input's gradient)",
+            Mat::rows(dy, rows, cout),
+            transposed(&c.w, taps, cout),
+        )?;
+        Ok(Some(if plain {
+            dcols
+        } else {
+            col2im_strided(&dcols, (n, h, w, cin), k, s, (ho, wo))
+        }))
+    }
+}
+
+/// [`Lin`]'s backward on its input `x` (`[rows, din]`) from `dy`: adds
+/// the weights' (`[din, dout]`) and the bias's gradients, gives the
+/// input's.
+fn lin_backward(
+    l: &Lin,
+    x: &[f32],
+    dy: &[f32],
+    rows: usize,
+    (gw, gb): (&mut [f32], &mut [f32]),
+) -> Result<Vec<f32>> {
+    let (din, dout) = (l.din, l.dout);
+    let w = l
+        .rows()
+        .ok_or_else(|| shape_error("image encoder (a packed layer in training)"))?;
+    mm(
+        "image encoder (linear weights' gradient)",
+        gw,
+        dout,
+        transposed(x, rows, din),
+        Mat::rows(dy, rows, dout),
+        true,
+    )?;
+    for r in dy.chunks_exact(dout) {
+        for (g, v) in gb.iter_mut().zip(r) {
+            *g += v;
+        }
+    }
+    super::fresh(
+        "image encoder (linear input's gradient)",
+        Mat::rows(dy, rows, dout),
+        transposed(w, din, dout),
+    )
+}
+
+/// A 3 x 3, stride-2, padding-1 max pool keeping the index of each
+/// output's winner (the first of equal values, in tap order).
+fn max_pool3_keep(
+    x: &[f32],
+    (n, h, w, c): (usize, usize, usize, usize),
+) -> (Vec<f32>, Vec<u32>, usize, usize) {
+    let (ho, wo) = ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1);
+    let map = h * w * c;
+    let mut y = vec![f32::NEG_INFINITY; n * ho * wo * c];
+    let mut idx = vec![0u32; n * ho * wo * c];
+    y.par_chunks_mut((ho * wo * c).max(1))
+        .zip(idx.par_chunks_mut((ho * wo * c).max(1)))
+        .enumerate()
+        .for_each(|(ni, (ym, im))| {
+            let xm = &x[ni * map..(ni + 1) * map];
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let o = (oy * wo + ox) * c;
+                    for dy in 0..3 {
+                        let Some(iy) = (oy * 2 + dy).checked_sub(1).filter(|&v| v < h) else {
+                            continue;
+                        };
+                        for dx in 0..3 {
+                            let Some(ix) = (ox * 2 + dx).checked_sub(1).filter(|&v| v < w) else {
+                                continue;
+                            };
+                            let p = (iy * w + ix) * c;
+                            for ci in 0..c {
+                                let v = xm[p + ci];
+                                if v > ym[o + ci] {
+                                    ym[o + ci] = v;
+                                    im[o + ci] = (ni * map + p + ci) as u32;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        });
+    (y, idx, ho, wo)
+}
+
+fn relu_mask(d: &mut [f32], out: &[f32]) {
+    for (g, &y) in d.iter_mut().zip(out) {
+        if y <= 0.0 {
+            *g = 0.0;
+        }
+    }
+}
+
+impl EngineResNet {
+    /// The parameters' sizes, in the order of [`ParamGrads`]: the first
+    /// convolution and its GroupNorm (gamma, beta), each block's two
+    /// convolutions and GroupNorms and its shortcut's, the keypoints'
+    /// convolution and bias, `fc` and `proj` (weights, biases).
+    fn param_sizes(&self) -> Vec<usize> {
+        let conv = |c: &StridedConv| c.conv.w.len();
+        let gn = |g: &Gn| g.gamma.len();
+        let mut v = vec![conv(&self.conv1), gn(&self.gn1), gn(&self.gn1)];
+        for b in &self.blocks {
+            v.extend([conv(&b.conv1), gn(&b.gn1), gn(&b.gn1)]);
+            v.extend([conv(&b.conv2), gn(&b.gn2), gn(&b.gn2)]);
+            if let Some((c, g)) = &b.down {
+                v.extend([conv(c), gn(g), gn(g)]);
+            }
+        }
+        v.extend([conv(&self.keypoints), self.keypoints.conv.cout]);
+        v.extend([self.fc.din * self.fc.dout, self.fc.dout]);
+        v.extend([self.proj.din * self.proj.dout, self.proj.dout]);
+        v
+    }
+
+    /// [`EngineResNet::forward`] keeping what [`EngineResNet::backward`]
+    /// reads: the tokens and the tape. Build the encoder without packing
+    /// for this (training's weights change at every step).
+    pub(crate) fn forward_train(
+        &self,
+        frames: &[f32],
+        n: usize,
+        frame: Frame,
+    ) -> Result<(Vec<f32>, ResNetTape)> {
+        let size = frame.height * frame.width * 3;
+        if frames.len() != n * size || frame.crop == 0 || frame.crop > frame.height.min(frame.width)
+        {
+            return Err(shape_error("image encoder (frames)"));
+        }
+        let mut out = Vec::with_capacity(n * self.dim());
+        let mut groups = Vec::new();
+        for first in (0..n).step_by(GROUP_FRAMES) {
+            let count = GROUP_FRAMES.min(n - first);
+            let (t, g) = self.forward_group_keep(
+                &frames[first * size..(first + count) * size],
+                count,
+                frame,
+            )?;
+            out.extend(t);
+            groups.push(g);
+        }
+        Ok((out, ResNetTape { groups }))
+    }
+
+    fn forward_group_keep(
+        &self,
+        frames: &[f32],
+        n: usize,
+        frame: Frame,
+    ) -> Result<(Vec<f32>, GroupTape)> {
+        let x0 = crop_scaled(frames, n, frame);
+        let crop = frame.crop;
+        let (mut y1, h1, w1) = self.conv1.forward(&x0, (n, crop, crop))?;
+        let g1 = self.gn1.apply_keep(&mut y1, n, None, true)?;
+        let c1 = self.conv1.conv.cout;
+        let (mut x, pool, mut h, mut w) = max_pool3_keep(&y1, (n, h1, w1, c1));
+        let mut blocks = Vec::with_capacity(self.blocks.len());
+        for b in &self.blocks {
+            let (mut z1, ho, wo) = b.conv1.forward(&x, (n, h, w))?;
+            let bg1 = b.gn1.apply_keep(&mut z1, n, None, true)?;
+            let (mut y, ho2, wo2) = b.conv2.forward(&z1, (n, ho, wo))?;
+            let (shortcut, gd) = match &b.down {
+                Some((c, g)) => {
+                    let (mut s, ..) = c.forward(&x, (n, h, w))?;
+                    let t = g.apply_keep(&mut s, n, None, false)?;
+                    (s, Some(t))
+                }
+                None => (x.clone(), None),
+            };
+            if shortcut.len() != y.len() {
+                return Err(shape_error("image encoder (shortcut)"));
+            }
+            let bg2 = b.gn2.apply_keep(&mut y, n, Some(&shortcut), true)?;
+            blocks.push(BlockTape {
+                x: std::mem::take(&mut x),
+                dims: (h, w),
+                g1: bg1,
+                h1: z1,
+                mid: (ho, wo),
+                g2: bg2,
+                gd,
+                y: y.clone(),
+            });
+            (x, h, w) = (y, ho2, wo2);
+        }
+        let (kp, ..) = self.keypoints.forward(&x, (n, h, w))?;
+        let (coords, attn) = spatial_softmax(&kp, n, (h, w), self.keypoints.conv.cout);
+        let feat = self.fc.forward(&coords, n)?;
+        let tokens = self.proj.forward(&feat, n)?;
+        Ok((
+            tokens,
+            GroupTape {
+                n,
+                x0,
+                g1,
+                y1,
+                d1: (h1, w1),
+                pool,
+                blocks,
+                x4: x,
+                d4: (h, w),
+                attn,
+                coords,
+                feat,
+            },
+        ))
+    }
+
+    /// The parameters' gradients ([`ParamGrads`], the engine's layouts)
+    /// from the tokens' gradient `dtokens` (`[N, dim]`, the frames of
+    /// [`EngineResNet::forward_train`] in order).
+    pub(crate) fn backward(&self, tape: &ResNetTape, dtokens: &[f32]) -> Result<ParamGrads> {
+        let mut g: ParamGrads = self
+            .param_sizes()
+            .into_iter()
+            .map(|s| vec![0.0; s])
+            .collect();
+        let dim = self.dim();
+        let frames: usize = tape.groups.iter().map(|t| t.n).sum();
+        if dtokens.len() != frames * dim {
+            return Err(shape_error("image encoder (tokens' gradient)"));
+        }
+        let mut first = 0;
+        for t in &tape.groups {
+            self.backward_group(t, &dtokens[first * dim..(first + t.n) * dim], &mut g)?;
+            first += t.n;
+        }
+        Ok(g)
+    }
+
+    fn backward_group(&self, t: &GroupTape, dtok: &[f32], g: &mut ParamGrads) -> Result<()> {
+        let n = t.n;
+        let last = g.len();
+        // proj, fc
+        if last < 9 {
+            return Err(shape_error("image encoder (parameters)"));
+        }
+        let [pw, pb] = slots(&mut g[last - 2..])?;
+        let dfeat = lin_backward(&self.proj, &t.feat, dtok, n, (pw, pb))?;
+        let [fw, fb] = slots(&mut g[last - 4..last - 2])?;
+        let dcoords = lin_backward(&self.fc, &t.coords, &dfeat, n, (fw, fb))?;
+        // the spatial softmax
+        let (h, w) = t.d4;
+        let hw = h * w;
+        let k = self.keypoints.conv.cout;
+        let mut dkp = vec![0.0f32; n * hw * k];
+        for ni in 0..n {
+            for ki in 0..k {
+                let (dcx, dcy) = (
+                    dcoords[ni * 2 * k + 2 * ki],
+                    dcoords[ni * 2 * k + 2 * ki + 1],
+                );
+                let at = |p: usize| t.attn[(ni * hw + p) * k + ki];
+                let da = |p: usize| dcx * grid(w, p % w) + dcy * grid(h, p / w);
+                let dot: f32 = (0..hw).map(|p| at(p) * da(p)).sum();
+                for p in 0..hw {
+                    dkp[(ni * hw + p) * k + ki] = at(p) * (da(p) - dot);
+                }
+            }
+        }
+        let [kw, kb] = slots(&mut g[last - 6..last - 4])?;
+        let mut dx = self
+            .keypoints
+            .backward(&t.x4, (n, h, w), &dkp, (kw, Some(kb)), true)?
+            .ok_or_else(|| shape_error("image encoder"))?;
+        // the blocks, last first; `a3` holds the stem's and the blocks'
+        // gradients, three slots per convolution
+        let a3 = &mut g[..last - 6];
+        let mut slot = a3.len();
+        for (b, bt) in self.blocks.iter().zip(&t.blocks).rev() {
+            let (h, w) = bt.dims;
+            let (ho, wo) = bt.mid;
+            relu_mask(&mut dx, &bt.y);
+            let mut dxin = match (&b.down, &bt.gd) {
+                (Some((c, gn)), Some(gt)) => {
+                    slot -= 3;
+                    let [gw, gg, gbeta] = slots(&mut a3[slot..slot + 3])?;
+                    let dz = gn.backward(&dx, gt, n, gg, gbeta)?;
+                    c.backward(&bt.x, (n, h, w), &dz, (gw, None), true)?
+                        .ok_or_else(|| shape_error("image encoder"))?
+                }
+                (None, None) => dx.clone(),
+                _ => return Err(shape_error("image encoder (shortcut)")),
+            };
+            slot -= 3;
+            let [gw2, gg2, gb2] = slots(&mut a3[slot..slot + 3])?;
+            let dz2 = b.gn2.backward(&dx, &bt.g2, n, gg2, gb2)?;
+            let mut dh1 = b
+                .conv2
+                .backward(&bt.h1, (n, ho, wo), &dz2, (gw2, None), true)?
+                .ok_or_else(|| shape_error("image encoder"))?;
+            relu_mask(&mut dh1, &bt.h1);
+            slot -= 3;
+            let [gw1, gg1, gb1] = slots(&mut a3[slot..slot + 3])?;
+            let dz1 = b.gn1.backward(&dh1, &bt.g1, n, gg1, gb1)?;
+            let d = b
+                .conv1
+                .backward(&bt.x, (n, h, w), &dz1, (gw1, None), true)?
+                .ok_or_else(|| shape_error("image encoder"))?;
+            for (o, v) in dxin.iter_mut().zip(&d) {
+                *o += v;
+            }
+            dx = dxin;
+        }
+        if slot != 3 {
+            return Err(shape_error("image encoder (parameters)"));
+        }
+        // the max pool, the stem's ReLU, GroupNorm and convolution
+        let mut dy1 = vec![0.0f32; t.y1.len()];
+        for (&i, &d) in t.pool.iter().zip(&dx) {
+            dy1[i as usize] += d;
+        }
+        relu_mask(&mut dy1, &t.y1);
+        let [gw, gg, gbeta] = slots(&mut a3[..3])?;
+        let dz = self.gn1.backward(&dy1, &t.g1, n, gg, gbeta)?;
+        let crop = t.x0.len() / (3 * n).max(1);
+        let crop = (crop as f64).sqrt() as usize;
+        let _ = t.d1;
+        self.conv1
+            .backward(&t.x0, (n, crop, crop), &dz, (gw, None), false)?;
+        Ok(())
+    }
+
+    /// The gradients in burn's layouts (convolutions `[cout, cin, k, k]`,
+    /// the rest as they are), beside each parameter's burn shape.
+    pub(crate) fn burn_layouts(&self, g: ParamGrads) -> Result<Vec<(Vec<f32>, Vec<usize>)>> {
+        let mut convs: Vec<&StridedConv> = vec![&self.conv1];
+        for b in &self.blocks {
+            convs.extend([&b.conv1, &b.conv2]);
+            if let Some((c, _)) = &b.down {
+                convs.push(c);
+            }
+        }
+        let mut out = Vec::with_capacity(g.len());
+        let mut it = g.into_iter();
+        let mut next = || {
+            it.next()
+                .ok_or_else(|| shape_error("image encoder (parameters)"))
+        };
+        let conv_layout = |c: &Conv, v: Vec<f32>| {
+            let (k, cin, cout) = (c.k, c.cin, c.cout);
+            (
+                super::conv_burn_layout(&v, cin, cout, k),
+                vec![cout, cin, k, k],
+            )
+        };
+        for c in convs {
+            out.push(conv_layout(&c.conv, next()?));
+            let c_out = c.conv.cout;
+            out.push((next()?, vec![c_out]));
+            out.push((next()?, vec![c_out]));
+        }
+        out.push(conv_layout(&self.keypoints.conv, next()?));
+        out.push((next()?, vec![self.keypoints.conv.cout]));
+        for l in [&self.fc, &self.proj] {
+            out.push((next()?, vec![l.din, l.dout]));
+            out.push((next()?, vec![l.dout]));
+        }
+        Ok(out)
+    }
+}
+
+/// The ids of burn's encoder `e`'s parameters, in the order of
+/// [`EngineResNet::burn_layouts`]; `None` where a GroupNorm has no affine
+/// weights or a layer no bias that the engine's gradients include.
+pub(crate) fn encoder_param_ids(e: &ResNetEncoder) -> Option<Vec<burn::module::ParamId>> {
+    let mut ids = Vec::new();
+    let mut push = |c: &Conv2d, g: &GroupNorm| -> Option<()> {
+        ids.push(c.weight.id);
+        ids.push(g.gamma.as_ref()?.id);
+        ids.push(g.beta.as_ref()?.id);
+        Some(())
+    };
+    push(&e.conv1, &e.bn1)?;
+    for b in &e.blocks {
+        push(&b.conv1, &b.bn1)?;
+        push(&b.conv2, &b.bn2)?;
+        if let (Some(c), Some(g)) = (&b.downsample_conv, &b.downsample_bn) {
+            push(c, g)?;
+        }
+    }
+    ids.push(e.keypoints.weight.id);
+    ids.push(e.keypoints.bias.as_ref()?.id);
+    for l in [&e.fc, &e.proj] {
+        ids.push(l.weight.id);
+        ids.push(l.bias.as_ref()?.id);
+    }
+    Some(ids)
+}
+
+/// The `N` gradient slots `s` as slices (a convolution's and its
+/// GroupNorm's three, a linear layer's two).
+fn slots<const N: usize>(s: &mut [Vec<f32>]) -> Result<[&mut [f32]; N]> {
+    let v: Vec<&mut [f32]> = s.iter_mut().map(Vec::as_mut_slice).collect();
+    v.try_into()
+        .map_err(|_| shape_error("image encoder (parameters)"))
+}
+
+/// The spatial softmax's grid coordinate `i` of `m` on `[-1, 1]`.
+fn grid(m: usize, i: usize) -> f32 {
+    if m > 1 {
+        -1.0 + 2.0 * i as f32 / (m - 1) as f32
+    } else {
+        0.0
+    }
+}
+
+/// Per map and keypoint of `kp` (`[n, h w, K]`), the softmax over the
+/// pixels and the expected `(x, y)`: the coordinates `[n, 2 K]` and the
+/// softmax `[n, h w, K]`.
+fn spatial_softmax(kp: &[f32], n: usize, (h, w): (usize, usize), k: usize) -> (Vec<f32>, Vec<f32>) {
+    let hw = h * w;
+    let mut coords = vec![0.0f32; n * 2 * k];
+    let mut attn = vec![0.0f32; n * hw * k];
+    for ni in 0..n {
+        let km = &kp[ni * hw * k..(ni + 1) * hw * k];
+        for ki in 0..k {
+            let max = (0..hw)
+                .map(|p| km[p * k + ki])
+                .fold(f32::NEG_INFINITY, f32::max);
+            let e: Vec<f32> = (0..hw).map(|p| (km[p * k + ki] - max).exp()).collect();
+            let total: f32 = e.iter().sum();
+            let (mut ex, mut ey) = (0.0f32, 0.0f32);
+            for (p, ev) in e.iter().enumerate() {
+                let a = ev / total;
+                attn[(ni * hw + p) * k + ki] = a;
+                ex += a * grid(w, p % w);
+                ey += a * grid(h, p / w);
+            }
+            coords[ni * 2 * k + 2 * ki] = ex;
+            coords[ni * 2 * k + 2 * ki + 1] = ey;
+        }
+    }
+    (coords, attn)
+}
+
+/// The frames' centre crops scaled from `[0, 255]` to `[-1, 1]`, as burn's
+/// encoder computes them (`x * (2 / 255) - 1`): `[n, crop, crop, 3]`.
+fn crop_scaled(frames: &[f32], n: usize, frame: Frame) -> Vec<f32> {
+    let Frame {
+        height,
+        width,
+        crop,
+    } = frame;
+    let (top, left) = ((height - crop) / 2, (width - crop) / 2);
+    let scale = 2.0f32 / 255.0;
+    let mut x = Vec::with_capacity(n * crop * crop * 3);
+    for fr in frames.chunks_exact(height * width * 3).take(n) {
+        for y in top..top + crop {
+            let row = &fr[(y * width + left) * 3..(y * width + left + crop) * 3];
+            x.extend(row.iter().map(|v| v * scale - 1.0));
+        }
+    }
+    x
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -556,6 +1310,90 @@ mod tests {
                         "{height} x {width} / {crop}, packed {pack}: value {i}: {g} vs {w}"
                     );
                 }
+            }
+        }
+    }
+
+    /// The encoder's parameters' gradients as burn's autodiff gives them,
+    /// in [`EngineResNet::burn_layouts`]'s order, by their shapes there.
+    fn burn_grads(
+        enc: &ResNetEncoder,
+        grads: &burn::optim::GradientsParams,
+        shapes: &[Vec<usize>],
+    ) -> Vec<Vec<f32>> {
+        let ids = encoder_param_ids(enc).unwrap();
+        assert_eq!(ids.len(), shapes.len());
+        ids.iter()
+            .zip(shapes)
+            .map(|(&id, shape)| {
+                let t = match shape.len() {
+                    1 => grads.get::<1>(id).map(|t| t.into_data()),
+                    2 => grads.get::<2>(id).map(|t| t.into_data()),
+                    _ => grads.get::<4>(id).map(|t| t.into_data()),
+                };
+                let t = t.unwrap();
+                assert_eq!(&t.shape().to_vec(), shape);
+                t.try_to_vec::<f32>().unwrap()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_engines_encoder_gradients_are_burns() {
+        let device = Device::flex().autodiff();
+        for (frames, height, width, crop) in [(3, 56, 52, 48), (2, 96, 96, 84)] {
+            let mut enc = ResNetEncoder::new(8, 16, 24, &device);
+            shake(&mut enc.bn1, &device);
+            for b in &mut enc.blocks {
+                shake(&mut b.bn1, &device);
+                shake(&mut b.bn2, &device);
+                if let Some(g) = &mut b.downsample_bn {
+                    shake(g, &device);
+                }
+            }
+            let frame = Frame {
+                height,
+                width,
+                crop,
+            };
+            let x = Tensor::<3>::random(
+                [1, frames, height * width * 3],
+                Distribution::Uniform(0.0, 255.0),
+                &device,
+            );
+            let r = Tensor::<3>::random([1, frames, 24], Distribution::Uniform(-1.0, 1.0), &device);
+            let tokens = enc.forward(x.clone(), frame);
+            let want_tokens = tokens.clone().into_data().try_to_vec::<f32>().unwrap();
+            let grads = burn::optim::GradientsParams::from_grads(
+                (tokens * r.clone()).sum().backward(),
+                &enc,
+            );
+            let engine = EngineResNet::new(&enc, false).unwrap();
+            let xs = x.into_data().try_to_vec::<f32>().unwrap();
+            let (got_tokens, tape) = engine.forward_train(&xs, frames, frame).unwrap();
+            let scale = want_tokens.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            for (g, w) in got_tokens.iter().zip(&want_tokens) {
+                assert!((g - w).abs() <= 1e-4 * (1.0 + scale), "tokens: {g} vs {w}");
+            }
+            let rs = r.into_data().try_to_vec::<f32>().unwrap();
+            let got = engine
+                .burn_layouts(engine.backward(&tape, &rs).unwrap())
+                .unwrap();
+            let shapes: Vec<Vec<usize>> = got.iter().map(|(_, s)| s.clone()).collect();
+            let want = burn_grads(&enc, &grads, &shapes);
+            assert_eq!(got.len(), want.len());
+            for (i, ((g, shape), w)) in got.iter().zip(&want).enumerate() {
+                assert_eq!(g.len(), w.len(), "parameter {i}");
+                assert_eq!(shape.iter().product::<usize>(), w.len(), "parameter {i}");
+                let scale = w.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                let err = g
+                    .iter()
+                    .zip(w)
+                    .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    err <= 1e-3 * scale + 1e-6,
+                    "{height} x {width} / {crop}: parameter {i} ({shape:?}): off by {err} at scale {scale}"
+                );
             }
         }
     }

@@ -62,15 +62,7 @@ pub(super) fn column_sums(x: &[f32], cols: usize) -> Vec<f64> {
 /// A `[(dy, dx, cin), cout]` gradient (the layout of the engine's
 /// convolution weights) in burn's `[cout, cin, k, k]`.
 pub(super) fn conv_weights(m: &[f32], cout: usize, cin: usize, k: usize) -> Vec<f32> {
-    let mut w = vec![0.0; k * k * cin * cout];
-    for o in 0..cout {
-        for c in 0..cin {
-            for t in 0..k * k {
-                w[(o * cin + c) * k * k + t] = m[(t * cin + c) * cout + o];
-            }
-        }
-    }
-    w
+    super::conv_burn_layout(m, cin, cout, k)
 }
 
 /// One convolution of the upsampler: the engine's dense convolution and
