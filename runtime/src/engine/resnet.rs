@@ -219,6 +219,37 @@ impl Gn {
         })
     }
 
+    /// One map's (`[hw, c]`) statistics per group: the mean and
+    /// `1 / sqrt(var + eps)`, in `f64`, the mean first and then the squared
+    /// deviations, as burn's `group_norm` takes them (biased variance).
+    fn stats(&self, xm: &[f32]) -> (Vec<f64>, Vec<f64>) {
+        let c = self.gamma.len();
+        let cg = c / self.groups;
+        let per_group = (xm.len() / c * cg) as f64;
+        let mut sums = vec![0.0f64; c];
+        for px in xm.chunks_exact(c) {
+            for (s, &v) in sums.iter_mut().zip(px) {
+                *s += f64::from(v);
+            }
+        }
+        let mean: Vec<f64> = sums
+            .chunks_exact(cg)
+            .map(|g| g.iter().sum::<f64>() / per_group)
+            .collect();
+        let mut sq = vec![0.0f64; c];
+        for px in xm.chunks_exact(c) {
+            for (ci, (s, &v)) in sq.iter_mut().zip(px).enumerate() {
+                let d = f64::from(v) - mean[ci / cg];
+                *s += d * d;
+            }
+        }
+        let inv = sq
+            .chunks_exact(cg)
+            .map(|g| 1.0 / (g.iter().sum::<f64>() / per_group + self.eps).sqrt())
+            .collect();
+        (mean, inv)
+    }
+
     /// Normalises each of the `n` maps of `x` (`[n, hw, c]`) in place, adds
     /// `shortcut` (the same shape) after the affine when given, then the
     /// ReLU with `relu`.
@@ -229,32 +260,9 @@ impl Gn {
             return Err(shape_error("image encoder (GroupNorm)"));
         }
         let map = x.len() / n;
-        let (groups, cg) = (self.groups, c / self.groups);
-        let per_group = (map / c * cg) as f64;
+        let cg = c / self.groups;
         x.par_chunks_mut(map).enumerate().for_each(|(ni, xm)| {
-            // the statistics in f64, mean first then the squared deviations,
-            // as burn's group_norm takes them (biased variance)
-            let mut sums = vec![0.0f64; c];
-            for px in xm.chunks_exact(c) {
-                for (s, &v) in sums.iter_mut().zip(px) {
-                    *s += f64::from(v);
-                }
-            }
-            let mean: Vec<f64> = sums
-                .chunks_exact(cg)
-                .map(|g| g.iter().sum::<f64>() / per_group)
-                .collect();
-            let mut sq = vec![0.0f64; c];
-            for px in xm.chunks_exact(c) {
-                for (ci, (s, &v)) in sq.iter_mut().zip(px).enumerate() {
-                    let d = f64::from(v) - mean[ci / cg];
-                    *s += d * d;
-                }
-            }
-            let inv: Vec<f64> = sq
-                .chunks_exact(cg)
-                .map(|g| 1.0 / (g.iter().sum::<f64>() / per_group + self.eps).sqrt())
-                .collect();
+            let (mean, inv) = self.stats(xm);
             // y = x a + b per channel
             let (mut a, mut b) = (vec![0.0f32; c], vec![0.0f32; c]);
             for ci in 0..c {
@@ -263,7 +271,6 @@ impl Gn {
                 a[ci] = scale as f32;
                 b[ci] = (f64::from(self.beta[ci]) - mean[g] * scale) as f32;
             }
-            debug_assert_eq!(mean.len(), groups);
             let sc = shortcut.map(|s| &s[ni * map..(ni + 1) * map]);
             for (pi, px) in xm.chunks_exact_mut(c).enumerate() {
                 let add = sc.map(|s| &s[pi * c..(pi + 1) * c]);
@@ -392,22 +399,8 @@ impl EngineResNet {
     }
 
     fn forward_group(&self, frames: &[f32], n: usize, frame: Frame) -> Result<Vec<f32>> {
-        let Frame {
-            height,
-            width,
-            crop,
-        } = frame;
-        let (top, left) = ((height - crop) / 2, (width - crop) / 2);
-        // [0, 255] -> [-1, 1] and the centre crop, as burn's encoder
-        // computes them (x * (2 / 255) - 1)
-        let scale = 2.0f32 / 255.0;
-        let mut x = Vec::with_capacity(n * crop * crop * 3);
-        for fr in frames.chunks_exact(height * width * 3) {
-            for y in top..top + crop {
-                let row = &fr[(y * width + left) * 3..(y * width + left + crop) * 3];
-                x.extend(row.iter().map(|v| v * scale - 1.0));
-            }
-        }
+        let crop = frame.crop;
+        let x = crop_scaled(frames, n, frame);
         let (mut x, h, w) = self.conv1.forward(&x, (n, crop, crop))?;
         self.gn1.apply(&mut x, n, None, true)?;
         let (mut x, mut h, mut w) = max_pool3(&x, (n, h, w, self.conv1.conv.cout));
@@ -415,34 +408,7 @@ impl EngineResNet {
             (x, h, w) = b.forward(&x, (n, h, w))?;
         }
         let (kp, ..) = self.keypoints.forward(&x, (n, h, w))?; // [n, h w, K]
-        let k = self.keypoints.conv.cout;
-        let hw = h * w;
-        let lin = |m: usize, i: usize| {
-            if m > 1 {
-                -1.0 + 2.0 * i as f32 / (m - 1) as f32
-            } else {
-                0.0
-            }
-        };
-        // the spatial softmax: per map and keypoint, the expected (x, y)
-        let mut coords = vec![0.0f32; n * 2 * k];
-        for (km, cm) in kp.chunks_exact(hw * k).zip(coords.chunks_exact_mut(2 * k)) {
-            for ki in 0..k {
-                let max = (0..hw)
-                    .map(|p| km[p * k + ki])
-                    .fold(f32::NEG_INFINITY, f32::max);
-                let e: Vec<f32> = (0..hw).map(|p| (km[p * k + ki] - max).exp()).collect();
-                let total: f32 = e.iter().sum();
-                let (mut ex, mut ey) = (0.0f32, 0.0f32);
-                for (p, ev) in e.iter().enumerate() {
-                    let a = ev / total;
-                    ex += a * lin(w, p % w);
-                    ey += a * lin(h, p / w);
-                }
-                cm[2 * ki] = ex;
-                cm[2 * ki + 1] = ey;
-            }
-        }
+        let (coords, _) = spatial_softmax(&kp, n, (h, w), self.keypoints.conv.cout);
         let feat = self.fc.forward(&coords, n)?;
         self.proj.forward(&feat, n)
     }
@@ -505,6 +471,9 @@ struct GnTape {
     inv: Vec<f32>,
 }
 
+/// A block's input, its first GroupNorm and ReLU's output (the second
+/// convolution's input) and its GroupNorms' tapes. Its output is the next
+/// block's input (the last block's, the keypoints' input).
 struct BlockTape {
     x: Vec<f32>,
     dims: (usize, usize),
@@ -513,16 +482,15 @@ struct BlockTape {
     mid: (usize, usize),
     g2: GnTape,
     gd: Option<GnTape>,
-    y: Vec<f32>,
 }
 
 /// What the backward of one group of frames reads.
 struct GroupTape {
     n: usize,
+    crop: usize,
     x0: Vec<f32>,
     g1: GnTape,
     y1: Vec<f32>,
-    d1: (usize, usize),
     /// Per pooled value, the index into `y1` of the value that won.
     pool: Vec<u32>,
     blocks: Vec<BlockTape>,
@@ -562,34 +530,13 @@ impl Gn {
         }
         let map = x.len() / n;
         let cg = c / self.groups;
-        let per_group = (map / c * cg) as f64;
         let mut xhat = vec![0.0f32; x.len()];
         let mut inv = vec![0.0f32; n * self.groups];
         xhat.par_chunks_mut(map)
             .zip(inv.par_chunks_mut(self.groups))
             .zip(x.par_chunks(map))
             .for_each(|((xh, iv), xm)| {
-                let mut sums = vec![0.0f64; c];
-                for px in xm.chunks_exact(c) {
-                    for (s, &v) in sums.iter_mut().zip(px) {
-                        *s += f64::from(v);
-                    }
-                }
-                let mean: Vec<f64> = sums
-                    .chunks_exact(cg)
-                    .map(|g| g.iter().sum::<f64>() / per_group)
-                    .collect();
-                let mut sq = vec![0.0f64; c];
-                for px in xm.chunks_exact(c) {
-                    for (ci, (s, &v)) in sq.iter_mut().zip(px).enumerate() {
-                        let d = f64::from(v) - mean[ci / cg];
-                        *s += d * d;
-                    }
-                }
-                let inv64: Vec<f64> = sq
-                    .chunks_exact(cg)
-                    .map(|g| 1.0 / (g.iter().sum::<f64>() / per_group + self.eps).sqrt())
-                    .collect();
+                let (mean, inv64) = self.stats(xm);
                 for (o, v) in iv.iter_mut().zip(&inv64) {
                     *o = *v as f32;
                 }
@@ -959,7 +906,6 @@ impl EngineResNet {
                 mid: (ho, wo),
                 g2: bg2,
                 gd,
-                y: y.clone(),
             });
             (x, h, w) = (y, ho2, wo2);
         }
@@ -971,10 +917,10 @@ impl EngineResNet {
             tokens,
             GroupTape {
                 n,
+                crop,
                 x0,
                 g1,
                 y1,
-                d1: (h1, w1),
                 pool,
                 blocks,
                 x4: x,
@@ -1047,10 +993,11 @@ impl EngineResNet {
         // gradients, three slots per convolution
         let a3 = &mut g[..last - 6];
         let mut slot = a3.len();
-        for (b, bt) in self.blocks.iter().zip(&t.blocks).rev() {
+        for (i, (b, bt)) in self.blocks.iter().zip(&t.blocks).enumerate().rev() {
             let (h, w) = bt.dims;
             let (ho, wo) = bt.mid;
-            relu_mask(&mut dx, &bt.y);
+            let out = t.blocks.get(i + 1).map_or(&t.x4, |next| &next.x);
+            relu_mask(&mut dx, out);
             let mut dxin = match (&b.down, &bt.gd) {
                 (Some((c, gn)), Some(gt)) => {
                     slot -= 3;
@@ -1093,11 +1040,8 @@ impl EngineResNet {
         relu_mask(&mut dy1, &t.y1);
         let [gw, gg, gbeta] = slots(&mut a3[..3])?;
         let dz = self.gn1.backward(&dy1, &t.g1, n, gg, gbeta)?;
-        let crop = t.x0.len() / (3 * n).max(1);
-        let crop = (crop as f64).sqrt() as usize;
-        let _ = t.d1;
         self.conv1
-            .backward(&t.x0, (n, crop, crop), &dz, (gw, None), false)?;
+            .backward(&t.x0, (n, t.crop, t.crop), &dz, (gw, None), false)?;
         Ok(())
     }
 
