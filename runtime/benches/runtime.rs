@@ -174,6 +174,26 @@ fn generation_time(name: &str, program: usize, iters: usize) -> ([f64; 4], f64, 
     (out, fastest, passes, packing)
 }
 
+/// Random observations (values 0 to 255) of `batch` entries for each of
+/// the policy's encoders, by observation name.
+fn random_frames(
+    p: &Policy,
+    batch: usize,
+    rng: &mut Rng,
+    device: &Device,
+) -> std::collections::HashMap<String, Tensor<3>> {
+    let mut obs = std::collections::HashMap::new();
+    for e in &p.spec.encoders {
+        let n = batch * e.frames * e.in_dim;
+        let v: Vec<f32> = (0..n).map(|_| 255.0 * rng.uniform() as f32).collect();
+        obs.insert(
+            e.observation.clone(),
+            Tensor::<3>::from_data(TensorData::new(v, [batch, e.frames, e.in_dim]), device),
+        );
+    }
+    obs
+}
+
 /// The image encoders' forward pass (Push-T's `resnet18`, 96 x 96 frames
 /// cropped to 84), the engine's ([`CpuEngine::encode`], what a decision
 /// runs) against burn's ([`Policy::encode`], what training runs), in turn,
@@ -191,17 +211,8 @@ fn encoders(iters: usize) {
     let engine = CpuEngine::new(&p).unwrap();
     let mut rng = Rng::new(3);
     for batch in [1, 50] {
-        let mut obs = std::collections::HashMap::new();
-        let mut frames = 0;
-        for e in &p.spec.encoders {
-            let n = batch * e.frames * e.in_dim;
-            let v: Vec<f32> = (0..n).map(|_| 255.0 * rng.uniform() as f32).collect();
-            obs.insert(
-                e.observation.clone(),
-                Tensor::<3>::from_data(TensorData::new(v, [batch, e.frames, e.in_dim]), &device),
-            );
-            frames += batch * e.frames;
-        }
+        let obs = random_frames(&p, batch, &mut rng, &device);
+        let frames: usize = p.spec.encoders.iter().map(|e| batch * e.frames).sum();
         let ctx = arpc_runtime::model::Contexts::default;
         let [ours, burns] = in_turn(
             iters,
@@ -232,15 +243,7 @@ fn encoders(iters: usize) {
     let device = Device::flex().autodiff();
     let p = Policy::new(&ir, &InitOptions::PROBE, &device).unwrap();
     let plan = p.plan(0).unwrap();
-    let mut obs = std::collections::HashMap::new();
-    for e in &p.spec.encoders {
-        let n = batch * e.frames * e.in_dim;
-        let v: Vec<f32> = (0..n).map(|_| 255.0 * rng.uniform() as f32).collect();
-        obs.insert(
-            e.observation.clone(),
-            Tensor::<3>::from_data(TensorData::new(v, [batch, e.frames, e.in_dim]), &device),
-        );
-    }
+    let obs = random_frames(&p, batch, &mut rng, &device);
     let values = random_values(&p, &plan, batch, &mut rng, &device);
     let step = |engine: bool| {
         let ctx = arpc_runtime::model::Contexts::default();

@@ -37,7 +37,7 @@ use burn::prelude::*;
 use rayon::prelude::*;
 
 /// The transpose of a dense row-major `rows x cols` matrix, as a view.
-fn transposed(data: &[f32], rows: usize, cols: usize) -> Mat<'_> {
+pub(super) fn transposed(data: &[f32], rows: usize, cols: usize) -> Mat<'_> {
     Mat {
         data,
         rows: cols,

@@ -16,6 +16,7 @@
 //! other orders (Winograd's transforms, the products' blocking, the
 //! statistics in `f64`), which the tests bound against burn's forward.
 
+use super::backprop::transposed;
 use super::{Conv, Lin, gemm, mm, param, shape_error};
 use crate::error::{Result, RuntimeError};
 use crate::vision::{BasicBlock, Frame, ResNetEncoder};
@@ -447,17 +448,6 @@ fn max_pool3(x: &[f32], (n, h, w, c): (usize, usize, usize, usize)) -> (Vec<f32>
 }
 
 // ---- training: the forward with what the backward reads, and the backward
-
-/// The transposed view of a row-major `rows x cols` matrix.
-fn transposed(data: &[f32], rows: usize, cols: usize) -> Mat<'_> {
-    Mat {
-        data,
-        rows: cols,
-        cols: rows,
-        rs: 1,
-        cs: cols,
-    }
-}
 
 /// The gradients of one encoder's parameters, in [`EngineResNet`]'s order
 /// ([`EngineResNet::params`]), each in the engine's layout until
@@ -1200,6 +1190,30 @@ mod tests {
         )));
     }
 
+    /// An encoder of 8 keypoints, 16 features and 24-wide tokens with its
+    /// GroupNorms' affine weights random, and `frames` random frames of
+    /// `height x width` (one batch entry).
+    fn encoder_and_frames(
+        device: &Device,
+        (frames, height, width): (usize, usize, usize),
+    ) -> (ResNetEncoder, Tensor<3>) {
+        let mut enc = ResNetEncoder::new(8, 16, 24, device);
+        shake(&mut enc.bn1, device);
+        for b in &mut enc.blocks {
+            shake(&mut b.bn1, device);
+            shake(&mut b.bn2, device);
+            if let Some(g) = &mut b.downsample_bn {
+                shake(g, device);
+            }
+        }
+        let x = Tensor::<3>::random(
+            [1, frames, height * width * 3],
+            Distribution::Uniform(0.0, 255.0),
+            device,
+        );
+        (enc, x)
+    }
+
     #[test]
     fn the_engines_encoder_gives_burns_tokens() {
         let device = Device::flex();
@@ -1209,25 +1223,12 @@ mod tests {
         // im2col product on the smallest. (A last map of 1 x 1 would make
         // every token the same: its spatial softmax is 1 at the centre.)
         for (frames, height, width, crop) in [(3, 56, 52, 48), (2, 96, 96, 84)] {
-            let mut enc = ResNetEncoder::new(8, 16, 24, &device);
-            shake(&mut enc.bn1, &device);
-            for b in &mut enc.blocks {
-                shake(&mut b.bn1, &device);
-                shake(&mut b.bn2, &device);
-                if let Some(g) = &mut b.downsample_bn {
-                    shake(g, &device);
-                }
-            }
+            let (enc, x) = encoder_and_frames(&device, (frames, height, width));
             let frame = Frame {
                 height,
                 width,
                 crop,
             };
-            let x = Tensor::<3>::random(
-                [1, frames, height * width * 3],
-                Distribution::Uniform(0.0, 255.0),
-                &device,
-            );
             let want = enc
                 .forward(x.clone(), frame)
                 .into_data()
@@ -1286,25 +1287,12 @@ mod tests {
     fn the_engines_encoder_gradients_are_burns() {
         let device = Device::flex().autodiff();
         for (frames, height, width, crop) in [(3, 56, 52, 48), (2, 96, 96, 84)] {
-            let mut enc = ResNetEncoder::new(8, 16, 24, &device);
-            shake(&mut enc.bn1, &device);
-            for b in &mut enc.blocks {
-                shake(&mut b.bn1, &device);
-                shake(&mut b.bn2, &device);
-                if let Some(g) = &mut b.downsample_bn {
-                    shake(g, &device);
-                }
-            }
+            let (enc, x) = encoder_and_frames(&device, (frames, height, width));
             let frame = Frame {
                 height,
                 width,
                 crop,
             };
-            let x = Tensor::<3>::random(
-                [1, frames, height * width * 3],
-                Distribution::Uniform(0.0, 255.0),
-                &device,
-            );
             let r = Tensor::<3>::random([1, frames, 24], Distribution::Uniform(-1.0, 1.0), &device);
             let tokens = enc.forward(x.clone(), frame);
             let want_tokens = tokens.clone().into_data().try_to_vec::<f32>().unwrap();
