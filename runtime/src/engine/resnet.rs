@@ -702,11 +702,7 @@ impl StridedConv {
             true,
         )?;
         if let Some(gb) = gb {
-            for r in dy.chunks_exact(cout) {
-                for (g, v) in gb.iter_mut().zip(r) {
-                    *g += v;
-                }
-            }
+            add_row_sums(gb, dy);
         }
         if !want_dx {
             return Ok(None);
@@ -721,6 +717,16 @@ impl StridedConv {
         } else {
             col2im_strided(&dcols, (n, h, w, cin), k, s, (ho, wo))
         }))
+    }
+}
+
+/// Adds the sum of `dy`'s rows (each `g.len()` wide) into `g`: a bias's
+/// gradient.
+fn add_row_sums(g: &mut [f32], dy: &[f32]) {
+    for r in dy.chunks_exact(g.len().max(1)) {
+        for (gv, v) in g.iter_mut().zip(r) {
+            *gv += v;
+        }
     }
 }
 
@@ -746,11 +752,7 @@ fn lin_backward(
         Mat::rows(dy, rows, dout),
         true,
     )?;
-    for r in dy.chunks_exact(dout) {
-        for (g, v) in gb.iter_mut().zip(r) {
-            *g += v;
-        }
-    }
+    add_row_sums(gb, dy);
     super::fresh(
         "image encoder (linear input's gradient)",
         Mat::rows(dy, rows, dout),
